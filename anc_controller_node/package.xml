@@ -1,0 +1,20 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>anc_controller_node</name>
+  <version>0.1.0</version>
+  <description>ROS 2 controller node: runs DecNet-LMS or a baseline ANC controller, publishes speaker drives.</description>
+  <maintainer email="anc@example.org">DecNet-LMS ANC team</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>anc_core</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,17 @@
+"""Controllers, one registry keyed by ``name`` (see :mod:`.base` for the contract).
+
+    >>> from anc_core import controllers, paths
+    >>> ctrl = controllers.make('c_fxlms', controllers.ControllerConfig(L=160),
+    ...                         paths.builtin('freefield'))
+    >>> u = ctrl.drive(x_frame)      # (R, N) -> (K, N)
+    >>> ctrl.adapt(e_frame)          # (K, N)
+"""
+
+from . import fxlms  # noqa: F401  (registers off, dc_fxlms, c_fxlms, wiener)
+from .base import (REGISTRY, Controller, ControllerConfig, ControllerContext,
+                   ControllerError, available, make)
+from .wiener import WienerSolution, autocorr, wiener_solution
+
+__all__ = ['REGISTRY', 'Controller', 'ControllerConfig', 'ControllerContext',
+           'ControllerError', 'WienerSolution', 'autocorr', 'available', 'make',
+           'wiener_solution']

@@ -1,0 +1,152 @@
+"""Controller contract, configuration and registry.
+
+Contract (the ROS controller node calls exactly this):
+  ``drive(x_frame) -> u_frame``  (R, N) -> (K, N), with the weights as they stand at the
+                                 start of the frame;
+  ``adapt(e_frame)``             (K, N): the per-sample updates of that frame, in order.
+With N = 1 this is the per-sample algorithm of the paper.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from ..paths import PathSet
+from ..plant import FrameError, check_frame
+
+
+class ControllerError(ValueError):
+    """Unknown algorithm, bad configuration, or a contract violation."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Tunables shared by every controller (the same fields feed ROS parameters and the CLI).
+
+    ``mu``: step size (None = the algorithm's default). With ``normalized`` it is the
+    normalized step in (0, 2) and the update divides by ``eps`` + filtered-reference power.
+    ``leakage``: w <- (1 - mu * leakage) w - ... (0 = none). ``L``: control filter taps.
+    """
+
+    L: int = 160
+    mu: float | None = None
+    normalized: bool = False
+    leakage: float = 0.0
+    eps: float = 1e-6
+
+    def __post_init__(self):
+        if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:
+            raise ControllerError(f'L must be a positive integer, got {self.L!r}')
+        if self.mu is not None:
+            if not math.isfinite(self.mu) or self.mu < 0:
+                raise ControllerError(f'mu must be a finite number >= 0, got {self.mu!r}')
+            if self.normalized and self.mu >= 2:
+                raise ControllerError(f'normalized mu must be in [0, 2), got {self.mu!r}')
+        if not math.isfinite(self.leakage) or not 0 <= self.leakage < 1:
+            raise ControllerError(f'leakage must be in [0, 1), got {self.leakage!r}')
+        if not math.isfinite(self.eps) or self.eps <= 0:
+            raise ControllerError(f'eps must be > 0, got {self.eps!r}')
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerContext:
+    """What a controller may know of the plant: the secondary-path model and, for oracles,
+    the true paths and the reference autocorrelation ``rxx`` (R, R, lags >= 0)."""
+
+    paths: PathSet
+    secondary_model: np.ndarray | None = None  # S_hat (K, K, Ls); None = the true S
+    rxx: np.ndarray | None = None
+
+    @property
+    def S_hat(self) -> np.ndarray:
+        return self.paths.secondary if self.secondary_model is None else self.secondary_model
+
+
+REGISTRY: dict[str, type[Controller]] = {}
+
+
+class Controller:
+    """Base class: owns frame validation and the drive/adapt bookkeeping."""
+
+    name: ClassVar[str] = ''
+    needs_input_stats: ClassVar[bool] = False
+    default_mu: ClassVar[float] = 0.0
+    default_mu_normalized: ClassVar[float] = 0.0
+
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        if cls.name:
+            REGISTRY[cls.name] = cls
+
+    def __init__(self, cfg: ControllerConfig, ctx: ControllerContext):
+        self.cfg = cfg
+        self.ctx = ctx
+        self.K, self.R = ctx.paths.K, ctx.paths.R
+        if cfg.mu is None:
+            mu = self.default_mu_normalized if cfg.normalized else self.default_mu
+        else:
+            mu = cfg.mu
+        self.mu = float(mu)
+        self._pending = None
+        self.reset()
+
+    # -- contract -------------------------------------------------------------------------
+    def reset(self):
+        """Back to the initial state (zero weights, empty histories)."""
+        self._pending = None
+
+    def drive(self, x: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(check_frame(x, self.R, 'reference'))
+        if self._pending is not None:
+            raise ControllerError('drive() called twice without adapt() in between')
+        u = self._drive(x)
+        self._pending = x.shape[1]
+        return u
+
+    def adapt(self, e: np.ndarray):
+        if self._pending is None:
+            raise ControllerError('adapt() called without a preceding drive()')
+        e = np.ascontiguousarray(check_frame(e, self.K, 'error', n=self._pending))
+        self._pending = None
+        self._adapt(e)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def load_state(self, st: dict[str, np.ndarray]):
+        pass
+
+    def macs_per_sample(self) -> int:
+        return 0
+
+    # -- for subclasses -------------------------------------------------------------------
+    def _drive(self, x: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _adapt(self, e: np.ndarray):
+        raise NotImplementedError
+
+
+def available() -> list[str]:
+    return sorted(REGISTRY)
+
+
+def make(name: str, cfg: ControllerConfig | None = None,
+         ctx: ControllerContext | PathSet | None = None) -> Controller:
+    """Instantiate the registered controller ``name``."""
+    if name not in REGISTRY:
+        raise ControllerError(f'unknown algorithm {name!r}: valid ones are '
+                              f'{", ".join(available())}')
+    if ctx is None:
+        raise ControllerError('a ControllerContext (or PathSet) is required')
+    if isinstance(ctx, PathSet):
+        ctx = ControllerContext(ctx)
+    return REGISTRY[name](cfg or ControllerConfig(), ctx)
+
+
+__all__ = ['Controller', 'ControllerConfig', 'ControllerContext', 'ControllerError',
+           'FrameError', 'REGISTRY', 'available', 'make']

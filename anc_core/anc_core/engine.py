@@ -1,0 +1,93 @@
+"""The offline engine: a session of plant + controller, frame by frame.
+
+Each frame b: u_b = drive(x_b); e_b = d_b + S * u_b + eta_b; adapt(e_b). With
+``frame_size`` 1 this is the per-sample algorithm; the ROS graph runs the same calls
+with frames of 32. Linear controllers run a fused compiled loop (the same kernels, so
+the same numbers bit for bit as the frame loop; a test says so); others run the frame
+loop in Python.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from . import controllers, kernels
+from .controllers import ControllerConfig, ControllerContext
+from .paths import PathSet
+from .plant import Plant, Signals, StreamingFIR
+
+
+@dataclasses.dataclass
+class RunResult:
+    x: np.ndarray  # (R, n)
+    d: np.ndarray  # (K, n)
+    e: np.ndarray  # (K, n)
+    u: np.ndarray  # (K, n)
+    eta: np.ndarray  # (K, n)
+    fs: int
+    algorithm: str
+    mu: float
+    frame_size: int
+    wall_s: float
+    macs_per_sample: int
+
+    @property
+    def seconds(self) -> float:
+        return self.x.shape[1] / self.fs
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.seconds / max(self.wall_s, 1e-9)
+
+
+def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
+                    x: np.ndarray | None = None) -> controllers.Controller:
+    """Build ``algorithm`` for ``paths``; oracles get the autocorrelation of ``x``."""
+    rxx = None
+    cls = controllers.REGISTRY.get(algorithm)
+    if cls is not None and cls.needs_input_stats:
+        if x is None:
+            raise controllers.ControllerError(f'{algorithm} needs the reference signal')
+        rxx = controllers.autocorr(x, cfg.L + paths.Lp + paths.Ls)
+    return controllers.make(algorithm, cfg, ControllerContext(paths, rxx=rxx))
+
+
+def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | None = None,
+        frame_size: int = 1, fused: bool = True,
+        controller: controllers.Controller | None = None) -> RunResult:
+    """Run one closed-loop session over the open-loop signals ``sig``."""
+    cfg = cfg or ControllerConfig()
+    if isinstance(frame_size, bool) or int(frame_size) != frame_size or frame_size < 1:
+        raise ValueError(f'frame_size must be a positive integer, got {frame_size!r}')
+    frame_size = int(frame_size)
+    x = np.ascontiguousarray(sig.x, dtype=np.float64)
+    d = np.ascontiguousarray(sig.d, dtype=np.float64)
+    eta = np.ascontiguousarray(sig.eta, dtype=np.float64)
+    if x.shape[0] != paths.R or d.shape != (paths.K, x.shape[1]) or eta.shape != d.shape:
+        raise ValueError(f'signals do not fit the path set: x {x.shape}, d {d.shape}, '
+                         f'eta {eta.shape} for K = {paths.K}, R = {paths.R}')
+    ctrl = controller or make_controller(algorithm, paths, cfg, x)
+    n = x.shape[1]
+    u = np.zeros((paths.K, n))
+    e = np.zeros((paths.K, n))
+    t0 = time.perf_counter()
+    if fused and hasattr(ctrl, 'fused_args'):
+        ctrl._ensure(frame_size)
+        sec = StreamingFIR(paths.secondary)
+        sec.reset(frame_size)
+        kernels.fx_closed_loop(*ctrl.fused_args(), sec.h, sec.buf, sec.pos, x, d, eta,
+                               frame_size, u, e)
+    else:
+        plant = Plant(paths)
+        for b0 in range(0, n, frame_size):
+            sl = slice(b0, min(b0 + frame_size, n))
+            u[:, sl] = ctrl.drive(x[:, sl])
+            e[:, sl] = plant.error(u[:, sl], d[:, sl], eta[:, sl])
+            ctrl.adapt(e[:, sl])
+    wall = time.perf_counter() - t0
+    return RunResult(x=x, d=d, e=e, u=u, eta=eta, fs=paths.fs, algorithm=algorithm,
+                     mu=ctrl.mu, frame_size=frame_size, wall_s=wall,
+                     macs_per_sample=ctrl.macs_per_sample())

@@ -1,0 +1,207 @@
+"""Compiled (numba) streaming kernels shared by the plant, the controllers and the engine.
+
+Every kernel works on explicit state: a history buffer ``buf`` (C, HB) holding past input
+samples in time order and a write position ``pos[i]``. A frame is appended, outputs are
+computed from contiguous windows, and when the buffer is full the last ``keep`` samples
+are moved to the front. The arithmetic for one output sample is always the same sequence
+of floating-point operations (``dot_rev`` below), whatever the framing, so frame-by-frame
+processing equals whole-signal processing bit for bit, and the fused closed loop of
+:mod:`anc_core.engine` equals the frame-wise ``drive``/``adapt`` calls bit for bit.
+
+Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
+``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True, error_model='numpy', boundscheck=False)
+
+
+_U1 = np.uint64(1)
+_U2 = np.uint64(2)
+_U3 = np.uint64(3)
+
+
+@numba.njit(inline='always', **_JIT)
+def dot_rev(h, buf, end, n):
+    """sum_j h[j] * buf[end - j] for j < n, with four fixed partial sums (deterministic order).
+
+    Indices are unsigned so that numba emits no negative-index wraparound (2x faster).
+    """
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    j = 0
+    while j + 4 <= n:
+        e = np.uint64(end - j)
+        jj = np.uint64(j)
+        a0 += h[jj] * buf[e]
+        a1 += h[jj + _U1] * buf[e - _U1]
+        a2 += h[jj + _U2] * buf[e - _U2]
+        a3 += h[jj + _U3] * buf[e - _U3]
+        j += 4
+    while j < n:
+        a0 += h[np.uint64(j)] * buf[np.uint64(end - j)]
+        j += 1
+    return (a0 + a1) + (a2 + a3)
+
+
+@numba.njit(inline='always', **_JIT)
+def axpy_rev(w, g, f, end, n):
+    """w[i] -= g * f[end - i] for i < n (unsigned indices, vectorizable)."""
+    e = np.uint64(end)
+    for i in range(n):
+        ui = np.uint64(i)
+        w[ui] -= g * f[e - ui]
+
+
+@numba.njit(inline='always', **_JIT)
+def push(buf, pos, slot, frame, off, N, keep):
+    """Append ``frame[:, off:off+N]`` to ``buf`` (C, HB); returns the frame's first index."""
+    C, HB = buf.shape
+    ix = pos[slot]
+    if ix + N > HB:
+        for c in range(C):
+            for j in range(keep):
+                buf[c, j] = buf[c, ix - keep + j]
+        ix = keep
+    for c in range(C):
+        for n in range(N):
+            buf[c, ix + n] = frame[c, off + n]
+    pos[slot] = ix + N
+    return ix
+
+
+@numba.njit(inline='always', **_JIT)
+def axpy2_rev(w, g0, f0, g1, f1, end, n):
+    """w[i] -= g0 * f0[end - i] + g1 * f1[end - i] for i < n (the two-mic centralized case)."""
+    e = np.uint64(end)
+    for i in range(n):
+        ui = np.uint64(i)
+        w[ui] -= g0 * f0[e - ui] + g1 * f1[e - ui]
+
+
+@numba.njit(**_JIT)
+def fir_stream(h, buf, pos, x, y, off, N):
+    """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
+    y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
+    O, I, Lh = h.shape
+    ix = push(buf, pos, 0, x, off, N, Lh)
+    for n in range(N):
+        end = ix + n
+        for o in range(O):
+            acc = 0.0
+            for i in range(I):
+                acc += dot_rev(h[o, i], buf[i], end, Lh)
+            y[o, off + n] = acc
+
+
+@numba.njit(**_JIT)
+def fx_drive(W, xb, pos, x, u, off, N):
+    """u[l, n] = sum_r W[l, r] . x_r(n .. n-L+1) with W frozen over the frame
+    (frame = x[:, off:off+N], output into u[:, off:off+N])."""
+    K, R, L = W.shape
+    ix = push(xb, pos, 0, x, off, N, pos[2])
+    for n in range(N):
+        end = ix + n
+        for l in range(K):
+            acc = 0.0
+            for r in range(R):
+                acc += dot_rev(W[l, r], xb[r], end, L)
+            u[l, off + n] = acc
+
+
+@numba.njit(**_JIT)
+def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, power):
+    """Per-sample (filtered-x) LMS updates over the frame of the last ``fx_drive``.
+
+    For each sample n of the frame, in order:
+      xf_klr(n) = S_hat[k, l] . x_r(n .. n-Ls+1)          (filtered reference)
+      mu_l = mu / (eps + power_l(n)) if normalized else mu (power_l = sum_{k,r} |xf_klr|^2)
+      W[l, r] <- (1 - mu_l leak) W[l, r] - mu_l sum_k e_k(n) xf_klr(n .. n-L+1)
+    With ``dc`` only k == l is used (decentralized). ``power`` (K, K, R) holds running
+    window powers. ``fb`` (K*K*R, HB) is the filtered-reference history, row (k*K + l)*R + r.
+    """
+    K, R, L = W.shape
+    Ls = S_hat.shape[2]
+    ixx = pos[0] - N
+    HB = fb.shape[1]
+    jf = pos[1]
+    if jf + N > HB:
+        for c in range(fb.shape[0]):
+            for j in range(L):
+                fb[c, j] = fb[c, jf - L + j]
+        jf = L
+    for n in range(N):
+        xe = ixx + n
+        for k in range(K):
+            for l in range(K):
+                if dc and k != l:
+                    continue
+                for r in range(R):
+                    row = (k * K + l) * R + r
+                    v = dot_rev(S_hat[k, l], xb[r], xe, Ls)
+                    if normalized:
+                        old = fb[row, jf - L]
+                        power[k, l, r] += v * v - old * old
+                    fb[row, jf] = v
+        for l in range(K):
+            m = mu
+            if normalized:
+                p = 0.0
+                for k in range(K):
+                    if dc and k != l:
+                        continue
+                    for r in range(R):
+                        p += power[k, l, r]
+                m = mu / (eps + max(p, 0.0))
+            for r in range(R):
+                w = W[l, r]
+                if leak != 0.0:
+                    scale = 1.0 - m * leak
+                    for i in range(L):
+                        w[i] *= scale
+                if dc:
+                    axpy_rev(w, m * e[l, off + n], fb[(l * K + l) * R + r], jf, L)
+                elif K == -2:
+                    axpy2_rev(w, m * e[0, off + n], fb[l * R + r],
+                              m * e[1, off + n], fb[(2 + l) * R + r], jf, L)
+                else:
+                    for k in range(K):
+                        axpy_rev(w, m * e[k, off + n], fb[(k * K + l) * R + r], jf, L)
+        jf += 1
+    pos[1] = jf
+
+
+@numba.njit(**_JIT)
+def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
+                   S, ub, upos, x, d, eta, frame, u_out, e_out):
+    """The whole closed loop, frame by frame: drive, plant secondary path, error, adapt.
+
+    Exactly the operations of ``Controller.drive``/``adapt`` and ``Plant.error`` in a
+    Python frame loop, fused so that frame size 1 runs at compiled speed.
+    """
+    K = S.shape[0]
+    total = x.shape[1]
+    b0 = 0
+    y = np.empty((K, total))
+    while b0 < total:
+        N = min(frame, total - b0)
+        fx_drive(W, xb, pos, x, u_out, b0, N)
+        fir_stream(S, ub, upos, u_out, y, b0, N)
+        for k in range(K):
+            for n in range(N):
+                e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
+        if adapt:
+            fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc,
+                     power)
+        b0 += N
+
+
+def buffer_size(keep: int, frame: int) -> int:
+    """History-buffer length for ``keep`` past samples plus frames of up to ``frame``."""
+    return int(keep) + max(int(frame), 1024)

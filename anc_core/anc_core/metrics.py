@@ -1,0 +1,60 @@
+"""Performance metrics: noise reduction, EMSE learning curves, convergence time.
+
+EMSE(n) = E[(e(n) - eta(n))^2]: the error power the controller leaves above the
+background noise, here windowed (10 ms by default), averaged over the microphones and,
+for learning curves, over Monte Carlo runs (in linear units, before the dB).
+NR = 10 log10(mean d^2 / mean e^2) per microphone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+DB_FLOOR = 1e-15  # float64 floor for dB values: -150 dB
+
+
+def db(v) -> np.ndarray:
+    return 10.0 * np.log10(np.maximum(np.asarray(v, dtype=np.float64), DB_FLOOR))
+
+
+def nr_db(d: np.ndarray, e: np.ndarray, tail: float = 0.1) -> np.ndarray:
+    """Per-mic NR (dB) over the last ``tail`` fraction of the signals (K, n)."""
+    n = d.shape[-1]
+    start = int(round(n * (1.0 - tail)))
+    dd = np.mean(d[..., start:] ** 2, axis=-1)
+    ee = np.mean(e[..., start:] ** 2, axis=-1)
+    return db(dd) - db(ee)
+
+
+def emse_linear(e: np.ndarray, eta: np.ndarray, fs: int, step_s: float = 0.01):
+    """Windowed EMSE (linear), mean over mics: returns (t_centres_s, emse)."""
+    win = max(int(round(step_s * fs)), 1)
+    r = np.asarray(e, dtype=np.float64) - np.asarray(eta, dtype=np.float64)
+    nwin = r.shape[-1] // win
+    sq = (r[..., :nwin * win] ** 2).reshape(*r.shape[:-1], nwin, win).mean(axis=-1)
+    emse = sq.reshape(-1, nwin).mean(axis=0)
+    t = (np.arange(nwin) + 0.5) * win / fs
+    return t, emse
+
+
+def emse_db(e: np.ndarray, eta: np.ndarray, fs: int, step_s: float = 0.01):
+    t, v = emse_linear(e, eta, fs, step_s)
+    return t, db(v)
+
+
+def steady_state_db(curve_lin: np.ndarray, tail: float = 0.1) -> float:
+    n = len(curve_lin)
+    return float(db(np.mean(curve_lin[int(round(n * (1 - tail))):])))
+
+
+def convergence_time(t: np.ndarray, curve_lin: np.ndarray, tol_db: float = 3.0,
+                     smooth: int = 25, tail: float = 0.1) -> float:
+    """First time the (moving-average smoothed) EMSE is within ``tol_db`` of its steady
+    state (mean of the last ``tail``); NaN if it never gets there."""
+    steady = steady_state_db(curve_lin, tail)
+    k = max(min(smooth, len(curve_lin)), 1)
+    sm = np.convolve(curve_lin, np.ones(k) / k, mode='valid')
+    hit = np.nonzero(db(sm) <= steady + tol_db)[0]
+    if hit.size == 0:
+        return float('nan')
+    return float(t[hit[0] + k - 1])

@@ -1,0 +1,419 @@
+"""Acoustic path sets: format, validation, built-in sets and diagnostics.
+
+A path set is one ``.npz`` file with
+  ``primary``   (K, R, Lp) or (K, Lp): reference r -> error mic k,
+  ``secondary`` (K, K, Ls): ``secondary[k, l]`` = speaker l -> error mic k,
+  ``fs``        sampling rate in Hz (scalar),
+  ``meta``      JSON text (source, geometry, licence, measured or simulated).
+
+Built-in sets (see :func:`builtin`): ``room`` (the paper's 2.80 x 2.30 x 2.10 m room,
+RT60 0.35 s, simulated with pyroomacoustics), ``freefield`` (pure delays and 1/r gains of
+the same geometry) and ``room-moved`` (the room with the primary source moved).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+from typing import Any
+
+import numpy as np
+from scipy import signal
+
+BUILTIN_NAMES = ('room', 'freefield', 'room-moved')
+SPEED_OF_SOUND = 343.0
+
+# The paper's setup (Sec. IV-A).
+ROOM_DIM = (2.80, 2.30, 2.10)
+ROOM_RT60 = 0.35
+ROOM_FS = 2000
+ROOM_LP = 128
+ROOM_LS = 32
+ROOM_HPF_HZ = 80.0
+
+# Headrest-like layout: two error microphones 0.30 m apart at head height, each with its
+# own loudspeaker 0.10 m behind it, and a primary source about 1.6 m in front, so that the
+# primary direct sound (about 9 samples) arrives after the secondary ones (1 to 2 samples).
+MICS = ((1.90, 1.00, 1.10), (1.90, 1.30, 1.10))
+SPEAKERS = ((2.00, 1.00, 1.10), (2.00, 1.30, 1.10))
+PRIMARY_SOURCE = (0.40, 0.60, 1.20)
+PRIMARY_SOURCE_MOVED = (0.50, 1.90, 0.90)
+
+
+class PathSetError(ValueError):
+    """A path set that is malformed, inconsistent or cannot be read."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PathSet:
+    """Primary (K, R, Lp) and secondary (K, K, Ls) impulse responses at ``fs``."""
+
+    primary: np.ndarray
+    secondary: np.ndarray
+    fs: int
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        p = _as_float_array(self.primary, 'primary')
+        if p.ndim == 2:
+            p = p[:, None, :]
+        s = _as_float_array(self.secondary, 'secondary')
+        if p.ndim != 3:
+            raise PathSetError(f'primary must have shape (K, Lp) or (K, R, Lp), got {p.shape}')
+        if s.ndim != 3:
+            raise PathSetError(f'secondary must have shape (K, K, Ls), got {s.shape}')
+        K = p.shape[0]
+        if s.shape[0] != K or s.shape[1] != K:
+            raise PathSetError(
+                f'secondary must be (K, K, Ls) with K = {K} microphones (from primary), '
+                f'got {s.shape}')
+        if K < 1 or p.shape[1] < 1 or p.shape[2] < 1 or s.shape[2] < 1:
+            raise PathSetError(
+                f'path lengths and channel counts must be positive: primary {p.shape}, '
+                f'secondary {s.shape}')
+        try:
+            fs = int(self.fs)
+        except (TypeError, ValueError):
+            raise PathSetError(f'fs must be a positive integer in Hz, got {self.fs!r}') from None
+        if fs <= 0 or fs != float(self.fs):
+            raise PathSetError(f'fs must be a positive integer in Hz, got {self.fs!r}')
+        if not np.any(s[np.arange(K), np.arange(K)]):
+            raise PathSetError('secondary paths s_kk are all zero: the speakers cannot reach '
+                               'their microphones')
+        p.setflags(write=False)
+        s.setflags(write=False)
+        object.__setattr__(self, 'primary', p)
+        object.__setattr__(self, 'secondary', s)
+        object.__setattr__(self, 'fs', fs)
+        object.__setattr__(self, 'meta', dict(self.meta))
+
+    @property
+    def K(self) -> int:
+        return self.primary.shape[0]
+
+    @property
+    def R(self) -> int:
+        return self.primary.shape[1]
+
+    @property
+    def Lp(self) -> int:
+        return self.primary.shape[2]
+
+    @property
+    def Ls(self) -> int:
+        return self.secondary.shape[2]
+
+    @property
+    def name(self) -> str:
+        return str(self.meta.get('name', 'custom'))
+
+    def digest(self) -> str:
+        """SHA-256 of fs and the path arrays (float64, C order): the path set's identity."""
+        h = hashlib.sha256()
+        h.update(str(self.fs).encode())
+        for a in (self.primary, self.secondary):
+            h.update(str(a.shape).encode())
+            h.update(np.ascontiguousarray(a, dtype='<f8').tobytes())
+        return h.hexdigest()
+
+    def channel(self, k: int) -> PathSet:
+        """The single-channel set (p_k, s_kk) of microphone/speaker k."""
+        if not 0 <= k < self.K:
+            raise PathSetError(f'channel {k} out of range 0..{self.K - 1}')
+        meta = dict(self.meta, name=f'{self.name}[ch{k + 1}]')
+        return PathSet(self.primary[k:k + 1], self.secondary[k:k + 1, k:k + 1], self.fs, meta)
+
+    def save(self, path: str | pathlib.Path) -> pathlib.Path:
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, 'wb') as f:
+            np.savez(f, primary=self.primary, secondary=self.secondary,
+                     fs=np.int64(self.fs), meta=np.array(json.dumps(self.meta)))
+        return path
+
+    def direct_delays(self) -> dict[str, np.ndarray]:
+        """Direct-path delay (samples) of every path: the first tap above -20 dB of its peak."""
+        return {'primary': _onset(self.primary), 'secondary': _onset(self.secondary)}
+
+    def energies_db(self) -> dict[str, np.ndarray]:
+        return {'primary': _db(np.sum(self.primary ** 2, axis=-1)),
+                'secondary': _db(np.sum(self.secondary ** 2, axis=-1))}
+
+
+def _as_float_array(a: Any, what: str) -> np.ndarray:
+    try:
+        arr = np.array(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise PathSetError(f'{what} is not a numeric array: {exc}') from None
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise PathSetError(f'{what} contains {bad} non-finite values (NaN or Inf)')
+    return arr
+
+
+def _db(v: np.ndarray, floor: float = 1e-30) -> np.ndarray:
+    return 10.0 * np.log10(np.maximum(v, floor))
+
+
+def _onset(h: np.ndarray, rel_db: float = -20.0) -> np.ndarray:
+    mag = np.abs(h)
+    thresh = mag.max(axis=-1, keepdims=True) * 10.0 ** (rel_db / 20.0)
+    return np.argmax(mag >= thresh, axis=-1)
+
+
+def load(path: str | pathlib.Path, fs: int | None = None) -> PathSet:
+    """Read and validate a path-set ``.npz``; ``fs`` (if given) must match the file."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise PathSetError(f'path set file not found: {path}')
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = set(z.files)
+            missing = {'primary', 'secondary', 'fs'} - files
+            if missing:
+                raise PathSetError(f'{path}: missing arrays {sorted(missing)} '
+                                   f'(has {sorted(files)})')
+            primary, secondary, fs_arr = z['primary'], z['secondary'], z['fs']
+            meta_txt = str(z['meta']) if 'meta' in files else '{}'
+    except PathSetError:
+        raise
+    except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError ...
+        raise PathSetError(f'{path}: not a readable .npz path set ({exc})') from None
+    if fs_arr.size != 1:
+        raise PathSetError(f'{path}: fs must be a scalar, got shape {fs_arr.shape}')
+    try:
+        meta = json.loads(meta_txt)
+    except json.JSONDecodeError as exc:
+        raise PathSetError(f'{path}: meta is not valid JSON ({exc})') from None
+    if not isinstance(meta, dict):
+        raise PathSetError(f'{path}: meta must be a JSON object')
+    meta.setdefault('name', path.stem)
+    try:
+        ps = PathSet(primary, secondary, fs_arr.item(), meta)
+    except PathSetError as exc:
+        raise PathSetError(f'{path}: {exc}') from None
+    if fs is not None and int(fs) != ps.fs:
+        raise PathSetError(f'{path}: fs mismatch: file has {ps.fs} Hz, expected {int(fs)} Hz')
+    return ps
+
+
+def resolve(spec: str | pathlib.Path | PathSet, fs: int | None = None) -> PathSet:
+    """A built-in name or a ``.npz`` file name -> validated :class:`PathSet`."""
+    if isinstance(spec, PathSet):
+        ps = spec
+    elif str(spec) in BUILTIN_NAMES:
+        ps = builtin(str(spec))
+    elif str(spec).endswith('.npz') or pathlib.Path(spec).exists():
+        ps = load(spec)
+    else:
+        raise PathSetError(f'unknown path set {str(spec)!r}: use one of '
+                           f'{", ".join(BUILTIN_NAMES)} or a .npz file')
+    if fs is not None and int(fs) != ps.fs:
+        raise PathSetError(f'fs mismatch: path set {ps.name!r} is {ps.fs} Hz, '
+                           f'expected {int(fs)} Hz')
+    return ps
+
+
+_CACHE: dict[tuple, PathSet] = {}
+
+
+def builtin(name: str, seed: int | None = None) -> PathSet:
+    """Build (once per process) the built-in set ``name``; ``seed`` jitters positions by 5 cm."""
+    if name not in BUILTIN_NAMES:
+        raise PathSetError(f'unknown built-in path set {name!r}: use one of '
+                           f'{", ".join(BUILTIN_NAMES)}')
+    key = (name, seed)
+    if key not in _CACHE:
+        mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(
+            PRIMARY_SOURCE_MOVED if name == 'room-moved' else PRIMARY_SOURCE)
+        if seed is not None:
+            rng = np.random.default_rng(seed)
+            mics = mics + rng.uniform(-0.05, 0.05, mics.shape)
+            spk = spk + rng.uniform(-0.05, 0.05, spk.shape)
+            src = src + rng.uniform(-0.05, 0.05, src.shape)
+        if name == 'freefield':
+            ps = _freefield(mics, spk, src)
+        else:
+            ps = _room(mics, spk, src)
+        meta = dict(ps.meta, name=name, seed=seed)
+        _CACHE[key] = PathSet(ps.primary, ps.secondary, ps.fs, meta)
+    return _CACHE[key]
+
+
+def _geometry_meta(mics, spk, src) -> dict:
+    return {'mics': np.round(mics, 4).tolist(), 'speakers': np.round(spk, 4).tolist(),
+            'primary_source': np.round(src, 4).tolist(), 'room_dim': list(ROOM_DIM)}
+
+
+def _freefield(mics, spk, src) -> PathSet:
+    """Pure integer delays with 1/(4 pi r) gains: the ideal free field of the same layout."""
+    fs, K = ROOM_FS, len(mics)
+    prim = np.zeros((K, 1, ROOM_LP))
+    sec = np.zeros((K, K, ROOM_LS))
+    for k in range(K):
+        r = np.linalg.norm(mics[k] - src)
+        prim[k, 0, int(round(r / SPEED_OF_SOUND * fs))] = 1.0 / (4 * np.pi * r)
+        for l in range(K):
+            r = np.linalg.norm(mics[k] - spk[l])
+            sec[k, l, int(round(r / SPEED_OF_SOUND * fs))] = 1.0 / (4 * np.pi * r)
+    meta = {'source': 'anc_core.paths free field', 'kind': 'simulated',
+            'model': 'integer-sample pure delays, 1/(4 pi r) gains', 'licence': 'CC0-1.0',
+            **_geometry_meta(mics, spk, src)}
+    return PathSet(prim, sec, fs, meta)
+
+
+def _room(mics, spk, src) -> PathSet:
+    """Image-source room of the paper, with pyroomacoustics' pitfalls handled.
+
+    pyroomacoustics (0.10) delays every RIR by frac_delay_length // 2 = 40 samples (the
+    centre of its fractional-delay filters): that offset is removed. It also high-passes
+    RIRs with a zero-phase filter by default, which smears energy before the direct sound
+    and makes the primary path non-causal: that filter is switched off, and a causal
+    2nd-order Butterworth high-pass at ROOM_HPF_HZ (a loudspeaker/microphone roll-off)
+    removes the image model's DC build-up instead. All paths are then scaled by one common
+    gain so that the mean energy of the s_kk is 1 (the optimal controller is unchanged).
+    """
+    import pyroomacoustics as pra
+
+    fs, K = ROOM_FS, len(mics)
+    e_abs, max_order = pra.inverse_sabine(ROOM_RT60, ROOM_DIM)
+    saved = {k: pra.constants.get(k) for k in ('rir_hpf_enable', 'frac_delay_length')}
+    pra.constants.set('rir_hpf_enable', False)
+    try:
+        room = pra.ShoeBox(ROOM_DIM, fs=fs, materials=pra.Material(e_abs),
+                           max_order=max_order, air_absorption=False)
+        room.add_source(src)
+        for s in spk:
+            room.add_source(s)
+        room.add_microphone_array(np.array(mics).T)
+        room.compute_rir()
+        offset = pra.constants.get('frac_delay_length') // 2
+    finally:
+        for k, v in saved.items():
+            pra.constants.set(k, v)
+
+    sos = signal.butter(2, ROOM_HPF_HZ, btype='highpass', fs=fs, output='sos')
+
+    def cut(h, n):
+        h = signal.sosfilt(sos, np.asarray(h, dtype=np.float64)[offset:])[:n]
+        return np.pad(h, (0, n - len(h)))
+
+    prim = np.stack([cut(room.rir[k][0], ROOM_LP)[None, :] for k in range(K)])
+    sec = np.stack([np.stack([cut(room.rir[k][1 + l], ROOM_LS) for l in range(K)])
+                    for k in range(K)])
+    gain = 1.0 / np.sqrt(np.mean(np.sum(sec[np.arange(K), np.arange(K)] ** 2, axis=-1)))
+    prim, sec = prim * gain, sec * gain
+    meta = {'source': f'pyroomacoustics {pra.__version__} image-source model',
+            'kind': 'simulated', 'rt60_s': ROOM_RT60, 'max_order': int(max_order),
+            'absorption': float(e_abs), 'fractional_delay_offset_removed': int(offset),
+            'highpass': f'causal butterworth order 2 at {ROOM_HPF_HZ} Hz',
+            'common_gain': float(gain), 'licence': 'CC0-1.0', **_geometry_meta(mics, spk, src)}
+    return PathSet(prim, sec, fs, meta)
+
+
+def stability_margin(ps: PathSet, nfft: int = 1024) -> dict[str, float]:
+    """Decentralized-control stability margin.
+
+    Minimum over frequency of the real parts of the eigenvalues of diag(S)^H S (S(f) is the
+    K x K secondary-path matrix). Negative means decentralized FxLMS cannot converge on the
+    set. Returned raw and normalized by the largest |eigenvalue| over frequency.
+    """
+    S = np.fft.rfft(ps.secondary, n=nfft, axis=-1)  # (K, K, F)
+    S = np.moveaxis(S, -1, 0)  # (F, K, K)
+    D = np.zeros_like(S)
+    idx = np.arange(ps.K)
+    D[:, idx, idx] = S[:, idx, idx]
+    M = np.conj(np.transpose(D, (0, 2, 1))) @ S
+    lam = np.linalg.eigvals(M)  # (F, K)
+    worst_f = lam.real.min(axis=1)
+    worst = float(np.min(worst_f))
+    f_worst = float(np.argmin(worst_f) * ps.fs / nfft)
+    # In band: frequencies where every |s_kk| is within 20 dB of its peak.
+    diag = np.abs(S[:, idx, idx])
+    band = np.all(diag >= diag.max(axis=0) * 0.1, axis=1)
+    in_band = float(np.min(worst_f[band])) if np.any(band) else worst
+    scale = float(np.max(np.abs(lam)))
+    return {'min_real_eig': worst, 'normalized': worst / scale,
+            'worst_freq_hz': f_worst, 'in_band_normalized': in_band / scale}
+
+
+def precursor_energy_db(ps: PathSet, guard: int = 4) -> np.ndarray:
+    """Energy of each primary path more than ``guard`` taps before its direct sound,
+    relative to the path's energy (dB): the causality check of a built set."""
+    onset = _onset(ps.primary)
+    out = np.empty(onset.shape)
+    for idx in np.ndindex(onset.shape):
+        h = ps.primary[idx]
+        n0 = max(int(onset[idx]) - guard, 0)
+        out[idx] = _db(np.sum(h[:n0] ** 2) / np.sum(h ** 2))
+    return out
+
+
+def describe(ps: PathSet) -> str:
+    """Human-readable summary: shapes, fs, direct-path delays, energies, stability margin."""
+    dl = ps.direct_delays()
+    en = ps.energies_db()
+    sm = stability_margin(ps)
+    lines = [f'path set {ps.name!r}  sha256 {ps.digest()[:16]}',
+             f'  fs {ps.fs} Hz, K = {ps.K} mics/speakers, R = {ps.R} reference(s)',
+             f'  primary {ps.primary.shape} (Lp = {ps.Lp}), secondary {ps.secondary.shape} '
+             f'(Ls = {ps.Ls})']
+    for k in range(ps.K):
+        lines.append(f'  mic {k + 1}: primary delay {dl["primary"][k].tolist()} samples, '
+                     f'energy {np.round(en["primary"][k], 1).tolist()} dB')
+        for l in range(ps.K):
+            lines.append(f'    speaker {l + 1} -> mic {k + 1}: delay {int(dl["secondary"][k, l])}'
+                         f' samples, energy {en["secondary"][k, l]:.1f} dB')
+    lines.append(f'  decentralized stability margin: min Re eig(diag(S)^H S) = '
+                 f'{sm["min_real_eig"]:.3g} (normalized {sm["normalized"]:.3f}, at '
+                 f'{sm["worst_freq_hz"]:.0f} Hz; in band {sm["in_band_normalized"]:.3f}) -> '
+                 + ('DCFxLMS can converge' if sm['min_real_eig'] > 0 else
+                    'DCFxLMS CANNOT converge'))
+    causal = int(dl['primary'].min()) > int(dl['secondary'].max())
+    lines.append(f'  causality: primary direct sound {"after" if causal else "NOT after"} '
+                 f'every secondary one ({int(dl["primary"].min())} vs '
+                 f'{int(dl["secondary"].max())} samples)')
+    if ps.meta:
+        lines.append('  meta: ' + json.dumps({k: v for k, v in ps.meta.items()
+                                              if k not in ('mics', 'speakers')}))
+    return '\n'.join(lines)
+
+
+def plot(ps: PathSet, out: str | pathlib.Path) -> pathlib.Path:
+    """Impulse responses and magnitude responses of every path, as a PNG."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    out = pathlib.Path(out)
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    t_p = np.arange(ps.Lp)
+    t_s = np.arange(ps.Ls)
+    f = np.fft.rfftfreq(1024, 1 / ps.fs)
+    for k in range(ps.K):
+        for r in range(ps.R):
+            h = ps.primary[k, r]
+            ax[0, 0].plot(t_p, h, label=f'p mic{k + 1}' + (f' ref{r + 1}' if ps.R > 1 else ''))
+            ax[1, 0].plot(f, 20 * np.log10(np.abs(np.fft.rfft(h, 1024)) + 1e-12))
+        for l in range(ps.K):
+            h = ps.secondary[k, l]
+            ax[0, 1].plot(t_s, h, label=f's{k + 1}{l + 1}')
+            ax[1, 1].plot(f, 20 * np.log10(np.abs(np.fft.rfft(h, 1024)) + 1e-12),
+                          label=f's{k + 1}{l + 1}')
+    ax[0, 0].set_title('primary impulse responses')
+    ax[0, 1].set_title('secondary impulse responses (s_kl: speaker l -> mic k)')
+    for a in ax[0]:
+        a.set_xlabel('sample')
+        a.legend(fontsize=8)
+    for a in ax[1]:
+        a.set_xlabel('frequency (Hz)')
+        a.set_ylabel('magnitude (dB)')
+        a.grid(alpha=0.3)
+    ax[1, 1].legend(fontsize=8)
+    fig.suptitle(f'path set {ps.name} (fs {ps.fs} Hz)')
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

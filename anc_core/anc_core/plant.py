@@ -1,0 +1,125 @@
+"""The acoustic plant: streaming FIR paths with explicit state, and the session's signals.
+
+``Plant.disturbance(x)`` gives d = P * x and ``Plant.error(u, d, eta)`` gives
+e = d + S * u + eta, frame by frame; any framing gives the same numbers bit for bit as
+one whole-signal call (a test says so). :func:`make_signals` draws the reference, the
+disturbance and the background noise of a session from one seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import kernels, noise
+from .paths import PathSet
+
+
+class FrameError(ValueError):
+    """A frame with the wrong shape or non-finite samples."""
+
+
+def check_frame(a, rows: int, what: str, n: int | None = None) -> np.ndarray:
+    """Validate a (rows, N) frame: numeric, finite, right channel count (and length)."""
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[0] != rows or arr.shape[1] < 1:
+        raise FrameError(f'{what} frame must have shape ({rows}, N>=1), got {arr.shape}')
+    if n is not None and arr.shape[1] != n:
+        raise FrameError(f'{what} frame must have {n} samples, got {arr.shape[1]}')
+    if not np.all(np.isfinite(arr)):
+        raise FrameError(f'{what} frame contains NaN or Inf')
+    return arr
+
+
+class StreamingFIR:
+    """MIMO FIR y[o] = sum_i h[o, i] * x[i] with explicit input history."""
+
+    def __init__(self, h: np.ndarray):
+        self.h = np.ascontiguousarray(h, dtype=np.float64)  # (O, I, Lh)
+        self.reset()
+
+    def reset(self, frame: int = 1024):
+        O, I, Lh = self.h.shape
+        self.buf = np.zeros((I, kernels.buffer_size(Lh, frame)))
+        self.pos = np.array([Lh, Lh, Lh], dtype=np.int64)
+
+    def _capacity(self, n: int):
+        if n > self.buf.shape[1] - self.h.shape[2]:
+            keep = self.h.shape[2]
+            old = self.buf[:, self.pos[0] - keep:self.pos[0]].copy()
+            self.reset(n)
+            self.buf[:, :keep] = old
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        self._capacity(x.shape[1])
+        y = np.empty((self.h.shape[0], x.shape[1]))
+        kernels.fir_stream(self.h, self.buf, self.pos, x, y, 0, x.shape[1])
+        return y
+
+    def state(self) -> dict[str, np.ndarray]:
+        keep = self.h.shape[2]
+        return {'history': self.buf[:, self.pos[0] - keep:self.pos[0]].copy()}
+
+    def load_state(self, st: dict[str, np.ndarray]):
+        self.reset()
+        self.buf[:, :self.h.shape[2]] = st['history']
+
+
+class Plant:
+    """Primary paths P (K, R, Lp) and secondary paths S (K, K, Ls) as streaming filters."""
+
+    def __init__(self, paths: PathSet):
+        self.paths = paths
+        self.K, self.R = paths.K, paths.R
+        self.primary = StreamingFIR(paths.primary)
+        self.secondary = StreamingFIR(paths.secondary)
+
+    def reset(self):
+        self.primary.reset()
+        self.secondary.reset()
+
+    def disturbance(self, x: np.ndarray) -> np.ndarray:
+        """d = P * x for the next frame of the reference, (R, N) -> (K, N)."""
+        return self.primary(check_frame(x, self.R, 'reference'))
+
+    def error(self, u: np.ndarray, d: np.ndarray, eta: np.ndarray | None = None) -> np.ndarray:
+        """e = d + S * u + eta for the next frame of the drives, (K, N) -> (K, N)."""
+        u = check_frame(u, self.K, 'drive')
+        y = self.secondary(u)
+        if eta is None:
+            eta = np.zeros_like(y)
+        return (d + y) + eta
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {'primary_history': self.primary.state()['history'],
+                'secondary_history': self.secondary.state()['history']}
+
+
+@dataclasses.dataclass(frozen=True)
+class Signals:
+    """The open-loop signals of a session: reference x (R, n), disturbance d and eta (K, n)."""
+
+    x: np.ndarray
+    d: np.ndarray
+    eta: np.ndarray
+
+
+def eta_scale(d: np.ndarray, eta_db: float) -> np.ndarray:
+    """Per-mic standard deviation of background noise at ``eta_db`` below each d's power."""
+    if np.isnan(eta_db):
+        raise ValueError('eta_db must be a number (use -inf for no background noise)')
+    if eta_db == -np.inf:
+        return np.zeros(d.shape[0])
+    return np.sqrt(10.0 ** (eta_db / 10.0) * np.mean(d ** 2, axis=1))
+
+
+def make_signals(paths: PathSet, noise_kind: str, n: int, seed: int,
+                 eta_db: float = -40.0) -> Signals:
+    """Reference, disturbance and background noise of one session, all from ``seed``."""
+    rng = np.random.default_rng(seed)
+    x = noise.make(noise_kind, n, paths.fs, rng, R=paths.R)
+    d = StreamingFIR(paths.primary)(x)
+    eta = eta_scale(d, eta_db)[:, None] * rng.standard_normal(d.shape)
+    return Signals(x, d, eta)
