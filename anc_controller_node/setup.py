@@ -14,7 +14,7 @@ setup(
     zip_safe=False,
     maintainer='DecNet-LMS ANC team',
     maintainer_email='anc@example.org',
-    description='ROS 2 controller node: runs DecNet-LMS or a baseline ANC controller, publishes speaker drives.',
+    description='ROS 2 controller node: DecNet-LMS or a baseline, publishes speaker drives.',
     license='Apache-2.0',
     # The node executables arrive with the node-graph issue (#4).
     entry_points={'console_scripts': []},

@@ -14,7 +14,7 @@ setup(
     zip_safe=False,
     maintainer='DecNet-LMS ANC team',
     maintainer_email='anc@example.org',
-    description='ROS 2 simulator node: publishes reference and error-microphone frames from acoustic paths.',
+    description='ROS 2 simulator node: reference and error-microphone frames from paths.',
     license='Apache-2.0',
     # The node executables arrive with the node-graph issue (#4).
     entry_points={'console_scripts': []},

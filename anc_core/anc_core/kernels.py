@@ -167,7 +167,7 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                         w[i] *= scale
                 if dc:
                     axpy_rev(w, m * e[l, off + n], fb[(l * K + l) * R + r], jf, L)
-                elif K == -2:
+                elif K == 2:
                     axpy2_rev(w, m * e[0, off + n], fb[l * R + r],
                               m * e[1, off + n], fb[(2 + l) * R + r], jf, L)
                 else:

@@ -8,8 +8,15 @@
 """
 
 from . import fxlms  # noqa: F401  (registers off, dc_fxlms, c_fxlms, wiener)
-from .base import (REGISTRY, Controller, ControllerConfig, ControllerContext,
-                   ControllerError, available, make)
+from .base import (
+                   REGISTRY,
+                   Controller,
+                   ControllerConfig,
+                   ControllerContext,
+                   ControllerError,
+                   available,
+                   make,
+)
 from .wiener import WienerSolution, autocorr, wiener_solution
 
 __all__ = ['REGISTRY', 'Controller', 'ControllerConfig', 'ControllerContext',

@@ -73,6 +73,7 @@ class Controller:
     """Base class: owns frame validation and the drive/adapt bookkeeping."""
 
     name: ClassVar[str] = ''
+    order: ClassVar[int] = 5  # position in tables: off first, the oracle bound last
     needs_input_stats: ClassVar[bool] = False
     default_mu: ClassVar[float] = 0.0
     default_mu_normalized: ClassVar[float] = 0.0
@@ -132,7 +133,8 @@ class Controller:
 
 
 def available() -> list[str]:
-    return sorted(REGISTRY)
+    """Registered names, in table order (off, baselines, proposed, the wiener bound)."""
+    return sorted(REGISTRY, key=lambda n: (REGISTRY[n].order, n))
 
 
 def make(name: str, cfg: ControllerConfig | None = None,

@@ -95,6 +95,7 @@ class Off(LinearFx):
     """No control: every drive is zero."""
 
     name = 'off'
+    order = 0
     adaptive = False
 
     def _drive(self, x):
@@ -108,6 +109,7 @@ class DCFxLMS(LinearFx):
     """Decentralized FxLMS: speaker k adapts on e_k with x filtered by s_kk only."""
 
     name = 'dc_fxlms'
+    order = 1
     decentralized = True
     default_mu = 2e-3
     default_mu_normalized = 0.05
@@ -117,6 +119,7 @@ class CFxLMS(LinearFx):
     """Centralized multichannel FxLMS: every w_l adapts on all e_k through s_kl."""
 
     name = 'c_fxlms'
+    order = 2
     default_mu = 2e-3
     default_mu_normalized = 0.05
 
@@ -126,6 +129,7 @@ class Wiener(LinearFx):
     the reference autocorrelation; fixed, no adaptation."""
 
     name = 'wiener'
+    order = 9
     adaptive = False
     needs_input_stats = True
 

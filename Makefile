@@ -1,0 +1,43 @@
+# Two commands: `make demo` and `make test`; each bootstraps .venv (pinned) by itself.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(CURDIR)/$(VENV)/bin
+STAMP := $(VENV)/.installed
+PKGS := anc_core anc_sim_node anc_controller_node
+# The ros-jazzy-* wheels look up package shares under AMENT_PREFIX_PATH.
+export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
+export PATH := $(BIN):$(PATH)
+
+.PHONY: demo test lint bench fig4 colcon clean venv
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt $(foreach p,$(PKGS),$(p)/setup.py $(p)/package.xml)
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --disable-pip-version-check -r requirements.txt
+	# compat mode: plain path entries, so the regular packages win over the same-named
+	# ament package folders when Python runs from the repository root.
+	$(BIN)/pip install -q --disable-pip-version-check --no-deps --no-build-isolation \
+		--config-settings editable_mode=compat $(foreach p,$(PKGS),-e $(p))
+	@touch $@
+
+demo: $(STAMP)
+	$(BIN)/anc compare --paths room --noise white --seconds 60 --seed 0 --out results/demo
+
+test: $(STAMP) lint
+	$(BIN)/python -m pytest -q tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	$(BIN)/python -m anc_core.bench
+
+fig4: $(STAMP)
+	$(BIN)/anc experiment fig4 --out results/fig4
+
+colcon: $(STAMP)
+	cd ros_ws && $(BIN)/colcon build --symlink-install
+
+clean:
+	rm -rf $(VENV) ros_ws/build ros_ws/install ros_ws/log results

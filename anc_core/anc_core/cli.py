@@ -1,0 +1,244 @@
+"""The ``anc`` command line: parses arguments and calls the library, nothing more.
+
+    anc paths build {room,freefield,room-moved} --out FILE.npz [--seed N]
+    anc paths show FILE.npz [--png OUT.png]
+    anc run --algorithm NAME --paths SET --noise KIND --seconds S --seed N --out DIR
+    anc compare [--paths SET] [--seconds S] [--out DIR]      # NR table, all algorithms
+    anc experiment fig4 --out DIR [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+
+import numpy as np
+
+from . import controllers, engine, metrics, noise, paths, plant
+from .controllers import ControllerConfig, ControllerError
+from .plant import FrameError
+
+
+def _finite_float(v: str) -> float:
+    try:
+        f = float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not a number: {v!r}') from None
+    if math.isnan(f):
+        raise argparse.ArgumentTypeError('NaN is not allowed')
+    return f
+
+
+def _positive_float(v: str) -> float:
+    f = _finite_float(v)
+    if not math.isfinite(f) or f <= 0:
+        raise argparse.ArgumentTypeError(f'must be a positive number, got {v!r}')
+    return f
+
+
+def _positive_int(v: str) -> int:
+    try:
+        i = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not an integer: {v!r}') from None
+    if i <= 0:
+        raise argparse.ArgumentTypeError(f'must be a positive integer, got {v!r}')
+    return i
+
+
+def _add_controller_args(p: argparse.ArgumentParser):
+    p.add_argument('--mu', type=_finite_float, default=None,
+                   help='step size (default: the algorithm\'s own)')
+    p.add_argument('--L', type=_positive_int, default=160, help='control filter taps')
+    p.add_argument('--normalized', action='store_true', help='normalized step (NFxLMS)')
+    p.add_argument('--leakage', type=_finite_float, default=0.0, help='leakage in [0, 1)')
+    p.add_argument('--frame-size', type=_positive_int, default=1,
+                   help='samples per drive/adapt frame (1 = per-sample; the graph uses 32)')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='anc', description='DecNet-LMS active noise control')
+    sub = ap.add_subparsers(dest='cmd', required=True)
+
+    p_paths = sub.add_parser('paths', help='build or inspect path sets')
+    psub = p_paths.add_subparsers(dest='paths_cmd', required=True)
+    b = psub.add_parser('build', help='write a built-in path set to .npz')
+    b.add_argument('name', choices=paths.BUILTIN_NAMES)
+    b.add_argument('--out', required=True)
+    b.add_argument('--seed', type=int, default=None,
+                   help='jitter every position by up to 5 cm (default: the canonical layout)')
+    s = psub.add_parser('show', help='describe a path set (and plot it)')
+    s.add_argument('file', help='.npz file or built-in name')
+    s.add_argument('--png', default=None)
+
+    r = sub.add_parser('run', help='one offline closed-loop session')
+    r.add_argument('--algorithm', required=True,
+                   help=f'one of {", ".join(controllers.available())}')
+    r.add_argument('--paths', default='room', help='built-in name or .npz file')
+    r.add_argument('--noise', default='white', help=f'one of {", ".join(noise.KINDS)}')
+    r.add_argument('--seconds', type=_positive_float, default=10.0)
+    r.add_argument('--seed', type=int, default=0)
+    r.add_argument('--eta-db', type=_finite_float, default=-40.0,
+                   help='background noise power relative to each mic\'s disturbance (dB); '
+                        '-inf for none')
+    _add_controller_args(r)
+    r.add_argument('--out', required=True)
+
+    c = sub.add_parser('compare', help='NR table of every algorithm on one session')
+    c.add_argument('--paths', default='room')
+    c.add_argument('--noise', default='white')
+    c.add_argument('--seconds', type=_positive_float, default=60.0)
+    c.add_argument('--seed', type=int, default=0)
+    c.add_argument('--eta-db', type=_finite_float, default=-40.0)
+    c.add_argument('--algorithms', default=None, help='comma-separated (default: all)')
+    _add_controller_args(c)
+    c.add_argument('--out', default=None)
+
+    e = sub.add_parser('experiment', help='reproduce a figure of the paper')
+    esub = e.add_subparsers(dest='exp', required=True)
+    f4 = esub.add_parser('fig4', help='modeling error vs L, theory and simulation')
+    f4.add_argument('--out', required=True)
+    f4.add_argument('--quick', action='store_true')
+    f4.add_argument('--seed', type=int, default=0)
+    return ap
+
+
+def _config(a) -> ControllerConfig:
+    return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage)
+
+
+def _json_safe(v):
+    """NaN/Inf -> None, so the JSON files stay standard."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
+    t, emse = metrics.emse_linear(res.e, res.eta, res.fs)
+    nr = metrics.nr_db(res.d, res.e)
+    out = {'algorithm': res.algorithm, 'mu': res.mu, 'frame_size': res.frame_size,
+           'seconds': res.seconds, 'fs': res.fs,
+           'nr_db': [round(float(v), 3) for v in nr],
+           'nr_db_all_mics': round(float(metrics.nr_db(res.d.reshape(1, -1, order='F'),
+                                                       res.e.reshape(1, -1, order='F'))[0]), 3),
+           'steady_state_emse_db': round(metrics.steady_state_db(emse), 3),
+           'convergence_time_s': metrics.convergence_time(t, emse),
+           'emse_db': {'step_s': 0.01, 'values': [round(float(v), 2) for v in
+                                                  metrics.db(emse)]},
+           'diverged': bool(not np.all(np.isfinite(res.e))),
+           'realtime_factor': round(res.realtime_factor, 1),
+           'macs_per_sample': res.macs_per_sample}
+    out.update(extra or {})
+    return _json_safe(out)
+
+
+def cmd_run(a) -> int:
+    ps = paths.resolve(a.paths)
+    n = int(round(a.seconds * ps.fs))
+    sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
+    cfg = _config(a)
+    res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
+    out = pathlib.Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / 'signals.npz', **{k: getattr(res, k).astype(np.float32)
+                                      for k in ('x', 'd', 'e', 'u', 'eta')},
+             fs=np.int64(ps.fs))
+    summary = summarize(res, {'paths': {'name': ps.name, 'sha256': ps.digest()},
+                              'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
+                              'L': cfg.L, 'normalized': cfg.normalized,
+                              'leakage': cfg.leakage})
+    (out / 'summary.json').write_text(json.dumps(summary, indent=1))
+    if summary['diverged']:
+        print(f'anc: warning: {a.algorithm} diverged (mu {res.mu:g} too large?)',
+              file=sys.stderr)
+    print(f'{a.algorithm}: NR per mic {summary["nr_db"]} dB (last 10 %), steady EMSE '
+          f'{summary["steady_state_emse_db"]} dB, {summary["realtime_factor"]}x real time '
+          f'-> {out}')
+    return 0
+
+
+def compare(ps: paths.PathSet, sig: plant.Signals, algorithms: list[str],
+            cfg: ControllerConfig, frame_size: int = 1) -> list[dict]:
+    rows = []
+    for alg in algorithms:
+        res = engine.run(ps, alg, sig, cfg, frame_size=frame_size)
+        rows.append(summarize(res))
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    K = len(rows[0]['nr_db'])
+    head = (f'{"algorithm":<12} {"mu":>9} ' + ' '.join(f'{"NR mic" + str(k + 1):>9}'
+                                                       for k in range(K))
+            + f' {"EMSE dB":>9} {"t_conv s":>8} {"MAC/smp":>8} {"x realtime":>10}')
+    lines = [head, '-' * len(head)]
+    for r in rows:
+        lines.append(f'{r["algorithm"]:<12} {r["mu"]:>9.3g} '
+                     + ' '.join(f'{v:>9.2f}' for v in r['nr_db'])
+                     + f' {r["steady_state_emse_db"]:>9.2f} {r["convergence_time_s"]:>8.2f}'
+                     f' {r["macs_per_sample"]:>8d} {r["realtime_factor"]:>10.0f}')
+    return '\n'.join(lines)
+
+
+def cmd_compare(a) -> int:
+    ps = paths.resolve(a.paths)
+    algs = a.algorithms.split(',') if a.algorithms else controllers.available()
+    for alg in algs:
+        if alg not in controllers.REGISTRY:
+            raise ControllerError(f'unknown algorithm {alg!r}: valid ones are '
+                                  f'{", ".join(controllers.available())}')
+    n = int(round(a.seconds * ps.fs))
+    sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
+    rows = compare(ps, sig, algs, _config(a), a.frame_size)
+    print(f'paths {ps.name} ({ps.digest()[:12]}), noise {a.noise}, {a.seconds:g} s, '
+          f'seed {a.seed}, eta {a.eta_db:g} dB, L {a.L}, frame {a.frame_size}; '
+          f'NR over the last 10 %')
+    print(format_table(rows))
+    if a.out:
+        out = pathlib.Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / 'compare.json').write_text(json.dumps(rows, indent=1))
+        (out / 'compare.txt').write_text(format_table(rows) + '\n')
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        if a.cmd == 'paths' and a.paths_cmd == 'build':
+            ps = paths.builtin(a.name, seed=a.seed)
+            print(f'wrote {ps.save(a.out)}')
+            print(paths.describe(ps))
+        elif a.cmd == 'paths' and a.paths_cmd == 'show':
+            ps = paths.resolve(a.file)
+            print(paths.describe(ps))
+            if a.png:
+                print(f'wrote {paths.plot(ps, a.png)}')
+        elif a.cmd == 'run':
+            return cmd_run(a)
+        elif a.cmd == 'compare':
+            return cmd_compare(a)
+        elif a.cmd == 'experiment' and a.exp == 'fig4':
+            from .experiments import fig4
+            s = fig4.run(a.out, quick=a.quick, seed=a.seed)
+            for r in s['rows']:
+                print('  '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
+                                for k, v in r.items()))
+            print(f'max |theory - simulation| {s["max_theory_sim_gap_db"]:.2f} dB -> {a.out}')
+        return 0
+    except (paths.PathSetError, ControllerError, noise.NoiseError, FrameError,
+            ValueError) as exc:
+        print(f'anc: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

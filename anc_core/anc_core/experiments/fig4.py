@@ -1,0 +1,74 @@
+"""Fig. 4: prefiltering modeling error eps / (p^T R_P p) against the controller length L,
+theory (Eq. (10)) and simulation, for the reverberant room (channel 1: p_1, s_11) and the
+free field (single channel)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+
+from tqdm import tqdm
+
+from .. import paths, theory
+from ..metrics import db
+
+COLUMNS = ['L', 'theory_reverberant_db', 'sim_reverberant_db', 'theory_freefield_db',
+           'sim_freefield_db']
+
+
+def compute(lengths, n: int, seed: int = 0, progress: bool = True) -> list[dict]:
+    cases = {'reverberant': paths.builtin('room').channel(0),
+             'freefield': paths.builtin('freefield').channel(0)}
+    rows = []
+    for L in tqdm(lengths, desc='fig4: sweep of L', disable=not progress):
+        row = {'L': int(L)}
+        for case, ps in cases.items():
+            eps, dpow = theory.eq10_modeling_error(ps.primary[0, 0], ps.secondary[0, 0], L)
+            row[f'theory_{case}_db'] = float(db(eps / dpow))
+            row[f'sim_{case}_db'] = float(db(theory.simulated_modeling_error(ps, L, n, seed)))
+        rows.append(row)
+    return rows
+
+
+def run(out: str | pathlib.Path, quick: bool = False, seed: int = 0) -> dict:
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    lengths = [16, 64, 128, 256] if quick else list(range(16, 257, 16))
+    n = 20_000 if quick else 120_000
+    rows = compute(lengths, n, seed)
+    with open(out / 'fig4.csv', 'w', newline='') as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (r[k] if k == 'L' else f'{r[k]:.3f}') for k in COLUMNS})
+    _plot(rows, out / 'fig4.png')
+    gap = max(abs(r[f'theory_{c}_db'] - r[f'sim_{c}_db']) for r in rows
+              for c in ('reverberant', 'freefield'))
+    summary = {'rows': rows, 'max_theory_sim_gap_db': gap, 'samples_per_simulation': n,
+               'seed': seed, 'db_floor': float(db(0.0))}
+    (out / 'fig4_summary.json').write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _plot(rows, png):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    L = [r['L'] for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.plot(L, [r['theory_reverberant_db'] for r in rows], 'b-', label='theory, reverberant')
+    ax.plot(L, [r['sim_reverberant_db'] for r in rows], 'bo', mfc='none',
+            label='simulation, reverberant')
+    ax.plot(L, [r['theory_freefield_db'] for r in rows], 'r-', label='theory, free field')
+    ax.plot(L, [r['sim_freefield_db'] for r in rows], 'rs', mfc='none',
+            label='simulation, free field')
+    ax.set_xlabel('controller length L (taps)')
+    ax.set_ylabel('modeling error eps / (p^T R_P p) (dB)')
+    ax.set_title('Fig. 4: prefiltering modeling error of the Fx Wiener solution')
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,22 @@
+"""Shared fixtures. ROS graph tests (tests/ros) isolate DDS per session."""
+
+import os
+import random
+
+import pytest
+
+# One random DDS domain per test session, localhost only (for tests that start nodes).
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 200)))
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+@pytest.fixture(scope='session')
+def room():
+    from anc_core import paths
+    return paths.builtin('room')
+
+
+@pytest.fixture(scope='session')
+def freefield():
+    from anc_core import paths
+    return paths.builtin('freefield')

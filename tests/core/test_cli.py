@@ -1,0 +1,61 @@
+import csv
+import json
+
+import numpy as np
+
+from anc_core import cli
+
+
+def test_run_writes_signals_and_summary(tmp_path, capsys):
+    out = tmp_path / 'run'
+    rc = cli.main(['run', '--algorithm', 'c_fxlms', '--paths', 'freefield', '--noise',
+                   'white', '--seconds', '3', '--seed', '1', '--mu', '0.01', '--L', '32',
+                   '--out', str(out)])
+    assert rc == 0
+    with np.load(out / 'signals.npz') as z:
+        for k in ('x', 'd', 'e', 'u', 'eta'):
+            assert z[k].dtype == np.float32
+        assert z['e'].shape == (2, 6000)
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['algorithm'] == 'c_fxlms' and s['mu'] == 0.01
+    assert len(s['nr_db']) == 2 and min(s['nr_db']) > 10
+    assert len(s['emse_db']['values']) == 300  # 3 s in 10 ms steps
+    assert s['realtime_factor'] > 0
+    assert 'NR per mic' in capsys.readouterr().out
+
+
+def test_run_rejects_bad_input(tmp_path, capsys):
+    rc = cli.main(['run', '--algorithm', 'nope', '--paths', 'room', '--seconds', '1',
+                   '--out', str(tmp_path)])
+    assert rc == 2
+    assert 'valid ones are' in capsys.readouterr().err
+    rc = cli.main(['run', '--algorithm', 'off', '--paths', str(tmp_path / 'x.npz'),
+                   '--seconds', '1', '--out', str(tmp_path)])
+    assert rc == 2
+    assert 'not found' in capsys.readouterr().err
+
+
+def test_paths_build_and_show(tmp_path, capsys):
+    f = tmp_path / 'ff.npz'
+    assert cli.main(['paths', 'build', 'freefield', '--out', str(f)]) == 0
+    assert cli.main(['paths', 'show', str(f), '--png', str(tmp_path / 'ff.png')]) == 0
+    text = capsys.readouterr().out
+    assert 'stability margin' in text
+    assert (tmp_path / 'ff.png').stat().st_size > 10_000
+
+
+def test_fig4_quick(tmp_path):
+    assert cli.main(['experiment', 'fig4', '--out', str(tmp_path), '--quick']) == 0
+    rows = list(csv.DictReader(open(tmp_path / 'fig4.csv')))
+    assert list(rows[0]) == ['L', 'theory_reverberant_db', 'sim_reverberant_db',
+                             'theory_freefield_db', 'sim_freefield_db']
+    assert (tmp_path / 'fig4.png').exists()
+    for r in rows:
+        assert abs(float(r['theory_reverberant_db']) - float(r['sim_reverberant_db'])) < 1
+
+
+def test_compare_prints_table(capsys):
+    assert cli.main(['compare', '--paths', 'freefield', '--seconds', '2', '--L', '32',
+                     '--algorithms', 'off,c_fxlms']) == 0
+    out = capsys.readouterr().out
+    assert 'c_fxlms' in out and 'NR mic1' in out

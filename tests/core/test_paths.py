@@ -1,0 +1,137 @@
+import json
+
+import numpy as np
+import pytest
+
+from anc_core import paths
+from anc_core.paths import PathSet, PathSetError
+
+
+def test_room_matches_the_paper_setup(room):
+    assert room.fs == 2000
+    assert room.primary.shape == (2, 1, 128)
+    assert room.secondary.shape == (2, 2, 32)
+
+
+def test_fractional_delay_offset_removed(room):
+    # Speaker k is 0.10 m from mic k: 0.58 samples at 2 kHz, the other 0.32 m: 1.8 samples.
+    # Without the fix pyroomacoustics puts every direct sound about 40 samples later.
+    onset = room.direct_delays()['secondary']
+    assert onset[0, 0] <= 1 and onset[1, 1] <= 1
+    assert 1 <= onset[0, 1] <= 3 and 1 <= onset[1, 0] <= 3
+    assert room.direct_delays()['primary'].max() < 20
+
+
+def test_primary_paths_are_causal_and_later_than_secondary(room):
+    for name in ('room', 'room-moved'):
+        ps = paths.builtin(name)
+        d = ps.direct_delays()
+        assert d['primary'].min() > d['secondary'].max() + 3
+        # No energy before the direct sound beyond the band-limited onset of a fractional
+        # delay (a zero-phase high-pass would put energy there).
+        assert np.all(paths.precursor_energy_db(ps) < -30)
+
+
+def test_pyroomacoustics_settings_restored():
+    import pyroomacoustics as pra
+    paths._CACHE.clear()
+    before = pra.constants.get('rir_hpf_enable')
+    paths.builtin('room')
+    assert pra.constants.get('rir_hpf_enable') == before
+
+
+def test_decentralized_stability_margin_positive(room, freefield):
+    assert paths.stability_margin(room)['min_real_eig'] > 0
+    assert paths.stability_margin(freefield)['min_real_eig'] > 0
+    # swapping the speakers (each far from its own mic) makes decentralized control unstable
+    swapped = PathSet(room.primary, room.secondary[:, ::-1], room.fs)
+    assert paths.stability_margin(swapped)['min_real_eig'] < 0
+
+
+def test_room_moved_changes_only_the_primary_paths(room):
+    moved = paths.builtin('room-moved')
+    np.testing.assert_array_equal(moved.secondary, room.secondary)
+    assert not np.allclose(moved.primary, room.primary)
+
+
+def test_freefield_is_pure_delays(freefield):
+    nz = np.count_nonzero(freefield.primary, axis=-1)
+    assert np.all(nz == 1)
+    assert np.all(np.count_nonzero(freefield.secondary, axis=-1) == 1)
+
+
+def test_seed_jitters_positions():
+    a = paths.builtin('room', seed=1)
+    b = paths.builtin('room', seed=2)
+    assert a.digest() != b.digest()
+    assert paths.builtin('room', seed=1) is a
+
+
+def test_save_load_round_trip(tmp_path, room):
+    f = room.save(tmp_path / 'room.npz')
+    back = paths.load(f)
+    assert back.digest() == room.digest()
+    assert back.meta['rt60_s'] == 0.35
+    assert paths.resolve(str(f), fs=2000).digest() == room.digest()
+
+
+def test_two_dimensional_primary_accepted():
+    ps = PathSet(np.ones((2, 8)), np.ones((2, 2, 4)), 2000)
+    assert ps.primary.shape == (2, 1, 8)
+
+
+def _write(tmp_path, **arrays):
+    f = tmp_path / 'bad.npz'
+    with open(f, 'wb') as fh:
+        np.savez(fh, **arrays)
+    return f
+
+
+GOOD = dict(primary=np.ones((2, 1, 8)), secondary=np.ones((2, 2, 4)), fs=np.int64(2000))
+
+
+@pytest.mark.parametrize('change, message', [
+    (dict(primary=np.ones((3, 1, 8))), 'K = 3'),
+    (dict(secondary=np.ones((2, 4))), 'secondary must have shape'),
+    (dict(primary=np.ones((2, 1, 0))), 'positive'),
+    (dict(secondary=np.full((2, 2, 4), np.nan)), 'non-finite'),
+    (dict(primary=np.array([[[1.0, np.inf]], [[1.0, 0.0]]])), 'non-finite'),
+    (dict(fs=np.int64(-5)), 'fs must be a positive integer'),
+    (dict(fs=np.array([1, 2])), 'fs must be a scalar'),
+    (dict(meta=np.array('{not json')), 'meta is not valid JSON'),
+    (dict(secondary=np.zeros((2, 2, 4))), 'all zero'),
+])
+def test_bad_path_files_give_clear_errors(tmp_path, change, message):
+    f = _write(tmp_path, **{**GOOD, **change})
+    with pytest.raises(PathSetError, match=message):
+        paths.load(f)
+
+
+def test_missing_arrays_named(tmp_path):
+    f = _write(tmp_path, primary=GOOD['primary'])
+    with pytest.raises(PathSetError, match=r"missing arrays \['fs', 'secondary'\]"):
+        paths.load(f)
+
+
+def test_corrupt_and_missing_files(tmp_path):
+    junk = tmp_path / 'junk.npz'
+    junk.write_bytes(b'this is not a zip archive')
+    with pytest.raises(PathSetError, match='not a readable'):
+        paths.load(junk)
+    with pytest.raises(PathSetError, match='not found'):
+        paths.load(tmp_path / 'nope.npz')
+    with pytest.raises(PathSetError, match='unknown path set'):
+        paths.resolve('kitchen')
+
+
+def test_fs_mismatch(tmp_path):
+    f = _write(tmp_path, **GOOD)
+    with pytest.raises(PathSetError, match='fs mismatch'):
+        paths.load(f, fs=8000)
+
+
+def test_describe_reports_margin_and_causality(room):
+    text = paths.describe(room)
+    assert 'stability margin' in text and 'DCFxLMS can converge' in text
+    assert 'causality: primary direct sound after' in text
+    json.dumps(room.meta)  # meta stays JSON-serialisable

@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import signal
+
+from anc_core import plant
+from anc_core.plant import FrameError, Plant, StreamingFIR
+
+
+def _split(n, cuts):
+    edges = sorted({0, n, *[c % n for c in cuts]})
+    return list(zip(edges[:-1], edges[1:], strict=True))
+
+
+@settings(max_examples=25, deadline=None)
+@given(cuts=st.lists(st.integers(0, 10_000), max_size=12), seed=st.integers(0, 1000))
+def test_plant_framewise_equals_whole_signal_exactly(room, cuts, seed):
+    rng = np.random.default_rng(seed)
+    n = 3000
+    x = rng.standard_normal((1, n))
+    u = rng.standard_normal((2, n))
+    whole = Plant(room)
+    d_all = whole.disturbance(x)
+    e_all = whole.error(u, d_all)
+    framed = Plant(room)
+    d_parts, e_parts = [], []
+    for a, b in _split(n, cuts + [5000]):  # includes a frame longer than the buffer
+        d = framed.disturbance(x[:, a:b])
+        d_parts.append(d)
+        e_parts.append(framed.error(u[:, a:b], d))
+    np.testing.assert_array_equal(np.hstack(d_parts), d_all)
+    np.testing.assert_array_equal(np.hstack(e_parts), e_all)
+
+
+def test_fir_agrees_with_scipy(room):
+    rng = np.random.default_rng(3)
+    u = rng.standard_normal((2, 4000))
+    y = StreamingFIR(room.secondary)(u)
+    for k in range(2):
+        ref = sum(signal.lfilter(room.secondary[k, l], [1.0], u[l]) for l in range(2))
+        np.testing.assert_allclose(y[k], ref, atol=1e-12)
+
+
+def test_background_noise_level(room):
+    sig = plant.make_signals(room, 'white', 40_000, seed=1, eta_db=-40.0)
+    ratio_db = 10 * np.log10(np.mean(sig.eta ** 2, axis=1) / np.mean(sig.d ** 2, axis=1))
+    np.testing.assert_allclose(ratio_db, -40.0, atol=0.2)
+    none = plant.make_signals(room, 'white', 1000, seed=1, eta_db=-np.inf)
+    assert not np.any(none.eta)
+
+
+def test_signals_deterministic_per_seed(room):
+    a = plant.make_signals(room, 'car', 2000, seed=5)
+    b = plant.make_signals(room, 'car', 2000, seed=5)
+    c = plant.make_signals(room, 'car', 2000, seed=6)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.eta, b.eta)
+    assert not np.allclose(a.x, c.x)
+
+
+@pytest.mark.parametrize('frame, message', [
+    (np.zeros((3, 8)), r'shape \(2, N>=1\)'),
+    (np.zeros((2, 0)), r'shape \(2, N>=1\)'),
+    (np.full((2, 4), np.nan), 'NaN or Inf'),
+    (np.array([[1.0, np.inf], [0.0, 0.0]]), 'NaN or Inf'),
+])
+def test_bad_drive_frames_rejected(room, frame, message):
+    p = Plant(room)
+    d = p.disturbance(np.zeros((1, frame.shape[1] or 1)))
+    with pytest.raises(FrameError, match=message):
+        p.error(frame, d)
