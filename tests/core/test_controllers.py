@@ -97,8 +97,10 @@ def test_state_round_trip_continues_identically(room, sig_room):
 
 
 def test_unknown_algorithm_lists_valid_ones(room):
-    with pytest.raises(ControllerError, match='valid ones are .*c_fxlms.*dc_fxlms'):
+    with pytest.raises(ControllerError, match='valid ones are') as info:
         controllers.make('fxlms_turbo', ControllerConfig(), room)
+    for name in controllers.available():
+        assert name in str(info.value)
 
 
 @pytest.mark.parametrize('kw, message', [
