@@ -2,12 +2,15 @@
 
 import os
 import random
+import tempfile
 
 import pytest
 
 # One random DDS domain per test session, localhost only (for tests that start nodes).
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 200)))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+# Models trained on first use go to a per-session cache, never the user's.
+os.environ['ANC_CACHE_DIR'] = tempfile.mkdtemp(prefix='anc-test-cache-')
 
 
 @pytest.fixture(scope='session')

@@ -3,13 +3,15 @@
 Paper's setup: K = 2, Lp 128, Ls 32, L 160, fs 2000 Hz, 60 s of white noise on the
 built-in room. Prints realtime factors (simulated s per wall s, median of runs) and the
 ratio to a straightforward per-sample numpy CFxLMS loop timed in the same run, and checks
-that the results are identical to it (max abs difference below 1e-9).
+that the results are identical to it (max abs difference below 1e-9). Then DecNet-LMS and
+inverse FxLMS at frame sizes 1 and 32, DecNet training time, and DecNet-LMS's arithmetic
+rate (MACs/sample x 2 x fs x realtime factor) against a large float32 matmul timed in the
+same run.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import statistics
 import time
@@ -18,6 +20,7 @@ import numpy as np
 
 from . import engine, paths, plant, reference
 from .controllers import ControllerConfig
+from .jsonio import write_json
 
 TARGET_RATIO = 50.0
 TARGET_RTF = 800.0
@@ -84,11 +87,67 @@ def main(argv=None) -> int:
           f'(target {TARGET_RTF:g}x: {"met" if ok_rtf else "NOT met"})')
     print(f'max |e_c_fxlms - e_numpy| = {maxdiff:.2e} (target < 1e-9: '
           f'{"met" if ok_same else "NOT met"})')
+    report = {'rows': rows, 'c_fxlms_vs_numpy': ratio, 'max_abs_diff': maxdiff}
+    ok_dec = bench_decoupled(ps, sig, a, report)
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({'rows': rows, 'c_fxlms_vs_numpy': ratio,
-                               'max_abs_diff': maxdiff}, indent=1))
-    return 0 if (ok_same and (ok_ratio or ok_rtf)) else 1
+    write_json(out, report)
+    print(f'-> {out}')
+    return 0 if (ok_same and (ok_ratio or ok_rtf) and ok_dec) else 1
+
+
+def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
+    """float32 n x n matrix product, best of ``repeats``: the machine's practical peak."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def bench_decoupled(ps, sig, a, report) -> bool:
+    """DecNet-LMS and inverse FxLMS speed, DecNet training time, arithmetic rate."""
+    from .decnet import train
+
+    cfg = ControllerConfig(L=160, mu=5e-4)
+    t_train = _timed(lambda: train.train(ps, train.default_config(ps), progress=False))
+    small = plant.Signals(sig.x[:, :512], sig.d[:, :512], sig.eta[:, :512])
+    rows = []
+    for alg in ('inverse_fxlms', 'decnet_lms'):
+        for fs_ in (1, 32):
+            engine.run(ps, alg, small, cfg, frame_size=fs_)  # warm-up
+            rtf = _median_rtf(lambda alg=alg, fs_=fs_: engine.run(ps, alg, sig, cfg,
+                                                                  frame_size=fs_),
+                              a.seconds, max(1, a.repeats // 2))
+            rows.append({'what': alg, 'frame': fs_, 'rtf': rtf})
+    peak = matmul_peak_gflops()
+    macs = engine.make_controller('decnet_lms', ps, cfg).macs_per_sample()
+    rtf = {(r['what'], r['frame']): r['rtf'] for r in rows}
+    rate = {f: macs * 2 * ps.fs * rtf[('decnet_lms', f)] / 1e9 for f in (1, 32)}
+    print(f'{"implementation":<30} {"frame":>5} {"x realtime":>11}')
+    for r in rows:
+        print(f'{r["what"]:<30} {r["frame"]:>5} {r["rtf"]:>11.1f}')
+    print(f'DecNet training (default config, room, early stop): {t_train:.1f} s')
+    print(f'decnet_lms: {macs} MAC/sample -> {rate[1]:.2f} GFLOP/s at frame 1, '
+          f'{rate[32]:.2f} GFLOP/s at frame 32; float32 2048^2 matmul peak {peak:.1f} '
+          f'GFLOP/s ({100 * rate[32] / peak:.1f} % at frame 32)')
+    ok1 = rtf[('decnet_lms', 1)] >= 10
+    ok32 = rtf[('decnet_lms', 32)] >= 25
+    okp = rate[32] >= 0.3 * peak
+    print(f'targets: frame 1 >= 10x ({"met" if ok1 else "NOT met"}), frame 32 >= 25x '
+          f'({"met" if ok32 else "NOT met"}), >= 30 % of matmul peak '
+          f'({"met" if okp else "NOT met"})')
+    report.update({'decoupled_rows': rows, 'decnet_train_s': t_train,
+                   'decnet_macs_per_sample': macs, 'decnet_gflops': rate,
+                   'matmul_peak_gflops': peak})
+    return ok1 and ok32
 
 
 if __name__ == '__main__':

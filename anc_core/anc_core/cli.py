@@ -4,7 +4,9 @@
     anc paths show FILE.npz [--png OUT.png]
     anc run --algorithm NAME --paths SET --noise KIND --seconds S --seed N --out DIR
     anc compare [--paths SET] [--seconds S] [--out DIR]      # NR table, all algorithms
+    anc train decnet --paths SET --out DIR [--epochs N] [--seed N]
     anc experiment fig4 --out DIR [--quick]
+    anc experiment fig5 --out DIR [--runs N] [--quick]
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from . import controllers, engine, metrics, noise, paths, plant
 from .controllers import ControllerConfig, ControllerError
+from .jsonio import json_safe, write_json
 from .plant import FrameError
 
 
@@ -57,6 +60,13 @@ def _add_controller_args(p: argparse.ArgumentParser):
     p.add_argument('--leakage', type=_finite_float, default=0.0, help='leakage in [0, 1)')
     p.add_argument('--frame-size', type=_positive_int, default=1,
                    help='samples per drive/adapt frame (1 = per-sample; the graph uses 32)')
+    p.add_argument('--tau', type=int, default=None,
+                   help='modelling delay of decnet_lms / inverse_fxlms (default: from the '
+                        'model or the path set)')
+    p.add_argument('--model-dir', default=None,
+                   help='DecNet checkpoint directory (default: cached, trained on first use)')
+    p.add_argument('--allow-model-mismatch', action='store_true',
+                   help='accept a DecNet trained for another path set')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,28 +107,37 @@ def build_parser() -> argparse.ArgumentParser:
     _add_controller_args(c)
     c.add_argument('--out', default=None)
 
+    t = sub.add_parser('train', help='train a network offline')
+    tsub = t.add_subparsers(dest='net', required=True)
+    td = tsub.add_parser('decnet', help='train DecNet for a path set (Fig. 3, Eq. (15))')
+    td.add_argument('--paths', default='room')
+    td.add_argument('--out', required=True)
+    td.add_argument('--epochs', type=_positive_int, default=30)
+    td.add_argument('--seed', type=int, default=0)
+    td.add_argument('--D', type=_positive_int, default=32, help='input taps per sub-network')
+    td.add_argument('--H', type=_positive_int, default=512, help='hidden sigmoid units')
+    td.add_argument('--tau', type=int, default=None,
+                    help='target delay (default: primary direct-path delay - 1)')
+    td.add_argument('--init', choices=('linear', 'random'), default='linear')
+
     e = sub.add_parser('experiment', help='reproduce a figure of the paper')
     esub = e.add_subparsers(dest='exp', required=True)
     f4 = esub.add_parser('fig4', help='modeling error vs L, theory and simulation')
     f4.add_argument('--out', required=True)
     f4.add_argument('--quick', action='store_true')
     f4.add_argument('--seed', type=int, default=0)
+    f5 = esub.add_parser('fig5', help='EMSE learning curves, white noise, all methods')
+    f5.add_argument('--out', required=True)
+    f5.add_argument('--runs', type=_positive_int, default=20)
+    f5.add_argument('--quick', action='store_true')
+    f5.add_argument('--seconds', type=_positive_float, default=None)
     return ap
 
 
 def _config(a) -> ControllerConfig:
-    return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage)
-
-
-def _json_safe(v):
-    """NaN/Inf -> None, so the JSON files stay standard."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    return v
+    return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage,
+                            tau=a.tau, model_dir=a.model_dir,
+                            allow_model_mismatch=a.allow_model_mismatch)
 
 
 def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
@@ -137,7 +156,7 @@ def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
            'realtime_factor': round(res.realtime_factor, 1),
            'macs_per_sample': res.macs_per_sample}
     out.update(extra or {})
-    return _json_safe(out)
+    return json_safe(out)
 
 
 def cmd_run(a) -> int:
@@ -155,7 +174,7 @@ def cmd_run(a) -> int:
                               'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
                               'L': cfg.L, 'normalized': cfg.normalized,
                               'leakage': cfg.leakage})
-    (out / 'summary.json').write_text(json.dumps(summary, indent=1))
+    write_json(out / 'summary.json', summary)
     if summary['diverged']:
         print(f'anc: warning: {a.algorithm} diverged (mu {res.mu:g} too large?)',
               file=sys.stderr)
@@ -205,8 +224,25 @@ def cmd_compare(a) -> int:
     if a.out:
         out = pathlib.Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / 'compare.json').write_text(json.dumps(rows, indent=1))
+        write_json(out / 'compare.json', rows)
         (out / 'compare.txt').write_text(format_table(rows) + '\n')
+    return 0
+
+
+def cmd_train_decnet(a) -> int:
+    from .decnet import train
+
+    ps = paths.resolve(a.paths)
+    cfg = train.default_config(ps, D=a.D, H=a.H, tau=a.tau)
+    tc = train.TrainConfig(epochs=a.epochs, seed=a.seed)
+    model, info = train.train(ps, cfg, tc, init=a.init)
+    out = train.save(model, info, ps, a.out)
+    meta = json.loads((out / 'decnet.json').read_text())
+    rep = meta['decoupling_db']
+    print(f'DecNet (K={cfg.K}, D={cfg.D}, H={cfg.H}, tau={cfg.tau}) for {ps.name!r}: '
+          f'validation loss {info["best_val_db"]:.2f} dB after {info["epochs_run"]} epochs '
+          f'({info["train_seconds"]} s); held-out direct residual '
+          f'{rep["direct_residual_db"]} dB, crosstalk {rep["crosstalk_db"]} dB -> {out}')
     return 0
 
 
@@ -226,6 +262,16 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(a)
         elif a.cmd == 'compare':
             return cmd_compare(a)
+        elif a.cmd == 'train' and a.net == 'decnet':
+            return cmd_train_decnet(a)
+        elif a.cmd == 'experiment' and a.exp == 'fig5':
+            from .experiments import fig5
+            s = fig5.run(a.out, runs=a.runs, quick=a.quick, seconds=a.seconds)
+            for alg, m in s['methods'].items():
+                print(f'{alg:<14} mu {m["mu"] if m["mu"] else "-":<10} steady EMSE '
+                      f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '
+                      f'Wiener), within 3 dB after {m["time_to_3db_s"]} s')
+            print(f'-> {a.out}')
         elif a.cmd == 'experiment' and a.exp == 'fig4':
             from .experiments import fig4
             s = fig4.run(a.out, quick=a.quick, seed=a.seed)

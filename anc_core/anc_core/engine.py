@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from . import controllers, kernels
+from . import controllers
 from .controllers import ControllerConfig, ControllerContext
 from .paths import PathSet
 from .plant import Plant, Signals, StreamingFIR
@@ -74,12 +74,10 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
     u = np.zeros((paths.K, n))
     e = np.zeros((paths.K, n))
     t0 = time.perf_counter()
-    if fused and hasattr(ctrl, 'fused_args'):
-        ctrl._ensure(frame_size)
+    if fused and hasattr(ctrl, 'closed_loop') and ctrl.can_fuse(frame_size):
         sec = StreamingFIR(paths.secondary)
         sec.reset(frame_size)
-        kernels.fx_closed_loop(*ctrl.fused_args(), sec.h, sec.buf, sec.pos, x, d, eta,
-                               frame_size, u, e)
+        ctrl.closed_loop(sec, x, d, eta, frame_size, u, e)
     else:
         plant = Plant(paths)
         for b0 in range(0, n, frame_size):

@@ -205,3 +205,107 @@ def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, 
 def buffer_size(keep: int, frame: int) -> int:
     """History-buffer length for ``keep`` past samples plus frames of up to ``frame``."""
     return int(keep) + max(int(frame), 1024)
+
+
+@numba.njit(**_JIT)
+def decnet_forward(A, c, W2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
+    """DecNet, sample by sample (float32): for every sample n of y[:, off:off+N]
+      z_j = c_j + sum_m A[j, D-1-m] y_j(n - m) / scale   (K*H hidden pre-activations / 2)
+      u_i(n) = scale * (b_out_i + sum_j W2[i, j] . tanh(z_j[i*H:(i+1)*H]))
+    with the sigmoid's halvings folded into A, c, W2 and b_out by DecNetInference.
+    ``buf`` (K, HB) float32 holds the scaled input history (D - 1 past samples)."""
+    K, D, KH = A.shape
+    H = KH // K
+    C, HB = buf.shape
+    ix = pos[0]
+    if ix + N > HB:
+        for ch in range(C):
+            for j in range(D - 1):
+                buf[ch, j] = buf[ch, ix - (D - 1) + j]
+        ix = D - 1
+    for ch in range(C):
+        for n in range(N):
+            buf[ch, ix + n] = np.float32(y[ch, off + n] * inv_scale)
+    pos[0] = ix + N
+    z = np.empty(KH, dtype=np.float32)
+    for n in range(N):
+        end = ix + n
+        acc = np.zeros(K)
+        for j in range(K):
+            for q in range(KH):
+                z[q] = c[j, q]
+            for m in range(D):
+                v = buf[j, end - m]
+                a = A[j, D - 1 - m]
+                for q in range(KH):
+                    z[q] += a[q] * v
+            for q in range(KH):
+                z[q] = np.tanh(z[q])
+            for i in range(K):
+                w = W2[i, j]
+                s0 = np.float32(0.0)
+                s1 = np.float32(0.0)
+                s2 = np.float32(0.0)
+                s3 = np.float32(0.0)
+                base = i * H
+                h = 0
+                while h + 4 <= H:
+                    s0 += w[h] * z[base + h]
+                    s1 += w[h + 1] * z[base + h + 1]
+                    s2 += w[h + 2] * z[base + h + 2]
+                    s3 += w[h + 3] * z[base + h + 3]
+                    h += 4
+                while h < H:
+                    s0 += w[h] * z[base + h]
+                    h += 1
+                acc[i] += (s0 + s1) + (s2 + s3)
+        for i in range(K):
+            u[i, off + n] = scale * (b_out[i] + acc[i])
+
+
+@numba.njit(**_JIT)
+def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
+                       A, c, W2, b_out, nbuf, npos, inv_scale, scale,
+                       S, ub, upos, x, d, eta, frame, u_out, e_out):
+    """Fused closed loop of DecNet-LMS (frames below the batched-inference size)."""
+    K = S.shape[0]
+    total = x.shape[1]
+    y_w = np.empty((K, total))
+    y = np.empty((K, total))
+    b0 = 0
+    while b0 < total:
+        N = min(frame, total - b0)
+        fx_drive(W, xb, pos, x, y_w, b0, N)
+        decnet_forward(A, c, W2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale)
+        fir_stream(S, ub, upos, u_out, y, b0, N)
+        for k in range(K):
+            for n in range(N):
+                e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
+        if adapt:
+            fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc,
+                     power)
+        b0 += N
+
+
+@numba.njit(**_JIT)
+def fir_decoupled_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power,
+                              adapt, G, gbuf, gpos, S, ub, upos, x, d, eta, frame, u_out,
+                              e_out):
+    """Fused closed loop of LMS + a linear FIR decoupler (inverse FxLMS)."""
+    K = S.shape[0]
+    total = x.shape[1]
+    y_w = np.empty((K, total))
+    y = np.empty((K, total))
+    b0 = 0
+    while b0 < total:
+        N = min(frame, total - b0)
+        fx_drive(W, xb, pos, x, y_w, b0, N)
+        fir_stream(G, gbuf, gpos, y_w, u_out, b0, N)
+        fir_stream(S, ub, upos, u_out, y, b0, N)
+        for k in range(K):
+            for n in range(N):
+                e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
+        if adapt:
+            fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc,
+                     power)
+        b0 += N

@@ -59,3 +59,40 @@ def test_compare_prints_table(capsys):
                      '--algorithms', 'off,c_fxlms']) == 0
     out = capsys.readouterr().out
     assert 'c_fxlms' in out and 'NR mic1' in out
+
+
+def test_train_decnet_and_run_with_it(tmp_path, capsys):
+    out = tmp_path / 'dn'
+    assert cli.main(['train', 'decnet', '--paths', 'freefield', '--out', str(out),
+                     '--epochs', '1', '--H', '16', '--D', '16']) == 0
+    meta = json.loads((out / 'decnet.json').read_text())
+    assert meta['config']['H'] == 16 and meta['paths_name'] == 'freefield'
+    assert len(meta['decoupling_db']['direct_residual_db']) == 2
+    assert (out / 'decnet.safetensors').stat().st_size > 0
+    assert 'crosstalk' in capsys.readouterr().out
+    run = tmp_path / 'run'
+    assert cli.main(['run', '--algorithm', 'decnet_lms', '--paths', 'freefield',
+                     '--seconds', '2', '--L', '32', '--mu', '0.002', '--model-dir', str(out),
+                     '--out', str(run)]) == 0
+    s = json.loads((run / 'summary.json').read_text())
+    assert s['macs_per_sample'] == 2 * 2 * 32 + 4 * (16 * 16 + 2 * 16)
+    # a model of another path set is refused with a reason
+    assert cli.main(['run', '--algorithm', 'decnet_lms', '--paths', 'room', '--seconds',
+                     '1', '--model-dir', str(out), '--out', str(run)]) == 2
+    assert 'trained for path set' in capsys.readouterr().err
+
+
+def test_fig5_quick(tmp_path):
+    assert cli.main(['experiment', 'fig5', '--out', str(tmp_path), '--quick', '--runs', '1',
+                     '--seconds', '2']) == 0
+    rows = list(csv.DictReader(open(tmp_path / 'fig5.csv')))
+    assert set(rows[0]) >= {'time_s', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms',
+                            'wiener'}
+    s = json.loads((tmp_path / 'fig5_summary.json').read_text())
+    for alg in ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms'):
+        m = s['methods'][alg]
+        assert m['mu'] > 0 and m['steady_state_emse_db'] < s['off_emse_db']
+        # nothing beats the bound by more than the estimation noise of a short run
+        assert m['above_wiener_db'] > -1.0
+    assert 'decnet_lms' in s['decoupling_db']
+    assert (tmp_path / 'fig5.png').exists()

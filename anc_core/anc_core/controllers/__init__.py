@@ -7,7 +7,7 @@
     >>> ctrl.adapt(e_frame)          # (K, N)
 """
 
-from . import fxlms  # noqa: F401  (registers off, dc_fxlms, c_fxlms, wiener)
+from . import decoupled, fxlms  # noqa: F401  (register every controller)
 from .base import (
                    REGISTRY,
                    Controller,

@@ -37,6 +37,12 @@ class ControllerConfig:
     normalized: bool = False
     leakage: float = 0.0
     eps: float = 1e-6
+    # Decoupled controllers (decnet_lms, inverse_fxlms):
+    tau: int | None = None  # modelling delay; None = from the model / the path set
+    model_dir: str | None = None  # DecNet checkpoint; None = cached default (trained once)
+    allow_model_mismatch: bool = False  # accept a checkpoint of another path set
+    inverse_length: int = 64  # taps of each inverse filter (inverse_fxlms)
+    inverse_beta: float = 1e-3  # regularization of the inversion, relative to mean |S|^2
 
     def __post_init__(self):
         if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:
@@ -50,6 +56,14 @@ class ControllerConfig:
             raise ControllerError(f'leakage must be in [0, 1), got {self.leakage!r}')
         if not math.isfinite(self.eps) or self.eps <= 0:
             raise ControllerError(f'eps must be > 0, got {self.eps!r}')
+        if self.tau is not None and (isinstance(self.tau, bool) or int(self.tau) != self.tau
+                                     or self.tau < 0):
+            raise ControllerError(f'tau must be an integer >= 0, got {self.tau!r}')
+        if int(self.inverse_length) != self.inverse_length or self.inverse_length <= 0:
+            raise ControllerError(f'inverse_length must be a positive integer, got '
+                                  f'{self.inverse_length!r}')
+        if not math.isfinite(self.inverse_beta) or self.inverse_beta <= 0:
+            raise ControllerError(f'inverse_beta must be > 0, got {self.inverse_beta!r}')
 
 
 @dataclasses.dataclass(frozen=True)

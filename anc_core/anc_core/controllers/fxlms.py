@@ -84,11 +84,20 @@ class LinearFx(Controller):
         pairs = K if self.decentralized else K * K
         return drive + pairs * R * (Ls + L)
 
-    # Used by the engine's fused closed loop (same kernels, same arithmetic).
-    def fused_args(self):
+    # The engine's fused closed loop: the same kernels as drive/adapt, so the same numbers.
+    def can_fuse(self, frame: int) -> bool:
+        return True
+
+    def _lms_args(self):
         return (self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu, self.cfg.leakage,
                 self.cfg.eps, self.cfg.normalized, self.decentralized, self.power,
                 self.adaptive)
+
+    def closed_loop(self, plant_s, x, d, eta, frame, u, e):
+        """Run drive -> plant_s (a StreamingFIR of S) -> e -> adapt over whole signals."""
+        self._ensure(frame)
+        kernels.fx_closed_loop(*self._lms_args(), plant_s.h, plant_s.buf, plant_s.pos, x, d,
+                               eta, frame, u, e)
 
 
 class Off(LinearFx):

@@ -1,0 +1,153 @@
+"""Decoupled controllers: per-channel LMS on the delayed reference, then a decoupler G.
+
+    y_wk(n) = w_k^T x_L(n)                      (12)
+    u(n)    = G[Y_w(n)]                         (13)  G = DecNet or linear inverse filters
+    w_k(n+1) = w_k(n) - mu e_k(n) x_L(n - tau)  (18)  no prefiltering
+
+``decnet_lms`` uses the trained DecNet (S * DecNet ~ z^-tau I); ``inverse_fxlms`` uses
+crosstalk-cancelling FIR inverse filters H ~ z^-Delta S^-1 designed offline by
+regularized frequency-domain inversion [21]. The LMS part runs the shared compiled
+kernels (the update is the decentralized one with a pure delay as "filtered reference").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .. import inverse, kernels
+from ..plant import StreamingFIR
+from .base import ControllerError
+from .fxlms import LinearFx
+
+
+def _delay_matrix(K: int, tau: int) -> np.ndarray:
+    S = np.zeros((K, K, tau + 1))
+    S[np.arange(K), np.arange(K), tau] = 1.0
+    return S
+
+
+class FIRDecoupler:
+    """Linear decoupler: u_l = sum_j h_lj * y_wj (streaming)."""
+
+    def __init__(self, h: np.ndarray, tau: int):
+        self.h = h
+        self.tau = tau
+        self.fir = StreamingFIR(h)
+
+    def reset(self):
+        self.fir.reset()
+
+    def __call__(self, y_w):
+        return self.fir(y_w)
+
+    def macs_per_sample(self) -> int:
+        return int(np.prod(self.h.shape))
+
+    def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e):
+        self.fir._capacity(frame)
+        kernels.fir_decoupled_closed_loop(*lms_args, self.h, self.fir.buf, self.fir.pos,
+                                          plant_s.h, plant_s.buf, plant_s.pos, x, d, eta,
+                                          frame, u, e)
+
+    def state(self):
+        return {'decoupler_history': self.fir.state()['history']}
+
+    def load_state(self, st):
+        self.fir.load_state({'history': st['decoupler_history']})
+
+
+class DecoupledLMS(LinearFx):
+    decentralized = True
+    default_mu = 2e-3
+    default_mu_normalized = 0.05
+
+    def __init__(self, cfg, ctx):
+        self.decoupler = self._make_decoupler(cfg, ctx)
+        self.tau = int(self.decoupler.tau)
+        pd = int(ctx.paths.direct_delays()['primary'].min())
+        if self.tau >= pd:
+            raise ControllerError(f'tau ({self.tau}) must be less than the primary '
+                                  f'direct-path delay ({pd} samples) of {ctx.paths.name!r}')
+        # The LMS sees the decoupled plant as a pure delay of tau: its "filtered reference"
+        # is x(n - tau), so the compiled decentralized update is exactly Eq. (18).
+        super().__init__(cfg, dataclasses.replace(
+            ctx, secondary_model=_delay_matrix(ctx.paths.K, self.tau)))
+
+    def _make_decoupler(self, cfg, ctx):
+        raise NotImplementedError
+
+    def reset(self, frame: int = 1024):
+        super().reset(frame)
+        self.decoupler.reset()
+
+    def _drive(self, x):
+        y_w = super()._drive(x)
+        return self.decoupler(y_w)
+
+    def can_fuse(self, frame: int) -> bool:
+        return frame < getattr(self.decoupler, 'batch_min', np.inf)
+
+    def closed_loop(self, plant_s, x, d, eta, frame, u, e):
+        self._ensure(frame)
+        self.decoupler.closed_loop(self._lms_args(), plant_s, x, d, eta, frame, u, e)
+
+    def state(self):
+        st = super().state()
+        st.update(self.decoupler.state())
+        return st
+
+    def load_state(self, st):
+        super().load_state(st)
+        self.decoupler.load_state(st)
+
+    def macs_per_sample(self) -> int:
+        K, R, L = self.K, self.R, self.cfg.L  # drive and update; x(n - tau) is a copy
+        return 2 * K * R * L + self.decoupler.macs_per_sample()
+
+
+def _default_tau(ctx) -> int:
+    return max(int(ctx.paths.direct_delays()['primary'].min()) - 1, 0)
+
+
+class InverseFxLMS(DecoupledLMS):
+    """Inverse FxLMS: LMS on x(n - Delta) + regularized FIR inverse of S [21]."""
+
+    name = 'inverse_fxlms'
+    order = 3
+
+    def _make_decoupler(self, cfg, ctx):
+        delay = _default_tau(ctx) if cfg.tau is None else int(cfg.tau)
+        h = inverse.freq_inverse(ctx.paths.secondary, int(cfg.inverse_length), delay,
+                                 beta=cfg.inverse_beta)
+        return FIRDecoupler(h, delay)
+
+
+class DecNetLMS(DecoupledLMS):
+    """DecNet-LMS (the paper's method): LMS on x(n - tau) + the trained DecNet."""
+
+    name = 'decnet_lms'
+    order = 4
+
+    def _make_decoupler(self, cfg, ctx):
+        from ..decnet import checkpoint
+
+        ps = ctx.paths
+        if cfg.model_dir is None:
+            from ..decnet import train
+            kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
+            model_dir = train.ensure(ps, train.default_config(ps, **kw))
+        else:
+            model_dir = cfg.model_dir
+        try:
+            net = checkpoint.load(model_dir, ps, allow_mismatch=cfg.allow_model_mismatch)
+        except checkpoint.CheckpointError as exc:
+            raise ControllerError(str(exc)) from None
+        if cfg.tau is not None and int(cfg.tau) != net.tau:
+            raise ControllerError(f'tau {cfg.tau} differs from the DecNet\'s ({net.tau}) in '
+                                  f'{model_dir}')
+        if net.K != ps.K:
+            raise ControllerError(f'DecNet has K = {net.K}, path set has K = {ps.K}')
+        self.model_dir = str(model_dir)
+        return net

@@ -1,0 +1,115 @@
+"""DecNet inference in numpy (no torch import): streaming, frame by frame.
+
+The weights come from a safetensors checkpoint (:mod:`.checkpoint`). A frame of N
+samples is one batched evaluation: for every input channel j, the N windows of y_wj times
+the stacked hidden weights of nn_1j .. nn_Kj is one (N, D) x (D, K*H) float32 matrix
+product, then the sigmoid, then one (N, K*H) x (K*H, K) product. The output at sample n
+depends only on y_w up to n (causal), so any framing gives the same samples up to float32
+rounding of the matrix products.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import kernels
+
+# Frames shorter than this run the compiled per-sample kernel; longer ones are one batched
+# evaluation (BLAS). The two differ only by float32 rounding; a given frame size always
+# takes the same path, so the engine and the graph compute the same numbers.
+BATCH_MIN = 8
+
+
+class DecNetInference:
+    """Streaming DecNet: ``__call__(y_w (K, N)) -> u (K, N)`` with history kept inside."""
+
+    def __init__(self, tensors: dict[str, np.ndarray], config: dict):
+        self.config = dict(config)
+        K, D, H = int(config['K']), int(config['D']), int(config['H'])
+        self.K, self.D, self.H = K, D, H
+        self.tau = int(config['tau'])
+        self.scale = float(config['scale'])
+        W1 = np.asarray(tensors['W1'], dtype=np.float32)  # (K, K, H, D)
+        b1 = np.asarray(tensors['b1'], dtype=np.float32)  # (K, K, H)
+        W2 = np.asarray(tensors['W2'], dtype=np.float32)  # (K, K, H)
+        b2 = np.asarray(tensors['b2'], dtype=np.float32)  # (K, K)
+        for name, arr, shape in (('W1', W1, (K, K, H, D)), ('b1', b1, (K, K, H)),
+                                 ('W2', W2, (K, K, H)), ('b2', b2, (K, K))):
+            if arr.shape != shape:
+                raise ValueError(f'DecNet tensor {name} has shape {arr.shape}, config says '
+                                 f'{shape}')
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f'DecNet tensor {name} contains NaN or Inf')
+        # sigmoid(z) = 0.5 tanh(z / 2) + 0.5: the halvings are folded into the weights, so
+        # a frame costs one tanh per hidden unit (numpy's tanh is vectorized, expit is not).
+        # A[j] (D, K*H): column i*H + h holds W1[i, j, h, :] / 2; windows are y(n - m).
+        self.A = np.ascontiguousarray(
+            0.5 * np.transpose(W1, (1, 3, 0, 2)).reshape(K, D, K * H)[:, ::-1])
+        self.c = np.ascontiguousarray(0.5 * np.transpose(b1, (1, 0, 2)).reshape(K, K * H))
+        Bm = np.zeros((K, K * H, K), dtype=np.float32)
+        for i in range(K):
+            Bm[:, i * H:(i + 1) * H, i] = 0.5 * W2[i]  # (j, h) for output i
+        self.B = Bm
+        self.W2 = np.ascontiguousarray(0.5 * W2)
+        self.b_out = (b2.sum(axis=1) + 0.5 * W2.sum(axis=(1, 2))).astype(np.float32)  # (K,)
+        self.reset()
+
+    def reset(self, frame: int = 1024):
+        keep = self.D - 1
+        self.buf = np.zeros((self.K, kernels.buffer_size(keep, frame)), dtype=np.float32)
+        self.pos = np.array([keep, keep, keep], dtype=np.int64)
+
+    def _ensure(self, n: int):
+        if n > self.buf.shape[1] - (self.D - 1):
+            st = self.state()
+            self.reset(n)
+            self.load_state(st)
+
+    def kernel_args(self):
+        return (self.A, self.c, self.W2, self.b_out, self.buf, self.pos, 1.0 / self.scale,
+                self.scale)
+
+    def macs_per_sample(self) -> int:
+        K, D, H = self.K, self.D, self.H
+        return K * K * (D * H + H + H)
+
+    def __call__(self, y_w: np.ndarray) -> np.ndarray:
+        K, D = self.K, self.D
+        y_w = np.ascontiguousarray(y_w, dtype=np.float64)
+        N = y_w.shape[1]
+        self._ensure(N)
+        u = np.empty((K, N))
+        if N < BATCH_MIN:
+            kernels.decnet_forward(*self.kernel_args()[:6], y_w, u, 0, N, 1.0 / self.scale,
+                                   self.scale)
+            return u
+        scaled = (y_w * (1.0 / self.scale)).astype(np.float32)
+        kernels.push(self.buf, self.pos, 0, scaled, 0, N, D - 1)
+        p = self.pos[0]
+        ext = self.buf[:, p - N - (D - 1):p]
+        # win[j, n, m'] = y_j(n - (D - 1) + m'): A's rows are stored reversed to match
+        win = np.lib.stride_tricks.sliding_window_view(ext, D, axis=1)  # (K, N, D)
+        z = np.matmul(win, self.A)  # (K, N, K*H): one batched product for every j
+        z += self.c[:, None, :]
+        np.tanh(z, out=z)
+        out = np.matmul(z, self.B).sum(axis=0)  # (N, K)
+        out += self.b_out
+        u[...] = out.T
+        u *= self.scale
+        return u
+
+    batch_min = BATCH_MIN
+
+    def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e):
+        """The fused compiled DecNet-LMS loop (frames below BATCH_MIN)."""
+        self._ensure(frame)
+        kernels.decnet_closed_loop(*lms_args, *self.kernel_args(), plant_s.h, plant_s.buf,
+                                   plant_s.pos, x, d, eta, frame, u, e)
+
+    def state(self) -> dict[str, np.ndarray]:
+        p = self.pos[0]
+        return {'decnet_history': self.buf[:, p - (self.D - 1):p].copy()}
+
+    def load_state(self, st: dict[str, np.ndarray]):
+        self.buf[:, :self.D - 1] = st['decnet_history']
+        self.pos[:] = self.D - 1

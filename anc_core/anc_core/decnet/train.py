@@ -1,0 +1,234 @@
+"""Training of DecNet (Fig. 3, Eq. (15)) with torch on the CPU, and the first-use cache.
+
+Random inputs y_w (white and band-limited, random levels over -20..+10 dB of the plant's
+disturbance level, sometimes one channel only so that crosstalk is learnt) go through
+DecNet and then through the known secondary paths S (a fixed convolution inside the
+graph); the loss is the mean squared difference between the microphone signals and the
+inputs delayed by tau, normalized per sequence by the target power (so every level
+counts). Adam, learning rate halved on plateaus, early stop when the validation loss has
+not improved by 0.05 dB for ``patience`` epochs; the best weights are kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+import shutil
+import tempfile
+import time
+
+import numpy as np
+import torch
+from scipy import signal
+from tqdm import tqdm
+
+from ..paths import PathSet
+from . import checkpoint
+from .model import DecNet, DecNetConfig, secondary_conv
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 30
+    steps_per_epoch: int = 20
+    batch: int = 16
+    T: int = 256
+    lr: float = 3e-5
+    patience: int = 4
+    seed: int = 0
+    level_db: tuple = (-20.0, 10.0)
+
+    def __post_init__(self):
+        for name in ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience'):
+            if getattr(self, name) <= 0:
+                raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
+
+
+def primary_delay(ps: PathSet) -> int:
+    """The earliest primary direct-path delay (samples) of the set."""
+    return int(ps.direct_delays()['primary'].min())
+
+
+def default_tau(ps: PathSet) -> int:
+    return max(primary_delay(ps) - 1, 0)
+
+
+def check_tau(ps: PathSet, tau: int):
+    pd = primary_delay(ps)
+    if tau >= pd:
+        raise ValueError(f'tau ({tau}) must be less than the primary direct-path delay '
+                         f'({pd} samples) of path set {ps.name!r}, or the controller is '
+                         f'not causal')
+
+
+def default_config(ps: PathSet, **overrides) -> DecNetConfig:
+    scale = float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
+    kw = dict(K=ps.K, D=32, H=512, tau=default_tau(ps), fs=ps.fs, scale=scale)
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    cfg = DecNetConfig(**kw)
+    if cfg.K != ps.K or cfg.fs != ps.fs:
+        raise ValueError(f'DecNet K/fs ({cfg.K}, {cfg.fs}) do not match the path set '
+                         f'({ps.K}, {ps.fs})')
+    check_tau(ps, cfg.tau)
+    return cfg
+
+
+def random_inputs(rng: np.random.Generator, B: int, K: int, T: int, fs: int, scale: float,
+                  level_db=(-20.0, 10.0)) -> np.ndarray:
+    """(B, K, T) training inputs: white or band-limited, random level, sometimes 1 channel."""
+    pad = 256
+    x = rng.standard_normal((B, K, T + pad))
+    for b in range(B):
+        for k in range(K):
+            if rng.random() < 0.5:
+                lo = rng.uniform(20.0, 0.2 * fs)
+                hi = min(lo * rng.uniform(1.5, 8.0), 0.45 * fs)
+                sos = signal.butter(4, [lo, hi], btype='bandpass', fs=fs, output='sos')
+                x[b, k] = signal.sosfilt(sos, x[b, k])
+    x = x[..., pad:]
+    x /= x.std(axis=-1, keepdims=True)
+    x *= scale * 10 ** (rng.uniform(*level_db, size=(B, K, 1)) / 20)
+    solo = rng.random(B) < 1 / 3
+    for b in np.nonzero(solo)[0]:
+        keep = rng.integers(K)
+        x[b, np.arange(K) != keep] = 0.0
+    return x.astype(np.float32)
+
+
+def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int) -> torch.Tensor:
+    tau = model.cfg.tau
+    y = secondary_conv(model(y_w), S)
+    target = torch.nn.functional.pad(y_w, (tau, 0))[..., :y_w.shape[-1]]
+    err = (y - target)[..., warm:]
+    tp = (target[..., warm:] ** 2).mean(dim=(1, 2)).clamp_min(1e-20)
+    return ((err ** 2).mean(dim=(1, 2)) / tp).mean()
+
+
+def linearized_init(model: DecNet, S: np.ndarray, eps: float = 0.05, seed: int = 0):
+    """Start DecNet in its near-linear regime at the least-squares linear inverse.
+
+    With W1_ij = eps V_ij (unit-norm random rows), b1 = 0, the sigmoids work around 0.5
+    with slope 1/4, so u_i ~ sum_j (1/4) (W2_ij^T W1_ij) y_wj; W2_ij is the minimum-norm
+    solution making that linear part equal the D-tap least-squares inverse G_ij of S, and
+    b2 cancels the 0.5 offsets. Training then proceeds as the paper describes.
+    """
+    from ..inverse import ls_inverse
+
+    cfg = model.cfg
+    K, D, H = cfg.K, cfg.D, cfg.H
+    G = ls_inverse(S, D, cfg.tau)  # (K, K, D): G[i, j, m] multiplies y_wj(n - m)
+    rng = np.random.default_rng(seed)
+    V = rng.standard_normal((K, K, H, D))
+    V /= np.linalg.norm(V, axis=-1, keepdims=True)
+    W2 = np.zeros((K, K, H))
+    for i in range(K):
+        for j in range(K):
+            W2[i, j] = np.linalg.lstsq((eps / 4) * V[i, j].T, G[i, j], rcond=None)[0]
+    with torch.no_grad():
+        model.W1.copy_(torch.from_numpy(eps * V))
+        model.b1.zero_()
+        model.W2.copy_(torch.from_numpy(W2))
+        model.b2.copy_(torch.from_numpy(-0.5 * W2.sum(axis=-1)))
+
+
+def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),
+          progress: bool = True, init: str = 'linear') -> tuple[DecNet, dict]:
+    """Train DecNet on ``ps``; ``init`` 'linear' (see :func:`linearized_init`) or 'random'."""
+    check_tau(ps, cfg.tau)
+    torch.manual_seed(tc.seed)
+    rng = np.random.default_rng(tc.seed)
+    model = DecNet(cfg)
+    if init == 'linear':
+        linearized_init(model, ps.secondary, seed=tc.seed)
+    elif init != 'random':
+        raise ValueError(f"init must be 'linear' or 'random', got {init!r}")
+    S = torch.tensor(ps.secondary, dtype=torch.float32)
+    warm = cfg.D + ps.Ls + cfg.tau
+    val = torch.from_numpy(random_inputs(np.random.default_rng(tc.seed + 10_000), 32, cfg.K,
+                                         tc.T, cfg.fs, cfg.scale, tc.level_db))
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
+    with torch.no_grad():
+        v0 = 10 * np.log10(float(_loss(model, S, val, warm)))
+    best, stale = v0, 0
+    best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
+    curve = [{'epoch': 0, 'train_db': None, 'val_db': round(float(v0), 3), 'lr': tc.lr}]
+    t0 = time.perf_counter()
+    bar = tqdm(range(tc.epochs), desc='DecNet training', disable=not progress, unit='epoch')
+    for epoch in bar:
+        model.train()
+        losses = []
+        for _ in range(tc.steps_per_epoch):
+            batch = torch.from_numpy(random_inputs(rng, tc.batch, cfg.K, tc.T, cfg.fs,
+                                                   cfg.scale, tc.level_db))
+            loss = _loss(model, S, batch, warm)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+        model.eval()
+        with torch.no_grad():
+            v = float(_loss(model, S, val, warm))
+        sched.step(v)
+        train_db, val_db = 10 * np.log10(np.mean(losses)), 10 * np.log10(v)
+        curve.append({'epoch': epoch + 1, 'train_db': round(float(train_db), 3),
+                      'val_db': round(float(val_db), 3),
+                      'lr': opt.param_groups[0]['lr']})
+        bar.set_postfix(train=f'{train_db:.1f} dB', val=f'{val_db:.1f} dB')
+        if val_db < best - 0.05:
+            best, stale = val_db, 0
+            best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= tc.patience:
+                break
+    bar.close()
+    model.load_state_dict(best_state)
+    info = {'curve': curve, 'best_val_db': float(best), 'init': init,
+            'init_val_db': round(float(v0), 3), 'epochs_run': len(curve) - 1,
+            'stopped_early': len(curve) - 1 < tc.epochs,
+            'train_seconds': round(time.perf_counter() - t0, 1),
+            'train_config': dataclasses.asdict(tc)}
+    return model, info
+
+
+def tensors_of(model: DecNet) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+
+
+def save(model: DecNet, info: dict, ps: PathSet, out) -> pathlib.Path:
+    from .report import decoupling_report
+
+    net = checkpoint.DecNetInference(tensors_of(model), dataclasses.asdict(model.cfg))
+    meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
+            'paths_sha256': ps.digest(), 'fs': ps.fs, **info,
+            'decoupling_db': decoupling_report(net, ps)}
+    return checkpoint.save(out, tensors_of(model), meta)
+
+
+def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig) -> str:
+    blob = json.dumps([dataclasses.asdict(cfg), dataclasses.asdict(tc)], sort_keys=True)
+    return f'decnet-{ps.name}-{ps.digest()[:12]}-{hashlib.sha256(blob.encode()).hexdigest()[:8]}'
+
+
+def ensure(ps: PathSet, cfg: DecNetConfig | None = None, tc: TrainConfig = TrainConfig(),
+           root: pathlib.Path | None = None, progress: bool = True) -> pathlib.Path:
+    """The cached model for (ps, cfg, tc); trained deterministically on first use."""
+    cfg = cfg or default_config(ps)
+    root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
+    d = root / cache_key(ps, cfg, tc)
+    if (d / checkpoint.WEIGHTS).is_file() and (d / checkpoint.META).is_file():
+        return d
+    root.mkdir(parents=True, exist_ok=True)
+    if progress:
+        print(f'anc: training DecNet for path set {ps.name!r} (first use; cached in {d})')
+    model, info = train(ps, cfg, tc, progress=progress)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix='.decnet-', dir=root))
+    save(model, info, ps, tmp)
+    try:
+        tmp.rename(d)
+    except OSError:  # another process won the race: keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+    return d

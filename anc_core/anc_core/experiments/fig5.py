@@ -1,0 +1,151 @@
+"""Fig. 5: averaged EMSE learning curves for a white-noise reference, every method, with the
+Wiener bound, L = 160, on the built-in room.
+
+Step-size tuning rule (written down, applied to every adaptive method alike): on a
+separate tuning seed, run mu = mu_default * 2^k for k = -4 .. 3. A step is *stable* if
+the run stays finite and its steady-state EMSE (mean of the last 10 %) is at least 10 dB
+below the uncontrolled EMSE. Among the stable steps, take the largest whose steady state
+is within 3 dB of the lowest steady state reached by any stable step of that method:
+the fastest convergence that gives up at most 3 dB of final EMSE.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import pathlib
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import controllers, engine, metrics, paths, plant
+from ..controllers import ControllerConfig
+from ..jsonio import write_json
+
+METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc']
+TUNE_SEED = 1000
+
+
+def methods() -> list[str]:
+    return [m for m in METHODS if m in controllers.REGISTRY]
+
+
+def _emse(ps, alg, sig, cfg):
+    res = engine.run(ps, alg, sig, cfg)
+    t, v = metrics.emse_linear(res.e, res.eta, ps.fs)
+    return t, v, res
+
+
+def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float) -> dict:
+    cls = controllers.REGISTRY[alg]
+    mu0 = cls.default_mu
+    sig = plant.make_signals(ps, 'white', n, TUNE_SEED)
+    table = []
+    for k in range(-4, 4):
+        mu = mu0 * 2.0 ** k
+        cfg = dataclasses.replace(cfg_base, mu=mu)
+        with np.errstate(all='ignore'):
+            _, v, _ = _emse(ps, alg, sig, cfg)
+        steady = metrics.steady_state_db(v) if np.all(np.isfinite(v)) else np.inf
+        table.append({'mu': mu, 'steady_db': float(steady),
+                      'stable': bool(np.isfinite(steady) and steady < off_steady_db - 10)})
+    stable = [r for r in table if r['stable']]
+    if not stable:
+        raise RuntimeError(f'{alg}: no stable step size in the tuning grid')
+    best = min(r['steady_db'] for r in stable)
+    chosen = max(r['mu'] for r in stable if r['steady_db'] <= best + 3.0)
+    return {'mu': chosen, 'grid': table}
+
+
+def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
+        paths_name: str = 'room', progress: bool = True) -> dict:
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if quick:
+        runs = min(runs, 3)
+    seconds = seconds or (6.0 if quick else 60.0)
+    ps = paths.resolve(paths_name)
+    n = int(seconds * ps.fs)
+    base = ControllerConfig(L=160)
+
+    off_sig = plant.make_signals(ps, 'white', n, TUNE_SEED)
+    _, off_v, _ = _emse(ps, 'off', off_sig, base)
+    off_db = metrics.steady_state_db(off_v)
+    algs = methods()
+    adaptive = [a for a in algs if controllers.REGISTRY[a].default_mu > 0]
+    tuning = {}
+    for alg in tqdm(adaptive, desc='fig5: tuning mu', disable=not progress):
+        tuning[alg] = tune_mu(ps, alg, n, base, off_db)
+
+    curves = {a: [] for a in algs + ['wiener']}
+    extra = {}
+    for r in tqdm(range(runs), desc='fig5: Monte Carlo runs', disable=not progress):
+        sig = plant.make_signals(ps, 'white', n, seed=r)
+        for alg in algs + ['wiener']:
+            mu = tuning[alg]['mu'] if alg in tuning else None
+            t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mu))
+            curves[alg].append(v)
+            extra.setdefault(alg, {'macs_per_sample': res.macs_per_sample})
+    mean = {a: np.mean(np.array(v), axis=0) for a, v in curves.items()}
+    summary = {'runs': runs, 'seconds': seconds, 'paths': ps.name, 'L': 160,
+               'tuning_rule': __doc__.split('Step-size tuning rule')[1].strip(),
+               'off_emse_db': off_db, 'methods': {}}
+    wiener_db = metrics.steady_state_db(mean['wiener'])
+    for alg in algs + ['wiener']:
+        steady = metrics.steady_state_db(mean[alg])
+        summary['methods'][alg] = {
+            'mu': tuning.get(alg, {}).get('mu'),
+            'steady_state_emse_db': round(steady, 2),
+            'above_wiener_db': round(steady - wiener_db, 2),
+            'time_to_3db_s': metrics.convergence_time(t, mean[alg]),
+            'macs_per_sample': extra[alg]['macs_per_sample'],
+            'tuning_grid': tuning.get(alg, {}).get('grid')}
+    summary['decoupling_db'] = _decoupling(ps, algs)
+    with open(out / 'fig5.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['time_s'] + algs + ['wiener'])
+        for i in range(len(t)):
+            w.writerow([f'{t[i]:.3f}'] + [f'{metrics.db(mean[a][i]):.3f}'
+                                          for a in algs + ['wiener']])
+    write_json(out / 'fig5_summary.json', summary)
+    _plot(t, mean, summary, out / 'fig5.png')
+    return summary
+
+
+def _decoupling(ps, algs) -> dict:
+    from ..decnet.report import decoupling_report
+    rep = {}
+    for alg in ('inverse_fxlms', 'decnet_lms'):
+        if alg in algs:
+            ctrl = controllers.make(alg, ControllerConfig(L=160), ps)
+            rep[alg] = decoupling_report(ctrl.decoupler, ps, level=_level(ps))
+    return rep
+
+
+def _level(ps) -> float:
+    return float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
+
+
+def _plot(t, mean, summary, png):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for alg, v in mean.items():
+        if alg == 'wiener':
+            continue
+        mu = summary['methods'][alg]['mu']
+        label = alg + (f' (mu = {mu:.3g})' if mu else ' (fixed)')
+        ax.plot(t, metrics.db(v), label=label, lw=1.2)
+    ax.axhline(summary['methods']['wiener']['steady_state_emse_db'], color='k', ls='--',
+               label='Wiener bound')
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('EMSE (dB)')
+    ax.set_title(f'Fig. 5: averaged EMSE, white noise, {summary["runs"]} runs, '
+                 f'L = {summary["L"]}, path set {summary["paths"]}')
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)

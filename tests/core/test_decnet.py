@@ -1,0 +1,151 @@
+import numpy as np
+import pytest
+import torch
+
+from anc_core import controllers, engine, inverse, metrics, plant
+from anc_core.controllers import ControllerConfig, ControllerError
+from anc_core.decnet import checkpoint, train
+from anc_core.decnet.model import DecNet
+from anc_core.decnet.report import decoupling_report
+
+SMALL = train.TrainConfig(epochs=3, steps_per_epoch=5, batch=4, T=128, seed=3)
+
+
+@pytest.fixture(scope='module')
+def ff_model(tmp_path_factory, freefield):
+    cfg = train.default_config(freefield, D=16, H=32)
+    model, info = train.train(freefield, cfg, SMALL, progress=False)
+    d = train.save(model, info, freefield, tmp_path_factory.mktemp('ff_decnet'))
+    return model, info, d
+
+
+def test_decnet_reproduces_delayed_input_on_free_field(ff_model, freefield):
+    _, info, d = ff_model
+    net = checkpoint.load(d, freefield)
+    rep = decoupling_report(net, freefield, n=4096)
+    assert max(rep['direct_residual_db']) < -20
+    assert max(rep['crosstalk_db']) < -20
+    assert info['best_val_db'] < -20
+
+
+def test_training_from_random_init_lowers_the_loss(freefield):
+    cfg = train.default_config(freefield, D=16, H=32)
+    tc = train.TrainConfig(epochs=5, steps_per_epoch=20, batch=8, T=128, lr=1e-2, seed=1)
+    _, info = train.train(freefield, cfg, tc, progress=False, init='random')
+    assert info['best_val_db'] < info['init_val_db'] - 3
+
+
+def test_training_is_deterministic(freefield):
+    cfg = train.default_config(freefield, D=8, H=16)
+    a, _ = train.train(freefield, cfg, SMALL, progress=False)
+    b, _ = train.train(freefield, cfg, SMALL, progress=False)
+    for k, v in train.tensors_of(a).items():
+        np.testing.assert_array_equal(v, train.tensors_of(b)[k])
+
+
+def test_safetensors_round_trip_rebuilds_the_same_outputs(ff_model, freefield):
+    model, _, d = ff_model
+    rng = np.random.default_rng(0)
+    y = 0.05 * rng.standard_normal((2, 200))
+    with torch.no_grad():
+        ref = model(torch.tensor(y[None], dtype=torch.float32))[0].numpy()
+    for frame in (1, 5, 32, 200):
+        net = checkpoint.load(d, freefield)
+        out = np.hstack([net(y[:, i:i + frame]) for i in range(0, 200, frame)])
+        np.testing.assert_allclose(out, ref, atol=1e-6 * 0.05 * 50, rtol=1e-4)
+    assert not list(d.glob('*.pt')) and not list(d.glob('*.pkl'))
+
+
+def test_path_hash_mismatch_refused(ff_model, room):
+    _, _, d = ff_model
+    with pytest.raises(checkpoint.CheckpointError, match='trained for path set'):
+        checkpoint.load(d, room)
+    checkpoint.load(d, room, allow_mismatch=True)
+    with pytest.raises(ControllerError, match='trained for path set'):
+        controllers.make('decnet_lms', ControllerConfig(model_dir=str(d)), room)
+
+
+def test_corrupt_checkpoint_gives_clear_error(tmp_path, ff_model):
+    _, _, d = ff_model
+    bad = tmp_path / 'bad'
+    bad.mkdir()
+    (bad / 'decnet.json').write_text((d / 'decnet.json').read_text())
+    (bad / 'decnet.safetensors').write_bytes(b'\x00garbage')
+    with pytest.raises(checkpoint.CheckpointError, match='not a readable safetensors'):
+        checkpoint.load(bad)
+    with pytest.raises(checkpoint.CheckpointError, match='no decnet checkpoint'):
+        checkpoint.load(tmp_path / 'empty')
+
+
+def test_tau_must_be_below_primary_delay(freefield):
+    pd = train.primary_delay(freefield)
+    with pytest.raises(ValueError, match='must be less than the primary direct-path delay'):
+        train.default_config(freefield, tau=pd)
+    with pytest.raises(ControllerError, match='primary'):
+        controllers.make('inverse_fxlms', ControllerConfig(tau=pd), freefield)
+
+
+def test_decnet_lms_converges_to_wiener_on_free_field(ff_model, freefield):
+    _, _, d = ff_model
+    sig = plant.make_signals(freefield, 'white', 2000 * 20, seed=4)
+    cfg = ControllerConfig(L=32, mu=0.002, model_dir=str(d))
+    res = engine.run(freefield, 'decnet_lms', sig, cfg)
+    opt = engine.run(freefield, 'wiener', sig, ControllerConfig(L=32))
+    # Wiener cancels the free field exactly: both are bounded by the -40 dB background.
+    nr_lms, nr_opt = metrics.nr_db(res.d, res.e), metrics.nr_db(opt.d, opt.e)
+    assert np.all(nr_opt > 35)
+    assert np.all(nr_lms > nr_opt - 3.0), (nr_lms, nr_opt)
+
+
+@pytest.mark.parametrize('alg', ['decnet_lms', 'inverse_fxlms'])
+@pytest.mark.parametrize('frame', [1, 5])
+def test_decoupled_fused_equals_frame_loop(ff_model, freefield, alg, frame):
+    _, _, d = ff_model
+    sig = plant.make_signals(freefield, 'white', 3000, seed=5)
+    cfg = ControllerConfig(L=32, mu=0.002, model_dir=str(d))
+    a = engine.run(freefield, alg, sig, cfg, frame_size=frame, fused=True)
+    b = engine.run(freefield, alg, sig, cfg, frame_size=frame, fused=False)
+    np.testing.assert_array_equal(a.e, b.e)
+
+
+def test_decnet_lms_update_is_eq18(ff_model, freefield):
+    # One frame by hand: w_k <- w_k - mu e_k(n) x(n - tau - i), no prefiltering.
+    _, _, d = ff_model
+    c = controllers.make('decnet_lms', ControllerConfig(L=8, mu=0.1, model_dir=str(d)),
+                         freefield)
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((1, 40))
+    e = rng.standard_normal((2, 40))
+    c.drive(x)
+    c.adapt(e)
+    W = np.zeros((2, 8))
+    xp = np.r_[np.zeros(c.tau + 8), x[0]]  # x(m) = xp[m + tau + 8]
+    for n in range(40):
+        reg = np.array([xp[n + 8 - i] for i in range(8)])  # x(n - tau - i)
+        W -= 0.1 * e[:, n:n + 1] * reg[None, :]
+    np.testing.assert_allclose(c.state()['W'][:, 0, :], W, atol=1e-12)
+
+
+def test_inverse_filters_are_a_delayed_identity_on_free_field(freefield):
+    S = freefield.secondary
+    H = inverse.freq_inverse(S, 64, 8, beta=1e-4)
+    comb = np.zeros((2, 2, S.shape[-1] + 63))
+    for k in range(2):
+        for j in range(2):
+            comb[k, j] = sum(np.convolve(S[k, l], H[l, j]) for l in range(2))
+    target = np.zeros_like(comb)
+    target[0, 0, 8] = target[1, 1, 8] = 1.0
+    err_db = 10 * np.log10(np.sum((comb - target) ** 2, axis=-1))
+    assert np.all(err_db < -30), err_db
+    ctrl = controllers.make('inverse_fxlms', ControllerConfig(tau=8), freefield)
+    rep = decoupling_report(ctrl.decoupler, freefield)
+    assert max(rep['direct_residual_db'] + rep['crosstalk_db']) < -30
+
+
+def test_macs_reported(ff_model, freefield):
+    _, _, d = ff_model
+    c = controllers.make('decnet_lms', ControllerConfig(L=160, model_dir=str(d)), freefield)
+    K, D, H = 2, 16, 32
+    assert c.macs_per_sample() == 2 * K * 160 + K * K * (D * H + 2 * H)
+    assert DecNet(train.default_config(freefield)).cfg.macs_per_sample() == 4 * (32 * 512
+                                                                               + 1024)
