@@ -8,7 +8,7 @@ PKGS := anc_core anc_sim_node anc_controller_node
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)
 
-.PHONY: demo test lint bench fig4 colcon clean venv
+.PHONY: demo test lint bench fig4 fig5 colcon clean venv
 
 venv: $(STAMP)
 
@@ -35,6 +35,9 @@ bench: $(STAMP)
 
 fig4: $(STAMP)
 	$(BIN)/anc experiment fig4 --out results/fig4
+
+fig5: $(STAMP)
+	$(BIN)/anc experiment fig5 --out results/fig5
 
 colcon: $(STAMP)
 	cd ros_ws && $(BIN)/colcon build --symlink-install
