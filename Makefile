@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(CURDIR)/$(VENV)/bin
 STAMP := $(VENV)/.installed
-PKGS := anc_core anc_sim_node anc_controller_node
+PKGS := anc_core anc_bringup anc_sim_node anc_controller_node
 # The ros-jazzy-* wheels look up package shares under AMENT_PREFIX_PATH.
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)

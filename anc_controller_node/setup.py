@@ -16,6 +16,6 @@ setup(
     maintainer_email='anc@example.org',
     description='ROS 2 controller node: DecNet-LMS or a baseline, publishes speaker drives.',
     license='Apache-2.0',
-    # The node executables arrive with the node-graph issue (#4).
-    entry_points={'console_scripts': []},
+    entry_points={'console_scripts': [
+        'anc_controller = anc_controller_node.controller_node:main']},
 )

@@ -16,6 +16,5 @@ setup(
     maintainer_email='anc@example.org',
     description='ROS 2 simulator node: reference and error-microphone frames from paths.',
     license='Apache-2.0',
-    # The node executables arrive with the node-graph issue (#4).
-    entry_points={'console_scripts': []},
+    entry_points={'console_scripts': ['anc_sim = anc_sim_node.sim_node:main']},
 )

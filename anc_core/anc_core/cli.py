@@ -120,6 +120,24 @@ def build_parser() -> argparse.ArgumentParser:
                     help='target delay (default: primary direct-path delay - 1)')
     td.add_argument('--init', choices=('linear', 'random'), default='linear')
 
+    la = sub.add_parser('launch', help='run the ROS 2 graph (simulator + controller)')
+    la.add_argument('--algorithm', default=None)
+    la.add_argument('--seconds', type=_positive_float, default=None)
+    la.add_argument('--mode', choices=('lockstep', 'realtime'), default=None)
+    la.add_argument('--paths', default=None)
+    la.add_argument('--noise', default=None)
+    la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
+    la.add_argument('--record', default=None, help='record the session to this bag dir')
+    pa = sub.add_parser('param', help='get or set a node parameter (like ros2 param)')
+    psub2 = pa.add_subparsers(dest='param_cmd', required=True)
+    pg = psub2.add_parser('get')
+    pg.add_argument('node')
+    pg.add_argument('name')
+    ps_ = psub2.add_parser('set')
+    ps_.add_argument('node')
+    ps_.add_argument('name')
+    ps_.add_argument('value')
+
     e = sub.add_parser('experiment', help='reproduce a figure of the paper')
     esub = e.add_subparsers(dest='exp', required=True)
     f4 = esub.add_parser('fig4', help='modeling error vs L, theory and simulation')
@@ -246,9 +264,44 @@ def cmd_train_decnet(a) -> int:
     return 0
 
 
+def cmd_launch(a, ros_args) -> int:
+    from anc_bringup import launcher  # ROS side, imported only for this command
+
+    sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise}
+    return launcher.launch(sim, {'algorithm': a.algorithm}, a.params_file, ros_args,
+                           a.record)
+
+
+def cmd_param(a) -> int:
+    from anc_bringup import paramtool
+
+    try:
+        if a.param_cmd == 'get':
+            print(paramtool.get(a.node, a.name))
+            return 0
+        ok, reason = paramtool.set_(a.node, a.name, a.value)
+    except RuntimeError as exc:
+        print(f'anc: error: {exc}', file=sys.stderr)
+        return 2
+    if ok:
+        print(f'set {a.node} {a.name} = {a.value}')
+        return 0
+    print(f'anc: {a.node} rejected {a.name} = {a.value}: {reason}', file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = []
+    if '--ros-args' in argv:
+        i = argv.index('--ros-args')
+        argv, ros_args = argv[:i], argv[i + 1:]
     a = build_parser().parse_args(argv)
     try:
+        if a.cmd == 'launch':
+            return cmd_launch(a, ros_args)
+        if a.cmd == 'param':
+            return cmd_param(a)
         if a.cmd == 'paths' and a.paths_cmd == 'build':
             ps = paths.builtin(a.name, seed=a.seed)
             print(f'wrote {ps.save(a.out)}')

@@ -116,10 +116,47 @@ def eta_scale(d: np.ndarray, eta_db: float) -> np.ndarray:
 
 
 def make_signals(paths: PathSet, noise_kind: str, n: int, seed: int,
-                 eta_db: float = -40.0) -> Signals:
-    """Reference, disturbance and background noise of one session, all from ``seed``."""
+                 eta_db: float = -40.0, switch: tuple[PathSet, int] | None = None) -> Signals:
+    """Reference, disturbance and background noise of one session, all from ``seed``.
+
+    ``switch = (other, n0)``: from sample n0 on, the primary paths are those of ``other``
+    (same secondary paths and fs), the path change of Fig. 6; the new paths act on the
+    whole reference history, as a moved source would. eta keeps the level set by the
+    first paths.
+    """
     rng = np.random.default_rng(seed)
     x = noise.make(noise_kind, n, paths.fs, rng, R=paths.R)
     d = StreamingFIR(paths.primary)(x)
     eta = eta_scale(d, eta_db)[:, None] * rng.standard_normal(d.shape)
+    if switch is not None:
+        other, n0 = switch
+        if other.fs != paths.fs or other.primary.shape[:2] != paths.primary.shape[:2]:
+            raise ValueError(f'path change to {other.name!r}: fs or channel counts differ')
+        if not np.array_equal(other.secondary, paths.secondary):
+            raise ValueError(f'path change to {other.name!r}: secondary paths differ (only '
+                             f'the primary paths may change)')
+        if not 0 <= n0 <= n:
+            raise ValueError(f'path change at sample {n0} outside the session (0..{n})')
+        d2 = StreamingFIR(other.primary)(x)
+        d[:, n0:] = d2[:, n0:]
     return Signals(x, d, eta)
+
+
+def parse_scenario(text: str, fs: int):
+    """'' -> None; 'switch:NAME@SECONDS' -> (PathSet NAME, sample index)."""
+    from . import paths as paths_mod
+
+    text = (text or '').strip()
+    if not text:
+        return None
+    if not text.startswith('switch:') or '@' not in text:
+        raise ValueError(f"scenario {text!r}: expected '' or 'switch:PATHS@SECONDS' "
+                         f"(e.g. 'switch:room-moved@35')")
+    name, _, when = text[len('switch:'):].rpartition('@')
+    try:
+        t = float(when)
+    except ValueError:
+        raise ValueError(f'scenario {text!r}: {when!r} is not a time in seconds') from None
+    if not t >= 0:
+        raise ValueError(f'scenario {text!r}: the switch time must be >= 0 s')
+    return paths_mod.resolve(name, fs=fs), int(round(t * fs))

@@ -129,6 +129,14 @@ class Controller:
         self._pending = None
         self._adapt(e)
 
+    def skip_adapt(self):
+        """Close the frame of the last drive() without updating the weights (its error
+        frame was lost); the histories stay consistent."""
+        if self._pending is None:
+            return
+        n, self._pending = self._pending, None
+        self._skip(n)
+
     def state(self) -> dict[str, np.ndarray]:
         return {}
 
@@ -144,6 +152,9 @@ class Controller:
 
     def _adapt(self, e: np.ndarray):
         raise NotImplementedError
+
+    def _skip(self, n: int):
+        pass
 
 
 def available() -> list[str]:

@@ -59,6 +59,12 @@ class LinearFx(Controller):
                              self.cfg.leakage, self.cfg.eps, self.cfg.normalized,
                              self.decentralized, self.power)
 
+    def _skip(self, n):
+        if self.adaptive:  # mu = 0: the histories advance, the weights stay exactly
+            kernels.fx_adapt(self.W, self.xb, self.fb, self.pos, self.S_hat, np.zeros(
+                (self.K, n)), 0, n, 0.0, 0.0, self.cfg.eps, self.cfg.normalized,
+                self.decentralized, self.power)
+
     def state(self):
         L = self.cfg.L
         return {'W': self.W.copy(),

@@ -1,0 +1,107 @@
+"""``anc launch``: the ANC graph as supervised processes (there is no ros2 launch here).
+
+Writes one ROS-format parameter YAML (``anc_sim:`` / ``anc_controller:`` with
+``ros__parameters``), starts the controller and then the simulator as separate processes
+with ``--ros-args --params-file``, forwards extra ``--ros-args``, and shuts everything down
+cleanly when the simulator finishes, on Ctrl-C or on SIGTERM. The exit code is the first
+failure's (0 when both ended cleanly).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import yaml
+
+SIM = 'anc_sim'
+CTRL = 'anc_controller'
+
+
+def build_params(params_file: str | None, sim: dict, ctrl: dict) -> dict:
+    doc: dict = {}
+    if params_file:
+        try:
+            doc = yaml.safe_load(pathlib.Path(params_file).read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ValueError(f'{params_file}: not a readable parameter YAML ({exc})') from None
+        if not isinstance(doc, dict):
+            raise ValueError(f'{params_file}: expected a mapping of node names')
+    for node, extra in ((SIM, sim), (CTRL, ctrl)):
+        entry = doc.setdefault(node, {}).setdefault('ros__parameters', {})
+        entry.update({k: v for k, v in extra.items() if v is not None})
+    return doc
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def launch(sim: dict, ctrl: dict, params_file: str | None = None,
+           ros_args: list[str] | None = None, record: str | None = None,
+           quiet: bool = False) -> int:
+    if record:
+        raise ValueError('--record arrives with the recording issue (#5); not available yet')
+    doc = build_params(params_file, sim, ctrl)
+    tmp = tempfile.NamedTemporaryFile('w', suffix='.yaml', prefix='anc-params-', delete=False)
+    with tmp:
+        yaml.safe_dump(doc, tmp)
+    extra = list(ros_args or [])
+    out = subprocess.DEVNULL if quiet else None
+    procs = {}
+    terminated = []
+
+    def on_term(signum, frame):
+        terminated.append(signum)
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        for name, module in ((CTRL, 'anc_controller_node.controller_node'),
+                             (SIM, 'anc_sim_node.sim_node')):
+            procs[name] = subprocess.Popen(
+                [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
+                 *extra], env=_env(), stdout=out)
+        code = 0
+        while True:
+            if terminated:
+                code = 128 + signal.SIGTERM
+                break
+            if procs[SIM].poll() is not None:
+                code = procs[SIM].returncode
+                break
+            if procs[CTRL].poll() is not None:
+                print(f'anc launch: {CTRL} exited with {procs[CTRL].returncode}; stopping',
+                      file=sys.stderr)
+                code = procs[CTRL].returncode or 1
+                break
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        for name in (SIM, CTRL):
+            if name in procs:
+                rc = _stop(procs[name])
+                if code == 0 and rc not in (0, -signal.SIGINT):
+                    code = rc
+        os.unlink(tmp.name)
+    return code

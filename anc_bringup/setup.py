@@ -1,0 +1,23 @@
+from glob import glob
+
+from setuptools import setup
+
+package_name = 'anc_bringup'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=[package_name],
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='DecNet-LMS ANC team',
+    maintainer_email='anc@example.org',
+    description='ANC graph bringup: codec, QoS, launcher, parameter tool, launch file.',
+    license='Apache-2.0',
+    entry_points={'console_scripts': []},
+)

@@ -1,0 +1,389 @@
+"""anc_controller: an ANC controller of the anc_core registry as a ROS 2 node.
+
+Subscribes /anc/config, /anc/reference, /anc/error (and /anc/disturbance for NR and the
+guard); publishes /anc/drive, /anc/metrics (per-channel error power dB, then NR dB) and
+/diagnostics. Drive b is computed only after the controller has adapted on error b - 1
+(frames are buffered by stamp), so a lockstep session is deterministic whatever order
+the topics arrive in. In realtime mode a missing error frame is skipped (counted late).
+
+Parameters are validated in an on-set callback and applied at the next frame boundary:
+a new ``algorithm`` (or L, tau, model_dir) starts fresh; mu, normalized and leakage
+changes keep the weights (warm). Drives are clipped to +-output_limit. The guard mutes the
+next drive and resets the controller when the error power exceeds the disturbance power by
+``guard_db`` or the controller produces NaN/Inf.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import Float32MultiArray, String
+
+from anc_bringup import codec, qos
+from anc_core import controllers, paths
+from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
+
+TUNABLE = ('algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
+           'output_limit', 'guard_db')
+WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
+
+
+def _desc(text, ptype, frange=None, irange=None, read_only=False):
+    d = ParameterDescriptor(description=text, type=ptype, read_only=read_only)
+    if frange:
+        d.floating_point_range = [FloatingPointRange(from_value=frange[0], to_value=frange[1])]
+    if irange:
+        d.integer_range = [IntegerRange(from_value=irange[0], to_value=irange[1], step=1)]
+    return d
+
+
+def controller_config(p: dict) -> ControllerConfig:
+    """ROS parameter values -> ControllerConfig (raises ControllerError)."""
+    return ControllerConfig(L=int(p['L']), mu=None if p['mu'] < 0 else float(p['mu']),
+                            normalized=bool(p['normalized']), leakage=float(p['leakage']),
+                            tau=None if p['tau'] < 0 else int(p['tau']),
+                            model_dir=p['model_dir'] or None)
+
+
+class ControllerNode(Node):
+    def __init__(self):
+        super().__init__('anc_controller')
+        S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
+                      ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
+        spec = {
+            'algorithm': ('c_fxlms', _desc('controller: ' + ', '.join(controllers.available()),
+                                           S)),
+            'mu': (-1.0, _desc('step size; -1 = the algorithm\'s default', D,
+                               frange=(-1.0, 100.0))),
+            'L': (160, _desc('control filter taps', I, irange=(1, 4096))),
+            'normalized': (False, _desc('normalized step (then mu in [0, 2))', B)),
+            'leakage': (0.0, _desc('weight leakage in [0, 1)', D, frange=(0.0, 0.999))),
+            'tau': (-1, _desc('modelling delay of decoupled controllers; -1 = default', I,
+                              irange=(-1, 4096))),
+            'model_dir': ('', _desc('DecNet checkpoint directory; \'\' = cached default', S)),
+            'output_limit': (10.0, _desc('absolute drive clip', D, frange=(1e-6, 1e6))),
+            'guard_db': (30.0, _desc('mute and reset when error power exceeds the disturbance '
+                                     'power by this much (dB)', D, frange=(0.0, 200.0))),
+        }
+        for name, (default, desc) in spec.items():
+            self.declare_parameter(name, default, desc)
+        self.p = {name: self.get_parameter(name).value for name in spec}
+        self.add_on_set_parameters_callback(self.on_set)
+        self.add_post_set_parameters_callback(self.post_set)
+
+        self.pub_drive = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
+        self.pub_metrics = self.create_publisher(Float32MultiArray, qos.METRICS, qos.STATUS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
+        self.create_subscription(String, qos.CONFIG, self.on_config, qos.CONFIG_QOS)
+        self.create_subscription(Image, qos.REFERENCE, self.on_reference, qos.FRAMES)
+        self.create_subscription(Image, qos.ERROR, self.on_error, qos.FRAMES)
+        self.create_subscription(Image, qos.DISTURBANCE, self.on_disturbance, qos.FRAMES)
+        self.create_timer(1.0, self.publish_diagnostics)
+
+        self.ctrl = None
+        self.session = None
+        self.refs: dict[int, np.ndarray] = {}
+        self.errors: dict[int, np.ndarray] = {}
+        self.dpow: dict[int, np.ndarray] = {}
+        self.next_drive = 0
+        self.expect_adapt = None
+        self.mute = False
+        self.pending = None  # (controller, changed names), applied at the next frame
+        self._validated = None
+        self.last_nr = None
+        self.d_level = None
+        self.stats = {'frames': 0, 'guard_trips': 0, 'late_frames': 0, 'dropped_stamps': 0,
+                      'out_of_order': 0, 'malformed': 0, 'swaps': 0, 'rejected_sets': 0}
+        self.last_swap = ''
+        self.last_event = ''
+        self.state = 'waiting for /anc/config'
+
+    # -- parameters --------------------------------------------------------------------------
+    def on_set(self, params) -> SetParametersResult:
+        new = dict(self.p)
+        for prm in params:
+            if prm.name in TUNABLE:
+                new[prm.name] = prm.value
+        try:
+            if new['algorithm'] not in controllers.REGISTRY:
+                raise ControllerError(f'unknown algorithm {new["algorithm"]!r}: valid ones are '
+                                      f'{", ".join(controllers.available())}')
+            controller_config(new)
+            if new['model_dir']:
+                if not (pathlib.Path(new['model_dir']) / 'decnet.safetensors').is_file():
+                    raise ControllerError(f'model_dir {new["model_dir"]!r} holds no '
+                                          f'decnet.safetensors')
+            if self.session is not None and any(p.name in TUNABLE for p in params):
+                # Build now (may train a model on first use) and reject what cannot be
+                # built; post_set hands it to the frame loop.
+                self._validated = self._build(new)
+        except (ControllerError, ValueError) as exc:
+            self.stats['rejected_sets'] += 1
+            self.last_event = f'rejected: {exc}'
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def post_set(self, params):
+        changed = {p.name for p in params if p.name in TUNABLE}
+        for prm in params:
+            if prm.name in TUNABLE:
+                self.p[prm.name] = prm.value
+        ctrl, self._validated = self._validated, None
+        if self.session is None or ctrl is None or not changed - {'output_limit', 'guard_db'}:
+            return
+        self.pending = (ctrl, changed)
+
+    def _build(self, p) -> controllers.Controller:
+        ps = self.session['paths']
+        cfg = controller_config(p)
+        if controllers.REGISTRY[p['algorithm']].needs_input_stats:
+            raise ControllerError(f'{p["algorithm"]} is an offline oracle (needs the whole '
+                                  f'reference); use it with anc run')
+        return controllers.make(p['algorithm'], cfg, ControllerContext(ps))
+
+    def apply_pending(self, b: int):
+        ctrl, changed = self.pending
+        self.pending = None
+        old = self.ctrl
+        warm = old is not None and changed <= WARM and type(old) is type(ctrl)
+        if warm:
+            ctrl.load_state(old.state())
+        self.ctrl = ctrl
+        self.stats['swaps'] += 1
+        self.last_swap = (f'frame {b} (sample {b * self.session["N"]}): '
+                          f'{old.name if old else "-"} -> {ctrl.name} mu {ctrl.mu:g} '
+                          f'({"warm" if warm else "fresh"}; changed {sorted(changed)})')
+        self.get_logger().info('applied ' + self.last_swap)
+        self.publish_diagnostics()
+
+    # -- session -----------------------------------------------------------------------------
+    def on_config(self, msg: String):
+        try:
+            cfg = json.loads(msg.data)
+            ps = paths.resolve(cfg['paths'], fs=int(cfg['fs']))
+            if ps.digest() != cfg['paths_sha256']:
+                raise ValueError(f'path set {cfg["paths"]!r} here differs from the '
+                                 f'simulator\'s (sha256 {cfg["paths_sha256"][:12]})')
+            if ps.K != int(cfg['K']) or ps.R != int(cfg['R']):
+                raise ValueError('K/R of /anc/config do not match the path set')
+        except (ValueError, KeyError, TypeError) as exc:
+            self.state = f'bad /anc/config: {exc}'
+            self.get_logger().error(self.state)
+            return
+        if self.session is not None:
+            old = self.session
+            if any(old[k] != cfg[k] for k in ('fs', 'K', 'R', 'N')) or \
+                    old['paths_sha256'] != cfg['paths_sha256']:
+                self.get_logger().error('a new /anc/config changes the structure: restart '
+                                        'the controller node')
+                return
+        first = self.session is None
+        self.session = {'paths': ps, 'fs': int(cfg['fs']), 'K': int(cfg['K']),
+                        'R': int(cfg['R']), 'N': int(cfg['N']), 'mode': cfg.get('mode'),
+                        'paths_sha256': cfg['paths_sha256']}
+        if first:
+            for name in ('fs', 'K', 'R', 'N'):
+                self.declare_parameter('session_' + name, self.session[name],
+                                       _desc(f'{name} of the session (from /anc/config)',
+                                             ParameterType.PARAMETER_INTEGER,
+                                             read_only=True))
+        try:
+            self.ctrl = self._build(self.p)
+        except (ControllerError, ValueError) as exc:
+            self.state = f'cannot build {self.p["algorithm"]}: {exc}'
+            self.get_logger().error(self.state)
+            self.ctrl = controllers.make('off', ControllerConfig(), ps)
+        self.refs.clear()
+        self.errors.clear()
+        self.next_drive, self.expect_adapt = 0, None
+        self.state = 'running'
+        self.get_logger().info(f'session {ps.name}: K {ps.K}, N {self.session["N"]}, '
+                               f'{self.session["mode"]}; controller {self.ctrl.name} '
+                               f'(mu {self.ctrl.mu:g}, {self.ctrl.macs_per_sample()} MAC/sample)')
+        self.progress()
+
+    def frame_index(self, msg: Image) -> int | None:
+        idx = codec.sample_index(msg.header.stamp, self.session['fs'])
+        if idx % self.session['N']:
+            return None
+        return idx // self.session['N']
+
+    def decode(self, msg: Image, rows: int, what: str):
+        if self.session is None:
+            return None, None
+        try:
+            a = codec.from_msg(msg, rows, self.session['N'], what)
+        except codec.CodecError as exc:
+            self.stats['malformed'] += 1
+            self.last_event = str(exc)
+            self.get_logger().warn(str(exc), throttle_duration_sec=2.0)
+            return None, None
+        b = self.frame_index(msg)
+        if b is None:
+            self.stats['malformed'] += 1
+            self.last_event = f'{what}: stamp not on a frame boundary'
+            return None, None
+        return a, b
+
+    def on_reference(self, msg: Image):
+        x, b = self.decode(msg, self.session['R'] if self.session else 0, 'reference')
+        if x is None:
+            return
+        if b < self.next_drive or b in self.refs:
+            self.stats['out_of_order'] += 1
+            return
+        self.refs[b] = x
+        self.progress()
+
+    def on_error(self, msg: Image):
+        e, b = self.decode(msg, self.session['K'] if self.session else 0, 'error')
+        if e is None:
+            if self.session is not None and self.expect_adapt is not None and \
+                    self.session['mode'] == 'lockstep':
+                # A malformed error frame never becomes valid: skip its update.
+                self.skip_adapt()
+                self.progress()
+            return
+        if self.expect_adapt is None or b < self.expect_adapt:
+            self.stats['late_frames'] += 1
+            return
+        self.errors[b] = e
+        self.progress()
+
+    def on_disturbance(self, msg: Image):
+        d, b = self.decode(msg, self.session['K'] if self.session else 0, 'disturbance')
+        if d is not None:
+            self.dpow[b] = np.mean(d ** 2, axis=1)
+            for old in [k for k in self.dpow if k < b - 64]:
+                del self.dpow[old]
+
+    # -- the frame loop ----------------------------------------------------------------------
+    def progress(self):
+        if self.session is None or self.ctrl is None:
+            return
+        while True:
+            if self.expect_adapt is not None:
+                b = self.expect_adapt
+                if b in self.errors:
+                    self.adapt(b, self.errors.pop(b))
+                elif self.session['mode'] == 'realtime' and self.next_drive in self.refs:
+                    self.skip_adapt()  # its error frame is late: drive on without it
+                    self.stats['late_frames'] += 1
+                else:
+                    return
+            if not self.refs:
+                return
+            b = min(self.refs)
+            if b > self.next_drive:
+                self.stats['dropped_stamps'] += b - self.next_drive
+                self.last_event = f'stamp gap: frames {self.next_drive}..{b - 1} missing'
+                self.next_drive = b
+            if b != self.next_drive:
+                return
+            self.drive(b, self.refs.pop(b))
+
+    def drive(self, b: int, x: np.ndarray):
+        if self.pending is not None:
+            self.apply_pending(b)
+        u = self.ctrl.drive(x)
+        if self.mute or not np.all(np.isfinite(u)):
+            if not self.mute:
+                self.trip(b, 'controller output is NaN/Inf')
+            u = np.zeros_like(u)
+            self.mute = False
+        lim = self.p['output_limit']
+        np.clip(u, -lim, lim, out=u)
+        self.pub_drive.publish(codec.to_msg(u, b * self.session['N'], self.session['fs'],
+                                            'drive'))
+        self.expect_adapt = b
+        self.next_drive = b + 1
+
+    def adapt(self, b: int, e: np.ndarray):
+        self.expect_adapt = None
+        self.errors = {k: v for k, v in self.errors.items() if k > b}
+        epow = np.mean(e ** 2, axis=1)
+        dp = self.dpow.pop(b, None)
+        if dp is not None:
+            self.d_level = dp if self.d_level is None else 0.99 * self.d_level + 0.01 * dp
+        ref = self.d_level
+        nr = 10 * np.log10(np.maximum(dp, 1e-30) / np.maximum(epow, 1e-30)) if dp is not None \
+            else np.full(len(epow), np.nan)
+        self.last_nr = nr
+        self.pub_metrics.publish(Float32MultiArray(data=codec.float_array(
+            np.r_[10 * np.log10(np.maximum(epow, 1e-30)), nr])))
+        self.stats['frames'] += 1
+        if ref is not None and np.any(epow > np.maximum(ref, 1e-30) *
+                                      10 ** (self.p['guard_db'] / 10)):
+            self.ctrl.skip_adapt()
+            self.trip(b, f'error power {10 * np.log10(epow.max() / ref.max()):.1f} dB above '
+                         f'the disturbance')
+            return
+        self.ctrl.adapt(e)
+
+    def skip_adapt(self):
+        self.ctrl.skip_adapt()
+        self.expect_adapt = None
+
+    def trip(self, b: int, why: str):
+        self.stats['guard_trips'] += 1
+        self.mute = True
+        self.ctrl.reset()
+        self.last_event = f'guard at frame {b}: {why}; drive muted, controller reset'
+        self.get_logger().warn(self.last_event, throttle_duration_sec=1.0)
+
+    def publish_diagnostics(self):
+        st = DiagnosticStatus(name='anc_controller', hardware_id='anc')
+        st.level = DiagnosticStatus.OK
+        if self.stats['guard_trips'] or self.stats['malformed'] or self.stats['dropped_stamps']:
+            st.level = DiagnosticStatus.WARN
+        if self.session is None:
+            st.level = DiagnosticStatus.STALE
+        st.message = self.state
+        nr = '' if self.last_nr is None else ','.join(f'{v:.2f}' for v in self.last_nr)
+        vals = {'algorithm': self.ctrl.name if self.ctrl else self.p['algorithm'],
+                'mu': f'{self.ctrl.mu:g}' if self.ctrl else '', 'state': self.state,
+                'nr_db': nr, 'next_frame': self.next_drive, 'last_swap': self.last_swap,
+                'last_event': self.last_event, **self.stats}
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
+        msg = DiagnosticArray(status=[st])
+        if self.session is not None:
+            msg.header.stamp = codec.stamp_of(self.next_drive * self.session['N'],
+                                              self.session['fs'])
+        self.pub_diag.publish(msg)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ControllerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            # One machine-readable line for supervisors and tests.
+            print(json.dumps({'anc_controller': {'algorithm': node.ctrl.name if node.ctrl
+                                                 else None, 'last_swap': node.last_swap,
+                                                 **node.stats}}), flush=True)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,306 @@
+"""anc_sim: the acoustic plant as a ROS 2 node.
+
+Publishes /anc/reference (R x N), /anc/error and /anc/disturbance (K x N) as 32FC1
+Image frames stamped with their first sample's time, /anc/config (transient local JSON)
+and /clock; subscribes /anc/drive (K x N).
+
+lockstep: reference b, wait for drive b (timeout reported), error b, then b + 1; the
+session ends after ``seconds`` and the node exits 0. realtime: a wall-clock timer at fs/N
+frames per second; a drive that has not arrived when its frame must play is replaced by
+silence and counted as a deadline miss on /diagnostics.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from anc_bringup import codec, qos
+from anc_core import metrics, paths, plant
+
+
+def _desc(text, ptype, read_only=True, frange=None, irange=None):
+    d = ParameterDescriptor(description=text, type=ptype, read_only=read_only)
+    if frange:
+        d.floating_point_range = [FloatingPointRange(from_value=frange[0], to_value=frange[1])]
+    if irange:
+        d.integer_range = [IntegerRange(from_value=irange[0], to_value=irange[1], step=1)]
+    return d
+
+
+class SimNode(Node):
+    def __init__(self):
+        super().__init__('anc_sim')
+        S, I, D, _B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
+                      ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
+        p = {
+            'paths': ('room', _desc('built-in path set (room, freefield, room-moved) or .npz',
+                                    S)),
+            'noise': ('white', _desc('reference noise: white, car, tonal, wav:PATH', S)),
+            'fs': (0, _desc('sampling rate (Hz), checked against the path set; 0 = its own',
+                            I, irange=(0, 192000))),
+            'frame_size': (32, _desc('samples per frame N', I, irange=(1, 4096))),
+            'mode': ('lockstep', _desc('lockstep | realtime', S)),
+            'seconds': (60.0, _desc('session length (s); 0 = run until stopped', D,
+                                    frange=(0.0, 1e6))),
+            'seed': (0, _desc('seed of the reference and background noise', I,
+                              irange=(0, 2 ** 31 - 1))),
+            'eta_db': (-40.0, _desc('background noise power relative to each mic\'s '
+                                    'disturbance (dB); -200 = none', D,
+                                    frange=(-200.0, 0.0))),
+            'scenario': ('', _desc("'' or 'switch:PATHS@SECONDS': primary paths change", S)),
+            'io_latency_frames': (0, _desc('realtime only: extra frames between drive and '
+                                           'playback', I, irange=(0, 64))),
+            'drive_timeout_s': (5.0, _desc('lockstep: how long to wait for a drive frame', D,
+                                           frange=(0.01, 3600.0))),
+            'startup_timeout_s': (120.0, _desc('how long to wait for the controller (and '
+                                               'its first drive)', D, frange=(0.1, 3600.0))),
+            'save': ('', _desc('write x, d, e, u, eta (.npz) here at the end; \'\' = no', S)),
+        }
+        for name, (default, desc) in p.items():
+            self.declare_parameter(name, default, desc)
+        g = {name: self.get_parameter(name).value for name in p}
+        self.cfg = g
+        if g['mode'] not in ('lockstep', 'realtime'):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
+        self.ps = paths.resolve(g['paths'], fs=g['fs'] or None)
+        self.fs, self.N, self.K, self.R = self.ps.fs, g['frame_size'], self.ps.K, self.ps.R
+        switch = plant.parse_scenario(g['scenario'], self.fs)
+        eta_db = -np.inf if g['eta_db'] <= -200 else g['eta_db']
+        if g['seconds'] <= 0:
+            raise ValueError('seconds = 0 (run until stopped) needs a streaming noise source; '
+                             'use a long session instead')
+        n = int(round(g['seconds'] * self.fs))
+        self.nframes = -(-n // self.N)
+        self.sig = plant.make_signals(self.ps, g['noise'], self.nframes * self.N, g['seed'],
+                                      eta_db, switch=switch)
+        self.plant = plant.Plant(self.ps)
+        total = self.nframes * self.N
+        self.u = np.zeros((self.K, total))
+        self.e = np.zeros((self.K, total))
+
+        self.pub_ref = self.create_publisher(Image, qos.REFERENCE, qos.FRAMES)
+        self.pub_err = self.create_publisher(Image, qos.ERROR, qos.FRAMES)
+        self.pub_dist = self.create_publisher(Image, qos.DISTURBANCE, qos.FRAMES)
+        self.pub_cfg = self.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
+        self.pub_clock = self.create_publisher(Clock, qos.CLOCK, qos.STATUS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
+        self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
+
+        self.lock = threading.Lock()  # drives are shared with the realtime thread
+        self.drives: dict[int, np.ndarray] = {}
+        self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
+                       'malformed_drives': 0, 'late_drives': 0}
+        self.done = threading.Event()
+        self.exit_code = 0
+        self.config = {'fs': self.fs, 'K': self.K, 'R': self.R, 'N': self.N,
+                       'paths': g['paths'], 'paths_name': self.ps.name,
+                       'paths_sha256': self.ps.digest(), 'scenario': g['scenario'],
+                       'mode': g['mode'], 'noise': g['noise'], 'seed': g['seed'],
+                       'seconds': g['seconds'], 'eta_db': g['eta_db']}
+        self.pub_cfg.publish(String(data=json.dumps(self.config)))
+        self.get_logger().info(
+            f'{g["mode"]} session: {self.ps.name} ({self.ps.digest()[:12]}), {g["noise"]}, '
+            f'{g["seconds"]:g} s, N = {self.N}, {self.nframes} frames')
+        self.create_timer(1.0, self.publish_diagnostics)
+
+    # -- wire --------------------------------------------------------------------------------
+    def on_drive(self, msg: Image):
+        try:
+            u = codec.from_msg(msg, self.K, self.N, 'drive')
+        except codec.CodecError as exc:
+            self.counts['malformed_drives'] += 1
+            self.get_logger().warn(str(exc), throttle_duration_sec=2.0)
+            return
+        idx = codec.sample_index(msg.header.stamp, self.fs)
+        if idx % self.N:
+            self.counts['malformed_drives'] += 1
+            self.get_logger().warn(f'drive stamp at sample {idx} is not on a frame boundary',
+                                   throttle_duration_sec=2.0)
+            return
+        with self.lock:
+            self.drives[idx // self.N] = u
+
+    def publish_frame(self, pub, frame, b, fid):
+        pub.publish(codec.to_msg(frame, b * self.N, self.fs, fid))
+
+    def publish_clock(self, b):
+        self.pub_clock.publish(Clock(clock=codec.stamp_of(b * self.N, self.fs)))
+
+    def finish_frame(self, b: int, u: np.ndarray):
+        sl = slice(b * self.N, (b + 1) * self.N)
+        d = self.sig.d[:, sl]
+        e = self.plant.error(u, d, self.sig.eta[:, sl])
+        self.u[:, sl] = u
+        self.e[:, sl] = e
+        self.publish_frame(self.pub_dist, d, b, 'disturbance')
+        self.publish_frame(self.pub_err, e, b, 'error')
+        self.counts['frames'] = b + 1
+
+    # -- lockstep: runs in the main thread, spinning the executor while it waits ----------
+    def wait_for_controller(self, ex, timeout: float) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end and not self.done.is_set():
+            if (self.count_subscribers(qos.REFERENCE) > 0
+                    and self.count_publishers(qos.DRIVE) > 0
+                    and self.count_subscribers(qos.ERROR) > 0):
+                settle = time.monotonic() + 0.2  # let every endpoint's discovery settle
+                while time.monotonic() < settle:
+                    ex.spin_once(timeout_sec=0.02)
+                return True
+            ex.spin_once(timeout_sec=0.05)
+        return False
+
+    def run_lockstep(self, ex):
+        try:
+            if not self.wait_for_controller(ex, self.cfg['startup_timeout_s']):
+                self.get_logger().error('no controller on /anc/reference and /anc/drive')
+                self.exit_code = 3
+                return
+            for b in range(self.nframes):
+                if self.done.is_set():
+                    break
+                self.publish_clock(b)
+                self.publish_frame(self.pub_ref, self.sig.x[:, b * self.N:(b + 1) * self.N],
+                                   b, 'reference')
+                timeout = self.cfg['startup_timeout_s'] if b == 0 else \
+                    self.cfg['drive_timeout_s']
+                t_end = time.monotonic() + timeout
+                while b not in self.drives:
+                    left = t_end - time.monotonic()
+                    if left <= 0:
+                        break
+                    ex.spin_once(timeout_sec=min(left, 0.1))
+                u = self.drives.pop(b, None)
+                for old in [k for k in self.drives if k < b]:
+                    self.drives.pop(old)
+                if u is None:
+                    self.counts['drive_timeouts'] += 1
+                    self.get_logger().error(f'no drive for frame {b} within {timeout:g} s: '
+                                            f'playing silence', throttle_duration_sec=2.0)
+                    u = np.zeros((self.K, self.N))
+                self.finish_frame(b, u)
+            self.report()
+        finally:
+            self.done.set()
+
+    # -- realtime ----------------------------------------------------------------------------
+    def run_realtime(self):
+        """Wall-clock frames in a thread of their own; the main thread spins."""
+        try:
+            period = self.N / self.fs
+            lat = self.cfg['io_latency_frames']
+            t0 = time.perf_counter()
+            for b in range(self.nframes + 1):
+                if self.done.is_set():
+                    break
+                delay = t0 + b * period - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                if b > 0:  # play frame b - 1 with the drive computed for frame b - 1 - lat
+                    j = b - 1 - lat
+                    with self.lock:
+                        u = self.drives.pop(j, None) if j >= 0 else None
+                        for old in [k for k in self.drives if k < j]:
+                            self.drives.pop(old)
+                            self.counts['late_drives'] += 1
+                    if u is None:
+                        u = np.zeros((self.K, self.N))
+                        if j >= 0:
+                            self.counts['deadline_misses'] += 1
+                    self.finish_frame(b - 1, u)
+                if b < self.nframes:
+                    self.publish_clock(b)
+                    self.publish_frame(self.pub_ref,
+                                       self.sig.x[:, b * self.N:(b + 1) * self.N], b,
+                                       'reference')
+            self.report()
+        except Exception as exc:
+            self.get_logger().error(f'simulation failed: {exc!r}')
+            self.exit_code = 1
+        finally:
+            self.done.set()
+
+    # -- reporting ---------------------------------------------------------------------------
+    def report(self):
+        n = self.counts['frames'] * self.N
+        if n:
+            nr = metrics.nr_db(self.sig.d[:, :n], self.e[:, :n])
+            self.get_logger().info(
+                'NR per mic over the last 10 %: ' + ', '.join(
+                    f'mic {k + 1} {v:.2f} dB' for k, v in enumerate(nr))
+                + f"; frames {self.counts['frames']}, drive timeouts "
+                  f"{self.counts['drive_timeouts']}, deadline misses "
+                  f"{self.counts['deadline_misses']}")
+            print(json.dumps({'nr_db': [round(float(v), 3) for v in nr], **self.counts}),
+                  flush=True)
+        self.publish_diagnostics()
+        if self.cfg['save']:
+            self.save(self.cfg['save'])
+
+    def save(self, path):
+        n = self.counts['frames'] * self.N
+        np.savez(path, x=self.sig.x[:, :n], d=self.sig.d[:, :n], e=self.e[:, :n],
+                 u=self.u[:, :n], eta=self.sig.eta[:, :n], fs=np.int64(self.fs),
+                 config=np.array(json.dumps(self.config)),
+                 counts=np.array(json.dumps(self.counts)))
+
+    def publish_diagnostics(self):
+        st = DiagnosticStatus(name='anc_sim', hardware_id=self.ps.name)
+        bad = self.counts['drive_timeouts'] + self.counts['deadline_misses']
+        st.level = DiagnosticStatus.OK if not bad else DiagnosticStatus.WARN
+        st.message = f"{self.cfg['mode']}: frame {self.counts['frames']}/{self.nframes}"
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        msg = DiagnosticArray(status=[st])
+        msg.header.stamp = codec.stamp_of(self.counts['frames'] * self.N, self.fs)
+        self.pub_diag.publish(msg)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = SimNode()
+        ex = EventsExecutor()
+        ex.add_node(node)
+        if node.cfg['mode'] == 'lockstep':
+            node.run_lockstep(ex)
+        else:
+            if not node.wait_for_controller(ex, node.cfg['startup_timeout_s']):
+                node.get_logger().warn('no controller yet: starting the clock anyway')
+            worker = threading.Thread(target=node.run_realtime, daemon=True)
+            worker.start()
+            while rclpy.ok() and not node.done.is_set():
+                ex.spin_once(timeout_sec=0.05)
+            worker.join()
+        code = node.exit_code
+    except (KeyboardInterrupt, ExternalShutdownException):
+        if node is not None:
+            node.done.set()
+            if node.cfg['save']:
+                node.save(node.cfg['save'])
+    except (ValueError, OSError) as exc:
+        print(f'anc_sim: error: {exc}', flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

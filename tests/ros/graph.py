@@ -1,0 +1,71 @@
+"""Helpers for graph tests: nodes as processes on the session's isolated DDS domain."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+
+import yaml
+
+SIM = 'anc_sim_node.sim_node'
+CTRL = 'anc_controller_node.controller_node'
+
+
+def env() -> dict:
+    e = dict(os.environ)
+    e.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    e['PYTHONUNBUFFERED'] = '1'
+    return e
+
+
+def start(module: str, node: str, params: dict, cmd: list[str] | None = None):
+    f = tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False)
+    with f:
+        yaml.safe_dump({node: {'ros__parameters': params}}, f)
+    argv = cmd or [sys.executable, '-m', module]
+    return subprocess.Popen(argv + ['--ros-args', '--params-file', f.name], env=env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 15.0) -> str:
+    """SIGINT, then SIGKILL; always reaps the process. Returns its output."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    out = proc.stdout.read() if proc.stdout else ''
+    return out
+
+
+def json_lines(text: str, key: str | None = None) -> list[dict]:
+    out = []
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith('{'):
+            with contextlib.suppress(json.JSONDecodeError):
+                d = json.loads(line)
+                if key is None or key in d:
+                    out.append(d)
+    return out
+
+
+@contextlib.contextmanager
+def graph(sim_params: dict, ctrl_params: dict, sim_cmd=None, ctrl_cmd=None):
+    procs = []
+    try:
+        procs.append(start(CTRL, 'anc_controller', ctrl_params, ctrl_cmd))
+        procs.append(start(SIM, 'anc_sim', sim_params, sim_cmd))
+        yield procs[0], procs[1]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()

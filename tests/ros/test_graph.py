@@ -1,0 +1,148 @@
+"""The ROS 2 graph: both nodes as processes (isolated DDS domain, localhost only)."""
+
+import time
+
+import numpy as np
+
+from anc_core import engine, metrics, paths, plant
+from anc_core.controllers import ControllerConfig
+
+from .graph import graph, json_lines, stop
+
+
+def run_session(tmp_path, sim, ctrl, timeout=180):
+    save = tmp_path / 'session.npz'
+    with graph({**sim, 'save': str(save)}, ctrl) as (c, s):
+        rc = s.wait(timeout)
+        sim_out = s.stdout.read()
+        ctrl_out = stop(c)
+    assert rc == 0, sim_out
+    return np.load(save), json_lines(sim_out, 'nr_db')[-1], json_lines(ctrl_out,
+                                                                        'anc_controller')
+
+
+def test_lockstep_c_fxlms_reduces_error_and_equals_offline_engine(tmp_path):
+    z, rep, _ = run_session(tmp_path, {'seconds': 6.0, 'seed': 7},
+                            {'algorithm': 'c_fxlms'})
+    assert rep['drive_timeouts'] == 0 and rep['frames'] == 375
+    assert min(rep['nr_db']) > 15
+    # the same session offline, frame size 32
+    ps = paths.builtin('room')
+    sig = plant.make_signals(ps, 'white', z['x'].shape[1], 7, -40.0)
+    np.testing.assert_array_equal(sig.x, z['x'])
+    res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
+    rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
+    assert rel < 1e-5, rel
+    assert np.all(metrics.nr_db(z['d'], z['e']) > 15)
+
+
+def test_runtime_swap_at_a_frame_boundary_and_invalid_swap_rejected(tmp_path):
+    from anc_bringup import paramtool
+
+    save = tmp_path / 's.npz'
+    with graph({'seconds': 3000.0, 'save': str(save)}, {'algorithm': 'c_fxlms'}) as (c, s):
+        deadline = time.monotonic() + 60
+        ok = False
+        while time.monotonic() < deadline and not ok:
+            try:
+                ok = paramtool.get('anc_controller', 'algorithm') == 'c_fxlms'
+            except RuntimeError:
+                time.sleep(0.5)
+        assert ok
+        time.sleep(3.0)  # let the session run
+        good, reason = paramtool.set_('anc_controller', 'algorithm', 'no_such_algo')
+        assert not good and 'valid ones are' in reason and 'dc_fxlms' in reason
+        good, reason = paramtool.set_('anc_controller', 'mu', '-5')
+        assert not good
+        good, reason = paramtool.set_('anc_controller', 'algorithm', 'off')
+        assert good, reason
+        assert paramtool.get('anc_controller', 'algorithm') == 'off'
+        time.sleep(2.0)
+        stop(s)
+        ctrl = json_lines(stop(c), 'anc_controller')[-1]['anc_controller']
+    z = np.load(save)
+    u = z['u']
+    N = 32
+    silent = np.nonzero(np.any(u != 0, axis=0))[0]
+    last_active = silent.max()
+    first_zero = last_active + 1
+    assert first_zero % N == 0, 'the swap must take effect at a frame boundary'
+    assert first_zero < u.shape[1] - N, 'off must have been running for a while'
+    assert np.all(u[:, first_zero:] == 0)
+    assert ctrl['swaps'] == 1 and ctrl['rejected_sets'] >= 1  # mu is refused by its range
+    assert f'frame {first_zero // N} ' in ctrl['last_swap']
+
+
+def test_guard_trips_on_unstable_mu_and_node_survives(tmp_path):
+    z, rep, ctrl = run_session(tmp_path, {'seconds': 4.0},
+                               {'algorithm': 'c_fxlms', 'mu': 0.5, 'guard_db': 10.0,
+                                'output_limit': 2.0})
+    stats = ctrl[-1]['anc_controller']
+    assert stats['guard_trips'] > 0
+    assert rep['drive_timeouts'] == 0 and rep['frames'] == 250
+    assert np.all(np.abs(z['u']) <= 2.0 + 1e-6)
+    assert np.all(np.isfinite(z['e']))
+
+
+def test_malformed_frames_and_gaps_reported_and_survived():
+    import json
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+
+    from anc_bringup import codec, qos
+
+    from .graph import CTRL, start
+
+    proc = start(CTRL, 'anc_controller', {'algorithm': 'dc_fxlms'})
+    rclpy.init()
+    node = rclpy.create_node('fake_sim')
+    try:
+        ps = paths.builtin('room')
+        cfg = {'fs': 2000, 'K': 2, 'R': 1, 'N': 32, 'paths': 'room', 'paths_name': 'room',
+               'paths_sha256': ps.digest(), 'scenario': '', 'mode': 'lockstep'}
+        pub_cfg = node.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
+        pub_ref = node.create_publisher(Image, qos.REFERENCE, qos.FRAMES)
+        pub_err = node.create_publisher(Image, qos.ERROR, qos.FRAMES)
+        drives, diags = {}, []
+        node.create_subscription(Image, qos.DRIVE, lambda m: drives.setdefault(
+            codec.sample_index(m.header.stamp, 2000) // 32, codec.from_msg(m)), qos.FRAMES)
+        node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, lambda m: diags.extend(
+            st for st in m.status if st.name == 'anc_controller'), qos.STATUS)
+        pub_cfg.publish(String(data=json.dumps(cfg)))
+
+        def spin(sec):
+            t = time.monotonic() + sec
+            while time.monotonic() < t:
+                rclpy.spin_once(node, timeout_sec=0.05)
+
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and not any(
+                kv.key == 'state' and kv.value == 'running' for st in diags for kv in st.values):
+            spin(0.1)
+        spin(0.5)
+        rng = np.random.default_rng(0)
+        good = codec.to_msg(rng.standard_normal((1, 32)), 0, 2000)
+        bad_enc = codec.to_msg(rng.standard_normal((1, 32)), 0, 2000)
+        bad_enc.encoding = 'mono16'
+        bad_shape = codec.to_msg(rng.standard_normal((3, 32)), 0, 2000)
+        bad_nan = codec.to_msg(np.full((1, 32), np.nan), 0, 2000)
+        for m in (bad_enc, bad_shape, bad_nan, good):
+            pub_ref.publish(m)
+        spin(1.0)
+        assert 0 in drives
+        pub_err.publish(codec.to_msg(0.1 * rng.standard_normal((2, 32)), 0, 2000))
+        # frames 1 and 2 never come: a gap
+        pub_ref.publish(codec.to_msg(rng.standard_normal((1, 32)), 3 * 32, 2000))
+        spin(2.5)
+        assert 3 in drives and drives[3].shape == (2, 32)
+        assert proc.poll() is None, 'the controller must survive malformed frames'
+        vals = {kv.key: kv.value for kv in diags[-1].values}
+        assert int(vals['malformed']) >= 3
+        assert int(vals['dropped_stamps']) == 2
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop(proc)
