@@ -8,7 +8,7 @@ PKGS := anc_core anc_bringup anc_sim_node anc_controller_node
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)
 
-.PHONY: demo test lint bench fig4 fig5 colcon clean venv
+.PHONY: demo compare test lint bench fig4 fig5 colcon clean venv
 
 venv: $(STAMP)
 
@@ -21,8 +21,14 @@ $(STAMP): requirements.txt $(foreach p,$(PKGS),$(p)/setup.py $(p)/package.xml)
 		--config-settings editable_mode=compat $(foreach p,$(PKGS),-e $(p))
 	@touch $@
 
+# The ROS 2 graph in lockstep on the built-in room, 60 s of simulated time, DecNet-LMS
+# (its model is trained on first use and cached); prints NR per mic.
 demo: $(STAMP)
-	$(BIN)/anc compare --paths room --noise white --seconds 60 --seed 0 --out results/demo
+	$(BIN)/anc launch --algorithm decnet_lms --seconds 60 --mode lockstep
+
+# The offline comparison of every controller (the former demo).
+compare: $(STAMP)
+	$(BIN)/anc compare --paths room --noise white --seconds 60 --seed 0 --out results/compare
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q tests

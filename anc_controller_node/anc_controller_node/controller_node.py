@@ -16,9 +16,16 @@ next drive and resets the controller when the error power exceeds the disturbanc
 from __future__ import annotations
 
 import json
+import os
 import pathlib
+import time
 
-import numpy as np
+# Small per-frame matrix products: one BLAS thread. Idle OpenBLAS threads spin and steal
+# the cores the simulator needs (measured: 1.1x instead of 5x real time for decnet_lms).
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import numpy as np  # noqa: E402
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
@@ -210,6 +217,8 @@ class ControllerNode(Node):
         self.refs.clear()
         self.errors.clear()
         self.next_drive, self.expect_adapt = 0, None
+        self.period = self.session['N'] / self.session['fs']
+        self.wait_since = np.inf
         self.state = 'running'
         self.get_logger().info(f'session {ps.name}: K {ps.K}, N {self.session["N"]}, '
                                f'{self.session["mode"]}; controller {self.ctrl.name} '
@@ -259,8 +268,7 @@ class ControllerNode(Node):
                 self.progress()
             return
         if self.expect_adapt is None or b < self.expect_adapt:
-            self.stats['late_frames'] += 1
-            return
+            return  # its frame was closed without it (counted in late_frames)
         self.errors[b] = e
         self.progress()
 
@@ -280,10 +288,15 @@ class ControllerNode(Node):
                 b = self.expect_adapt
                 if b in self.errors:
                     self.adapt(b, self.errors.pop(b))
-                elif self.session['mode'] == 'realtime' and self.next_drive in self.refs:
-                    self.skip_adapt()  # its error frame is late: drive on without it
+                elif self.session['mode'] == 'realtime' and self.refs and \
+                        time.monotonic() - self.wait_since > 0.3 * self.period:
+                    # A newer reference has waited 30 % of a frame for this error frame:
+                    # drive on without its update.
+                    self.skip_adapt()
                     self.stats['late_frames'] += 1
                 else:
+                    if self.refs and self.wait_since == np.inf:
+                        self.wait_since = time.monotonic()
                     return
             if not self.refs:
                 return
@@ -297,6 +310,7 @@ class ControllerNode(Node):
             self.drive(b, self.refs.pop(b))
 
     def drive(self, b: int, x: np.ndarray):
+        self.wait_since = np.inf
         if self.pending is not None:
             self.apply_pending(b)
         u = self.ctrl.drive(x)

@@ -11,16 +11,22 @@ same run.
 
 from __future__ import annotations
 
-import argparse
-import pathlib
-import statistics
-import time
+import os
 
-import numpy as np
+# Like the controller node: one BLAS thread for the small per-frame products (idle OpenBLAS
+# threads spin and distort every other timing on 2 cores). Set before numpy loads.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
-from . import engine, paths, plant, reference
-from .controllers import ControllerConfig
-from .jsonio import write_json
+import argparse  # noqa: E402
+import pathlib  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from . import engine, paths, plant, reference  # noqa: E402
+from .controllers import ControllerConfig  # noqa: E402
+from .jsonio import write_json  # noqa: E402
 
 TARGET_RATIO = 50.0
 TARGET_RTF = 800.0
@@ -40,6 +46,8 @@ def main(argv=None) -> int:
     ap.add_argument('--seconds', type=float, default=60.0)
     ap.add_argument('--repeats', type=int, default=5)
     ap.add_argument('--out', default='results/bench.json')
+    ap.add_argument('--no-graph', action='store_true', help='skip the ROS graph part')
+    ap.add_argument('--realtime-seconds', type=float, default=60.0)
     a = ap.parse_args(argv)
 
     ps = paths.builtin('room')
@@ -89,18 +97,26 @@ def main(argv=None) -> int:
           f'{"met" if ok_same else "NOT met"})')
     report = {'rows': rows, 'c_fxlms_vs_numpy': ratio, 'max_abs_diff': maxdiff}
     ok_dec = bench_decoupled(ps, sig, a, report)
+    ok_graph = True
+    if not a.no_graph:
+        from anc_bringup import bench_graph
+        ok_graph = bench_graph.run(report, realtime_seconds=a.realtime_seconds)
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, report)
     print(f'-> {out}')
-    return 0 if (ok_same and (ok_ratio or ok_rtf) and ok_dec) else 1
+    return 0 if (ok_same and (ok_ratio or ok_rtf) and ok_dec and ok_graph) else 1
 
 
 def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
-    """float32 n x n matrix product, best of ``repeats``: the machine's practical peak."""
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal((n, n), dtype=np.float32)
-    b = rng.standard_normal((n, n), dtype=np.float32)
+    """float32 n x n matrix product on every core (torch), best of ``repeats``: the
+    machine's practical peak."""
+    import torch
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=g)
+    b = torch.randn(n, n, generator=g)
     a @ b
     best = min(_timed(lambda: a @ b) for _ in range(repeats))
     return 2 * n ** 3 / best / 1e9
@@ -116,8 +132,7 @@ def bench_decoupled(ps, sig, a, report) -> bool:
     """DecNet-LMS and inverse FxLMS speed, DecNet training time, arithmetic rate."""
     from .decnet import train
 
-    cfg = ControllerConfig(L=160, mu=5e-4)
-    t_train = _timed(lambda: train.train(ps, train.default_config(ps), progress=False))
+    cfg = ControllerConfig(L=160, mu=1.25e-4)
     small = plant.Signals(sig.x[:, :512], sig.d[:, :512], sig.eta[:, :512])
     rows = []
     for alg in ('inverse_fxlms', 'decnet_lms'):
@@ -127,6 +142,8 @@ def bench_decoupled(ps, sig, a, report) -> bool:
                                                                   frame_size=fs_),
                               a.seconds, max(1, a.repeats // 2))
             rows.append({'what': alg, 'frame': fs_, 'rtf': rtf})
+    # Training and the peak use torch's threads: measured after the controller timings.
+    t_train = _timed(lambda: train.train(ps, train.default_config(ps), progress=False))
     peak = matmul_peak_gflops()
     macs = engine.make_controller('decnet_lms', ps, cfg).macs_per_sample()
     rtf = {(r['what'], r['frame']): r['rtf'] for r in rows}
@@ -136,7 +153,8 @@ def bench_decoupled(ps, sig, a, report) -> bool:
         print(f'{r["what"]:<30} {r["frame"]:>5} {r["rtf"]:>11.1f}')
     print(f'DecNet training (default config, room, early stop): {t_train:.1f} s')
     print(f'decnet_lms: {macs} MAC/sample -> {rate[1]:.2f} GFLOP/s at frame 1, '
-          f'{rate[32]:.2f} GFLOP/s at frame 32; float32 2048^2 matmul peak {peak:.1f} '
+          f'{rate[32]:.2f} GFLOP/s at frame 32; float32 2048^2 matmul peak (torch, '
+          f'all cores) {peak:.1f} '
           f'GFLOP/s ({100 * rate[32] / peak:.1f} % at frame 32)')
     ok1 = rtf[('decnet_lms', 1)] >= 10
     ok32 = rtf[('decnet_lms', 32)] >= 25

@@ -13,14 +13,17 @@ silence and counted as a deadline miss on /diagnostics.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 
-import numpy as np
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')  # leave the other core to the controller
+
+import numpy as np  # noqa: E402
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -104,6 +107,7 @@ class SimNode(Node):
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
                        'malformed_drives': 0, 'late_drives': 0}
         self.done = threading.Event()
+        self.t_start = time.perf_counter()
         self.exit_code = 0
         self.config = {'fs': self.fs, 'K': self.K, 'R': self.R, 'N': self.N,
                        'paths': g['paths'], 'paths_name': self.ps.name,
@@ -169,6 +173,7 @@ class SimNode(Node):
                 self.get_logger().error('no controller on /anc/reference and /anc/drive')
                 self.exit_code = 3
                 return
+            self.t_start = time.perf_counter()
             for b in range(self.nframes):
                 if self.done.is_set():
                     break
@@ -198,29 +203,38 @@ class SimNode(Node):
 
     # -- realtime ----------------------------------------------------------------------------
     def run_realtime(self):
-        """Wall-clock frames in a thread of their own; the main thread spins."""
+        """Wall-clock frames in a thread of their own; the main thread spins.
+
+        Arming: reference 0 is published and the clock starts when drive 0 has come back
+        (the controller is up); from then on nothing waits.
+        """
         try:
             period = self.N / self.fs
             lat = self.cfg['io_latency_frames']
-            t0 = time.perf_counter()
-            for b in range(self.nframes + 1):
+            self.publish_clock(0)
+            self.publish_frame(self.pub_ref, self.sig.x[:, :self.N], 0, 'reference')
+            t_end = time.monotonic() + self.cfg['startup_timeout_s']
+            while 0 not in self.drives and time.monotonic() < t_end and \
+                    not self.done.is_set():
+                time.sleep(0.001)
+            t0 = self.t_start = time.perf_counter() - period
+            for b in range(1, self.nframes + 1):
                 if self.done.is_set():
                     break
                 delay = t0 + b * period - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-                if b > 0:  # play frame b - 1 with the drive computed for frame b - 1 - lat
-                    j = b - 1 - lat
-                    with self.lock:
-                        u = self.drives.pop(j, None) if j >= 0 else None
-                        for old in [k for k in self.drives if k < j]:
-                            self.drives.pop(old)
-                            self.counts['late_drives'] += 1
-                    if u is None:
-                        u = np.zeros((self.K, self.N))
-                        if j >= 0:
-                            self.counts['deadline_misses'] += 1
-                    self.finish_frame(b - 1, u)
+                j = b - 1 - lat  # play frame b - 1 with the drive computed for frame j
+                with self.lock:
+                    u = self.drives.pop(j, None) if j >= 0 else None
+                    for old in [k for k in self.drives if k < j]:
+                        self.drives.pop(old)
+                        self.counts['late_drives'] += 1
+                if u is None:
+                    u = np.zeros((self.K, self.N))
+                    if j >= 0:
+                        self.counts['deadline_misses'] += 1
+                self.finish_frame(b - 1, u)
                 if b < self.nframes:
                     self.publish_clock(b)
                     self.publish_frame(self.pub_ref,
@@ -244,8 +258,10 @@ class SimNode(Node):
                 + f"; frames {self.counts['frames']}, drive timeouts "
                   f"{self.counts['drive_timeouts']}, deadline misses "
                   f"{self.counts['deadline_misses']}")
-            print(json.dumps({'nr_db': [round(float(v), 3) for v in nr], **self.counts}),
-                  flush=True)
+            wall = time.perf_counter() - self.t_start
+            print(json.dumps({'nr_db': [round(float(v), 3) for v in nr], **self.counts,
+                              'wall_s': round(wall, 3),
+                              'realtime_factor': round(n / self.fs / wall, 2)}), flush=True)
         self.publish_diagnostics()
         if self.cfg['save']:
             self.save(self.cfg['save'])
@@ -274,7 +290,9 @@ def main(args=None):
     code = 0
     try:
         node = SimNode()
-        ex = EventsExecutor()
+        # lockstep spins in this thread only: the events executor is the fastest there.
+        # realtime publishes from its clock thread: the standard executor is thread-safe.
+        ex = EventsExecutor() if node.cfg['mode'] == 'lockstep' else SingleThreadedExecutor()
         ex.add_node(node)
         if node.cfg['mode'] == 'lockstep':
             node.run_lockstep(ex)

@@ -146,3 +146,14 @@ def test_malformed_frames_and_gaps_reported_and_survived():
         node.destroy_node()
         rclpy.try_shutdown()
         stop(proc)
+
+
+def test_realtime_mode_controls_with_few_deadline_misses(tmp_path):
+    z, rep, ctrl = run_session(tmp_path, {'seconds': 4.0, 'mode': 'realtime'},
+                               {'algorithm': 'c_fxlms'})
+    assert rep['frames'] == 125 * 2
+    # wall-clock pacing: the session takes its own length
+    assert 3.9 < rep['wall_s'] < 6.0
+    # a loaded CI machine may miss the odd deadline; the bench asserts 0 over 60 s
+    assert rep['deadline_misses'] <= 0.05 * rep['frames']
+    assert min(rep['nr_db']) > 10

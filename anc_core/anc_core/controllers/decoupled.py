@@ -60,7 +60,7 @@ class FIRDecoupler:
 
 class DecoupledLMS(LinearFx):
     decentralized = True
-    default_mu = 2e-3
+    default_mu = 5e-4  # the residual of the decoupling limits the stable steps (Fig. 5)
     default_mu_normalized = 0.05
 
     def __init__(self, cfg, ctx):
@@ -116,6 +116,7 @@ class InverseFxLMS(DecoupledLMS):
 
     name = 'inverse_fxlms'
     order = 3
+    default_mu = 2.5e-4  # chosen by the Fig. 5 tuning rule on the room (60-s runs)
 
     def _make_decoupler(self, cfg, ctx):
         delay = _default_tau(ctx) if cfg.tau is None else int(cfg.tau)
@@ -129,6 +130,7 @@ class DecNetLMS(DecoupledLMS):
 
     name = 'decnet_lms'
     order = 4
+    default_mu = 1.25e-4  # chosen by the Fig. 5 tuning rule on the room (60-s runs)
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint

@@ -1,0 +1,109 @@
+"""Graph part of ``make bench``: lockstep realtime factor, per-frame controller compute time
+against the frame period, and realtime-mode deadline misses."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import yaml
+
+from anc_core import controllers, paths, plant
+from anc_core.controllers import ControllerConfig
+
+ALGS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms')
+
+
+def session(sim: dict, ctrl: dict, timeout: float = 600) -> dict:
+    f = tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False)
+    with f:
+        yaml.safe_dump({'anc_sim': {'ros__parameters': sim},
+                        'anc_controller': {'ros__parameters': ctrl}}, f)
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    args = ['--ros-args', '--params-file', f.name]
+    c = subprocess.Popen([sys.executable, '-m', 'anc_controller_node.controller_node', *args],
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    s = subprocess.Popen([sys.executable, '-m', 'anc_sim_node.sim_node', *args], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        out, _ = s.communicate(timeout=timeout)
+    finally:
+        for p in (s, c):
+            if p.poll() is None:
+                p.send_signal(2)
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        os.unlink(f.name)
+    lines = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
+    if not lines:
+        raise RuntimeError('the simulator reported nothing')
+    return lines[-1]
+
+
+def frame_times(alg: str, seconds: float = 10.0, N: int = 32) -> np.ndarray:
+    """Wall time of drive + adapt per frame, as the node calls them (seconds)."""
+    ps = paths.builtin('room')
+    sig = plant.make_signals(ps, 'white', int(seconds * ps.fs), 0)
+    ctrl = controllers.make(alg, ControllerConfig(), ps)
+    p = plant.Plant(ps)
+    out = []
+    for b0 in range(0, sig.x.shape[1] - N + 1, N):
+        sl = slice(b0, b0 + N)
+        t0 = time.perf_counter()
+        u = ctrl.drive(sig.x[:, sl])
+        t1 = time.perf_counter()
+        e = p.error(u, sig.d[:, sl], sig.eta[:, sl])
+        t2 = time.perf_counter()
+        ctrl.adapt(e)
+        out.append((t1 - t0) + (time.perf_counter() - t2))
+    return np.array(out)
+
+
+def run(report: dict, realtime_seconds: float = 60.0) -> bool:
+    os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+    period = 32 / 2000
+    ok = True
+    lock = {}
+    for alg in ('c_fxlms', 'decnet_lms'):
+        r = [session({'seconds': 60.0}, {'algorithm': alg}) for _ in range(3)]
+        lock[alg] = statistics.median(x['realtime_factor'] for x in r)
+    print('lockstep graph, 60 s, frame 32 (median of 3): ' + ', '.join(
+        f'{a} {v:.1f}x real time' for a, v in lock.items())
+        + f' (target >= 20x for c_fxlms: {"met" if lock["c_fxlms"] >= 20 else "NOT met"})')
+    ok &= lock['c_fxlms'] >= 20
+    comp = {}
+    for alg in ALGS:
+        t = frame_times(alg)
+        comp[alg] = {'p50_ms': 1e3 * float(np.percentile(t, 50)),
+                     'p99_ms': 1e3 * float(np.percentile(t, 99))}
+    print(f'per-frame controller compute (drive + adapt, frame 32, period '
+          f'{1e3 * period:.0f} ms):')
+    for alg, v in comp.items():
+        frac = v['p99_ms'] / (1e3 * period)
+        print(f'  {alg:<14} p50 {v["p50_ms"]:.3f} ms  p99 {v["p99_ms"]:.3f} ms  '
+              f'({100 * frac:.1f} % of the period; target < 20 %: '
+              f'{"met" if frac < 0.2 else "NOT met"})')
+        ok &= frac < 0.2
+    rt = {}
+    for alg in ('c_fxlms', 'decnet_lms'):
+        rt[alg] = session({'seconds': realtime_seconds, 'mode': 'realtime'},
+                          {'algorithm': alg}, timeout=realtime_seconds * 3 + 120)
+        print(f'realtime mode {realtime_seconds:g} s, {alg}: deadline misses '
+              f'{rt[alg]["deadline_misses"]} of {rt[alg]["frames"]} frames, NR '
+              f'{rt[alg]["nr_db"]} dB (target 0 misses: '
+              f'{"met" if rt[alg]["deadline_misses"] == 0 else "NOT met"})')
+        ok &= rt[alg]['deadline_misses'] == 0
+    report.update({'lockstep_rtf': lock, 'frame_compute_ms': comp, 'realtime': rt})
+    return ok
