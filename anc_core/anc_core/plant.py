@@ -160,3 +160,57 @@ def parse_scenario(text: str, fs: int):
     if not t >= 0:
         raise ValueError(f'scenario {text!r}: the switch time must be >= 0 s')
     return paths_mod.resolve(name, fs=fs), int(round(t * fs))
+
+
+class SignalStream:
+    """Endless session signals, block by block (the simulator's ``seconds = 0``).
+
+    One generator drawn in blocks of ``block`` samples (each block normalized to unit
+    variance on its own; the car and tonal generators restart their drifts at block edges), the
+    primary paths as streaming filters, eta at the level set by the first block. A path
+    change ``switch = (other, n0)`` runs both primary filters all along and switches the
+    output at n0, like :func:`make_signals`.
+    """
+
+    def __init__(self, paths: PathSet, noise_kind: str, seed: int, eta_db: float = -40.0,
+                 switch: tuple[PathSet, int] | None = None, block: int = 120_000):
+        self.paths, self.kind, self.block = paths, noise_kind, int(block)
+        self.rng = np.random.default_rng(seed)
+        self.fir = StreamingFIR(paths.primary)
+        self.switch = switch
+        self.fir2 = StreamingFIR(switch[0].primary) if switch else None
+        self.eta_db = eta_db
+        self.scale = None
+        self.n = 0  # samples produced so far
+        self.x = self.d = self.eta = np.zeros((0, 0))
+        self.base = 0  # sample index of the current block's first sample
+
+    def _next_block(self):
+        x = noise.make(self.kind, self.block, self.paths.fs, self.rng, R=self.paths.R)
+        d = self.fir(x)
+        if self.fir2 is not None:
+            d2 = self.fir2(x)
+            n0 = self.switch[1] - self.n
+            if n0 < self.block:
+                d[:, max(n0, 0):] = d2[:, max(n0, 0):]
+        if self.scale is None:
+            self.scale = eta_scale(d, self.eta_db)
+        eta = self.scale[:, None] * self.rng.standard_normal(d.shape)
+        self.base, self.x, self.d, self.eta = self.n, x, d, eta
+        self.n += self.block
+
+    def frame(self, start: int, N: int):
+        """(x, d, eta) of samples start .. start + N (frames are asked for in order)."""
+        parts = []
+        while start + N > self.n:
+            if start < self.n:
+                parts.append(self._slice(start, self.n))
+                N -= self.n - start
+                start = self.n
+            self._next_block()
+        parts.append(self._slice(start, start + N))
+        return tuple(np.concatenate([p[i] for p in parts], axis=1) for i in range(3))
+
+    def _slice(self, a, b):
+        i, j = a - self.base, b - self.base
+        return self.x[:, i:j], self.d[:, i:j], self.eta[:, i:j]

@@ -12,6 +12,8 @@ silence and counted as a deadline miss on /diagnostics.
 
 from __future__ import annotations
 
+import collections
+import itertools
 import json
 import os
 import threading
@@ -56,7 +58,8 @@ class SimNode(Node):
                             I, irange=(0, 192000))),
             'frame_size': (32, _desc('samples per frame N', I, irange=(1, 4096))),
             'mode': ('lockstep', _desc('lockstep | realtime', S)),
-            'seconds': (60.0, _desc('session length (s); 0 = run until stopped', D,
+            'seconds': (60.0, _desc('session length (s); 0 = run until stopped (keeps the '
+                                    'last 10 minutes for the report)', D,
                                     frange=(0.0, 1e6))),
             'seed': (0, _desc('seed of the reference and background noise', I,
                               irange=(0, 2 ** 31 - 1))),
@@ -82,17 +85,22 @@ class SimNode(Node):
         self.fs, self.N, self.K, self.R = self.ps.fs, g['frame_size'], self.ps.K, self.ps.R
         switch = plant.parse_scenario(g['scenario'], self.fs)
         eta_db = -np.inf if g['eta_db'] <= -200 else g['eta_db']
-        if g['seconds'] <= 0:
-            raise ValueError('seconds = 0 (run until stopped) needs a streaming noise source; '
-                             'use a long session instead')
-        n = int(round(g['seconds'] * self.fs))
-        self.nframes = -(-n // self.N)
-        self.sig = plant.make_signals(self.ps, g['noise'], self.nframes * self.N, g['seed'],
-                                      eta_db, switch=switch)
+        if g['seconds'] > 0:
+            n = int(round(g['seconds'] * self.fs))
+            self.nframes = -(-n // self.N)
+            sig = plant.make_signals(self.ps, g['noise'], self.nframes * self.N, g['seed'],
+                                     eta_db, switch=switch)
+            self.source = lambda a, N: (sig.x[:, a:a + N], sig.d[:, a:a + N],
+                                        sig.eta[:, a:a + N])
+            self.keep_frames = self.nframes
+        else:  # until stopped: signals block by block; keep the last 10 minutes
+            self.nframes = None
+            self.source = plant.SignalStream(self.ps, g['noise'], g['seed'], eta_db,
+                                             switch=switch).frame
+            self.keep_frames = int(600 * self.fs / self.N)
         self.plant = plant.Plant(self.ps)
-        total = self.nframes * self.N
-        self.u = np.zeros((self.K, total))
-        self.e = np.zeros((self.K, total))
+        self.rec = collections.deque(maxlen=self.keep_frames)  # (x, d, eta, u, e) per frame
+        self.current = None  # (x, d, eta) of the frame in flight
 
         self.pub_ref = self.create_publisher(Image, qos.REFERENCE, qos.FRAMES)
         self.pub_err = self.create_publisher(Image, qos.ERROR, qos.FRAMES)
@@ -143,12 +151,15 @@ class SimNode(Node):
     def publish_clock(self, b):
         self.pub_clock.publish(Clock(clock=codec.stamp_of(b * self.N, self.fs)))
 
+    def start_frame(self, b: int):
+        self.current = self.source(b * self.N, self.N)
+        self.publish_clock(b)
+        self.publish_frame(self.pub_ref, self.current[0], b, 'reference')
+
     def finish_frame(self, b: int, u: np.ndarray):
-        sl = slice(b * self.N, (b + 1) * self.N)
-        d = self.sig.d[:, sl]
-        e = self.plant.error(u, d, self.sig.eta[:, sl])
-        self.u[:, sl] = u
-        self.e[:, sl] = e
+        x, d, eta = self.current
+        e = self.plant.error(u, d, eta)
+        self.rec.append((x, d, eta, u, e))
         self.publish_frame(self.pub_dist, d, b, 'disturbance')
         self.publish_frame(self.pub_err, e, b, 'error')
         self.counts['frames'] = b + 1
@@ -174,12 +185,10 @@ class SimNode(Node):
                 self.exit_code = 3
                 return
             self.t_start = time.perf_counter()
-            for b in range(self.nframes):
+            for b in self.frames():
                 if self.done.is_set():
                     break
-                self.publish_clock(b)
-                self.publish_frame(self.pub_ref, self.sig.x[:, b * self.N:(b + 1) * self.N],
-                                   b, 'reference')
+                self.start_frame(b)
                 timeout = self.cfg['startup_timeout_s'] if b == 0 else \
                     self.cfg['drive_timeout_s']
                 t_end = time.monotonic() + timeout
@@ -211,14 +220,13 @@ class SimNode(Node):
         try:
             period = self.N / self.fs
             lat = self.cfg['io_latency_frames']
-            self.publish_clock(0)
-            self.publish_frame(self.pub_ref, self.sig.x[:, :self.N], 0, 'reference')
+            self.start_frame(0)
             t_end = time.monotonic() + self.cfg['startup_timeout_s']
             while 0 not in self.drives and time.monotonic() < t_end and \
                     not self.done.is_set():
                 time.sleep(0.001)
             t0 = self.t_start = time.perf_counter() - period
-            for b in range(1, self.nframes + 1):
+            for b in self.frames(1, extra=1):
                 if self.done.is_set():
                     break
                 delay = t0 + b * period - time.perf_counter()
@@ -235,11 +243,8 @@ class SimNode(Node):
                     if j >= 0:
                         self.counts['deadline_misses'] += 1
                 self.finish_frame(b - 1, u)
-                if b < self.nframes:
-                    self.publish_clock(b)
-                    self.publish_frame(self.pub_ref,
-                                       self.sig.x[:, b * self.N:(b + 1) * self.N], b,
-                                       'reference')
+                if self.nframes is None or b < self.nframes:
+                    self.start_frame(b)
             self.report()
         except Exception as exc:
             self.get_logger().error(f'simulation failed: {exc!r}')
@@ -247,13 +252,24 @@ class SimNode(Node):
         finally:
             self.done.set()
 
+    def frames(self, first: int = 0, extra: int = 0):
+        return itertools.count(first) if self.nframes is None else \
+            range(first, self.nframes + extra)
+
+    def recorded(self) -> dict[str, np.ndarray]:
+        names = ('x', 'd', 'eta', 'u', 'e')
+        if not self.rec:
+            return {k: np.zeros((self.R if k == 'x' else self.K, 0)) for k in names}
+        return {k: np.hstack([f[i] for f in self.rec]) for i, k in enumerate(names)}
+
     # -- reporting ---------------------------------------------------------------------------
     def report(self):
-        n = self.counts['frames'] * self.N
+        r = self.recorded()
+        n = r['e'].shape[1]
         if n:
-            nr = metrics.nr_db(self.sig.d[:, :n], self.e[:, :n])
+            nr = metrics.nr_db(r['d'], r['e'])
             self.get_logger().info(
-                'NR per mic over the last 10 %: ' + ', '.join(
+                'NR per mic over the last 10 % (of the kept frames): ' + ', '.join(
                     f'mic {k + 1} {v:.2f} dB' for k, v in enumerate(nr))
                 + f"; frames {self.counts['frames']}, drive timeouts "
                   f"{self.counts['drive_timeouts']}, deadline misses "
@@ -267,9 +283,8 @@ class SimNode(Node):
             self.save(self.cfg['save'])
 
     def save(self, path):
-        n = self.counts['frames'] * self.N
-        np.savez(path, x=self.sig.x[:, :n], d=self.sig.d[:, :n], e=self.e[:, :n],
-                 u=self.u[:, :n], eta=self.sig.eta[:, :n], fs=np.int64(self.fs),
+        np.savez(path, **self.recorded(), fs=np.int64(self.fs),
+                 first_sample=np.int64((self.counts['frames'] - len(self.rec)) * self.N),
                  config=np.array(json.dumps(self.config)),
                  counts=np.array(json.dumps(self.counts)))
 
@@ -277,7 +292,7 @@ class SimNode(Node):
         st = DiagnosticStatus(name='anc_sim', hardware_id=self.ps.name)
         bad = self.counts['drive_timeouts'] + self.counts['deadline_misses']
         st.level = DiagnosticStatus.OK if not bad else DiagnosticStatus.WARN
-        st.message = f"{self.cfg['mode']}: frame {self.counts['frames']}/{self.nframes}"
+        st.message = f"{self.cfg['mode']}: frame {self.counts['frames']}/{self.nframes or 'inf'}"
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         msg = DiagnosticArray(status=[st])
         msg.header.stamp = codec.stamp_of(self.counts['frames'] * self.N, self.fs)

@@ -157,3 +157,21 @@ def test_realtime_mode_controls_with_few_deadline_misses(tmp_path):
     # a loaded CI machine may miss the odd deadline; the bench asserts 0 over 60 s
     assert rep['deadline_misses'] <= 0.05 * rep['frames']
     assert min(rep['nr_db']) > 10
+
+
+def test_until_stopped_session_streams_and_saves_on_sigint(tmp_path):
+    save = tmp_path / 'endless.npz'
+    with graph({'seconds': 0.0, 'save': str(save)}, {'algorithm': 'dc_fxlms'}) as (c, s):
+        time.sleep(12.0)
+        assert s.poll() is None, 'seconds = 0 runs until stopped'
+        stop(s)
+        stop(c)
+    z = np.load(save)
+    n = z['e'].shape[1]
+    assert n > 0 and n % 32 == 0
+    # the stream is the seed's first 60-s block of white noise, through the primary paths
+    from anc_core import noise
+    ps = paths.builtin('room')
+    x = noise.make('white', 120_000, ps.fs, np.random.default_rng(0))[:, :n]
+    np.testing.assert_array_equal(z['x'], x)
+    np.testing.assert_array_equal(z['d'], plant.StreamingFIR(ps.primary)(x))
