@@ -15,6 +15,7 @@ next drive and resets the controller when the error power exceeds the disturbanc
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import pathlib
@@ -24,6 +25,9 @@ import time
 # the cores the simulator needs (measured: 1.1x instead of 5x real time for decnet_lms).
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 os.environ.setdefault('OMP_NUM_THREADS', '1')
+# Lockstep is a chain of small messages: synchronous publication cuts the latency of each
+# hop (measured 7.3x vs 4.9x real time for c_fxlms). Read by rmw_fastrtps at init.
+os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
@@ -36,6 +40,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
@@ -385,7 +390,11 @@ def main(args=None):
     node = None
     try:
         node = ControllerNode()
-        rclpy.spin(node)
+        gc.freeze()  # start-up objects leave the collector's work
+        ex = EventsExecutor()
+        ex.add_node(node)
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
