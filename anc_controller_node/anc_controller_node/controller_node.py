@@ -31,11 +31,9 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
+from anc_bringup.params import descriptor
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
     ParameterType,
     SetParametersResult,
 )
@@ -54,13 +52,7 @@ TUNABLE = ('algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
 
 
-def _desc(text, ptype, frange=None, irange=None, read_only=False):
-    d = ParameterDescriptor(description=text, type=ptype, read_only=read_only)
-    if frange:
-        d.floating_point_range = [FloatingPointRange(from_value=frange[0], to_value=frange[1])]
-    if irange:
-        d.integer_range = [IntegerRange(from_value=irange[0], to_value=irange[1], step=1)]
-    return d
+_desc = descriptor
 
 
 def controller_config(p: dict) -> ControllerConfig:

@@ -85,12 +85,10 @@ def axpy2_rev(w, g0, f0, g1, f1, end, n):
         w[ui] -= g0 * f0[e - ui] + g1 * f1[e - ui]
 
 
-@numba.njit(**_JIT)
-def fir_stream(h, buf, pos, x, y, off, N):
-    """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
-    y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
+@numba.njit(inline='always', **_JIT)
+def _fir(h, buf, pos, x, y, off, N, keep):
     O, I, Lh = h.shape
-    ix = push(buf, pos, 0, x, off, N, Lh)
+    ix = push(buf, pos, 0, x, off, N, keep)
     for n in range(N):
         end = ix + n
         for o in range(O):
@@ -101,18 +99,18 @@ def fir_stream(h, buf, pos, x, y, off, N):
 
 
 @numba.njit(**_JIT)
+def fir_stream(h, buf, pos, x, y, off, N):
+    """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
+    y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
+    _fir(h, buf, pos, x, y, off, N, h.shape[2])
+
+
+@numba.njit(**_JIT)
 def fx_drive(W, xb, pos, x, u, off, N):
     """u[l, n] = sum_r W[l, r] . x_r(n .. n-L+1) with W frozen over the frame
-    (frame = x[:, off:off+N], output into u[:, off:off+N])."""
-    K, R, L = W.shape
-    ix = push(xb, pos, 0, x, off, N, pos[2])
-    for n in range(N):
-        end = ix + n
-        for l in range(K):
-            acc = 0.0
-            for r in range(R):
-                acc += dot_rev(W[l, r], xb[r], end, L)
-            u[l, off + n] = acc
+    (frame = x[:, off:off+N], output into u[:, off:off+N]); ``xb`` keeps pos[2] samples
+    (max(L, Ls): the filtered references of fx_adapt read the same history)."""
+    _fir(W, xb, pos, x, u, off, N, pos[2])
 
 
 @numba.njit(**_JIT)
@@ -177,6 +175,19 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
     pos[1] = jf
 
 
+@numba.njit(inline='always', **_JIT)
+def _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
+                     S, ub, upos, u_out, y, d, eta, e_out, b0, N):
+    """The plant's secondary paths, e = (d + y) + eta, then the LMS updates of the frame."""
+    K = S.shape[0]
+    fir_stream(S, ub, upos, u_out, y, b0, N)
+    for k in range(K):
+        for n in range(N):
+            e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
+    if adapt:
+        fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc, power)
+
+
 @numba.njit(**_JIT)
 def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                    S, ub, upos, x, d, eta, frame, u_out, e_out):
@@ -192,13 +203,8 @@ def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, 
     while b0 < total:
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, u_out, b0, N)
-        fir_stream(S, ub, upos, u_out, y, b0, N)
-        for k in range(K):
-            for n in range(N):
-                e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
-        if adapt:
-            fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc,
-                     power)
+        _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
+                         S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N
 
 
@@ -277,13 +283,8 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
         decnet_forward(A, c, W2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale)
-        fir_stream(S, ub, upos, u_out, y, b0, N)
-        for k in range(K):
-            for n in range(N):
-                e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
-        if adapt:
-            fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc,
-                     power)
+        _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
+                         S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N
 
 
@@ -301,11 +302,6 @@ def fir_decoupled_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, 
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
         fir_stream(G, gbuf, gpos, y_w, u_out, b0, N)
-        fir_stream(S, ub, upos, u_out, y, b0, N)
-        for k in range(K):
-            for n in range(N):
-                e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
-        if adapt:
-            fx_adapt(W, xb, fb, pos, S_hat, e_out, b0, N, mu, leak, eps, normalized, dc,
-                     power)
+        _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
+                         S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N

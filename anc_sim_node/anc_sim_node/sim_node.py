@@ -27,8 +27,9 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
+from anc_bringup.params import descriptor
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -41,12 +42,7 @@ from anc_core import metrics, paths, plant
 
 
 def _desc(text, ptype, read_only=True, frange=None, irange=None):
-    d = ParameterDescriptor(description=text, type=ptype, read_only=read_only)
-    if frange:
-        d.floating_point_range = [FloatingPointRange(from_value=frange[0], to_value=frange[1])]
-    if irange:
-        d.integer_range = [IntegerRange(from_value=irange[0], to_value=irange[1], step=1)]
-    return d
+    return descriptor(text, ptype, read_only, frange, irange)  # structural: read-only
 
 
 class SimNode(Node):

@@ -5,12 +5,13 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
 
 import yaml
+
+from anc_bringup import launcher
 
 SIM = 'anc_sim_node.sim_node'
 CTRL = 'anc_controller_node.controller_node'
@@ -34,15 +35,8 @@ def start(module: str, node: str, params: dict, cmd: list[str] | None = None):
 
 def stop(proc: subprocess.Popen, timeout: float = 15.0) -> str:
     """SIGINT, then SIGKILL; always reaps the process. Returns its output."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    out = proc.stdout.read() if proc.stdout else ''
-    return out
+    launcher._stop(proc, timeout)
+    return proc.stdout.read() if proc.stdout else ''
 
 
 def json_lines(text: str, key: str | None = None) -> list[dict]:

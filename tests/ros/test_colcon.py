@@ -11,7 +11,7 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
-def test_colcon_build(tmp_path):
+def colcon_build(tmp_path) -> subprocess.CompletedProcess:
     colcon = shutil.which('colcon') or str(pathlib.Path(sys.executable).parent / 'colcon')
     if not pathlib.Path(colcon).exists():
         pytest.fail('colcon is not installed in the venv (requirements.txt pins it)')
@@ -22,6 +22,11 @@ def test_colcon_build(tmp_path):
          '--install-base', str(tmp_path / 'install')],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
+    return out
+
+
+def test_colcon_build(tmp_path):
+    out = colcon_build(tmp_path)
     assert '4 packages finished' in out.stdout
     for pkg in ('anc_core', 'anc_bringup', 'anc_sim_node', 'anc_controller_node'):
         share = tmp_path / 'install' / pkg / 'share' / pkg / 'package.xml'
@@ -38,14 +43,7 @@ def test_colcon_installed_executables_run_a_session(tmp_path):
 
     from .graph import graph, stop
 
-    colcon = str(pathlib.Path(sys.executable).parent / 'colcon')
-    env = dict(os.environ, AMENT_PREFIX_PATH=str(pathlib.Path(sys.prefix)))
-    out = subprocess.run(
-        [colcon, '--log-base', str(tmp_path / 'log'), 'build', '--base-paths',
-         str(ROOT / 'ros_ws' / 'src'), '--build-base', str(tmp_path / 'build'),
-         '--install-base', str(tmp_path / 'install')],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300, check=False)
-    assert out.returncode == 0, out.stdout + out.stderr
+    colcon_build(tmp_path)
     inst = tmp_path / 'install'
     site = glob.glob(str(inst / '*' / 'lib' / 'python3*' / 'site-packages'))
     os.environ['PYTHONPATH'] = os.pathsep.join(site + [os.environ.get('PYTHONPATH', '')])

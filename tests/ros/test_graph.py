@@ -10,6 +10,28 @@ from anc_core.controllers import ControllerConfig
 from .graph import graph, json_lines, stop
 
 
+def wait_for_frames(count: int, timeout: float) -> bool:
+    """Wait until the controller has published ``count`` metrics frames (cold numba caches
+    can take a while on first use)."""
+    import rclpy
+    from std_msgs.msg import Float32MultiArray
+
+    from anc_bringup import qos
+
+    rclpy.init()
+    node = rclpy.create_node('frame_counter')
+    seen = []
+    node.create_subscription(Float32MultiArray, qos.METRICS, seen.append, qos.STATUS)
+    try:
+        t_end = time.monotonic() + timeout
+        while len(seen) < count and time.monotonic() < t_end:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        return len(seen) >= count
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def run_session(tmp_path, sim, ctrl, timeout=180):
     save = tmp_path / 'session.npz'
     with graph({**sim, 'save': str(save)}, ctrl) as (c, s):
@@ -41,15 +63,7 @@ def test_runtime_swap_at_a_frame_boundary_and_invalid_swap_rejected(tmp_path):
 
     save = tmp_path / 's.npz'
     with graph({'seconds': 3000.0, 'save': str(save)}, {'algorithm': 'c_fxlms'}) as (c, s):
-        deadline = time.monotonic() + 60
-        ok = False
-        while time.monotonic() < deadline and not ok:
-            try:
-                ok = paramtool.get('anc_controller', 'algorithm') == 'c_fxlms'
-            except RuntimeError:
-                time.sleep(0.5)
-        assert ok
-        time.sleep(3.0)  # let the session run
+        assert wait_for_frames(50, timeout=180), 'the session did not start'
         good, reason = paramtool.set_('anc_controller', 'algorithm', 'no_such_algo')
         assert not good and 'valid ones are' in reason and 'dc_fxlms' in reason
         good, reason = paramtool.set_('anc_controller', 'mu', '-5')
