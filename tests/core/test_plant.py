@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from anc_core import plant
+from anc_core import paths, plant
 from anc_core.plant import FrameError, Plant, StreamingFIR
 
 
@@ -70,3 +70,33 @@ def test_bad_drive_frames_rejected(room, frame, message):
     d = p.disturbance(np.zeros((1, frame.shape[1] or 1)))
     with pytest.raises(FrameError, match=message):
         p.error(frame, d)
+
+
+def test_signal_stream_blocks_join_without_a_break(room):
+    from anc_core import noise
+    st = plant.SignalStream(room, 'white', seed=3, block=1000)
+    frames = [st.frame(b, 48) for b in range(0, 4800, 48)]  # frames straddle the blocks
+    x, d, eta = (np.hstack([f[i] for f in frames]) for i in range(3))
+    rng = np.random.default_rng(3)
+    xs = []
+    for _ in range(5):
+        xs.append(noise.make('white', 1000, room.fs, rng))
+        rng.standard_normal((2, 1000))
+    ref = np.hstack(xs)[:, :4800]
+    np.testing.assert_array_equal(x, ref)
+    np.testing.assert_array_equal(d, StreamingFIR(room.primary)(ref))
+    ratio = 10 * np.log10(np.mean(eta ** 2, axis=1) / np.mean(d ** 2, axis=1))
+    np.testing.assert_allclose(ratio, -40, atol=1.0)
+
+
+def test_path_switch_at_the_stated_sample(room):
+    moved = paths.builtin('room-moved')
+    sig = plant.make_signals(room, 'white', 4000, seed=1, switch=(moved, 2500))
+    np.testing.assert_array_equal(sig.d[:, :2500], StreamingFIR(room.primary)(sig.x)[:, :2500])
+    np.testing.assert_array_equal(sig.d[:, 2500:], StreamingFIR(moved.primary)(sig.x)[:, 2500:])
+    with pytest.raises(ValueError, match='secondary paths differ'):
+        other = paths.PathSet(moved.primary, moved.secondary * 2, moved.fs)
+        plant.make_signals(room, 'white', 100, 0, switch=(other, 50))
+    assert plant.parse_scenario('switch:room-moved@1.25', 2000)[1] == 2500
+    with pytest.raises(ValueError, match="expected ''"):
+        plant.parse_scenario('teleport', 2000)
