@@ -8,6 +8,10 @@ of floating-point operations (``dot_rev`` below), whatever the framing, so frame
 processing equals whole-signal processing bit for bit, and the fused closed loop of
 :mod:`anc_core.engine` equals the frame-wise ``drive``/``adapt`` calls bit for bit.
 
+The frame kernels are inlined into the fused loops (``inline='always'``): at frame size 1
+the calls with their many array arguments had cost as much as the arithmetic (measured:
+c_fxlms 597x -> 1147x real time in back-to-back runs).
+
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
 """
@@ -98,14 +102,14 @@ def _fir(h, buf, pos, x, y, off, N, keep):
             y[o, off + n] = acc
 
 
-@numba.njit(**_JIT)
+@numba.njit(inline='always', **_JIT)
 def fir_stream(h, buf, pos, x, y, off, N):
     """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
     y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
     _fir(h, buf, pos, x, y, off, N, h.shape[2])
 
 
-@numba.njit(**_JIT)
+@numba.njit(inline='always', **_JIT)
 def fx_drive(W, xb, pos, x, u, off, N):
     """u[l, n] = sum_r W[l, r] . x_r(n .. n-L+1) with W frozen over the frame
     (frame = x[:, off:off+N], output into u[:, off:off+N]); ``xb`` keeps pos[2] samples
@@ -113,7 +117,7 @@ def fx_drive(W, xb, pos, x, u, off, N):
     _fir(W, xb, pos, x, u, off, N, pos[2])
 
 
-@numba.njit(**_JIT)
+@numba.njit(inline='always', **_JIT)
 def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, power):
     """Per-sample (filtered-x) LMS updates over the frame of the last ``fx_drive``.
 
