@@ -157,7 +157,14 @@ class ControllerNode(Node):
         if controllers.REGISTRY[p['algorithm']].needs_input_stats:
             raise ControllerError(f'{p["algorithm"]} is an offline oracle (needs the whole '
                                   f'reference); use it with anc run')
-        return controllers.make(p['algorithm'], cfg, ControllerContext(ps))
+        ctrl = controllers.make(p['algorithm'], cfg, ControllerContext(ps))
+        # Warm-up: load every compiled kernel now, not during the first frames of a
+        # realtime session (each first call costs tens of ms: deadline misses).
+        N = self.session['N']
+        ctrl.drive(np.zeros((ps.R, N)))
+        ctrl.adapt(np.zeros((ps.K, N)))
+        ctrl.reset()
+        return ctrl
 
     def apply_pending(self, b: int):
         ctrl, changed = self.pending
@@ -383,6 +390,7 @@ def main(args=None):
     try:
         node = ControllerNode()
         gc.freeze()  # start-up objects leave the collector's work
+        gc.set_threshold(50_000, 50, 1000)  # rare, short collections: frames make no cycles
         ex = EventsExecutor()
         ex.add_node(node)
         while rclpy.ok():

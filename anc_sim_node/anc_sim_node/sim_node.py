@@ -99,6 +99,9 @@ class SimNode(Node):
                                              switch=switch).frame
             self.keep_frames = int(600 * self.fs / self.N)
         self.plant = plant.Plant(self.ps)
+        # Warm-up: load the compiled FIR kernels before the clock starts.
+        self.plant.error(np.zeros((self.K, self.N)), np.zeros((self.K, self.N)))
+        self.plant.reset()
         self.rec = collections.deque(maxlen=self.keep_frames)  # (x, d, eta, u, e) per frame
         self.current = None  # (x, d, eta) of the frame in flight
 
@@ -114,6 +117,7 @@ class SimNode(Node):
         self.drives: dict[int, np.ndarray] = {}
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
                        'malformed_drives': 0, 'late_drives': 0}
+        self.missed: list[int] = []  # first deadline-missed frames, for the report
         self.done = threading.Event()
         self.t_start = time.perf_counter()
         self.exit_code = 0
@@ -185,6 +189,7 @@ class SimNode(Node):
                 self.exit_code = 3
                 return
             self.t_start = time.perf_counter()
+            gc.disable()  # as in realtime: no full collections over the recording
             for b in self.frames():
                 if self.done.is_set():
                     break
@@ -206,8 +211,10 @@ class SimNode(Node):
                                             f'playing silence', throttle_duration_sec=2.0)
                     u = np.zeros((self.K, self.N))
                 self.finish_frame(b, u)
+            gc.enable()
             self.report()
         finally:
+            gc.enable()
             self.done.set()
 
     # -- realtime ----------------------------------------------------------------------------
@@ -226,6 +233,9 @@ class SimNode(Node):
                     not self.done.is_set():
                 time.sleep(0.001)
             t0 = self.t_start = time.perf_counter() - period
+            # No cycle collection while the clock runs: the recording holds many small
+            # arrays, and a full collection stalled the clock for ~100 ms (6 missed frames).
+            gc.disable()
             for b in self.frames(1, extra=1):
                 if self.done.is_set():
                     break
@@ -242,14 +252,18 @@ class SimNode(Node):
                     u = np.zeros((self.K, self.N))
                     if j >= 0:
                         self.counts['deadline_misses'] += 1
+                        if len(self.missed) < 20:
+                            self.missed.append(j)
                 self.finish_frame(b - 1, u)
                 if self.nframes is None or b < self.nframes:
                     self.start_frame(b)
+            gc.enable()
             self.report()
         except Exception as exc:
             self.get_logger().error(f'simulation failed: {exc!r}')
             self.exit_code = 1
         finally:
+            gc.enable()
             self.done.set()
 
     def frames(self, first: int = 0, extra: int = 0):
@@ -276,7 +290,7 @@ class SimNode(Node):
                   f"{self.counts['deadline_misses']}")
             wall = time.perf_counter() - self.t_start
             print(json.dumps({'nr_db': [round(float(v), 3) for v in nr], **self.counts,
-                              'wall_s': round(wall, 3),
+                              'wall_s': round(wall, 3), 'missed_frames': self.missed,
                               'realtime_factor': round(n / self.fs / wall, 2)}), flush=True)
         self.publish_diagnostics()
         if self.cfg['save']:
