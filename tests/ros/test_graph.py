@@ -72,8 +72,9 @@ def test_runtime_swap_at_a_frame_boundary_and_invalid_swap_rejected(tmp_path):
         assert good, reason
         assert paramtool.get('anc_controller', 'algorithm') == 'off'
         time.sleep(2.0)
-        stop(s)
+        sim_out = stop(s)
         ctrl = json_lines(stop(c), 'anc_controller')[-1]['anc_controller']
+    assert save.exists(), sim_out
     z = np.load(save)
     u = z['u']
     N = 32
