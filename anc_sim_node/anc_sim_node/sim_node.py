@@ -118,6 +118,7 @@ class SimNode(Node):
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
                        'malformed_drives': 0, 'late_drives': 0}
         self.missed: list[int] = []  # first deadline-missed frames, for the report
+        self.timed_from = 0  # frames before this one are not in wall_s
         self.done = threading.Event()
         self.t_start = time.perf_counter()
         self.exit_code = 0
@@ -211,6 +212,9 @@ class SimNode(Node):
                                             f'playing silence', throttle_duration_sec=2.0)
                     u = np.zeros((self.K, self.N))
                 self.finish_frame(b, u)
+                if b == 0:  # time the session from the first answered frame on (the
+                    self.t_start = time.perf_counter()  # controller may train at start-up)
+                    self.timed_from = 1
             gc.enable()
             self.report()
         finally:
@@ -289,9 +293,11 @@ class SimNode(Node):
                   f"{self.counts['drive_timeouts']}, deadline misses "
                   f"{self.counts['deadline_misses']}")
             wall = time.perf_counter() - self.t_start
+            timed = (self.counts['frames'] - self.timed_from) * self.N / self.fs
             print(json.dumps({'nr_db': [round(float(v), 3) for v in nr], **self.counts,
                               'wall_s': round(wall, 3), 'missed_frames': self.missed,
-                              'realtime_factor': round(n / self.fs / wall, 2)}), flush=True)
+                              'realtime_factor': round(timed / max(wall, 1e-9), 2)}),
+                  flush=True)
         self.publish_diagnostics()
         if self.cfg['save']:
             self.save(self.cfg['save'])
