@@ -131,7 +131,9 @@ class ControllerNode(Node):
                 if not (pathlib.Path(new['model_dir']) / 'decnet.safetensors').is_file():
                     raise ControllerError(f'model_dir {new["model_dir"]!r} holds no '
                                           f'decnet.safetensors')
-            if self.session is not None and any(p.name in TUNABLE for p in params):
+            if self.session is not None and any(
+                    p.name in TUNABLE and p.name not in ('output_limit', 'guard_db')
+                    for p in params):
                 # Build now (may train a model on first use) and reject what cannot be
                 # built; post_set hands it to the frame loop.
                 self._validated = self._build(new)
