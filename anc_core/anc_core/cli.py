@@ -5,8 +5,10 @@
     anc run --algorithm NAME --paths SET --noise KIND --seconds S --seed N --out DIR
     anc compare [--paths SET] [--seconds S] [--out DIR]      # NR table, all algorithms
     anc train decnet --paths SET --out DIR [--epochs N] [--seed N]
+    anc train deep_manc --paths SET --noise KIND --out DIR [--epochs N] [--seed N]
     anc experiment fig4 --out DIR [--quick]
     anc experiment fig5 --out DIR [--runs N] [--quick]
+    anc experiment fig6 --out DIR [--quick]
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 
 from . import controllers, engine, metrics, noise, paths, plant
 from .controllers import ControllerConfig, ControllerError
+from .deep_manc import cli as deep_manc_cli
 from .jsonio import json_safe, write_json
 from .plant import FrameError
 
@@ -119,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument('--tau', type=int, default=None,
                     help='target delay (default: primary direct-path delay - 1)')
     td.add_argument('--init', choices=('linear', 'random'), default='linear')
+    deep_manc_cli.add_train(tsub)
 
     la = sub.add_parser('launch', help='run the ROS 2 graph (simulator + controller)')
     la.add_argument('--algorithm', default=None)
@@ -149,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     f5.add_argument('--runs', type=_positive_int, default=20)
     f5.add_argument('--quick', action='store_true')
     f5.add_argument('--seconds', type=_positive_float, default=None)
+    deep_manc_cli.add_experiment(esub)
     return ap
 
 
@@ -302,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_launch(a, ros_args)
         if a.cmd == 'param':
             return cmd_param(a)
+        if hasattr(a, 'func'):  # commands wired by their own modules (deep_manc.cli)
+            return a.func(a)
         if a.cmd == 'paths' and a.paths_cmd == 'build':
             ps = paths.builtin(a.name, seed=a.seed)
             print(f'wrote {ps.save(a.out)}')

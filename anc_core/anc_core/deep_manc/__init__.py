@@ -1,0 +1,1 @@
+"""Deep MANC: a fixed multichannel CRN controller (torch)."""

@@ -1,0 +1,100 @@
+"""``anc train deep_manc`` and ``anc experiment fig6``: argument parsing, then the library.
+
+    anc train deep_manc --paths {room,freefield,FILE.npz} --noise {white,car,...} --out DIR
+                        [--epochs N] [--seed N]
+    anc experiment fig6 --out DIR [--quick] [--seconds S] [--switch S] [--seed N]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _positive_int(v: str) -> int:
+    try:
+        i = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not an integer: {v!r}') from None
+    if i <= 0:
+        raise argparse.ArgumentTypeError(f'must be a positive integer, got {v!r}')
+    return i
+
+
+def _positive_float(v: str) -> float:
+    try:
+        f = float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not a number: {v!r}') from None
+    if not f > 0 or f == float('inf'):
+        raise argparse.ArgumentTypeError(f'must be a positive number, got {v!r}')
+    return f
+
+
+def add_train(tsub):
+    """Add ``train deep_manc`` to the ``train`` subparsers."""
+    t = tsub.add_parser('deep_manc', help='train the fixed Deep MANC controller for a path '
+                                          'set and a noise type')
+    t.add_argument('--paths', default='room', help='built-in name or .npz file')
+    t.add_argument('--noise', default='car', help='white, car, tonal or wav:PATH (default: '
+                                                  'car, the noise of Fig. 6)')
+    t.add_argument('--out', required=True)
+    t.add_argument('--epochs', type=_positive_int, default=None,
+                   help='at most this many epochs (early stop on validation; default 100)')
+    t.add_argument('--seed', type=int, default=0)
+    t.set_defaults(func=cmd_train)
+    return t
+
+
+def add_experiment(esub):
+    """Add ``experiment fig6`` to the ``experiment`` subparsers."""
+    f = esub.add_parser('fig6', help='EMSE curves, car noise, primary path change')
+    f.add_argument('--out', required=True)
+    f.add_argument('--quick', action='store_true', help='10 s, switch at 3.5 s')
+    f.add_argument('--seconds', type=_positive_float, default=None,
+                   help='session length (default 70, --quick 10)')
+    f.add_argument('--switch', type=_positive_float, default=None,
+                   help='time of the path change in s (default 35, --quick 35 %% of the run)')
+    f.add_argument('--seed', type=int, default=0)
+    f.add_argument('--model-dir', default=None,
+                   help='Deep MANC checkpoint (default: the cached one, trained on car noise)')
+    f.add_argument('--fig5-summary', default=None,
+                   help='take the step sizes from this fig5_summary.json (default: the '
+                        'values of make fig5)')
+    f.set_defaults(func=cmd_fig6)
+    return f
+
+
+def cmd_train(a) -> int:
+    import dataclasses
+
+    from .. import paths
+    from . import train
+
+    ps = paths.resolve(a.paths)
+    cfg = train.default_config(ps)
+    kw = {'seed': a.seed} | ({'epochs': a.epochs} if a.epochs else {})
+    tc = dataclasses.replace(train.TrainConfig(), **kw)
+    model, info = train.train(ps, cfg, tc, noise_kind=a.noise)
+    out = train.save(model, info, ps, a.out)
+    print(f'Deep MANC ({info["parameters"]} parameters, {info["macs_per_sample"]} MAC/sample, '
+          f'latency 0 samples) for {ps.name!r} on {a.noise} noise: validation loss '
+          f'{info["best_val_db"]:.2f} dB after {info["epochs_run"]} epochs '
+          f'({info["train_seconds"]} s); NR on the validation signal {info["val_nr_db"]} dB '
+          f'-> {out}')
+    return 0
+
+
+def cmd_fig6(a) -> int:
+    from ..experiments import fig6
+
+    s = fig6.run(a.out, quick=a.quick, seconds=a.seconds, switch_s=a.switch, seed=a.seed,
+                 model_dir=a.model_dir, fig5_summary=a.fig5_summary)
+    print(f'path change {s["paths_before"]} -> {s["paths_after"]} at {s["switch_s"]:g} s '
+          f'(sample {s["switch_sample"]}); EMSE over {s["steady_window_s"]:g} s windows')
+    for alg, m in s['methods'].items():
+        mu = f'{m["mu"]:.3g}' if m['mu'] else '-'
+        print(f'{alg:<14} mu {mu:<8} before {m["emse_before_db"]:7.2f} dB  after '
+              f'{m["emse_after_db"]:7.2f} dB ({m["above_wiener_after_db"]:+.2f} vs Wiener)  '
+              f'within 3 dB after {m["recovery_to_3db_s"]} s')
+    print(f'-> {a.out}')
+    return 0

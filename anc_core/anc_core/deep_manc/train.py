@@ -1,0 +1,220 @@
+"""Training of Deep MANC with torch on the CPU, and the first-use cache.
+
+The reference x of the chosen noise kind (one long training signal and a separate
+validation signal, each from its own seed) goes through the known primary paths (d = P * x,
+precomputed) and, through the network and the known secondary paths, gives the error
+e = d + S * DeepMANC(x) inside the graph. The loss is the summed error power at the K
+microphones over the summed disturbance power (so its dB value is minus the noise
+reduction), on random crops that start from the network's zero state; the first ``ctx``
+samples of each crop only warm the convolutions and the LSTM up. Adam, learning rate halved
+on plateaus, early stop when the validation loss has not improved by 0.05 dB for
+``patience`` epochs; the best weights are kept. No adaptation at run time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+import shutil
+import tempfile
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .. import noise
+from ..decnet import checkpoint
+from ..paths import PathSet
+from ..plant import StreamingFIR
+from .model import DeepMANC, DeepMANCConfig, secondary_conv
+
+NAME = 'deep_manc'
+DEFAULT_NOISE = 'car'  # Fig. 6's noise; the paper trains Deep MANC on the noise type
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 100
+    steps_per_epoch: int = 10
+    batch: int = 16
+    T: int = 512  # samples of each crop that enter the loss
+    ctx: int = 256  # warm-up samples before them (>= the receptive field)
+    lr: float = 3e-3
+    patience: int = 8
+    seed: int = 0
+    train_seconds: float = 120.0
+    val_seconds: float = 20.0
+    val_batch: int = 16
+
+    def __post_init__(self):
+        for name in ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience', 'val_batch'):
+            if getattr(self, name) <= 0:
+                raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
+        if self.ctx < 0 or not self.lr > 0:
+            raise ValueError(f'ctx must be >= 0 and lr > 0, got {self.ctx!r}, {self.lr!r}')
+        if not self.train_seconds > 0 or not self.val_seconds > 0:
+            raise ValueError('train_seconds and val_seconds must be > 0')
+
+
+def default_config(ps: PathSet, **overrides) -> DeepMANCConfig:
+    u_scale = float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
+    kw = dict(K=ps.K, R=ps.R, fs=ps.fs, u_scale=u_scale)
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    cfg = DeepMANCConfig(**kw)
+    if (cfg.K, cfg.R, cfg.fs) != (ps.K, ps.R, ps.fs):
+        raise ValueError(f'Deep MANC K/R/fs ({cfg.K}, {cfg.R}, {cfg.fs}) do not match the '
+                         f'path set ({ps.K}, {ps.R}, {ps.fs})')
+    return cfg
+
+
+def signals(ps: PathSet, noise_kind: str, seconds: float, seed: int):
+    """(x (R, n), d (K, n)) float32 for training: reference and disturbance P * x."""
+    n = int(round(seconds * ps.fs))
+    x = noise.make(noise_kind, n, ps.fs, np.random.default_rng(seed), R=ps.R)
+    d = StreamingFIR(ps.primary)(x)
+    return x.astype(np.float32), d.astype(np.float32)
+
+
+def crops(x: np.ndarray, d: np.ndarray, starts: np.ndarray, length: int):
+    """Batches of crops: (B, R, length), (B, K, length) tensors."""
+    xb = np.stack([x[:, a:a + length] for a in starts])
+    db = np.stack([d[:, a:a + length] for a in starts])
+    return torch.from_numpy(xb), torch.from_numpy(db)
+
+
+def loss_fn(model: DeepMANC, S: torch.Tensor, x: torch.Tensor, d: torch.Tensor,
+            ctx: int) -> torch.Tensor:
+    """Summed error power over summed disturbance power, per crop, averaged."""
+    u, _ = model(x)  # (B, K, T)
+    e = (d + secondary_conv(u, S))[..., ctx:]  # (B, K, T - ctx)
+    dp = (d[..., ctx:] ** 2).sum(dim=(1, 2)).clamp_min(1e-20)
+    return ((e ** 2).sum(dim=(1, 2)) / dp).mean()
+
+
+def error_signal(model: DeepMANC, ps: PathSet, x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """e = d + S * u of the whole signal from the zero state (numpy, float64)."""
+    with torch.no_grad():
+        u, _ = model(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))[None])
+    return d + StreamingFIR(ps.secondary)(u[0].double().numpy())
+
+
+def nr_db(d: np.ndarray, e: np.ndarray, skip: int = 0) -> list[float]:
+    num = np.mean(d[:, skip:].astype(np.float64) ** 2, axis=1)
+    den = np.mean(e[:, skip:].astype(np.float64) ** 2, axis=1)
+    return [round(float(v), 2) for v in 10 * np.log10(num / np.maximum(den, 1e-30))]
+
+
+def train(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig = TrainConfig(),
+          noise_kind: str = DEFAULT_NOISE, progress: bool = True) -> tuple[DeepMANC, dict]:
+    """Train Deep MANC on ``ps`` for reference noise ``noise_kind``."""
+    torch.manual_seed(tc.seed)
+    rng = np.random.default_rng(tc.seed)
+    model = DeepMANC(cfg)
+    S = torch.tensor(ps.secondary, dtype=torch.float32)
+    length = tc.ctx + tc.T
+    x_tr, d_tr = signals(ps, noise_kind, tc.train_seconds, tc.seed)
+    x_va, d_va = signals(ps, noise_kind, tc.val_seconds, tc.seed + 10_000)
+    if x_tr.shape[1] <= length or x_va.shape[1] <= length:
+        raise ValueError(f'training signals ({tc.train_seconds} s, {tc.val_seconds} s) '
+                         f'are shorter than one crop ({length} samples)')
+    vstarts = np.random.default_rng(tc.seed + 20_000).integers(
+        0, x_va.shape[1] - length, tc.val_batch)
+    val = crops(x_va, d_va, vstarts, length)
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
+    with torch.no_grad():
+        v0 = 10 * np.log10(float(loss_fn(model, S, *val, tc.ctx)))
+    best, stale = v0, 0
+    best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
+    curve = [{'epoch': 0, 'train_db': None, 'val_db': round(float(v0), 3), 'lr': tc.lr}]
+    t0 = time.perf_counter()
+    bar = tqdm(range(tc.epochs), desc='Deep MANC training', disable=not progress,
+               unit='epoch')
+    for epoch in bar:
+        model.train()
+        losses = []
+        for _ in range(tc.steps_per_epoch):
+            starts = rng.integers(0, x_tr.shape[1] - length, tc.batch)
+            loss = loss_fn(model, S, *crops(x_tr, d_tr, starts, length), tc.ctx)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            losses.append(float(loss.detach()))
+        model.eval()
+        with torch.no_grad():
+            v = float(loss_fn(model, S, *val, tc.ctx))
+        sched.step(v)
+        train_db, val_db = 10 * np.log10(np.mean(losses)), 10 * np.log10(v)
+        curve.append({'epoch': epoch + 1, 'train_db': round(float(train_db), 3),
+                      'val_db': round(float(val_db), 3), 'lr': opt.param_groups[0]['lr']})
+        bar.set_postfix(loss=f'{train_db:.1f} dB', val=f'{val_db:.1f} dB')
+        if val_db < best - 0.05:
+            best, stale = val_db, 0
+            best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= tc.patience:
+                break
+    bar.close()
+    model.load_state_dict(best_state)
+    model.eval()
+    train_s = time.perf_counter() - t0
+    e_va = error_signal(model, ps, x_va, d_va)
+    info = {'curve': curve, 'best_val_db': round(float(best), 3),
+            'init_val_db': round(float(v0), 3), 'epochs_run': len(curve) - 1,
+            'stopped_early': len(curve) - 1 < tc.epochs, 'train_seconds': round(train_s, 1),
+            'noise': noise_kind, 'train_config': dataclasses.asdict(tc),
+            # NR of the whole validation signal, streamed from the zero state (after 0.5 s)
+            'val_nr_db': nr_db(d_va, e_va, skip=ps.fs // 2),
+            'parameters': n_parameters(model),
+            'macs_per_sample': cfg.macs_per_sample(), 'latency_samples': 0,
+            'receptive_field': cfg.receptive_field}
+    return model, info
+
+
+def n_parameters(model: torch.nn.Module) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+def tensors_of(model: DeepMANC) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+
+
+def save(model: DeepMANC, info: dict, ps: PathSet, out) -> pathlib.Path:
+    meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
+            'paths_sha256': ps.digest(), 'fs': ps.fs, **info}
+    return checkpoint.save(out, tensors_of(model), meta, name=NAME)
+
+
+def cache_key(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig, noise_kind: str) -> str:
+    blob = json.dumps([dataclasses.asdict(cfg), dataclasses.asdict(tc), noise_kind],
+                      sort_keys=True)
+    return (f'{NAME}-{ps.name}-{noise_kind}-{ps.digest()[:12]}-'
+            f'{hashlib.sha256(blob.encode()).hexdigest()[:8]}')
+
+
+def ensure(ps: PathSet, cfg: DeepMANCConfig | None = None, tc: TrainConfig = TrainConfig(),
+           noise_kind: str = DEFAULT_NOISE, root: pathlib.Path | None = None,
+           progress: bool = True) -> pathlib.Path:
+    """The cached model for (ps, cfg, tc, noise); trained deterministically on first use."""
+    cfg = cfg or default_config(ps)
+    root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
+    d = root / cache_key(ps, cfg, tc, noise_kind)
+    if (d / f'{NAME}.safetensors').is_file() and (d / f'{NAME}.json').is_file():
+        return d
+    root.mkdir(parents=True, exist_ok=True)
+    if progress:
+        print(f'anc: training Deep MANC for path set {ps.name!r} on {noise_kind} noise '
+              f'(first use; cached in {d})')
+    model, info = train(ps, cfg, tc, noise_kind, progress=progress)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{NAME}-', dir=root))
+    save(model, info, ps, tmp)
+    try:
+        tmp.rename(d)
+    except OSError:  # another process won the race: keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+    return d

@@ -1,0 +1,175 @@
+"""Fig. 6: EMSE against time for car noise with a time-varying primary path.
+
+One run as in the paper: car-like reference noise, the built-in ``room`` whose primary
+paths switch to those of ``room-moved`` (the primary source moved; secondary paths
+unchanged) at 35 s of a 70-s session (``--quick``: 10 s, switch at 3.5 s, 35 % of the run).
+Every method runs on the same open-loop signals in the offline engine, frame size 1,
+L = 160. Step sizes: the ones tuned by Fig. 5's rule (:data:`FIG5_MU`, the values of
+``make fig5``; or read from a ``fig5_summary.json``). Deep MANC is trained offline on car
+noise for ``room`` and does not adapt. The ``wiener`` bound is recomputed for each path:
+the optimal 160-tap controller for ``room`` before the switch and for ``room-moved`` after
+it (each from the session's reference autocorrelation).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import controllers, engine, metrics, paths, plant
+from ..controllers import ControllerConfig
+from ..jsonio import write_json
+
+METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'deep_manc', 'decnet_lms']
+# Chosen by the Fig. 5 tuning rule on the room (`make fig5`, white noise, 60-s runs).
+FIG5_MU = {'dc_fxlms': 4e-3, 'c_fxlms': 2e-3, 'inverse_fxlms': 2.5e-4,
+           'decnet_lms': 1.25e-4}
+NOISE = 'car'
+L = 160
+STEP_S = 0.01  # EMSE window
+SMOOTH = 25  # windows (0.25 s) of moving average for the plot and the recovery time
+
+
+def step_sizes(fig5_summary: str | pathlib.Path | None = None) -> dict[str, float | None]:
+    mu = dict(FIG5_MU)
+    if fig5_summary is not None:
+        s = json.loads(pathlib.Path(fig5_summary).read_text())
+        mu.update({a: m['mu'] for a, m in s['methods'].items() if m.get('mu')})
+    return mu
+
+
+def session(seconds: float, switch_s: float, seed: int = 0, eta_db: float = -40.0,
+            paths_before: str = 'room', paths_after: str = 'room-moved'):
+    """(path set before, path set after, switch sample, open-loop signals)."""
+    ps = paths.resolve(paths_before)
+    moved, n0 = plant.parse_scenario(f'switch:{paths_after}@{switch_s}', ps.fs)
+    n = int(round(seconds * ps.fs))
+    sig = plant.make_signals(ps, NOISE, n, seed, eta_db, switch=(moved, n0))
+    return ps, moved, n0, sig
+
+
+def _window(t, v, a: float, b: float) -> float:
+    sel = (t >= a) & (t < b)
+    return float(metrics.db(np.mean(v[sel])))
+
+
+def summarize_curve(t, v, switch_s: float, seconds: float, tail_s: float) -> dict:
+    """EMSE before the change (last ``tail_s`` before it), just after (first second),
+    after (last ``tail_s`` of the run: the post-change steady state), and the time after the
+    change until the smoothed EMSE is within 3 dB of that steady state."""
+    post = t >= switch_s
+    tp, vp = t[post] - switch_s, v[post]
+    tail = tail_s / max(seconds - switch_s, 1e-9)
+    return {'emse_before_db': round(_window(t, v, switch_s - tail_s, switch_s), 2),
+            'emse_first_second_after_db': round(_window(t, v, switch_s,
+                                                        switch_s + min(1.0, tail_s)), 2),
+            'emse_after_db': round(_window(t, v, seconds - tail_s, seconds + 1), 2),
+            'recovery_to_3db_s': metrics.convergence_time(tp, vp, tol_db=3.0, smooth=SMOOTH,
+                                                          tail=tail)}
+
+
+def run(out, quick: bool = False, seconds: float | None = None, switch_s: float | None = None,
+        seed: int = 0, methods: list[str] | None = None, model_dir: str | None = None,
+        fig5_summary: str | None = None, progress: bool = True) -> dict:
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds = seconds or (10.0 if quick else 70.0)
+    switch_s = switch_s if switch_s is not None else (0.35 * seconds if quick else 35.0)
+    if not 0 < switch_s < seconds:
+        raise ValueError(f'the switch ({switch_s} s) must fall inside the run ({seconds} s)')
+    tail_s = min(5.0, 0.2 * switch_s, 0.2 * (seconds - switch_s))
+    ps, moved, n0, sig = session(seconds, switch_s, seed)
+    mus = step_sizes(fig5_summary)
+    algs = [a for a in (methods or METHODS) if a in controllers.REGISTRY]
+    curves, info = {}, {}
+    for alg in tqdm(['off'] + algs, desc='fig6: methods', disable=not progress):
+        mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
+        cfg = ControllerConfig(L=L, mu=mu, model_dir=model_dir if alg == 'deep_manc' else None)
+        with np.errstate(all='ignore'):
+            res = engine.run(ps, alg, sig, cfg)
+        t, curves[alg] = metrics.emse_linear(res.e, res.eta, ps.fs, STEP_S)
+        info[alg] = {'mu': res.mu if mu is not None else None,
+                     'macs_per_sample': res.macs_per_sample,
+                     'diverged': bool(not np.all(np.isfinite(res.e)))}
+    # The bound, recomputed for each path: room's optimum before the change, room-moved's
+    # after it (a fixed controller: its EMSE after the change is moved's optimum).
+    w_before = engine.run(ps, 'wiener', sig, ControllerConfig(L=L))
+    w_after = engine.run(moved, 'wiener', sig, ControllerConfig(L=L))
+    _, v1 = metrics.emse_linear(w_before.e, w_before.eta, ps.fs, STEP_S)
+    _, v2 = metrics.emse_linear(w_after.e, w_after.eta, ps.fs, STEP_S)
+    curves['wiener'] = np.where(t < switch_s, v1, v2)
+    info['wiener'] = {'mu': None, 'macs_per_sample': w_before.macs_per_sample,
+                      'diverged': False}
+
+    summary = {'paths_before': ps.name, 'paths_after': moved.name, 'noise': NOISE,
+               'seconds': seconds, 'switch_s': switch_s, 'switch_sample': n0,
+               'seed': seed, 'L': L, 'frame_size': 1, 'eta_db': -40.0,
+               'emse_step_s': STEP_S, 'steady_window_s': tail_s,
+               'step_sizes': 'Fig. 5 tuning rule (make fig5)' + (
+                   f', from {fig5_summary}' if fig5_summary else ''),
+               'methods': {}}
+    for alg, v in curves.items():
+        summary['methods'][alg] = {**info[alg],
+                                   **summarize_curve(t, v, switch_s, seconds, tail_s)}
+    wb = summary['methods']['wiener']
+    for m in summary['methods'].values():
+        m['above_wiener_before_db'] = round(m['emse_before_db'] - wb['emse_before_db'], 2)
+        m['above_wiener_after_db'] = round(m['emse_after_db'] - wb['emse_after_db'], 2)
+    if 'deep_manc' in algs:
+        summary['deep_manc_model'] = _model_info(ps, model_dir)
+    names = list(curves)
+    with open(out / 'fig6.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['time_s'] + names)
+        for i in range(len(t)):
+            w.writerow([f'{t[i]:.3f}'] + [f'{metrics.db(curves[a][i]):.3f}' for a in names])
+    write_json(out / 'fig6_summary.json', summary)
+    _plot(t, curves, summary, out / 'fig6.png')
+    return summary
+
+
+def _model_info(ps, model_dir) -> dict:
+    from ..decnet import checkpoint
+    from ..deep_manc import train
+
+    d = model_dir or train.ensure(ps, progress=False)
+    _, meta = checkpoint.load_raw(d, name='deep_manc')
+    keys = ('noise', 'train_seconds', 'epochs_run', 'best_val_db', 'val_nr_db', 'parameters',
+            'macs_per_sample', 'latency_samples', 'receptive_field')
+    return {'dir': str(d), **{k: meta.get(k) for k in keys}}
+
+
+def _plot(t, curves, summary, png):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    k = np.ones(SMOOTH) / SMOOTH
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for alg, v in curves.items():
+        m = summary['methods'][alg]
+        sm = metrics.db(np.convolve(v, k, mode='same'))
+        if alg == 'wiener':
+            ax.plot(t, sm, color='k', ls='--', lw=1.0, label='Wiener bound (per path)')
+        elif alg == 'off':
+            ax.plot(t, sm, color='0.7', lw=1.0, label='off (no control)')
+        else:
+            label = alg + (f' (mu = {m["mu"]:.3g})' if m['mu'] else ' (fixed, mu = 0)')
+            ax.plot(t, sm, lw=1.2, label=label)
+    ax.axvline(summary['switch_s'], color='r', lw=0.8, ls=':')
+    ax.text(summary['switch_s'], ax.get_ylim()[1], ' primary path changes', color='r',
+            va='top', fontsize=8)
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('EMSE (dB)')
+    ax.set_title(f'Fig. 6: EMSE, car noise, one run, {summary["paths_before"]} -> '
+                 f'{summary["paths_after"]} at {summary["switch_s"]:g} s, L = {summary["L"]} '
+                 f'(0.25-s moving average)', fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
