@@ -12,6 +12,10 @@ The frame kernels are inlined into the fused loops (``inline='always'``): at fra
 the calls with their many array arguments had cost as much as the arithmetic (measured:
 c_fxlms 597x -> 1147x real time in back-to-back runs).
 
+The LMS filters (drive and filtered references) use ``dot_fast``, the one function compiled
+with reassociation, so LLVM vectorizes it (measured: c_fxlms 1154x -> 1381x real time at
+frame 1, back to back). The plant and the FIR decoupler keep the strict ``dot_rev``.
+
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
 """
@@ -52,6 +56,22 @@ def dot_rev(h, buf, end, n):
         a0 += h[np.uint64(j)] * buf[np.uint64(end - j)]
         j += 1
     return (a0 + a1) + (a2 + a3)
+
+
+@numba.njit(fastmath={'reassoc'}, **_JIT)
+def dot_fast(h, buf, end, n):
+    """sum_j h[j] * buf[end - j] for j < n, summed in the order LLVM vectorizes it.
+
+    Reassociation is allowed only inside this function (LLVM keeps fast-math flags per
+    instruction, so the callers stay strict). The LMS filters use it: their results stay
+    deterministic and framing-independent, but differ from ``dot_rev`` in the last bits.
+    """
+    a = 0.0
+    e = np.uint64(end)
+    for j in range(n):
+        uj = np.uint64(j)
+        a += h[uj] * buf[e - uj]
+    return a
 
 
 @numba.njit(inline='always', **_JIT)
@@ -103,6 +123,19 @@ def _fir(h, buf, pos, x, y, off, N, keep):
 
 
 @numba.njit(inline='always', **_JIT)
+def _fir_fast(h, buf, pos, x, y, off, N, keep):
+    O, I, Lh = h.shape
+    ix = push(buf, pos, 0, x, off, N, keep)
+    for n in range(N):
+        end = ix + n
+        for o in range(O):
+            acc = 0.0
+            for i in range(I):
+                acc += dot_fast(h[o, i], buf[i], end, Lh)
+            y[o, off + n] = acc
+
+
+@numba.njit(inline='always', **_JIT)
 def fir_stream(h, buf, pos, x, y, off, N):
     """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
     y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
@@ -114,7 +147,7 @@ def fx_drive(W, xb, pos, x, u, off, N):
     """u[l, n] = sum_r W[l, r] . x_r(n .. n-L+1) with W frozen over the frame
     (frame = x[:, off:off+N], output into u[:, off:off+N]); ``xb`` keeps pos[2] samples
     (max(L, Ls): the filtered references of fx_adapt read the same history)."""
-    _fir(W, xb, pos, x, u, off, N, pos[2])
+    _fir_fast(W, xb, pos, x, u, off, N, pos[2])
 
 
 @numba.njit(inline='always', **_JIT)
@@ -146,7 +179,7 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                     continue
                 for r in range(R):
                     row = (k * K + l) * R + r
-                    v = dot_rev(S_hat[k, l], xb[r], xe, Ls)
+                    v = dot_fast(S_hat[k, l], xb[r], xe, Ls)
                     if normalized:
                         old = fb[row, jf - L]
                         power[k, l, r] += v * v - old * old
