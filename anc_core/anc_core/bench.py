@@ -122,6 +122,26 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:
     return 2 * n ** 3 / best / 1e9
 
 
+def gemm_ceiling_gflops(net, frame: int = 32, repeats: int = 2000) -> float:
+    """The two products of one batched DecNet frame alone (the same shapes and float32
+    BLAS calls as ``DecNetInference.__call__``, no tanh, no LMS, no Python around them):
+    the most the frame-``frame`` forward could reach on this machine's BLAS."""
+    K, D, KH = net.A.shape
+    rng = np.random.default_rng(0)
+    win = rng.standard_normal((K, frame, D)).astype(np.float32)
+    z = np.empty((K, frame, KH), dtype=np.float32)
+    for _ in range(50):
+        np.matmul(win, net.A, out=z)
+        np.matmul(z, net.B)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        np.matmul(win, net.A, out=z)
+        np.matmul(z, net.B)
+    per_frame = (time.perf_counter() - t0) / repeats
+    flops = 2 * K * frame * D * KH + 2 * K * frame * KH * net.B.shape[2]
+    return flops / per_frame / 1e9
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -145,7 +165,9 @@ def bench_decoupled(ps, sig, a, report) -> bool:
     # Training and the peak use torch's threads: measured after the controller timings.
     t_train = _timed(lambda: train.train(ps, train.default_config(ps), progress=False))
     peak = matmul_peak_gflops()
-    macs = engine.make_controller('decnet_lms', ps, cfg).macs_per_sample()
+    ctrl = engine.make_controller('decnet_lms', ps, cfg)
+    macs = ctrl.macs_per_sample()
+    ceiling = gemm_ceiling_gflops(ctrl.decoupler)
     rtf = {(r['what'], r['frame']): r['rtf'] for r in rows}
     rate = {f: macs * 2 * ps.fs * rtf[('decnet_lms', f)] / 1e9 for f in (1, 32)}
     print(f'{"implementation":<30} {"frame":>5} {"x realtime":>11}')
@@ -156,6 +178,9 @@ def bench_decoupled(ps, sig, a, report) -> bool:
           f'{rate[32]:.2f} GFLOP/s at frame 32; float32 2048^2 matmul peak (torch, '
           f'all cores) {peak:.1f} '
           f'GFLOP/s ({100 * rate[32] / peak:.1f} % at frame 32)')
+    print(f'ceiling: the two GEMMs of a 32-sample DecNet frame alone (1 BLAS thread, as in '
+          f'the node) run at {ceiling:.1f} GFLOP/s = {100 * ceiling / peak:.1f} % of the '
+          f'peak; decnet_lms reaches {100 * rate[32] / ceiling:.0f} % of that ceiling')
     ok1 = rtf[('decnet_lms', 1)] >= 10
     ok32 = rtf[('decnet_lms', 32)] >= 25
     okp = rate[32] >= 0.3 * peak
@@ -164,7 +189,7 @@ def bench_decoupled(ps, sig, a, report) -> bool:
           f'({"met" if okp else "NOT met"})')
     report.update({'decoupled_rows': rows, 'decnet_train_s': t_train,
                    'decnet_macs_per_sample': macs, 'decnet_gflops': rate,
-                   'matmul_peak_gflops': peak})
+                   'matmul_peak_gflops': peak, 'frame32_gemm_ceiling_gflops': ceiling})
     return ok1 and ok32
 
 
