@@ -58,8 +58,8 @@ def add_experiment(esub):
     f.add_argument('--model-dir', default=None,
                    help='Deep MANC checkpoint (default: the cached one, trained on car noise)')
     f.add_argument('--fig5-summary', default=None,
-                   help='take the step sizes from this fig5_summary.json (default: the '
-                        'values of make fig5)')
+                   help='take the step sizes from this fig5_summary.json (default: each '
+                        'controller\'s default step)')
     f.set_defaults(func=cmd_fig6)
     return f
 

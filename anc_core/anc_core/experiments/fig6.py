@@ -4,11 +4,15 @@ One run as in the paper: car-like reference noise, the built-in ``room`` whose p
 paths switch to those of ``room-moved`` (the primary source moved; secondary paths
 unchanged) at 35 s of a 70-s session (``--quick``: 10 s, switch at 3.5 s, 35 % of the run).
 Every method runs on the same open-loop signals in the offline engine, frame size 1,
-L = 160. Step sizes: the ones tuned by Fig. 5's rule (:data:`FIG5_MU`, the values of
-``make fig5``; or read from a ``fig5_summary.json``). Deep MANC is trained offline on car
-noise for ``room`` and does not adapt. The ``wiener`` bound is recomputed for each path:
-the optimal 160-tap controller for ``room`` before the switch and for ``room-moved`` after
-it (each from the session's reference autocorrelation).
+L = 160. Step sizes: each controller's default step, which is the step Fig. 5's tuning
+rule picked on white noise for c_fxlms, inverse_fxlms and decnet_lms; for dc_fxlms Fig. 5
+picked 4e-3, which diverges within seconds on car noise (its tones spread the eigenvalues
+of the filtered-reference correlation), so its default 2e-3 (the next step of the same
+grid) is used. ``fig5_summary`` takes the steps of a ``fig5_summary.json`` instead.
+Deep MANC is trained offline on car noise for ``room`` and does not adapt. The ``wiener``
+bound is recomputed for each path: the optimal 160-tap controller for ``room`` before the
+switch and for ``room-moved`` after it (each from the session's reference
+autocorrelation).
 """
 
 from __future__ import annotations
@@ -25,17 +29,15 @@ from ..controllers import ControllerConfig
 from ..jsonio import write_json
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'deep_manc', 'decnet_lms']
-# Chosen by the Fig. 5 tuning rule on the room (`make fig5`, white noise, 60-s runs).
-FIG5_MU = {'dc_fxlms': 4e-3, 'c_fxlms': 2e-3, 'inverse_fxlms': 2.5e-4,
-           'decnet_lms': 1.25e-4}
 NOISE = 'car'
 L = 160
 STEP_S = 0.01  # EMSE window
 SMOOTH = 25  # windows (0.25 s) of moving average for the plot and the recovery time
 
 
-def step_sizes(fig5_summary: str | pathlib.Path | None = None) -> dict[str, float | None]:
-    mu = dict(FIG5_MU)
+def step_sizes(fig5_summary: str | pathlib.Path | None = None) -> dict[str, float]:
+    """The step of every adaptive method: its default, or the one in ``fig5_summary``."""
+    mu = {a: c.default_mu for a, c in controllers.REGISTRY.items() if c.default_mu > 0}
     if fig5_summary is not None:
         s = json.loads(pathlib.Path(fig5_summary).read_text())
         mu.update({a: m['mu'] for a, m in s['methods'].items() if m.get('mu')})
@@ -109,8 +111,8 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
                'seconds': seconds, 'switch_s': switch_s, 'switch_sample': n0,
                'seed': seed, 'L': L, 'frame_size': 1, 'eta_db': -40.0,
                'emse_step_s': STEP_S, 'steady_window_s': tail_s,
-               'step_sizes': 'Fig. 5 tuning rule (make fig5)' + (
-                   f', from {fig5_summary}' if fig5_summary else ''),
+               'step_sizes': (f'from {fig5_summary}' if fig5_summary else
+                              'each controller\'s default (see the module docstring)'),
                'methods': {}}
     for alg, v in curves.items():
         summary['methods'][alg] = {**info[alg],
