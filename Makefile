@@ -8,7 +8,7 @@ PKGS := anc_core anc_bringup anc_sim_node anc_controller_node
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)
 
-.PHONY: demo compare test lint bench fig4 fig5 colcon clean venv
+.PHONY: demo compare test lint bench fig4 fig5 fig6 colcon clean venv
 
 venv: $(STAMP)
 
@@ -44,6 +44,10 @@ fig4: $(STAMP)
 
 fig5: $(STAMP)
 	$(BIN)/anc experiment fig5 --out results/fig5
+
+# Car noise, primary path room -> room-moved at 35 s of 70 s (trains Deep MANC on first use).
+fig6: $(STAMP)
+	$(BIN)/anc experiment fig6 --out results/fig6
 
 colcon: $(STAMP)
 	cd ros_ws && $(BIN)/colcon build --symlink-install

@@ -70,8 +70,8 @@ def summarize_curve(t, v, switch_s: float, seconds: float, tail_s: float) -> dic
             'emse_first_second_after_db': round(_window(t, v, switch_s,
                                                         switch_s + min(1.0, tail_s)), 2),
             'emse_after_db': round(_window(t, v, seconds - tail_s, seconds + 1), 2),
-            'recovery_to_3db_s': metrics.convergence_time(tp, vp, tol_db=3.0, smooth=SMOOTH,
-                                                          tail=tail)}
+            'recovery_to_3db_s': round(metrics.convergence_time(tp, vp, tol_db=3.0,
+                                                                smooth=SMOOTH, tail=tail), 2)}
 
 
 def run(out, quick: bool = False, seconds: float | None = None, switch_s: float | None = None,

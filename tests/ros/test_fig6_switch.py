@@ -1,0 +1,34 @@
+"""Fig. 6's path change in the graph: the simulator switches the primary paths at the
+stated sample (inside a frame), and the closed loop equals the offline engine's."""
+
+import numpy as np
+
+from anc_core import engine, paths, plant
+from anc_core.controllers import ControllerConfig
+
+from .test_graph import run_session
+
+
+def test_graph_switches_primary_paths_at_the_stated_sample(tmp_path):
+    # 1.25 s = sample 2500, inside frame 78 (frames of 32): the switch is per sample
+    z, rep, _ = run_session(tmp_path, {'seconds': 3.0, 'seed': 5, 'noise': 'white',
+                                       'scenario': 'switch:room-moved@1.25'},
+                            {'algorithm': 'c_fxlms'})
+    assert rep['drive_timeouts'] == 0
+    # (white noise: on car noise c_fxlms and dc_fxlms at their default steps diverge with
+    # frames of 32, change or not; the guard then trips and the graph differs by design)
+    room, moved = paths.builtin('room'), paths.builtin('room-moved')
+    n0 = 2500
+    x = z['x']
+    d_room = plant.StreamingFIR(room.primary)(x)
+    d_moved = plant.StreamingFIR(moved.primary)(x)
+    np.testing.assert_array_equal(z['d'][:, :n0], d_room[:, :n0])
+    np.testing.assert_array_equal(z['d'][:, n0:], d_moved[:, n0:])
+    assert np.all(d_room[:, n0] != d_moved[:, n0])
+    # the same session offline (frame 32): same signals, same errors to float32 precision
+    sig = plant.make_signals(room, 'white', x.shape[1], 5, -40.0, switch=(moved, n0))
+    np.testing.assert_array_equal(sig.d, z['d'])
+    res = engine.run(room, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
+    rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
+    assert rel < 1e-5, rel
+    assert min(rep['nr_db']) > 10  # and it controls after the change
