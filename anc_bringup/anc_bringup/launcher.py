@@ -21,6 +21,7 @@ import yaml
 
 SIM = 'anc_sim'
 CTRL = 'anc_controller'
+REC = 'anc_record'
 
 
 def build_params(params_file: str | None, sim: dict, ctrl: dict) -> dict:
@@ -58,10 +59,17 @@ def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
 
 def launch(sim: dict, ctrl: dict, params_file: str | None = None,
            ros_args: list[str] | None = None, record: str | None = None,
-           quiet: bool = False) -> int:
+           quiet: bool = False, record_params: dict | None = None) -> int:
+    """Start the graph; with ``record`` also ``anc_record`` into that bag directory (it
+    starts first, and the simulator waits for its subscriptions, so no frame is lost)."""
     if record:
-        raise ValueError('--record arrives with the recording issue (#5); not available yet')
+        rec = pathlib.Path(record)
+        if rec.exists() and (not rec.is_dir() or any(rec.iterdir())):
+            raise ValueError(f'{rec} exists and is not empty: choose a new bag directory')
+        sim = {**sim, 'min_subscribers': 2}
     doc = build_params(params_file, sim, ctrl)
+    if record:
+        doc[REC] = {'ros__parameters': {'output': str(record), **(record_params or {})}}
     tmp = tempfile.NamedTemporaryFile('w', suffix='.yaml', prefix='anc-params-', delete=False)
     with tmp:
         yaml.safe_dump(doc, tmp)
@@ -75,8 +83,10 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
 
     old = signal.signal(signal.SIGTERM, on_term)
     try:
-        for name, module in ((CTRL, 'anc_controller_node.controller_node'),
-                             (SIM, 'anc_sim_node.sim_node')):
+        nodes = [(CTRL, 'anc_controller_node.controller_node'), (SIM, 'anc_sim_node.sim_node')]
+        if record:
+            nodes.insert(0, (REC, 'anc_bringup.recorder'))
+        for name, module in nodes:
             procs[name] = subprocess.Popen(
                 [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
                  *extra], env=_env(), stdout=out)
@@ -88,6 +98,11 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             if procs[SIM].poll() is not None:
                 code = procs[SIM].returncode
                 break
+            if REC in procs and procs[REC].poll() is not None:
+                print(f'anc launch: {REC} exited with {procs[REC].returncode}; stopping',
+                      file=sys.stderr)
+                code = procs[REC].returncode or 1
+                break
             if procs[CTRL].poll() is not None:
                 print(f'anc launch: {CTRL} exited with {procs[CTRL].returncode}; stopping',
                       file=sys.stderr)
@@ -98,7 +113,9 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         code = 130
     finally:
         signal.signal(signal.SIGTERM, old)
-        for name in (SIM, CTRL):
+        if REC in procs and code == 0:
+            time.sleep(0.5)  # the last frames in flight reach the recorder
+        for name in (SIM, CTRL, REC):
             if name in procs:
                 rc = _stop(procs[name])
                 if code == 0 and rc not in (0, -signal.SIGINT):

@@ -73,6 +73,9 @@ class SimNode(Node):
                                            frange=(0.01, 3600.0))),
             'startup_timeout_s': (120.0, _desc('how long to wait for the controller (and '
                                                'its first drive)', D, frange=(0.1, 3600.0))),
+            'min_subscribers': (1, _desc('lockstep: subscribers each frame topic must have '
+                                         'before the session starts (2 with a recorder)', I,
+                                         irange=(1, 16))),
             'save': ('', _desc('write x, d, e, u, eta (.npz) here at the end; \'\' = no', S)),
         }
         for name, (default, desc) in p.items():
@@ -173,9 +176,13 @@ class SimNode(Node):
     def wait_for_controller(self, ex, timeout: float) -> bool:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end and not self.done.is_set():
-            if (self.count_subscribers(qos.REFERENCE) > 0
+            m = self.cfg['min_subscribers']
+            # The simulator's own drive subscription counts: a recorder makes it 2.
+            if (self.count_subscribers(qos.REFERENCE) >= m
                     and self.count_publishers(qos.DRIVE) > 0
-                    and self.count_subscribers(qos.ERROR) > 0):
+                    and self.count_subscribers(qos.ERROR) >= m
+                    and self.count_subscribers(qos.DISTURBANCE) >= m - 1
+                    and self.count_subscribers(qos.DRIVE) >= m):
                 settle = time.monotonic() + 0.2  # let every endpoint's discovery settle
                 while time.monotonic() < settle:
                     ex.spin_once(timeout_sec=0.02)

@@ -1,0 +1,199 @@
+"""``anc_record``: records ANC sessions to a rosbag2 bag (MCAP), like ``ros2 bag record``.
+
+Subscribes serialized (no decoding) to every topic in ``topics``; the frame topics with
+RELIABLE, KEEP_LAST ``queue_depth``; /anc/config TRANSIENT_LOCAL (so a late start still gets
+it). Each topic's channel is created at its first message, with the offered QoS profiles
+and type hash of its publishers as the graph reports them. Counts what it wrote per topic,
+checks the stamps of the frame topics for gaps (a lost frame), and on SIGINT/SIGTERM
+finalizes the bag and prints one JSON report line. A SIGKILL leaves complete chunks on
+disk (flushed every ``flush_period_s``): ``anc bag repair`` recovers them.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+import time
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from . import bag, qos
+
+TYPES = {qos.REFERENCE: 'sensor_msgs/msg/Image', qos.ERROR: 'sensor_msgs/msg/Image',
+         qos.DRIVE: 'sensor_msgs/msg/Image', qos.DISTURBANCE: 'sensor_msgs/msg/Image',
+         qos.CONFIG: 'std_msgs/msg/String', qos.METRICS: 'std_msgs/msg/Float32MultiArray',
+         qos.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+         qos.CLOCK: 'rosgraph_msgs/msg/Clock'}
+DEFAULT_TOPICS = [qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE, qos.CONFIG,
+                  qos.METRICS, qos.DIAGNOSTICS, qos.CLOCK]
+FRAME_TOPICS = {qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE}
+
+
+def _import_type(type_name: str):
+    pkg, ns, name = type_name.split('/')
+    mod = __import__(f'{pkg}.{ns}', fromlist=[name])
+    return getattr(mod, name)
+
+
+def frame_stamp_ns(data: bytes) -> int:
+    """header.stamp of a serialized (CDR little-endian) std_msgs/Header-first message."""
+    if len(data) < 12 or data[1] != 1:
+        raise ValueError('not a little-endian CDR message with a header')
+    sec, nsec = struct.unpack_from('<iI', data, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+def cdr_string(data: bytes) -> str:
+    """The single string field of a serialized std_msgs/String."""
+    (n,) = struct.unpack_from('<I', data, 4)
+    return data[8:8 + n - 1].decode()
+
+
+class Recorder(Node):
+    def __init__(self):
+        super().__init__('anc_record')
+        d = ParameterDescriptor
+        self.declare_parameter('output', '', d(description='bag directory to create (must '
+                                                            'not exist)'))
+        self.declare_parameter('topics', DEFAULT_TOPICS, d(description='topics to record'))
+        self.declare_parameter('compression', 'zstd', d(description='chunk compression: '
+                                                                     'zstd or none'))
+        self.declare_parameter('chunk_kib', 256, d(description='chunk size in KiB, 16..65536'))
+        self.declare_parameter('queue_depth', 2000, d(description='subscription depth of the '
+                                                                  'frame topics, 50..100000'))
+        self.declare_parameter('flush_period_s', 0.5, d(description='flush interval, s'))
+        g = {n: self.get_parameter(n).value for n in ('output', 'topics', 'compression',
+                                                      'chunk_kib', 'queue_depth',
+                                                      'flush_period_s')}
+        if not g['output']:
+            raise ValueError('parameter output (the bag directory) is required')
+        if not 16 <= int(g['chunk_kib']) <= 65536:
+            raise ValueError(f'chunk_kib must be in 16..65536, got {g["chunk_kib"]}')
+        if not 50 <= int(g['queue_depth']) <= 100_000:
+            raise ValueError(f'queue_depth must be in 50..100000, got {g["queue_depth"]}')
+        if not 0.05 <= float(g['flush_period_s']) <= 60:
+            raise ValueError(f'flush_period_s must be in 0.05..60, got {g["flush_period_s"]}')
+        topics = list(g['topics'])
+        bad = [t for t in topics if not t.startswith('/')]
+        if bad:
+            raise ValueError(f'topics must be absolute names, got {bad}')
+        self.writer = bag.BagWriter(g['output'], compression=g['compression'],
+                                    chunk_size=int(g['chunk_kib']) * 1024)
+        self.depth = int(g['queue_depth'])
+        self.pending = [t for t in topics]
+        self.subs = {}
+        self.last_stamp: dict[str, int] = {}
+        self.step_ns: dict[str, int] = {}
+        self.frame_ns: int | None = None
+        self.gaps: dict[str, list] = {}
+        self.dropped = 0
+        self.subscribe_known()
+        self.create_timer(0.2, self.subscribe_known)
+        self.create_timer(float(g['flush_period_s']), self.writer.flush)
+        self.get_logger().info(f'recording {", ".join(topics)} to {self.writer.path}')
+
+    def qos_for(self, topic: str) -> QoSProfile:
+        if topic == qos.CONFIG:
+            return qos.CONFIG_QOS
+        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                          history=HistoryPolicy.KEEP_LAST, depth=self.depth,
+                          durability=DurabilityPolicy.VOLATILE)
+
+    def subscribe_known(self):
+        if not self.pending:
+            return
+        graph = dict(self.get_topic_names_and_types())
+        for t in list(self.pending):
+            type_name = TYPES.get(t) or (graph.get(t) or [None])[0]
+            if type_name is None:
+                continue
+            cls = _import_type(type_name)
+            self.subs[t] = self.create_subscription(
+                cls, t, lambda data, t=t, ty=type_name: self.on_message(t, ty, data),
+                self.qos_for(t), raw=True)
+            self.pending.remove(t)
+
+    def endpoint_info(self, topic: str) -> tuple[list[dict], str]:
+        infos = self.get_publishers_info_by_topic(topic)
+        profiles = [bag.qos_dict(i.qos_profile) for i in infos]
+        h = str(infos[0].topic_type_hash) if infos else ''
+        return profiles, h
+
+    def on_message(self, topic: str, type_name: str, data: bytes):
+        now = time.time_ns()
+        if topic not in self.writer.topics:
+            profiles, h = self.endpoint_info(topic)
+            self.writer.add_topic(topic, type_name, profiles, h)
+        self.writer.write(topic, data, now)
+        if topic in FRAME_TOPICS:
+            self.check_gap(topic, data)
+        elif topic == qos.CONFIG:
+            try:
+                cfg = json.loads(cdr_string(data))
+                self.frame_ns = int(cfg['N']) * 1_000_000_000 // int(cfg['fs'])
+            except (ValueError, KeyError, struct.error, ZeroDivisionError):
+                pass
+
+    def check_gap(self, topic: str, data: bytes):
+        try:
+            st = frame_stamp_ns(data)
+        except ValueError:
+            return
+        last = self.last_stamp.get(topic)
+        self.last_stamp[topic] = st
+        if last is None:
+            return
+        step = self.frame_ns or self.step_ns.setdefault(topic, st - last)
+        if step > 0 and st - last > step * 1.5:
+            lost = round((st - last) / step) - 1
+            self.dropped += lost
+            g = self.gaps.setdefault(topic, [])
+            if len(g) < 20:
+                g.append({'after_ns': last, 'lost_frames': lost})
+
+    def report(self) -> dict:
+        return {'bag': str(self.writer.path),
+                'topics': {t.name: t.count for t in self.writer.topics.values()},
+                'messages': sum(t.count for t in self.writer.topics.values()),
+                'stamp_gaps': self.gaps, 'lost_frames': self.dropped,
+                'never_seen': sorted(set(self.subs) - set(self.writer.topics))
+                + sorted(self.pending)}
+
+    def finish(self):
+        self.writer.close()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = Recorder()
+        from rclpy.experimental import EventsExecutor
+
+        ex = EventsExecutor()
+        ex.add_node(node)
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, bag.BagError) as exc:
+        print(f'anc_record: {exc}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.finish()
+            print(json.dumps({'anc_record': node.report()}), flush=True)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
