@@ -59,6 +59,10 @@ class TrainConfig:
             raise ValueError('train_seconds and val_seconds must be > 0')
 
 
+# A few seconds of training for the smoke runs of the experiments (``--quick``).
+QUICK = TrainConfig(epochs=4, train_seconds=10.0, val_seconds=2.0)
+
+
 def default_config(ps: PathSet, **overrides) -> DeepMANCConfig:
     u_scale = float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
     kw = dict(K=ps.K, R=ps.R, fs=ps.fs, u_scale=u_scale)

@@ -77,13 +77,20 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
     for alg in tqdm(adaptive, desc='fig5: tuning mu', disable=not progress):
         tuning[alg] = tune_mu(ps, alg, n, base, off_db)
 
+    extra_cfg = {}
+    if 'deep_manc' in algs:  # the paper trains Deep MANC on the noise type: white here
+        from ..deep_manc import train as deep_manc_train
+        tc = deep_manc_train.QUICK if quick else deep_manc_train.TrainConfig()
+        extra_cfg['deep_manc'] = {'model_dir': str(deep_manc_train.ensure(
+            ps, tc=tc, noise_kind='white', progress=progress))}
     curves = {a: [] for a in algs + ['wiener']}
     extra = {}
     for r in tqdm(range(runs), desc='fig5: Monte Carlo runs', disable=not progress):
         sig = plant.make_signals(ps, 'white', n, seed=r)
         for alg in algs + ['wiener']:
             mu = tuning[alg]['mu'] if alg in tuning else None
-            t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mu))
+            t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mu,
+                                                             **extra_cfg.get(alg, {})))
             curves[alg].append(v)
             extra.setdefault(alg, {'macs_per_sample': res.macs_per_sample})
     mean = {a: np.mean(np.array(v), axis=0) for a, v in curves.items()}

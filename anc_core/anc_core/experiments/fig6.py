@@ -2,7 +2,8 @@
 
 One run as in the paper: car-like reference noise, the built-in ``room`` whose primary
 paths switch to those of ``room-moved`` (the primary source moved; secondary paths
-unchanged) at 35 s of a 70-s session (``--quick``: 10 s, switch at 3.5 s, 35 % of the run).
+unchanged) at 35 s of a 70-s session (``--quick``: 10 s, switch at 3.5 s, 35 % of the run,
+and a Deep MANC trained for a few seconds only).
 Every method runs on the same open-loop signals in the offline engine, frame size 1,
 L = 160. Step sizes: each controller's default step, which is the step Fig. 5's tuning
 rule picked on white noise for c_fxlms, inverse_fxlms and decnet_lms; for dc_fxlms Fig. 5
@@ -86,6 +87,9 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
     tail_s = min(5.0, 0.2 * switch_s, 0.2 * (seconds - switch_s))
     ps, moved, n0, sig = session(seconds, switch_s, seed)
     mus = step_sizes(fig5_summary)
+    if quick and model_dir is None and 'deep_manc' in (methods or METHODS):
+        from ..deep_manc import train  # a smoke run: a few seconds of training
+        model_dir = str(train.ensure(ps, tc=train.QUICK, progress=progress))
     algs = [a for a in (methods or METHODS) if a in controllers.REGISTRY]
     curves, info = {}, {}
     for alg in tqdm(['off'] + algs, desc='fig6: methods', disable=not progress):
