@@ -17,7 +17,9 @@ setup(
     zip_safe=False,
     maintainer='DecNet-LMS ANC team',
     maintainer_email='anc@example.org',
-    description='ANC graph bringup: codec, QoS, launcher, parameter tool, launch file.',
+    description='ANC graph bringup: codec, QoS, launcher, parameter tool, recorder, replay, '
+                'bags.',
     license='Apache-2.0',
-    entry_points={'console_scripts': []},
+    entry_points={'console_scripts': ['anc_record = anc_bringup.recorder:main',
+                                      'anc_replay = anc_bringup.replay:main']},
 )

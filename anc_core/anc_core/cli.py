@@ -9,6 +9,11 @@
     anc experiment fig4 --out DIR [--quick]
     anc experiment fig5 --out DIR [--runs N] [--quick]
     anc experiment fig6 --out DIR [--quick]
+    anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph
+    anc bag info BAG | anc bag repair BAG
+    anc replay BAG [--rate R] [--topics T ...] [--loop]
+    anc rerun BAG --algorithm NAME --out BAG2
+    anc analyze BAG --out DIR [--wav]
 """
 
 from __future__ import annotations
@@ -141,6 +146,27 @@ def build_parser() -> argparse.ArgumentParser:
     ps_.add_argument('node')
     ps_.add_argument('name')
     ps_.add_argument('value')
+
+    bg = sub.add_parser('bag', help='inspect or repair a recorded bag')
+    bsub = bg.add_subparsers(dest='bag_cmd', required=True)
+    bsub.add_parser('info', help='topics, types, counts, duration').add_argument('bag')
+    bsub.add_parser('repair', help='recover the complete chunks of an interrupted '
+                    'recording').add_argument('bag')
+    rp = sub.add_parser('replay', help='republish a bag with its /clock (node anc_replay)')
+    rp.add_argument('bag')
+    rp.add_argument('--rate', type=float, default=1.0, help='speed factor; 0 = unpaced')
+    rp.add_argument('--topics', nargs='+', default=None)
+    rp.add_argument('--loop', action='store_true')
+    rr = sub.add_parser('rerun', help='re-simulate a recorded session with another '
+                        'controller, on the identical noise, into a new bag')
+    rr.add_argument('bag')
+    rr.add_argument('--algorithm', required=True)
+    rr.add_argument('--out', default=None, help='new bag (default BAG-ALGORITHM)')
+    _add_controller_args(rr)  # --frame-size is ignored: the recorded N is used
+    an = sub.add_parser('analyze', help='NR, EMSE, switches and spectra of a recorded bag')
+    an.add_argument('bag')
+    an.add_argument('--out', required=True)
+    an.add_argument('--wav', action='store_true', help='also write d and e per mic as WAV')
 
     e = sub.add_parser('experiment', help='reproduce a figure of the paper')
     esub = e.add_subparsers(dest='exp', required=True)
@@ -307,6 +333,9 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_launch(a, ros_args)
         if a.cmd == 'param':
             return cmd_param(a)
+        if a.cmd in ('bag', 'replay', 'rerun', 'analyze'):
+            from anc_bringup import bagcli  # ROS side, imported only for these commands
+            return bagcli.run(a, ros_args)
         if hasattr(a, 'func'):  # commands wired by their own modules (deep_manc.cli)
             return a.func(a)
         if a.cmd == 'paths' and a.paths_cmd == 'build':

@@ -1,0 +1,73 @@
+"""The bag commands of ``anc``: ``bag info``, ``bag repair``, ``replay``, ``rerun``, ``analyze``
+(parsed by anc_core.cli, run here because they need the ROS message types)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import yaml
+
+from . import bag
+
+
+def _replay(a, ros_args) -> int:
+    params = {'bag': a.bag, 'rate': float(a.rate), 'loop': bool(a.loop)}
+    if a.topics:
+        params['topics'] = list(a.topics)
+    with tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False) as f:
+        yaml.safe_dump({'anc_replay': {'ros__parameters': params}}, f)
+    env = dict(os.environ)
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    try:
+        return subprocess.call([sys.executable, '-m', 'anc_bringup.replay', '--ros-args',
+                                '--params-file', f.name, *ros_args], env=env)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        os.unlink(f.name)
+
+
+def _analyze(a) -> int:
+    from anc_core import analysis, paths
+
+    from . import session
+
+    s = session.load(a.bag)
+    ps = paths.resolve(s.config['paths'], fs=s.fs)
+    dropped = {t: v for t, v in s.missing.items() if v}
+    summ = analysis.analyze(ps, s.fs, s.d, s.e, s.u, a.out, s.algorithms, s.guard_trips,
+                            {t: len(v) for t, v in dropped.items()}, wav=a.wav,
+                            title=f'{a.bag}',
+                            extra={'bag': a.bag, 'config': s.config, 'frames': s.frames})
+    print(f'NR overall per mic {summ["nr_db_overall"]} dB, final {summ["nr_db_final"]} dB; '
+          f'steady EMSE {summ["emse_steady_db"]} dB; switches '
+          f'{[(x["t_s"], x["algorithm"]) for x in summ["algorithm_switches"]]}; '
+          f'guard trips {summ["guard_trips"]}; dropped frames {summ["dropped_frames"] or 0}'
+          f' -> {a.out}')
+    return 0
+
+
+def run(a, ros_args) -> int:
+    try:
+        if a.cmd == 'bag' and a.bag_cmd == 'info':
+            print(bag.info_text(a.bag))
+        elif a.cmd == 'bag' and a.bag_cmd == 'repair':
+            print(json.dumps(bag.repair(a.bag), indent=1))
+        elif a.cmd == 'replay':
+            return _replay(a, ros_args)
+        elif a.cmd == 'rerun':
+            from anc_core.cli import _config
+
+            from . import rerun
+            out = a.out or f'{str(a.bag).rstrip("/")}-{a.algorithm}'
+            print(json.dumps(rerun.rerun(a.bag, a.algorithm, out, _config(a))))
+        elif a.cmd == 'analyze':
+            return _analyze(a)
+        return 0
+    except bag.BagError as exc:
+        print(f'anc: error: {exc}', file=sys.stderr)
+        return 2

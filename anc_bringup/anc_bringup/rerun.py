@@ -1,0 +1,80 @@
+"""``anc rerun``: the recorded session again, with another controller, on identical noise.
+
+The recorded reference x and disturbance d are used as they are (a scenario's path switch
+is in d already); the background noise is recovered as eta = e - d - S * u from the
+recorded error and drives (exact up to the wire's float32 in lockstep; in realtime mode a
+missed drive was played as silence, so eta is approximate there, and a warning says so).
+The session is re-simulated by the offline engine, which runs the same controller code as
+the graph with the same frame size and gives the same numbers, and written as a new bag
+with the original's topics, stamps and QoS.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.serialization import serialize_message
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+
+from . import bag, codec, qos, session
+
+
+def rerun(src, algorithm: str, out, cfg=None) -> dict:
+    from anc_core import engine, paths, plant
+    from anc_core.controllers import ControllerConfig
+
+    s = session.load(src)
+    c = s.config
+    ps = paths.resolve(c['paths'], fs=s.fs)
+    if ps.digest() != c.get('paths_sha256', ps.digest()):
+        raise bag.BagError(f'path set {c["paths"]!r} here differs from the recorded one '
+                           f'(hash {c["paths_sha256"][:12]}); cannot re-simulate')
+    if any(s.missing[t] for t in s.missing):
+        raise bag.BagError(f'{src}: frames missing in the bag ({ {t: len(v) for t, v in s.missing.items() if v} }); cannot re-simulate')  # noqa: E501
+    if c.get('mode') == 'realtime':
+        print('anc rerun: realtime session: eta recovered from e - d - S*u is approximate '
+              'where drives were late or missed', file=sys.stderr)
+    eta = s.e - s.d - plant.StreamingFIR(ps.secondary)(s.u)
+    res = engine.run(ps, algorithm, plant.Signals(s.x, s.d, eta), cfg or ControllerConfig(),
+                     frame_size=s.N)
+    out = pathlib.Path(out)
+    with bag.BagReader(src) as r:
+        topics = dict(r.topics)
+        t0 = r.start
+    w = bag.BagWriter(out)
+    new_cfg = {**c, 'rerun_of': str(src), 'algorithm': algorithm}
+    for name, type_name in ((qos.CONFIG, 'std_msgs/msg/String'),
+                            (qos.CLOCK, 'rosgraph_msgs/msg/Clock'),
+                            (qos.DIAGNOSTICS, 'diagnostic_msgs/msg/DiagnosticArray'),
+                            (qos.REFERENCE, 'sensor_msgs/msg/Image'),
+                            (qos.DRIVE, 'sensor_msgs/msg/Image'),
+                            (qos.DISTURBANCE, 'sensor_msgs/msg/Image'),
+                            (qos.ERROR, 'sensor_msgs/msg/Image')):
+        old = topics.get(name)
+        w.add_topic(name, type_name, old.qos if old else [], old.type_hash if old else '')
+    w.write(qos.CONFIG, serialize_message(String(data=json.dumps(new_cfg))), t0)
+    st = DiagnosticStatus(name='anc_controller', hardware_id='anc', message='rerun')
+    st.values = [KeyValue(key='algorithm', value=algorithm),
+                 KeyValue(key='mu', value=f'{res.mu:g}'), KeyValue(key='guard_trips', value='0')]
+    w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[st])), t0)
+    N, fs = s.N, s.fs
+    nb = s.x.shape[1] // N
+    for b in range(nb):
+        sl = slice(b * N, (b + 1) * N)
+        ts = t0 + (b * N * 1_000_000_000) // fs
+        w.write(qos.CLOCK, serialize_message(Clock(clock=codec.stamp_of(b * N, fs))), ts)
+        for topic, a, fid in ((qos.REFERENCE, res.x, 'reference'), (qos.DRIVE, res.u, 'drive'),
+                              (qos.DISTURBANCE, res.d, 'disturbance'),
+                              (qos.ERROR, res.e, 'error')):
+            w.write(topic, serialize_message(codec.to_msg(a[:, sl], b * N, fs, fid)), ts)
+    w.close()
+    from anc_core import metrics
+    return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
+            'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
+            'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],
+            'eta_rms': float(np.sqrt(np.mean(eta ** 2)))}

@@ -1,0 +1,93 @@
+"""A recorded session as arrays: the frames of a bag, decoded and placed by their stamps."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from . import bag, codec, qos
+
+_SWAP = re.compile(r'frame (\d+) \(sample (\d+)\): (\S+) -> (\S+) mu (\S+)')
+
+
+@dataclasses.dataclass
+class Session:
+    config: dict
+    fs: int
+    N: int
+    x: np.ndarray  # (R, n) reference
+    d: np.ndarray  # (K, n) disturbance (no control)
+    e: np.ndarray  # (K, n) error microphones
+    u: np.ndarray  # (K, n) drives as the controller published them
+    frames: dict  # topic -> number of frames read
+    missing: dict  # topic -> frame indices absent from the bag
+    algorithms: list  # [(sample, algorithm, mu)] from the controller's diagnostics
+    guard_trips: int
+    source: str
+
+
+def _image_frames(reader: bag.BagReader, topic: str, rows: int, N: int, fs: int):
+    out = {}
+    for m in reader.messages([topic]):
+        msg = deserialize_message(m.data, Image)
+        try:
+            a = codec.from_msg(msg, rows, N, topic)
+        except codec.CodecError as exc:
+            raise bag.BagError(f'{reader.file}: malformed frame on {topic}: {exc}') from None
+        idx = codec.sample_index(msg.header.stamp, fs)
+        out[idx // N] = a
+    return out
+
+
+def load(path) -> Session:
+    """Read a bag recorded from the ANC graph (needs /anc/config and the frame topics)."""
+    with bag.BagReader(path) as r:
+        cfgs = [json.loads(deserialize_message(m.data, String).data)
+                for m in r.messages([qos.CONFIG])]
+        if not cfgs:
+            raise bag.BagError(f'{r.file}: no /anc/config message: not an ANC session bag')
+        cfg = cfgs[-1]
+        fs, N, K, R = int(cfg['fs']), int(cfg['N']), int(cfg['K']), int(cfg['R'])
+        rows = {qos.REFERENCE: R, qos.DISTURBANCE: K, qos.ERROR: K, qos.DRIVE: K}
+        frames = {t: _image_frames(r, t, n, N, fs) if t in r.topics else {}
+                  for t, n in rows.items()}
+        if not frames[qos.REFERENCE]:
+            raise bag.BagError(f'{r.file}: no /anc/reference frames')
+        nb = max(max(f) for f in frames.values() if f) + 1
+        missing = {t: sorted(set(range(nb)) - set(f)) for t, f in frames.items()}
+        arrays = {}
+        for t, n in rows.items():
+            a = np.zeros((n, nb * N))
+            for b, fr in frames[t].items():
+                a[:, b * N:(b + 1) * N] = fr
+            arrays[t] = a
+        algorithms, trips = [], 0
+        for m in r.messages([qos.DIAGNOSTICS]) if qos.DIAGNOSTICS in r.topics else []:
+            for st in deserialize_message(m.data, DiagnosticArray).status:
+                if st.name != 'anc_controller':
+                    continue
+                kv = {v.key: v.value for v in st.values}
+                trips = max(trips, int(kv.get('guard_trips', 0) or 0))
+                sw = _SWAP.match(kv.get('last_swap', ''))
+                if sw and not algorithms and sw.group(3) != '-':
+                    algorithms.append((0, sw.group(3), None))
+                if sw:
+                    entry = (int(sw.group(2)), sw.group(4), float(sw.group(5)))
+                elif not algorithms and kv.get('algorithm'):
+                    entry = (0, kv['algorithm'], float(kv['mu']) if kv.get('mu') else None)
+                else:
+                    continue
+                if entry not in algorithms:
+                    algorithms.append(entry)
+    algorithms.sort(key=lambda t: t[0])
+    return Session(config=cfg, fs=fs, N=N, x=arrays[qos.REFERENCE],
+                   d=arrays[qos.DISTURBANCE], e=arrays[qos.ERROR], u=arrays[qos.DRIVE],
+                   frames={t: len(f) for t, f in frames.items()}, missing=missing,
+                   algorithms=algorithms, guard_trips=trips, source=str(path))
