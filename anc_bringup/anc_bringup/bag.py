@@ -323,7 +323,7 @@ class BagReader:
             for schema, channel, msg in self.reader.iter_messages(topics=topics):
                 yield BagMessage(channel.topic, schema.name if schema else '', msg.log_time,
                                  msg.publish_time, msg.data)
-        except (McapError, EOFError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001  (zstd, struct, mcap: all mean corrupt data)
             raise BagError(f'{self.file}: corrupt data ({type(exc).__name__}: {exc})') from None
 
     def definitions(self) -> dict[str, str]:
