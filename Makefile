@@ -24,7 +24,10 @@ $(STAMP): requirements.txt $(foreach p,$(PKGS),$(p)/setup.py $(p)/package.xml)
 # The ROS 2 graph in lockstep on the built-in room, 60 s of simulated time, DecNet-LMS
 # (its model is trained on first use and cached); prints NR per mic.
 demo: $(STAMP)
-	$(BIN)/anc launch --algorithm decnet_lms --seconds 60 --mode lockstep
+	rm -rf bags/demo
+	$(BIN)/anc launch --algorithm decnet_lms --seconds 60 --mode lockstep --record bags/demo
+	$(BIN)/anc bag info bags/demo
+	$(BIN)/anc analyze bags/demo --out results/demo
 
 # The offline comparison of every controller (the former demo).
 compare: $(STAMP)

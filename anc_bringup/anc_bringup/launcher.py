@@ -69,7 +69,9 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         sim = {**sim, 'min_subscribers': 2}
     doc = build_params(params_file, sim, ctrl)
     if record:
-        doc[REC] = {'ros__parameters': {'output': str(record), **(record_params or {})}}
+        doc[REC] = {'ros__parameters': {'output': str(record),
+                                        'wait_for': ['/anc/drive', '/anc/metrics'],
+                                        **(record_params or {})}}
     tmp = tempfile.NamedTemporaryFile('w', suffix='.yaml', prefix='anc-params-', delete=False)
     with tmp:
         yaml.safe_dump(doc, tmp)

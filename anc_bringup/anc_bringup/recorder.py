@@ -67,9 +67,13 @@ class Recorder(Node):
         self.declare_parameter('queue_depth', 2000, d(description='subscription depth of the '
                                                                   'frame topics, 50..100000'))
         self.declare_parameter('flush_period_s', 0.5, d(description='flush interval, s'))
+        self.declare_parameter('wait_for', [''], d(
+            description='topics whose publishers must be matched before the other topics '
+                        'are subscribed (a lockstep simulator waits for the recorder\'s '
+                        'subscriptions, so nothing of the controller is missed)'))
         g = {n: self.get_parameter(n).value for n in ('output', 'topics', 'compression',
                                                       'chunk_kib', 'queue_depth',
-                                                      'flush_period_s')}
+                                                      'flush_period_s', 'wait_for')}
         if not g['output']:
             raise ValueError('parameter output (the bag directory) is required')
         if not 16 <= int(g['chunk_kib']) <= 65536:
@@ -85,9 +89,14 @@ class Recorder(Node):
         self.writer = bag.BagWriter(g['output'], compression=g['compression'],
                                     chunk_size=int(g['chunk_kib']) * 1024)
         self.depth = int(g['queue_depth'])
+        self.first = [t for t in g['wait_for'] if t]
+        missing = sorted(set(self.first) - set(topics))
+        if missing:
+            raise ValueError(f'wait_for topics {missing} are not in topics')
         self.pending = [t for t in topics]
         self.subs = {}
         self.last_stamp: dict[str, int] = {}
+        self.first_stamp: dict[str, int] = {}
         self.step_ns: dict[str, int] = {}
         self.frame_ns: int | None = None
         self.gaps: dict[str, list] = {}
@@ -108,7 +117,12 @@ class Recorder(Node):
         if not self.pending:
             return
         graph = dict(self.get_topic_names_and_types())
+        if self.first and all(t in self.subs for t in self.first):
+            if all(self.subs[t].get_publisher_count() > 0 for t in self.first):
+                self.first = []  # matched: now the rest
         for t in list(self.pending):
+            if self.first and t not in self.first:
+                continue
             type_name = TYPES.get(t) or (graph.get(t) or [None])[0]
             if type_name is None:
                 continue
@@ -147,6 +161,7 @@ class Recorder(Node):
         last = self.last_stamp.get(topic)
         self.last_stamp[topic] = st
         if last is None:
+            self.first_stamp[topic] = st
             return
         step = self.frame_ns or self.step_ns.setdefault(topic, st - last)
         if step > 0 and st - last > step * 1.5:
@@ -161,6 +176,7 @@ class Recorder(Node):
                 'topics': {t.name: t.count for t in self.writer.topics.values()},
                 'messages': sum(t.count for t in self.writer.topics.values()),
                 'stamp_gaps': self.gaps, 'lost_frames': self.dropped,
+                'first_stamp_s': {t: v / 1e9 for t, v in self.first_stamp.items()},
                 'never_seen': sorted(set(self.subs) - set(self.writer.topics))
                 + sorted(self.pending)}
 

@@ -203,7 +203,7 @@ def _recorder(out, extra=None):
 @pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGKILL])
 def test_killing_the_recorder_mid_session(tmp_path, sig):
     out = tmp_path / 'killed'
-    rec = _recorder(out)
+    rec = _recorder(out, {'wait_for': [qos.DRIVE]})
     try:
         with graph.graph({'seconds': 120.0, 'mode': 'lockstep', 'min_subscribers': 2},
                          {'algorithm': 'c_fxlms'}) as (ctrl, sim):
