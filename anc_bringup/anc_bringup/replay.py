@@ -66,6 +66,7 @@ class Replay(Node):
             self.pubs[t] = self.create_publisher(_import_type(info.type), t, _qos(info.qos))
         self.counts = dict.fromkeys(self.topics, 0)
         self.loops = 0
+        self.play_s = 0.0
 
     def wait(self):
         n = int(self.g['wait_for_subscribers'])
@@ -81,6 +82,7 @@ class Replay(Node):
 
     def play(self):
         rate = float(self.g['rate'])
+        t_start = time.monotonic()
         while rclpy.ok():
             t_wall0 = time.monotonic()
             t_bag0 = None
@@ -95,6 +97,7 @@ class Replay(Node):
                 self.pubs[m.topic].publish(m.data)
                 self.counts[m.topic] += 1
             self.loops += 1
+            self.play_s = time.monotonic() - t_start
             if not self.g['loop']:
                 return
 
@@ -115,7 +118,8 @@ def main(args=None):
         code = 2
     finally:
         if node is not None:
-            print(json.dumps({'anc_replay': {'published': node.counts, 'loops': node.loops}}),
+            print(json.dumps({'anc_replay': {'published': node.counts, 'loops': node.loops,
+                                             'play_s': round(node.play_s, 4)}}),
                   flush=True)
             node.reader.close()
             node.destroy_node()

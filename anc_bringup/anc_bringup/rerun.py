@@ -62,8 +62,19 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
     st.values = [KeyValue(key='algorithm', value=algorithm),
                  KeyValue(key='mu', value=f'{res.mu:g}'), KeyValue(key='guard_trips', value='0')]
     w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[st])), t0)
-    N, fs = s.N, s.fs
-    nb = s.x.shape[1] // N
+    nb = write_frames(w, res, s.N, s.fs, t0)
+    w.close()
+    from anc_core import metrics
+    return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
+            'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
+            'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],
+            'eta_rms': float(np.sqrt(np.mean(eta ** 2)))}
+
+
+def write_frames(w: bag.BagWriter, res, N: int, fs: int, t0: int) -> int:
+    """/clock and the four frame topics of an engine run, frame by frame, logged at the
+    session's own pace (t0 + stamp): a bag as a realtime recording would be."""
+    nb = res.x.shape[1] // N
     for b in range(nb):
         sl = slice(b * N, (b + 1) * N)
         ts = t0 + (b * N * 1_000_000_000) // fs
@@ -72,9 +83,4 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
                               (qos.DISTURBANCE, res.d, 'disturbance'),
                               (qos.ERROR, res.e, 'error')):
             w.write(topic, serialize_message(codec.to_msg(a[:, sl], b * N, fs, fid)), ts)
-    w.close()
-    from anc_core import metrics
-    return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
-            'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
-            'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],
-            'eta_rms': float(np.sqrt(np.mean(eta ** 2)))}
+    return nb

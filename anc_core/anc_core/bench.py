@@ -48,7 +48,14 @@ def main(argv=None) -> int:
     ap.add_argument('--out', default='results/bench.json')
     ap.add_argument('--no-graph', action='store_true', help='skip the ROS graph part')
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
+    ap.add_argument('--bag-only', action='store_true', help='only the recorder benchmark')
     a = ap.parse_args(argv)
+    if a.bag_only:
+        from anc_bringup import bench_bag
+        report = {}
+        ok = bench_bag.run(report)
+        write_json(pathlib.Path(a.out), report)
+        return 0 if ok else 1
 
     ps = paths.builtin('room')
     n = int(a.seconds * ps.fs)
@@ -101,6 +108,8 @@ def main(argv=None) -> int:
     if not a.no_graph:
         from anc_bringup import bench_graph
         ok_graph = bench_graph.run(report, realtime_seconds=a.realtime_seconds)
+        from anc_bringup import bench_bag
+        ok_graph &= bench_bag.run(report)
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, report)
