@@ -128,9 +128,10 @@ class ControllerNode(Node):
                                       f'{", ".join(controllers.available())}')
             controller_config(new)
             if new['model_dir']:
-                if not (pathlib.Path(new['model_dir']) / 'decnet.safetensors').is_file():
+                net = 'deep_manc' if new['algorithm'] == 'deep_manc' else 'decnet'
+                if not (pathlib.Path(new['model_dir']) / f'{net}.safetensors').is_file():
                     raise ControllerError(f'model_dir {new["model_dir"]!r} holds no '
-                                          f'decnet.safetensors')
+                                          f'{net}.safetensors')
             if self.session is not None and any(
                     p.name in TUNABLE and p.name not in ('output_limit', 'guard_db')
                     for p in params):

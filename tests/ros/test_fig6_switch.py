@@ -32,3 +32,24 @@ def test_graph_switches_primary_paths_at_the_stated_sample(tmp_path):
     rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
     assert rel < 1e-5, rel
     assert min(rep['nr_db']) > 10  # and it controls after the change
+
+
+def test_deep_manc_in_the_graph_equals_the_offline_engine_across_the_switch(tmp_path):
+    from anc_core.deep_manc import train
+
+    room, moved = paths.builtin('room'), paths.builtin('room-moved')
+    cfg = train.default_config(room, C=8, dilations=(1, 2, 4, 8), H=8, lstm_layers=1)
+    tc = train.TrainConfig(epochs=3, steps_per_epoch=5, batch=8, T=256, ctx=64,
+                           train_seconds=10.0, val_seconds=2.0)
+    model, info = train.train(room, cfg, tc, progress=False)
+    model_dir = train.save(model, info, room, tmp_path / 'model')
+    z, rep, ctrl = run_session(tmp_path, {'seconds': 2.0, 'seed': 6, 'noise': 'car',
+                                          'scenario': 'switch:room-moved@1.0'},
+                               {'algorithm': 'deep_manc', 'model_dir': str(model_dir)})
+    assert rep['drive_timeouts'] == 0 and ctrl[-1]['anc_controller']['guard_trips'] == 0
+    sig = plant.make_signals(room, 'car', z['x'].shape[1], 6, -40.0, switch=(moved, 2000))
+    np.testing.assert_array_equal(sig.d, z['d'])
+    res = engine.run(room, 'deep_manc', sig, ControllerConfig(model_dir=str(model_dir)),
+                     frame_size=32)
+    rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
+    assert rel < 1e-4, rel  # float32 wire and float32 network
