@@ -4,17 +4,21 @@ Every kernel works on explicit state: a history buffer ``buf`` (C, HB) holding p
 samples in time order and a write position ``pos[i]``. A frame is appended, outputs are
 computed from contiguous windows, and when the buffer is full the last ``keep`` samples
 are moved to the front. The arithmetic for one output sample is always the same sequence
-of floating-point operations (``dot_rev`` below), whatever the framing, so frame-by-frame
-processing equals whole-signal processing bit for bit, and the fused closed loop of
-:mod:`anc_core.engine` equals the frame-wise ``drive``/``adapt`` calls bit for bit.
+of floating-point operations (``dot_rev_at`` / ``dot_fast_at`` below), whatever the
+framing, so frame-by-frame processing equals whole-signal processing bit for bit, and the
+fused closed loop of :mod:`anc_core.engine` equals the frame-wise ``drive``/``adapt`` calls
+bit for bit.
 
 The frame kernels are inlined into the fused loops (``inline='always'``): at frame size 1
 the calls with their many array arguments had cost as much as the arithmetic (measured:
 c_fxlms 597x -> 1147x real time in back-to-back runs).
 
-The LMS filters (drive and filtered references) use ``dot_fast``, the one function compiled
-with reassociation, so LLVM vectorizes it (measured: c_fxlms 1154x -> 1381x real time at
-frame 1, back to back). The plant and the FIR decoupler keep the strict ``dot_rev``.
+The LMS filters (drive and filtered references) use ``dot_fast_at``, the one function
+compiled with reassociation, so LLVM vectorizes it (measured: c_fxlms 1154x -> 1381x real time at
+frame 1, back to back). The plant and the FIR decoupler keep the strict ``dot_rev_at``.
+The ``*_at`` variants index the 3-D/2-D arrays directly instead of taking row views: at
+frame size 1 the views' reference counting cost more than the arithmetic (measured: the
+plant 70 -> 56 ns per sample; c_fxlms 375 -> 328 ns per sample).
 
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
@@ -34,53 +38,69 @@ _U3 = np.uint64(3)
 
 
 @numba.njit(inline='always', **_JIT)
-def dot_rev(h, buf, end, n):
-    """sum_j h[j] * buf[end - j] for j < n, with four fixed partial sums (deterministic order).
-
-    Indices are unsigned so that numba emits no negative-index wraparound (2x faster).
-    """
+def dot_rev_at(h, o, i, buf, c, end, n):
+    """sum_j h[o, i, j] * buf[c, end - j] for j < n, with four fixed partial sums (a
+    deterministic order). Indices are unsigned so that numba emits no negative-index
+    wraparound (2x faster)."""
     a0 = 0.0
     a1 = 0.0
     a2 = 0.0
     a3 = 0.0
+    uo = np.uint64(o)
+    ui = np.uint64(i)
+    uc = np.uint64(c)
     j = 0
     while j + 4 <= n:
         e = np.uint64(end - j)
         jj = np.uint64(j)
-        a0 += h[jj] * buf[e]
-        a1 += h[jj + _U1] * buf[e - _U1]
-        a2 += h[jj + _U2] * buf[e - _U2]
-        a3 += h[jj + _U3] * buf[e - _U3]
+        a0 += h[uo, ui, jj] * buf[uc, e]
+        a1 += h[uo, ui, jj + _U1] * buf[uc, e - _U1]
+        a2 += h[uo, ui, jj + _U2] * buf[uc, e - _U2]
+        a3 += h[uo, ui, jj + _U3] * buf[uc, e - _U3]
         j += 4
     while j < n:
-        a0 += h[np.uint64(j)] * buf[np.uint64(end - j)]
+        a0 += h[uo, ui, np.uint64(j)] * buf[uc, np.uint64(end - j)]
         j += 1
     return (a0 + a1) + (a2 + a3)
 
 
 @numba.njit(fastmath={'reassoc'}, **_JIT)
-def dot_fast(h, buf, end, n):
-    """sum_j h[j] * buf[end - j] for j < n, summed in the order LLVM vectorizes it.
+def dot_fast_at(h, o, i, buf, c, end, n):
+    """sum_j h[o, i, j] * buf[c, end - j] for j < n, summed in the order LLVM vectorizes it.
 
     Reassociation is allowed only inside this function (LLVM keeps fast-math flags per
     instruction, so the callers stay strict). The LMS filters use it: their results stay
-    deterministic and framing-independent, but differ from ``dot_rev`` in the last bits.
+    deterministic and framing-independent, but differ from ``dot_rev_at`` in the last bits.
     """
     a = 0.0
     e = np.uint64(end)
+    uo = np.uint64(o)
+    ui = np.uint64(i)
+    uc = np.uint64(c)
     for j in range(n):
         uj = np.uint64(j)
-        a += h[uj] * buf[e - uj]
+        a += h[uo, ui, uj] * buf[uc, e - uj]
     return a
 
 
 @numba.njit(inline='always', **_JIT)
-def axpy_rev(w, g, f, end, n):
-    """w[i] -= g * f[end - i] for i < n (unsigned indices, vectorizable)."""
+def axpy_at(W, l, r, g, f, row, end, n):
+    """W[l, r, i] -= g * f[row, end - i] for i < n (no views)."""
     e = np.uint64(end)
+    ul, ur, uw = np.uint64(l), np.uint64(r), np.uint64(row)
     for i in range(n):
         ui = np.uint64(i)
-        w[ui] -= g * f[e - ui]
+        W[ul, ur, ui] -= g * f[uw, e - ui]
+
+
+@numba.njit(inline='always', **_JIT)
+def axpy2_at(W, l, r, g0, f, row0, g1, row1, end, n):
+    """W[l, r, i] -= g0 * f[row0, end - i] + g1 * f[row1, end - i] for i < n (no views)."""
+    e = np.uint64(end)
+    ul, ur, u0, u1 = np.uint64(l), np.uint64(r), np.uint64(row0), np.uint64(row1)
+    for i in range(n):
+        ui = np.uint64(i)
+        W[ul, ur, ui] -= g0 * f[u0, e - ui] + g1 * f[u1, e - ui]
 
 
 @numba.njit(inline='always', **_JIT)
@@ -101,15 +121,6 @@ def push(buf, pos, slot, frame, off, N, keep):
 
 
 @numba.njit(inline='always', **_JIT)
-def axpy2_rev(w, g0, f0, g1, f1, end, n):
-    """w[i] -= g0 * f0[end - i] + g1 * f1[end - i] for i < n (the two-mic centralized case)."""
-    e = np.uint64(end)
-    for i in range(n):
-        ui = np.uint64(i)
-        w[ui] -= g0 * f0[e - ui] + g1 * f1[e - ui]
-
-
-@numba.njit(inline='always', **_JIT)
 def _fir(h, buf, pos, x, y, off, N, keep):
     O, I, Lh = h.shape
     ix = push(buf, pos, 0, x, off, N, keep)
@@ -118,7 +129,7 @@ def _fir(h, buf, pos, x, y, off, N, keep):
         for o in range(O):
             acc = 0.0
             for i in range(I):
-                acc += dot_rev(h[o, i], buf[i], end, Lh)
+                acc += dot_rev_at(h, o, i, buf, i, end, Lh)
             y[o, off + n] = acc
 
 
@@ -131,7 +142,7 @@ def _fir_fast(h, buf, pos, x, y, off, N, keep):
         for o in range(O):
             acc = 0.0
             for i in range(I):
-                acc += dot_fast(h[o, i], buf[i], end, Lh)
+                acc += dot_fast_at(h, o, i, buf, i, end, Lh)
             y[o, off + n] = acc
 
 
@@ -179,7 +190,7 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                     continue
                 for r in range(R):
                     row = (k * K + l) * R + r
-                    v = dot_fast(S_hat[k, l], xb[r], xe, Ls)
+                    v = dot_fast_at(S_hat, k, l, xb, r, xe, Ls)
                     if normalized:
                         old = fb[row, jf - L]
                         power[k, l, r] += v * v - old * old
@@ -195,19 +206,18 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                         p += power[k, l, r]
                 m = mu / (eps + max(p, 0.0))
             for r in range(R):
-                w = W[l, r]
                 if leak != 0.0:
                     scale = 1.0 - m * leak
                     for i in range(L):
-                        w[i] *= scale
+                        W[l, r, i] *= scale
                 if dc:
-                    axpy_rev(w, m * e[l, off + n], fb[(l * K + l) * R + r], jf, L)
+                    axpy_at(W, l, r, m * e[l, off + n], fb, (l * K + l) * R + r, jf, L)
                 elif K == 2:
-                    axpy2_rev(w, m * e[0, off + n], fb[l * R + r],
-                              m * e[1, off + n], fb[(2 + l) * R + r], jf, L)
+                    axpy2_at(W, l, r, m * e[0, off + n], fb, l * R + r,
+                             m * e[1, off + n], (2 + l) * R + r, jf, L)
                 else:
                     for k in range(K):
-                        axpy_rev(w, m * e[k, off + n], fb[(k * K + l) * R + r], jf, L)
+                        axpy_at(W, l, r, m * e[k, off + n], fb, (k * K + l) * R + r, jf, L)
         jf += 1
     pos[1] = jf
 
