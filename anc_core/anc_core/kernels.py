@@ -255,6 +255,72 @@ def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, 
         b0 += N
 
 
+@numba.njit(inline='always', **_JIT)
+def _shift(buf, ix, keep):
+    """Move the last ``keep`` samples before ``ix`` to the front; returns the new end."""
+    for c in range(buf.shape[0]):
+        for j in range(keep):
+            buf[c, j] = buf[c, ix - keep + j]
+    return keep
+
+
+@numba.njit(**_JIT)
+def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, S, ub, upos, x, d, eta, u_out,
+                    e_out):
+    """``fx_closed_loop`` at frame size 1 for K = 2, R = 1, plain step, no leakage, with
+    the loops over speakers, mics and references unrolled: the same operations in the same
+    order as the generic kernels (the fused-equals-frame-loop tests compare them bit for
+    bit), without their per-frame bookkeeping."""
+    total = x.shape[1]
+    L = W.shape[2]
+    Ls = S_hat.shape[2]
+    Lp = S.shape[2]
+    HBx, HBf, HBu = xb.shape[1], fb.shape[1], ub.shape[1]
+    keep_x = pos[2]
+    ix, jf, iu = pos[0], pos[1], upos[0]
+    for n in range(total):
+        if ix + 1 > HBx:
+            ix = _shift(xb, ix, keep_x)
+        xb[0, ix] = x[0, n]
+        end = ix
+        ix += 1
+        u0 = 0.0 + dot_fast_at(W, 0, 0, xb, 0, end, L)
+        u1 = 0.0 + dot_fast_at(W, 1, 0, xb, 0, end, L)
+        u_out[0, n] = u0
+        u_out[1, n] = u1
+        if iu + 1 > HBu:
+            iu = _shift(ub, iu, Lp)
+        ub[0, iu] = u0
+        ub[1, iu] = u1
+        y0 = 0.0 + dot_rev_at(S, 0, 0, ub, 0, iu, Lp)
+        y0 += dot_rev_at(S, 0, 1, ub, 1, iu, Lp)
+        y1 = 0.0 + dot_rev_at(S, 1, 0, ub, 0, iu, Lp)
+        y1 += dot_rev_at(S, 1, 1, ub, 1, iu, Lp)
+        iu += 1
+        e0 = (d[0, n] + y0) + eta[0, n]
+        e1 = (d[1, n] + y1) + eta[1, n]
+        e_out[0, n] = e0
+        e_out[1, n] = e1
+        if not adapt:
+            continue
+        if jf + 1 > HBf:
+            jf = _shift(fb, jf, L)
+        if dc:
+            fb[0, jf] = dot_fast_at(S_hat, 0, 0, xb, 0, end, Ls)
+            fb[3, jf] = dot_fast_at(S_hat, 1, 1, xb, 0, end, Ls)
+            axpy_at(W, 0, 0, mu * e0, fb, 0, jf, L)
+            axpy_at(W, 1, 0, mu * e1, fb, 3, jf, L)
+        else:
+            fb[0, jf] = dot_fast_at(S_hat, 0, 0, xb, 0, end, Ls)
+            fb[1, jf] = dot_fast_at(S_hat, 0, 1, xb, 0, end, Ls)
+            fb[2, jf] = dot_fast_at(S_hat, 1, 0, xb, 0, end, Ls)
+            fb[3, jf] = dot_fast_at(S_hat, 1, 1, xb, 0, end, Ls)
+            axpy2_at(W, 0, 0, mu * e0, fb, 0, mu * e1, 2, jf, L)
+            axpy2_at(W, 1, 0, mu * e0, fb, 1, mu * e1, 3, jf, L)
+        jf += 1
+    pos[0], pos[1], upos[0] = ix, jf, iu
+
+
 def buffer_size(keep: int, frame: int) -> int:
     """History-buffer length for ``keep`` past samples plus frames of up to ``frame``."""
     return int(keep) + max(int(frame), 1024)

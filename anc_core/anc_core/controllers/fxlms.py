@@ -102,6 +102,12 @@ class LinearFx(Controller):
     def closed_loop(self, plant_s, x, d, eta, frame, u, e):
         """Run drive -> plant_s (a StreamingFIR of S) -> e -> adapt over whole signals."""
         self._ensure(frame)
+        if (frame == 1 and self.K == 2 and self.R == 1 and not self.cfg.normalized
+                and self.cfg.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
+            kernels.fx2_sample_loop(self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu,
+                                    self.decentralized, self.adaptive, plant_s.h, plant_s.buf,
+                                    plant_s.pos, x, d, eta, u, e)
+            return
         kernels.fx_closed_loop(*self._lms_args(), plant_s.h, plant_s.buf, plant_s.pos, x, d,
                                eta, frame, u, e)
 
