@@ -103,6 +103,7 @@ class ControllerNode(Node):
         self.refs: dict[int, np.ndarray] = {}
         self.errors: dict[int, np.ndarray] = {}
         self.dpow: dict[int, np.ndarray] = {}
+        self.epow: dict[int, np.ndarray] = {}  # error power of adapted frames, for metrics
         self.next_drive = 0
         self.expect_adapt = None
         self.mute = False
@@ -285,6 +286,7 @@ class ControllerNode(Node):
             self.dpow[b] = np.mean(d ** 2, axis=1)
             for old in [k for k in self.dpow if k < b - 64]:
                 del self.dpow[old]
+            self.publish_metrics(b)
 
     # -- the frame loop ----------------------------------------------------------------------
     def progress(self):
@@ -337,15 +339,13 @@ class ControllerNode(Node):
         self.expect_adapt = None
         self.errors = {k: v for k, v in self.errors.items() if k > b}
         epow = np.mean(e ** 2, axis=1)
-        dp = self.dpow.pop(b, None)
-        if dp is not None:
-            self.d_level = dp if self.d_level is None else 0.99 * self.d_level + 0.01 * dp
         ref = self.d_level
-        nr = 10 * np.log10(np.maximum(dp, 1e-30) / np.maximum(epow, 1e-30)) if dp is not None \
-            else np.full(len(epow), np.nan)
-        self.last_nr = nr
-        self.pub_metrics.publish(Float32MultiArray(data=codec.float_array(
-            np.r_[10 * np.log10(np.maximum(epow, 1e-30)), nr])))
+        # Metrics go out when frame b's disturbance is here too (it is published after the
+        # next reference, off the lockstep critical path); older ones without it, with NaN.
+        self.epow[b] = epow
+        for old in [k for k in self.epow if k < b - 1]:
+            self.publish_metrics(old, force=True)
+        self.publish_metrics(b)
         self.stats['frames'] += 1
         if ref is not None and np.any(epow > np.maximum(ref, 1e-30) *
                                       10 ** (self.p['guard_db'] / 10)):
@@ -354,6 +354,19 @@ class ControllerNode(Node):
                          f'the disturbance')
             return
         self.ctrl.adapt(e)
+
+    def publish_metrics(self, b: int, force: bool = False):
+        if b not in self.epow or (b not in self.dpow and not force):
+            return
+        epow = self.epow.pop(b)
+        dp = self.dpow.pop(b, None)
+        if dp is not None:
+            self.d_level = dp if self.d_level is None else 0.99 * self.d_level + 0.01 * dp
+        nr = 10 * np.log10(np.maximum(dp, 1e-30) / np.maximum(epow, 1e-30)) if dp is not None \
+            else np.full(len(epow), np.nan)
+        self.last_nr = nr
+        self.pub_metrics.publish(Float32MultiArray(data=codec.float_array(
+            np.r_[10 * np.log10(np.maximum(epow, 1e-30)), nr])))
 
     def skip_adapt(self):
         self.ctrl.skip_adapt()

@@ -107,6 +107,7 @@ class SimNode(Node):
         self.plant.reset()
         self.rec = collections.deque(maxlen=self.keep_frames)  # (x, d, eta, u, e) per frame
         self.current = None  # (x, d, eta) of the frame in flight
+        self.deferred = None  # (d, b): the disturbance frame still to publish
 
         self.pub_ref = self.create_publisher(Image, qos.REFERENCE, qos.FRAMES)
         self.pub_err = self.create_publisher(Image, qos.ERROR, qos.FRAMES)
@@ -159,18 +160,28 @@ class SimNode(Node):
     def publish_clock(self, b):
         self.pub_clock.publish(Clock(clock=codec.stamp_of(b * self.N, self.fs)))
 
+    # Order on the wire, per frame: error b, reference b + 1, then disturbance b and clock
+    # b + 1. The controller needs only the first two to go on; the other two are published
+    # while it computes (measured, c_fxlms, 60 s: lockstep 17.1x -> 31.8x real time).
     def start_frame(self, b: int):
         self.current = self.source(b * self.N, self.N)
-        self.publish_clock(b)
         self.publish_frame(self.pub_ref, self.current[0], b, 'reference')
+        self.flush_disturbance()
+        self.publish_clock(b)
 
     def finish_frame(self, b: int, u: np.ndarray):
         x, d, eta = self.current
         e = self.plant.error(u, d, eta)
         self.rec.append((x, d, eta, u, e))
-        self.publish_frame(self.pub_dist, d, b, 'disturbance')
         self.publish_frame(self.pub_err, e, b, 'error')
+        self.deferred = (d, b)
         self.counts['frames'] = b + 1
+
+    def flush_disturbance(self):
+        if self.deferred is not None:
+            d, b = self.deferred
+            self.deferred = None
+            self.publish_frame(self.pub_dist, d, b, 'disturbance')
 
     # -- lockstep: runs in the main thread, spinning the executor while it waits ----------
     def wait_for_controller(self, ex, timeout: float) -> bool:
@@ -222,6 +233,7 @@ class SimNode(Node):
                 if b == 0:  # time the session from the first answered frame on (the
                     self.t_start = time.perf_counter()  # controller may train at start-up)
                     self.timed_from = 1
+            self.flush_disturbance()
             gc.enable()
             self.report()
         finally:
@@ -268,6 +280,7 @@ class SimNode(Node):
                 self.finish_frame(b - 1, u)
                 if self.nframes is None or b < self.nframes:
                     self.start_frame(b)
+            self.flush_disturbance()
             gc.enable()
             self.report()
         except Exception as exc:

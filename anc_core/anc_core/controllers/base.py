@@ -87,7 +87,7 @@ class Controller:
     """Base class: owns frame validation and the drive/adapt bookkeeping."""
 
     name: ClassVar[str] = ''
-    order: ClassVar[int] = 5  # position in tables: off first, the oracle bound last
+    order: ClassVar[float] = 5  # position in tables: off first, the oracle bound last
     needs_input_stats: ClassVar[bool] = False
     default_mu: ClassVar[float] = 0.0
     default_mu_normalized: ClassVar[float] = 0.0
