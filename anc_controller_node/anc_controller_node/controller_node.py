@@ -168,6 +168,9 @@ class ControllerNode(Node):
         ctrl.drive(np.zeros((ps.R, N)))
         ctrl.adapt(np.zeros((ps.K, N)))
         ctrl.reset()
+        # What building it allocated (a model, torch for Deep MANC) leaves the collector's
+        # work too: a full collection over it had taken 63-109 ms in a realtime session.
+        gc.freeze()
         return ctrl
 
     def apply_pending(self, b: int):
@@ -406,7 +409,11 @@ def main(args=None):
     try:
         node = ControllerNode()
         gc.freeze()  # start-up objects leave the collector's work
-        gc.set_threshold(50_000, 50, 1000)  # rare, short collections: frames make no cycles
+        # Young-generation collections stay short (the default 700; at 50 000 each took
+        # 10-14 ms, near a frame period), and no automatic full collection runs while the
+        # node serves frames (one took 63-109 ms in a realtime session); frames make no
+        # cycles. Measured with gc.callbacks: every pause under 2 ms over 60 s.
+        gc.set_threshold(700, 10, 1_000_000)
         ex = EventsExecutor()
         ex.add_node(node)
         while rclpy.ok():
