@@ -19,12 +19,15 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from . import bag
+from . import bag, qos
 from .recorder import _import_type
 
 
-def _qos(profiles: list[dict]) -> QoSProfile:
-    p = profiles[0] if profiles else {}
+def _qos(profiles: list[dict], topic: str = '') -> QoSProfile:
+    """The recorded publishers' reliability and durability; without a record, the graph's
+    own (/anc/config transient local, so that the recorder and the controller match it)."""
+    p = profiles[0] if profiles else (
+        {'durability': 'transient_local'} if topic == qos.CONFIG else {})
     rel = (ReliabilityPolicy.BEST_EFFORT if p.get('reliability') == 'best_effort'
            else ReliabilityPolicy.RELIABLE)
     dur = (DurabilityPolicy.TRANSIENT_LOCAL if p.get('durability') == 'transient_local'
@@ -63,7 +66,7 @@ class Replay(Node):
         self.pubs = {}
         for t in self.topics:
             info = self.reader.topics[t]
-            self.pubs[t] = self.create_publisher(_import_type(info.type), t, _qos(info.qos))
+            self.pubs[t] = self.create_publisher(_import_type(info.type), t, _qos(info.qos, t))
         self.counts = dict.fromkeys(self.topics, 0)
         self.loops = 0
         self.play_s = 0.0

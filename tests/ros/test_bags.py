@@ -267,3 +267,57 @@ def test_recorder_refuses_an_existing_bag(recorded):
     p.wait(60)
     text = graph.stop(p)
     assert p.returncode == 2 and 'not an empty directory' in text
+
+
+def test_a_lost_frame_is_reported_by_the_recorder_and_the_analysis(tmp_path):
+    """A session with frame 5 missing on /anc/error: the recorder (fed by a replay) reports
+    the stamp gap, and the session reader lists the frame as dropped."""
+    import json as _json
+
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from anc_bringup import rerun
+
+    _, res = _offline()
+    src = tmp_path / 'gappy'
+    w = bag.BagWriter(src)
+    for t in (qos.CONFIG, qos.CLOCK, *FRAME_TOPICS):
+        w.add_topic(t, {qos.CONFIG: 'std_msgs/msg/String',
+                        qos.CLOCK: 'rosgraph_msgs/msg/Clock'}.get(t, 'sensor_msgs/msg/Image'))
+    cfg = {'fs': FS, 'K': 2, 'R': 1, 'N': N, 'paths': 'room'}
+    w.write(qos.CONFIG, serialize_message(String(data=_json.dumps(cfg))), 1)
+    rerun.write_frames(w, res, N, FS, 10)
+    w.close()
+    # drop frame 5 of /anc/error by rewriting the bag without it
+    dst = tmp_path / 'gap'
+    w2 = bag.BagWriter(dst)
+    with bag.BagReader(src) as r:
+        for t in r.topics.values():
+            w2.add_topic(t.name, t.type)
+        for m in r.messages():
+            if m.topic == qos.ERROR and _frame_sample(m.data) == 5 * N:
+                continue
+            w2.write(m.topic, m.data, m.log_time)
+    w2.close()
+    out = tmp_path / 'rec'
+    rec = _recorder(out, {'topics': sorted(w2.topics)})
+    try:
+        rp = subprocess.run(
+            [sys.executable, '-m', 'anc_bringup.replay', '--ros-args', '-p', f'bag:={dst}',
+             '-p', 'rate:=5.0', '-p', 'wait_for_subscribers:=1'],
+            env=graph.env(), capture_output=True, text=True, timeout=120)
+        assert rp.returncode == 0, rp.stderr
+    finally:
+        text = graph.stop(rec)
+    report = graph.json_lines(text, 'anc_record')[-1]['anc_record']
+    assert report['lost_frames'] == 1
+    assert report['stamp_gaps'][qos.ERROR][0]['lost_frames'] == 1
+    assert qos.REFERENCE not in report['stamp_gaps']
+    s = session.load(out)
+    assert s.missing[qos.ERROR] == [5] and not s.missing[qos.REFERENCE]
+
+
+def _frame_sample(data: bytes) -> int:
+    from anc_bringup.recorder import frame_stamp_ns
+    return round(frame_stamp_ns(data) * FS / 1e9)
