@@ -1,5 +1,5 @@
 """ROS 2 simulator node for the ANC graph (thin adapter over :mod:`anc_core`).
 
-The node executable ``anc_sim`` arrives with the node-graph issue; the package
-builds now so that the colcon workspace is complete.
+Executable ``anc_sim`` (:mod:`.sim_node`): publishes reference, error and disturbance
+frames from the acoustic paths, closing the loop with the controller's drives.
 """
