@@ -1,13 +1,15 @@
 """Jazzy launch file for full ROS installs: the same graph as `anc launch`.
 
     ros2 launch anc_bringup anc_graph.launch.py algorithm:=decnet_lms seconds:=60
+    ros2 launch anc_bringup anc_graph.launch.py record:=bags/run1     # also anc_record
 """
 
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
+from launch.conditions import IfCondition
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
-from launch.substitutions import LaunchConfiguration
+from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
 
 
@@ -16,7 +18,14 @@ def generate_launch_description():
             DeclareLaunchArgument('seconds', default_value='60.0'),
             DeclareLaunchArgument('mode', default_value='lockstep'),
             DeclareLaunchArgument('paths', default_value='room'),
-            DeclareLaunchArgument('noise', default_value='white')]
+            DeclareLaunchArgument('noise', default_value='white'),
+            DeclareLaunchArgument('record', default_value='',
+                                  description='bag directory; empty = no recording')]
+    recording = IfCondition(PythonExpression(["'", LaunchConfiguration('record'), "' != ''"]))
+    rec = Node(package='anc_bringup', executable='anc_record', name='anc_record',
+               output='screen', condition=recording,
+               parameters=[{'output': LaunchConfiguration('record'),
+                            'wait_for': ['/anc/drive', '/anc/metrics']}])
     ctrl = Node(package='anc_controller_node', executable='anc_controller',
                 name='anc_controller', output='screen',
                 parameters=[{'algorithm': LaunchConfiguration('algorithm')}])
@@ -24,8 +33,11 @@ def generate_launch_description():
                parameters=[{'seconds': LaunchConfiguration('seconds'),
                             'mode': LaunchConfiguration('mode'),
                             'paths': LaunchConfiguration('paths'),
-                            'noise': LaunchConfiguration('noise')}])
+                            'noise': LaunchConfiguration('noise'),
+                            # with a recorder, wait for its subscriptions too (no lost frame)
+                            'min_subscribers': PythonExpression(
+                                ["2 if '", LaunchConfiguration('record'), "' else 1"])}])
     # The session ends when the simulator does.
     end = RegisterEventHandler(OnProcessExit(target_action=sim,
                                              on_exit=[EmitEvent(event=Shutdown())]))
-    return LaunchDescription(args + [ctrl, sim, end])
+    return LaunchDescription(args + [rec, ctrl, sim, end])

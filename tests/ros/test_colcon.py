@@ -32,6 +32,8 @@ def test_colcon_build(tmp_path):
         share = tmp_path / 'install' / pkg / 'share' / pkg / 'package.xml'
         assert share.exists(), pkg
     assert (tmp_path / 'install' / 'anc_core' / 'lib' / 'anc_core' / 'anc').exists()
+    for exe in ('anc_record', 'anc_replay'):  # what `ros2 run anc_bringup EXE` runs
+        assert (tmp_path / 'install' / 'anc_bringup' / 'lib' / 'anc_bringup' / exe).exists()
     launch = tmp_path / 'install' / 'anc_bringup' / 'share' / 'anc_bringup' / 'launch'
     src = (launch / 'anc_graph.launch.py').read_text()
     compile(src, 'anc_graph.launch.py', 'exec')  # valid Python (launch itself is not here)
