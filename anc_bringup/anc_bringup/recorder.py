@@ -16,13 +16,11 @@ import struct
 import sys
 import time
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from . import bag, qos
+from . import bag, nodemain, qos
 
 TYPES = {qos.REFERENCE: 'sensor_msgs/msg/Image', qos.ERROR: 'sensor_msgs/msg/Image',
          qos.DRIVE: 'sensor_msgs/msg/Image', qos.DISTURBANCE: 'sensor_msgs/msg/Image',
@@ -185,30 +183,8 @@ class Recorder(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = Recorder()
-        from rclpy.experimental import EventsExecutor
-
-        ex = EventsExecutor()
-        ex.add_node(node)
-        while rclpy.ok():
-            ex.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, bag.BagError) as exc:
-        print(f'anc_record: {exc}', file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.finish()
-            print(json.dumps({'anc_record': node.report()}), flush=True)
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    return nodemain.run('anc_record', Recorder, nodemain.spin, Recorder.report,
+                        Recorder.finish, (ValueError, bag.BagError), args)
 
 
 if __name__ == '__main__':

@@ -9,17 +9,15 @@ bag; ``wait_for_subscribers`` holds the start until every topic has that many.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from . import bag, qos
+from . import bag, nodemain, qos
 from .recorder import _import_type
 
 
@@ -105,30 +103,17 @@ class Replay(Node):
                 return
 
 
+def _play(node: Replay):
+    node.wait()
+    node.play()
+    time.sleep(0.5)  # reliable delivery of the last messages
+
+
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = Replay()
-        node.wait()
-        node.play()
-        time.sleep(0.5)  # reliable delivery of the last messages
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, TimeoutError, bag.BagError) as exc:
-        print(f'anc_replay: {exc}', file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            print(json.dumps({'anc_replay': {'published': node.counts, 'loops': node.loops,
-                                             'play_s': round(node.play_s, 4)}}),
-                  flush=True)
-            node.reader.close()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    return nodemain.run(
+        'anc_replay', Replay, _play,
+        lambda n: {'published': n.counts, 'loops': n.loops, 'play_s': round(n.play_s, 4)},
+        lambda n: n.reader.close(), (ValueError, TimeoutError, bag.BagError), args)
 
 
 if __name__ == '__main__':

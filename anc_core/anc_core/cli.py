@@ -20,53 +20,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import pathlib
 import sys
 
 import numpy as np
 
 from . import controllers, engine, metrics, noise, paths, plant
+from .argtypes import finite_float, positive_float, positive_int
 from .controllers import ControllerConfig, ControllerError
 from .deep_manc import cli as deep_manc_cli
 from .jsonio import json_safe, write_json
 from .plant import FrameError
 
 
-def _finite_float(v: str) -> float:
-    try:
-        f = float(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not a number: {v!r}') from None
-    if math.isnan(f):
-        raise argparse.ArgumentTypeError('NaN is not allowed')
-    return f
-
-
-def _positive_float(v: str) -> float:
-    f = _finite_float(v)
-    if not math.isfinite(f) or f <= 0:
-        raise argparse.ArgumentTypeError(f'must be a positive number, got {v!r}')
-    return f
-
-
-def _positive_int(v: str) -> int:
-    try:
-        i = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not an integer: {v!r}') from None
-    if i <= 0:
-        raise argparse.ArgumentTypeError(f'must be a positive integer, got {v!r}')
-    return i
-
-
 def _add_controller_args(p: argparse.ArgumentParser):
-    p.add_argument('--mu', type=_finite_float, default=None,
+    p.add_argument('--mu', type=finite_float, default=None,
                    help='step size (default: the algorithm\'s own)')
-    p.add_argument('--L', type=_positive_int, default=160, help='control filter taps')
+    p.add_argument('--L', type=positive_int, default=160, help='control filter taps')
     p.add_argument('--normalized', action='store_true', help='normalized step (NFxLMS)')
-    p.add_argument('--leakage', type=_finite_float, default=0.0, help='leakage in [0, 1)')
-    p.add_argument('--frame-size', type=_positive_int, default=1,
+    p.add_argument('--leakage', type=finite_float, default=0.0, help='leakage in [0, 1)')
+    p.add_argument('--frame-size', type=positive_int, default=1,
                    help='samples per drive/adapt frame (1 = per-sample; the graph uses 32)')
     p.add_argument('--tau', type=int, default=None,
                    help='modelling delay of decnet_lms / inverse_fxlms (default: from the '
@@ -97,9 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f'one of {", ".join(controllers.available())}')
     r.add_argument('--paths', default='room', help='built-in name or .npz file')
     r.add_argument('--noise', default='white', help=f'one of {", ".join(noise.KINDS)}')
-    r.add_argument('--seconds', type=_positive_float, default=10.0)
+    r.add_argument('--seconds', type=positive_float, default=10.0)
     r.add_argument('--seed', type=int, default=0)
-    r.add_argument('--eta-db', type=_finite_float, default=-40.0,
+    r.add_argument('--eta-db', type=finite_float, default=-40.0,
                    help='background noise power relative to each mic\'s disturbance (dB); '
                         '-inf for none')
     _add_controller_args(r)
@@ -108,9 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser('compare', help='NR table of every algorithm on one session')
     c.add_argument('--paths', default='room')
     c.add_argument('--noise', default='white')
-    c.add_argument('--seconds', type=_positive_float, default=60.0)
+    c.add_argument('--seconds', type=positive_float, default=60.0)
     c.add_argument('--seed', type=int, default=0)
-    c.add_argument('--eta-db', type=_finite_float, default=-40.0)
+    c.add_argument('--eta-db', type=finite_float, default=-40.0)
     c.add_argument('--algorithms', default=None, help='comma-separated (default: all)')
     _add_controller_args(c)
     c.add_argument('--out', default=None)
@@ -120,10 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     td = tsub.add_parser('decnet', help='train DecNet for a path set (Fig. 3, Eq. (15))')
     td.add_argument('--paths', default='room')
     td.add_argument('--out', required=True)
-    td.add_argument('--epochs', type=_positive_int, default=30)
+    td.add_argument('--epochs', type=positive_int, default=30)
     td.add_argument('--seed', type=int, default=0)
-    td.add_argument('--D', type=_positive_int, default=32, help='input taps per sub-network')
-    td.add_argument('--H', type=_positive_int, default=512, help='hidden sigmoid units')
+    td.add_argument('--D', type=positive_int, default=32, help='input taps per sub-network')
+    td.add_argument('--H', type=positive_int, default=512, help='hidden sigmoid units')
     td.add_argument('--tau', type=int, default=None,
                     help='target delay (default: primary direct-path delay - 1)')
     td.add_argument('--init', choices=('linear', 'random'), default='linear')
@@ -131,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     la = sub.add_parser('launch', help='run the ROS 2 graph (simulator + controller)')
     la.add_argument('--algorithm', default=None)
-    la.add_argument('--seconds', type=_positive_float, default=None)
+    la.add_argument('--seconds', type=positive_float, default=None)
     la.add_argument('--mode', choices=('lockstep', 'realtime'), default=None)
     la.add_argument('--paths', default=None)
     la.add_argument('--noise', default=None)
@@ -176,9 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     f4.add_argument('--seed', type=int, default=0)
     f5 = esub.add_parser('fig5', help='EMSE learning curves, white noise, all methods')
     f5.add_argument('--out', required=True)
-    f5.add_argument('--runs', type=_positive_int, default=20)
+    f5.add_argument('--runs', type=positive_int, default=20)
     f5.add_argument('--quick', action='store_true')
-    f5.add_argument('--seconds', type=_positive_float, default=None)
+    f5.add_argument('--seconds', type=positive_float, default=None)
     deep_manc_cli.add_experiment(esub)
     return ap
 

@@ -121,7 +121,9 @@ def push(buf, pos, slot, frame, off, N, keep):
 
 
 @numba.njit(inline='always', **_JIT)
-def _fir(h, buf, pos, x, y, off, N, keep):
+def _fir(h, buf, pos, x, y, off, N, keep, fast):
+    """y[o, n] = sum_i h[o, i] . x_i(n ..) over the frame; ``fast``: the LMS filters'
+    vectorized dot (``dot_fast_at``), else the strict one (``dot_rev_at``)."""
     O, I, Lh = h.shape
     ix = push(buf, pos, 0, x, off, N, keep)
     for n in range(N):
@@ -129,20 +131,10 @@ def _fir(h, buf, pos, x, y, off, N, keep):
         for o in range(O):
             acc = 0.0
             for i in range(I):
-                acc += dot_rev_at(h, o, i, buf, i, end, Lh)
-            y[o, off + n] = acc
-
-
-@numba.njit(inline='always', **_JIT)
-def _fir_fast(h, buf, pos, x, y, off, N, keep):
-    O, I, Lh = h.shape
-    ix = push(buf, pos, 0, x, off, N, keep)
-    for n in range(N):
-        end = ix + n
-        for o in range(O):
-            acc = 0.0
-            for i in range(I):
-                acc += dot_fast_at(h, o, i, buf, i, end, Lh)
+                if fast:
+                    acc += dot_fast_at(h, o, i, buf, i, end, Lh)
+                else:
+                    acc += dot_rev_at(h, o, i, buf, i, end, Lh)
             y[o, off + n] = acc
 
 
@@ -150,7 +142,7 @@ def _fir_fast(h, buf, pos, x, y, off, N, keep):
 def fir_stream(h, buf, pos, x, y, off, N):
     """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
     y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
-    _fir(h, buf, pos, x, y, off, N, h.shape[2])
+    _fir(h, buf, pos, x, y, off, N, h.shape[2], False)
 
 
 @numba.njit(inline='always', **_JIT)
@@ -158,7 +150,7 @@ def fx_drive(W, xb, pos, x, u, off, N):
     """u[l, n] = sum_r W[l, r] . x_r(n .. n-L+1) with W frozen over the frame
     (frame = x[:, off:off+N], output into u[:, off:off+N]); ``xb`` keeps pos[2] samples
     (max(L, Ls): the filtered references of fx_adapt read the same history)."""
-    _fir_fast(W, xb, pos, x, u, off, N, pos[2])
+    _fir(W, xb, pos, x, u, off, N, pos[2], True)
 
 
 @numba.njit(inline='always', **_JIT)

@@ -17,13 +17,12 @@ import json
 import pathlib
 import shutil
 import tempfile
-import time
 
 import numpy as np
 import torch
 from scipy import signal
-from tqdm import tqdm
 
+from ..fitting import fit
 from ..paths import PathSet
 from . import checkpoint
 from .model import DecNet, DecNetConfig, secondary_conv
@@ -148,49 +147,15 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),
     warm = cfg.D + ps.Ls + cfg.tau
     val = torch.from_numpy(random_inputs(np.random.default_rng(tc.seed + 10_000), 32, cfg.K,
                                          tc.T, cfg.fs, cfg.scale, tc.level_db))
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
-    with torch.no_grad():
-        v0 = 10 * np.log10(float(_loss(model, S, val, warm)))
-    best, stale = v0, 0
-    best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
-    curve = [{'epoch': 0, 'train_db': None, 'val_db': round(float(v0), 3), 'lr': tc.lr}]
-    t0 = time.perf_counter()
-    bar = tqdm(range(tc.epochs), desc='DecNet training', disable=not progress, unit='epoch')
-    for epoch in bar:
-        model.train()
-        losses = []
-        for _ in range(tc.steps_per_epoch):
-            batch = torch.from_numpy(random_inputs(rng, tc.batch, cfg.K, tc.T, cfg.fs,
-                                                   cfg.scale, tc.level_db))
-            loss = _loss(model, S, batch, warm)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-        model.eval()
-        with torch.no_grad():
-            v = float(_loss(model, S, val, warm))
-        sched.step(v)
-        train_db, val_db = 10 * np.log10(np.mean(losses)), 10 * np.log10(v)
-        curve.append({'epoch': epoch + 1, 'train_db': round(float(train_db), 3),
-                      'val_db': round(float(val_db), 3),
-                      'lr': opt.param_groups[0]['lr']})
-        bar.set_postfix(train=f'{train_db:.1f} dB', val=f'{val_db:.1f} dB')
-        if val_db < best - 0.05:
-            best, stale = val_db, 0
-            best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
-        else:
-            stale += 1
-            if stale >= tc.patience:
-                break
-    bar.close()
-    model.load_state_dict(best_state)
-    info = {'curve': curve, 'best_val_db': float(best), 'init': init,
-            'init_val_db': round(float(v0), 3), 'epochs_run': len(curve) - 1,
-            'stopped_early': len(curve) - 1 < tc.epochs,
-            'train_seconds': round(time.perf_counter() - t0, 1),
-            'train_config': dataclasses.asdict(tc)}
+    def step_loss():
+        batch = torch.from_numpy(random_inputs(rng, tc.batch, cfg.K, tc.T, cfg.fs,
+                                               cfg.scale, tc.level_db))
+        return _loss(model, S, batch, warm)
+
+    fitted = fit(model, step_loss, lambda: _loss(model, S, val, warm), lr=tc.lr,
+                 epochs=tc.epochs, steps_per_epoch=tc.steps_per_epoch, patience=tc.patience,
+                 desc='DecNet training', progress=progress)
+    info = {**fitted, 'init': init, 'train_config': dataclasses.asdict(tc)}
     return model, info
 
 

@@ -7,27 +7,7 @@
 
 from __future__ import annotations
 
-import argparse
-
-
-def _positive_int(v: str) -> int:
-    try:
-        i = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not an integer: {v!r}') from None
-    if i <= 0:
-        raise argparse.ArgumentTypeError(f'must be a positive integer, got {v!r}')
-    return i
-
-
-def _positive_float(v: str) -> float:
-    try:
-        f = float(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not a number: {v!r}') from None
-    if not f > 0 or f == float('inf'):
-        raise argparse.ArgumentTypeError(f'must be a positive number, got {v!r}')
-    return f
+from ..argtypes import positive_float, positive_int
 
 
 def add_train(tsub):
@@ -38,7 +18,7 @@ def add_train(tsub):
     t.add_argument('--noise', default='car', help='white, car, tonal or wav:PATH (default: '
                                                   'car, the noise of Fig. 6)')
     t.add_argument('--out', required=True)
-    t.add_argument('--epochs', type=_positive_int, default=None,
+    t.add_argument('--epochs', type=positive_int, default=None,
                    help='at most this many epochs (early stop on validation; default 100)')
     t.add_argument('--seed', type=int, default=0)
     t.set_defaults(func=cmd_train)
@@ -50,9 +30,9 @@ def add_experiment(esub):
     f = esub.add_parser('fig6', help='EMSE curves, car noise, primary path change')
     f.add_argument('--out', required=True)
     f.add_argument('--quick', action='store_true', help='10 s, switch at 3.5 s')
-    f.add_argument('--seconds', type=_positive_float, default=None,
+    f.add_argument('--seconds', type=positive_float, default=None,
                    help='session length (default 70, --quick 10)')
-    f.add_argument('--switch', type=_positive_float, default=None,
+    f.add_argument('--switch', type=positive_float, default=None,
                    help='time of the path change in s (default 35, --quick 35 %% of the run)')
     f.add_argument('--seed', type=int, default=0)
     f.add_argument('--model-dir', default=None,

@@ -19,14 +19,13 @@ import json
 import pathlib
 import shutil
 import tempfile
-import time
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from .. import noise
 from ..decnet import checkpoint
+from ..fitting import fit
 from ..paths import PathSet
 from ..plant import StreamingFIR
 from .model import DeepMANC, DeepMANCConfig, secondary_conv
@@ -127,46 +126,16 @@ def train(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig = TrainConfig(),
     vstarts = np.random.default_rng(tc.seed + 20_000).integers(
         0, x_va.shape[1] - length, tc.val_batch)
     val = crops(x_va, d_va, vstarts, length)
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
-    with torch.no_grad():
-        v0 = 10 * np.log10(float(loss_fn(model, S, *val, tc.ctx)))
-    best, stale = v0, 0
-    best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
-    curve = [{'epoch': 0, 'train_db': None, 'val_db': round(float(v0), 3), 'lr': tc.lr}]
-    t0 = time.perf_counter()
-    bar = tqdm(range(tc.epochs), desc='Deep MANC training', disable=not progress,
-               unit='epoch')
-    for epoch in bar:
-        model.train()
-        losses = []
-        for _ in range(tc.steps_per_epoch):
-            starts = rng.integers(0, x_tr.shape[1] - length, tc.batch)
-            loss = loss_fn(model, S, *crops(x_tr, d_tr, starts, length), tc.ctx)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            losses.append(float(loss.detach()))
-        model.eval()
-        with torch.no_grad():
-            v = float(loss_fn(model, S, *val, tc.ctx))
-        sched.step(v)
-        train_db, val_db = 10 * np.log10(np.mean(losses)), 10 * np.log10(v)
-        curve.append({'epoch': epoch + 1, 'train_db': round(float(train_db), 3),
-                      'val_db': round(float(val_db), 3), 'lr': opt.param_groups[0]['lr']})
-        bar.set_postfix(loss=f'{train_db:.1f} dB', val=f'{val_db:.1f} dB')
-        if val_db < best - 0.05:
-            best, stale = val_db, 0
-            best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
-        else:
-            stale += 1
-            if stale >= tc.patience:
-                break
-    bar.close()
-    model.load_state_dict(best_state)
+    def step_loss():
+        starts = rng.integers(0, x_tr.shape[1] - length, tc.batch)
+        return loss_fn(model, S, *crops(x_tr, d_tr, starts, length), tc.ctx)
+
+    fitted = fit(model, step_loss, lambda: loss_fn(model, S, *val, tc.ctx), lr=tc.lr,
+                 epochs=tc.epochs, steps_per_epoch=tc.steps_per_epoch, patience=tc.patience,
+                 desc='Deep MANC training', progress=progress, clip=1.0)
     model.eval()
-    train_s = time.perf_counter() - t0
+    curve, best, v0 = fitted['curve'], fitted['best_val_db'], fitted['init_val_db']
+    train_s = fitted['train_seconds']
     e_va = error_signal(model, ps, x_va, d_va)
     info = {'curve': curve, 'best_val_db': round(float(best), 3),
             'init_val_db': round(float(v0), 3), 'epochs_run': len(curve) - 1,

@@ -1,0 +1,44 @@
+"""The ``main`` of the tool nodes (recorder, replay): init, run, report one JSON line, and
+shut down cleanly on Ctrl-C, SIGTERM or a clear error (exit code 2)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+
+
+def run(name: str, make: Callable, body: Callable, report: Callable, close: Callable,
+        errors: tuple = (ValueError,), args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = make()
+        body(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except errors as exc:
+        print(f'{name}: {exc}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            close(node)
+            print(json.dumps({name: report(node)}), flush=True)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+def spin(node):
+    """Spin ``node`` with the events executor until shutdown."""
+    from rclpy.experimental import EventsExecutor
+
+    ex = EventsExecutor()
+    ex.add_node(node)
+    while rclpy.ok():
+        ex.spin_once(timeout_sec=0.1)
