@@ -40,13 +40,14 @@ def make_session_bag(out: Path, seconds: float = 60.0) -> Path:
     from anc_core.controllers import ControllerConfig
 
     from . import bag, qos, rerun
+    from .recorder import TYPES
 
     ps = paths.builtin('room')
     sig = plant.make_signals(ps, 'white', int(seconds * ps.fs), 0)
     res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
     w = bag.BagWriter(out)
     for t in (qos.CLOCK, qos.REFERENCE, qos.DRIVE, qos.DISTURBANCE, qos.ERROR):
-        w.add_topic(t, 'rosgraph_msgs/msg/Clock' if t == qos.CLOCK else 'sensor_msgs/msg/Image')
+        w.add_topic(t, TYPES[t])
     rerun.write_frames(w, res, 32, ps.fs, time.time_ns())
     w.close()
     return out

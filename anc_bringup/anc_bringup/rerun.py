@@ -22,10 +22,11 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from . import bag, codec, qos, session
+from .recorder import FRAME_TOPICS, TYPES
 
 
 def rerun(src, algorithm: str, out, cfg=None) -> dict:
-    from anc_core import engine, paths, plant
+    from anc_core import engine, metrics, paths, plant
     from anc_core.controllers import ControllerConfig
 
     s = session.load(src)
@@ -34,8 +35,9 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
     if ps.digest() != c.get('paths_sha256', ps.digest()):
         raise bag.BagError(f'path set {c["paths"]!r} here differs from the recorded one '
                            f'(hash {c["paths_sha256"][:12]}); cannot re-simulate')
-    if any(s.missing[t] for t in s.missing):
-        raise bag.BagError(f'{src}: frames missing in the bag ({ {t: len(v) for t, v in s.missing.items() if v} }); cannot re-simulate')  # noqa: E501
+    lost = {t: len(v) for t, v in s.missing.items() if v}
+    if lost:
+        raise bag.BagError(f'{src}: frames missing in the bag ({lost}); cannot re-simulate')
     if c.get('mode') == 'realtime':
         print('anc rerun: realtime session: eta recovered from e - d - S*u is approximate '
               'where drives were late or missed', file=sys.stderr)
@@ -48,15 +50,9 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
         t0 = r.start
     w = bag.BagWriter(out)
     new_cfg = {**c, 'rerun_of': str(src), 'algorithm': algorithm}
-    for name, type_name in ((qos.CONFIG, 'std_msgs/msg/String'),
-                            (qos.CLOCK, 'rosgraph_msgs/msg/Clock'),
-                            (qos.DIAGNOSTICS, 'diagnostic_msgs/msg/DiagnosticArray'),
-                            (qos.REFERENCE, 'sensor_msgs/msg/Image'),
-                            (qos.DRIVE, 'sensor_msgs/msg/Image'),
-                            (qos.DISTURBANCE, 'sensor_msgs/msg/Image'),
-                            (qos.ERROR, 'sensor_msgs/msg/Image')):
+    for name in (qos.CONFIG, qos.CLOCK, qos.DIAGNOSTICS, *FRAME_TOPICS):
         old = topics.get(name)
-        w.add_topic(name, type_name, old.qos if old else [], old.type_hash if old else '')
+        w.add_topic(name, TYPES[name], old.qos if old else [], old.type_hash if old else '')
     w.write(qos.CONFIG, serialize_message(String(data=json.dumps(new_cfg))), t0)
     st = DiagnosticStatus(name='anc_controller', hardware_id='anc', message='rerun')
     st.values = [KeyValue(key='algorithm', value=algorithm),
@@ -64,7 +60,6 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
     w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[st])), t0)
     nb = write_frames(w, res, s.N, s.fs, t0)
     w.close()
-    from anc_core import metrics
     return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
             'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
             'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],

@@ -33,17 +33,13 @@ class Session:
     source: str
 
 
-def _image_frames(reader: bag.BagReader, topic: str, rows: int, N: int, fs: int):
-    out = {}
-    for m in reader.messages([topic]):
-        msg = deserialize_message(m.data, Image)
-        try:
-            a = codec.from_msg(msg, rows, N, topic)
-        except codec.CodecError as exc:
-            raise bag.BagError(f'{reader.file}: malformed frame on {topic}: {exc}') from None
-        idx = codec.sample_index(msg.header.stamp, fs)
-        out[idx // N] = a
-    return out
+def _frame(reader: bag.BagReader, data: bytes, topic: str, rows: int, N: int, fs: int):
+    msg = deserialize_message(data, Image)
+    try:
+        a = codec.from_msg(msg, rows, N, topic)
+    except codec.CodecError as exc:
+        raise bag.BagError(f'{reader.file}: malformed frame on {topic}: {exc}') from None
+    return codec.sample_index(msg.header.stamp, fs) // N, a
 
 
 def load(path) -> Session:
@@ -56,8 +52,15 @@ def load(path) -> Session:
         cfg = cfgs[-1]
         fs, N, K, R = int(cfg['fs']), int(cfg['N']), int(cfg['K']), int(cfg['R'])
         rows = {qos.REFERENCE: R, qos.DISTURBANCE: K, qos.ERROR: K, qos.DRIVE: K}
-        frames = {t: _image_frames(r, t, n, N, fs) if t in r.topics else {}
-                  for t, n in rows.items()}
+        frames = {t: {} for t in rows}
+        diagnostics = []
+        # One pass over the bag for the frames and the diagnostics.
+        for m in r.messages([t for t in (*rows, qos.DIAGNOSTICS) if t in r.topics]):
+            if m.topic in rows:
+                b, a = _frame(r, m.data, m.topic, rows[m.topic], N, fs)
+                frames[m.topic][b] = a
+            else:
+                diagnostics.append(m.data)
         if not frames[qos.REFERENCE]:
             raise bag.BagError(f'{r.file}: no /anc/reference frames')
         nb = max(max(f) for f in frames.values() if f) + 1
@@ -69,8 +72,8 @@ def load(path) -> Session:
                 a[:, b * N:(b + 1) * N] = fr
             arrays[t] = a
         algorithms, trips = [], 0
-        for m in r.messages([qos.DIAGNOSTICS]) if qos.DIAGNOSTICS in r.topics else []:
-            for st in deserialize_message(m.data, DiagnosticArray).status:
+        for data in diagnostics:
+            for st in deserialize_message(data, DiagnosticArray).status:
                 if st.name != 'anc_controller':
                     continue
                 kv = {v.key: v.value for v in st.values}

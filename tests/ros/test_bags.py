@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import yaml
+from anc_bringup.recorder import TYPES
 from mcap.reader import make_reader
 
 from anc_bringup import bag, launcher, qos, session
@@ -283,8 +284,7 @@ def test_a_lost_frame_is_reported_by_the_recorder_and_the_analysis(tmp_path):
     src = tmp_path / 'gappy'
     w = bag.BagWriter(src)
     for t in (qos.CONFIG, qos.CLOCK, *FRAME_TOPICS):
-        w.add_topic(t, {qos.CONFIG: 'std_msgs/msg/String',
-                        qos.CLOCK: 'rosgraph_msgs/msg/Clock'}.get(t, 'sensor_msgs/msg/Image'))
+        w.add_topic(t, TYPES[t])
     cfg = {'fs': FS, 'K': 2, 'R': 1, 'N': N, 'paths': 'room'}
     w.write(qos.CONFIG, serialize_message(String(data=_json.dumps(cfg))), 1)
     rerun.write_frames(w, res, N, FS, 10)

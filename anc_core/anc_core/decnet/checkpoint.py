@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
+import tempfile
 
 import numpy as np
 from safetensors.numpy import load_file, save_file
@@ -28,6 +30,26 @@ def cache_dir() -> pathlib.Path:
     if env:
         return pathlib.Path(env)
     return pathlib.Path(os.environ.get('XDG_CACHE_HOME', pathlib.Path.home() / '.cache')) / 'anc'
+
+
+def cached(d: pathlib.Path, name: str, build, announce: str = '') -> pathlib.Path:
+    """The model directory ``d`` of the first-use cache: returned as it is when it holds
+    ``name`` (weights and JSON); otherwise ``build(tmp)`` writes it into a temporary
+    directory beside it, which is renamed into place (if another process got there first,
+    its model is kept)."""
+    d = pathlib.Path(d)
+    if (d / f'{name}.safetensors').is_file() and (d / f'{name}.json').is_file():
+        return d
+    d.parent.mkdir(parents=True, exist_ok=True)
+    if announce:
+        print(f'{announce} (first use; cached in {d})')
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{name}-', dir=d.parent))
+    build(tmp)
+    try:
+        tmp.rename(d)
+    except OSError:  # another process won the race: keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+    return d
 
 
 def save(out: str | pathlib.Path, tensors: dict[str, np.ndarray], meta: dict,

@@ -15,8 +15,6 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-import shutil
-import tempfile
 
 import numpy as np
 import torch
@@ -183,17 +181,11 @@ def ensure(ps: PathSet, cfg: DecNetConfig | None = None, tc: TrainConfig = Train
     """The cached model for (ps, cfg, tc); trained deterministically on first use."""
     cfg = cfg or default_config(ps)
     root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
-    d = root / cache_key(ps, cfg, tc)
-    if (d / checkpoint.WEIGHTS).is_file() and (d / checkpoint.META).is_file():
-        return d
-    root.mkdir(parents=True, exist_ok=True)
-    if progress:
-        print(f'anc: training DecNet for path set {ps.name!r} (first use; cached in {d})')
-    model, info = train(ps, cfg, tc, progress=progress)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix='.decnet-', dir=root))
-    save(model, info, ps, tmp)
-    try:
-        tmp.rename(d)
-    except OSError:  # another process won the race: keep theirs
-        shutil.rmtree(tmp, ignore_errors=True)
-    return d
+
+    def build(tmp):
+        model, info = train(ps, cfg, tc, progress=progress)
+        save(model, info, ps, tmp)
+
+    return checkpoint.cached(root / cache_key(ps, cfg, tc), 'decnet', build,
+                             f'anc: training DecNet for path set {ps.name!r}'
+                             if progress else '')

@@ -17,8 +17,6 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-import shutil
-import tempfile
 
 import numpy as np
 import torch
@@ -176,18 +174,11 @@ def ensure(ps: PathSet, cfg: DeepMANCConfig | None = None, tc: TrainConfig = Tra
     """The cached model for (ps, cfg, tc, noise); trained deterministically on first use."""
     cfg = cfg or default_config(ps)
     root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
-    d = root / cache_key(ps, cfg, tc, noise_kind)
-    if (d / f'{NAME}.safetensors').is_file() and (d / f'{NAME}.json').is_file():
-        return d
-    root.mkdir(parents=True, exist_ok=True)
-    if progress:
-        print(f'anc: training Deep MANC for path set {ps.name!r} on {noise_kind} noise '
-              f'(first use; cached in {d})')
-    model, info = train(ps, cfg, tc, noise_kind, progress=progress)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f'.{NAME}-', dir=root))
-    save(model, info, ps, tmp)
-    try:
-        tmp.rename(d)
-    except OSError:  # another process won the race: keep theirs
-        shutil.rmtree(tmp, ignore_errors=True)
-    return d
+
+    def build(tmp):
+        model, info = train(ps, cfg, tc, noise_kind, progress=progress)
+        save(model, info, ps, tmp)
+
+    return checkpoint.cached(root / cache_key(ps, cfg, tc, noise_kind), NAME, build,
+                             f'anc: training Deep MANC for path set {ps.name!r} on '
+                             f'{noise_kind} noise' if progress else '')
