@@ -48,7 +48,7 @@ from anc_core import controllers, paths
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
 
 TUNABLE = ('algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
-           'output_limit', 'guard_db')
+           'output_limit', 'guard_db', 'reference_rms')
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
 
 
@@ -71,15 +71,21 @@ class ControllerNode(Node):
         spec = {
             'algorithm': ('c_fxlms', _desc('controller: ' + ', '.join(controllers.available()),
                                            S)),
-            'mu': (-1.0, _desc('step size; -1 = the algorithm\'s default', D,
+            'mu': (-1.0, _desc('step size; -1 = the algorithm\'s default normalized step; '
+                               'a given mu is absolute unless normalized', D,
                                frange=(-1.0, 100.0))),
             'L': (160, _desc('control filter taps', I, irange=(1, 4096))),
-            'normalized': (False, _desc('normalized step (then mu in [0, 2))', B)),
+            'normalized': (False, _desc('a given mu is a normalized step in [0, 2) (the '
+                                        'default step always is)', B)),
             'leakage': (0.0, _desc('weight leakage in [0, 1)', D, frange=(0.0, 0.999))),
             'tau': (-1, _desc('modelling delay of decoupled controllers; -1 = default', I,
                               irange=(-1, 4096))),
             'model_dir': ('', _desc('DecNet checkpoint directory; \'\' = cached default', S)),
-            'output_limit': (10.0, _desc('absolute drive clip', D, frange=(1e-6, 1e6))),
+            'output_limit': (0.0, _desc('absolute drive clip; 0 = 50 x the RMS drive the '
+                                        'path set needs at the reference level', D,
+                                        frange=(0.0, 1e12))),
+            'reference_rms': (0.0, _desc('RMS level of the reference; 0 = from /anc/config '
+                                         '(1 if it has none)', D, frange=(0.0, 1e12))),
             'guard_db': (30.0, _desc('mute and reset when error power exceeds the disturbance '
                                      'power by this much (dB)', D, frange=(0.0, 200.0))),
         }
@@ -161,7 +167,8 @@ class ControllerNode(Node):
         if controllers.REGISTRY[p['algorithm']].needs_input_stats:
             raise ControllerError(f'{p["algorithm"]} is an offline oracle (needs the whole '
                                   f'reference); use it with anc run')
-        ctrl = controllers.make(p['algorithm'], cfg, ControllerContext(ps))
+        ctrl = controllers.make(p['algorithm'], cfg,
+                                ControllerContext(ps, reference_rms=self.reference_rms(p)))
         # Warm-up: load every compiled kernel now, not during the first frames of a
         # realtime session (each first call costs tens of ms: deadline misses).
         N = self.session['N']
@@ -172,6 +179,21 @@ class ControllerNode(Node):
         # work too: a full collection over it had taken 63-109 ms in a realtime session.
         gc.freeze()
         return ctrl
+
+    def reference_rms(self, p) -> float:
+        """The reference level: the parameter, else /anc/config's, else 1."""
+        if p['reference_rms'] > 0:
+            return float(p['reference_rms'])
+        return controllers.reference_level(self.session.get('reference_rms'))
+
+    def output_limit(self) -> float:
+        if self.p['output_limit'] > 0:
+            return float(self.p['output_limit'])
+        level = self.reference_rms(self.p)
+        if self._auto_limit[0] != level:
+            self._auto_limit = (level, controllers.default_output_limit(
+                self.session['paths'], level))
+        return self._auto_limit[1]
 
     def apply_pending(self, b: int):
         ctrl, changed = self.pending
@@ -198,6 +220,7 @@ class ControllerNode(Node):
                                  f'simulator\'s (sha256 {cfg["paths_sha256"][:12]})')
             if ps.K != int(cfg['K']) or ps.R != int(cfg['R']):
                 raise ValueError('K/R of /anc/config do not match the path set')
+            controllers.reference_level(cfg.get('reference_rms'))  # validates it
         except (ValueError, KeyError, TypeError) as exc:
             self.state = f'bad /anc/config: {exc}'
             self.get_logger().error(self.state)
@@ -212,7 +235,9 @@ class ControllerNode(Node):
         first = self.session is None
         self.session = {'paths': ps, 'fs': int(cfg['fs']), 'K': int(cfg['K']),
                         'R': int(cfg['R']), 'N': int(cfg['N']), 'mode': cfg.get('mode'),
-                        'paths_sha256': cfg['paths_sha256']}
+                        'paths_sha256': cfg['paths_sha256'],
+                        'reference_rms': cfg.get('reference_rms')}
+        self._auto_limit = (None, None)  # (reference level, clip) of output_limit 0
         if first:
             for name in ('fs', 'K', 'R', 'N'):
                 self.declare_parameter('session_' + name, self.session[name],
@@ -331,7 +356,7 @@ class ControllerNode(Node):
                 self.trip(b, 'controller output is NaN/Inf')
             u = np.zeros_like(u)
             self.mute = False
-        lim = self.p['output_limit']
+        lim = self.output_limit()
         np.clip(u, -lim, lim, out=u)
         self.pub_drive.publish(codec.to_msg(u, b * self.session['N'], self.session['fs'],
                                             'drive'))

@@ -1,14 +1,15 @@
 """The ``anc`` command line: parses arguments and calls the library, nothing more.
 
-    anc paths build {room,freefield,room-moved} --out FILE.npz [--seed N]
+    anc paths build {room,freefield,room-moved,room-far,room-far-moved} --out FILE.npz
     anc paths show FILE.npz [--png OUT.png]
+    anc paths import --out FILE.npz --fs HZ --Lp N --Ls N --primary SRC.. --secondary SRC..
     anc run --algorithm NAME --paths SET --noise KIND --seconds S --seed N --out DIR
     anc compare [--paths SET] [--seconds S] [--out DIR]      # NR table, all algorithms
     anc train decnet --paths SET --out DIR [--epochs N] [--seed N]
     anc train deep_manc --paths SET --noise KIND --out DIR [--epochs N] [--seed N]
-    anc experiment fig4 --out DIR [--quick]
-    anc experiment fig5 --out DIR [--runs N] [--quick]
-    anc experiment fig6 --out DIR [--quick]
+    anc experiment fig4 --out DIR [--quick] [--paths SET] [--channel K]
+    anc experiment fig5 --out DIR [--runs N] [--quick] [--paths SET]
+    anc experiment fig6 --out DIR [--quick] [--paths SET] [--switch-to SET]
     anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph
     anc bag info BAG | anc bag repair BAG
     anc replay BAG [--rate R] [--topics T ...] [--loop]
@@ -25,7 +26,7 @@ import sys
 
 import numpy as np
 
-from . import controllers, engine, metrics, noise, paths, plant
+from . import controllers, engine, importer_cli, metrics, noise, paths, plant
 from .argtypes import finite_float, positive_float, positive_int
 from .controllers import ControllerConfig, ControllerError
 from .deep_manc import cli as deep_manc_cli
@@ -64,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = psub.add_parser('show', help='describe a path set (and plot it)')
     s.add_argument('file', help='.npz file or built-in name')
     s.add_argument('--png', default=None)
+    importer_cli.add(psub)
 
     r = sub.add_parser('run', help='one offline closed-loop session')
     r.add_argument('--algorithm', required=True,
@@ -147,11 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
     f4.add_argument('--out', required=True)
     f4.add_argument('--quick', action='store_true')
     f4.add_argument('--seed', type=int, default=0)
+    f4.add_argument('--paths', default='room', help='built-in name or .npz file')
+    f4.add_argument('--channel', type=positive_int, default=1,
+                    help='which channel k (p_k, s_kk), from 1')
     f5 = esub.add_parser('fig5', help='EMSE learning curves, white noise, all methods')
     f5.add_argument('--out', required=True)
     f5.add_argument('--runs', type=positive_int, default=20)
     f5.add_argument('--quick', action='store_true')
     f5.add_argument('--seconds', type=positive_float, default=None)
+    f5.add_argument('--paths', default='room', help='built-in name or .npz file')
     deep_manc_cli.add_experiment(esub)
     return ap
 
@@ -165,7 +171,8 @@ def _config(a) -> ControllerConfig:
 def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
     t, emse = metrics.emse_linear(res.e, res.eta, res.fs)
     nr = metrics.nr_db(res.d, res.e)
-    out = {'algorithm': res.algorithm, 'mu': res.mu, 'frame_size': res.frame_size,
+    out = {'algorithm': res.algorithm, 'mu': res.mu, 'normalized': res.normalized,
+           'frame_size': res.frame_size,
            'seconds': res.seconds, 'fs': res.fs,
            'nr_db': [round(float(v), 3) for v in nr],
            'nr_db_all_mics': round(float(metrics.nr_db(res.d.reshape(1, -1, order='F'),
@@ -194,7 +201,7 @@ def cmd_run(a) -> int:
              fs=np.int64(ps.fs))
     summary = summarize(res, {'paths': {'name': ps.name, 'sha256': ps.digest()},
                               'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
-                              'L': cfg.L, 'normalized': cfg.normalized,
+                              'L': cfg.L,
                               'leakage': cfg.leakage})
     write_json(out / 'summary.json', summary)
     if summary['diverged']:
@@ -328,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_train_decnet(a)
         elif a.cmd == 'experiment' and a.exp == 'fig5':
             from .experiments import fig5
-            s = fig5.run(a.out, runs=a.runs, quick=a.quick, seconds=a.seconds)
+            s = fig5.run(a.out, runs=a.runs, quick=a.quick, seconds=a.seconds,
+                         paths_name=a.paths)
             for alg, m in s['methods'].items():
                 print(f'{alg:<14} mu {m["mu"] if m["mu"] else "-":<10} steady EMSE '
                       f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '
@@ -336,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f'-> {a.out}')
         elif a.cmd == 'experiment' and a.exp == 'fig4':
             from .experiments import fig4
-            s = fig4.run(a.out, quick=a.quick, seed=a.seed)
+            s = fig4.run(a.out, quick=a.quick, seed=a.seed, paths_name=a.paths,
+                         channel=a.channel - 1)
             for r in s['rows']:
                 print('  '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
                                 for k, v in r.items()))

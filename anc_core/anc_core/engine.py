@@ -30,6 +30,7 @@ class RunResult:
     fs: int
     algorithm: str
     mu: float
+    normalized: bool
     frame_size: int
     wall_s: float
     macs_per_sample: int
@@ -45,14 +46,18 @@ class RunResult:
 
 def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
                     x: np.ndarray | None = None) -> controllers.Controller:
-    """Build ``algorithm`` for ``paths``; oracles get the autocorrelation of ``x``."""
+    """Build ``algorithm`` for ``paths``; oracles get the autocorrelation of ``x``, every
+    controller the RMS level of ``x``."""
     rxx = None
+    rms = None if x is None else np.sqrt(np.mean(np.asarray(x, dtype=np.float64) ** 2,
+                                                 axis=1))
     cls = controllers.REGISTRY.get(algorithm)
     if cls is not None and cls.needs_input_stats:
         if x is None:
             raise controllers.ControllerError(f'{algorithm} needs the reference signal')
         rxx = controllers.autocorr(x, cfg.L + paths.Lp + paths.Ls)
-    return controllers.make(algorithm, cfg, ControllerContext(paths, rxx=rxx))
+    return controllers.make(algorithm, cfg, ControllerContext(paths, rxx=rxx,
+                                                               reference_rms=rms))
 
 
 def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | None = None,
@@ -87,5 +92,5 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
             ctrl.adapt(e[:, sl])
     wall = time.perf_counter() - t0
     return RunResult(x=x, d=d, e=e, u=u, eta=eta, fs=paths.fs, algorithm=algorithm,
-                     mu=ctrl.mu, frame_size=frame_size, wall_s=wall,
+                     mu=ctrl.mu, normalized=ctrl.normalized, frame_size=frame_size, wall_s=wall,
                      macs_per_sample=ctrl.macs_per_sample())

@@ -159,10 +159,18 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
 
     For each sample n of the frame, in order:
       xf_klr(n) = S_hat[k, l] . x_r(n .. n-Ls+1)          (filtered reference)
-      mu_l = mu / (eps + power_l(n)) if normalized else mu (power_l = sum_{k,r} |xf_klr|^2)
+      mu_l = mu / (eps avg_l(n) + power_l(n)) if normalized else mu
+             (power_l = sum_{k,r} |xf_klr(n .. n-L+1)|^2, the regressors' squared norm;
+              avg_l: its long-term level, an exponential average that rises over about
+              8 L samples and falls over about 4096 L: a reference that goes nearly silent
+              does not turn the normalized step into a huge one)
       W[l, r] <- (1 - mu_l leak) W[l, r] - mu_l sum_k e_k(n) xf_klr(n .. n-L+1)
-    With ``dc`` only k == l is used (decentralized). ``power`` (K, K, R) holds running
-    window powers. ``fb`` (K*K*R, HB) is the filtered-reference history, row (k*K + l)*R + r.
+    With ``dc`` only k == l is used (decentralized). ``power`` (K + 1, K, R): rows 0..K-1
+    hold the running window powers, ``power[K, l, 0]`` the average avg_l. The
+    regularization ``eps`` is relative to that average, so the normalized step does not
+    depend on the gains of the paths or the level of the reference; a regressor that is
+    exactly zero gives no update. ``fb`` (K*K*R, HB) is the filtered-reference history, row
+    (k*K + l)*R + r.
     """
     K, R, L = W.shape
     Ls = S_hat.shape[2]
@@ -196,7 +204,15 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                         continue
                     for r in range(R):
                         p += power[k, l, r]
-                m = mu / (eps + max(p, 0.0))
+                p = max(p, 0.0)
+                avg = power[K, l, 0]
+                if p > avg:
+                    avg += (p - avg) / (8.0 * L)
+                else:
+                    avg += (p - avg) / (4096.0 * L)
+                power[K, l, 0] = avg
+                den = eps * avg + p
+                m = mu / den if den > 0.0 else 0.0
             for r in range(R):
                 if leak != 0.0:
                     scale = 1.0 - m * leak

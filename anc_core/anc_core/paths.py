@@ -8,7 +8,10 @@ A path set is one ``.npz`` file with
 
 Built-in sets (see :func:`builtin`): ``room`` (the paper's 2.80 x 2.30 x 2.10 m room,
 RT60 0.35 s, simulated with pyroomacoustics), ``freefield`` (pure delays and 1/r gains of
-the same geometry) and ``room-moved`` (the room with the primary source moved).
+the same geometry), ``room-moved`` (the room with the primary source moved), and
+``room-far`` / ``room-far-moved`` (the room with the primary source in a far corner and
+the reference taken upstream of it, so that the primary direct sound arrives at least 16
+samples after the secondary ones).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-BUILTIN_NAMES = ('room', 'freefield', 'room-moved')
+BUILTIN_NAMES = ('room', 'freefield', 'room-moved', 'room-far', 'room-far-moved')
 SPEED_OF_SOUND = 343.0
 
 # The paper's setup (Sec. IV-A).
@@ -40,6 +43,17 @@ MICS = ((1.90, 1.00, 1.10), (1.90, 1.30, 1.10))
 SPEAKERS = ((2.00, 1.00, 1.10), (2.00, 1.30, 1.10))
 PRIMARY_SOURCE = (0.40, 0.60, 1.20)
 PRIMARY_SOURCE_MOVED = (0.50, 1.90, 0.90)
+# room-far: the primary source in the corner farthest from the listener (about 2.1 m, 12
+# samples) and the reference picked up upstream of it, REFERENCE_LEAD samples before the
+# noise radiates into the room (a reference microphone 1.4 m up a duct or a structure):
+# the primary direct sound then arrives after about 20 samples, at least 16 after every
+# secondary one, the causality margin the paper's measured paths appear to have.
+PRIMARY_SOURCE_FAR = (0.25, 2.05, 0.30)
+PRIMARY_SOURCE_FAR_MOVED = (0.30, 0.25, 1.80)
+REFERENCE_LEAD = 8
+_SOURCES = {'room': PRIMARY_SOURCE, 'freefield': PRIMARY_SOURCE,
+            'room-moved': PRIMARY_SOURCE_MOVED, 'room-far': PRIMARY_SOURCE_FAR,
+            'room-far-moved': PRIMARY_SOURCE_FAR_MOVED}
 
 
 class PathSetError(ValueError):
@@ -226,8 +240,7 @@ def builtin(name: str, seed: int | None = None) -> PathSet:
                            f'{", ".join(BUILTIN_NAMES)}')
     key = (name, seed)
     if key not in _CACHE:
-        mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(
-            PRIMARY_SOURCE_MOVED if name == 'room-moved' else PRIMARY_SOURCE)
+        mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(_SOURCES[name])
         if seed is not None:
             rng = np.random.default_rng(seed)
             mics = mics + rng.uniform(-0.05, 0.05, mics.shape)
@@ -236,7 +249,8 @@ def builtin(name: str, seed: int | None = None) -> PathSet:
         if name == 'freefield':
             ps = _freefield(mics, spk, src)
         else:
-            ps = _room(mics, spk, src)
+            ps = _room(mics, spk, src,
+                       lead=REFERENCE_LEAD if name.startswith('room-far') else 0)
         meta = dict(ps.meta, name=name, seed=seed)
         _CACHE[key] = PathSet(ps.primary, ps.secondary, ps.fs, meta)
     return _CACHE[key]
@@ -264,7 +278,7 @@ def _freefield(mics, spk, src) -> PathSet:
     return PathSet(prim, sec, fs, meta)
 
 
-def _room(mics, spk, src) -> PathSet:
+def _room(mics, spk, src, lead: int = 0) -> PathSet:
     """Image-source room of the paper, with pyroomacoustics' pitfalls handled.
 
     pyroomacoustics (0.10) delays every RIR by frac_delay_length // 2 = 40 samples (the
@@ -274,6 +288,7 @@ def _room(mics, spk, src) -> PathSet:
     2nd-order Butterworth high-pass at ROOM_HPF_HZ (a loudspeaker/microphone roll-off)
     removes the image model's DC build-up instead. All paths are then scaled by one common
     gain so that the mean energy of the s_kk is 1 (the optimal controller is unchanged).
+    ``lead`` delays the primary paths by that many samples (a reference taken upstream).
     """
     import pyroomacoustics as pra
 
@@ -300,7 +315,8 @@ def _room(mics, spk, src) -> PathSet:
         h = signal.sosfilt(sos, np.asarray(h, dtype=np.float64)[offset:])[:n]
         return np.pad(h, (0, n - len(h)))
 
-    prim = np.stack([cut(room.rir[k][0], ROOM_LP)[None, :] for k in range(K)])
+    prim = np.stack([np.pad(cut(room.rir[k][0], ROOM_LP - lead), (lead, 0))[None, :]
+                     for k in range(K)])
     sec = np.stack([np.stack([cut(room.rir[k][1 + l], ROOM_LS) for l in range(K)])
                     for k in range(K)])
     gain = 1.0 / np.sqrt(np.mean(np.sum(sec[np.arange(K), np.arange(K)] ** 2, axis=-1)))
@@ -310,6 +326,8 @@ def _room(mics, spk, src) -> PathSet:
             'absorption': float(e_abs), 'fractional_delay_offset_removed': int(offset),
             'highpass': f'causal butterworth order 2 at {ROOM_HPF_HZ} Hz',
             'common_gain': float(gain), 'licence': 'CC0-1.0', **_geometry_meta(mics, spk, src)}
+    if lead:
+        meta['reference_lead_samples'] = int(lead)
     return PathSet(prim, sec, fs, meta)
 
 

@@ -96,11 +96,13 @@ class SimNode(Node):
             self.source = lambda a, N: (sig.x[:, a:a + N], sig.d[:, a:a + N],
                                         sig.eta[:, a:a + N])
             self.keep_frames = self.nframes
+            reference_rms = np.sqrt(np.mean(sig.x ** 2, axis=1))
         else:  # until stopped: signals block by block; keep the last 10 minutes
             self.nframes = None
             self.source = plant.SignalStream(self.ps, g['noise'], g['seed'], eta_db,
                                              switch=switch).frame
             self.keep_frames = int(600 * self.fs / self.N)
+            reference_rms = np.ones(self.R)  # every block is drawn at unit variance
         self.plant = plant.Plant(self.ps)
         # Warm-up: load the compiled FIR kernels before the clock starts.
         self.plant.error(np.zeros((self.K, self.N)), np.zeros((self.K, self.N)))
@@ -130,7 +132,8 @@ class SimNode(Node):
                        'paths': g['paths'], 'paths_name': self.ps.name,
                        'paths_sha256': self.ps.digest(), 'scenario': g['scenario'],
                        'mode': g['mode'], 'noise': g['noise'], 'seed': g['seed'],
-                       'seconds': g['seconds'], 'eta_db': g['eta_db']}
+                       'seconds': g['seconds'], 'eta_db': g['eta_db'],
+                       'reference_rms': [float(v) for v in reference_rms]}
         self.pub_cfg.publish(String(data=json.dumps(self.config)))
         self.get_logger().info(
             f'{g["mode"]} session: {self.ps.name} ({self.ps.digest()[:12]}), {g["noise"]}, '

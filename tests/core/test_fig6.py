@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 
-from anc_core import engine, metrics, paths
+from anc_core import controllers, engine, metrics, paths
 from anc_core.controllers import ControllerConfig
 from anc_core.experiments import fig6
 from anc_core.plant import StreamingFIR
@@ -58,7 +58,9 @@ def test_quick_experiment_writes_png_csv_and_summary(tmp_path):
     assert len(rows) == 1 + 800  # 10-ms EMSE windows
     summ = json.loads((tmp_path / 'fig6_summary.json').read_text())
     m = summ['methods']
-    assert m['dc_fxlms']['mu'] == fig6.step_sizes()['dc_fxlms'] == 2e-3 and m['off']['mu'] is None
+    dc_default = controllers.REGISTRY['dc_fxlms'].default_mu
+    assert m['dc_fxlms']['mu'] == fig6.step_sizes()['dc_fxlms'] == dc_default
+    assert m['off']['mu'] is None and summ['step'] == 'normalized'
     for alg in ('dc_fxlms', 'c_fxlms'):
         assert m[alg]['emse_before_db'] < m['off']['emse_before_db'] - 6  # it controls
         assert m[alg]['emse_before_db'] >= m['wiener']['emse_before_db'] - 1.0  # bound
@@ -70,4 +72,5 @@ def test_step_sizes_from_a_fig5_summary(tmp_path):
     f = tmp_path / 'fig5_summary.json'
     f.write_text(json.dumps({'methods': {'c_fxlms': {'mu': 0.001}, 'wiener': {'mu': None}}}))
     mu = fig6.step_sizes(f)
-    assert mu['c_fxlms'] == 0.001 and mu['dc_fxlms'] == 2e-3 and 'deep_manc' not in mu
+    assert mu['c_fxlms'] == 0.001 and 'deep_manc' not in mu
+    assert mu['dc_fxlms'] == controllers.REGISTRY['dc_fxlms'].default_mu

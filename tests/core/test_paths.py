@@ -23,13 +23,24 @@ def test_fractional_delay_offset_removed(room):
 
 
 def test_primary_paths_are_causal_and_later_than_secondary(room):
-    for name in ('room', 'room-moved'):
+    for name in ('room', 'room-moved', 'room-far', 'room-far-moved'):
         ps = paths.builtin(name)
         d = ps.direct_delays()
         assert d['primary'].min() > d['secondary'].max() + 3
         # No energy before the direct sound beyond the band-limited onset of a fractional
         # delay (a zero-phase high-pass would put energy there).
         assert np.all(paths.precursor_energy_db(ps) < -30)
+
+
+def test_room_far_leaves_a_causality_margin_of_16_samples(room):
+    for name in ('room-far', 'room-far-moved'):
+        ps = paths.builtin(name)
+        d = ps.direct_delays()
+        assert d['primary'].min() >= d['secondary'].max() + 16
+        # The same room and speakers: the secondary paths are room's.
+        np.testing.assert_array_equal(ps.secondary, room.secondary)
+    far, moved = paths.builtin('room-far'), paths.builtin('room-far-moved')
+    assert not np.allclose(far.primary, moved.primary)
 
 
 def test_pyroomacoustics_settings_restored():

@@ -15,10 +15,14 @@ from .base import (
                    ControllerContext,
                    ControllerError,
                    available,
+                   default_output_limit,
                    make,
+                   reference_level,
+                   required_drive_rms,
 )
 from .wiener import WienerSolution, autocorr, wiener_solution
 
 __all__ = ['REGISTRY', 'Controller', 'ControllerConfig', 'ControllerContext',
-           'ControllerError', 'WienerSolution', 'autocorr', 'available', 'make',
+           'ControllerError', 'WienerSolution', 'autocorr', 'available',
+           'default_output_limit', 'make', 'reference_level', 'required_drive_rms',
            'wiener_solution']

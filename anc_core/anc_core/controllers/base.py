@@ -27,16 +27,20 @@ class ControllerError(ValueError):
 class ControllerConfig:
     """Tunables shared by every controller (the same fields feed ROS parameters and the CLI).
 
-    ``mu``: step size (None = the algorithm's default). With ``normalized`` it is the
-    normalized step in (0, 2) and the update divides by ``eps`` + filtered-reference power.
-    ``leakage``: w <- (1 - mu * leakage) w - ... (0 = none). ``L``: control filter taps.
+    ``mu``: step size. None (the default) = the algorithm's default *normalized* step:
+    the update divides by the squared norm of the (filtered-)reference regressors, so the
+    default works whatever the gains of the paths and the level of the reference. A given
+    ``mu`` is an absolute step unless ``normalized`` is set, which makes it a normalized
+    step in [0, 2). ``eps`` regularizes the normalization, relative to the regressors'
+    average power. ``leakage``: w <- (1 - mu * leakage) w - ... (0 = none). ``L``: control
+    filter taps.
     """
 
     L: int = 160
     mu: float | None = None
     normalized: bool = False
     leakage: float = 0.0
-    eps: float = 1e-6
+    eps: float = 1e-3
     # Decoupled controllers (decnet_lms, inverse_fxlms):
     tau: int | None = None  # modelling delay; None = from the model / the path set
     model_dir: str | None = None  # DecNet checkpoint; None = cached default (trained once)
@@ -69,11 +73,16 @@ class ControllerConfig:
 @dataclasses.dataclass(frozen=True)
 class ControllerContext:
     """What a controller may know of the plant: the secondary-path model and, for oracles,
-    the true paths and the reference autocorrelation ``rxx`` (R, R, lags >= 0)."""
+    the true paths and the reference autocorrelation ``rxx`` (R, R, lags >= 0).
+    ``reference_rms`` is the level of each reference signal where the session knows it
+    (the offline engine measures it; the graph takes it from its configuration): it sets
+    the input level of a network decoupler and the default output limit."""
 
     paths: PathSet
     secondary_model: np.ndarray | None = None  # S_hat (K, K, Ls); None = the true S
     rxx: np.ndarray | None = None
+
+    reference_rms: np.ndarray | None = None  # (R,) level of the reference; None = unknown
 
     @property
     def S_hat(self) -> np.ndarray:
@@ -89,8 +98,7 @@ class Controller:
     name: ClassVar[str] = ''
     order: ClassVar[float] = 5  # position in tables: off first, the oracle bound last
     needs_input_stats: ClassVar[bool] = False
-    default_mu: ClassVar[float] = 0.0
-    default_mu_normalized: ClassVar[float] = 0.0
+    default_mu: ClassVar[float] = 0.0  # the default normalized step (0: not adaptive)
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
@@ -101,11 +109,9 @@ class Controller:
         self.cfg = cfg
         self.ctx = ctx
         self.K, self.R = ctx.paths.K, ctx.paths.R
-        if cfg.mu is None:
-            mu = self.default_mu_normalized if cfg.normalized else self.default_mu
-        else:
-            mu = cfg.mu
-        self.mu = float(mu)
+        # The default step is normalized; a given mu is absolute unless cfg.normalized.
+        self.normalized = bool(cfg.normalized or cfg.mu is None)
+        self.mu = float(self.default_mu if cfg.mu is None else cfg.mu)
         self._pending = None
         self.reset()
 
@@ -157,6 +163,38 @@ class Controller:
         pass
 
 
+# The default drive clip: this factor (34 dB) above the RMS drive that the set needs.
+OUTPUT_HEADROOM = 50.0
+
+
+def reference_level(reference_rms) -> float:
+    """One RMS level for the reference signal(s): 1.0 (a unit-variance reference) when the
+    session does not know it."""
+    if reference_rms is None:
+        return 1.0
+    r = np.atleast_1d(np.asarray(reference_rms, dtype=np.float64))
+    if r.size == 0 or not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise ControllerError(f'reference_rms must be finite and >= 0, got {reference_rms!r}')
+    level = float(np.sqrt(np.mean(r ** 2)))
+    return level if level > 0 else 1.0
+
+
+def required_drive_rms(ps: PathSet, reference_rms=None) -> float:
+    """RMS speaker drive that cancelling the disturbance needs, to first order: the
+    reference level times sqrt(mean primary energy / mean direct secondary energy)."""
+    idx = np.arange(ps.K)
+    e_p = float(np.mean(np.sum(ps.primary ** 2, axis=(1, 2))))
+    e_s = float(np.mean(np.sum(ps.secondary[idx, idx] ** 2, axis=-1)))
+    return reference_level(reference_rms) * float(np.sqrt(e_p / e_s))
+
+
+def default_output_limit(ps: PathSet, reference_rms=None) -> float:
+    """The default absolute clip of every drive sample: OUTPUT_HEADROOM x the RMS drive the
+    set needs (10.0 on the built-in `room` with a unit-variance reference). It scales with
+    the gains of the paths and the reference level."""
+    return OUTPUT_HEADROOM * required_drive_rms(ps, reference_rms)
+
+
 def available() -> list[str]:
     """Registered names, in table order (off, baselines, proposed, the wiener bound)."""
     return sorted(REGISTRY, key=lambda n: (REGISTRY[n].order, n))
@@ -176,4 +214,5 @@ def make(name: str, cfg: ControllerConfig | None = None,
 
 
 __all__ = ['Controller', 'ControllerConfig', 'ControllerContext', 'ControllerError',
-           'FrameError', 'REGISTRY', 'available', 'make']
+           'FrameError', 'OUTPUT_HEADROOM', 'REGISTRY', 'available', 'default_output_limit',
+           'make', 'reference_level', 'required_drive_rms']

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import inverse, kernels
 from ..plant import StreamingFIR
-from .base import ControllerError
+from .base import ControllerError, reference_level
 from .fxlms import LinearFx
 
 
@@ -60,8 +60,6 @@ class FIRDecoupler:
 
 class DecoupledLMS(LinearFx):
     decentralized = True
-    default_mu = 5e-4  # the residual of the decoupling limits the stable steps (Fig. 5)
-    default_mu_normalized = 0.05
 
     def __init__(self, cfg, ctx):
         self.decoupler = self._make_decoupler(cfg, ctx)
@@ -116,7 +114,7 @@ class InverseFxLMS(DecoupledLMS):
 
     name = 'inverse_fxlms'
     order = 3
-    default_mu = 2.5e-4  # chosen by the Fig. 5 tuning rule on the room (60-s runs)
+    default_mu = 0.02  # normalized, half the Fig. 5 rule's step on `room` (see DCFxLMS)
 
     def _make_decoupler(self, cfg, ctx):
         delay = _default_tau(ctx) if cfg.tau is None else int(cfg.tau)
@@ -130,7 +128,7 @@ class DecNetLMS(DecoupledLMS):
 
     name = 'decnet_lms'
     order = 4
-    default_mu = 1.25e-4  # chosen by the Fig. 5 tuning rule on the room (60-s runs)
+    default_mu = 0.01  # normalized, half the Fig. 5 rule's step on `room` (see DCFxLMS)
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
@@ -152,4 +150,7 @@ class DecNetLMS(DecoupledLMS):
         if net.K != ps.K:
             raise ControllerError(f'DecNet has K = {net.K}, path set has K = {ps.K}')
         self.model_dir = str(model_dir)
+        # The network was trained for a unit-variance reference: its input level follows
+        # the session's reference level (its input y_w scales with x).
+        net.set_level(reference_level(ctx.reference_rms))
         return net

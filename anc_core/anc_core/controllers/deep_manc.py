@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Controller, ControllerError
+from .base import Controller, ControllerError, reference_level
 
 
 class DeepMANCController(Controller):
@@ -20,7 +20,6 @@ class DeepMANCController(Controller):
     name = 'deep_manc'
     order = 3.5  # between inverse_fxlms (3) and decnet_lms (4), the paper's order
     default_mu = 0.0  # not adaptive (Fig. 5's tuning skips it)
-    default_mu_normalized = 0.0
 
     def __init__(self, cfg, ctx):
         from ..decnet import checkpoint
@@ -39,6 +38,7 @@ class DeepMANCController(Controller):
             raise ControllerError(f'Deep MANC has K = {self.net.K}, R = {self.net.R}; path '
                                   f'set has K = {ps.K}, R = {ps.R}')
         self.model_dir = str(model_dir)
+        self.net.set_level(reference_level(ctx.reference_rms))
         super().__init__(cfg, ctx)
         self.mu = 0.0  # fixed coefficients whatever mu was asked for
 

@@ -33,7 +33,7 @@ class LinearFx(Controller):
         self.xb = np.zeros((self.R, kernels.buffer_size(self.keep_x, frame)))
         self.fb = np.zeros((self.K * self.K * self.R, kernels.buffer_size(L, frame)))
         self.pos = np.array([self.keep_x, L, self.keep_x], dtype=np.int64)
-        self.power = np.zeros((self.K, self.K, self.R))
+        self.power = np.zeros((self.K + 1, self.K, self.R))  # see kernels.fx_adapt
         self._initial_weights()
 
     def _initial_weights(self):
@@ -56,13 +56,13 @@ class LinearFx(Controller):
         if self.adaptive:
             kernels.fx_adapt(self.W, self.xb, self.fb, self.pos, self.S_hat, e, 0, e.shape[1],
                              self.mu,
-                             self.cfg.leakage, self.cfg.eps, self.cfg.normalized,
+                             self.cfg.leakage, self.cfg.eps, self.normalized,
                              self.decentralized, self.power)
 
     def _skip(self, n):
         if self.adaptive:  # mu = 0: the histories advance, the weights stay exactly
             kernels.fx_adapt(self.W, self.xb, self.fb, self.pos, self.S_hat, np.zeros(
-                (self.K, n)), 0, n, 0.0, 0.0, self.cfg.eps, self.cfg.normalized,
+                (self.K, n)), 0, n, 0.0, 0.0, self.cfg.eps, self.normalized,
                 self.decentralized, self.power)
 
     def state(self):
@@ -96,13 +96,13 @@ class LinearFx(Controller):
 
     def _lms_args(self):
         return (self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu, self.cfg.leakage,
-                self.cfg.eps, self.cfg.normalized, self.decentralized, self.power,
+                self.cfg.eps, self.normalized, self.decentralized, self.power,
                 self.adaptive)
 
     def closed_loop(self, plant_s, x, d, eta, frame, u, e):
         """Run drive -> plant_s (a StreamingFIR of S) -> e -> adapt over whole signals."""
         self._ensure(frame)
-        if (frame == 1 and self.K == 2 and self.R == 1 and not self.cfg.normalized
+        if (frame == 1 and self.K == 2 and self.R == 1 and not self.normalized
                 and self.cfg.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
             kernels.fx2_sample_loop(self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu,
                                     self.decentralized, self.adaptive, plant_s.h, plant_s.buf,
@@ -132,8 +132,11 @@ class DCFxLMS(LinearFx):
     name = 'dc_fxlms'
     order = 1
     decentralized = True
-    default_mu = 2e-3
-    default_mu_normalized = 0.05
+    # Default normalized steps: at most half the step of the Fig. 5 tuning rule on `room`
+    # with white noise, so that every adaptive controller also converges on car noise at
+    # frames of 1 and 32 (the full step diverges there for c_fxlms). 0.16 is 1e-3 x room's
+    # regressor power (L x |s_kk|^2 = 160 for a unit reference).
+    default_mu = 0.16
 
 
 class CFxLMS(LinearFx):
@@ -141,8 +144,7 @@ class CFxLMS(LinearFx):
 
     name = 'c_fxlms'
     order = 2
-    default_mu = 2e-3
-    default_mu_normalized = 0.05
+    default_mu = 0.12  # see DCFxLMS; a third of the Fig. 5 step (half diverges on car, frame 32)
 
 
 class Wiener(LinearFx):

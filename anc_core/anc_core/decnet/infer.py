@@ -29,6 +29,8 @@ class DecNetInference:
         self.K, self.D, self.H = K, D, H
         self.tau = int(config['tau'])
         self.scale = float(config['scale'])
+        if not np.isfinite(self.scale) or self.scale <= 0:
+            raise ValueError(f'DecNet scale must be a finite number > 0, got {self.scale!r}')
         W1 = np.asarray(tensors['W1'], dtype=np.float32)  # (K, K, H, D)
         b1 = np.asarray(tensors['b1'], dtype=np.float32)  # (K, K, H)
         W2 = np.asarray(tensors['W2'], dtype=np.float32)  # (K, K, H)
@@ -53,6 +55,15 @@ class DecNetInference:
         self.W2 = np.ascontiguousarray(0.5 * W2)
         self.b_out = (b2.sum(axis=1) + 0.5 * W2.sum(axis=(1, 2))).astype(np.float32)  # (K,)
         self.reset()
+
+    def set_level(self, reference_rms: float):
+        """Scale the input level for a reference of this RMS (the checkpoint's ``scale`` is
+        for a unit-variance reference): inputs are divided by, outputs multiplied by
+        ``scale * reference_rms``."""
+        if not np.isfinite(reference_rms) or reference_rms <= 0:
+            raise ValueError(f'reference_rms must be a finite number > 0, got '
+                             f'{reference_rms!r}')
+        self.scale = float(self.config['scale']) * float(reference_rms)
 
     def reset(self, frame: int = 1024):
         keep = self.D - 1

@@ -3,6 +3,7 @@
     anc train deep_manc --paths {room,freefield,FILE.npz} --noise {white,car,...} --out DIR
                         [--epochs N] [--seed N]
     anc experiment fig6 --out DIR [--quick] [--seconds S] [--switch S] [--seed N]
+                        [--paths SET] [--switch-to SET]
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ def add_experiment(esub):
     f.add_argument('--switch', type=positive_float, default=None,
                    help='time of the path change in s (default 35, --quick 35 %% of the run)')
     f.add_argument('--seed', type=int, default=0)
+    f.add_argument('--paths', default='room', help='built-in name or .npz file')
+    f.add_argument('--switch-to', default=None,
+                   help='path set whose primary paths take over at the switch (default: '
+                        'room-moved for room, room-far-moved for room-far; required for '
+                        'any other set)')
     f.add_argument('--model-dir', default=None,
                    help='Deep MANC checkpoint (default: the cached one, trained on car noise)')
     f.add_argument('--fig5-summary', default=None,
@@ -68,7 +74,8 @@ def cmd_fig6(a) -> int:
     from ..experiments import fig6
 
     s = fig6.run(a.out, quick=a.quick, seconds=a.seconds, switch_s=a.switch, seed=a.seed,
-                 model_dir=a.model_dir, fig5_summary=a.fig5_summary)
+                 model_dir=a.model_dir, fig5_summary=a.fig5_summary, paths_name=a.paths,
+                 switch_to=a.switch_to)
     print(f'path change {s["paths_before"]} -> {s["paths_after"]} at {s["switch_s"]:g} s '
           f'(sample {s["switch_sample"]}); EMSE over {s["steady_window_s"]:g} s windows')
     for alg, m in s['methods'].items():

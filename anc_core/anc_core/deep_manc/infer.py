@@ -50,6 +50,15 @@ class DeepMANCInference:
         self.K, self.R = self.cfg.K, self.cfg.R
         self.reset()
 
+    def set_level(self, reference_rms: float):
+        """Scale the network's input and output for a reference of this RMS (it was trained
+        for a unit-variance reference; the drives scale with the reference)."""
+        if not np.isfinite(reference_rms) or reference_rms <= 0:
+            raise ValueError(f'reference_rms must be a finite number > 0, got '
+                             f'{reference_rms!r}')
+        self.model.cfg = dataclasses.replace(self.cfg, x_scale=self.cfg.x_scale * reference_rms,
+                                             u_scale=self.cfg.u_scale * reference_rms)
+
     def reset(self):
         self.st = self.model.zero_state(1)
 

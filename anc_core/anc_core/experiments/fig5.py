@@ -1,18 +1,22 @@
 """Fig. 5: averaged EMSE learning curves for a white-noise reference, every method, with the
-Wiener bound, L = 160, on the built-in room.
+Wiener bound, L = 160, on any path set (the built-in room by default).
 
 Step-size tuning rule (written down, applied to every adaptive method alike): on a
-separate tuning seed, run mu = mu_default * 2^k for k = -4 .. 3. A step is *stable* if
+separate tuning seed, run the normalized step mu = mu_default * 2^k for k = -4 .. 3 (steps
+of 2 or more are not normalized steps and count as unstable). A step is *stable* if
 the run stays finite and its steady-state EMSE (mean of the last 10 %) is at least 10 dB
 below the uncontrolled EMSE. Among the stable steps, take the largest whose steady state
 is within 3 dB of the lowest steady state reached by any stable step of that method:
-the fastest convergence that gives up at most 3 dB of final EMSE.
+the fastest convergence that gives up at most 3 dB of final EMSE. The result is cached
+per path set (by its SHA-256), noise, run length and L.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
+import json
 import pathlib
 
 import numpy as np
@@ -36,14 +40,19 @@ def _emse(ps, alg, sig, cfg):
     return t, v, res
 
 
-def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float) -> dict:
+def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float,
+            noise_kind: str = 'white') -> dict:
+    """The tuning rule of the module docstring for one method (normalized steps)."""
     cls = controllers.REGISTRY[alg]
     mu0 = cls.default_mu
-    sig = plant.make_signals(ps, 'white', n, TUNE_SEED)
+    sig = plant.make_signals(ps, noise_kind, n, TUNE_SEED)
     table = []
     for k in range(-4, 4):
         mu = mu0 * 2.0 ** k
-        cfg = dataclasses.replace(cfg_base, mu=mu)
+        if mu >= 2.0:
+            table.append({'mu': mu, 'steady_db': float('inf'), 'stable': False})
+            continue
+        cfg = dataclasses.replace(cfg_base, mu=mu, normalized=True)
         with np.errstate(all='ignore'):
             _, v, _ = _emse(ps, alg, sig, cfg)
         steady = metrics.steady_state_db(v) if np.all(np.isfinite(v)) else np.inf
@@ -55,6 +64,39 @@ def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float) -> dic
     best = min(r['steady_db'] for r in stable)
     chosen = max(r['mu'] for r in stable if r['steady_db'] <= best + 3.0)
     return {'mu': chosen, 'grid': table}
+
+
+def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int = 160,
+                progress: bool = True) -> dict[str, dict]:
+    """The tuning rule's step for every adaptive method in ``algs``, cached in the model
+    cache per path set (SHA-256), noise, run length, L and default steps."""
+    from ..decnet import checkpoint
+
+    base = ControllerConfig(L=L)
+    adaptive = [a for a in algs if controllers.REGISTRY[a].default_mu > 0]
+    key = json.dumps({'paths': ps.digest(), 'noise': noise_kind, 'n': n, 'L': L,
+                      'seed': TUNE_SEED, 'defaults': {a: controllers.REGISTRY[a].default_mu
+                                                      for a in adaptive}}, sort_keys=True)
+    f = (checkpoint.cache_dir() / 'tuning' /
+         f'{ps.name}-{noise_kind}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json')
+    cached = json.loads(f.read_text()) if f.is_file() else {}
+    todo = [a for a in adaptive if a not in cached]
+    if todo:
+        off_sig = plant.make_signals(ps, noise_kind, n, TUNE_SEED)
+        _, off_v, _ = _emse(ps, 'off', off_sig, base)
+        off_db = metrics.steady_state_db(off_v)
+        for alg in tqdm(todo, desc=f'fig5: tuning mu on {ps.name}', disable=not progress):
+            cached[alg] = tune_mu(ps, alg, n, base, off_db, noise_kind)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_suffix('.tmp')
+        tmp.write_text(json.dumps(cached, indent=1))
+        tmp.replace(f)
+    elif progress:
+        print(f'fig5: tuned steps for {ps.name!r} ({noise_kind}) from the cache {f}')
+    if progress:
+        print('fig5: normalized steps ' + ', '.join(f'{a} {cached[a]["mu"]:.3g}'
+                                                     for a in adaptive))
+    return {a: cached[a] for a in adaptive}
 
 
 def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
@@ -72,10 +114,7 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
     _, off_v, _ = _emse(ps, 'off', off_sig, base)
     off_db = metrics.steady_state_db(off_v)
     algs = methods()
-    adaptive = [a for a in algs if controllers.REGISTRY[a].default_mu > 0]
-    tuning = {}
-    for alg in tqdm(adaptive, desc='fig5: tuning mu', disable=not progress):
-        tuning[alg] = tune_mu(ps, alg, n, base, off_db)
+    tuning = tuned_steps(ps, algs, n, 'white', 160, progress)
 
     extra_cfg = {}
     if 'deep_manc' in algs:  # the paper trains Deep MANC on the noise type: white here
@@ -89,12 +128,13 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
         sig = plant.make_signals(ps, 'white', n, seed=r)
         for alg in algs + ['wiener']:
             mu = tuning[alg]['mu'] if alg in tuning else None
-            t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mu,
+            t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mu, normalized=True,
                                                              **extra_cfg.get(alg, {})))
             curves[alg].append(v)
             extra.setdefault(alg, {'macs_per_sample': res.macs_per_sample})
     mean = {a: np.mean(np.array(v), axis=0) for a, v in curves.items()}
-    summary = {'runs': runs, 'seconds': seconds, 'paths': ps.name, 'L': 160,
+    summary = {'runs': runs, 'seconds': seconds, 'paths': ps.name,
+               'paths_sha256': ps.digest(), 'L': 160, 'step': 'normalized',
                'tuning_rule': __doc__.split('Step-size tuning rule')[1].strip(),
                'off_emse_db': off_db, 'methods': {}}
     wiener_db = metrics.steady_state_db(mean['wiener'])

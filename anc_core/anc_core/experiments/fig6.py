@@ -1,19 +1,20 @@
 """Fig. 6: EMSE against time for car noise with a time-varying primary path.
 
-One run as in the paper: car-like reference noise, the built-in ``room`` whose primary
-paths switch to those of ``room-moved`` (the primary source moved; secondary paths
-unchanged) at 35 s of a 70-s session (``--quick``: 10 s, switch at 3.5 s, 35 % of the run,
-and a Deep MANC trained for a few seconds only).
+One run as in the paper: car-like reference noise, a path set (the built-in ``room`` by
+default) whose primary paths switch to those of another set (``room-moved`` for ``room``,
+``room-far-moved`` for ``room-far``; given with ``switch_to`` for any other set; the
+secondary paths must be the same) at 35 s of a 70-s session (``--quick``: 10 s, switch at
+3.5 s, 35 % of the run, and a Deep MANC trained for a few seconds only).
 Every method runs on the same open-loop signals in the offline engine, frame size 1,
-L = 160. Step sizes: each controller's default step, which is the step Fig. 5's tuning
-rule picked on white noise for c_fxlms, inverse_fxlms and decnet_lms; for dc_fxlms Fig. 5
-picked 4e-3, which diverges within seconds on car noise (its tones spread the eigenvalues
-of the filtered-reference correlation), so its default 2e-3 (the next step of the same
-grid) is used. ``fig5_summary`` takes the steps of a ``fig5_summary.json`` instead.
-Deep MANC is trained offline on car noise for ``room`` and does not adapt. The ``wiener``
-bound is recomputed for each path: the optimal 160-tap controller for ``room`` before the
-switch and for ``room-moved`` after it (each from the session's reference
-autocorrelation).
+L = 160. Step sizes: each controller's default normalized step, which is the step Fig. 5's
+tuning rule picked on white noise on ``room`` for c_fxlms, inverse_fxlms and decnet_lms;
+for dc_fxlms Fig. 5 picked twice its default, which diverges within seconds on car noise
+(its tones spread the eigenvalues of the filtered-reference correlation), so its default
+(the next step of the same grid) is used. ``fig5_summary`` takes the steps of a
+``fig5_summary.json`` instead. Deep MANC is trained offline on car noise for the set and
+does not adapt. The ``wiener`` bound is recomputed for each path: the optimal 160-tap
+controller for the set before the switch and for the switched-to set after it (each from
+the session's reference autocorrelation).
 """
 
 from __future__ import annotations
@@ -36,8 +37,23 @@ STEP_S = 0.01  # EMSE window
 SMOOTH = 25  # windows (0.25 s) of moving average for the plot and the recovery time
 
 
+SWITCH_TO = {'room': 'room-moved', 'room-far': 'room-far-moved'}
+
+
+def switch_target(paths_name: str, switch_to: str | None = None) -> str:
+    """The path set that the primary paths switch to: given, or the built-in pair."""
+    if switch_to:
+        return switch_to
+    if str(paths_name) in SWITCH_TO:
+        return SWITCH_TO[str(paths_name)]
+    raise ValueError(f'fig6 on path set {str(paths_name)!r}: say which set its primary '
+                     f'paths switch to (--switch-to PATHS); built-in pairs: '
+                     + ', '.join(f'{a} -> {b}' for a, b in SWITCH_TO.items()))
+
+
 def step_sizes(fig5_summary: str | pathlib.Path | None = None) -> dict[str, float]:
-    """The step of every adaptive method: its default, or the one in ``fig5_summary``."""
+    """The (normalized) step of every adaptive method: its default, or the one in
+    ``fig5_summary``."""
     mu = {a: c.default_mu for a, c in controllers.REGISTRY.items() if c.default_mu > 0}
     if fig5_summary is not None:
         s = json.loads(pathlib.Path(fig5_summary).read_text())
@@ -77,7 +93,8 @@ def summarize_curve(t, v, switch_s: float, seconds: float, tail_s: float) -> dic
 
 def run(out, quick: bool = False, seconds: float | None = None, switch_s: float | None = None,
         seed: int = 0, methods: list[str] | None = None, model_dir: str | None = None,
-        fig5_summary: str | None = None, progress: bool = True) -> dict:
+        fig5_summary: str | None = None, progress: bool = True, paths_name: str = 'room',
+        switch_to: str | None = None) -> dict:
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seconds = seconds or (10.0 if quick else 70.0)
@@ -85,7 +102,8 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
     if not 0 < switch_s < seconds:
         raise ValueError(f'the switch ({switch_s} s) must fall inside the run ({seconds} s)')
     tail_s = min(5.0, 0.2 * switch_s, 0.2 * (seconds - switch_s))
-    ps, moved, n0, sig = session(seconds, switch_s, seed)
+    ps, moved, n0, sig = session(seconds, switch_s, seed, paths_before=paths_name,
+                                 paths_after=switch_target(paths_name, switch_to))
     mus = step_sizes(fig5_summary)
     if quick and model_dir is None and 'deep_manc' in (methods or METHODS):
         from ..deep_manc import train  # a smoke run: a few seconds of training
@@ -94,7 +112,8 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
     curves, info = {}, {}
     for alg in tqdm(['off'] + algs, desc='fig6: methods', disable=not progress):
         mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
-        cfg = ControllerConfig(L=L, mu=mu, model_dir=model_dir if alg == 'deep_manc' else None)
+        cfg = ControllerConfig(L=L, mu=mu, normalized=True,
+                               model_dir=model_dir if alg == 'deep_manc' else None)
         with np.errstate(all='ignore'):
             res = engine.run(ps, alg, sig, cfg)
         t, curves[alg] = metrics.emse_linear(res.e, res.eta, ps.fs, STEP_S)
@@ -117,6 +136,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
                'emse_step_s': STEP_S, 'steady_window_s': tail_s,
                'step_sizes': (f'from {fig5_summary}' if fig5_summary else
                               'each controller\'s default (see the module docstring)'),
+               'step': 'normalized', 'paths_sha256': ps.digest(),
                'methods': {}}
     for alg, v in curves.items():
         summary['methods'][alg] = {**info[alg],
