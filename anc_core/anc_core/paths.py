@@ -388,14 +388,18 @@ def describe(ps: PathSet) -> str:
                  f'{sm["min_real_eig"]:.3g} (normalized {sm["normalized"]:.3f}, at '
                  f'{sm["worst_freq_hz"]:.0f} Hz; in band {sm["in_band_normalized"]:.3f}) -> '
                  + ('DCFxLMS can converge' if sm['min_real_eig'] > 0 else
-                    'DCFxLMS CANNOT converge'))
+                    f'DCFxLMS has an unstable mode at {sm["worst_freq_hz"]:.0f} Hz (it '
+                    f'diverges there, slowly where the paths have little gain)'))
     causal = int(dl['primary'].min()) > int(dl['secondary'].max())
     lines.append(f'  causality: primary direct sound {"after" if causal else "NOT after"} '
                  f'every secondary one ({int(dl["primary"].min())} vs '
                  f'{int(dl["secondary"].max())} samples)')
     if ps.meta:
-        lines.append('  meta: ' + json.dumps({k: v for k, v in ps.meta.items()
-                                              if k not in ('mics', 'speakers')}))
+        # Scalars in one line; nested records (an import's sources, energies) by name only.
+        flat = {k: v for k, v in ps.meta.items() if not isinstance(v, (dict, list))}
+        nested = [k for k, v in ps.meta.items() if isinstance(v, (dict, list))]
+        lines.append('  meta: ' + json.dumps(flat)
+                     + (f' (+ {", ".join(nested)})' if nested else ''))
     return '\n'.join(lines)
 
 
