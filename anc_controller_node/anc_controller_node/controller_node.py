@@ -417,7 +417,11 @@ class ControllerNode(Node):
         st.message = self.state
         nr = '' if self.last_nr is None else ','.join(f'{v:.2f}' for v in self.last_nr)
         vals = {'algorithm': self.ctrl.name if self.ctrl else self.p['algorithm'],
-                'mu': f'{self.ctrl.mu:g}' if self.ctrl else '', 'state': self.state,
+                'mu': f'{self.ctrl.mu:g}' if self.ctrl else '',
+                'normalized': bool(self.ctrl.normalized) if self.ctrl else '',
+                'output_limit': f'{self.output_limit():.4g}' if self.session else '',
+                'reference_rms': f'{self.reference_rms(self.p):.4g}' if self.session else '',
+                'state': self.state,
                 'nr_db': nr, 'next_frame': self.next_drive, 'last_swap': self.last_swap,
                 'last_event': self.last_event, **self.stats}
         st.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
@@ -448,9 +452,13 @@ def main(args=None):
     finally:
         if node is not None:
             # One machine-readable line for supervisors and tests.
-            print(json.dumps({'anc_controller': {'algorithm': node.ctrl.name if node.ctrl
-                                                 else None, 'last_swap': node.last_swap,
-                                                 **node.stats}}), flush=True)
+            ctrl = node.ctrl
+            print(json.dumps({'anc_controller': {
+                'algorithm': ctrl.name if ctrl else None, 'last_swap': node.last_swap,
+                'mu': ctrl.mu if ctrl else None,
+                'normalized': bool(ctrl.normalized) if ctrl else None,
+                'output_limit': node.output_limit() if node.session else None,
+                **node.stats}}), flush=True)
             node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -3,8 +3,9 @@
 import time
 
 import numpy as np
+import pytest
 
-from anc_core import engine, metrics, paths, plant
+from anc_core import controllers, engine, metrics, paths, plant
 from anc_core.controllers import ControllerConfig
 
 from .graph import graph, json_lines, stop
@@ -44,9 +45,16 @@ def run_session(tmp_path, sim, ctrl, timeout=180):
 
 
 def test_lockstep_c_fxlms_reduces_error_and_equals_offline_engine(tmp_path):
-    z, rep, _ = run_session(tmp_path, {'seconds': 6.0, 'seed': 7},
-                            {'algorithm': 'c_fxlms'})
+    z, rep, ctrl = run_session(tmp_path, {'seconds': 6.0, 'seed': 7},
+                               {'algorithm': 'c_fxlms'})
     assert rep['drive_timeouts'] == 0 and rep['frames'] == 375
+    # defaults: the normalized step, and the clip derived from the set and the level of
+    # the reference that /anc/config announced
+    st = ctrl[-1]['anc_controller']
+    assert st['normalized'] is True
+    level = np.sqrt(np.mean(z['x'].astype(np.float64) ** 2))
+    assert st['output_limit'] == pytest.approx(
+        controllers.default_output_limit(paths.builtin('room'), level), rel=1e-3)
     assert min(rep['nr_db']) > 15
     # the same session offline, frame size 32
     ps = paths.builtin('room')
