@@ -391,9 +391,10 @@ def describe(ps: PathSet) -> str:
                     f'DCFxLMS has an unstable mode at {sm["worst_freq_hz"]:.0f} Hz (it '
                     f'diverges there, slowly where the paths have little gain)'))
     causal = int(dl['primary'].min()) > int(dl['secondary'].max())
+    margin = int(dl['primary'].min()) - int(dl['secondary'].max())
     lines.append(f'  causality: primary direct sound {"after" if causal else "NOT after"} '
                  f'every secondary one ({int(dl["primary"].min())} vs '
-                 f'{int(dl["secondary"].max())} samples)')
+                 f'{int(dl["secondary"].max())} samples: margin {margin} samples)')
     if ps.meta:
         # Scalars in one line; nested records (an import's sources, energies) by name only.
         flat = {k: v for k, v in ps.meta.items() if not isinstance(v, (dict, list))}

@@ -5,8 +5,10 @@ response.
 
     python examples/own_paths/make_measurement.py --out measured/
 
-writes measured/engine.wav, measured/speaker1.wav and measured/speaker2.wav, each with 3
-channels: the two headrest error microphones and one extra microphone on the roof. The
+writes measured/engine.wav, measured/speaker1.wav, measured/speaker2.wav and
+measured/engine_moved.wav (the noise source moved: a second primary-path measurement, for
+Fig. 6), each with 3 channels: the two headrest error microphones and one extra microphone
+on the roof. The
 paths come from pyroomacoustics' image-source model of a 1.9 x 1.4 x 1.2 m cabin (RT60
 0.12 s); its 40-sample fractional-delay offset is kept on purpose, as the latency of the
 measurement chain that `anc paths import --trim-common-delay` removes.
@@ -27,6 +29,7 @@ CABIN = (1.9, 1.4, 1.2)
 MICS = [(1.45, 0.50, 0.95), (1.45, 0.90, 0.95), (1.00, 0.70, 1.15)]  # 2 headrests, roof
 SPEAKERS = [(1.55, 0.50, 0.95), (1.55, 0.90, 0.95)]  # 10 cm behind each headrest mic
 ENGINE = (0.10, 0.30, 0.30)  # noise source low at the front
+ENGINE_MOVED = (0.15, 1.10, 0.45)
 
 
 def main(argv=None) -> int:
@@ -43,14 +46,14 @@ def main(argv=None) -> int:
     try:
         room = pra.ShoeBox(CABIN, fs=FS, materials=pra.Material(e_abs), max_order=max_order,
                            air_absorption=False)
-        for src in [ENGINE] + SPEAKERS:
+        for src in [ENGINE] + SPEAKERS + [ENGINE_MOVED]:
             room.add_source(src)
         room.add_microphone_array(np.array(MICS).T)
         room.compute_rir()
     finally:
         pra.constants.set('rir_hpf_enable', hpf)
     sos = signal.butter(2, 60.0, btype='highpass', fs=FS, output='sos')  # transducers
-    for s, name in enumerate(['engine', 'speaker1', 'speaker2']):
+    for s, name in enumerate(['engine', 'speaker1', 'speaker2', 'engine_moved']):
         h = np.zeros((a.length, len(MICS)))
         for m in range(len(MICS)):
             r = signal.sosfilt(sos, room.rir[m][s])[:a.length]
