@@ -51,8 +51,8 @@ class SimNode(Node):
         S, I, D, _B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
                       ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
         p = {
-            'paths': ('room', _desc('built-in path set (room, freefield, room-moved) or .npz',
-                                    S)),
+            'paths': ('room', _desc('built-in path set (' + ', '.join(paths.BUILTIN_NAMES)
+                                    + ') or .npz', S)),
             'noise': ('white', _desc('reference noise: white, car, tonal, wav:PATH', S)),
             'fs': (0, _desc('sampling rate (Hz), checked against the path set; 0 = its own',
                             I, irange=(0, 192000))),
