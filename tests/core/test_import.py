@@ -247,8 +247,10 @@ def test_import_round_trips_and_shows_like_a_builtin(room, tmp_path, capsys):
     assert cli.main(['paths', 'show', str(out)]) == 0
     text = capsys.readouterr().out
     assert 'causality: primary direct sound after' in text
-    shown = json.loads(text.split('  meta: ', 1)[1])
-    assert shown['kind'] == 'measured' and shown['error_mics'] == [0, 2]
+    line = text.split('  meta: ', 1)[1].splitlines()[0]
+    flat, _, nested = line.partition(' (+ ')  # nested records are shown by name
+    assert json.loads(flat)['kind'] == 'measured'
+    assert 'error_mics' in nested and 'sources' in nested
 
 
 def _bad_files(d):
