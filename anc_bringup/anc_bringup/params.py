@@ -1,13 +1,85 @@
-"""Parameter descriptors with ranges, as the nodes declare them."""
+"""Parameter descriptors with ranges, as the nodes declare them; typed coercion of values
+that YAML or the command line typed differently; and the nodes' tie to their launcher."""
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+)
+
+TYPE_NAMES = {ParameterType.PARAMETER_STRING: 'a string',
+              ParameterType.PARAMETER_INTEGER: 'an integer',
+              ParameterType.PARAMETER_DOUBLE: 'a number',
+              ParameterType.PARAMETER_BOOL: 'true or false'}
 
 
 def descriptor(text: str, ptype: int, read_only: bool = False, frange=None,
-               irange=None) -> ParameterDescriptor:
+               irange=None, dynamic: bool = False) -> ParameterDescriptor:
+    """``dynamic``: accept any type at declaration and let :func:`coerce` check it (so that
+    ``algorithm:=off``, which YAML reads as false, and ``seconds:=60``, an integer, work)."""
+    if dynamic:
+        return ParameterDescriptor(description=text, read_only=read_only,
+                                   dynamic_typing=True)
     d = ParameterDescriptor(description=text, type=ptype, read_only=read_only)
     if frange:
         d.floating_point_range = [FloatingPointRange(from_value=frange[0], to_value=frange[1])]
     if irange:
         d.integer_range = [IntegerRange(from_value=irange[0], to_value=irange[1], step=1)]
     return d
+
+
+def coerce(name: str, value, spec: tuple):
+    """``value`` as the declared type of ``spec = (default, type, description, range)``,
+    or ValueError naming the parameter, the expected type and the range."""
+    _, ptype, _, rng = spec
+    rtext = f' in {rng[0]:g} .. {rng[1]:g}' if rng else ''
+    want = f'{name} must be {TYPE_NAMES[ptype]}{rtext}, got {value!r}'
+    if ptype == ParameterType.PARAMETER_STRING:
+        if isinstance(value, bool):  # YAML 1.1: off/no/false -> False, on/yes/true -> True
+            return 'off' if not value else 'on'
+        if not isinstance(value, str):
+            raise ValueError(want)
+        return value
+    if ptype == ParameterType.PARAMETER_BOOL:
+        if isinstance(value, str) and value.lower() in ('true', 'false'):
+            return value.lower() == 'true'
+        if not isinstance(value, bool):
+            raise ValueError(want)
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(want)
+    if ptype == ParameterType.PARAMETER_INTEGER:
+        if int(value) != value:
+            raise ValueError(want)
+        value = int(value)
+    else:
+        value = float(value)
+        if math.isnan(value):
+            raise ValueError(want)
+    if rng and not rng[0] <= value <= rng[1]:
+        raise ValueError(want)
+    return value
+
+
+def exit_with_parent(sig: int = signal.SIGTERM):
+    """Ask the kernel to send ``sig`` to this process when its parent (a launcher) dies,
+    however it dies (Linux PR_SET_PDEATHSIG); exit at once if it is already gone."""
+    if not sys.platform.startswith('linux'):
+        return
+    import ctypes
+
+    parent = os.getppid()
+    try:
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, int(sig), 0, 0, 0)  # 1 = PDEATHSIG
+    except OSError:
+        return
+    if os.getppid() != parent:
+        os.kill(os.getpid(), sig)

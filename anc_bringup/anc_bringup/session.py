@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -12,9 +11,9 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from . import bag, codec, qos
+from anc_core.session import event_from_dict
 
-_SWAP = re.compile(r'frame (\d+) \(sample (\d+)\): (\S+) -> (\S+) mu (\S+)')
+from . import bag, codec, qos
 
 
 @dataclasses.dataclass
@@ -74,21 +73,23 @@ def load(path) -> Session:
         algorithms, trips = [], 0
         for data in diagnostics:
             for st in deserialize_message(data, DiagnosticArray).status:
+                kv = {v.key: v.value for v in st.values}
+                if st.name == 'anc_controller/event':  # structured events, see runtime
+                    if kv.get('event') == 'swap':
+                        ev = event_from_dict(kv)
+                        entry = (ev.frame * N, ev.new, ev.mu)
+                        if entry not in algorithms:
+                            algorithms.append(entry)
+                    elif kv.get('event') == 'guard_trip':
+                        trips += 1
+                    continue
                 if st.name != 'anc_controller':
                     continue
-                kv = {v.key: v.value for v in st.values}
                 trips = max(trips, int(kv.get('guard_trips', 0) or 0))
-                sw = _SWAP.match(kv.get('last_swap', ''))
-                if sw and not algorithms and sw.group(3) != '-':
-                    algorithms.append((0, sw.group(3), None))
-                if sw:
-                    entry = (int(sw.group(2)), sw.group(4), float(sw.group(5)))
-                elif not algorithms and kv.get('algorithm'):
-                    entry = (0, kv['algorithm'], float(kv['mu']) if kv.get('mu') else None)
-                else:
-                    continue
-                if entry not in algorithms:
-                    algorithms.append(entry)
+                if not algorithms and kv.get('algorithm'):
+                    algorithms.append((0, kv['algorithm'],
+                                       float(kv['mu']) if kv.get('mu') not in ('', 'None', None)
+                                       else None))
     algorithms.sort(key=lambda t: t[0])
     return Session(config=cfg, fs=fs, N=N, x=arrays[qos.REFERENCE],
                    d=arrays[qos.DISTURBANCE], e=arrays[qos.ERROR], u=arrays[qos.DRIVE],

@@ -1,25 +1,33 @@
 """anc_controller: an ANC controller of the anc_core registry as a ROS 2 node.
 
-Subscribes /anc/config, /anc/reference, /anc/error (and /anc/disturbance for NR and the
-guard); publishes /anc/drive, /anc/metrics (per-channel error power dB, then NR dB) and
-/diagnostics. Drive b is computed only after the controller has adapted on error b - 1
-(frames are buffered by stamp), so a lockstep session is deterministic whatever order
-the topics arrive in. In realtime mode a missing error frame is skipped (counted late).
+A thin adapter over :class:`anc_core.runtime.ControllerRuntime`, which decides everything
+(frame order, acceptance of frames, swaps, fades, clip, guard): this file only declares
+parameters, decodes and encodes frames, and publishes.
 
-Parameters are validated in an on-set callback and applied at the next frame boundary:
-a new ``algorithm`` (or L, tau, model_dir) starts fresh; mu, normalized and leakage
-changes keep the weights (warm). Drives are clipped to +-output_limit. The guard mutes the
-next drive and resets the controller when the error power exceeds the disturbance power by
-``guard_db`` or the controller produces NaN/Inf.
+Subscribes /anc/config (a :class:`anc_core.session.SessionConfig`), /anc/reference,
+/anc/error and, when the session has it, /anc/disturbance (only for NR metrics and the
+guard's pre-control level); publishes /anc/drive, /anc/metrics (per-channel error power
+dB, then NR dB, NaN without the disturbance) and /diagnostics (a status at 1 Hz, and one
+``anc_controller/event`` status per event: swaps, guard trips, back-offs, holds, gaps,
+rejections, skipped updates, fades, each with its frame index).
+
+Controllers are built in a worker thread, never in a parameter callback or on the
+executor: a swap is validated at once (unknown names, ranges, a checkpoint that does not
+exist) and applied at the frame boundary after its controller is ready (training a model on
+first use included); until then the current controller keeps driving, and /diagnostics
+says ``preparing``.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import dataclasses
 import gc
 import json
 import os
 import pathlib
 import time
+import uuid
 
 # Small per-frame matrix products: one BLAS thread. Idle OpenBLAS threads spin and steal
 # the cores the simulator needs (measured: 1.1x instead of 5x real time for decnet_lms).
@@ -31,12 +39,9 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import descriptor
+from anc_bringup.params import coerce, descriptor, exit_with_parent
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import (
-    ParameterType,
-    SetParametersResult,
-)
+from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -44,15 +49,35 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, qos
-from anc_core import controllers, paths
+from anc_core import controllers, paths, runtime
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
+from anc_core.session import SessionConfig, SessionError
 
-TUNABLE = ('algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
-           'output_limit', 'guard_db', 'reference_rms')
+S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
+              ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
+SPEC = {  # name: (default, type, description, range)
+    'algorithm': ('c_fxlms', S, 'controller: ' + ', '.join(controllers.available()), None),
+    'mu': (-1.0, D, 'step size; -1 = the default normalized step; a given mu is absolute '
+                    'unless normalized', (-1.0, 100.0)),
+    'L': (160, I, 'control filter taps', (1, 4096)),
+    'normalized': (False, B, 'a given mu is a normalized step in [0, 2)', None),
+    'leakage': (0.0, D, 'weight leakage in [0, 1)', (0.0, 0.999)),
+    'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
+    'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "
+                         "use)", None),
+    'output_limit': (0.0, D, 'drive clip; 0 = 50 x the RMS drive the path set needs',
+                     (0.0, 1e12)),
+    'reference_rms': (0.0, D, 'RMS of the reference; 0 = from /anc/config (1 if absent)',
+                      (0.0, 1e12)),
+    'guard_db': (30.0, D, 'trip when a frame\'s error power exceeds the pre-control level by '
+                          'this much (dB)', (0.0, 200.0)),
+    'enabled': (True, B, 'false fades the drives to zero over fade_frames (the controller '
+                         'holds), true fades them back', None),
+    'fade_frames': (8, I, 'frames of the enable/disable fade', (0, 100000)),
+}
+REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
+           'reference_rms'}
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
-
-
-_desc = descriptor
 
 
 def controller_config(p: dict) -> ControllerConfig:
@@ -63,405 +88,280 @@ def controller_config(p: dict) -> ControllerConfig:
                             model_dir=p['model_dir'] or None)
 
 
+def check_model_dir(d: str):
+    """A given model_dir must hold a checkpoint (checked before any session)."""
+    if not d:
+        return
+    p = pathlib.Path(d)
+    names = [n for n in ('decnet', 'deep_manc') if (p / f'{n}.safetensors').is_file()
+             and (p / f'{n}.json').is_file()]
+    if not names:
+        raise ControllerError(f'model_dir {d!r}: no DecNet or Deep MANC checkpoint there '
+                              f'(decnet.safetensors + decnet.json, or deep_manc.*); prepare '
+                              f'one with `anc train decnet --paths SET --out {d}`')
+
+
 class ControllerNode(Node):
     def __init__(self):
         super().__init__('anc_controller')
-        S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
-                      ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
-        spec = {
-            'algorithm': ('c_fxlms', _desc('controller: ' + ', '.join(controllers.available()),
-                                           S)),
-            'mu': (-1.0, _desc('step size; -1 = the algorithm\'s default normalized step; '
-                               'a given mu is absolute unless normalized', D,
-                               frange=(-1.0, 100.0))),
-            'L': (160, _desc('control filter taps', I, irange=(1, 4096))),
-            'normalized': (False, _desc('a given mu is a normalized step in [0, 2) (the '
-                                        'default step always is)', B)),
-            'leakage': (0.0, _desc('weight leakage in [0, 1)', D, frange=(0.0, 0.999))),
-            'tau': (-1, _desc('modelling delay of decoupled controllers; -1 = default', I,
-                              irange=(-1, 4096))),
-            'model_dir': ('', _desc('DecNet checkpoint directory; \'\' = cached default', S)),
-            'output_limit': (0.0, _desc('absolute drive clip; 0 = 50 x the RMS drive the '
-                                        'path set needs at the reference level', D,
-                                        frange=(0.0, 1e12))),
-            'reference_rms': (0.0, _desc('RMS level of the reference; 0 = from /anc/config '
-                                         '(1 if it has none)', D, frange=(0.0, 1e12))),
-            'guard_db': (30.0, _desc('mute and reset when error power exceeds the disturbance '
-                                     'power by this much (dB)', D, frange=(0.0, 200.0))),
-        }
-        for name, (default, desc) in spec.items():
-            self.declare_parameter(name, default, desc)
-        self.p = {name: self.get_parameter(name).value for name in spec}
+        for name, (default, ptype, text, rng) in SPEC.items():
+            rtext = f' (range {rng[0]:g} .. {rng[1]:g})' if rng else ''
+            self.declare_parameter(name, default,
+                                   descriptor(text + rtext, ptype, dynamic=True))
+        self.p = {n: coerce(n, self.get_parameter(n).value, SPEC[n]) for n in SPEC}
+        self.validate(self.p)  # raises: a bad start-up value stops the node
         self.add_on_set_parameters_callback(self.on_set)
         self.add_post_set_parameters_callback(self.post_set)
-
+        self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.pub_drive = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
         self.pub_metrics = self.create_publisher(Float32MultiArray, qos.METRICS, qos.STATUS)
         self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
         self.create_subscription(String, qos.CONFIG, self.on_config, qos.CONFIG_QOS)
-        self.create_subscription(Image, qos.REFERENCE, self.on_reference, qos.FRAMES)
-        self.create_subscription(Image, qos.ERROR, self.on_error, qos.FRAMES)
-        self.create_subscription(Image, qos.DISTURBANCE, self.on_disturbance, qos.FRAMES)
-        self.create_timer(1.0, self.publish_diagnostics)
-
-        self.ctrl = None
-        self.session = None
-        self.refs: dict[int, np.ndarray] = {}
-        self.errors: dict[int, np.ndarray] = {}
-        self.dpow: dict[int, np.ndarray] = {}
-        self.epow: dict[int, np.ndarray] = {}  # error power of adapted frames, for metrics
-        self.next_drive = 0
-        self.expect_adapt = None
-        self.mute = False
-        self.pending = None  # (controller, changed names), applied at the next frame
-        self._validated = None
-        self.last_nr = None
-        self.d_level = None
-        self.stats = {'frames': 0, 'guard_trips': 0, 'late_frames': 0, 'dropped_stamps': 0,
-                      'out_of_order': 0, 'malformed': 0, 'swaps': 0, 'rejected_sets': 0}
-        self.last_swap = ''
-        self.last_event = ''
+        self.create_subscription(Image, qos.REFERENCE, self.on_frame('reference'), qos.FRAMES)
+        self.create_subscription(Image, qos.ERROR, self.on_frame('error'), qos.FRAMES)
+        self.create_subscription(Image, qos.DISTURBANCE, self.on_frame('disturbance'),
+                                 qos.FRAMES)
+        self.create_timer(1.0, self.publish_status)
+        self.create_timer(0.05, self.pump)
+        self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
+        self.building = None  # (future, changed names, warm, what)
+        self.session: SessionConfig | None = None
+        self.ps = None
+        self.rt: runtime.ControllerRuntime | None = None
+        self.fatal = ''
         self.state = 'waiting for /anc/config'
+        self.last_event = ''
+        self.last_swap = ''
+        self.rejected_params = 0
+        self.last_nr = None
 
-    # -- parameters --------------------------------------------------------------------------
+    # -- parameters ---------------------------------------------------------------------
+    def validate(self, p: dict):
+        if p['algorithm'] not in controllers.REGISTRY:
+            raise ControllerError(f'unknown algorithm {p["algorithm"]!r}: valid ones are '
+                                  f'{", ".join(controllers.available())}')
+        if controllers.REGISTRY[p['algorithm']].needs_input_stats:
+            raise ControllerError(f'{p["algorithm"]} is an offline oracle (needs the whole '
+                                  f'reference); use it with anc run')
+        controller_config(p)
+        check_model_dir(p['model_dir'])
+
     def on_set(self, params) -> SetParametersResult:
         new = dict(self.p)
-        for prm in params:
-            if prm.name in TUNABLE:
-                new[prm.name] = prm.value
         try:
-            if new['algorithm'] not in controllers.REGISTRY:
-                raise ControllerError(f'unknown algorithm {new["algorithm"]!r}: valid ones are '
-                                      f'{", ".join(controllers.available())}')
-            controller_config(new)
-            if new['model_dir']:
-                net = 'deep_manc' if new['algorithm'] == 'deep_manc' else 'decnet'
-                if not (pathlib.Path(new['model_dir']) / f'{net}.safetensors').is_file():
-                    raise ControllerError(f'model_dir {new["model_dir"]!r} holds no '
-                                          f'{net}.safetensors')
-            if self.session is not None and any(
-                    p.name in TUNABLE and p.name not in ('output_limit', 'guard_db')
-                    for p in params):
-                # Build now (may train a model on first use) and reject what cannot be
-                # built; post_set hands it to the frame loop.
-                self._validated = self._build(new)
+            for prm in params:
+                if prm.name in SPEC:
+                    new[prm.name] = coerce(prm.name, prm.value, SPEC[prm.name])
+            self.validate(new)
         except (ControllerError, ValueError) as exc:
-            self.stats['rejected_sets'] += 1
-            self.last_event = f'rejected: {exc}'
+            self.last_event = f'rejected parameters: {exc}'
+            self.rejected_params += 1
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
     def post_set(self, params):
-        changed = {p.name for p in params if p.name in TUNABLE}
-        for prm in params:
-            if prm.name in TUNABLE:
-                self.p[prm.name] = prm.value
-        ctrl, self._validated = self._validated, None
-        if self.session is None or ctrl is None or not changed - {'output_limit', 'guard_db'}:
+        changed = {prm.name for prm in params if prm.name in SPEC}
+        for n in changed:
+            self.p[n] = coerce(n, self.get_parameter(n).value, SPEC[n])
+        if self.rt is None:
             return
-        self.pending = (ctrl, changed)
+        self.rt.output_limit = self.output_limit()
+        self.rt.guard = runtime.GuardConfig(guard_db=self.p['guard_db'])
+        if 'enabled' in changed or 'fade_frames' in changed:
+            self.rt.set_enabled(self.p['enabled'], self.p['fade_frames'])
+        if changed & REBUILD:
+            self.build(changed & REBUILD, warm=changed & REBUILD <= WARM)
 
-    def _build(self, p) -> controllers.Controller:
-        ps = self.session['paths']
-        cfg = controller_config(p)
-        if controllers.REGISTRY[p['algorithm']].needs_input_stats:
-            raise ControllerError(f'{p["algorithm"]} is an offline oracle (needs the whole '
-                                  f'reference); use it with anc run')
-        ctrl = controllers.make(p['algorithm'], cfg,
-                                ControllerContext(ps, reference_rms=self.reference_rms(p)))
-        # Warm-up: load every compiled kernel now, not during the first frames of a
-        # realtime session (each first call costs tens of ms: deadline misses).
-        N = self.session['N']
-        ctrl.drive(np.zeros((ps.R, N)))
-        ctrl.adapt(np.zeros((ps.K, N)))
-        ctrl.reset()
-        # What building it allocated (a model, torch for Deep MANC) leaves the collector's
-        # work too: a full collection over it had taken 63-109 ms in a realtime session.
-        gc.freeze()
-        return ctrl
-
-    def reference_rms(self, p) -> float:
-        """The reference level: the parameter, else /anc/config's, else 1."""
-        if p['reference_rms'] > 0:
-            return float(p['reference_rms'])
-        return controllers.reference_level(self.session.get('reference_rms'))
+    def reference_rms(self) -> float:
+        if self.p['reference_rms'] > 0:
+            return float(self.p['reference_rms'])
+        return controllers.reference_level(self.session.reference_rms or None)
 
     def output_limit(self) -> float:
         if self.p['output_limit'] > 0:
             return float(self.p['output_limit'])
-        level = self.reference_rms(self.p)
-        if self._auto_limit[0] != level:
-            self._auto_limit = (level, controllers.default_output_limit(
-                self.session['paths'], level))
-        return self._auto_limit[1]
+        return controllers.default_output_limit(self.ps, self.reference_rms())
 
-    def apply_pending(self, b: int):
-        ctrl, changed = self.pending
-        self.pending = None
-        old = self.ctrl
-        warm = old is not None and changed <= WARM and type(old) is type(ctrl)
-        if warm:
-            ctrl.load_state(old.state())
-        self.ctrl = ctrl
-        self.stats['swaps'] += 1
-        self.last_swap = (f'frame {b} (sample {b * self.session["N"]}): '
-                          f'{old.name if old else "-"} -> {ctrl.name} mu {ctrl.mu:g} '
-                          f'({"warm" if warm else "fresh"}; changed {sorted(changed)})')
-        self.get_logger().info('applied ' + self.last_swap)
-        self.publish_diagnostics()
+    # -- building controllers (worker thread) ------------------------------------------
+    def make(self, p: dict, mu: float | None = None) -> controllers.Controller:
+        cfg = controller_config(p)
+        if mu is not None:
+            cfg = dataclasses.replace(cfg, mu=mu)
+        ctrl = controllers.make(p['algorithm'], cfg,
+                                ControllerContext(self.ps, reference_rms=self.reference_rms()))
+        # Load every compiled kernel now, not during the first frames of a session.
+        ctrl.drive(np.zeros((self.ps.R, self.session.N)))
+        ctrl.adapt(np.zeros((self.ps.K, self.session.N)))
+        ctrl.reset()
+        return ctrl
 
-    # -- session -----------------------------------------------------------------------------
+    def build(self, changed: set, warm: bool):
+        p = dict(self.p)
+        what = f'{p["algorithm"]} ({", ".join(sorted(changed))})'
+        self.building = (self.worker.submit(self.make, p), changed, warm, what)
+        self.state = f'preparing {what}'
+
+    def collect(self):
+        fut, changed, warm, what = self.building
+        if not fut.done():
+            return
+        self.building = None
+        try:
+            ctrl = fut.result()
+        except (ControllerError, ValueError, OSError) as exc:
+            msg = f'cannot build {what}: {exc}'
+            self.get_logger().error(msg)
+            if self.rt.ctrl is None:  # nothing to fall back on: stop, do not run 'off'
+                self.fatal = msg
+            self.state = msg
+            return
+        gc.freeze()  # what building allocated (a model) leaves the collector's work
+        self.rt.request_swap(ctrl, changed, warm)
+        self.state = 'running'
+
+    # -- session ------------------------------------------------------------------------
     def on_config(self, msg: String):
         try:
-            cfg = json.loads(msg.data)
-            ps = paths.resolve(cfg['paths'], fs=int(cfg['fs']))
-            if ps.digest() != cfg['paths_sha256']:
-                raise ValueError(f'path set {cfg["paths"]!r} here differs from the '
-                                 f'simulator\'s (sha256 {cfg["paths_sha256"][:12]})')
-            if ps.K != int(cfg['K']) or ps.R != int(cfg['R']):
-                raise ValueError('K/R of /anc/config do not match the path set')
-            controllers.reference_level(cfg.get('reference_rms'))  # validates it
+            cfg = SessionConfig.from_json(msg.data)
+            ps = paths.resolve(cfg.paths, fs=cfg.fs)
+            if ps.digest() != cfg.paths_sha256:
+                raise SessionError(f'path set {cfg.paths!r} here differs from the '
+                                   f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
+            if (ps.K, ps.R) != (cfg.K, cfg.R):
+                raise SessionError('K/R of /anc/config do not match the path set')
         except (ValueError, KeyError, TypeError) as exc:
             self.state = f'bad /anc/config: {exc}'
             self.get_logger().error(self.state)
             return
         if self.session is not None:
-            old = self.session
-            if any(old[k] != cfg[k] for k in ('fs', 'K', 'R', 'N')) or \
-                    old['paths_sha256'] != cfg['paths_sha256']:
-                self.get_logger().error('a new /anc/config changes the structure: restart '
-                                        'the controller node')
+            if cfg != self.session:
+                self.get_logger().error('a new /anc/config: restart the controller node')
+            return
+        self.session, self.ps = cfg, ps
+        self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
+                                            runtime.GuardConfig(guard_db=self.p['guard_db']),
+                                            rebuild=lambda old, mu: self.make(self.p, mu))
+        if not self.p['enabled']:
+            self.rt.set_enabled(False, 0)
+        self.build({'algorithm'}, warm=False)
+        self.get_logger().info(f'session {ps.name}: K {ps.K}, N {cfg.N}, {cfg.mode}; '
+                               f'building {self.p["algorithm"]}')
+
+    def on_frame(self, what: str):
+        rows = 'R' if what == 'reference' else 'K'
+
+        def cb(msg: Image):
+            if self.rt is None:
                 return
-        first = self.session is None
-        self.session = {'paths': ps, 'fs': int(cfg['fs']), 'K': int(cfg['K']),
-                        'R': int(cfg['R']), 'N': int(cfg['N']), 'mode': cfg.get('mode'),
-                        'paths_sha256': cfg['paths_sha256'],
-                        'reference_rms': cfg.get('reference_rms')}
-        self._auto_limit = (None, None)  # (reference level, clip) of output_limit 0
-        if first:
-            for name in ('fs', 'K', 'R', 'N'):
-                self.declare_parameter('session_' + name, self.session[name],
-                                       _desc(f'{name} of the session (from /anc/config)',
-                                             ParameterType.PARAMETER_INTEGER,
-                                             read_only=True))
-        try:
-            self.ctrl = self._build(self.p)
-        except (ControllerError, ValueError) as exc:
-            self.state = f'cannot build {self.p["algorithm"]}: {exc}'
-            self.get_logger().error(self.state)
-            self.ctrl = controllers.make('off', ControllerConfig(), ps)
-        self.refs.clear()
-        self.errors.clear()
-        self.next_drive, self.expect_adapt = 0, None
-        self.period = self.session['N'] / self.session['fs']
-        self.wait_since = np.inf
-        self.state = 'running'
-        self.get_logger().info(f'session {ps.name}: K {ps.K}, N {self.session["N"]}, '
-                               f'{self.session["mode"]}; controller {self.ctrl.name} '
-                               f'(mu {self.ctrl.mu:g}, {self.ctrl.macs_per_sample()} MAC/sample)')
-        self.progress()
+            try:
+                a = codec.from_msg(msg, getattr(self.session, rows), self.session.N, what)
+                idx = codec.sample_index(msg.header.stamp, self.session.fs)
+                if idx % self.session.N:
+                    raise codec.CodecError(f'{what}: stamp at sample {idx} is not on a '
+                                           f'frame boundary')
+            except codec.CodecError as exc:
+                self.rt.malformed(what, str(exc))
+            else:
+                token = runtime.split_frame_id(msg.header.frame_id)[1]
+                getattr(self.rt, what)(idx // self.session.N, a, token)
+            self.pump()
+        return cb
 
-    def frame_index(self, msg: Image) -> int | None:
-        idx = codec.sample_index(msg.header.stamp, self.session['fs'])
-        if idx % self.session['N']:
-            return None
-        return idx // self.session['N']
-
-    def decode(self, msg: Image, rows: int, what: str):
-        if self.session is None:
-            return None, None
-        try:
-            a = codec.from_msg(msg, rows, self.session['N'], what)
-        except codec.CodecError as exc:
-            self.stats['malformed'] += 1
-            self.last_event = str(exc)
-            self.get_logger().warn(str(exc), throttle_duration_sec=2.0)
-            return None, None
-        b = self.frame_index(msg)
-        if b is None:
-            self.stats['malformed'] += 1
-            self.last_event = f'{what}: stamp not on a frame boundary'
-            return None, None
-        return a, b
-
-    def on_reference(self, msg: Image):
-        x, b = self.decode(msg, self.session['R'] if self.session else 0, 'reference')
-        if x is None:
+    def pump(self):
+        if self.rt is None:
             return
-        if b < self.next_drive or b in self.refs:
-            self.stats['out_of_order'] += 1
-            return
-        self.refs[b] = x
-        self.progress()
+        if self.building is not None:
+            self.collect()
+        for b, u in self.rt.step(time.monotonic()):
+            self.pub_drive.publish(codec.to_msg(u, b * self.session.N, self.session.fs,
+                                                f'drive@{self.token}'))
+        events, mets = self.rt.drain()
+        for ev in events:
+            self.publish_event(ev)
+        for m in mets:
+            nr = m.nr_db if m.nr_db is not None else np.full(len(m.error_db), np.nan)
+            self.last_nr = nr
+            self.pub_metrics.publish(Float32MultiArray(data=codec.float_array(
+                np.r_[m.error_db, nr])))
 
-    def on_error(self, msg: Image):
-        e, b = self.decode(msg, self.session['K'] if self.session else 0, 'error')
-        if e is None:
-            if self.session is not None and self.expect_adapt is not None and \
-                    self.session['mode'] == 'lockstep':
-                # A malformed error frame never becomes valid: skip its update.
-                self.skip_adapt()
-                self.progress()
-            return
-        if self.expect_adapt is None or b < self.expect_adapt:
-            return  # its frame was closed without it (counted in late_frames)
-        self.errors[b] = e
-        self.progress()
+    # -- diagnostics ----------------------------------------------------------------------
+    def publish_event(self, ev):
+        self.last_event = str(ev)
+        if ev.kind == 'swap':
+            self.last_swap = str(ev)
+        log = self.get_logger()
+        if ev.kind in ('swap', 'fade'):
+            log.info(str(ev))
+        elif ev.kind in ('hold', 'guard_trip', 'back_off'):
+            log.warn(str(ev))
+        else:  # rejections, gaps, skipped updates: as they happen, at most 1 per second
+            log.warn(str(ev), throttle_duration_sec=1.0)
+        st = DiagnosticStatus(name='anc_controller/event', hardware_id='anc',
+                              message=str(ev), level=DiagnosticStatus.OK if ev.kind in
+                              ('swap', 'fade') else DiagnosticStatus.WARN)
+        st.values = [KeyValue(key=k, value=v) for k, v in ev.as_dict().items()]
+        self.pub_diag.publish(self.diag_array(st, ev.frame))
 
-    def on_disturbance(self, msg: Image):
-        d, b = self.decode(msg, self.session['K'] if self.session else 0, 'disturbance')
-        if d is not None:
-            self.dpow[b] = np.mean(d ** 2, axis=1)
-            for old in [k for k in self.dpow if k < b - 64]:
-                del self.dpow[old]
-            self.publish_metrics(b)
-
-    # -- the frame loop ----------------------------------------------------------------------
-    def progress(self):
-        if self.session is None or self.ctrl is None:
-            return
-        while True:
-            if self.expect_adapt is not None:
-                b = self.expect_adapt
-                if b in self.errors:
-                    self.adapt(b, self.errors.pop(b))
-                elif self.session['mode'] == 'realtime' and self.refs and \
-                        time.monotonic() - self.wait_since > 0.3 * self.period:
-                    # A newer reference has waited 30 % of a frame for this error frame:
-                    # drive on without its update.
-                    self.skip_adapt()
-                    self.stats['late_frames'] += 1
-                else:
-                    if self.refs and self.wait_since == np.inf:
-                        self.wait_since = time.monotonic()
-                    return
-            if not self.refs:
-                return
-            b = min(self.refs)
-            if b > self.next_drive:
-                self.stats['dropped_stamps'] += b - self.next_drive
-                self.last_event = f'stamp gap: frames {self.next_drive}..{b - 1} missing'
-                self.next_drive = b
-            if b != self.next_drive:
-                return
-            self.drive(b, self.refs.pop(b))
-
-    def drive(self, b: int, x: np.ndarray):
-        self.wait_since = np.inf
-        if self.pending is not None:
-            self.apply_pending(b)
-        u = self.ctrl.drive(x)
-        if self.mute or not np.all(np.isfinite(u)):
-            if not self.mute:
-                self.trip(b, 'controller output is NaN/Inf')
-            u = np.zeros_like(u)
-            self.mute = False
-        lim = self.output_limit()
-        np.clip(u, -lim, lim, out=u)
-        self.pub_drive.publish(codec.to_msg(u, b * self.session['N'], self.session['fs'],
-                                            'drive'))
-        self.expect_adapt = b
-        self.next_drive = b + 1
-
-    def adapt(self, b: int, e: np.ndarray):
-        self.expect_adapt = None
-        self.errors = {k: v for k, v in self.errors.items() if k > b}
-        epow = np.mean(e ** 2, axis=1)
-        ref = self.d_level
-        # Metrics go out when frame b's disturbance is here too (it is published after the
-        # next reference, off the lockstep critical path); older ones without it, with NaN.
-        self.epow[b] = epow
-        for old in [k for k in self.epow if k < b - 1]:
-            self.publish_metrics(old, force=True)
-        self.publish_metrics(b)
-        self.stats['frames'] += 1
-        if ref is not None and np.any(epow > np.maximum(ref, 1e-30) *
-                                      10 ** (self.p['guard_db'] / 10)):
-            self.ctrl.skip_adapt()
-            self.trip(b, f'error power {10 * np.log10(epow.max() / ref.max()):.1f} dB above '
-                         f'the disturbance')
-            return
-        self.ctrl.adapt(e)
-
-    def publish_metrics(self, b: int, force: bool = False):
-        if b not in self.epow or (b not in self.dpow and not force):
-            return
-        epow = self.epow.pop(b)
-        dp = self.dpow.pop(b, None)
-        if dp is not None:
-            self.d_level = dp if self.d_level is None else 0.99 * self.d_level + 0.01 * dp
-        nr = 10 * np.log10(np.maximum(dp, 1e-30) / np.maximum(epow, 1e-30)) if dp is not None \
-            else np.full(len(epow), np.nan)
-        self.last_nr = nr
-        self.pub_metrics.publish(Float32MultiArray(data=codec.float_array(
-            np.r_[10 * np.log10(np.maximum(epow, 1e-30)), nr])))
-
-    def skip_adapt(self):
-        self.ctrl.skip_adapt()
-        self.expect_adapt = None
-
-    def trip(self, b: int, why: str):
-        self.stats['guard_trips'] += 1
-        self.mute = True
-        self.ctrl.reset()
-        self.last_event = f'guard at frame {b}: {why}; drive muted, controller reset'
-        self.get_logger().warn(self.last_event, throttle_duration_sec=1.0)
-
-    def publish_diagnostics(self):
-        st = DiagnosticStatus(name='anc_controller', hardware_id='anc')
-        st.level = DiagnosticStatus.OK
-        if self.stats['guard_trips'] or self.stats['malformed'] or self.stats['dropped_stamps']:
-            st.level = DiagnosticStatus.WARN
-        if self.session is None:
-            st.level = DiagnosticStatus.STALE
-        st.message = self.state
-        nr = '' if self.last_nr is None else ','.join(f'{v:.2f}' for v in self.last_nr)
-        vals = {'algorithm': self.ctrl.name if self.ctrl else self.p['algorithm'],
-                'mu': f'{self.ctrl.mu:g}' if self.ctrl else '',
-                'normalized': bool(self.ctrl.normalized) if self.ctrl else '',
-                'output_limit': f'{self.output_limit():.4g}' if self.session else '',
-                'reference_rms': f'{self.reference_rms(self.p):.4g}' if self.session else '',
-                'state': self.state,
-                'nr_db': nr, 'next_frame': self.next_drive, 'last_swap': self.last_swap,
-                'last_event': self.last_event, **self.stats}
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
+    def diag_array(self, st, frame):
         msg = DiagnosticArray(status=[st])
-        if self.session is not None:
-            msg.header.stamp = codec.stamp_of(self.next_drive * self.session['N'],
-                                              self.session['fs'])
-        self.pub_diag.publish(msg)
+        if self.session is not None and frame >= 0:
+            msg.header.stamp = codec.stamp_of(frame * self.session.N, self.session.fs)
+        return msg
+
+    def summary(self) -> dict:
+        rt, c = self.rt, self.rt.ctrl if self.rt else None
+        return {'algorithm': c.name if c else self.p['algorithm'],
+                'mu': c.mu if c else None,
+                'normalized': bool(c.normalized) if c else None,
+                'output_limit': rt.output_limit if rt else None,
+                'reference_rms': self.reference_rms() if self.session else None,
+                'held': rt.held if rt else False,
+                'next_frame': rt.next_drive if rt else 0,
+                'last_swap': self.last_swap, 'rejected_parameters': self.rejected_params,
+                **(rt.stats if rt else {})}
+
+    def publish_status(self):
+        st = DiagnosticStatus(name='anc_controller', hardware_id='anc', message=self.state)
+        st.level = DiagnosticStatus.STALE if self.rt is None else DiagnosticStatus.OK
+        if self.rt is not None and (self.rt.stats['guard_trips'] or self.rt.held):
+            st.level = DiagnosticStatus.WARN
+        vals = {**self.summary(), 'state': self.state, 'last_event': self.last_event,
+                'nr_db': '' if self.last_nr is None else
+                ','.join(f'{v:.2f}' for v in self.last_nr),
+                'nr_source': 'disturbance' if self.session is not None and
+                self.session.publish_disturbance else 'none (no /anc/disturbance)'}
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
+        self.pub_diag.publish(self.diag_array(st, self.rt.next_drive if self.rt else -1))
 
 
 def main(args=None):
+    exit_with_parent()
     rclpy.init(args=args)
-    node = None
+    node, code = None, 0
     try:
         node = ControllerNode()
-        gc.freeze()  # start-up objects leave the collector's work
-        # Young-generation collections stay short (the default 700; at 50 000 each took
-        # 10-14 ms, near a frame period), and no automatic full collection runs while the
-        # node serves frames (one took 63-109 ms in a realtime session); frames make no
-        # cycles. Measured with gc.callbacks: every pause under 2 ms over 60 s.
-        gc.set_threshold(700, 10, 1_000_000)
         ex = EventsExecutor()
         ex.add_node(node)
-        while rclpy.ok():
+        while rclpy.ok() and not node.fatal:
             ex.spin_once(timeout_sec=0.1)
+        if node.fatal:
+            print(f'anc_controller: {node.fatal}', flush=True)
+            code = 2
+    except (ControllerError, ValueError) as exc:
+        print(f'anc_controller: {exc}', flush=True)
+        code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         if node is not None:
+            if rclpy.ok():
+                node.publish_status()
             # One machine-readable line for supervisors and tests.
-            ctrl = node.ctrl
-            print(json.dumps({'anc_controller': {
-                'algorithm': ctrl.name if ctrl else None, 'last_swap': node.last_swap,
-                'mu': ctrl.mu if ctrl else None,
-                'normalized': bool(ctrl.normalized) if ctrl else None,
-                'output_limit': node.output_limit() if node.session else None,
-                **node.stats}}), flush=True)
+            print(json.dumps({'anc_controller': node.summary()}), flush=True)
+            node.worker.shutdown(wait=False, cancel_futures=True)
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return code
 
 
 if __name__ == '__main__':

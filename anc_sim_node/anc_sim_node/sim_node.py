@@ -19,6 +19,7 @@ import json
 import os
 import threading
 import time
+import uuid
 
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')  # leave the other core to the controller
 # Lockstep is a chain of small messages: synchronous publication cuts the latency of each
@@ -27,7 +28,7 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import descriptor
+from anc_bringup.params import coerce, descriptor, exit_with_parent
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -38,11 +39,22 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from anc_bringup import codec, qos
-from anc_core import metrics, paths, plant
+from anc_core import controllers, metrics, paths, plant, runtime
+from anc_core.session import SessionConfig
 
 
 def _desc(text, ptype, read_only=True, frange=None, irange=None):
     return descriptor(text, ptype, read_only, frange, irange)  # structural: read-only
+
+
+def _range(desc):
+    if desc.floating_point_range:
+        r = desc.floating_point_range[0]
+        return (r.from_value, r.to_value)
+    if desc.integer_range:
+        r = desc.integer_range[0]
+        return (r.from_value, r.to_value)
+    return None
 
 
 class SimNode(Node):
@@ -77,10 +89,18 @@ class SimNode(Node):
                                          'before the session starts (2 with a recorder)', I,
                                          irange=(1, 16))),
             'save': ('', _desc('write x, d, e, u, eta (.npz) here at the end; \'\' = no', S)),
+            'publish_disturbance': (True, _desc('publish /anc/disturbance (d without '
+                                                'control; a real stack has none)', _B)),
+            'max_drive': (0.0, _desc('drives with a larger sample are rejected; 0 = 100 x '
+                                     'the default output limit of the set', D,
+                                     frange=(0.0, 1e12))),
         }
         for name, (default, desc) in p.items():
-            self.declare_parameter(name, default, desc)
-        g = {name: self.get_parameter(name).value for name in p}
+            self.declare_parameter(name, default, descriptor(
+                desc.description, desc.type, True, dynamic=True))
+        g = {name: coerce(name, self.get_parameter(name).value,
+                          (default, desc.type, '', _range(desc)))
+             for name, (default, desc) in p.items()}
         self.cfg = g
         if g['mode'] not in ('lockstep', 'realtime'):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
@@ -122,19 +142,23 @@ class SimNode(Node):
         self.lock = threading.Lock()  # drives are shared with the realtime thread
         self.drives: dict[int, np.ndarray] = {}
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
-                       'malformed_drives': 0, 'late_drives': 0}
+                       'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0}
+        self.in_flight = 0
         self.missed: list[int] = []  # first deadline-missed frames, for the report
         self.timed_from = 0  # frames before this one are not in wall_s
         self.done = threading.Event()
         self.t_start = time.perf_counter()
         self.exit_code = 0
-        self.config = {'fs': self.fs, 'K': self.K, 'R': self.R, 'N': self.N,
-                       'paths': g['paths'], 'paths_name': self.ps.name,
-                       'paths_sha256': self.ps.digest(), 'scenario': g['scenario'],
-                       'mode': g['mode'], 'noise': g['noise'], 'seed': g['seed'],
-                       'seconds': g['seconds'], 'eta_db': g['eta_db'],
-                       'reference_rms': [float(v) for v in reference_rms]}
-        self.pub_cfg.publish(String(data=json.dumps(self.config)))
+        self.session = SessionConfig(
+            fs=self.fs, K=self.K, R=self.R, N=self.N, paths=g['paths'],
+            paths_name=self.ps.name, paths_sha256=self.ps.digest(), scenario=g['scenario'],
+            mode=g['mode'], noise=g['noise'], seed=g['seed'], seconds=g['seconds'],
+            eta_db=g['eta_db'], reference_rms=tuple(float(v) for v in reference_rms),
+            publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12])
+        self.config = self.session.to_dict()
+        self.gate = runtime.DriveGate(g['max_drive'] or 100 * controllers.default_output_limit(
+            self.ps, controllers.reference_level(self.session.reference_rms)))
+        self.pub_cfg.publish(String(data=self.session.to_json()))
         self.get_logger().info(
             f'{g["mode"]} session: {self.ps.name} ({self.ps.digest()[:12]}), {g["noise"]}, '
             f'{g["seconds"]:g} s, N = {self.N}, {self.nframes} frames')
@@ -154,11 +178,22 @@ class SimNode(Node):
             self.get_logger().warn(f'drive stamp at sample {idx} is not on a frame boundary',
                                    throttle_duration_sec=2.0)
             return
+        b = idx // self.N
+        why = self.gate.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1],
+                              self.in_flight)
+        if why:
+            self.counts['rejected_drives'] += 1
+            self.get_logger().warn(f'rejected drive for frame {b}: {why}',
+                                   throttle_duration_sec=1.0)
+            return
         with self.lock:
-            self.drives[idx // self.N] = u
+            if b in self.drives:
+                self.counts['rejected_drives'] += 1
+                return
+            self.drives[b] = u
 
     def publish_frame(self, pub, frame, b, fid):
-        pub.publish(codec.to_msg(frame, b * self.N, self.fs, fid))
+        pub.publish(codec.to_msg(frame, b * self.N, self.fs, f'{fid}@{self.session.source}'))
 
     def publish_clock(self, b):
         self.pub_clock.publish(Clock(clock=codec.stamp_of(b * self.N, self.fs)))
@@ -167,6 +202,7 @@ class SimNode(Node):
     # b + 1. The controller needs only the first two to go on; the other two are published
     # while it computes (measured, c_fxlms, 60 s: lockstep 17.1x -> 31.8x real time).
     def start_frame(self, b: int):
+        self.in_flight = b
         self.current = self.source(b * self.N, self.N)
         self.publish_frame(self.pub_ref, self.current[0], b, 'reference')
         self.flush_disturbance()
@@ -184,7 +220,8 @@ class SimNode(Node):
         if self.deferred is not None:
             d, b = self.deferred
             self.deferred = None
-            self.publish_frame(self.pub_dist, d, b, 'disturbance')
+            if self.cfg['publish_disturbance']:
+                self.publish_frame(self.pub_dist, d, b, 'disturbance')
 
     # -- lockstep: runs in the main thread, spinning the executor while it waits ----------
     def wait_for_controller(self, ex, timeout: float) -> bool:
@@ -224,6 +261,13 @@ class SimNode(Node):
                     if left <= 0:
                         break
                     ex.spin_once(timeout_sec=min(left, 0.1))
+                if b not in self.drives and self.count_publishers(qos.DRIVE) == 0:
+                    # The controller is gone (no publisher matched on /anc/drive and no
+                    # drive within the timeout): end the session, do not wait per frame.
+                    self.get_logger().error(f'the controller vanished at frame {b} (no '
+                                            f'publisher on {qos.DRIVE}): ending the session')
+                    self.exit_code = 4
+                    break
                 u = self.drives.pop(b, None)
                 for old in [k for k in self.drives if k < b]:
                     self.drives.pop(old)
@@ -343,6 +387,7 @@ class SimNode(Node):
 
 
 def main(args=None):
+    exit_with_parent()
     rclpy.init(args=args)
     node = None
     code = 0

@@ -92,8 +92,9 @@ def test_runtime_swap_at_a_frame_boundary_and_invalid_swap_rejected(tmp_path):
     assert first_zero % N == 0, 'the swap must take effect at a frame boundary'
     assert first_zero < u.shape[1] - N, 'off must have been running for a while'
     assert np.all(u[:, first_zero:] == 0)
-    assert ctrl['swaps'] == 1 and ctrl['rejected_sets'] >= 1  # mu is refused by its range
-    assert f'frame {first_zero // N} ' in ctrl['last_swap']
+    # the start (- -> c_fxlms) and the swap to off; mu is refused by its range
+    assert ctrl['swaps'] == 2 and ctrl['rejected_parameters'] >= 1
+    assert f'swap at frame {first_zero // N}:' in ctrl['last_swap']
 
 
 def test_guard_trips_on_unstable_mu_and_node_survives(tmp_path):
@@ -132,8 +133,10 @@ def test_malformed_frames_and_gaps_reported_and_survived():
         drives, diags = {}, []
         node.create_subscription(Image, qos.DRIVE, lambda m: drives.setdefault(
             codec.sample_index(m.header.stamp, 2000) // 32, codec.from_msg(m)), qos.FRAMES)
-        node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, lambda m: diags.extend(
-            st for st in m.status if st.name == 'anc_controller'), qos.STATUS)
+        events = []
+        node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, lambda m: (diags.extend(
+            st for st in m.status if st.name == 'anc_controller'), events.extend(
+            st for st in m.status if st.name == 'anc_controller/event')), qos.STATUS)
         pub_cfg.publish(String(data=json.dumps(cfg)))
 
         def spin(sec):
@@ -159,12 +162,16 @@ def test_malformed_frames_and_gaps_reported_and_survived():
         pub_err.publish(codec.to_msg(0.1 * rng.standard_normal((2, 32)), 0, 2000))
         # frames 1 and 2 never come: a gap
         pub_ref.publish(codec.to_msg(rng.standard_normal((1, 32)), 3 * 32, 2000))
-        spin(2.5)
+        spin(3.0)
+        if 3 not in drives:
+            print(stop(proc))
         assert 3 in drives and drives[3].shape == (2, 32)
         assert proc.poll() is None, 'the controller must survive malformed frames'
         vals = {kv.key: kv.value for kv in diags[-1].values}
-        assert int(vals['malformed']) >= 3
-        assert int(vals['dropped_stamps']) == 2
+        assert int(vals['rejected']) >= 3
+        assert int(vals['gaps']) == 1 and 'gap at frame 1: missing 2' in ''.join(
+            kv.value for st in events for kv in st.values if kv.key == 'event') + \
+            ''.join(st.message for st in events)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

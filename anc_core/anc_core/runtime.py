@@ -1,0 +1,450 @@
+"""The session runtime, without ROS: the controller's frame state machine and the
+simulator's acceptance of drives. The controller node, the simulator node and the offline
+engine's guarded runs drive these classes; what they decide (which frame is driven next,
+which frame is accepted, when a swap lands, when the guard trips) is decided here only.
+
+ControllerRuntime, per frame b of N samples:
+  * a reference frame x_b is accepted when it comes from the session's source (the token
+    after '@' in the frame_id; the first one seen is locked), is not older than the next
+    frame to drive, and is less than ``window`` frames ahead of it. Everything else is
+    rejected and counted, and never moves the frame clock;
+  * drive b is computed when x_b is here and error b - 1 has been adapted on (or its
+    update skipped, see below): so lockstep results do not depend on arrival order;
+  * error b is accepted for the frame just driven only; a missing error frame is skipped
+    (and counted) once a newer reference has waited ``error_wait_s`` (lockstep) or 30 % of a
+    frame (realtime);
+  * swaps requested between frames land at the next drive (warm: the weights carry over);
+  * drives are scaled by the enable gain (a linear fade, no step) and clipped to
+    ``output_limit``; while the gain is below 1 the controller holds (no updates);
+  * the guard trips on NaN/Inf drives, on a drive RMS above the output limit, on an error
+    power ``guard_db`` above the pre-control level in one frame, and on a smoothed error
+    power above the pre-control level for ``louder_s``. The pre-control level is the
+    disturbance power when /anc/disturbance is there, otherwise the error power of frames
+    driven with silence (the first one, muted ones). A trip mutes the next drive and resets
+    the controller; a trip within ``backoff_window_s`` of the previous one halves the step
+    (``BackOff``), and after ``max_backoffs`` halvings the next trip holds the drive muted
+    (``Hold``) until a new controller is swapped in. So a diverging step leaves the cabin
+    louder than no control for at most (max_backoffs + 2) x (louder_s + one frame) with the
+    slow criterion, and (max_backoffs + 2) frames with the fast one.
+
+Time is an input (``now``, seconds on any monotonic clock); nothing here sleeps or spins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from .controllers import Controller, ControllerError
+from .session import (
+    BackOff,
+    Event,
+    Fade,
+    Gap,
+    GuardTrip,
+    Hold,
+    Rejected,
+    SessionConfig,
+    Skipped,
+    Swap,
+)
+
+
+def split_frame_id(frame_id: str) -> tuple[str, str]:
+    """'reference@TOKEN' -> ('reference', 'TOKEN'); no '@' -> (frame_id, '')."""
+    name, _, token = str(frame_id).partition('@')
+    return name, token
+
+
+@dataclasses.dataclass(frozen=True)
+class GuardConfig:
+    guard_db: float = 30.0
+    louder_db: float = 1.0
+    louder_s: float = 2.0
+    backoff_window_s: float = 10.0
+    max_backoffs: int = 4
+
+    def __post_init__(self):
+        if not (math.isfinite(self.guard_db) and 0 <= self.guard_db <= 200):
+            raise ValueError(f'guard_db must be in 0 .. 200 dB, got {self.guard_db!r}')
+        if not (math.isfinite(self.louder_db) and 0 <= self.louder_db <= 60):
+            raise ValueError(f'louder_db must be in 0 .. 60 dB, got {self.louder_db!r}')
+        if not (math.isfinite(self.louder_s) and self.louder_s > 0):
+            raise ValueError(f'louder_s must be > 0, got {self.louder_s!r}')
+        if not (math.isfinite(self.backoff_window_s) and self.backoff_window_s >= 0):
+            raise ValueError(f'backoff_window_s must be >= 0, got {self.backoff_window_s!r}')
+        if int(self.max_backoffs) != self.max_backoffs or self.max_backoffs < 0:
+            raise ValueError(f'max_backoffs must be an integer >= 0, got '
+                             f'{self.max_backoffs!r}')
+
+    def louder_bound_s(self, period_s: float) -> float:
+        """The longest time a diverging controller can keep the cabin louder than no
+        control (slow criterion), before the runtime holds it muted."""
+        return (self.max_backoffs + 2) * (self.louder_s + period_s)
+
+
+@dataclasses.dataclass
+class Metric:
+    frame: int
+    error_db: np.ndarray  # (K,)
+    nr_db: np.ndarray | None  # (K,), None without the disturbance
+
+
+class ControllerRuntime:
+    """The controller side of a session (see the module docstring)."""
+
+    def __init__(self, session: SessionConfig, ctrl: Controller | None, output_limit: float,
+                 guard: GuardConfig = GuardConfig(), window: int = 64,
+                 error_wait_s: float = 2.0,
+                 rebuild: Callable[[Controller, float], Controller] | None = None):
+        if not (math.isfinite(output_limit) and output_limit > 0):
+            raise ControllerError(f'output_limit must be > 0, got {output_limit!r}')
+        self.s = session
+        self.ctrl = ctrl
+        self.output_limit = float(output_limit)
+        self.guard = guard
+        self.window = int(window)
+        self.error_wait_s = float(error_wait_s)
+        self.rebuild = rebuild  # (controller, new mu) -> a fresh controller, for back-offs
+        self.realtime = session.mode == 'realtime'
+        self.next_drive = 0
+        self.expect = None  # the frame driven and not yet closed
+        self.expect_adapts = True  # False when the controller was reset after that drive
+        self.refs: dict[int, np.ndarray] = {}
+        self.errors: dict[int, np.ndarray] = {}
+        self.dpow: dict[int, np.ndarray] = {}
+        self.epow: dict[int, np.ndarray] = {}
+        self.source = session.source or None  # the locked source token
+        self.wait_since: float | None = None
+        self.pending: tuple[Controller, set, bool] | None = None
+        self.events: list[Event] = []
+        self.metrics: list[Metric] = []
+        self.mute_next = False
+        self.held = False
+        self.gain = 1.0
+        self.gain_target = 1.0
+        self.gain_step = 0.0
+        self.d_level: np.ndarray | None = None
+        self.zero_level: np.ndarray | None = None
+        self.zero_frames = 0
+        self.smooth: np.ndarray | None = None
+        self.louder_frames = 0
+        self.last_trip_t: float | None = None
+        self.backoffs = 0
+        self.zero_drive = {}  # frame -> its drive was silence
+        self.stats = {'frames': 0, 'adapted': 0, 'skipped_updates': 0, 'guard_trips': 0,
+                      'back_offs': 0, 'late_frames': 0, 'gaps': 0, 'rejected': 0,
+                      'swaps': 0}
+
+    # -- inputs --------------------------------------------------------------------------
+    def _accept_source(self, topic: str, b: int, token: str) -> bool:
+        if token:
+            if self.source is None:
+                self.source = token
+            elif token != self.source:
+                self._reject(topic, b, f'from another source ({token!r}, the session is '
+                                       f'{self.source!r})')
+                return False
+        return True
+
+    def _reject(self, topic: str, b: int, reason: str):
+        self.stats['rejected'] += 1
+        self.events.append(Rejected(b, topic, reason))
+
+    def malformed(self, topic: str, reason: str):
+        """A frame that could not be decoded (its index is not trusted)."""
+        self._reject(topic, -1, reason)
+
+    def reference(self, b: int, x: np.ndarray, token: str = '') -> bool:
+        if not self._accept_source('reference', b, token):
+            return False
+        if b < self.next_drive:
+            self._reject('reference', b, f'older than the next frame ({self.next_drive})')
+            return False
+        if b >= self.next_drive + self.window:
+            self._reject('reference', b, f'{b - self.next_drive} frames ahead of the next '
+                                         f'frame ({self.next_drive}); the window is '
+                                         f'{self.window}')
+            return False
+        if b in self.refs:
+            self._reject('reference', b, 'duplicate')
+            return False
+        self.refs[b] = x
+        return True
+
+    def error(self, b: int, e: np.ndarray, token: str = '') -> bool:
+        if not self._accept_source('error', b, token):
+            return False
+        if self.expect is None or b != self.expect:
+            if self.expect is not None and b > self.expect or \
+                    self.expect is None and b >= self.next_drive:
+                self._reject('error', b, 'for a frame that was not driven yet')
+                return False
+            self.stats['late_frames'] += 1
+            return False
+        if b in self.errors:
+            self._reject('error', b, 'duplicate')
+            return False
+        self.errors[b] = e
+        return True
+
+    def disturbance(self, b: int, d: np.ndarray, token: str = '') -> bool:
+        if not self._accept_source('disturbance', b, token):
+            return False
+        if b >= self.next_drive + self.window:
+            self._reject('disturbance', b, 'too far ahead')
+            return False
+        p = np.mean(d ** 2, axis=1)
+        self.dpow[b] = p
+        self.d_level = p if self.d_level is None else 0.99 * self.d_level + 0.01 * p
+        for old in [k for k in self.dpow if k < b - 64]:
+            del self.dpow[old]
+        self._emit_metric(b)
+        return True
+
+    # -- control requests ----------------------------------------------------------------
+    def request_swap(self, ctrl: Controller, changed: set | frozenset = frozenset(),
+                     warm: bool = False):
+        """``ctrl`` takes over at the next drive (``warm``: with the current weights)."""
+        self.pending = (ctrl, set(changed), bool(warm))
+
+    def set_enabled(self, on: bool, fade_frames: int = 8):
+        """Fade the drives to zero (off) or back to full (on) over ``fade_frames`` frames,
+        linearly per sample; the controller holds (no updates) while the gain is below 1."""
+        fade_frames = max(int(fade_frames), 0)
+        self.gain_target = 1.0 if on else 0.0
+        n = fade_frames * self.s.N
+        self.gain_step = 1.0 / n if n else 1.0
+        self.events.append(Fade(self.next_drive, self.gain_target, fade_frames))
+
+    # -- the frame loop -------------------------------------------------------------------
+    def step(self, now: float) -> list[tuple[int, np.ndarray]]:
+        """Drives that are ready, in frame order: [(b, u_b)]."""
+        out = []
+        while True:
+            if self.expect is not None:
+                b = self.expect
+                if b in self.errors:
+                    self._close(b, self.errors.pop(b))
+                elif self.refs and self.wait_since is not None and \
+                        now - self.wait_since > self._wait_s():
+                    self._skip(b, 'error frame missing' + (' (late)' if self.realtime
+                                                          else ''))
+                else:
+                    if self.refs and self.wait_since is None:
+                        self.wait_since = now
+                    return out
+            if not self.refs or (self.ctrl is None and self.pending is None):
+                return out  # (no controller yet: frames wait in the window)
+            b = min(self.refs)
+            if b > self.next_drive:
+                if self.wait_since is None:
+                    self.wait_since = now
+                    return out
+                if now - self.wait_since <= self._wait_s():
+                    return out
+                self.stats['gaps'] += 1
+                self.events.append(Gap(self.next_drive, b - self.next_drive))
+                self.next_drive = b
+            out.append((b, self._drive(b, self.refs.pop(b))))
+
+    def _wait_s(self) -> float:
+        return 0.3 * self.s.period_s if self.realtime else self.error_wait_s
+
+    def _drive(self, b: int, x: np.ndarray) -> np.ndarray:
+        self.wait_since = None
+        if self.pending is not None:
+            self._apply_pending(b)
+        N = x.shape[1]
+        u = self.ctrl.drive(x)
+        self.expect, self.expect_adapts = b, True
+        self.next_drive = b + 1
+        reason = ''
+        if not np.all(np.isfinite(u)):
+            reason = 'controller output is NaN/Inf'
+        elif float(np.sqrt(np.mean(u ** 2))) > self.output_limit:
+            reason = (f'drive RMS {float(np.sqrt(np.mean(u ** 2))):.3g} above the output '
+                      f'limit {self.output_limit:.3g}')
+        if reason:
+            self._trip(b, reason, now_frame=True)
+        if self.mute_next or self.held:
+            u = np.zeros_like(u)
+            self.mute_next = False
+        g = self._gains(N)
+        if g is not None:
+            u = u * g
+        np.clip(u, -self.output_limit, self.output_limit, out=u)
+        self.zero_drive[b] = not np.any(u)
+        return u
+
+    def _gains(self, N: int) -> np.ndarray | None:
+        if self.gain == self.gain_target and self.gain == 1.0:
+            return None
+        d = math.copysign(self.gain_step, self.gain_target - self.gain)
+        g = self.gain + d * np.arange(1, N + 1)
+        g = np.minimum(g, self.gain_target) if d > 0 else np.maximum(g, self.gain_target)
+        self.gain = float(g[-1])
+        return g
+
+    def _close(self, b: int, e: np.ndarray):
+        self.expect = None
+        self.wait_since = None
+        self.errors = {k: v for k, v in self.errors.items() if k > b}
+        epow = np.mean(e ** 2, axis=1)
+        self.stats['frames'] += 1
+        self.epow[b] = epow
+        if self.zero_drive.pop(b, False):
+            self.zero_frames += 1
+            self.zero_level = epow if self.zero_level is None else \
+                0.9 * self.zero_level + 0.1 * epow
+        for old in [k for k in self.zero_drive if k < b]:
+            del self.zero_drive[old]
+        for old in [k for k in self.epow if k < b - 1]:
+            self._emit_metric(old, force=True)
+        self._emit_metric(b)
+        if not self.expect_adapts:
+            return
+        reason = self._guard(epow)
+        if reason:
+            self.ctrl.skip_adapt()
+            self._trip(b, reason)
+            return
+        if self.gain < 1.0 or self.held:
+            self.ctrl.skip_adapt()  # hold while faded or muted
+            return
+        self.ctrl.adapt(e)
+        self.stats['adapted'] += 1
+
+    def _skip(self, b: int, why: str):
+        self.expect = None
+        self.wait_since = None
+        if self.expect_adapts:
+            self.ctrl.skip_adapt()
+        self.stats['skipped_updates'] += 1
+        if self.realtime:
+            self.stats['late_frames'] += 1
+        self.events.append(Skipped(b, why))
+
+    def level(self) -> np.ndarray | None:
+        """The pre-control level: the disturbance power, else that of silent-drive frames."""
+        if self.d_level is not None:
+            return self.d_level
+        return self.zero_level if self.zero_frames >= 1 else None
+
+    def _guard(self, epow: np.ndarray) -> str:
+        ref = self.level()
+        if ref is None:
+            return ''
+        ref = np.maximum(ref, 1e-30)
+        ratio = epow / ref
+        if np.any(ratio > 10 ** (self.guard.guard_db / 10)):
+            return (f'error power {10 * np.log10(ratio.max()):.1f} dB above the pre-control '
+                    f'level')
+        a = min(1.0, self.s.N / (0.25 * self.s.fs))
+        self.smooth = epow if self.smooth is None else (1 - a) * self.smooth + a * epow
+        trusted = self.d_level is not None or self.zero_frames >= 4
+        if trusted and np.any(self.smooth > ref * 10 ** (self.guard.louder_db / 10)):
+            self.louder_frames += 1
+            if self.louder_frames * self.s.period_s >= self.guard.louder_s:
+                return (f'louder than no control for {self.guard.louder_s:g} s '
+                        f'(smoothed error {10 * np.log10((self.smooth / ref).max()):.1f} dB '
+                        f'above the pre-control level)')
+        else:
+            self.louder_frames = 0
+        return ''
+
+    def _trip(self, b: int, reason: str, now_frame: bool = False):
+        """Mute the next drive and reset; back off or hold on repeated trips."""
+        self.stats['guard_trips'] += 1
+        t = b * self.s.period_s
+        repeated = self.last_trip_t is not None and \
+            t - self.last_trip_t <= self.guard.backoff_window_s
+        self.last_trip_t = t
+        self.smooth = None
+        self.louder_frames = 0
+        action = 'muted and reset'
+        if repeated and self.backoffs >= self.guard.max_backoffs:
+            self.held = True
+            action = 'held muted (too many trips)'
+            self.events.append(Hold(b, f'{self.stats["guard_trips"]} guard trips; the last: '
+                                       f'{reason}'))
+        elif repeated and self.rebuild is not None and self.ctrl.mu > 0:
+            mu = self.ctrl.mu / 2
+            self.events.append(BackOff(b, self.ctrl.mu, mu))
+            self.ctrl = self.rebuild(self.ctrl, mu)
+            self.backoffs += 1
+            self.stats['back_offs'] += 1
+            action = f'muted, step halved to {mu:g}'
+        self.events.append(GuardTrip(b, reason, action))
+        if now_frame:
+            # The drive of this frame is computed already: close its frame (no update
+            # when its error comes) and start over; this very drive becomes silence.
+            self.ctrl.skip_adapt()
+            self.expect_adapts = False
+        self.ctrl.reset()
+        self.mute_next = True
+
+    def _apply_pending(self, b: int):
+        ctrl, changed, warm = self.pending
+        self.pending = None
+        old = self.ctrl
+        if warm and old is not None and type(old) is type(ctrl):
+            ctrl.load_state(old.state())
+        else:
+            warm = False
+        self.ctrl = ctrl
+        self.held = False
+        self.backoffs = 0
+        self.last_trip_t = None
+        self.stats['swaps'] += 1
+        self.events.append(Swap(b, old.name if old is not None else '-', ctrl.name, ctrl.mu,
+                                warm,
+                                ','.join(sorted(changed))))
+
+    def _emit_metric(self, b: int, force: bool = False):
+        if b not in self.epow:
+            return
+        if b not in self.dpow and not force and self.s.publish_disturbance:
+            return
+        epow = self.epow.pop(b)
+        dp = self.dpow.pop(b, None)
+        nr = None if dp is None else 10 * np.log10(np.maximum(dp, 1e-30) /
+                                                   np.maximum(epow, 1e-30))
+        self.metrics.append(Metric(b, 10 * np.log10(np.maximum(epow, 1e-30)), nr))
+
+    def drain(self) -> tuple[list[Event], list[Metric]]:
+        ev, me = self.events, self.metrics
+        self.events, self.metrics = [], []
+        return ev, me
+
+
+class DriveGate:
+    """The simulator's acceptance of drive frames: from one controller (the first source
+    token seen is locked), for a frame within ``window`` of the frame in flight, finite and
+    below ``max_abs`` in magnitude. ``offer`` returns the reason of a rejection or ''."""
+
+    def __init__(self, max_abs: float, window: int = 64):
+        self.max_abs = float(max_abs)
+        self.window = int(window)
+        self.source: str | None = None
+        self.rejected = 0
+
+    def offer(self, b: int, u: np.ndarray, token: str, current: int) -> str:
+        reason = ''
+        if token and self.source is None:
+            self.source = token
+        if token != (self.source or ''):
+            reason = f'from another controller ({token!r}; the session has {self.source!r})'
+        elif not current - self.window <= b < current + self.window:
+            reason = f'drive for frame {b} while frame {current} is in flight'
+        elif not np.all(np.isfinite(u)):
+            reason = 'drive contains NaN or Inf'
+        elif float(np.max(np.abs(u))) > self.max_abs:
+            reason = (f'drive magnitude {float(np.max(np.abs(u))):.3g} above the accepted '
+                      f'{self.max_abs:.3g}')
+        if reason:
+            self.rejected += 1
+        return reason

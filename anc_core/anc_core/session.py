@@ -1,0 +1,222 @@
+"""The description of a session (``SessionConfig``) and the structured events of its runtime.
+
+``SessionConfig`` is what the simulator (or a real stack's audio I/O) announces on
+``/anc/config`` and what a bag records: one typed, validated, versioned class with
+``to_json`` / ``from_json``; every reader of ``/anc/config`` uses it. Events (``Swap``,
+``GuardTrip``, ``BackOff``, ``Hold``, ``Gap``, ``Rejected``, ``Skipped``, ``Fade``) carry the
+frame index they happened at and turn into key-value pairs for ``/diagnostics``
+(:meth:`Event.as_dict`), so analysis reads them back without parsing prose.
+
+    >>> cfg = SessionConfig(fs=2000, K=2, R=1, N=32, paths='room', paths_name='room',
+    ...                     paths_sha256='ab' * 32)
+    >>> SessionConfig.from_json(cfg.to_json()) == cfg
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, ClassVar
+
+VERSION = 1
+MODES = ('lockstep', 'realtime')
+
+
+class SessionError(ValueError):
+    """A session description that is malformed, of another version, or inconsistent."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SessionConfig:
+    """fs, channel counts, frame size, the path set (spec, name, SHA-256), the scenario,
+    timing mode, noise, seed, length, background level, the reference level, whether
+    ``/anc/disturbance`` is published, and the session's source token (the suffix of every
+    frame's ``frame_id``, so that frames of another session or publisher are told apart)."""
+
+    fs: int
+    K: int
+    R: int
+    N: int
+    paths: str
+    paths_name: str
+    paths_sha256: str
+    scenario: str = ''
+    mode: str = 'lockstep'
+    noise: str = 'white'
+    seed: int = 0
+    seconds: float = 60.0
+    eta_db: float = -40.0
+    reference_rms: tuple = ()
+    publish_disturbance: bool = True
+    source: str = ''
+    version: int = VERSION
+    extra: dict = dataclasses.field(default_factory=dict)  # keys of newer writers, kept
+
+    def __post_init__(self):
+        for name in ('fs', 'K', 'R', 'N', 'seed', 'version'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise SessionError(f'session {name} must be an integer, got {v!r}')
+        if self.version != VERSION:
+            raise SessionError(f'session description version {self.version} is not '
+                               f'supported (this build reads version {VERSION})')
+        for name in ('fs', 'K', 'R', 'N'):
+            if getattr(self, name) < 1:
+                raise SessionError(f'session {name} must be >= 1, got {getattr(self, name)}')
+        if self.mode not in MODES:
+            raise SessionError(f'session mode must be one of {", ".join(MODES)}, got '
+                               f'{self.mode!r}')
+        for name in ('paths', 'paths_name', 'paths_sha256', 'scenario', 'noise', 'source'):
+            if not isinstance(getattr(self, name), str):
+                raise SessionError(f'session {name} must be a string, got '
+                                   f'{getattr(self, name)!r}')
+        if len(self.paths_sha256) != 64:
+            raise SessionError(f'session paths_sha256 must be 64 hex digits, got '
+                               f'{self.paths_sha256!r}')
+        for name in ('seconds', 'eta_db'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+                raise SessionError(f'session {name} must be a number, got {v!r}')
+        rms = tuple(float(v) for v in self.reference_rms)
+        if rms and (len(rms) != self.R or not all(math.isfinite(v) and v > 0 for v in rms)):
+            raise SessionError(f'session reference_rms must be {self.R} finite level(s) > 0, '
+                               f'got {list(self.reference_rms)!r}')
+        object.__setattr__(self, 'reference_rms', rms)
+        object.__setattr__(self, 'seconds', float(self.seconds))
+        object.__setattr__(self, 'eta_db', float(self.eta_db))
+        if not isinstance(self.publish_disturbance, bool):
+            raise SessionError('session publish_disturbance must be true or false')
+
+    @property
+    def period_s(self) -> float:
+        return self.N / self.fs
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        extra = d.pop('extra')
+        d['reference_rms'] = list(self.reference_rms)
+        return {**extra, **d}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SessionConfig:
+        if not isinstance(d, dict):
+            raise SessionError('a session description must be a JSON object')
+        names = {f.name for f in dataclasses.fields(cls)} - {'extra'}
+        required = {f.name for f in dataclasses.fields(cls)
+                    if f.default is dataclasses.MISSING and f.default_factory is
+                    dataclasses.MISSING}
+        missing = sorted(required - set(d))
+        if missing:
+            raise SessionError(f'session description lacks {missing}')
+        kw = {k: d[k] for k in names if k in d}
+        kw.setdefault('version', VERSION)
+        return cls(**kw, extra={k: v for k, v in d.items() if k not in names})
+
+    @classmethod
+    def from_json(cls, text: str) -> SessionConfig:
+        try:
+            d = json.loads(text)
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise SessionError(f'session description is not valid JSON ({exc})') from None
+        return cls.from_dict(d)
+
+
+# -- events -------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """Something the runtime did or refused, at frame ``frame``."""
+
+    kind: ClassVar[str] = 'event'
+    frame: int
+
+    def as_dict(self) -> dict[str, str]:
+        d = {'event': self.kind}
+        d.update({k: str(v) for k, v in dataclasses.asdict(self).items()})
+        return d
+
+    def __str__(self) -> str:
+        rest = ', '.join(f'{k} {v}' for k, v in dataclasses.asdict(self).items()
+                         if k != 'frame')
+        return f'{self.kind} at frame {self.frame}' + (f': {rest}' if rest else '')
+
+
+@dataclasses.dataclass(frozen=True)
+class Swap(Event):
+    kind: ClassVar[str] = 'swap'
+    old: str = ''
+    new: str = ''
+    mu: float = 0.0
+    warm: bool = False
+    changed: str = ''
+
+
+@dataclasses.dataclass(frozen=True)
+class GuardTrip(Event):
+    kind: ClassVar[str] = 'guard_trip'
+    reason: str = ''
+    action: str = ''
+
+
+@dataclasses.dataclass(frozen=True)
+class BackOff(Event):
+    kind: ClassVar[str] = 'back_off'
+    mu_old: float = 0.0
+    mu_new: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Hold(Event):
+    kind: ClassVar[str] = 'hold'
+    reason: str = ''
+
+
+@dataclasses.dataclass(frozen=True)
+class Gap(Event):
+    kind: ClassVar[str] = 'gap'
+    missing: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Rejected(Event):
+    kind: ClassVar[str] = 'rejected'
+    topic: str = ''
+    reason: str = ''
+
+
+@dataclasses.dataclass(frozen=True)
+class Skipped(Event):
+    kind: ClassVar[str] = 'skipped_update'
+    reason: str = ''
+
+
+@dataclasses.dataclass(frozen=True)
+class Fade(Event):
+    kind: ClassVar[str] = 'fade'
+    target: float = 1.0
+    frames: int = 0
+
+
+EVENT_TYPES = {c.kind: c for c in (Swap, GuardTrip, BackOff, Hold, Gap, Rejected, Skipped,
+                                   Fade)}
+
+
+def event_from_dict(d: dict[str, str]) -> Event:
+    """The inverse of :meth:`Event.as_dict` (values come back typed)."""
+    cls = EVENT_TYPES.get(d.get('event', ''))
+    if cls is None:
+        raise SessionError(f'unknown event {d.get("event")!r}')
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        v = d[f.name]
+        t = f.type if isinstance(f.type, str) else getattr(f.type, '__name__', 'str')
+        kw[f.name] = (int(v) if t == 'int' else float(v) if t == 'float'
+                      else v == 'True' if t == 'bool' else v)
+    return cls(**kw)

@@ -1,0 +1,253 @@
+"""The controller's frame state machine and the simulator's drive gate, without DDS:
+acceptance of frames, arrival orders, gaps, swaps and the guard."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from anc_core import controllers, engine, metrics, paths, plant, runtime
+from anc_core.controllers import ControllerConfig
+from anc_core.session import (
+    BackOff,
+    GuardTrip,
+    Hold,
+    Rejected,
+    SessionConfig,
+    SessionError,
+    Swap,
+    event_from_dict,
+)
+
+N = 32
+
+
+def _session(ps, **kw):
+    return SessionConfig(fs=ps.fs, K=ps.K, R=ps.R, N=N, paths=ps.name, paths_name=ps.name,
+                         paths_sha256=ps.digest(), **kw)
+
+
+def _runtime(ps, alg='c_fxlms', cfg=None, **kw):
+    cfg = cfg or ControllerConfig(L=64)
+    ctrl = controllers.make(alg, cfg, ps)
+
+    def rebuild(old, mu):
+        return controllers.make(alg, ControllerConfig(L=cfg.L, mu=mu,
+                                                      normalized=old.normalized), ps)
+
+    skw = {k: kw.pop(k) for k in ('publish_disturbance', 'mode') if k in kw}
+    return runtime.ControllerRuntime(_session(ps, **skw), ctrl,
+                                     controllers.default_output_limit(ps), rebuild=rebuild,
+                                     **kw)
+
+
+def lockstep(ps, rt, sig, frames, hostile=None, with_d=True, t0=0.0):
+    """The simulator's lockstep loop around a runtime; ``hostile(b, rt)`` may inject
+    frames before each reference. Returns e (K, frames*N) and u."""
+    pl = plant.Plant(ps)
+    e_all = np.zeros((ps.K, frames * N))
+    u_all = np.zeros((ps.K, frames * N))
+    now = t0
+    for b in range(frames):
+        sl = slice(b * N, (b + 1) * N)
+        if hostile:
+            hostile(b, rt)
+        rt.reference(b, sig.x[:, sl], 'sim')
+        out = rt.step(now)
+        assert [o[0] for o in out] == [b], (b, [o[0] for o in out])
+        u = out[0][1]
+        e = pl.error(u, sig.d[:, sl], sig.eta[:, sl])
+        rt.error(b, e, 'sim')
+        if with_d:
+            rt.disturbance(b, sig.d[:, sl], 'sim')
+        assert rt.step(now) == []
+        e_all[:, sl], u_all[:, sl] = e, u
+        now += 1e-3
+    return e_all, u_all
+
+
+def test_session_config_round_trip_and_errors(room):
+    s = _session(room, reference_rms=(1.0,))
+    assert SessionConfig.from_json(s.to_json()) == s
+    d = s.to_dict()
+    d['rerun_of'] = 'bags/x'  # newer keys are kept
+    assert SessionConfig.from_dict(d).extra == {'rerun_of': 'bags/x'}
+    for bad, msg in [({'version': 42}, 'version 42'), ({'N': 0}, 'N must be'),
+                     ({'mode': 'fast'}, 'mode must be'), ({'fs': '2000'}, 'fs must be'),
+                     ({'reference_rms': [1, 2]}, 'reference_rms')]:
+        with pytest.raises(SessionError, match=msg):
+            SessionConfig.from_dict({**s.to_dict(), **bad})
+    with pytest.raises(SessionError, match='lacks'):
+        SessionConfig.from_dict({'fs': 2000})
+    with pytest.raises(SessionError, match='not valid JSON'):
+        SessionConfig.from_json('{')
+
+
+def test_events_round_trip_as_key_values():
+    for ev in (Swap(3, 'c_fxlms', 'off', 0.1, True, 'mu'), GuardTrip(7, 'x', 'muted'),
+               BackOff(9, 0.5, 0.25), Rejected(2, 'reference', 'dup')):
+        assert event_from_dict(ev.as_dict()) == ev
+
+
+def test_runtime_equals_the_offline_engine(room):
+    sig = plant.make_signals(room, 'white', 200 * N, seed=3)
+    rt = _runtime(room)
+    e, _ = lockstep(room, rt, sig, 200)
+    res = engine.run(room, 'c_fxlms', sig, ControllerConfig(L=64), frame_size=N)
+    np.testing.assert_allclose(e, res.e, rtol=0, atol=1e-12)
+    assert rt.stats['adapted'] == 200 and rt.stats['rejected'] == 0
+
+
+def test_future_stamps_and_impostors_never_move_the_clock(room):
+    sig = plant.make_signals(room, 'white', 120 * N, seed=4)
+    clean, _ = lockstep(room, _runtime(room), sig, 120)
+
+    def hostile(b, rt):
+        junk = np.full((room.R, N), 5.0)
+        rt.reference(b + 10_000, junk, 'sim')  # a future stamp from the session's source
+        rt.reference(b + 3, junk, 'impostor')  # another publisher, plausible stamp
+        rt.error(b, np.full((room.K, N), 9.0), 'impostor')  # a second "simulator"
+        rt.error(b + 5, np.zeros((room.K, N)), 'sim')  # an error for a frame not driven
+
+    rt = _runtime(room)
+    e, _ = lockstep(room, rt, sig, 120, hostile)
+    np.testing.assert_array_equal(e, clean)
+    assert rt.stats['rejected'] == 4 * 120 and rt.stats['adapted'] == 120
+    kinds = {ev.reason.split(' ')[0] for ev in rt.events if isinstance(ev, Rejected)}
+    assert kinds >= {'from', 'for'}
+
+
+def test_a_lost_error_frame_is_skipped_and_counted(room):
+    sig = plant.make_signals(room, 'white', 10 * N, seed=1)
+    rt = _runtime(room, error_wait_s=0.5)
+    pl = plant.Plant(room)
+    rt.reference(0, sig.x[:, :N], 'sim')
+    (b, u), = rt.step(0.0)
+    rt.reference(1, sig.x[:, N:2 * N], 'sim')  # error 0 never comes
+    assert rt.step(0.1) == []  # waits
+    assert rt.step(0.4) == []
+    out = rt.step(0.7)
+    assert [o[0] for o in out] == [1]
+    assert rt.stats['skipped_updates'] == 1
+    e = pl.error(out[0][1], sig.d[:, N:2 * N], sig.eta[:, N:2 * N])
+    assert rt.error(1, e, 'sim')
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data())
+def test_any_arrival_order_gives_the_same_session(data):
+    ps = paths.builtin('freefield')
+    frames = 12
+    sig = plant.make_signals(ps, 'white', frames * N, seed=2)
+    ref_e, _ = lockstep(ps, _runtime(ps, cfg=ControllerConfig(L=16)), sig, frames)
+    rt = _runtime(ps, cfg=ControllerConfig(L=16))
+    pl = plant.Plant(ps)
+    # references may come early (within the window), in any order, some twice; each error
+    # comes once its drive is out; disturbance frames anywhere.
+    order = data.draw(st.permutations(range(frames)))
+    dup = data.draw(st.sets(st.integers(0, frames - 1), max_size=3))
+    for b in order:
+        rt.reference(b, sig.x[:, b * N:(b + 1) * N], 'sim')
+        if b in dup:
+            rt.reference(b, sig.x[:, b * N:(b + 1) * N], 'sim')
+    e = np.zeros((ps.K, frames * N))
+    done = 0
+    while done < frames:
+        out = rt.step(0.0)
+        assert len(out) <= 1
+        for b, u in out:
+            sl = slice(b * N, (b + 1) * N)
+            e[:, sl] = pl.error(u, sig.d[:, sl], sig.eta[:, sl])
+            if data.draw(st.booleans()):
+                rt.disturbance(b, sig.d[:, sl], 'sim')
+            rt.error(b, e[:, sl], 'sim')
+            done += 1
+    np.testing.assert_array_equal(e, ref_e)
+    assert rt.stats['rejected'] == len(dup)
+
+
+def test_swap_lands_at_a_frame_boundary(room):
+    sig = plant.make_signals(room, 'white', 60 * N, seed=5)
+    rt = _runtime(room)
+
+    def hostile(b, rt):
+        if b == 20:
+            rt.request_swap(controllers.make('off', ControllerConfig(), room), {'algorithm'})
+
+    _, u = lockstep(room, rt, sig, 60, hostile)
+    assert np.any(u[:, :20 * N]) and not np.any(u[:, 20 * N:])
+    sw = [ev for ev in rt.events if isinstance(ev, Swap)]
+    assert len(sw) == 1 and sw[0].frame == 20 and sw[0].new == 'off'
+
+
+@pytest.mark.parametrize('with_d', [True, False])
+def test_guard_contains_a_diverging_step_and_never_crashes(room, with_d):
+    # mu 50 (absolute): the controller diverges within frames. The guard trips, backs the
+    # step off, and finally holds the drive muted: the error is louder than no control for
+    # a bounded time only, with or without /anc/disturbance.
+    frames = 1250  # 20 s
+    sig = plant.make_signals(room, 'white', frames * N, seed=6)
+    rt = _runtime(room, cfg=ControllerConfig(L=64, mu=50.0),
+                  publish_disturbance=with_d)
+    e, u = lockstep(room, rt, sig, frames, with_d=with_d)
+    assert np.all(np.isfinite(e))
+    ev = rt.events
+    assert any(isinstance(x, GuardTrip) for x in ev)
+    assert any(isinstance(x, BackOff) for x in ev)
+    assert any(isinstance(x, Hold) for x in ev)
+    # frames louder than no control (by 1 dB), in seconds
+    d_pow = np.mean(sig.d.reshape(room.K, frames, N) ** 2, axis=2)
+    e_pow = np.mean(e.reshape(room.K, frames, N) ** 2, axis=2)
+    louder_s = np.sum(np.any(e_pow > d_pow * 10 ** 0.1, axis=0)) * N / room.fs
+    assert louder_s <= rt.guard.louder_bound_s(N / room.fs), louder_s
+    assert np.mean(metrics.nr_db(sig.d[:, -10_000:], e[:, -10_000:])) > -0.5  # held: off
+
+
+def test_guard_trip_on_nan_output_does_not_crash(room):
+    class Broken(controllers.REGISTRY['c_fxlms']):
+        name = ''
+
+        def _drive(self, x):
+            u = super()._drive(x)
+            return u * np.nan if self.calls_ == 5 else u
+
+        @property
+        def calls_(self):
+            self._n = getattr(self, '_n', 0) + 1
+            return self._n
+
+    ctrl = Broken(ControllerConfig(L=32), controllers.ControllerContext(room))
+    rt = runtime.ControllerRuntime(_session(room), ctrl, 10.0)
+    sig = plant.make_signals(room, 'white', 20 * N, seed=7)
+    e, u = lockstep(room, rt, sig, 20)
+    trips = [x for x in rt.events if isinstance(x, GuardTrip)]
+    assert len(trips) == 1 and 'NaN' in trips[0].reason and trips[0].frame == 4
+    assert not np.any(u[:, 4 * N:5 * N]) and np.all(np.isfinite(u))
+
+
+def test_fade_has_no_step_and_holds_the_weights(room):
+    sig = plant.make_signals(room, 'white', 200 * N, seed=8)
+    rt = _runtime(room)
+
+    def hostile(b, rt):
+        if b == 100:
+            rt.set_enabled(False, fade_frames=4)
+        if b == 150:
+            rt.set_enabled(True, fade_frames=4)
+
+    _, u = lockstep(room, rt, sig, 200, hostile)
+    assert not np.any(u[:, 104 * N:150 * N])  # off after 4 frames
+    assert np.any(u[:, 150 * N:154 * N])
+    gain_jump = np.max(np.abs(np.diff(u[:, 99 * N:105 * N], axis=1)))
+    assert gain_jump < 4 * np.max(np.abs(np.diff(u[:, 90 * N:99 * N], axis=1)))
+
+
+def test_drive_gate(room):
+    g = runtime.DriveGate(max_abs=100.0)
+    ok = np.zeros((2, N))
+    assert g.offer(5, ok, 'ctrl-a', 5) == ''
+    assert 'another controller' in g.offer(5, ok, 'ctrl-b', 5)
+    assert 'in flight' in g.offer(500, ok, 'ctrl-a', 5)
+    assert 'NaN' in g.offer(5, ok * np.nan, 'ctrl-a', 5)
+    assert 'magnitude' in g.offer(5, ok + 1e6, 'ctrl-a', 5)
+    assert g.rejected == 4
