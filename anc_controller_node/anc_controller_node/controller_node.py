@@ -20,6 +20,7 @@ says ``preparing``.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import dataclasses
 import gc
@@ -129,6 +130,7 @@ class ControllerNode(Node):
         self.ps = None
         self.rt: runtime.ControllerRuntime | None = None
         self.fatal = ''
+        self.early = collections.deque(maxlen=256)  # (callback, frame) before /anc/config
         self.state = 'waiting for /anc/config'
         self.last_event = ''
         self.last_swap = ''
@@ -196,10 +198,27 @@ class ControllerNode(Node):
         return ctrl
 
     def build(self, changed: set, warm: bool):
+        """A controller whose model is ready is built at once (milliseconds); one that
+        must train first is built in the worker while the current one keeps driving."""
         p = dict(self.p)
         what = f'{p["algorithm"]} ({", ".join(sorted(changed))})'
-        self.building = (self.worker.submit(self.make, p), changed, warm, what)
-        self.state = f'preparing {what}'
+        fut = concurrent.futures.Future()
+        try:
+            slow = controllers.REGISTRY[p['algorithm']].needs_training(controller_config(p),
+                                                                         self.ps)
+        except (ControllerError, ValueError):
+            slow = False
+        if slow:
+            fut = self.worker.submit(self.make, p)
+            self.state = f'preparing {what} (training its model on first use)'
+        else:
+            try:
+                fut.set_result(self.make(p))
+            except (ControllerError, ValueError, OSError) as exc:
+                fut.set_exception(exc)
+        self.building = (fut, changed, warm, what)
+        if not slow:
+            self.collect()
 
     def collect(self):
         fut, changed, warm, what = self.building
@@ -244,6 +263,9 @@ class ControllerNode(Node):
         if not self.p['enabled']:
             self.rt.set_enabled(False, 0)
         self.build({'algorithm'}, warm=False)
+        early, self.early = list(self.early), collections.deque(maxlen=256)
+        for cb, m in early:  # frames that came before the configuration
+            cb(m)
         self.get_logger().info(f'session {ps.name}: K {ps.K}, N {cfg.N}, {cfg.mode}; '
                                f'building {self.p["algorithm"]}')
 
@@ -251,7 +273,8 @@ class ControllerNode(Node):
         rows = 'R' if what == 'reference' else 'K'
 
         def cb(msg: Image):
-            if self.rt is None:
+            if self.rt is None:  # before /anc/config: the newest are kept and fed in
+                self.early.append((cb, msg))
                 return
             try:
                 a = codec.from_msg(msg, getattr(self.session, rows), self.session.N, what)
@@ -274,7 +297,7 @@ class ControllerNode(Node):
             self.collect()
         for b, u in self.rt.step(time.monotonic()):
             self.pub_drive.publish(codec.to_msg(u, b * self.session.N, self.session.fs,
-                                                f'drive@{self.token}'))
+                                                f'drive@{self.session.source}/{self.token}'))
         events, mets = self.rt.drain()
         for ev in events:
             self.publish_event(ev)

@@ -52,6 +52,8 @@ from .session import (
     Swap,
 )
 
+RESYNC = 8  # consecutive far-ahead frames from the session's source that move the clock
+
 
 def split_frame_id(frame_id: str) -> tuple[str, str]:
     """'reference@TOKEN' -> ('reference', 'TOKEN'); no '@' -> (frame_id, '')."""
@@ -111,6 +113,7 @@ class ControllerRuntime:
         self.rebuild = rebuild  # (controller, new mu) -> a fresh controller, for back-offs
         self.realtime = session.mode == 'realtime'
         self.next_drive = 0
+        self.ahead: list[int] = []
         self.expect = None  # the frame driven and not yet closed
         self.expect_adapts = True  # False when the controller was reset after that drive
         self.refs: dict[int, np.ndarray] = {}
@@ -141,13 +144,12 @@ class ControllerRuntime:
 
     # -- inputs --------------------------------------------------------------------------
     def _accept_source(self, topic: str, b: int, token: str) -> bool:
-        if token:
-            if self.source is None:
-                self.source = token
-            elif token != self.source:
-                self._reject(topic, b, f'from another source ({token!r}, the session is '
-                                       f'{self.source!r})')
-                return False
+        if self.source is None and token:
+            self.source = token  # a session that announced no token: the first one seen
+        if self.source is not None and token != self.source:
+            self._reject(topic, b, f'from another source ({token!r}; the session is '
+                                   f'{self.source!r})')
+            return False
         return True
 
     def _reject(self, topic: str, b: int, reason: str):
@@ -165,14 +167,30 @@ class ControllerRuntime:
             self._reject('reference', b, f'older than the next frame ({self.next_drive})')
             return False
         if b >= self.next_drive + self.window:
-            self._reject('reference', b, f'{b - self.next_drive} frames ahead of the next '
-                                         f'frame ({self.next_drive}); the window is '
-                                         f'{self.window}')
-            return False
+            # Far ahead: rejected, unless the source keeps counting from there (RESYNC
+            # consecutive frames and none in the window meanwhile: this controller fell
+            # behind the session clock: it joined a running session, or stalled in
+            # realtime) -> a gap to it.
+            self.ahead = self.ahead[-(RESYNC - 1):] + [b]
+            if len(self.ahead) == RESYNC and self.ahead == list(
+                    range(self.ahead[0], self.ahead[0] + RESYNC)):
+                self.ahead = []
+                self.stats['gaps'] += 1
+                self.events.append(Gap(self.next_drive, b - self.next_drive))
+                self.refs.clear()
+                if self.expect is not None:
+                    self._skip(self.expect, 'resynchronized to the session clock')
+                self.next_drive = b
+            else:
+                self._reject('reference', b, f'{b - self.next_drive} frames ahead of the '
+                                             f'next frame ({self.next_drive}); the window '
+                                             f'is {self.window}')
+                return False
         if b in self.refs:
             self._reject('reference', b, 'duplicate')
             return False
         self.refs[b] = x
+        self.ahead = []  # the session clock is here: far-ahead stamps are strays
         return True
 
     def error(self, b: int, e: np.ndarray, token: str = '') -> bool:
@@ -422,22 +440,28 @@ class ControllerRuntime:
 
 
 class DriveGate:
-    """The simulator's acceptance of drive frames: from one controller (the first source
-    token seen is locked), for a frame within ``window`` of the frame in flight, finite and
-    below ``max_abs`` in magnitude. ``offer`` returns the reason of a rejection or ''."""
+    """The simulator's acceptance of drive frames. A drive's frame_id token is
+    ``SESSION/CONTROLLER``: it must carry the session's source token (which the controller
+    read from /anc/config, so stray publishers and replays of other sessions are refused),
+    and the first controller seen is locked (a second controller is refused). The frame
+    must be within ``window`` frames of the frame in flight, finite and below ``max_abs`` in
+    magnitude. ``offer`` returns the reason of a rejection or ''."""
 
-    def __init__(self, max_abs: float, window: int = 64):
+    def __init__(self, max_abs: float, session_source: str = '', window: int = 64):
         self.max_abs = float(max_abs)
+        self.session_source = session_source
         self.window = int(window)
-        self.source: str | None = None
+        self.controller: str | None = None
         self.rejected = 0
 
     def offer(self, b: int, u: np.ndarray, token: str, current: int) -> str:
+        src, _, ctl = token.partition('/')
         reason = ''
-        if token and self.source is None:
-            self.source = token
-        if token != (self.source or ''):
-            reason = f'from another controller ({token!r}; the session has {self.source!r})'
+        if self.session_source and src != self.session_source:
+            reason = f'not from this session (token {token!r})'
+        elif self.controller is not None and ctl != self.controller:
+            reason = (f'from another controller ({ctl!r}; the session has '
+                      f'{self.controller!r})')
         elif not current - self.window <= b < current + self.window:
             reason = f'drive for frame {b} while frame {current} is in flight'
         elif not np.all(np.isfinite(u)):
@@ -447,4 +471,6 @@ class DriveGate:
                       f'{self.max_abs:.3g}')
         if reason:
             self.rejected += 1
+        elif self.controller is None:
+            self.controller = ctl
         return reason

@@ -91,6 +91,9 @@ class SimNode(Node):
             'save': ('', _desc('write x, d, e, u, eta (.npz) here at the end; \'\' = no', S)),
             'publish_disturbance': (True, _desc('publish /anc/disturbance (d without '
                                                 'control; a real stack has none)', _B)),
+            'max_drive_timeouts': (3, _desc('lockstep: end the session (exit 4) after this '
+                                            'many drive timeouts in a row', I,
+                                            irange=(1, 1000000))),
             'max_drive': (0.0, _desc('drives with a larger sample are rejected; 0 = 100 x '
                                      'the default output limit of the set', D,
                                      frange=(0.0, 1e12))),
@@ -144,6 +147,7 @@ class SimNode(Node):
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
                        'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0}
         self.in_flight = 0
+        self.timeouts_in_a_row = 0
         self.missed: list[int] = []  # first deadline-missed frames, for the report
         self.timed_from = 0  # frames before this one are not in wall_s
         self.done = threading.Event()
@@ -157,7 +161,8 @@ class SimNode(Node):
             publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12])
         self.config = self.session.to_dict()
         self.gate = runtime.DriveGate(g['max_drive'] or 100 * controllers.default_output_limit(
-            self.ps, controllers.reference_level(self.session.reference_rms)))
+            self.ps, controllers.reference_level(self.session.reference_rms)),
+            self.session.source)
         self.pub_cfg.publish(String(data=self.session.to_json()))
         self.get_logger().info(
             f'{g["mode"]} session: {self.ps.name} ({self.ps.digest()[:12]}), {g["noise"]}, '
@@ -261,13 +266,23 @@ class SimNode(Node):
                     if left <= 0:
                         break
                     ex.spin_once(timeout_sec=min(left, 0.1))
-                if b not in self.drives and self.count_publishers(qos.DRIVE) == 0:
-                    # The controller is gone (no publisher matched on /anc/drive and no
-                    # drive within the timeout): end the session, do not wait per frame.
-                    self.get_logger().error(f'the controller vanished at frame {b} (no '
-                                            f'publisher on {qos.DRIVE}): ending the session')
-                    self.exit_code = 4
-                    break
+                if b not in self.drives:
+                    self.timeouts_in_a_row += 1
+                    gone = self.count_publishers(qos.DRIVE) == 0
+                    if gone or self.timeouts_in_a_row >= self.cfg['max_drive_timeouts']:
+                        # The controller is gone (no publisher matched on /anc/drive, or
+                        # max_drive_timeouts frames in a row without a drive; DDS may take
+                        # its 20-s lease to unmatch a killed one): end the session.
+                        self.get_logger().error(
+                            f'the controller vanished at frame {b} ('
+                            + (f'no publisher on {qos.DRIVE}' if gone else
+                               f'{self.timeouts_in_a_row} drive timeouts in a row')
+                            + '): ending the session')
+                        self.counts['drive_timeouts'] += 1
+                        self.exit_code = 4
+                        break
+                else:
+                    self.timeouts_in_a_row = 0
                 u = self.drives.pop(b, None)
                 for old in [k for k in self.drives if k < b]:
                     self.drives.pop(old)

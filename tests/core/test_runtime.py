@@ -243,11 +243,29 @@ def test_fade_has_no_step_and_holds_the_weights(room):
 
 
 def test_drive_gate(room):
-    g = runtime.DriveGate(max_abs=100.0)
+    g = runtime.DriveGate(max_abs=100.0, session_source='s1')
     ok = np.zeros((2, N))
-    assert g.offer(5, ok, 'ctrl-a', 5) == ''
-    assert 'another controller' in g.offer(5, ok, 'ctrl-b', 5)
-    assert 'in flight' in g.offer(500, ok, 'ctrl-a', 5)
-    assert 'NaN' in g.offer(5, ok * np.nan, 'ctrl-a', 5)
-    assert 'magnitude' in g.offer(5, ok + 1e6, 'ctrl-a', 5)
-    assert g.rejected == 4
+    assert 'not from this session' in g.offer(5, ok, 'evil', 5)
+    assert 'not from this session' in g.offer(5, ok, '', 5)
+    assert 'NaN' in g.offer(5, ok * np.nan, 's1/a', 5)  # a rejected frame locks nothing
+    assert g.offer(5, ok, 's1/a', 5) == ''
+    assert 'another controller' in g.offer(5, ok, 's1/b', 5)
+    assert 'in flight' in g.offer(500, ok, 's1/a', 5)
+    assert 'magnitude' in g.offer(5, ok + 1e6, 's1/a', 5)
+    assert g.rejected == 6
+
+
+def test_a_late_joiner_resynchronizes_to_the_session_clock(room):
+    # A controller that starts while the session is at frame 500 sees only far-ahead frames:
+    # rejected, until RESYNC consecutive ones show a clock (and none came in its window).
+    rt = _runtime(room)
+    x = np.zeros((room.R, N))
+    out = []
+    for b in range(500, 500 + runtime.RESYNC + 1):
+        rt.reference(b, x, 'sim')
+        out += rt.step(0.0)
+        if out:
+            rt.error(out[-1][0], np.zeros((room.K, N)), 'sim')
+            rt.step(0.0)
+    assert [o[0] for o in out] == [500 + runtime.RESYNC - 1, 500 + runtime.RESYNC]
+    assert rt.stats['gaps'] == 1 and rt.stats['rejected'] == runtime.RESYNC - 1

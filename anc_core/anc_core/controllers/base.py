@@ -105,6 +105,11 @@ class Controller:
         if cls.name:
             REGISTRY[cls.name] = cls
 
+    @classmethod
+    def needs_training(cls, cfg: ControllerConfig, ps: PathSet) -> bool:
+        """Whether building this controller would first train a model (slow)."""
+        return False
+
     def __init__(self, cfg: ControllerConfig, ctx: ControllerContext):
         self.cfg = cfg
         self.ctx = ctx

@@ -130,6 +130,19 @@ class DecNetLMS(DecoupledLMS):
     order = 4
     default_mu = 0.01  # normalized, half the Fig. 5 rule's step on `room` (see DCFxLMS)
 
+    @classmethod
+    def needs_training(cls, cfg, ps) -> bool:
+        if cfg.model_dir is not None:
+            return False
+        from ..decnet import checkpoint, train
+        kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
+        try:
+            key = train.cache_key(ps, train.default_config(ps, **kw), train.TrainConfig())
+        except ValueError:
+            return False  # a bad tau: the build reports it
+        d = checkpoint.cache_dir() / key
+        return not ((d / 'decnet.safetensors').is_file() and (d / 'decnet.json').is_file())
+
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
 

@@ -21,6 +21,17 @@ class DeepMANCController(Controller):
     order = 3.5  # between inverse_fxlms (3) and decnet_lms (4), the paper's order
     default_mu = 0.0  # not adaptive (Fig. 5's tuning skips it)
 
+    @classmethod
+    def needs_training(cls, cfg, ps) -> bool:
+        if cfg.model_dir is not None:
+            return False
+        from ..decnet import checkpoint
+        from ..deep_manc import train
+        d = checkpoint.cache_dir() / train.cache_key(ps, train.default_config(ps),
+                                                     train.TrainConfig(), train.DEFAULT_NOISE)
+        return not ((d / 'deep_manc.safetensors').is_file() and
+                    (d / 'deep_manc.json').is_file())
+
     def __init__(self, cfg, ctx):
         from ..decnet import checkpoint
         from ..deep_manc import infer, train
