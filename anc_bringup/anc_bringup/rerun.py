@@ -42,8 +42,10 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
         print('anc rerun: realtime session: eta recovered from e - d - S*u is approximate '
               'where drives were late or missed', file=sys.stderr)
     eta = s.e - s.d - plant.StreamingFIR(ps.secondary)(s.u)
-    res = engine.run(ps, algorithm, plant.Signals(s.x, s.d, eta), cfg or ControllerConfig(),
-                     frame_size=s.N)
+    # The controller node's runtime (clip, guard, back-offs), so that a rerun is what the
+    # graph would have done with this controller.
+    res, rt = engine.run_guarded(ps, algorithm, plant.Signals(s.x, s.d, eta),
+                                 cfg or ControllerConfig(), frame_size=s.N)
     out = pathlib.Path(out)
     with bag.BagReader(src) as r:
         topics = dict(r.topics)
@@ -56,11 +58,19 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
     w.write(qos.CONFIG, serialize_message(String(data=json.dumps(new_cfg))), t0)
     st = DiagnosticStatus(name='anc_controller', hardware_id='anc', message='rerun')
     st.values = [KeyValue(key='algorithm', value=algorithm),
-                 KeyValue(key='mu', value=f'{res.mu:g}'), KeyValue(key='guard_trips', value='0')]
+                 KeyValue(key='mu', value=f'{res.mu:g}'),
+                 KeyValue(key='guard_trips', value=str(rt.stats['guard_trips']))]
     w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[st])), t0)
+    for ev in rt.events:  # the runtime's events, as the node publishes them
+        est = DiagnosticStatus(name='anc_controller/event', hardware_id='anc',
+                               message=str(ev))
+        est.values = [KeyValue(key=k, value=v) for k, v in ev.as_dict().items()]
+        w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[est])),
+                t0 + max(ev.frame, 0) * s.N * 1_000_000_000 // s.fs)
     nb = write_frames(w, res, s.N, s.fs, t0)
     w.close()
     return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
+            'guard_trips': rt.stats['guard_trips'],
             'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
             'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],
             'eta_rms': float(np.sqrt(np.mean(eta ** 2)))}

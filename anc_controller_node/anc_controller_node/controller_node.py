@@ -257,6 +257,9 @@ class ControllerNode(Node):
                 self.get_logger().error('a new /anc/config: restart the controller node')
             return
         self.session, self.ps = cfg, ps
+        for name in ('fs', 'K', 'R', 'N'):
+            self.declare_parameter('session_' + name, getattr(cfg, name), descriptor(
+                f'{name} of the session (from /anc/config)', I, read_only=True))
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
                                             runtime.GuardConfig(guard_db=self.p['guard_db']),
                                             rebuild=lambda old, mu: self.make(self.p, mu))

@@ -5,6 +5,10 @@ Each frame b: u_b = drive(x_b); e_b = d_b + S * u_b + eta_b; adapt(e_b). With
 with frames of 32. Linear controllers run a fused compiled loop (the same kernels, so
 the same numbers bit for bit as the frame loop; a test says so); others run the frame
 loop in Python.
+
+``run_guarded`` runs a session through :class:`anc_core.runtime.ControllerRuntime`, the
+object the controller node runs: clip, guard, back-offs and swaps at given frames included,
+so an offline run equals the lockstep graph by construction (``anc rerun`` uses it).
 """
 
 from __future__ import annotations
@@ -58,6 +62,61 @@ def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
         rxx = controllers.autocorr(x, cfg.L + paths.Lp + paths.Ls)
     return controllers.make(algorithm, cfg, ControllerContext(paths, rxx=rxx,
                                                                reference_rms=rms))
+
+
+def run_guarded(paths: PathSet, algorithm: str, sig: Signals,
+                cfg: ControllerConfig | None = None, frame_size: int = 32,
+                output_limit: float = 0.0, guard=None, swaps: dict | None = None,
+                publish_disturbance: bool = True):
+    """The lockstep session of the graph, offline: ``ControllerRuntime`` around the plant.
+
+    ``swaps`` = {frame: (algorithm, ControllerConfig, warm)} requested before that frame.
+    ``output_limit`` 0 = the default for the set and the reference level. Returns
+    (RunResult, runtime) (the runtime holds the events and counters)."""
+    from . import runtime
+    from .session import SessionConfig
+
+    cfg = cfg or ControllerConfig()
+    x = np.ascontiguousarray(sig.x, dtype=np.float64)
+    N = int(frame_size)
+    n = x.shape[1] - x.shape[1] % N
+    rms = np.sqrt(np.mean(x ** 2, axis=1))
+    session = SessionConfig(fs=paths.fs, K=paths.K, R=paths.R, N=N, paths=paths.name,
+                            paths_name=paths.name, paths_sha256=paths.digest(),
+                            reference_rms=tuple(float(v) for v in rms),
+                            publish_disturbance=publish_disturbance)
+
+    def build(alg, c):
+        return controllers.make(alg, c, ControllerContext(paths, reference_rms=rms))
+
+    limit = output_limit or controllers.default_output_limit(paths, rms)
+    rt = runtime.ControllerRuntime(
+        session, build(algorithm, cfg), limit, guard or runtime.GuardConfig(),
+        rebuild=lambda old, mu: build(old.name, dataclasses.replace(
+            old.cfg, mu=mu, normalized=old.normalized)))
+    plant = Plant(paths)
+    u = np.zeros((paths.K, n))
+    e = np.zeros((paths.K, n))
+    t0 = time.perf_counter()
+    for b in range(n // N):
+        if swaps and b in swaps:
+            alg, c, warm = swaps[b]
+            rt.request_swap(build(alg, c), {'algorithm'}, warm)
+        sl = slice(b * N, (b + 1) * N)
+        rt.reference(b, x[:, sl])
+        (_, ub), = rt.step(0.0)
+        u[:, sl] = ub
+        e[:, sl] = plant.error(ub, sig.d[:, sl], sig.eta[:, sl])
+        rt.error(b, e[:, sl])
+        if publish_disturbance:
+            rt.disturbance(b, sig.d[:, sl])
+        rt.step(0.0)
+    wall = time.perf_counter() - t0
+    res = RunResult(x=x[:, :n], d=np.asarray(sig.d)[:, :n], e=e, u=u,
+                    eta=np.asarray(sig.eta)[:, :n], fs=paths.fs, algorithm=rt.ctrl.name,
+                    mu=rt.ctrl.mu, normalized=rt.ctrl.normalized, frame_size=N, wall_s=wall,
+                    macs_per_sample=rt.ctrl.macs_per_sample())
+    return res, rt
 
 
 def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | None = None,

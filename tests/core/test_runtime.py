@@ -269,3 +269,19 @@ def test_a_late_joiner_resynchronizes_to_the_session_clock(room):
             rt.step(0.0)
     assert [o[0] for o in out] == [500 + runtime.RESYNC - 1, 500 + runtime.RESYNC]
     assert rt.stats['gaps'] == 1 and rt.stats['rejected'] == runtime.RESYNC - 1
+
+
+def test_the_guarded_engine_is_the_runtime_and_the_plain_engine_when_nothing_trips(room):
+    sig = plant.make_signals(room, 'white', 100 * N, seed=9)
+    res, rt = engine.run_guarded(room, 'c_fxlms', sig, ControllerConfig(L=64), frame_size=N)
+    plain = engine.run(room, 'c_fxlms', sig, ControllerConfig(L=64), frame_size=N)
+    np.testing.assert_allclose(res.e, plain.e, rtol=0, atol=1e-12)
+    assert rt.stats['guard_trips'] == 0 and rt.stats['adapted'] == 100
+    # with a diverging step and a swap, it is what the runtime does
+    res, rt = engine.run_guarded(room, 'c_fxlms', sig, ControllerConfig(L=64, mu=50.0),
+                                 frame_size=N,
+                                 swaps={60: ('dc_fxlms', ControllerConfig(L=64), False)})
+    kinds = [ev.kind for ev in rt.events]
+    assert 'guard_trip' in kinds and 'hold' in kinds and kinds[-1] == 'swap'
+    assert res.algorithm == 'dc_fxlms' and np.any(res.u[:, 60 * N:])
+    assert np.all(np.isfinite(res.e))

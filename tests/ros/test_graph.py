@@ -106,6 +106,16 @@ def test_guard_trips_on_unstable_mu_and_node_survives(tmp_path):
     assert rep['drive_timeouts'] == 0 and rep['frames'] == 250
     assert np.all(np.abs(z['u']) <= 2.0 + 1e-6)
     assert np.all(np.isfinite(z['e']))
+    # the offline engine runs the same runtime: the same trips, the same error
+    from anc_core.runtime import GuardConfig
+    ps = paths.builtin('room')
+    sig = plant.make_signals(ps, 'white', z['x'].shape[1], 0, -40.0)
+    res, rt = engine.run_guarded(ps, 'c_fxlms', sig, ControllerConfig(mu=0.5), frame_size=32,
+                                 output_limit=2.0, guard=GuardConfig(guard_db=10.0))
+    assert rt.stats['guard_trips'] == stats['guard_trips']
+    assert rt.stats['back_offs'] == stats['back_offs']
+    rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
+    assert rel < 1e-4, rel
 
 
 def test_malformed_frames_and_gaps_reported_and_survived():
