@@ -21,5 +21,9 @@ setup(
                 'bags.',
     license='Apache-2.0',
     entry_points={'console_scripts': ['anc_record = anc_bringup.recorder:main',
-                                      'anc_replay = anc_bringup.replay:main']},
+                                      'anc_replay = anc_bringup.replay:main'],
+                  # the ROS subcommands of `anc` and the graph/bag parts of `make bench`
+                  'anc.commands': ['ros = anc_bringup.cli:register'],
+                  'anc.bench': ['graph = anc_bringup.bench_graph:run',
+                                'bag = anc_bringup.bench_bag:run']},
 )

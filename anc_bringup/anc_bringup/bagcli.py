@@ -1,5 +1,5 @@
 """The bag commands of ``anc``: ``bag info``, ``bag repair``, ``replay``, ``rerun``, ``analyze``
-(parsed by anc_core.cli, run here because they need the ROS message types)."""
+(parsed by anc_bringup.cli, run here because they need the ROS message types)."""
 
 from __future__ import annotations
 
@@ -60,11 +60,9 @@ def run(a, ros_args) -> int:
         elif a.cmd == 'replay':
             return _replay(a, ros_args)
         elif a.cmd == 'rerun':
-            from anc_core.cli import _config
-
             from . import rerun
             out = a.out or f'{str(a.bag).rstrip("/")}-{a.algorithm}'
-            print(json.dumps(rerun.rerun(a.bag, a.algorithm, out, _config(a))))
+            print(json.dumps(rerun.rerun(a.bag, a.algorithm, out, a.controller_config(a))))
         elif a.cmd == 'analyze':
             return _analyze(a)
         return 0

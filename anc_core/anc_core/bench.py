@@ -20,6 +20,7 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 import argparse  # noqa: E402
 import pathlib  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -50,10 +51,13 @@ def main(argv=None) -> int:
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
     ap.add_argument('--bag-only', action='store_true', help='only the recorder benchmark')
     a = ap.parse_args(argv)
+    extra = _plugins()
     if a.bag_only:
-        from anc_bringup import bench_bag
+        if 'bag' not in extra:
+            print('anc-bench: the bag benchmark needs anc_bringup installed', file=sys.stderr)
+            return 2
         report = {}
-        ok = bench_bag.run(report)
+        ok = extra['bag'](report)
         write_json(pathlib.Path(a.out), report)
         return 0 if ok else 1
 
@@ -105,16 +109,22 @@ def main(argv=None) -> int:
     report = {'rows': rows, 'c_fxlms_vs_numpy': ratio, 'max_abs_diff': maxdiff}
     ok_dec = bench_decoupled(ps, sig, a, report)
     ok_graph = True
-    if not a.no_graph:
-        from anc_bringup import bench_graph
-        ok_graph = bench_graph.run(report, realtime_seconds=a.realtime_seconds)
-        from anc_bringup import bench_bag
-        ok_graph &= bench_bag.run(report)
+    if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
+        if 'graph' in extra:
+            ok_graph = extra['graph'](report, realtime_seconds=a.realtime_seconds)
+        if 'bag' in extra:
+            ok_graph &= extra['bag'](report)
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, report)
     print(f'-> {out}')
     return 0 if (ok_same and (ok_ratio or ok_rtf) and ok_dec and ok_graph) else 1
+
+
+def _plugins() -> dict:
+    """Benchmarks of other packages, by name ('anc.bench' entry points)."""
+    import importlib.metadata
+    return {ep.name: ep.load() for ep in importlib.metadata.entry_points(group='anc.bench')}
 
 
 def matmul_peak_gflops(n: int = 2048, repeats: int = 5) -> float:

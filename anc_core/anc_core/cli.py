@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import pathlib
 import sys
@@ -104,45 +105,6 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument('--init', choices=('linear', 'random'), default='linear')
     deep_manc_cli.add_train(tsub)
 
-    la = sub.add_parser('launch', help='run the ROS 2 graph (simulator + controller)')
-    la.add_argument('--algorithm', default=None)
-    la.add_argument('--seconds', type=positive_float, default=None)
-    la.add_argument('--mode', choices=('lockstep', 'realtime'), default=None)
-    la.add_argument('--paths', default=None)
-    la.add_argument('--noise', default=None)
-    la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
-    la.add_argument('--record', default=None, help='record the session to this bag dir')
-    pa = sub.add_parser('param', help='get or set a node parameter (like ros2 param)')
-    psub2 = pa.add_subparsers(dest='param_cmd', required=True)
-    pg = psub2.add_parser('get')
-    pg.add_argument('node')
-    pg.add_argument('name')
-    ps_ = psub2.add_parser('set')
-    ps_.add_argument('node')
-    ps_.add_argument('name')
-    ps_.add_argument('value')
-
-    bg = sub.add_parser('bag', help='inspect or repair a recorded bag')
-    bsub = bg.add_subparsers(dest='bag_cmd', required=True)
-    bsub.add_parser('info', help='topics, types, counts, duration').add_argument('bag')
-    bsub.add_parser('repair', help='recover the complete chunks of an interrupted '
-                    'recording').add_argument('bag')
-    rp = sub.add_parser('replay', help='republish a bag with its /clock (node anc_replay)')
-    rp.add_argument('bag')
-    rp.add_argument('--rate', type=float, default=1.0, help='speed factor; 0 = unpaced')
-    rp.add_argument('--topics', nargs='+', default=None)
-    rp.add_argument('--loop', action='store_true')
-    rr = sub.add_parser('rerun', help='re-simulate a recorded session with another '
-                        'controller, on the identical noise, into a new bag')
-    rr.add_argument('bag')
-    rr.add_argument('--algorithm', required=True)
-    rr.add_argument('--out', default=None, help='new bag (default BAG-ALGORITHM)')
-    _add_controller_args(rr)  # --frame-size is ignored: the recorded N is used
-    an = sub.add_parser('analyze', help='NR, EMSE, switches and spectra of a recorded bag')
-    an.add_argument('bag')
-    an.add_argument('--out', required=True)
-    an.add_argument('--wav', action='store_true', help='also write d and e per mic as WAV')
-
     e = sub.add_parser('experiment', help='reproduce a figure of the paper')
     esub = e.add_subparsers(dest='exp', required=True)
     f4 = esub.add_parser('fig4', help='modeling error vs L, theory and simulation')
@@ -159,6 +121,16 @@ def build_parser() -> argparse.ArgumentParser:
     f5.add_argument('--seconds', type=positive_float, default=None)
     f5.add_argument('--paths', default='room', help='built-in name or .npz file')
     deep_manc_cli.add_experiment(esub)
+    # Commands of other packages (the ROS side: launch, param, bag, replay, rerun, analyze)
+    # register themselves through the 'anc.commands' entry point, so that this package
+    # imports none of them.
+    for ep in sorted(importlib.metadata.entry_points(group='anc.commands'),
+                     key=lambda ep: ep.name):
+        try:
+            register = ep.load()
+        except ImportError:  # the ROS side is not importable here: the core CLI still is
+            continue
+        register(sub, _add_controller_args, _config)
     return ap
 
 
@@ -275,32 +247,6 @@ def cmd_train_decnet(a) -> int:
     return 0
 
 
-def cmd_launch(a, ros_args) -> int:
-    from anc_bringup import launcher  # ROS side, imported only for this command
-
-    sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise}
-    return launcher.launch(sim, {'algorithm': a.algorithm}, a.params_file, ros_args,
-                           a.record)
-
-
-def cmd_param(a) -> int:
-    from anc_bringup import paramtool
-
-    try:
-        if a.param_cmd == 'get':
-            print(paramtool.get(a.node, a.name))
-            return 0
-        ok, reason = paramtool.set_(a.node, a.name, a.value)
-    except RuntimeError as exc:
-        print(f'anc: error: {exc}', file=sys.stderr)
-        return 2
-    if ok:
-        print(f'set {a.node} {a.name} = {a.value}')
-        return 0
-    print(f'anc: {a.node} rejected {a.name} = {a.value}: {reason}', file=sys.stderr)
-    return 2
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ros_args = []
@@ -308,15 +254,9 @@ def main(argv: list[str] | None = None) -> int:
         i = argv.index('--ros-args')
         argv, ros_args = argv[:i], argv[i + 1:]
     a = build_parser().parse_args(argv)
+    a.ros_args = ros_args
     try:
-        if a.cmd == 'launch':
-            return cmd_launch(a, ros_args)
-        if a.cmd == 'param':
-            return cmd_param(a)
-        if a.cmd in ('bag', 'replay', 'rerun', 'analyze'):
-            from anc_bringup import bagcli  # ROS side, imported only for these commands
-            return bagcli.run(a, ros_args)
-        if hasattr(a, 'func'):  # commands wired by their own modules (deep_manc.cli)
+        if hasattr(a, 'func'):  # commands wired by their own modules (and other packages)
             return a.func(a)
         if a.cmd == 'paths' and a.paths_cmd == 'build':
             ps = paths.builtin(a.name, seed=a.seed)

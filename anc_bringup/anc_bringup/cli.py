@@ -1,0 +1,89 @@
+"""The ROS side of the ``anc`` command: ``launch``, ``param``, ``bag``, ``replay``, ``rerun``,
+``analyze``. Registered into anc_core's parser through the ``anc.commands`` entry point
+(see setup.py), so that anc_core imports nothing of this package. Parsing only: the work
+is in launcher, paramtool and bagcli."""
+
+from __future__ import annotations
+
+import sys
+
+from anc_core.argtypes import positive_float
+
+
+def register(sub, add_controller_args, controller_config):
+    """Add the ROS subcommands to the ``anc`` subparsers ``sub``."""
+    la = sub.add_parser('launch', help='run the ROS 2 graph (simulator + controller)')
+    la.add_argument('--algorithm', default=None)
+    la.add_argument('--seconds', type=positive_float, default=None)
+    la.add_argument('--mode', choices=('lockstep', 'realtime'), default=None)
+    la.add_argument('--paths', default=None)
+    la.add_argument('--noise', default=None)
+    la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
+    la.add_argument('--record', default=None, help='record the session to this bag dir')
+    la.set_defaults(func=cmd_launch)
+
+    pa = sub.add_parser('param', help='get or set a node parameter (like ros2 param)')
+    psub = pa.add_subparsers(dest='param_cmd', required=True)
+    pg = psub.add_parser('get')
+    pg.add_argument('node')
+    pg.add_argument('name')
+    ps_ = psub.add_parser('set')
+    ps_.add_argument('node')
+    ps_.add_argument('name')
+    ps_.add_argument('value')
+    pa.set_defaults(func=cmd_param)
+
+    bg = sub.add_parser('bag', help='inspect or repair a recorded bag')
+    bsub = bg.add_subparsers(dest='bag_cmd', required=True)
+    bsub.add_parser('info', help='topics, types, counts, duration').add_argument('bag')
+    bsub.add_parser('repair', help='recover the complete chunks of an interrupted '
+                    'recording').add_argument('bag')
+    rp = sub.add_parser('replay', help='republish a bag with its /clock (node anc_replay)')
+    rp.add_argument('bag')
+    rp.add_argument('--rate', type=float, default=1.0, help='speed factor; 0 = unpaced')
+    rp.add_argument('--topics', nargs='+', default=None)
+    rp.add_argument('--loop', action='store_true')
+    rr = sub.add_parser('rerun', help='re-simulate a recorded session with another '
+                        'controller, on the identical noise, into a new bag')
+    rr.add_argument('bag')
+    rr.add_argument('--algorithm', required=True)
+    rr.add_argument('--out', default=None, help='new bag (default BAG-ALGORITHM)')
+    add_controller_args(rr)  # --frame-size is ignored: the recorded N is used
+    an = sub.add_parser('analyze', help='NR, EMSE, switches and spectra of a recorded bag')
+    an.add_argument('bag')
+    an.add_argument('--out', required=True)
+    an.add_argument('--wav', action='store_true', help='also write d and e per mic as WAV')
+
+    def bags(a):
+        from . import bagcli
+        a.controller_config = controller_config
+        return bagcli.run(a, a.ros_args)
+
+    for p in (bg, rp, rr, an):
+        p.set_defaults(func=bags)
+
+
+def cmd_launch(a) -> int:
+    from . import launcher
+
+    sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise}
+    return launcher.launch(sim, {'algorithm': a.algorithm}, a.params_file, a.ros_args,
+                           a.record)
+
+
+def cmd_param(a) -> int:
+    from . import paramtool
+
+    try:
+        if a.param_cmd == 'get':
+            print(paramtool.get(a.node, a.name))
+            return 0
+        ok, reason = paramtool.set_(a.node, a.name, a.value)
+    except RuntimeError as exc:
+        print(f'anc: error: {exc}', file=sys.stderr)
+        return 2
+    if ok:
+        print(f'set {a.node} {a.name} = {a.value}')
+        return 0
+    print(f'anc: {a.node} rejected {a.name} = {a.value}: {reason}', file=sys.stderr)
+    return 2
