@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import pathlib
 from typing import Any
 
@@ -231,14 +232,31 @@ def resolve(spec: str | pathlib.Path | PathSet, fs: int | None = None) -> PathSe
 
 
 _CACHE: dict[tuple, PathSet] = {}
+# Bump when the construction of a built-in set changes: the disk cache is keyed by it.
+BUILD_VERSION = 2
 
 
 def builtin(name: str, seed: int | None = None) -> PathSet:
-    """Build (once per process) the built-in set ``name``; ``seed`` jitters positions by 5 cm."""
+    """The built-in set ``name`` (``seed`` jitters positions by 5 cm): built once per
+    machine with pyroomacoustics and kept in the cache directory (a process that only needs
+    the arrays then never imports pyroomacoustics: 250 MB and a second less per node), and
+    once per process in memory. The cached file is the built set itself (same SHA-256)."""
     if name not in BUILTIN_NAMES:
         raise PathSetError(f'unknown built-in path set {name!r}: use one of '
                            f'{", ".join(BUILTIN_NAMES)}')
     key = (name, seed)
+    if key in _CACHE:
+        return _CACHE[key]
+    from .cache import cache_dir
+    f = cache_dir() / 'paths' / f'{name}-{seed}-v{BUILD_VERSION}-{_builder_version()}.npz'
+    if f.is_file():
+        try:
+            ps = load(f)
+            _CACHE[key] = PathSet(ps.primary, ps.secondary, ps.fs,
+                                  dict(ps.meta, name=name, seed=seed))
+            return _CACHE[key]
+        except PathSetError:
+            pass  # a damaged cache entry: build again
     if key not in _CACHE:
         mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(_SOURCES[name])
         if seed is not None:
@@ -253,7 +271,23 @@ def builtin(name: str, seed: int | None = None) -> PathSet:
                        lead=REFERENCE_LEAD if name.startswith('room-far') else 0)
         meta = dict(ps.meta, name=name, seed=seed)
         _CACHE[key] = PathSet(ps.primary, ps.secondary, ps.fs, meta)
+        try:  # atomically: a concurrent reader never sees half a file
+            f.parent.mkdir(parents=True, exist_ok=True)
+            tmp = f.with_name(f'.{f.name}.{os.getpid()}.tmp')
+            _CACHE[key].save(tmp)
+            os.replace(tmp, f)
+        except OSError:
+            pass  # a read-only cache: build each time
     return _CACHE[key]
+
+
+def _builder_version() -> str:
+    """The version of pyroomacoustics the sets are built with, without importing it."""
+    import importlib.metadata
+    try:
+        return 'pra' + importlib.metadata.version('pyroomacoustics')
+    except importlib.metadata.PackageNotFoundError:
+        return 'pra-none'
 
 
 def _geometry_meta(mics, spk, src) -> dict:

@@ -134,23 +134,25 @@ class DecNetLMS(DecoupledLMS):
     def needs_training(cls, cfg, ps) -> bool:
         if cfg.model_dir is not None:
             return False
-        from ..decnet import checkpoint, train
+        from ..decnet import config
         kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
         try:
-            key = train.cache_key(ps, train.default_config(ps, **kw), train.TrainConfig())
+            return config.cached_model_dir(ps, config.default_config(ps, **kw)) is None
         except ValueError:
             return False  # a bad tau: the build reports it
-        d = checkpoint.cache_dir() / key
-        return not ((d / 'decnet.safetensors').is_file() and (d / 'decnet.json').is_file())
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
 
         ps = ctx.paths
         if cfg.model_dir is None:
-            from ..decnet import train
+            from ..decnet import config
             kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
-            model_dir = train.ensure(ps, train.default_config(ps, **kw))
+            dcfg = config.default_config(ps, **kw)
+            model_dir = config.cached_model_dir(ps, dcfg)
+            if model_dir is None:  # train on first use (this is where torch comes in)
+                from ..decnet import train
+                model_dir = train.ensure(ps, dcfg)
         else:
             model_dir = cfg.model_dir
         try:

@@ -4,7 +4,6 @@ set's hash, the training curve). Never a pickle. Loading needs no torch."""
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 import shutil
 import tempfile
@@ -12,6 +11,7 @@ import tempfile
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from ..cache import cache_dir  # noqa: F401  (re-exported: where models are kept)
 from ..paths import PathSet
 from .infer import DecNetInference
 
@@ -22,14 +22,6 @@ TENSORS = ('W1', 'b1', 'W2', 'b2')
 
 class CheckpointError(ValueError):
     """A missing, corrupt or mismatched DecNet checkpoint."""
-
-
-def cache_dir() -> pathlib.Path:
-    """Where models trained on first use are kept: $ANC_CACHE_DIR or ~/.cache/anc."""
-    env = os.environ.get('ANC_CACHE_DIR')
-    if env:
-        return pathlib.Path(env)
-    return pathlib.Path(os.environ.get('XDG_CACHE_HOME', pathlib.Path.home() / '.cache')) / 'anc'
 
 
 def cached(d: pathlib.Path, name: str, build, announce: str = '') -> pathlib.Path:

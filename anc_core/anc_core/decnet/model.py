@@ -12,35 +12,10 @@ Parameter layout (shared with the numpy inference in :mod:`.infer`):
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import nn
 
-
-@dataclasses.dataclass(frozen=True)
-class DecNetConfig:
-    K: int = 2
-    D: int = 32
-    H: int = 512
-    tau: int = 8
-    fs: int = 2000
-    scale: float = 1.0
-
-    def __post_init__(self):
-        for name in ('K', 'D', 'H', 'fs'):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f'DecNet {name} must be a positive integer, got {v!r}')
-        if isinstance(self.tau, bool) or not isinstance(self.tau, int) or self.tau < 0:
-            raise ValueError(f'DecNet tau must be an integer >= 0, got {self.tau!r}')
-        if not self.scale > 0:
-            raise ValueError(f'DecNet scale must be > 0, got {self.scale!r}')
-
-    def macs_per_sample(self) -> int:
-        """Multiply-accumulates per output sample (hidden layer, sigmoid, output layer)."""
-        K, D, H = self.K, self.D, self.H
-        return K * K * (D * H + H + H)
+from .config import DecNetConfig  # noqa: F401  (the model's config, torch-free)
 
 
 class DecNet(nn.Module):

@@ -12,8 +12,6 @@ not improved by 0.05 dB for ``patience`` epochs; the best weights are kept.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import pathlib
 
 import numpy as np
@@ -23,53 +21,16 @@ from scipy import signal
 from ..fitting import fit
 from ..paths import PathSet
 from . import checkpoint
+from .config import (  # noqa: F401  (re-exported: the torch-free part)
+    TrainConfig,
+    cache_key,
+    cached_model_dir,
+    check_tau,
+    default_config,
+    default_tau,
+    primary_delay,
+)
 from .model import DecNet, DecNetConfig, secondary_conv
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    epochs: int = 30
-    steps_per_epoch: int = 20
-    batch: int = 16
-    T: int = 256
-    lr: float = 3e-5
-    patience: int = 4
-    seed: int = 0
-    level_db: tuple = (-20.0, 10.0)
-
-    def __post_init__(self):
-        for name in ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience'):
-            if getattr(self, name) <= 0:
-                raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
-
-
-def primary_delay(ps: PathSet) -> int:
-    """The earliest primary direct-path delay (samples) of the set."""
-    return int(ps.direct_delays()['primary'].min())
-
-
-def default_tau(ps: PathSet) -> int:
-    return max(primary_delay(ps) - 1, 0)
-
-
-def check_tau(ps: PathSet, tau: int):
-    pd = primary_delay(ps)
-    if tau >= pd:
-        raise ValueError(f'tau ({tau}) must be less than the primary direct-path delay '
-                         f'({pd} samples) of path set {ps.name!r}, or the controller is '
-                         f'not causal')
-
-
-def default_config(ps: PathSet, **overrides) -> DecNetConfig:
-    scale = float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
-    kw = dict(K=ps.K, D=32, H=512, tau=default_tau(ps), fs=ps.fs, scale=scale)
-    kw.update({k: v for k, v in overrides.items() if v is not None})
-    cfg = DecNetConfig(**kw)
-    if cfg.K != ps.K or cfg.fs != ps.fs:
-        raise ValueError(f'DecNet K/fs ({cfg.K}, {cfg.fs}) do not match the path set '
-                         f'({ps.K}, {ps.fs})')
-    check_tau(ps, cfg.tau)
-    return cfg
 
 
 def random_inputs(rng: np.random.Generator, B: int, K: int, T: int, fs: int, scale: float,
@@ -130,7 +91,7 @@ def linearized_init(model: DecNet, S: np.ndarray, eps: float = 0.05, seed: int =
         model.b2.copy_(torch.from_numpy(-0.5 * W2.sum(axis=-1)))
 
 
-def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),
+def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # noqa: B008
           progress: bool = True, init: str = 'linear') -> tuple[DecNet, dict]:
     """Train DecNet on ``ps``; ``init`` 'linear' (see :func:`linearized_init`) or 'random'."""
     check_tau(ps, cfg.tau)
@@ -171,12 +132,8 @@ def save(model: DecNet, info: dict, ps: PathSet, out) -> pathlib.Path:
     return checkpoint.save(out, tensors_of(model), meta)
 
 
-def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig) -> str:
-    blob = json.dumps([dataclasses.asdict(cfg), dataclasses.asdict(tc)], sort_keys=True)
-    return f'decnet-{ps.name}-{ps.digest()[:12]}-{hashlib.sha256(blob.encode()).hexdigest()[:8]}'
-
-
-def ensure(ps: PathSet, cfg: DecNetConfig | None = None, tc: TrainConfig = TrainConfig(),
+def ensure(ps: PathSet, cfg: DecNetConfig | None = None,
+           tc: TrainConfig = TrainConfig(),  # noqa: B008  (frozen)
            root: pathlib.Path | None = None, progress: bool = True) -> pathlib.Path:
     """The cached model for (ps, cfg, tc); trained deterministically on first use."""
     cfg = cfg or default_config(ps)

@@ -1,0 +1,100 @@
+"""DecNet's configuration, its training configuration and the first-use cache key, without
+torch: a controller whose DecNet is cached loads it (numpy) without importing torch."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+
+import numpy as np
+
+from ..cache import cache_dir
+from ..paths import PathSet
+
+
+@dataclasses.dataclass(frozen=True)
+class DecNetConfig:
+    K: int = 2
+    D: int = 32
+    H: int = 512
+    tau: int = 8
+    fs: int = 2000
+    scale: float = 1.0
+
+    def __post_init__(self):
+        for name in ('K', 'D', 'H', 'fs'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f'DecNet {name} must be a positive integer, got {v!r}')
+        if isinstance(self.tau, bool) or not isinstance(self.tau, int) or self.tau < 0:
+            raise ValueError(f'DecNet tau must be an integer >= 0, got {self.tau!r}')
+        if not self.scale > 0:
+            raise ValueError(f'DecNet scale must be > 0, got {self.scale!r}')
+
+    def macs_per_sample(self) -> int:
+        """Multiply-accumulates per output sample (hidden layer, sigmoid, output layer)."""
+        K, D, H = self.K, self.D, self.H
+        return K * K * (D * H + H + H)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 30
+    steps_per_epoch: int = 20
+    batch: int = 16
+    T: int = 256
+    lr: float = 3e-5
+    patience: int = 4
+    seed: int = 0
+    level_db: tuple = (-20.0, 10.0)
+
+    def __post_init__(self):
+        for name in ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience'):
+            if getattr(self, name) <= 0:
+                raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
+
+
+def primary_delay(ps: PathSet) -> int:
+    """The earliest primary direct-path delay (samples) of the set."""
+    return int(ps.direct_delays()['primary'].min())
+
+
+def default_tau(ps: PathSet) -> int:
+    return max(primary_delay(ps) - 1, 0)
+
+
+def check_tau(ps: PathSet, tau: int):
+    pd = primary_delay(ps)
+    if tau >= pd:
+        raise ValueError(f'tau ({tau}) must be less than the primary direct-path delay '
+                         f'({pd} samples) of path set {ps.name!r}, or the controller is '
+                         f'not causal')
+
+
+def default_config(ps: PathSet, **overrides) -> DecNetConfig:
+    scale = float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
+    kw = dict(K=ps.K, D=32, H=512, tau=default_tau(ps), fs=ps.fs, scale=scale)
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    cfg = DecNetConfig(**kw)
+    if cfg.K != ps.K or cfg.fs != ps.fs:
+        raise ValueError(f'DecNet K/fs ({cfg.K}, {cfg.fs}) do not match the path set '
+                         f'({ps.K}, {ps.fs})')
+    check_tau(ps, cfg.tau)
+    return cfg
+
+
+def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig) -> str:
+    blob = json.dumps([dataclasses.asdict(cfg), dataclasses.asdict(tc)], sort_keys=True)
+    return f'decnet-{ps.name}-{ps.digest()[:12]}-{hashlib.sha256(blob.encode()).hexdigest()[:8]}'
+
+
+def cached_model_dir(ps: PathSet, cfg: DecNetConfig | None = None,
+                     tc: TrainConfig = TrainConfig(),
+                     root: pathlib.Path | None = None) -> pathlib.Path | None:
+    """The first-use cache's model directory for (ps, cfg, tc) if it holds a model."""
+    cfg = cfg or default_config(ps)
+    d = (pathlib.Path(root) if root is not None else cache_dir()) / cache_key(ps, cfg, tc)
+    ok = (d / 'decnet.safetensors').is_file() and (d / 'decnet.json').is_file()
+    return d if ok else None
