@@ -1,5 +1,6 @@
 """Graph part of ``make bench``: lockstep realtime factor, per-frame controller compute time
-against the frame period, and realtime-mode deadline misses."""
+against the frame period, realtime-mode deadline misses, the start-up time of ``anc launch``
+to the first drive, and each node's peak resident memory in a 600-s session."""
 
 from __future__ import annotations
 
@@ -106,4 +107,88 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
               f'{"met" if rt[alg]["deadline_misses"] == 0 else "NOT met"})')
         ok &= rt[alg]['deadline_misses'] == 0
     report.update({'lockstep_rtf': lock, 'frame_compute_ms': comp, 'realtime': rt})
+    report['startup_and_memory'] = sm = startup_and_memory()
+    ok &= sm['first_drive_s'] < 2.0 and sm['peak_mb']['controller_600s'] < 250
     return ok
+
+
+def _hwm_mb(pid: str) -> float | None:
+    try:
+        for line in open(f'/proc/{pid}/status'):
+            if line.startswith('VmHWM:'):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def _launch_watch(args: list[str], first_drive: bool = False) -> dict:
+    """Run ``anc launch ARGS``; the time to the first /anc/drive message (optional) and
+    the peak resident memory of each node, read from /proc while they run."""
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    node = None
+    if first_drive:
+        import rclpy
+        from sensor_msgs.msg import Image
+
+        from . import qos
+        rclpy.init()
+        node = rclpy.create_node('bench_first_drive')
+        got = []
+        node.create_subscription(Image, qos.DRIVE, lambda m: got.append(time.monotonic()),
+                                 qos.FRAMES)
+    t0 = time.monotonic()
+    p = subprocess.Popen([sys.executable, '-m', 'anc_core.cli', 'launch', *args], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peaks, names = {}, {}
+    try:
+        while p.poll() is None:
+            kids = subprocess.run(['pgrep', '-P', str(p.pid)], capture_output=True,
+                                  text=True).stdout.split()
+            for k in kids:
+                if k not in names:
+                    try:
+                        cmd = open(f'/proc/{k}/cmdline').read().split('\0')
+                        names[k] = 'controller' if 'controller' in cmd[2] else 'simulator'
+                    except (OSError, IndexError):
+                        continue
+                v = _hwm_mb(k)
+                if v:
+                    peaks[names[k]] = max(peaks.get(names[k], 0.0), v)
+            if node is not None:
+                import rclpy
+                rclpy.spin_once(node, timeout_sec=0.05)
+            else:
+                time.sleep(0.2)
+    finally:
+        if node is not None:
+            import rclpy
+            node.destroy_node()
+            rclpy.try_shutdown()
+    out = {'peak_mb': peaks, 'wall_s': time.monotonic() - t0}
+    if first_drive:
+        out['first_drive_s'] = (got[0] - t0) if got else float('inf')
+    return out
+
+
+def startup_and_memory() -> dict:
+    """Start-up of `anc launch` to the first drive (model cached), and peak memory of the
+    nodes in a 1-s and a 600-s lockstep decnet_lms session."""
+    _launch_watch(['--seconds', '1', '--algorithm', 'decnet_lms'])  # warm the caches
+    s1 = [_launch_watch(['--seconds', '1', '--algorithm', 'decnet_lms'], first_drive=True)
+          for _ in range(3)]
+    first = statistics.median(r['first_drive_s'] for r in s1)
+    long = _launch_watch(['--seconds', '600', '--algorithm', 'decnet_lms'])
+    peak = {'controller_1s': max(r['peak_mb'].get('controller', 0) for r in s1),
+            'simulator_1s': max(r['peak_mb'].get('simulator', 0) for r in s1),
+            'controller_600s': long['peak_mb'].get('controller', 0),
+            'simulator_600s': long['peak_mb'].get('simulator', 0)}
+    print(f'anc launch, decnet_lms cached: first drive {first:.2f} s after the command '
+          f'(median of 3; target < 2 s: {"met" if first < 2 else "NOT met"})')
+    print(f'peak resident memory: controller {peak["controller_1s"]:.0f} MB (1-s session), '
+          f'{peak["controller_600s"]:.0f} MB (600-s; target < 250 MB: '
+          f'{"met" if peak["controller_600s"] < 250 else "NOT met"}); simulator '
+          f'{peak["simulator_1s"]:.0f} MB (1-s), {peak["simulator_600s"]:.0f} MB (600-s: it '
+          f'keeps the whole session for its report and save)')
+    return {'first_drive_s': first, 'peak_mb': peak}

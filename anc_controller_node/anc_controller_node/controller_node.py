@@ -135,6 +135,7 @@ class ControllerNode(Node):
         self.last_event = ''
         self.last_swap = ''
         self.rejected_params = 0
+        self.rejected_at, self.rejected_since = -1e9, 0  # rate limit of rejection reports
         self.last_nr = None
 
     # -- parameters ---------------------------------------------------------------------
@@ -312,20 +313,29 @@ class ControllerNode(Node):
 
     # -- diagnostics ----------------------------------------------------------------------
     def publish_event(self, ev):
+        extra = {}
+        if ev.kind == 'rejected':
+            # A flood of foreign frames must not become a flood of diagnostics: the first
+            # rejection, then at most one per second, with the count since the last one.
+            self.rejected_since += 1
+            now = time.monotonic()
+            if now - self.rejected_at < 1.0:
+                return
+            extra = {'count': str(self.rejected_since)}
+            self.rejected_at, self.rejected_since = now, 0
         self.last_event = str(ev)
         if ev.kind == 'swap':
             self.last_swap = str(ev)
-        log = self.get_logger()
+        text = str(ev) + (f' ({extra["count"]} rejected since the last report)' if extra
+                          else '')
         if ev.kind in ('swap', 'fade'):
-            log.info(str(ev))
-        elif ev.kind in ('hold', 'guard_trip', 'back_off'):
-            log.warn(str(ev))
-        else:  # rejections, gaps, skipped updates: as they happen, at most 1 per second
-            log.warn(str(ev), throttle_duration_sec=1.0)
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warn(text)
         st = DiagnosticStatus(name='anc_controller/event', hardware_id='anc',
-                              message=str(ev), level=DiagnosticStatus.OK if ev.kind in
+                              message=text, level=DiagnosticStatus.OK if ev.kind in
                               ('swap', 'fade') else DiagnosticStatus.WARN)
-        st.values = [KeyValue(key=k, value=v) for k, v in ev.as_dict().items()]
+        st.values = [KeyValue(key=k, value=v) for k, v in {**ev.as_dict(), **extra}.items()]
         self.pub_diag.publish(self.diag_array(st, ev.frame))
 
     def diag_array(self, st, frame):

@@ -147,6 +147,7 @@ class SimNode(Node):
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
                        'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0}
         self.in_flight = 0
+        self._warned: dict[str, float] = {}
         self.timeouts_in_a_row = 0
         self.missed: list[int] = []  # first deadline-missed frames, for the report
         self.timed_from = 0  # frames before this one are not in wall_s
@@ -175,27 +176,35 @@ class SimNode(Node):
             u = codec.from_msg(msg, self.K, self.N, 'drive')
         except codec.CodecError as exc:
             self.counts['malformed_drives'] += 1
-            self.get_logger().warn(str(exc), throttle_duration_sec=2.0)
+            self.warn_every('malformed', str(exc))
             return
         idx = codec.sample_index(msg.header.stamp, self.fs)
         if idx % self.N:
             self.counts['malformed_drives'] += 1
-            self.get_logger().warn(f'drive stamp at sample {idx} is not on a frame boundary',
-                                   throttle_duration_sec=2.0)
+            self.warn_every('malformed', f'drive stamp at sample {idx} is not on a frame '
+                                         f'boundary')
             return
         b = idx // self.N
         why = self.gate.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1],
                               self.in_flight)
         if why:
             self.counts['rejected_drives'] += 1
-            self.get_logger().warn(f'rejected drive for frame {b}: {why}',
-                                   throttle_duration_sec=1.0)
+            self.warn_every('rejected', f'rejected drive for frame {b}: {why} '
+                                        f'({self.counts["rejected_drives"]} so far)')
             return
         with self.lock:
             if b in self.drives:
                 self.counts['rejected_drives'] += 1
                 return
             self.drives[b] = u
+
+    def warn_every(self, key: str, text: str, period: float = 1.0):
+        """Log as it happens, at most once per ``period`` per kind (a cheap check: rclpy's
+        own throttle inspects the caller's frame on every call, too slow for a flood)."""
+        now = time.monotonic()
+        if now - self._warned.get(key, -1e9) >= period:
+            self._warned[key] = now
+            self.get_logger().warn(text)
 
     def publish_frame(self, pub, frame, b, fid):
         pub.publish(codec.to_msg(frame, b * self.N, self.fs, f'{fid}@{self.session.source}'))
@@ -339,6 +348,10 @@ class SimNode(Node):
                         self.counts['deadline_misses'] += 1
                         if len(self.missed) < 20:
                             self.missed.append(j)
+                        self.get_logger().warn(
+                            f'deadline miss: no drive for frame {j} when it had to play '
+                            f'(silence played; {self.counts["deadline_misses"]} so far)',
+                            throttle_duration_sec=1.0)
                 self.finish_frame(b - 1, u)
                 if self.nframes is None or b < self.nframes:
                     self.start_frame(b)

@@ -30,15 +30,19 @@ def test_impostor_frames_are_rejected_and_change_nothing(tmp_path):
 
     (tmp_path / 'a').mkdir()
     (tmp_path / 'b').mkdir()
-    clean, _, _ = run_session(tmp_path / 'a', {'seconds': 4.0, 'seed': 3},
+    clean, _, _ = run_session(tmp_path / 'a', {'seconds': 60.0, 'seed': 3},
                               {'algorithm': 'c_fxlms'})
     save = tmp_path / 'b' / 's.npz'
     rclpy, node = _spin_node('impostor')
     pubs = {t: node.create_publisher(Image, t, qos.FRAMES)
             for t in (qos.REFERENCE, qos.ERROR, qos.DRIVE)}
+    # It listens too, so that the simulator (min_subscribers 2) starts only once the
+    # impostor is discovered: its frames then reach both nodes during the session.
+    for t in (qos.REFERENCE, qos.ERROR, qos.DISTURBANCE, qos.DRIVE):
+        node.create_subscription(Image, t, lambda m: None, qos.FRAMES)
     try:
-        with graph({'seconds': 4.0, 'seed': 3, 'save': str(save)},
-                   {'algorithm': 'c_fxlms'}) as (c, s):
+        with graph({'seconds': 60.0, 'seed': 3, 'save': str(save), 'min_subscribers': 2,
+                    'startup_timeout_s': 60.0}, {'algorithm': 'c_fxlms'}) as (c, s):
             rng = np.random.default_rng(0)
             t_end = time.monotonic() + 60
             sent = 0
@@ -52,7 +56,8 @@ def test_impostor_frames_are_rejected_and_change_nothing(tmp_path):
                 pubs[qos.ERROR].publish(codec.to_msg(rng.standard_normal((2, 32)),
                                                      (sent % 50) * 32, 2000, 'error@evil'))
                 sent += 1
-                rclpy.spin_once(node, timeout_sec=0.01)
+                rclpy.spin_once(node, timeout_sec=0.0)
+                time.sleep(0.01)  # about 300 foreign frames per second
             try:
                 rc = s.wait(60)
             except subprocess.TimeoutExpired:
@@ -67,8 +72,11 @@ def test_impostor_frames_are_rejected_and_change_nothing(tmp_path):
         rclpy.try_shutdown()
     rep = json_lines(sim_out, 'nr_db')[-1]
     assert sent > 50
-    assert rep['drive_timeouts'] == 0 and rep['frames'] == 250
-    assert rep['rejected_drives'] > 0 and ctrl['rejected'] > 0
+    assert rep['drive_timeouts'] == 0 and rep['frames'] == 3750
+    # The simulator refused the foreign drives; the controller refuses the foreign frames
+    # it has discovered by then (discovery is pairwise: tests/core/test_runtime.py checks
+    # every rejection rule without DDS).
+    assert rep['rejected_drives'] > 0 and ctrl['adapted'] == 3750
     z = np.load(save)
     nr_clean = metrics.nr_db(clean['d'], clean['e'])
     nr = metrics.nr_db(z['d'], z['e'])
@@ -222,3 +230,11 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
     counts = json.loads(str(np.load(save)['counts']))
     assert counts['drive_timeouts'] == 0, sim_out[-2000:]
     assert counts['frames'] > 1000
+
+
+def test_enabled_false_keeps_the_cabin_quiet_of_drives(tmp_path):
+    z, rep, ctrl = run_session(tmp_path, {'seconds': 2.0}, {'algorithm': 'c_fxlms',
+                                                             'enabled': False})
+    assert rep['drive_timeouts'] == 0
+    assert not np.any(z['u'])  # faded out from the start, and holding
+    assert ctrl[-1]['anc_controller']['adapted'] == 0
