@@ -11,7 +11,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from anc_core.session import event_from_dict
+from anc_core.session import SessionConfig, SessionError, event_from_dict
 
 from . import bag, codec, qos
 
@@ -49,7 +49,12 @@ def load(path) -> Session:
         if not cfgs:
             raise bag.BagError(f'{r.file}: no /anc/config message: not an ANC session bag')
         cfg = cfgs[-1]
-        fs, N, K, R = int(cfg['fs']), int(cfg['N']), int(cfg['K']), int(cfg['R'])
+        try:  # the typed session description validates what the bag says
+            sc = SessionConfig.from_dict(cfg)
+        except SessionError as exc:
+            raise bag.BagError(f'{r.file}: /anc/config is not a valid session description '
+                               f'({exc})') from None
+        fs, N, K, R = sc.fs, sc.N, sc.K, sc.R
         rows = {qos.REFERENCE: R, qos.DISTURBANCE: K, qos.ERROR: K, qos.DRIVE: K}
         frames = {t: {} for t in rows}
         diagnostics = []
