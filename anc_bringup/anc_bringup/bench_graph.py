@@ -122,62 +122,47 @@ def _hwm_mb(pid: str) -> float | None:
     return None
 
 
-def _launch_watch(args: list[str], first_drive: bool = False) -> dict:
-    """Run ``anc launch ARGS``; the time to the first /anc/drive message (optional) and
-    the peak resident memory of each node, read from /proc while they run."""
+def _launch_watch(args: list[str]) -> dict:
+    """Run ``anc launch ARGS``: the time from the command to the first drive (the
+    controller logs its first swap, to the initial controller, at its first drive, stamped
+    with the wall clock), and the peak resident memory of each node, read from /proc."""
     env = dict(os.environ, PYTHONUNBUFFERED='1')
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
-    node = None
-    if first_drive:
-        import rclpy
-        from sensor_msgs.msg import Image
-
-        from . import qos
-        rclpy.init()
-        node = rclpy.create_node('bench_first_drive')
-        got = []
-        node.create_subscription(Image, qos.DRIVE, lambda m: got.append(time.monotonic()),
-                                 qos.FRAMES)
-    t0 = time.monotonic()
+    t0 = time.time()
     p = subprocess.Popen([sys.executable, '-m', 'anc_core.cli', 'launch', *args], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    reader = __import__('threading').Thread(target=lambda: lines.extend(p.stdout), daemon=True)
+    reader.start()
     peaks, names = {}, {}
-    try:
-        while p.poll() is None:
-            kids = subprocess.run(['pgrep', '-P', str(p.pid)], capture_output=True,
-                                  text=True).stdout.split()
-            for k in kids:
-                if k not in names:
-                    try:
-                        cmd = open(f'/proc/{k}/cmdline').read().split('\0')
-                        names[k] = 'controller' if 'controller' in cmd[2] else 'simulator'
-                    except (OSError, IndexError):
-                        continue
-                v = _hwm_mb(k)
-                if v:
-                    peaks[names[k]] = max(peaks.get(names[k], 0.0), v)
-            if node is not None:
-                import rclpy
-                rclpy.spin_once(node, timeout_sec=0.05)
-            else:
-                time.sleep(0.2)
-    finally:
-        if node is not None:
-            import rclpy
-            node.destroy_node()
-            rclpy.try_shutdown()
-    out = {'peak_mb': peaks, 'wall_s': time.monotonic() - t0}
-    if first_drive:
-        out['first_drive_s'] = (got[0] - t0) if got else float('inf')
-    return out
+    while p.poll() is None:
+        kids = subprocess.run(['pgrep', '-P', str(p.pid)], capture_output=True,
+                              text=True).stdout.split()
+        for k in kids:
+            if k not in names:
+                try:
+                    cmd = open(f'/proc/{k}/cmdline').read().split('\0')
+                    names[k] = 'controller' if 'controller' in cmd[2] else 'simulator'
+                except (OSError, IndexError):
+                    continue
+            v = _hwm_mb(k)
+            if v:
+                peaks[names[k]] = max(peaks.get(names[k], 0.0), v)
+        time.sleep(0.1)
+    reader.join(5)
+    first = float('inf')
+    for line in lines:
+        if '[anc_controller]' in line and 'swap at frame 0' in line:
+            first = float(line.split('[')[2].split(']')[0]) - t0  # [LEVEL] [epoch] [node]
+            break
+    return {'peak_mb': peaks, 'wall_s': time.time() - t0, 'first_drive_s': first}
 
 
 def startup_and_memory() -> dict:
     """Start-up of `anc launch` to the first drive (model cached), and peak memory of the
     nodes in a 1-s and a 600-s lockstep decnet_lms session."""
     _launch_watch(['--seconds', '1', '--algorithm', 'decnet_lms'])  # warm the caches
-    s1 = [_launch_watch(['--seconds', '1', '--algorithm', 'decnet_lms'], first_drive=True)
-          for _ in range(3)]
+    s1 = [_launch_watch(['--seconds', '1', '--algorithm', 'decnet_lms']) for _ in range(3)]
     first = statistics.median(r['first_drive_s'] for r in s1)
     long = _launch_watch(['--seconds', '600', '--algorithm', 'decnet_lms'])
     peak = {'controller_1s': max(r['peak_mb'].get('controller', 0) for r in s1),

@@ -285,7 +285,9 @@ def test_a_lost_frame_is_reported_by_the_recorder_and_the_analysis(tmp_path):
     w = bag.BagWriter(src)
     for t in (qos.CONFIG, qos.CLOCK, *FRAME_TOPICS):
         w.add_topic(t, TYPES[t])
-    cfg = {'fs': FS, 'K': 2, 'R': 1, 'N': N, 'paths': 'room'}
+    from anc_core import paths as _paths
+    cfg = {'fs': FS, 'K': 2, 'R': 1, 'N': N, 'paths': 'room', 'paths_name': 'room',
+           'paths_sha256': _paths.builtin('room').digest()}
     w.write(qos.CONFIG, serialize_message(String(data=_json.dumps(cfg))), 1)
     rerun.write_frames(w, res, N, FS, 10)
     w.close()
