@@ -90,7 +90,7 @@ def test_a_second_controller_is_rejected_by_the_simulator(tmp_path):
                         '__node:=anc_controller_2'])
     try:
         time.sleep(5.0)  # up and subscribed before the session starts
-        z, rep, _ = run_session(tmp_path, {'seconds': 4.0, 'seed': 3, 'save': str(save)},
+        z, rep, _ = run_session(tmp_path, {'seconds': 60.0, 'seed': 3, 'save': str(save)},
                                 {'algorithm': 'c_fxlms'})
     finally:
         stop(second)
