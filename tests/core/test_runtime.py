@@ -36,6 +36,7 @@ def _runtime(ps, alg='c_fxlms', cfg=None, **kw):
                                                       normalized=old.normalized), ps)
 
     skw = {k: kw.pop(k) for k in ('publish_disturbance', 'mode') if k in kw}
+    skw['source'] = 'sim'  # the token the simulator announces in /anc/config
     return runtime.ControllerRuntime(_session(ps, **skw), ctrl,
                                      controllers.default_output_limit(ps), rebuild=rebuild,
                                      **kw)
@@ -285,3 +286,49 @@ def test_the_guarded_engine_is_the_runtime_and_the_plain_engine_when_nothing_tri
     assert 'guard_trip' in kinds and 'hold' in kinds and kinds[-1] == 'swap'
     assert res.algorithm == 'dc_fxlms' and np.any(res.u[:, 60 * N:])
     assert np.all(np.isfinite(res.e))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.data())
+def test_junk_and_a_swap_at_any_frame_change_nothing_but_the_swap(data):
+    # Far-future and past stamps, malformed frames and impostors between the real frames,
+    # and a swap to another controller at a random frame: the session equals the clean one
+    # with the same swap, and every junk frame is counted.
+    ps = paths.builtin('freefield')
+    frames = 16
+    sig = plant.make_signals(ps, 'white', frames * N, seed=3)
+    swap_at = data.draw(st.integers(0, frames - 1))
+
+    def swap(b, rt):
+        if b == swap_at:
+            rt.request_swap(controllers.make('dc_fxlms', ControllerConfig(L=16), ps),
+                            {'algorithm'})
+
+    ref_e, _ = lockstep(ps, _runtime(ps, cfg=ControllerConfig(L=16)), sig, frames, swap)
+    junk = data.draw(st.lists(st.tuples(st.integers(0, frames - 1),
+                                        st.sampled_from(['future', 'past', 'malformed',
+                                                         'impostor'])), max_size=20))
+    by_frame = {}
+    for b, kind in junk:
+        by_frame.setdefault(b, []).append(kind)
+    z = np.zeros((ps.R, N))
+
+    def hostile(b, rt):
+        swap(b, rt)
+        for kind in by_frame.get(b, []):
+            if kind == 'future':
+                rt.reference(b + 1000, z, 'sim')
+            elif kind == 'past' and b > 0:
+                rt.reference(b - 1, z, 'sim')
+            elif kind == 'past':
+                rt.malformed('reference', 'stand-in')
+            elif kind == 'malformed':
+                rt.malformed('error', 'wrong shape')
+            else:
+                rt.error(b, np.ones((ps.K, N)), 'impostor')
+
+    rt = _runtime(ps, cfg=ControllerConfig(L=16))
+    e, _ = lockstep(ps, rt, sig, frames, hostile)
+    np.testing.assert_array_equal(e, ref_e)
+    assert rt.stats['rejected'] == len(junk)
+    assert sum(isinstance(ev, Swap) for ev in rt.events) == 1
