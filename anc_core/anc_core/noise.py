@@ -14,8 +14,6 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
-from scipy import signal
-from scipy.io import wavfile
 
 KINDS = ('white', 'car', 'tonal', 'wav:PATH')
 
@@ -56,6 +54,8 @@ def _car(n: int, fs: int, rng: np.random.Generator) -> np.ndarray:
     for order, level_db in ((2, 0.0), (4, -6.0), (6, -12.0)):
         if order * rpm.max() / 60.0 < fs / 2:
             engine += 10 ** (level_db / 20) * np.sin(order * phase + rng.uniform(0, 2 * np.pi))
+    from scipy import signal  # here: importing scipy.signal costs a node 0.8 s at start-up
+
     sos = signal.butter(2, min(150.0, 0.45 * fs), fs=fs, output='sos')
     road = signal.sosfilt(sos, rng.standard_normal(n + 512))[512:]
     engine /= engine.std()
@@ -70,6 +70,9 @@ def _tonal(n: int, fs: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _wav(path: str, n: int, fs: int) -> np.ndarray:
+    from scipy import signal
+    from scipy.io import wavfile
+
     p = pathlib.Path(path)
     if not p.is_file():
         raise NoiseError(f'WAV file not found: {path}')

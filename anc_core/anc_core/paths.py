@@ -24,7 +24,6 @@ import pathlib
 from typing import Any
 
 import numpy as np
-from scipy import signal
 
 BUILTIN_NAMES = ('room', 'freefield', 'room-moved', 'room-far', 'room-far-moved')
 SPEED_OF_SOUND = 343.0
@@ -342,6 +341,8 @@ def _room(mics, spk, src, lead: int = 0) -> PathSet:
     finally:
         for k, v in saved.items():
             pra.constants.set(k, v)
+
+    from scipy import signal
 
     sos = signal.butter(2, ROOM_HPF_HZ, btype='highpass', fs=fs, output='sos')
 

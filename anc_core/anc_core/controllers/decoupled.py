@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from .. import inverse, kernels
+from .. import kernels
 from ..plant import StreamingFIR
 from .base import ControllerError, reference_level
 from .fxlms import LinearFx
@@ -118,6 +118,8 @@ class InverseFxLMS(DecoupledLMS):
 
     def _make_decoupler(self, cfg, ctx):
         delay = _default_tau(ctx) if cfg.tau is None else int(cfg.tau)
+        from .. import inverse  # scipy.linalg: imported when an inverse is designed
+
         h = inverse.freq_inverse(ctx.paths.secondary, int(cfg.inverse_length), delay,
                                  beta=cfg.inverse_beta)
         return FIRDecoupler(h, delay)
