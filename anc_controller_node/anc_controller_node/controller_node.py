@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import dataclasses
 import gc
 import json
 import os
-import pathlib
 import time
 import uuid
 
@@ -51,6 +49,7 @@ from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, qos
 from anc_core import controllers, paths, runtime
+from anc_core.cache import holds_model
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
 from anc_core.session import SessionConfig, SessionError
 
@@ -93,10 +92,7 @@ def check_model_dir(d: str):
     """A given model_dir must hold a checkpoint (checked before any session)."""
     if not d:
         return
-    p = pathlib.Path(d)
-    names = [n for n in ('decnet', 'deep_manc') if (p / f'{n}.safetensors').is_file()
-             and (p / f'{n}.json').is_file()]
-    if not names:
+    if not any(holds_model(d, n) for n in ('decnet', 'deep_manc')):
         raise ControllerError(f'model_dir {d!r}: no DecNet or Deep MANC checkpoint there '
                               f'(decnet.safetensors + decnet.json, or deep_manc.*); prepare '
                               f'one with `anc train decnet --paths SET --out {d}`')
@@ -186,11 +182,11 @@ class ControllerNode(Node):
         return controllers.default_output_limit(self.ps, self.reference_rms())
 
     # -- building controllers (worker thread) ------------------------------------------
-    def make(self, p: dict, mu: float | None = None) -> controllers.Controller:
-        cfg = controller_config(p)
-        if mu is not None:
-            cfg = dataclasses.replace(cfg, mu=mu)
-        ctrl = controllers.make(p['algorithm'], cfg,
+    def make(self, p: dict) -> controllers.Controller:
+        return self.make_from(p['algorithm'], controller_config(p))
+
+    def make_from(self, algorithm: str, cfg: ControllerConfig) -> controllers.Controller:
+        ctrl = controllers.make(algorithm, cfg,
                                 ControllerContext(self.ps, reference_rms=self.reference_rms()))
         # Load every compiled kernel now, not during the first frames of a session.
         ctrl.drive(np.zeros((self.ps.R, self.session.N)))
@@ -263,7 +259,7 @@ class ControllerNode(Node):
                 f'{name} of the session (from /anc/config)', I, read_only=True))
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
                                             runtime.GuardConfig(guard_db=self.p['guard_db']),
-                                            rebuild=lambda old, mu: self.make(self.p, mu))
+                                            build=self.make_from)
         if not self.p['enabled']:
             self.rt.set_enabled(False, 0)
         self.build({'algorithm'}, warm=False)

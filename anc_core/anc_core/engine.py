@@ -87,13 +87,11 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals,
                             publish_disturbance=publish_disturbance)
 
     def build(alg, c):
-        return controllers.make(alg, c, ControllerContext(paths, reference_rms=rms))
+        return make_controller(alg, paths, c, x)
 
     limit = output_limit or controllers.default_output_limit(paths, rms)
     rt = runtime.ControllerRuntime(
-        session, build(algorithm, cfg), limit, guard or runtime.GuardConfig(),
-        rebuild=lambda old, mu: build(old.name, dataclasses.replace(
-            old.cfg, mu=mu, normalized=old.normalized)))
+        session, build(algorithm, cfg), limit, guard or runtime.GuardConfig(), build=build)
     plant = Plant(paths)
     u = np.zeros((paths.K, n))
     e = np.zeros((paths.K, n))

@@ -256,28 +256,29 @@ def builtin(name: str, seed: int | None = None) -> PathSet:
             return _CACHE[key]
         except PathSetError:
             pass  # a damaged cache entry: build again
-    if key not in _CACHE:
-        mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(_SOURCES[name])
-        if seed is not None:
-            rng = np.random.default_rng(seed)
-            mics = mics + rng.uniform(-0.05, 0.05, mics.shape)
-            spk = spk + rng.uniform(-0.05, 0.05, spk.shape)
-            src = src + rng.uniform(-0.05, 0.05, src.shape)
-        if name == 'freefield':
-            ps = _freefield(mics, spk, src)
-        else:
-            ps = _room(mics, spk, src,
-                       lead=REFERENCE_LEAD if name.startswith('room-far') else 0)
-        meta = dict(ps.meta, name=name, seed=seed)
-        _CACHE[key] = PathSet(ps.primary, ps.secondary, ps.fs, meta)
-        try:  # atomically: a concurrent reader never sees half a file
-            f.parent.mkdir(parents=True, exist_ok=True)
-            tmp = f.with_name(f'.{f.name}.{os.getpid()}.tmp')
-            _CACHE[key].save(tmp)
-            os.replace(tmp, f)
-        except OSError:
-            pass  # a read-only cache: build each time
+    _CACHE[key] = _build(name, seed)
+    try:  # atomically: a concurrent reader never sees half a file
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f'.{f.name}.{os.getpid()}.tmp')
+        _CACHE[key].save(tmp)
+        os.replace(tmp, f)
+    except OSError:
+        pass  # a read-only cache: build each time
     return _CACHE[key]
+
+
+def _build(name: str, seed: int | None) -> PathSet:
+    mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(_SOURCES[name])
+    if seed is not None:
+        rng = np.random.default_rng(seed)
+        mics = mics + rng.uniform(-0.05, 0.05, mics.shape)
+        spk = spk + rng.uniform(-0.05, 0.05, spk.shape)
+        src = src + rng.uniform(-0.05, 0.05, src.shape)
+    if name == 'freefield':
+        ps = _freefield(mics, spk, src)
+    else:
+        ps = _room(mics, spk, src, lead=REFERENCE_LEAD if name.startswith('room-far') else 0)
+    return PathSet(ps.primary, ps.secondary, ps.fs, dict(ps.meta, name=name, seed=seed))
 
 
 def _builder_version() -> str:

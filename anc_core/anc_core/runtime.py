@@ -38,7 +38,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .controllers import Controller, ControllerError
+from .controllers import Controller, ControllerConfig, ControllerError
 from .session import (
     BackOff,
     Event,
@@ -101,7 +101,7 @@ class ControllerRuntime:
     def __init__(self, session: SessionConfig, ctrl: Controller | None, output_limit: float,
                  guard: GuardConfig = GuardConfig(), window: int = 64,
                  error_wait_s: float = 2.0,
-                 rebuild: Callable[[Controller, float], Controller] | None = None):
+                 build: Callable[[str, ControllerConfig], Controller] | None = None):
         if not (math.isfinite(output_limit) and output_limit > 0):
             raise ControllerError(f'output_limit must be > 0, got {output_limit!r}')
         self.s = session
@@ -110,7 +110,7 @@ class ControllerRuntime:
         self.guard = guard
         self.window = int(window)
         self.error_wait_s = float(error_wait_s)
-        self.rebuild = rebuild  # (controller, new mu) -> a fresh controller, for back-offs
+        self.build = build  # (algorithm, config) -> a fresh controller, for back-offs
         self.realtime = session.mode == 'realtime'
         self.next_drive = 0
         self.ahead: list[int] = []
@@ -283,9 +283,11 @@ class ControllerRuntime:
         reason = ''
         if not np.all(np.isfinite(u)):
             reason = 'controller output is NaN/Inf'
-        elif float(np.sqrt(np.mean(u ** 2))) > self.output_limit:
-            reason = (f'drive RMS {float(np.sqrt(np.mean(u ** 2))):.3g} above the output '
-                      f'limit {self.output_limit:.3g}')
+        else:
+            with np.errstate(over='ignore'):
+                rms = float(np.sqrt(np.mean(u ** 2)))
+            if rms > self.output_limit:
+                reason = f'drive RMS {rms:.3g} above the output limit {self.output_limit:.3g}'
         if reason:
             self._trip(b, reason, now_frame=True)
         if self.mute_next or self.held:
@@ -389,10 +391,12 @@ class ControllerRuntime:
             action = 'held muted (too many trips)'
             self.events.append(Hold(b, f'{self.stats["guard_trips"]} guard trips; the last: '
                                        f'{reason}'))
-        elif repeated and self.rebuild is not None and self.ctrl.mu > 0:
+        elif repeated and self.build is not None and self.ctrl.mu > 0:
             mu = self.ctrl.mu / 2
             self.events.append(BackOff(b, self.ctrl.mu, mu))
-            self.ctrl = self.rebuild(self.ctrl, mu)
+            # The same controller at half the step, of the same kind (normalized or not).
+            self.ctrl = self.build(self.ctrl.name, dataclasses.replace(
+                self.ctrl.cfg, mu=mu, normalized=self.ctrl.normalized))
             self.backoffs += 1
             self.stats['back_offs'] += 1
             action = f'muted, step halved to {mu:g}'

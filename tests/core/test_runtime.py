@@ -31,14 +31,13 @@ def _runtime(ps, alg='c_fxlms', cfg=None, **kw):
     cfg = cfg or ControllerConfig(L=64)
     ctrl = controllers.make(alg, cfg, ps)
 
-    def rebuild(old, mu):
-        return controllers.make(alg, ControllerConfig(L=cfg.L, mu=mu,
-                                                      normalized=old.normalized), ps)
+    def build(name, c):
+        return controllers.make(name, c, ps)
 
     skw = {k: kw.pop(k) for k in ('publish_disturbance', 'mode') if k in kw}
     skw['source'] = 'sim'  # the token the simulator announces in /anc/config
     return runtime.ControllerRuntime(_session(ps, **skw), ctrl,
-                                     controllers.default_output_limit(ps), rebuild=rebuild,
+                                     controllers.default_output_limit(ps), build=build,
                                      **kw)
 
 
@@ -332,3 +331,16 @@ def test_junk_and_a_swap_at_any_frame_change_nothing_but_the_swap(data):
     np.testing.assert_array_equal(e, ref_e)
     assert rt.stats['rejected'] == len(junk)
     assert sum(isinstance(ev, Swap) for ev in rt.events) == 1
+
+
+def test_a_back_off_halves_the_step_it_had(room):
+    # A normalized default step backs off to half that normalized step (not to an absolute
+    # step of the same number), an absolute one to half the absolute step.
+    sig = plant.make_signals(room, 'white', 40 * N, seed=11)
+    for cfg, normalized in ((ControllerConfig(L=64, mu=1.9, normalized=True), True),
+                            (ControllerConfig(L=64, mu=50.0), False)):
+        rt = _runtime(room, cfg=cfg, guard=runtime.GuardConfig(guard_db=0.0))
+        lockstep(room, rt, sig, 40)
+        offs = [ev for ev in rt.events if isinstance(ev, BackOff)]
+        assert offs and offs[0].mu_new == cfg.mu / 2
+        assert rt.ctrl.normalized is normalized and rt.ctrl.name == 'c_fxlms'

@@ -25,12 +25,11 @@ class DeepMANCController(Controller):
     def needs_training(cls, cfg, ps) -> bool:
         if cfg.model_dir is not None:
             return False
-        from ..decnet import checkpoint
+        from ..cache import cache_dir, holds_model
         from ..deep_manc import train
-        d = checkpoint.cache_dir() / train.cache_key(ps, train.default_config(ps),
-                                                     train.TrainConfig(), train.DEFAULT_NOISE)
-        return not ((d / 'deep_manc.safetensors').is_file() and
-                    (d / 'deep_manc.json').is_file())
+        return not holds_model(cache_dir() / train.cache_key(
+            ps, train.default_config(ps), train.TrainConfig(), train.DEFAULT_NOISE),
+            'deep_manc')
 
     def __init__(self, cfg, ctx):
         from ..decnet import checkpoint

@@ -11,7 +11,7 @@ import tempfile
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from ..cache import cache_dir  # noqa: F401  (re-exported: where models are kept)
+from ..cache import cache_dir, holds_model  # noqa: F401  (cache_dir re-exported)
 from ..paths import PathSet
 from .infer import DecNetInference
 
@@ -30,7 +30,7 @@ def cached(d: pathlib.Path, name: str, build, announce: str = '') -> pathlib.Pat
     directory beside it, which is renamed into place (if another process got there first,
     its model is kept)."""
     d = pathlib.Path(d)
-    if (d / f'{name}.safetensors').is_file() and (d / f'{name}.json').is_file():
+    if holds_model(d, name):
         return d
     d.parent.mkdir(parents=True, exist_ok=True)
     if announce:

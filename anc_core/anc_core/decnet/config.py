@@ -10,7 +10,7 @@ import pathlib
 
 import numpy as np
 
-from ..cache import cache_dir
+from ..cache import cache_dir, holds_model
 from ..paths import PathSet
 
 
@@ -96,5 +96,4 @@ def cached_model_dir(ps: PathSet, cfg: DecNetConfig | None = None,
     """The first-use cache's model directory for (ps, cfg, tc) if it holds a model."""
     cfg = cfg or default_config(ps)
     d = (pathlib.Path(root) if root is not None else cache_dir()) / cache_key(ps, cfg, tc)
-    ok = (d / 'decnet.safetensors').is_file() and (d / 'decnet.json').is_file()
-    return d if ok else None
+    return d if holds_model(d, 'decnet') else None
