@@ -75,7 +75,7 @@ def load(path) -> Session:
             for b, fr in frames[t].items():
                 a[:, b * N:(b + 1) * N] = fr
             arrays[t] = a
-        algorithms, trips = [], 0
+        algorithms, trips, first_status = [], 0, None
         for data in diagnostics:
             for st in deserialize_message(data, DiagnosticArray).status:
                 kv = {v.key: v.value for v in st.values}
@@ -91,10 +91,13 @@ def load(path) -> Session:
                 if st.name != 'anc_controller':
                     continue
                 trips = max(trips, int(kv.get('guard_trips', 0) or 0))
-                if not algorithms and kv.get('algorithm'):
-                    algorithms.append((0, kv['algorithm'],
-                                       float(kv['mu']) if kv.get('mu') not in ('', 'None', None)
-                                       else None))
+                if first_status is None and kv.get('algorithm'):
+                    first_status = (0, kv['algorithm'],
+                                    float(kv['mu']) if kv.get('mu') not in ('', 'None', None)
+                                    else None)
+    # A bag without swap events (a rerun, an older recording): the status says what ran.
+    if not algorithms and first_status is not None:
+        algorithms.append(first_status)
     algorithms.sort(key=lambda t: t[0])
     return Session(config=cfg, fs=fs, N=N, x=arrays[qos.REFERENCE],
                    d=arrays[qos.DISTURBANCE], e=arrays[qos.ERROR], u=arrays[qos.DRIVE],
