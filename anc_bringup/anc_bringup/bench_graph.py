@@ -108,8 +108,16 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
         ok &= rt[alg]['deadline_misses'] == 0
     report.update({'lockstep_rtf': lock, 'frame_compute_ms': comp, 'realtime': rt})
     report['startup_and_memory'] = sm = startup_and_memory()
-    ok &= sm['first_drive_s'] < 2.0 and sm['peak_mb']['controller_600s'] < 250
+    pk = sm['peak_mb']
+    ok &= (sm['first_drive_s'] < 2.0 and pk['controller_600s'] < 250
+           and pk['simulator_600s'] < pk['simulator_1s'] + SIM_GROWTH_MB)
     return ok
+
+
+# The simulator draws its signals in blocks of plant.BLOCK_S seconds and keeps running
+# sums for its report: a long session may hold one block more than a 1-s one (x, d, eta:
+# (R + 2K) x 240 000 float64 = 9.6 MB on `room`) plus the temporaries of drawing it.
+SIM_GROWTH_MB = 64
 
 
 def _hwm_mb(pid: str) -> float | None:
@@ -171,9 +179,11 @@ def startup_and_memory() -> dict:
             'simulator_600s': long['peak_mb'].get('simulator', 0)}
     print(f'anc launch, decnet_lms cached: first drive {first:.2f} s after the command '
           f'(median of 3; target < 2 s: {"met" if first < 2 else "NOT met"})')
+    sim_ok = peak['simulator_600s'] < peak['simulator_1s'] + SIM_GROWTH_MB
     print(f'peak resident memory: controller {peak["controller_1s"]:.0f} MB (1-s session), '
           f'{peak["controller_600s"]:.0f} MB (600-s; target < 250 MB: '
           f'{"met" if peak["controller_600s"] < 250 else "NOT met"}); simulator '
-          f'{peak["simulator_1s"]:.0f} MB (1-s), {peak["simulator_600s"]:.0f} MB (600-s: it '
-          f'keeps the whole session for its report and save)')
+          f'{peak["simulator_1s"]:.0f} MB (1-s), {peak["simulator_600s"]:.0f} MB (600-s; '
+          f'target < the 1-s session + {SIM_GROWTH_MB} MB: '
+          f'{"met" if sim_ok else "NOT met"})')
     return {'first_drive_s': first, 'peak_mb': peak}

@@ -11,6 +11,12 @@ from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
+
+
+def _typed(name, value_type):
+    # Typed, not YAML-guessed: `seconds:=60` is a double, `algorithm:=off` a string.
+    return ParameterValue(LaunchConfiguration(name), value_type=value_type)
 
 
 def generate_launch_description():
@@ -24,16 +30,16 @@ def generate_launch_description():
     recording = IfCondition(PythonExpression(["'", LaunchConfiguration('record'), "' != ''"]))
     rec = Node(package='anc_bringup', executable='anc_record', name='anc_record',
                output='screen', condition=recording,
-               parameters=[{'output': LaunchConfiguration('record'),
+               parameters=[{'output': _typed('record', str),
                             'wait_for': ['/anc/drive', '/anc/metrics']}])
     ctrl = Node(package='anc_controller_node', executable='anc_controller',
                 name='anc_controller', output='screen',
-                parameters=[{'algorithm': LaunchConfiguration('algorithm')}])
+                parameters=[{'algorithm': _typed('algorithm', str)}])
     sim = Node(package='anc_sim_node', executable='anc_sim', name='anc_sim', output='screen',
-               parameters=[{'seconds': LaunchConfiguration('seconds'),
-                            'mode': LaunchConfiguration('mode'),
-                            'paths': LaunchConfiguration('paths'),
-                            'noise': LaunchConfiguration('noise'),
+               parameters=[{'seconds': _typed('seconds', float),
+                            'mode': _typed('mode', str),
+                            'paths': _typed('paths', str),
+                            'noise': _typed('noise', str),
                             # with a recorder, wait for its subscriptions too (no lost frame)
                             'min_subscribers': PythonExpression(
                                 ["2 if '", LaunchConfiguration('record'), "' else 1"])}])

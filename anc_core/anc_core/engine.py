@@ -68,52 +68,53 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals,
                 cfg: ControllerConfig | None = None, frame_size: int = 32,
                 output_limit: float = 0.0, guard=None, swaps: dict | None = None,
                 publish_disturbance: bool = True):
-    """The lockstep session of the graph, offline: ``ControllerRuntime`` around the plant.
+    """The lockstep session of the graph, offline: the two runtimes of the nodes,
+    ``ControllerRuntime`` and ``SimRuntime`` (on the given signals), frame by frame.
 
     ``swaps`` = {frame: (algorithm, ControllerConfig, warm)} requested before that frame.
     ``output_limit`` 0 = the default for the set and the reference level. Returns
     (RunResult, runtime) (the runtime holds the events and counters)."""
     from . import runtime
     from .session import SessionConfig
+    from .simruntime import SimRuntime
 
     cfg = cfg or ControllerConfig()
     x = np.ascontiguousarray(sig.x, dtype=np.float64)
     N = int(frame_size)
-    n = x.shape[1] - x.shape[1] % N
-    rms = np.sqrt(np.mean(x ** 2, axis=1))
-    session = SessionConfig(fs=paths.fs, K=paths.K, R=paths.R, N=N, paths=paths.name,
-                            paths_name=paths.name, paths_sha256=paths.digest(),
-                            reference_rms=tuple(float(v) for v in rms),
-                            publish_disturbance=publish_disturbance)
+    source = 'offline'
+    sim = SimRuntime(SessionConfig(fs=paths.fs, K=paths.K, R=paths.R, N=N, paths=paths.name,
+                                   paths_name=paths.name, paths_sha256=paths.digest(),
+                                   publish_disturbance=publish_disturbance, source=source),
+                     paths, keep_signals=True, signals=sig)
+    session = sim.session
 
     def build(alg, c):
         return make_controller(alg, paths, c, x)
 
-    limit = output_limit or controllers.default_output_limit(paths, rms)
+    limit = output_limit or controllers.default_output_limit(
+        paths, np.asarray(session.reference_rms))
     rt = runtime.ControllerRuntime(
         session, build(algorithm, cfg), limit, guard or runtime.GuardConfig(), build=build)
-    plant = Plant(paths)
-    u = np.zeros((paths.K, n))
-    e = np.zeros((paths.K, n))
     t0 = time.perf_counter()
-    for b in range(n // N):
+    for b in sim.frames():
         if swaps and b in swaps:
             alg, c, warm = swaps[b]
             rt.request_swap(build(alg, c), {'algorithm'}, warm)
-        sl = slice(b * N, (b + 1) * N)
-        rt.reference(b, x[:, sl])
+        xb, db = sim.start(b)
+        rt.reference(b, xb, source)
         (_, ub), = rt.step(0.0)
-        u[:, sl] = ub
-        e[:, sl] = plant.error(ub, sig.d[:, sl], sig.eta[:, sl])
-        rt.error(b, e[:, sl])
+        sim.offer(b, ub, f'{source}/offline')
+        ub, _ = sim.lockstep_drive(b)  # a refused drive plays silence, as in the graph
+        eb = sim.finish(b, ub)
+        rt.error(b, eb, source)
         if publish_disturbance:
-            rt.disturbance(b, sig.d[:, sl])
+            rt.disturbance(b, db, source)
         rt.step(0.0)
     wall = time.perf_counter() - t0
-    res = RunResult(x=x[:, :n], d=np.asarray(sig.d)[:, :n], e=e, u=u,
-                    eta=np.asarray(sig.eta)[:, :n], fs=paths.fs, algorithm=rt.ctrl.name,
-                    mu=rt.ctrl.mu, normalized=rt.ctrl.normalized, frame_size=N, wall_s=wall,
-                    macs_per_sample=rt.ctrl.macs_per_sample())
+    r = sim.recorded()
+    res = RunResult(x=r['x'], d=r['d'], e=r['e'], u=r['u'], eta=r['eta'], fs=paths.fs,
+                    algorithm=rt.ctrl.name, mu=rt.ctrl.mu, normalized=rt.ctrl.normalized,
+                    frame_size=N, wall_s=wall, macs_per_sample=rt.ctrl.macs_per_sample())
     return res, rt
 
 

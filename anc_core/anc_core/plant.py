@@ -115,6 +115,24 @@ def eta_scale(d: np.ndarray, eta_db: float) -> np.ndarray:
     return np.sqrt(10.0 ** (eta_db / 10.0) * np.mean(d ** 2, axis=1))
 
 
+BLOCK_S = 120.0  # sessions are drawn in blocks of this many seconds (see make_signals)
+
+
+def block_samples(fs: int) -> int:
+    return int(round(BLOCK_S * fs))
+
+
+def _check_switch(paths: PathSet, switch, n: int | None):
+    other, n0 = switch
+    if other.fs != paths.fs or other.primary.shape[:2] != paths.primary.shape[:2]:
+        raise ValueError(f'path change to {other.name!r}: fs or channel counts differ')
+    if not np.array_equal(other.secondary, paths.secondary):
+        raise ValueError(f'path change to {other.name!r}: secondary paths differ (only '
+                         f'the primary paths may change)')
+    if n0 < 0 or (n is not None and n0 > n):
+        raise ValueError(f'path change at sample {n0} outside the session (0..{n})')
+
+
 def make_signals(paths: PathSet, noise_kind: str, n: int, seed: int,
                  eta_db: float = -40.0, switch: tuple[PathSet, int] | None = None) -> Signals:
     """Reference, disturbance and background noise of one session, all from ``seed``.
@@ -123,22 +141,23 @@ def make_signals(paths: PathSet, noise_kind: str, n: int, seed: int,
     (same secondary paths and fs), the path change of Fig. 6; the new paths act on the
     whole reference history, as a moved source would. eta keeps the level set by the
     first paths.
+
+    A session longer than ``BLOCK_S`` seconds is drawn as :class:`SignalStream` draws it
+    (blocks of ``BLOCK_S``, each at unit variance), so the simulator, which streams, and
+    an offline run of any length see the same samples.
     """
+    if switch is not None:
+        _check_switch(paths, switch, n)
+    if n > block_samples(paths.fs):
+        x, d, eta = SignalStream(paths, noise_kind, seed, eta_db, switch).frame(0, n)
+        return Signals(x, d, eta)
     rng = np.random.default_rng(seed)
     x = noise.make(noise_kind, n, paths.fs, rng, R=paths.R)
     d = StreamingFIR(paths.primary)(x)
     eta = eta_scale(d, eta_db)[:, None] * rng.standard_normal(d.shape)
     if switch is not None:
-        other, n0 = switch
-        if other.fs != paths.fs or other.primary.shape[:2] != paths.primary.shape[:2]:
-            raise ValueError(f'path change to {other.name!r}: fs or channel counts differ')
-        if not np.array_equal(other.secondary, paths.secondary):
-            raise ValueError(f'path change to {other.name!r}: secondary paths differ (only '
-                             f'the primary paths may change)')
-        if not 0 <= n0 <= n:
-            raise ValueError(f'path change at sample {n0} outside the session (0..{n})')
-        d2 = StreamingFIR(other.primary)(x)
-        d[:, n0:] = d2[:, n0:]
+        d2 = StreamingFIR(switch[0].primary)(x)
+        d[:, switch[1]:] = d2[:, switch[1]:]
     return Signals(x, d, eta)
 
 
@@ -163,18 +182,24 @@ def parse_scenario(text: str, fs: int):
 
 
 class SignalStream:
-    """Endless session signals, block by block (the simulator's ``seconds = 0``).
+    """Session signals, block by block (the simulator; :func:`make_signals` beyond
+    ``BLOCK_S``).
 
-    One generator drawn in blocks of ``block`` samples (each block normalized to unit
-    variance on its own; the car and tonal generators restart their drifts at block edges), the
-    primary paths as streaming filters, eta at the level set by the first block. A path
+    One generator drawn in blocks of ``block`` samples (default ``BLOCK_S`` seconds), each
+    block normalized to unit variance on its own (the car and tonal generators restart their
+    drifts at block edges; one block of the session's length gives :func:`make_signals`'s
+    samples), the primary paths as streaming filters, eta at the level set by the first
+    paths on the first block. A path
     change ``switch = (other, n0)`` runs both primary filters all along and switches the
     output at n0, like :func:`make_signals`.
     """
 
     def __init__(self, paths: PathSet, noise_kind: str, seed: int, eta_db: float = -40.0,
-                 switch: tuple[PathSet, int] | None = None, block: int = 120_000):
-        self.paths, self.kind, self.block = paths, noise_kind, int(block)
+                 switch: tuple[PathSet, int] | None = None, block: int | None = None):
+        if switch is not None:
+            _check_switch(paths, switch, None)
+        self.paths, self.kind = paths, noise_kind
+        self.block = int(block or block_samples(paths.fs))
         self.rng = np.random.default_rng(seed)
         self.fir = StreamingFIR(paths.primary)
         self.switch = switch
@@ -188,13 +213,13 @@ class SignalStream:
     def _next_block(self):
         x = noise.make(self.kind, self.block, self.paths.fs, self.rng, R=self.paths.R)
         d = self.fir(x)
+        if self.scale is None:  # the level set by the first paths, as in make_signals
+            self.scale = eta_scale(d, self.eta_db)
         if self.fir2 is not None:
             d2 = self.fir2(x)
             n0 = self.switch[1] - self.n
             if n0 < self.block:
                 d[:, max(n0, 0):] = d2[:, max(n0, 0):]
-        if self.scale is None:
-            self.scale = eta_scale(d, self.eta_db)
         eta = self.scale[:, None] * self.rng.standard_normal(d.shape)
         self.base, self.x, self.d, self.eta = self.n, x, d, eta
         self.n += self.block

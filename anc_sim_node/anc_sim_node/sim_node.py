@@ -12,9 +12,7 @@ silence and counted as a deadline miss on /diagnostics.
 
 from __future__ import annotations
 
-import collections
 import gc
-import itertools
 import json
 import os
 import threading
@@ -39,8 +37,9 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from anc_bringup import codec, qos
-from anc_core import controllers, metrics, paths, plant, runtime
+from anc_core import paths, runtime
 from anc_core.session import SessionConfig
+from anc_core.simruntime import SimRuntime
 
 
 def _desc(text, ptype, read_only=True, frange=None, irange=None):
@@ -107,31 +106,17 @@ class SimNode(Node):
         self.cfg = g
         if g['mode'] not in ('lockstep', 'realtime'):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
-        self.ps = paths.resolve(g['paths'], fs=g['fs'] or None)
-        self.fs, self.N, self.K, self.R = self.ps.fs, g['frame_size'], self.ps.K, self.ps.R
-        switch = plant.parse_scenario(g['scenario'], self.fs)
-        eta_db = -np.inf if g['eta_db'] <= -200 else g['eta_db']
-        if g['seconds'] > 0:
-            n = int(round(g['seconds'] * self.fs))
-            self.nframes = -(-n // self.N)
-            sig = plant.make_signals(self.ps, g['noise'], self.nframes * self.N, g['seed'],
-                                     eta_db, switch=switch)
-            self.source = lambda a, N: (sig.x[:, a:a + N], sig.d[:, a:a + N],
-                                        sig.eta[:, a:a + N])
-            self.keep_frames = self.nframes
-            reference_rms = np.sqrt(np.mean(sig.x ** 2, axis=1))
-        else:  # until stopped: signals block by block; keep the last 10 minutes
-            self.nframes = None
-            self.source = plant.SignalStream(self.ps, g['noise'], g['seed'], eta_db,
-                                             switch=switch).frame
-            self.keep_frames = int(600 * self.fs / self.N)
-            reference_rms = np.ones(self.R)  # every block is drawn at unit variance
-        self.plant = plant.Plant(self.ps)
-        # Warm-up: load the compiled FIR kernels before the clock starts.
-        self.plant.error(np.zeros((self.K, self.N)), np.zeros((self.K, self.N)))
-        self.plant.reset()
-        self.rec = collections.deque(maxlen=self.keep_frames)  # (x, d, eta, u, e) per frame
-        self.current = None  # (x, d, eta) of the frame in flight
+        ps = paths.resolve(g['paths'], fs=g['fs'] or None)
+        self.ps = ps
+        self.rt = SimRuntime(SessionConfig(
+            fs=ps.fs, K=ps.K, R=ps.R, N=g['frame_size'], paths=g['paths'], paths_name=ps.name,
+            paths_sha256=ps.digest(), scenario=g['scenario'], mode=g['mode'],
+            noise=g['noise'], seed=g['seed'], seconds=g['seconds'], eta_db=g['eta_db'],
+            publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12]),
+            ps, max_drive=g['max_drive'], keep_signals=bool(g['save']),
+            max_timeouts=g['max_drive_timeouts'])
+        self.session = self.rt.session
+        self.fs, self.N, self.K = ps.fs, self.rt.N, ps.K
         self.deferred = None  # (d, b): the disturbance frame still to publish
 
         self.pub_ref = self.create_publisher(Image, qos.REFERENCE, qos.FRAMES)
@@ -142,61 +127,40 @@ class SimNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
         self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
 
-        self.lock = threading.Lock()  # drives are shared with the realtime thread
-        self.drives: dict[int, np.ndarray] = {}
-        self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
-                       'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0}
-        self.in_flight = 0
         self._warned: dict[str, float] = {}
-        self.timeouts_in_a_row = 0
-        self.missed: list[int] = []  # first deadline-missed frames, for the report
         self.timed_from = 0  # frames before this one are not in wall_s
         self.done = threading.Event()
         self.t_start = time.perf_counter()
         self.exit_code = 0
-        self.session = SessionConfig(
-            fs=self.fs, K=self.K, R=self.R, N=self.N, paths=g['paths'],
-            paths_name=self.ps.name, paths_sha256=self.ps.digest(), scenario=g['scenario'],
-            mode=g['mode'], noise=g['noise'], seed=g['seed'], seconds=g['seconds'],
-            eta_db=g['eta_db'], reference_rms=tuple(float(v) for v in reference_rms),
-            publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12])
-        self.config = self.session.to_dict()
-        self.gate = runtime.DriveGate(g['max_drive'] or 100 * controllers.default_output_limit(
-            self.ps, controllers.reference_level(self.session.reference_rms)),
-            self.session.source)
         self.pub_cfg.publish(String(data=self.session.to_json()))
         self.get_logger().info(
-            f'{g["mode"]} session: {self.ps.name} ({self.ps.digest()[:12]}), {g["noise"]}, '
-            f'{g["seconds"]:g} s, N = {self.N}, {self.nframes} frames')
+            f'{g["mode"]} session: {ps.name} ({ps.digest()[:12]}), {g["noise"]}, '
+            f'{g["seconds"]:g} s, N = {self.N}, {self.rt.nframes} frames')
         self.create_timer(1.0, self.publish_diagnostics)
+
+    @property
+    def counts(self):
+        return self.rt.counts
 
     # -- wire --------------------------------------------------------------------------------
     def on_drive(self, msg: Image):
         try:
             u = codec.from_msg(msg, self.K, self.N, 'drive')
         except codec.CodecError as exc:
-            self.counts['malformed_drives'] += 1
+            self.rt.malformed()
             self.warn_every('malformed', str(exc))
             return
         idx = codec.sample_index(msg.header.stamp, self.fs)
         if idx % self.N:
-            self.counts['malformed_drives'] += 1
+            self.rt.malformed()
             self.warn_every('malformed', f'drive stamp at sample {idx} is not on a frame '
                                          f'boundary')
             return
         b = idx // self.N
-        why = self.gate.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1],
-                              self.in_flight)
+        why = self.rt.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1])
         if why:
-            self.counts['rejected_drives'] += 1
             self.warn_every('rejected', f'rejected drive for frame {b}: {why} '
                                         f'({self.counts["rejected_drives"]} so far)')
-            return
-        with self.lock:
-            if b in self.drives:
-                self.counts['rejected_drives'] += 1
-                return
-            self.drives[b] = u
 
     def warn_every(self, key: str, text: str, period: float = 1.0):
         """Log as it happens, at most once per ``period`` per kind (a cheap check: rclpy's
@@ -216,19 +180,14 @@ class SimNode(Node):
     # b + 1. The controller needs only the first two to go on; the other two are published
     # while it computes (measured, c_fxlms, 60 s: lockstep 17.1x -> 31.8x real time).
     def start_frame(self, b: int):
-        self.in_flight = b
-        self.current = self.source(b * self.N, self.N)
-        self.publish_frame(self.pub_ref, self.current[0], b, 'reference')
+        x, self._d = self.rt.start(b)
+        self.publish_frame(self.pub_ref, x, b, 'reference')
         self.flush_disturbance()
         self.publish_clock(b)
 
     def finish_frame(self, b: int, u: np.ndarray):
-        x, d, eta = self.current
-        e = self.plant.error(u, d, eta)
-        self.rec.append((x, d, eta, u, e))
-        self.publish_frame(self.pub_err, e, b, 'error')
-        self.deferred = (d, b)
-        self.counts['frames'] = b + 1
+        self.publish_frame(self.pub_err, self.rt.finish(b, u), b, 'error')
+        self.deferred = (self._d, b)
 
     def flush_disturbance(self):
         if self.deferred is not None:
@@ -263,43 +222,32 @@ class SimNode(Node):
                 return
             self.t_start = time.perf_counter()
             gc.disable()  # as in realtime: no full collections over the recording
-            for b in self.frames():
+            for b in self.rt.frames():
                 if self.done.is_set():
                     break
                 self.start_frame(b)
                 timeout = self.cfg['startup_timeout_s'] if b == 0 else \
                     self.cfg['drive_timeout_s']
                 t_end = time.monotonic() + timeout
-                while b not in self.drives:
+                while not self.rt.has(b):
                     left = t_end - time.monotonic()
                     if left <= 0:
                         break
                     ex.spin_once(timeout_sec=min(left, 0.1))
-                if b not in self.drives:
-                    self.timeouts_in_a_row += 1
-                    gone = self.count_publishers(qos.DRIVE) == 0
-                    if gone or self.timeouts_in_a_row >= self.cfg['max_drive_timeouts']:
-                        # The controller is gone (no publisher matched on /anc/drive, or
-                        # max_drive_timeouts frames in a row without a drive; DDS may take
-                        # its 20-s lease to unmatch a killed one): end the session.
-                        self.get_logger().error(
-                            f'the controller vanished at frame {b} ('
-                            + (f'no publisher on {qos.DRIVE}' if gone else
-                               f'{self.timeouts_in_a_row} drive timeouts in a row')
-                            + '): ending the session')
-                        self.counts['drive_timeouts'] += 1
-                        self.exit_code = 4
-                        break
-                else:
-                    self.timeouts_in_a_row = 0
-                u = self.drives.pop(b, None)
-                for old in [k for k in self.drives if k < b]:
-                    self.drives.pop(old)
-                if u is None:
-                    self.counts['drive_timeouts'] += 1
+                u, verdict = self.rt.lockstep_drive(
+                    b, not self.rt.has(b) and self.count_publishers(qos.DRIVE) == 0)
+                if verdict == 'vanished':
+                    # No publisher matched on /anc/drive, or max_drive_timeouts frames in a
+                    # row without a drive (DDS may take its 20-s lease to unmatch a killed
+                    # controller): end the session.
+                    self.get_logger().error(
+                        f'the controller vanished at frame {b} ({self.rt.timeouts_in_a_row} '
+                        f'drive timeouts in a row): ending the session')
+                    self.exit_code = 4
+                    break
+                if verdict == 'timeout':
                     self.get_logger().error(f'no drive for frame {b} within {timeout:g} s: '
                                             f'playing silence', throttle_duration_sec=2.0)
-                    u = np.zeros((self.K, self.N))
                 self.finish_frame(b, u)
                 if b == 0:  # time the session from the first answered frame on (the
                     self.t_start = time.perf_counter()  # controller may train at start-up)
@@ -323,37 +271,28 @@ class SimNode(Node):
             lat = self.cfg['io_latency_frames']
             self.start_frame(0)
             t_end = time.monotonic() + self.cfg['startup_timeout_s']
-            while 0 not in self.drives and time.monotonic() < t_end and \
+            while not self.rt.has(0) and time.monotonic() < t_end and \
                     not self.done.is_set():
                 time.sleep(0.001)
             t0 = self.t_start = time.perf_counter() - period
             # No cycle collection while the clock runs: the recording holds many small
             # arrays, and a full collection stalled the clock for ~100 ms (6 missed frames).
             gc.disable()
-            for b in self.frames(1, extra=1):
+            for b in self.rt.frames(1, extra=1):
                 if self.done.is_set():
                     break
                 delay = t0 + b * period - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
                 j = b - 1 - lat  # play frame b - 1 with the drive computed for frame j
-                with self.lock:
-                    u = self.drives.pop(j, None) if j >= 0 else None
-                    for old in [k for k in self.drives if k < j]:
-                        self.drives.pop(old)
-                        self.counts['late_drives'] += 1
-                if u is None:
-                    u = np.zeros((self.K, self.N))
-                    if j >= 0:
-                        self.counts['deadline_misses'] += 1
-                        if len(self.missed) < 20:
-                            self.missed.append(j)
-                        self.get_logger().warn(
-                            f'deadline miss: no drive for frame {j} when it had to play '
-                            f'(silence played; {self.counts["deadline_misses"]} so far)',
-                            throttle_duration_sec=1.0)
+                u, missed = self.rt.realtime_drive(j)
+                if missed:
+                    self.get_logger().warn(
+                        f'deadline miss: no drive for frame {j} when it had to play '
+                        f'(silence played; {self.counts["deadline_misses"]} so far)',
+                        throttle_duration_sec=1.0)
                 self.finish_frame(b - 1, u)
-                if self.nframes is None or b < self.nframes:
+                if self.rt.nframes is None or b < self.rt.nframes:
                     self.start_frame(b)
             self.flush_disturbance()
             gc.enable()
@@ -365,24 +304,13 @@ class SimNode(Node):
             gc.enable()
             self.done.set()
 
-    def frames(self, first: int = 0, extra: int = 0):
-        return itertools.count(first) if self.nframes is None else \
-            range(first, self.nframes + extra)
-
-    def recorded(self) -> dict[str, np.ndarray]:
-        names = ('x', 'd', 'eta', 'u', 'e')
-        if not self.rec:
-            return {k: np.zeros((self.R if k == 'x' else self.K, 0)) for k in names}
-        return {k: np.hstack([f[i] for f in self.rec]) for i, k in enumerate(names)}
-
     # -- reporting ---------------------------------------------------------------------------
     def report(self):
-        r = self.recorded()
-        n = r['e'].shape[1]
-        if n:
-            nr = metrics.nr_db(r['d'], r['e'])
+        nr = self.rt.nr_db()
+        if nr is not None:
             self.get_logger().info(
-                'NR per mic over the last 10 % (of the kept frames): ' + ', '.join(
+                'NR per mic over the last 10 %' + ('' if self.rt.nframes else
+                                                   ' of the kept window') + ': ' + ', '.join(
                     f'mic {k + 1} {v:.2f} dB' for k, v in enumerate(nr))
                 + f"; frames {self.counts['frames']}, drive timeouts "
                   f"{self.counts['drive_timeouts']}, deadline misses "
@@ -390,24 +318,19 @@ class SimNode(Node):
             wall = time.perf_counter() - self.t_start
             timed = (self.counts['frames'] - self.timed_from) * self.N / self.fs
             print(json.dumps({'nr_db': [round(float(v), 3) for v in nr], **self.counts,
-                              'wall_s': round(wall, 3), 'missed_frames': self.missed,
+                              'wall_s': round(wall, 3), 'missed_frames': self.rt.missed,
                               'realtime_factor': round(timed / max(wall, 1e-9), 2)}),
                   flush=True)
         self.publish_diagnostics()
         if self.cfg['save']:
-            self.save(self.cfg['save'])
-
-    def save(self, path):
-        np.savez(path, **self.recorded(), fs=np.int64(self.fs),
-                 first_sample=np.int64((self.counts['frames'] - len(self.rec)) * self.N),
-                 config=np.array(json.dumps(self.config)),
-                 counts=np.array(json.dumps(self.counts)))
+            self.rt.save(self.cfg['save'])
 
     def publish_diagnostics(self):
         st = DiagnosticStatus(name='anc_sim', hardware_id=self.ps.name)
         bad = self.counts['drive_timeouts'] + self.counts['deadline_misses']
         st.level = DiagnosticStatus.OK if not bad else DiagnosticStatus.WARN
-        st.message = f"{self.cfg['mode']}: frame {self.counts['frames']}/{self.nframes or 'inf'}"
+        st.message = (f"{self.cfg['mode']}: frame {self.counts['frames']}/"
+                      f"{self.rt.nframes or 'inf'}")
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         msg = DiagnosticArray(status=[st])
         msg.header.stamp = codec.stamp_of(self.counts['frames'] * self.N, self.fs)
@@ -441,7 +364,7 @@ def main(args=None):
         if node is not None:
             node.done.set()
             if node.cfg['save']:
-                node.save(node.cfg['save'])
+                node.rt.save(node.cfg['save'])
     except (ValueError, OSError) as exc:
         print(f'anc_sim: error: {exc}', flush=True)
         code = 2

@@ -100,3 +100,22 @@ def test_path_switch_at_the_stated_sample(room):
     assert plant.parse_scenario('switch:room-moved@1.25', 2000)[1] == 2500
     with pytest.raises(ValueError, match="expected ''"):
         plant.parse_scenario('teleport', 2000)
+
+
+@pytest.mark.parametrize('kind', ['white', 'car'])
+def test_long_sessions_are_the_stream_and_short_ones_one_block(room, kind, monkeypatch):
+    monkeypatch.setattr(plant, 'BLOCK_S', 0.5)  # 1000 samples at 2 kHz
+    moved = paths.builtin('room-moved')
+    short = plant.make_signals(room, kind, 1000, seed=4, switch=(moved, 600))
+    one = plant.SignalStream(room, kind, 4, switch=(moved, 600), block=1000).frame(0, 1000)
+    for a, b in zip((short.x, short.d, short.eta), one, strict=True):
+        np.testing.assert_array_equal(a, b)
+    long = plant.make_signals(room, kind, 3500, seed=4, switch=(moved, 2100))
+    st = plant.SignalStream(room, kind, 4, switch=(moved, 2100))
+    framed = [st.frame(a, 50) for a in range(0, 3500, 50)]
+    for i, a in enumerate((long.x, long.d, long.eta)):
+        np.testing.assert_array_equal(a, np.hstack([f[i] for f in framed]))
+    # each block is at unit variance; the path change lands at its sample in block 3
+    np.testing.assert_allclose(long.x[:, 1000:2000].std(), 1.0, rtol=1e-9)
+    np.testing.assert_array_equal(long.d[:, 2100:3000],
+                                  StreamingFIR(moved.primary)(long.x)[:, 2100:3000])

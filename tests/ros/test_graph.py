@@ -209,15 +209,16 @@ def test_until_stopped_session_streams_and_saves_on_sigint(tmp_path):
     z = np.load(save)
     n = z['e'].shape[1]
     assert n > 0 and n % 32 == 0
-    # the stream: 60-s blocks of white noise from one generator (x, then eta, per block),
+    # the stream: blocks of white noise from one generator (x, then eta, per block),
     # each normalized on its own, through the primary paths without a break
     from anc_core import noise
     ps = paths.builtin('room')
     rng = np.random.default_rng(0)
     xs = []
+    blk = plant.block_samples(ps.fs)
     while sum(b.shape[1] for b in xs) < n:
-        xs.append(noise.make('white', 120_000, ps.fs, rng))
-        rng.standard_normal((2, 120_000))  # that block's background noise
+        xs.append(noise.make('white', blk, ps.fs, rng))
+        rng.standard_normal((2, blk))  # that block's background noise
     x = np.hstack(xs)[:, :n]
     np.testing.assert_array_equal(z['x'], x)
     np.testing.assert_array_equal(z['d'], plant.StreamingFIR(ps.primary)(x))

@@ -1,0 +1,145 @@
+"""The simulator's session without DDS: the same samples as the offline engine, drives
+accepted by rule, and memory that does not grow with the session."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from anc_core import engine, metrics, paths, plant
+from anc_core.controllers import ControllerConfig
+from anc_core.session import SessionConfig
+from anc_core.simruntime import SimRuntime
+
+
+def session(ps, seconds=2.0, **kw):
+    return SessionConfig(fs=ps.fs, K=ps.K, R=ps.R, N=32, paths=ps.name, paths_name=ps.name,
+                         paths_sha256=ps.digest(), seconds=seconds, source='S1', **kw)
+
+
+@pytest.fixture(scope='module')
+def room():
+    return paths.builtin('room')
+
+
+def lockstep(sim, ctrl_rt, frames):
+    """The lockstep cycle the node runs, with the controller's runtime on the other side."""
+    e_all = []
+    for b in frames:
+        x, d = sim.start(b)
+        ctrl_rt.reference(b, x, 'S1')
+        (_, u), = ctrl_rt.step(0.0)
+        assert sim.offer(b, u, 'S1/C') == ''
+        e = sim.finish(b, sim.take(b))
+        ctrl_rt.error(b, e, 'S1')
+        ctrl_rt.disturbance(b, d, 'S1')
+        ctrl_rt.step(0.0)
+        e_all.append(e)
+    return np.hstack(e_all)
+
+
+def test_a_session_equals_the_offline_guarded_run(room):
+    from anc_core import controllers, runtime
+    sim = SimRuntime(session(room, seconds=8.0), room, keep_signals=True)
+    sig = plant.make_signals(room, 'white', sim.nframes * 32, 0, -40.0)
+    cfg = ControllerConfig()
+    res, _ = engine.run_guarded(room, 'c_fxlms', sig, cfg)
+
+    def build(alg, c):
+        return engine.make_controller(alg, room, c, sig.x)
+
+    limit = controllers.default_output_limit(room, np.asarray(sim.session.reference_rms))
+    rt = runtime.ControllerRuntime(sim.session, build('c_fxlms', cfg), limit,
+                                   runtime.GuardConfig(), build=build)
+    e = lockstep(sim, rt, sim.frames())
+    np.testing.assert_array_equal(e, res.e)
+    rec = sim.recorded()
+    np.testing.assert_array_equal(rec['x'], sig.x)
+    np.testing.assert_array_equal(rec['u'], res.u)
+    # the running NR equals metrics.nr_db over the whole session, and it is attenuation
+    np.testing.assert_allclose(sim.nr_db(), metrics.nr_db(res.d, res.e), rtol=1e-9)
+    assert min(sim.nr_db()) > 10
+    np.testing.assert_allclose(sim.session.reference_rms, np.sqrt(np.mean(sig.x ** 2, 1)))
+
+
+def test_memory_does_not_grow_with_the_session(room):
+    """Without save nothing per frame is kept; an endless session keeps one window."""
+    sim = SimRuntime(session(room, seconds=0.0), room, keep_signals=True, window_s=1.0)
+    for b in range(400):  # 6.4 s
+        sim.start(b)
+        sim.finish(b, sim.silence())
+    assert len(sim.rec) == int(1.0 * room.fs / 32) == len(sim.frame_power)
+    np.testing.assert_allclose(sim.nr_db(), 0.0, atol=0.01)  # no control: NR 0 dB
+    assert sim.recorded()['e'].shape[1] == len(sim.rec) * 32
+    sim = SimRuntime(session(room, seconds=3.0), room)
+    assert sim.rec is None and sim.stream.block == sim.nframes * 32
+
+
+def test_drive_acceptance_rules(room):
+    sim = SimRuntime(session(room), room)
+    u = np.zeros((room.K, 32))
+    sim.start(5)
+    assert 'not from this session' in sim.offer(5, u, 'OTHER/C')
+    assert sim.offer(5, u, 'S1/C') == ''
+    assert 'second drive' in sim.offer(5, u, 'S1/C')
+    assert 'another controller' in sim.offer(6, u, 'S1/D')
+    assert 'in flight' in sim.offer(5 + 64, u, 'S1/C')
+    assert 'NaN' in sim.offer(6, u + np.nan, 'S1/C')
+    assert 'magnitude' in sim.offer(6, u + 2 * sim.limit, 'S1/C')
+    assert sim.counts['rejected_drives'] == 6
+    assert sim.offer(4, u, 'S1/C') == ''  # an old drive is dropped (late) when 5 plays
+    assert sim.take(5, late_counts=True) is not None and sim.counts['late_drives'] == 1
+    assert sim.take(5) is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(-200, 400), st.sampled_from(['S1/C', 'S1/X', 'Z/C']),
+                          st.sampled_from([0.0, 1.0, np.nan, 1e9])), max_size=30))
+def test_hostile_drives_never_reach_the_plant(room, offers):
+    """Whatever arrives, a frame plays either the controller's finite, bounded drive for
+    that very frame or silence; the clock is never moved by what arrives."""
+    sim = SimRuntime(session(room, seconds=0.5), room)
+    it = iter(offers)
+    for b in sim.frames():
+        sim.start(b)
+        for o in [next(it, None) for _ in range(2)]:
+            if o is not None:
+                fb, tok, v = o
+                sim.offer(fb, np.full((room.K, 32), v), tok)
+        sim.offer(b, np.full((room.K, 32), 0.5), 'S1/C')
+        u = sim.take(b)
+        if u is None:
+            u = sim.silence()
+        assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= sim.limit
+        sim.finish(b, u)
+        assert sim.in_flight == b
+    assert sim.counts['frames'] == sim.nframes
+
+
+def test_lockstep_ends_after_timeouts_in_a_row_and_realtime_counts_misses(room):
+    sim = SimRuntime(session(room), room, max_timeouts=3)
+    u = np.ones((room.K, 32)) * 0.1
+    verdicts = []
+    for b in range(6):
+        sim.start(b)
+        if b in (0, 2):
+            sim.offer(b, u, 'S1/C')
+        got, v = sim.lockstep_drive(b)
+        verdicts.append(v)
+        if v == 'vanished':
+            break
+        sim.finish(b, got)
+    # a drive resets the count: frames 3, 4, 5 without one end the session at 5
+    assert verdicts == ['', 'timeout', '', 'timeout', 'timeout', 'vanished']
+    assert sim.counts['drive_timeouts'] == 4
+    sim.start(6)
+    assert sim.lockstep_drive(6, controller_gone=True) == (None, 'vanished')
+    rt = SimRuntime(session(room), room)
+    rt.start(0)
+    rt.offer(0, u, 'S1/C')
+    assert rt.realtime_drive(-1)[1] is False  # before the first frame: no miss
+    got, missed = rt.realtime_drive(0)
+    np.testing.assert_array_equal(got, u)
+    assert not missed
+    got, missed = rt.realtime_drive(1)
+    assert missed and not got.any() and rt.counts['deadline_misses'] == 1 and rt.missed == [1]
