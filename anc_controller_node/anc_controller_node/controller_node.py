@@ -61,7 +61,10 @@ SPEC = {  # name: (default, type, description, range)
                     'unless normalized', (-1.0, 100.0)),
     'L': (160, I, 'control filter taps', (1, 4096)),
     'normalized': (False, B, 'a given mu is a normalized step in [0, 2)', None),
-    'leakage': (0.0, D, 'weight leakage in [0, 1)', (0.0, 0.999)),
+    'leakage': (-1.0, D, 'weight leakage in [0, 1); -1 = the algorithm\'s default',
+                (-1.0, 0.999)),
+    'adapt_band': ('', S, "decoupled controllers: '' = default, auto, off or LO-HI (Hz)",
+                   None),
     'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
     'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "
                          "use)", None),
@@ -76,16 +79,17 @@ SPEC = {  # name: (default, type, description, range)
     'fade_frames': (8, I, 'frames of the enable/disable fade', (0, 100000)),
 }
 REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
-           'reference_rms'}
+           'reference_rms', 'adapt_band'}
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
 
 
 def controller_config(p: dict) -> ControllerConfig:
     """ROS parameter values -> ControllerConfig (raises ControllerError)."""
     return ControllerConfig(L=int(p['L']), mu=None if p['mu'] < 0 else float(p['mu']),
-                            normalized=bool(p['normalized']), leakage=float(p['leakage']),
+                            normalized=bool(p['normalized']),
+                            leakage=None if p['leakage'] < 0 else float(p['leakage']),
                             tau=None if p['tau'] < 0 else int(p['tau']),
-                            model_dir=p['model_dir'] or None)
+                            model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'])
 
 
 def check_model_dir(d: str):

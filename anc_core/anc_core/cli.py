@@ -40,7 +40,11 @@ def _add_controller_args(p: argparse.ArgumentParser):
                    help='step size (default: the algorithm\'s own)')
     p.add_argument('--L', type=positive_int, default=160, help='control filter taps')
     p.add_argument('--normalized', action='store_true', help='normalized step (NFxLMS)')
-    p.add_argument('--leakage', type=finite_float, default=0.0, help='leakage in [0, 1)')
+    p.add_argument('--leakage', type=finite_float, default=None,
+                   help='leakage in [0, 1) (default: the algorithm\'s own)')
+    p.add_argument('--adapt-band', default='',
+                   help="decnet_lms / inverse_fxlms: auto, off or LO-HI in Hz (default: "
+                        "auto for decnet_lms, off for inverse_fxlms)")
     p.add_argument('--frame-size', type=positive_int, default=1,
                    help='samples per drive/adapt frame (1 = per-sample; the graph uses 32)')
     p.add_argument('--tau', type=int, default=None,
@@ -136,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _config(a) -> ControllerConfig:
     return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage,
-                            tau=a.tau, model_dir=a.model_dir,
+                            tau=a.tau, model_dir=a.model_dir, adapt_band=a.adapt_band,
                             allow_model_mismatch=a.allow_model_mismatch)
 
 

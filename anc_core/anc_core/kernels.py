@@ -164,7 +164,8 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
               avg_l: its long-term level, an exponential average that rises over about
               8 L samples and falls over about 4096 L: a reference that goes nearly silent
               does not turn the normalized step into a huge one)
-      W[l, r] <- (1 - mu_l leak) W[l, r] - mu_l sum_k e_k(n) xf_klr(n .. n-L+1)
+      W[l, r] <- (1 - mu_l leak') W[l, r] - mu_l sum_k e_k(n) xf_klr(n .. n-L+1)
+             (leak' = leak, or leak avg_l(n) when normalized: about 1 - mu leak per sample)
     With ``dc`` only k == l is used (decentralized). ``power`` (K + 1, K, R): rows 0..K-1
     hold the running window powers, ``power[K, l, 0]`` the average avg_l. The
     regularization ``eps`` is relative to that average, so the normalized step does not
@@ -215,7 +216,9 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                 m = mu / den if den > 0.0 else 0.0
             for r in range(R):
                 if leak != 0.0:
-                    scale = 1.0 - m * leak
+                    # normalized: relative to the regressors' long-term power, so about
+                    # (1 - mu leak) per sample whatever the level
+                    scale = 1.0 - m * leak * (power[K, l, 0] if normalized else 1.0)
                     for i in range(L):
                         W[l, r, i] *= scale
                 if dc:

@@ -32,14 +32,18 @@ class ControllerConfig:
     default works whatever the gains of the paths and the level of the reference. A given
     ``mu`` is an absolute step unless ``normalized`` is set, which makes it a normalized
     step in [0, 2). ``eps`` regularizes the normalization, relative to the regressors'
-    average power. ``leakage``: w <- (1 - mu * leakage) w - ... (0 = none). ``L``: control
-    filter taps.
+    average power. ``leakage``: w <- (1 - mu * leakage) w - ... per sample (with a
+    normalized step, relative to the regressors' power, so the same at any level); 0 =
+    none, None = the algorithm's default (with a normalized step; 0 with an absolute
+    one). ``L``: control filter taps. ``adapt_band`` (decoupled controllers): '' = the
+    algorithm's default, 'auto' = the band where the measured decoupled plant has a
+    stability margin (see :mod:`anc_core.decoupling`), 'off', or 'LO-HI' in Hz.
     """
 
     L: int = 160
     mu: float | None = None
     normalized: bool = False
-    leakage: float = 0.0
+    leakage: float | None = None
     eps: float = 1e-3
     # Decoupled controllers (decnet_lms, inverse_fxlms):
     tau: int | None = None  # modelling delay; None = from the model / the path set
@@ -47,6 +51,7 @@ class ControllerConfig:
     allow_model_mismatch: bool = False  # accept a checkpoint of another path set
     inverse_length: int = 64  # taps of each inverse filter (inverse_fxlms)
     inverse_beta: float = 1e-3  # regularization of the inversion, relative to mean |S|^2
+    adapt_band: str = ''  # '', 'auto', 'off' or 'LO-HI' Hz (decoupled controllers)
 
     def __post_init__(self):
         if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:
@@ -56,8 +61,11 @@ class ControllerConfig:
                 raise ControllerError(f'mu must be a finite number >= 0, got {self.mu!r}')
             if self.normalized and self.mu >= 2:
                 raise ControllerError(f'normalized mu must be in [0, 2), got {self.mu!r}')
-        if not math.isfinite(self.leakage) or not 0 <= self.leakage < 1:
+        if self.leakage is not None and (not math.isfinite(self.leakage)
+                                         or not 0 <= self.leakage < 1):
             raise ControllerError(f'leakage must be in [0, 1), got {self.leakage!r}')
+        if not isinstance(self.adapt_band, str):
+            raise ControllerError(f'adapt_band must be a string, got {self.adapt_band!r}')
         if not math.isfinite(self.eps) or self.eps <= 0:
             raise ControllerError(f'eps must be > 0, got {self.eps!r}')
         if self.tau is not None and (isinstance(self.tau, bool) or int(self.tau) != self.tau
@@ -99,6 +107,7 @@ class Controller:
     order: ClassVar[float] = 5  # position in tables: off first, the oracle bound last
     needs_input_stats: ClassVar[bool] = False
     default_mu: ClassVar[float] = 0.0  # the default normalized step (0: not adaptive)
+    default_leakage: ClassVar[float] = 0.0
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
@@ -117,6 +126,10 @@ class Controller:
         # The default step is normalized; a given mu is absolute unless cfg.normalized.
         self.normalized = bool(cfg.normalized or cfg.mu is None)
         self.mu = float(self.default_mu if cfg.mu is None else cfg.mu)
+        # The default leakage is relative to the regressors' power: it needs the normalized
+        # step (an absolute step gets none unless one is given).
+        self.leakage = float(cfg.leakage if cfg.leakage is not None else
+                             self.default_leakage if self.normalized else 0.0)
         self._pending = None
         self.reset()
 

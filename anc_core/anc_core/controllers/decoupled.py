@@ -8,6 +8,12 @@
 crosstalk-cancelling FIR inverse filters H ~ z^-Delta S^-1 designed offline by
 regularized frequency-domain inversion [21]. The LMS part runs the shared compiled
 kernels (the update is the decentralized one with a pure delay as "filtered reference").
+
+Adaptation band (``adapt_band``; decnet_lms: 'auto' by default): the reference x passes a
+fixed band-pass F before the LMS, the band where the measured decoupled plant
+e^{j w tau} (S * G)(w) has a stability margin (:mod:`anc_core.decoupling`). Then y_w, the
+drive and the regressor x(n - tau) of Eq. (18) are all band-limited alike: outside the band,
+where the decoupling does not hold, the LMS neither adapts nor drives.
 """
 
 from __future__ import annotations
@@ -16,7 +22,8 @@ import dataclasses
 
 import numpy as np
 
-from .. import kernels
+from .. import decoupling, kernels
+from ..decoupling import BandFilter
 from ..plant import StreamingFIR
 from .base import ControllerError, reference_level
 from .fxlms import LinearFx
@@ -60,10 +67,12 @@ class FIRDecoupler:
 
 class DecoupledLMS(LinearFx):
     decentralized = True
+    default_band = 'off'
 
     def __init__(self, cfg, ctx):
         self.decoupler = self._make_decoupler(cfg, ctx)
         self.tau = int(self.decoupler.tau)
+        self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
         pd = int(ctx.paths.direct_delays()['primary'].min())
         if self.tau >= pd:
             raise ControllerError(f'tau ({self.tau}) must be less than the primary '
@@ -76,12 +85,34 @@ class DecoupledLMS(LinearFx):
     def _make_decoupler(self, cfg, ctx):
         raise NotImplementedError
 
+    def _band(self, cfg, ctx) -> tuple[float, float]:
+        ps = ctx.paths
+        try:
+            mode = decoupling.parse_band(cfg.adapt_band, ps.fs)
+        except ValueError as exc:
+            raise ControllerError(str(exc)) from None
+        mode = mode or self.default_band
+        if mode == 'off':
+            return (0.0, ps.fs / 2)
+        if mode == 'auto':
+            rep = decoupling.decoupled_plant(self.decoupler, ps)
+            try:
+                return decoupling.adaptation_band(rep['f'], rep['margin'], ps.fs)
+            except ValueError as exc:
+                raise ControllerError(f'{self.name} on {ps.name!r}: {exc}') from None
+        return mode
+
+    @property
+    def band(self) -> tuple[float, float]:
+        return self.band_filter.band
+
     def reset(self, frame: int = 1024):
         super().reset(frame)
         self.decoupler.reset()
+        self.band_filter.reset()
 
     def _drive(self, x):
-        y_w = super()._drive(x)
+        y_w = super()._drive(self.band_filter(x))
         return self.decoupler(y_w)
 
     def can_fuse(self, frame: int) -> bool:
@@ -89,16 +120,19 @@ class DecoupledLMS(LinearFx):
 
     def closed_loop(self, plant_s, x, d, eta, frame, u, e):
         self._ensure(frame)
+        x = np.ascontiguousarray(self.band_filter(x))  # causal and fixed: all at once
         self.decoupler.closed_loop(self._lms_args(), plant_s, x, d, eta, frame, u, e)
 
     def state(self):
         st = super().state()
         st.update(self.decoupler.state())
+        st.update(self.band_filter.state())
         return st
 
     def load_state(self, st):
         super().load_state(st)
         self.decoupler.load_state(st)
+        self.band_filter.load_state(st)
 
     def macs_per_sample(self) -> int:
         K, R, L = self.K, self.R, self.cfg.L  # drive and update; x(n - tau) is a copy
@@ -131,6 +165,8 @@ class DecNetLMS(DecoupledLMS):
     name = 'decnet_lms'
     order = 4
     default_mu = 0.01  # normalized, half the Fig. 5 rule's step on `room` (see DCFxLMS)
+    default_band = 'auto'
+    default_leakage = 1e-5  # relative: about (1 - mu 1e-5) per sample
 
     @classmethod
     def needs_training(cls, cfg, ps) -> bool:

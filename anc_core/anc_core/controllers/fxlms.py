@@ -56,7 +56,7 @@ class LinearFx(Controller):
         if self.adaptive:
             kernels.fx_adapt(self.W, self.xb, self.fb, self.pos, self.S_hat, e, 0, e.shape[1],
                              self.mu,
-                             self.cfg.leakage, self.cfg.eps, self.normalized,
+                             self.leakage, self.cfg.eps, self.normalized,
                              self.decentralized, self.power)
 
     def _skip(self, n):
@@ -95,7 +95,7 @@ class LinearFx(Controller):
         return True
 
     def _lms_args(self):
-        return (self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu, self.cfg.leakage,
+        return (self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu, self.leakage,
                 self.cfg.eps, self.normalized, self.decentralized, self.power,
                 self.adaptive)
 
@@ -103,7 +103,7 @@ class LinearFx(Controller):
         """Run drive -> plant_s (a StreamingFIR of S) -> e -> adapt over whole signals."""
         self._ensure(frame)
         if (frame == 1 and self.K == 2 and self.R == 1 and not self.normalized
-                and self.cfg.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
+                and self.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
             kernels.fx2_sample_loop(self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu,
                                     self.decentralized, self.adaptive, plant_s.h, plant_s.buf,
                                     plant_s.pos, x, d, eta, u, e)
