@@ -248,7 +248,30 @@ def cmd_train_decnet(a) -> int:
           f'validation loss {info["best_val_db"]:.2f} dB after {info["epochs_run"]} epochs '
           f'({info["train_seconds"]} s); held-out direct residual '
           f'{rep["direct_residual_db"]} dB, crosstalk {rep["crosstalk_db"]} dB -> {out}')
+    dp = meta['decoupled_plant']
+    print(f'decoupled plant S * DecNet: {dp["stability"]} (plot: {out / "decoupling.png"})')
     return 0
+
+
+def _decnet_words(ps) -> str | None:
+    """What the cached default DecNet's report says of the LMS of Eq. (18), if cached."""
+    from .decnet import config
+
+    try:
+        d = config.cached_model_dir(ps)
+    except ValueError:
+        return None
+    if d is None:
+        return None
+    from . import decoupling
+    from .decnet import checkpoint
+
+    try:
+        net = checkpoint.load(d, ps)
+    except checkpoint.CheckpointError:
+        return None
+    dp = decoupling.summary(decoupling.decoupled_plant(net, ps))
+    return None if not dp else f'  DecNet (cached, {d.name}): {dp["stability"]}'
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -269,6 +292,9 @@ def main(argv: list[str] | None = None) -> int:
         elif a.cmd == 'paths' and a.paths_cmd == 'show':
             ps = paths.resolve(a.file)
             print(paths.describe(ps))
+            words = _decnet_words(ps)
+            print(words or '  DecNet: none cached for this set (decnet_lms trains one on first '
+                           'use; `anc train decnet` reports its decoupled plant)')
             if a.png:
                 print(f'wrote {paths.plot(ps, a.png)}')
         elif a.cmd == 'run':

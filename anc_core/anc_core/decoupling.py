@@ -97,7 +97,8 @@ def summary(rep: dict, band: tuple[float, float] | None = None) -> dict:
              f'unstable without band-limiting: min Re eig(e^(j w tau) G(w)) is '
              f'{float(margin.min()):.2f} (<= 0 at {_ranges(neg, f[1] - f[0])} Hz)')
     if band is not None and len(neg):
-        words += (f'; the adaptation band {band[0]:.0f}-{band[1]:.0f} Hz keeps a margin of '
+        words += (f'; decnet_lms adapts in {band[0]:.0f}-{band[1]:.0f} Hz (adapt_band auto), where '
+                  f'the margin is at least '
                   f'{float(margin[inb].min()):.2f}')
     return {'band_hz': None if band is None else [round(band[0], 2), round(band[1], 2)],
             'margin_min': round(float(margin.min()), 3),
@@ -109,6 +110,15 @@ def summary(rep: dict, band: tuple[float, float] | None = None) -> dict:
             'crosstalk_db_max_in_band': round(float(rep['crosstalk_db'][:, inb].max()), 2)
             if rep['crosstalk_db'].size else None,
             'stability': words}
+
+
+def curves(rep: dict) -> dict:
+    """The per-frequency curves of ``rep`` as JSON-able lists (rounded)."""
+    return {'f_hz': np.round(rep['f'], 3).tolist(),
+            'margin': np.round(rep['margin'], 4).tolist(),
+            'direct_db': np.round(rep['direct_db'], 2).tolist(),
+            'direct_phase_error_deg': np.round(rep['direct_phase_deg'], 1).tolist(),
+            'crosstalk_db': np.round(rep['crosstalk_db'], 2).tolist()}
 
 
 def _ranges(freqs: np.ndarray, df: float) -> str:

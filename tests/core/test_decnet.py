@@ -1,8 +1,10 @@
+import json
+
 import numpy as np
 import pytest
 import torch
 
-from anc_core import controllers, engine, inverse, metrics, plant
+from anc_core import controllers, engine, inverse, metrics, paths, plant
 from anc_core.controllers import ControllerConfig, ControllerError
 from anc_core.decnet import checkpoint, train
 from anc_core.decnet.model import DecNet
@@ -149,3 +151,69 @@ def test_macs_reported(ff_model, freefield):
     assert c.macs_per_sample() == 2 * K * 160 + K * K * (D * H + 2 * H)
     assert DecNet(train.default_config(freefield)).cfg.macs_per_sample() == 4 * (32 * 512
                                                                                + 1024)
+
+
+def test_decoupled_plant_report_on_free_field_is_flat(ff_model, freefield):
+    """decnet.json carries the decoupled plant per frequency; on the free field it is the
+    target delay: flat, in phase, with a positive margin and no band to cut."""
+    _, _, d = ff_model
+    dp = json.loads((d / 'decnet.json').read_text())['decoupled_plant']
+    f = np.array(dp['f_hz'])
+    band = (f > 20) & (f < 0.45 * freefield.fs)
+    assert np.abs(np.array(dp['direct_db'])[:, band]).max() < 0.5
+    assert np.abs(np.array(dp['direct_phase_error_deg'])[:, band]).max() < 5
+    assert min(dp['margin']) > 0 and dp['stability'].startswith('stable')
+    assert dp['band_hz'] == [0.0, freefield.fs / 2]
+    assert (d / 'decoupling.png').stat().st_size > 10_000
+    c = controllers.make('decnet_lms', ControllerConfig(model_dir=str(d)), freefield)
+    assert c.band == (0.0, freefield.fs / 2)  # nothing to cut: no filter
+
+
+def test_adaptation_band_edges():
+    from anc_core import decoupling
+    f = np.arange(0, 1001, 10.0)
+    margin = np.where(f < 50, -0.2, 1.0)
+    margin[f > 900] = 0.3
+    assert decoupling.adaptation_band(f, margin, 2000) == (50.0, 900.0)
+    assert decoupling.adaptation_band(f, np.ones_like(f), 2000) == (0.0, 1000.0)
+    with pytest.raises(ValueError, match='no band'):
+        decoupling.adaptation_band(f, -np.ones_like(f), 2000)
+    with pytest.raises(ValueError, match='LO-HI'):
+        decoupling.parse_band('300-100', 2000)
+
+
+@pytest.mark.parametrize('frame', [1, 5])
+def test_band_limited_decnet_lms_fused_equals_frame_loop(ff_model, freefield, frame):
+    _, _, d = ff_model
+    sig = plant.make_signals(freefield, 'white', 3000, seed=5)
+    cfg = ControllerConfig(L=32, mu=0.05, normalized=True, model_dir=str(d),
+                           adapt_band='100-600')
+    a = engine.run(freefield, 'decnet_lms', sig, cfg, frame_size=frame, fused=True)
+    b = engine.run(freefield, 'decnet_lms', sig, cfg, frame_size=frame, fused=False)
+    np.testing.assert_array_equal(a.e, b.e)
+    # the drive is band-limited: little energy below 50 Hz and above 800 Hz
+    from scipy import signal
+    fr, p = signal.welch(a.u, fs=freefield.fs, nperseg=256, axis=-1)
+    inb = (fr > 150) & (fr < 500)
+    assert p[:, fr < 40].mean() < 0.05 * p[:, inb].mean()
+    assert p[:, fr > 900].mean() < 0.05 * p[:, inb].mean()
+
+
+def test_band_limited_update_does_not_drift_where_the_plain_one_does():
+    """The decoupled LMS of Eq. (18) on room-far (the 64-tap inverse filters as the
+    decoupler: the same update as decnet_lms, seconds of wall time): at a large normalized
+    step the plain update drifts to worse than no control within 300 s; adapting in the
+    band where the decoupled plant has a margin holds its level."""
+    ps = paths.builtin('room-far')
+    sig = plant.make_signals(ps, 'white', 300 * ps.fs, seed=3)
+    out = {}
+    for band in ('off', 'auto'):
+        cfg = ControllerConfig(mu=0.16, normalized=True, adapt_band=band)
+        r = engine.run(ps, 'inverse_fxlms', sig, cfg, frame_size=32)
+        t, v = metrics.emse_linear(r.e, r.eta, ps.fs, 1.0)
+        out[band] = [10 * np.log10(v[(t >= a) & (t < b)].mean()) for a, b in
+                     ((20, 40), (280, 300))]
+        off_db = 10 * np.log10(np.mean(r.d[:, -20 * ps.fs:] ** 2))
+    assert out['off'][1] > off_db, out  # drifted past no control
+    assert out['auto'][1] < out['auto'][0] + 1.0, out  # holds within 1 dB
+    assert out['auto'][1] < off_db - 10, out

@@ -164,7 +164,7 @@ class DecNetLMS(DecoupledLMS):
 
     name = 'decnet_lms'
     order = 4
-    default_mu = 0.01  # normalized, half the Fig. 5 rule's step on `room` (see DCFxLMS)
+    default_mu = 0.16  # normalized, half the Fig. 5 rule's step on `room` and `room-far`
     default_band = 'auto'
     default_leakage = 1e-5  # relative: about (1 - mu 1e-5) per sample
 

@@ -123,13 +123,20 @@ def tensors_of(model: DecNet) -> dict[str, np.ndarray]:
 
 
 def save(model: DecNet, info: dict, ps: PathSet, out) -> pathlib.Path:
+    from .. import decoupling
     from .report import decoupling_report
 
     net = checkpoint.DecNetInference(tensors_of(model), dataclasses.asdict(model.cfg))
+    plant = decoupling.decoupled_plant(net, ps)
+    summ = decoupling.summary(plant)
     meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
             'paths_sha256': ps.digest(), 'fs': ps.fs, **info,
-            'decoupling_db': decoupling_report(net, ps)}
-    return checkpoint.save(out, tensors_of(model), meta)
+            'decoupling_db': decoupling_report(net, ps),
+            'decoupled_plant': {**summ, **decoupling.curves(plant)}}
+    out = checkpoint.save(out, tensors_of(model), meta)
+    decoupling.plot(plant, out / 'decoupling.png', summ['band_hz'],
+                    f'S * DecNet on {ps.name!r} against z^-{model.cfg.tau}')
+    return out
 
 
 def ensure(ps: PathSet, cfg: DecNetConfig | None = None,

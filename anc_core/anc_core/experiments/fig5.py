@@ -28,6 +28,7 @@ from ..jsonio import write_json
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc']
 TUNE_SEED = 1000
+TUNING_VERSION = 2  # bumped when a controller's update changes (2: decnet_lms band, leakage)
 
 
 def methods() -> list[str]:
@@ -74,7 +75,8 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
 
     base = ControllerConfig(L=L)
     adaptive = [a for a in algs if controllers.REGISTRY[a].default_mu > 0]
-    key = json.dumps({'paths': ps.digest(), 'noise': noise_kind, 'n': n, 'L': L,
+    key = json.dumps({'version': TUNING_VERSION, 'paths': ps.digest(), 'noise': noise_kind,
+                      'n': n, 'L': L,
                       'seed': TUNE_SEED, 'defaults': {a: controllers.REGISTRY[a].default_mu
                                                       for a in adaptive}}, sort_keys=True)
     f = (checkpoint.cache_dir() / 'tuning' /
