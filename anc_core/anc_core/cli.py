@@ -5,11 +5,12 @@
     anc paths import --out FILE.npz --fs HZ --Lp N --Ls N --primary SRC.. --secondary SRC..
     anc run --algorithm NAME --paths SET --noise KIND --seconds S --seed N --out DIR
     anc compare [--paths SET] [--seconds S] [--out DIR]      # NR table, all algorithms
-    anc train decnet --paths SET --out DIR [--epochs N] [--seed N]
+    anc train decnet --paths SET [SET ...] --out DIR [--epochs N] [--seed N]
     anc train deep_manc --paths SET --noise KIND --out DIR [--epochs N] [--seed N]
     anc experiment fig4 --out DIR [--quick] [--paths SET] [--channel K]
     anc experiment fig5 --out DIR [--runs N] [--quick] [--paths SET]
     anc experiment fig6 --out DIR [--quick] [--paths SET] [--switch-to SET]
+    anc experiment robust --out DIR [--quick] [--paths SET]
     anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph
     anc bag info BAG | anc bag repair BAG
     anc replay BAG [--rate R] [--topics T ...] [--loop]
@@ -98,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser('train', help='train a network offline')
     tsub = t.add_subparsers(dest='net', required=True)
     td = tsub.add_parser('decnet', help='train DecNet for a path set (Fig. 3, Eq. (15))')
-    td.add_argument('--paths', default='room')
+    td.add_argument('--paths', nargs='+', default=['room'],
+                    help='path set(s); several: one robust DecNet over all of them (the '
+                         'first is the nominal one)')
     td.add_argument('--out', required=True)
     td.add_argument('--epochs', type=positive_int, default=30)
     td.add_argument('--seed', type=int, default=0)
@@ -124,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     f5.add_argument('--quick', action='store_true')
     f5.add_argument('--seconds', type=positive_float, default=None)
     f5.add_argument('--paths', default='room', help='built-in name or .npz file')
+    rb = esub.add_parser('robust', help='robust DecNet over jittered secondary paths: '
+                                        'held-out sets and a secondary-path change')
+    rb.add_argument('--out', required=True)
+    rb.add_argument('--paths', default='room', help='built-in name (jittered by seed)')
+    rb.add_argument('--quick', action='store_true')
     deep_manc_cli.add_experiment(esub)
     # Commands of other packages (the ROS side: launch, param, bag, replay, rerun, analyze)
     # register themselves through the 'anc.commands' entry point, so that this package
@@ -237,17 +245,24 @@ def cmd_compare(a) -> int:
 def cmd_train_decnet(a) -> int:
     from .decnet import train
 
-    ps = paths.resolve(a.paths)
-    cfg = train.default_config(ps, D=a.D, H=a.H, tau=a.tau)
+    sets = [paths.resolve(p) for p in a.paths]
+    ps, also = sets[0], tuple(sets[1:])
+    train.check_sets(ps, also)
+    tau = a.tau if a.tau is not None else min(train.default_tau(o) for o in sets)
+    cfg = train.default_config(ps, D=a.D, H=a.H, tau=tau)
     tc = train.TrainConfig(epochs=a.epochs, seed=a.seed)
-    model, info = train.train(ps, cfg, tc, init=a.init)
-    out = train.save(model, info, ps, a.out)
+    model, info = train.train(ps, cfg, tc, init=a.init, also=also)
+    out = train.save(model, info, ps, a.out, also=also)
     meta = json.loads((out / 'decnet.json').read_text())
     rep = meta['decoupling_db']
     print(f'DecNet (K={cfg.K}, D={cfg.D}, H={cfg.H}, tau={cfg.tau}) for {ps.name!r}: '
           f'validation loss {info["best_val_db"]:.2f} dB after {info["epochs_run"]} epochs '
           f'({info["train_seconds"]} s); held-out direct residual '
           f'{rep["direct_residual_db"]} dB, crosstalk {rep["crosstalk_db"]} dB -> {out}')
+    for t in meta.get('trained_on', [])[1:]:
+        r = t['decoupling_db']
+        print(f'  also trained on {t["name"]!r} ({t["sha256"][:12]}): direct residual '
+              f'{r["direct_residual_db"]} dB, crosstalk {r["crosstalk_db"]} dB')
     dp = meta['decoupled_plant']
     print(f'decoupled plant S * DecNet: {dp["stability"]} (plot: {out / "decoupling.png"})')
     return 0
@@ -311,6 +326,18 @@ def main(argv: list[str] | None = None) -> int:
                 print(f'{alg:<14} mu {m["mu"] if m["mu"] else "-":<10} steady EMSE '
                       f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '
                       f'Wiener), within 3 dB after {m["time_to_3db_s"]} s')
+            print(f'-> {a.out}')
+        elif a.cmd == 'experiment' and a.exp == 'robust':
+            from .experiments import robust
+            s = robust.run(a.out, base=a.paths, quick=a.quick)
+            for r in s['held_out_table']:
+                print(f'{r["set"]:<16} {r["decnet"]:<8} NR {r["nr_db"]} dB, direct residual '
+                      f'{r["direct_residual_db"]} dB, crosstalk {r["crosstalk_db"]} dB')
+            sw = s['secondary_switch']
+            for m, v in sw['methods'].items():
+                print(f'S -> {sw["to"]} at {sw["switch_s"]:g} s: {m:<28} before '
+                      f'{v["emse_before_db"]:.2f}, first second after '
+                      f'{v["emse_first_second_after_db"]:.2f}, end {v["emse_after_db"]:.2f} dB')
             print(f'-> {a.out}')
         elif a.cmd == 'experiment' and a.exp == 'fig4':
             from .experiments import fig4

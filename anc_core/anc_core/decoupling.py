@@ -69,12 +69,14 @@ def adaptation_band(f: np.ndarray, margin: np.ndarray, fs: int,
                     threshold: float = THRESHOLD) -> tuple[float, float]:
     """(lo, hi) Hz: lo = the first frequency whose margin reaches ``threshold`` scanning up
     (0 when it is the lowest bin: no high-pass), hi = the last one scanning down (fs / 2
-    when it is the highest bin: no low-pass). Raises ValueError when no frequency does."""
-    ok = np.asarray(margin) >= threshold
-    if not ok.any():
-        raise ValueError(f'the decoupled plant has no band with a stability margin of '
-                         f'{threshold:g} (best {float(np.max(margin)):.2f}): the LMS of '
-                         f'Eq. (18) cannot adapt on it')
+    when it is the highest bin: no low-pass). A poor decoupler whose margin never reaches
+    ``threshold`` gets half its best margin as the threshold; raises ValueError when the
+    margin is nowhere positive."""
+    best = float(np.max(margin))
+    if not best > 0:
+        raise ValueError(f'the decoupled plant has no frequency with a positive stability '
+                         f'margin (best {best:.2f}): the LMS of Eq. (18) cannot adapt on it')
+    ok = np.asarray(margin) >= min(threshold, 0.5 * best)
     i, j = int(np.argmax(ok)), len(ok) - 1 - int(np.argmax(ok[::-1]))
     lo = 0.0 if i == 0 else float(f[i])
     hi = fs / 2 if j == len(ok) - 1 else float(f[j])
@@ -97,9 +99,8 @@ def summary(rep: dict, band: tuple[float, float] | None = None) -> dict:
              f'unstable without band-limiting: min Re eig(e^(j w tau) G(w)) is '
              f'{float(margin.min()):.2f} (<= 0 at {_ranges(neg, f[1] - f[0])} Hz)')
     if band is not None and len(neg):
-        words += (f'; decnet_lms adapts in {band[0]:.0f}-{band[1]:.0f} Hz (adapt_band auto), where '
-                  f'the margin is at least '
-                  f'{float(margin[inb].min()):.2f}')
+        words += (f'; decnet_lms adapts in {band[0]:.0f}-{band[1]:.0f} Hz (adapt_band '
+                  f'auto), where the margin is at least {float(margin[inb].min()):.2f}')
     return {'band_hz': None if band is None else [round(band[0], 2), round(band[1], 2)],
             'margin_min': round(float(margin.min()), 3),
             'margin_min_in_band': round(float(margin[inb].min()), 3),

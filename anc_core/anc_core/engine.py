@@ -120,8 +120,13 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals,
 
 def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | None = None,
         frame_size: int = 1, fused: bool = True,
-        controller: controllers.Controller | None = None) -> RunResult:
-    """Run one closed-loop session over the open-loop signals ``sig``."""
+        controller: controllers.Controller | None = None,
+        secondary_switch: tuple[np.ndarray, int] | None = None) -> RunResult:
+    """Run one closed-loop session over the open-loop signals ``sig``.
+
+    ``secondary_switch = (S2, n0)``: from sample n0 on the plant's secondary paths are S2
+    (the same shape; the loudspeakers' past drives stay in the paths' history), while the
+    controller keeps what it was built with: a head movement or a changed cabin."""
     cfg = cfg or ControllerConfig()
     if isinstance(frame_size, bool) or int(frame_size) != frame_size or frame_size < 1:
         raise ValueError(f'frame_size must be a positive integer, got {frame_size!r}')
@@ -136,14 +141,33 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
     n = x.shape[1]
     u = np.zeros((paths.K, n))
     e = np.zeros((paths.K, n))
+    cuts = [0, n]
+    if secondary_switch is not None:
+        S2, n0 = np.ascontiguousarray(secondary_switch[0], dtype=np.float64), \
+            int(secondary_switch[1])
+        if S2.shape != paths.secondary.shape:
+            raise ValueError(f'secondary switch: S2 has shape {S2.shape}, the set '
+                             f'{paths.secondary.shape}')
+        if not 0 < n0 < n or n0 % frame_size:
+            raise ValueError(f'secondary switch at sample {n0}: must be inside the session '
+                             f'(0..{n}) on a frame boundary (frame {frame_size})')
+        cuts = [0, n0, n]
     t0 = time.perf_counter()
     if fused and hasattr(ctrl, 'closed_loop') and ctrl.can_fuse(frame_size):
         sec = StreamingFIR(paths.secondary)
         sec.reset(frame_size)
-        ctrl.closed_loop(sec, x, d, eta, frame_size, u, e)
+        for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
+            if i:
+                sec.h = S2
+            sl = slice(a, b)
+            uu, ee = np.zeros((paths.K, b - a)), np.zeros((paths.K, b - a))
+            ctrl.closed_loop(sec, x[:, sl], d[:, sl], eta[:, sl], frame_size, uu, ee)
+            u[:, sl], e[:, sl] = uu, ee
     else:
         plant = Plant(paths)
         for b0 in range(0, n, frame_size):
+            if len(cuts) == 3 and b0 == cuts[1]:
+                plant.secondary.h = S2
             sl = slice(b0, min(b0 + frame_size, n))
             u[:, sl] = ctrl.drive(x[:, sl])
             e[:, sl] = plant.error(u[:, sl], d[:, sl], eta[:, sl])

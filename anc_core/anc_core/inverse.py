@@ -18,18 +18,24 @@ def _conv_matrix(h: np.ndarray, D: int) -> np.ndarray:
     return linalg.toeplitz(np.r_[h, np.zeros(D - 1)], np.r_[h[0], np.zeros(D - 1)])
 
 
-def ls_inverse(S: np.ndarray, D: int, tau: int) -> np.ndarray:
+def ls_inverse(S, D: int, tau: int) -> np.ndarray:
     """G (K, K, D), G[l, j] = FIR from input j to speaker l, minimising the white-input
-    error of S * G against z^-tau I."""
-    K, _, Ls = S.shape
-    n = Ls + D - 1
-    if tau >= n:
-        raise ValueError(f'tau ({tau}) must be below Ls + D - 1 = {n}')
-    A = np.vstack([np.hstack([_conv_matrix(S[k, l], D) for l in range(K)]) for k in range(K)])
+    error of S * G against z^-tau I. ``S`` (K, K, Ls), or a list of such sets: then the
+    one G that minimises the sum of their errors."""
+    sets = [np.asarray(S)] if np.ndim(S) == 3 else [np.asarray(s) for s in S]
+    K = sets[0].shape[0]
+    blocks, rows = [], []
+    for Si in sets:
+        n = Si.shape[2] + D - 1
+        if tau >= n:
+            raise ValueError(f'tau ({tau}) must be below Ls + D - 1 = {n}')
+        blocks.append(np.vstack([np.hstack([_conv_matrix(Si[k, l], D) for l in range(K)])
+                                 for k in range(K)]))
+        rows.append(n)
+    A = np.vstack(blocks)
     G = np.zeros((K, K, D))
     for j in range(K):
-        b = np.zeros(K * n)
-        b[j * n + tau] = 1.0
+        b = np.concatenate([np.eye(1, K * n, j * n + tau)[0] for n in rows])
         g = np.linalg.lstsq(A, b, rcond=None)[0]
         G[:, j, :] = g.reshape(K, D)
     return G

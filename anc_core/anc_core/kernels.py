@@ -337,76 +337,169 @@ def buffer_size(keep: int, frame: int) -> int:
     return int(keep) + max(int(frame), 1024)
 
 
-@numba.njit(**_JIT)
-def decnet_forward(A, c, W2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
-    """DecNet, sample by sample (float32): for every sample n of y[:, off:off+N]
-      z_j = c_j + sum_m A[j, D-1-m] y_j(n - m) / scale   (K*H hidden pre-activations / 2)
-      u_i(n) = scale * (b_out_i + sum_j W2[i, j] . tanh(z_j[i*H:(i+1)*H]))
-    with the sigmoid's halvings folded into A, c, W2 and b_out by DecNetInference.
-    ``buf`` (K, HB) float32 holds the scaled input history (D - 1 past samples)."""
-    K, D, KH = A.shape
+# tanh(x) for float32 as the rational function x p(x^2) / q(x^2) on x clamped to +-CLAMP
+# (Eigen's float tanh: the same coefficients; max abs error 3.3e-7 against the exact tanh
+# over +-10, measured): branch-free float32 arithmetic that LLVM vectorizes, where
+# np.tanh in a numba loop is a scalar libm call (measured: 13.5 -> 0.8 us per 2048).
+_T_CLAMP = np.float32(7.90531110763549805)
+_T_A1 = np.float32(4.89352455891786e-03)
+_T_A3 = np.float32(6.37261928875436e-04)
+_T_A5 = np.float32(1.48572235717979e-05)
+_T_A7 = np.float32(5.12229709037114e-08)
+_T_A9 = np.float32(-8.60467152213735e-11)
+_T_A11 = np.float32(2.00018790482477e-13)
+_T_A13 = np.float32(-2.76076847742355e-16)
+_T_B0 = np.float32(4.89352518554385e-03)
+_T_B2 = np.float32(2.26843463243900e-03)
+_T_B4 = np.float32(1.18534705686654e-04)
+_T_B6 = np.float32(1.19825839466702e-06)
+
+
+@numba.njit(inline='always', **_JIT)
+def tanh32(x):
+    """float32 tanh to about 3e-7 absolute (see the coefficients above)."""
+    x = min(max(x, -_T_CLAMP), _T_CLAMP)
+    x2 = x * x
+    p = _T_A13 * x2 + _T_A11
+    p = p * x2 + _T_A9
+    p = p * x2 + _T_A7
+    p = p * x2 + _T_A5
+    p = p * x2 + _T_A3
+    p = p * x2 + _T_A1
+    q = _T_B6 * x2 + _T_B4
+    q = q * x2 + _T_B2
+    q = q * x2 + _T_B0
+    return (p * x) / q
+
+
+@numba.njit(fastmath={'contract'}, **_JIT)
+def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z):
+    """The DecNet kernel proper (see ``decnet_forward``); ``z`` (K*H,) float32 scratch.
+
+    Compiled with FMA contraction only (no reassociation): every hidden unit is summed
+    over the window in the fixed order m = 0 .. D-1, the output over h in eight fixed
+    partial sums, so the result does not depend on how LLVM vectorizes or inlines it.
+    The window loop runs over eight rows of ``Ar`` at a time, the inner loop over the K*H
+    hidden units contiguous in memory (vectorized): z is loaded and stored once per eight
+    rows (measured on the room DecNet, K=2 D=32 H=512: the hidden layer 5.8 -> 2.7 us per
+    sample)."""
+    K, D, KH = Ar.shape
     H = KH // K
-    C, HB = buf.shape
+    HB = buf.shape[1]
     ix = pos[0]
     if ix + N > HB:
-        for ch in range(C):
+        for ch in range(K):
             for j in range(D - 1):
                 buf[ch, j] = buf[ch, ix - (D - 1) + j]
         ix = D - 1
-    for ch in range(C):
+    for ch in range(K):
         for n in range(N):
             buf[ch, ix + n] = np.float32(y[ch, off + n] * inv_scale)
     pos[0] = ix + N
-    z = np.empty(KH, dtype=np.float32)
     for n in range(N):
         end = ix + n
-        acc = np.zeros(K)
-        for j in range(K):
-            for q in range(KH):
-                z[q] = c[j, q]
-            for m in range(D):
-                v = buf[j, end - m]
-                a = A[j, D - 1 - m]
-                for q in range(KH):
-                    z[q] += a[q] * v
-            for q in range(KH):
-                z[q] = np.tanh(z[q])
-            for i in range(K):
-                w = W2[i, j]
-                s0 = np.float32(0.0)
-                s1 = np.float32(0.0)
-                s2 = np.float32(0.0)
-                s3 = np.float32(0.0)
-                base = i * H
-                h = 0
-                while h + 4 <= H:
-                    s0 += w[h] * z[base + h]
-                    s1 += w[h + 1] * z[base + h + 1]
-                    s2 += w[h + 2] * z[base + h + 2]
-                    s3 += w[h + 3] * z[base + h + 3]
-                    h += 4
-                while h < H:
-                    s0 += w[h] * z[base + h]
-                    h += 1
-                acc[i] += (s0 + s1) + (s2 + s3)
         for i in range(K):
-            u[i, off + n] = scale * (b_out[i] + acc[i])
+            u[i, off + n] = 0.0
+        for j in range(K):
+            cj = c[j]
+            for q in range(KH):
+                z[q] = cj[q]
+            m = 0
+            while m + 8 <= D:
+                e = end - m
+                v0 = buf[j, e]
+                v1 = buf[j, e - 1]
+                v2 = buf[j, e - 2]
+                v3 = buf[j, e - 3]
+                v4 = buf[j, e - 4]
+                v5 = buf[j, e - 5]
+                v6 = buf[j, e - 6]
+                v7 = buf[j, e - 7]
+                a0 = Ar[j, m]
+                a1 = Ar[j, m + 1]
+                a2 = Ar[j, m + 2]
+                a3 = Ar[j, m + 3]
+                a4 = Ar[j, m + 4]
+                a5 = Ar[j, m + 5]
+                a6 = Ar[j, m + 6]
+                a7 = Ar[j, m + 7]
+                for q in range(KH):
+                    s = z[q] + a0[q] * v0
+                    s = s + a1[q] * v1
+                    s = s + a2[q] * v2
+                    s = s + a3[q] * v3
+                    s = s + a4[q] * v4
+                    s = s + a5[q] * v5
+                    s = s + a6[q] * v6
+                    z[q] = s + a7[q] * v7
+                m += 8
+            while m < D:
+                v = buf[j, end - m]
+                a = Ar[j, m]
+                for q in range(KH):
+                    z[q] = z[q] + a[q] * v
+                m += 1
+            for q in range(KH):
+                z[q] = tanh32(z[q])
+            wj = w2[j]
+            for i in range(K):
+                base = i * H
+                p0 = np.float32(0.0)
+                p1 = np.float32(0.0)
+                p2 = np.float32(0.0)
+                p3 = np.float32(0.0)
+                p4 = np.float32(0.0)
+                p5 = np.float32(0.0)
+                p6 = np.float32(0.0)
+                p7 = np.float32(0.0)
+                h = base
+                while h + 8 <= base + H:
+                    p0 = p0 + wj[h] * z[h]
+                    p1 = p1 + wj[h + 1] * z[h + 1]
+                    p2 = p2 + wj[h + 2] * z[h + 2]
+                    p3 = p3 + wj[h + 3] * z[h + 3]
+                    p4 = p4 + wj[h + 4] * z[h + 4]
+                    p5 = p5 + wj[h + 5] * z[h + 5]
+                    p6 = p6 + wj[h + 6] * z[h + 6]
+                    p7 = p7 + wj[h + 7] * z[h + 7]
+                    h += 8
+                while h < base + H:
+                    p0 = p0 + wj[h] * z[h]
+                    h += 1
+                u[i, off + n] += ((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))
+        for i in range(K):
+            u[i, off + n] = scale * (b_out[i] + u[i, off + n])
+
+
+@numba.njit(**_JIT)
+def decnet_forward(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
+    """DecNet, sample by sample (float32): for every sample n of y[:, off:off+N]
+      z_j = c_j + sum_m Ar[j, m] y_j(n - m) / scale   (K*H hidden pre-activations / 2)
+      u_i(n) = scale * (b_out_i + sum_j w2[j, i*H:(i+1)*H] . tanh(z_j[i*H:(i+1)*H]))
+    with the sigmoid's halvings folded into Ar, c, w2 and b_out by DecNetInference
+    (``Ar[j, m]`` multiplies y_j(n - m); ``w2[j, i*H + h]`` = W2[i, j, h] / 2).
+    ``buf`` (K, HB) float32 holds the scaled input history (D - 1 past samples)."""
+    z = np.empty(Ar.shape[2], dtype=np.float32)
+    _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
 
 
 @numba.njit(**_JIT)
 def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                       A, c, W2, b_out, nbuf, npos, inv_scale, scale,
+                       Ar, c, w2, b_out, nbuf, npos, inv_scale, scale,
                        S, ub, upos, x, d, eta, frame, u_out, e_out):
-    """Fused closed loop of DecNet-LMS (frames below the batched-inference size)."""
+    """Fused closed loop of DecNet-LMS (frames below the batched-inference size): the
+    same ``_decnet_frame`` as ``decnet_forward``, so it equals the frame loop bit for
+    bit."""
     K = S.shape[0]
     total = x.shape[1]
     y_w = np.empty((K, total))
     y = np.empty((K, total))
+    z = np.empty(Ar.shape[2], dtype=np.float32)
     b0 = 0
     while b0 < total:
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
-        decnet_forward(A, c, W2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale)
+        _decnet_frame(Ar, c, w2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale, z)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                          S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N

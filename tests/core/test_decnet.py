@@ -176,7 +176,8 @@ def test_adaptation_band_edges():
     margin[f > 900] = 0.3
     assert decoupling.adaptation_band(f, margin, 2000) == (50.0, 900.0)
     assert decoupling.adaptation_band(f, np.ones_like(f), 2000) == (0.0, 1000.0)
-    with pytest.raises(ValueError, match='no band'):
+    assert decoupling.adaptation_band(f, 0.5 * margin, 2000) == (50.0, 900.0)  # at 0.25
+    with pytest.raises(ValueError, match='no frequency with a positive'):
         decoupling.adaptation_band(f, -np.ones_like(f), 2000)
     with pytest.raises(ValueError, match='LO-HI'):
         decoupling.parse_band('300-100', 2000)
@@ -217,3 +218,37 @@ def test_band_limited_update_does_not_drift_where_the_plain_one_does():
     assert out['off'][1] > off_db, out  # drifted past no control
     assert out['auto'][1] < out['auto'][0] + 1.0, out  # holds within 1 dB
     assert out['auto'][1] < off_db - 10, out
+
+
+def test_robust_decnet_loads_for_each_of_its_sets_and_refuses_another(tmp_path, freefield):
+    """A DecNet trained over several sets records every set's hash: it loads for each
+    without an override and is refused for a set it was not trained on."""
+    a = paths.builtin('freefield', seed=1)
+    b = paths.builtin('freefield', seed=2)
+    held_out = paths.builtin('freefield', seed=3)
+    cfg = train.default_config(freefield, D=16, H=32,
+                               tau=min(train.default_tau(o) for o in (freefield, a, b)))
+    model, info = train.train(freefield, cfg, SMALL, progress=False, also=(a, b))
+    d = train.save(model, info, freefield, tmp_path / 'robust', also=(a, b))
+    meta = json.loads((d / 'decnet.json').read_text())
+    assert [t['sha256'] for t in meta['trained_on']] == [o.digest() for o in (freefield, a, b)]
+    for o in (freefield, a, b):
+        checkpoint.load(d, o)
+    with pytest.raises(checkpoint.CheckpointError, match='2 more'):
+        checkpoint.load(d, held_out)
+    checkpoint.load(d, held_out, allow_mismatch=True)
+    # over its sets the robust DecNet's worst direct residual beats the nominal one's
+    nominal = train.train(freefield, cfg, SMALL, progress=False)[0]
+    nd = train.save(nominal, {}, freefield, tmp_path / 'nominal')
+    net = checkpoint.load(nd, freefield)
+    worst = {'robust': max(max(t['decoupling_db']['direct_residual_db'])
+                           for t in meta['trained_on']),
+             'nominal': max(max(decoupling_report(net, o)['direct_residual_db'])
+                            for o in (freefield, a, b))}
+    assert worst['robust'] < worst['nominal'] - 1.0, worst
+
+
+def test_joint_least_squares_inverse_of_one_set_is_its_own(freefield):
+    G1 = inverse.ls_inverse(freefield.secondary, 16, 4)
+    G2 = inverse.ls_inverse([freefield.secondary, freefield.secondary], 16, 4)
+    np.testing.assert_allclose(G1, G2, atol=1e-10)

@@ -119,3 +119,23 @@ def test_long_sessions_are_the_stream_and_short_ones_one_block(room, kind, monke
     np.testing.assert_allclose(long.x[:, 1000:2000].std(), 1.0, rtol=1e-9)
     np.testing.assert_array_equal(long.d[:, 2100:3000],
                                   StreamingFIR(moved.primary)(long.x)[:, 2100:3000])
+
+
+@pytest.mark.parametrize('frame', [1, 32])
+def test_secondary_switch_in_the_engine(room, frame):
+    """A switch to the same S changes nothing (fused and frame loop alike); a switch to
+    another S acts from its sample on, in both paths of the engine."""
+    from anc_core import engine
+    from anc_core.controllers import ControllerConfig
+    sig = plant.make_signals(room, 'white', 4000, seed=2)
+    cfg = ControllerConfig(L=32)
+    ref = engine.run(room, 'c_fxlms', sig, cfg, frame_size=frame)
+    same = engine.run(room, 'c_fxlms', sig, cfg, frame_size=frame,
+                      secondary_switch=(room.secondary, 1920))
+    np.testing.assert_array_equal(ref.e, same.e)
+    S2 = room.secondary * 0.5
+    runs = [engine.run(room, 'c_fxlms', sig, cfg, frame_size=frame, fused=f,
+                       secondary_switch=(S2, 1920)) for f in (True, False)]
+    np.testing.assert_array_equal(runs[0].e, runs[1].e)
+    np.testing.assert_array_equal(runs[0].e[:, :1920], ref.e[:, :1920])
+    assert not np.array_equal(runs[0].e[:, 1920:], ref.e[:, 1920:])

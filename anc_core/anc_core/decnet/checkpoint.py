@@ -78,10 +78,16 @@ def check_paths(meta: dict, ps: PathSet | None, allow_mismatch: bool, where: str
     if ps is None:
         return
     want = meta.get('paths_sha256')
-    if want != ps.digest() and not allow_mismatch:
+    # A DecNet trained over several sets (robust training) serves each of them.
+    shas = {want} | {t.get('sha256') for t in meta.get('trained_on', [])
+                     if isinstance(t, dict)}
+    if ps.digest() not in shas and not allow_mismatch:
+        names = [t.get('name') for t in meta.get('trained_on', []) if isinstance(t, dict)]
         raise CheckpointError(
             f'{where}: trained for path set {meta.get("paths_name")!r} '
-            f'(sha256 {str(want)[:12]}), not for {ps.name!r} (sha256 {ps.digest()[:12]}); '
+            f'(sha256 {str(want)[:12]}' + (f'; and {len(names) - 1} more' if len(names) > 1
+                                           else '') +
+            f'), not for {ps.name!r} (sha256 {ps.digest()[:12]}); '
             f'retrain, or allow the mismatch explicitly')
 
 

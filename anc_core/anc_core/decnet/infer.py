@@ -53,6 +53,10 @@ class DecNetInference:
             Bm[:, i * H:(i + 1) * H, i] = 0.5 * W2[i]  # (j, h) for output i
         self.B = Bm
         self.W2 = np.ascontiguousarray(0.5 * W2)
+        # The per-sample kernel's layouts: Ar[j, m] (K*H,) multiplies y_j(n - m) (A's rows
+        # in time order), w2[j, i*H + h] = W2[i, j, h] / 2 (the output weights of input j).
+        self.Ar = np.ascontiguousarray(self.A[:, ::-1])
+        self.w2 = np.ascontiguousarray(np.transpose(self.W2, (1, 0, 2)).reshape(K, K * H))
         self.b_out = (b2.sum(axis=1) + 0.5 * W2.sum(axis=(1, 2))).astype(np.float32)  # (K,)
         self.reset()
 
@@ -77,7 +81,7 @@ class DecNetInference:
             self.load_state(st)
 
     def kernel_args(self):
-        return (self.A, self.c, self.W2, self.b_out, self.buf, self.pos, 1.0 / self.scale,
+        return (self.Ar, self.c, self.w2, self.b_out, self.buf, self.pos, 1.0 / self.scale,
                 self.scale)
 
     def macs_per_sample(self) -> int:

@@ -91,29 +91,50 @@ def linearized_init(model: DecNet, S: np.ndarray, eps: float = 0.05, seed: int =
         model.b2.copy_(torch.from_numpy(-0.5 * W2.sum(axis=-1)))
 
 
+def check_sets(ps: PathSet, also) -> list[PathSet]:
+    """The training sets of a robust DecNet: the same fs, K and secondary length."""
+    sets = [ps, *also]
+    for o in sets[1:]:
+        if (o.fs, o.K, o.Ls) != (ps.fs, ps.K, ps.Ls):
+            raise ValueError(f'path set {o.name!r} (fs {o.fs}, K {o.K}, Ls {o.Ls}) cannot '
+                             f'be trained with {ps.name!r} (fs {ps.fs}, K {ps.K}, Ls {ps.Ls})')
+    return sets
+
+
 def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # noqa: B008
-          progress: bool = True, init: str = 'linear') -> tuple[DecNet, dict]:
-    """Train DecNet on ``ps``; ``init`` 'linear' (see :func:`linearized_init`) or 'random'."""
-    check_tau(ps, cfg.tau)
+          progress: bool = True, init: str = 'linear',
+          also: tuple = ()) -> tuple[DecNet, dict]:
+    """Train DecNet on ``ps``; ``init`` 'linear' (see :func:`linearized_init`) or 'random'.
+
+    ``also``: more secondary-path sets (robust training, e.g. head positions): every step's
+    loss is the mean over all sets of the same loss, with the same target."""
+    sets = check_sets(ps, also)
+    for o in sets:
+        check_tau(o, cfg.tau)
     torch.manual_seed(tc.seed)
     rng = np.random.default_rng(tc.seed)
     model = DecNet(cfg)
     if init == 'linear':
-        linearized_init(model, ps.secondary, seed=tc.seed)
+        linearized_init(model, [o.secondary for o in sets] if also else ps.secondary,
+                        seed=tc.seed)
     elif init != 'random':
         raise ValueError(f"init must be 'linear' or 'random', got {init!r}")
-    S = torch.tensor(ps.secondary, dtype=torch.float32)
+    Ss = [torch.tensor(o.secondary, dtype=torch.float32) for o in sets]
     warm = cfg.D + ps.Ls + cfg.tau
     val = torch.from_numpy(random_inputs(np.random.default_rng(tc.seed + 10_000), 32, cfg.K,
                                          tc.T, cfg.fs, cfg.scale, tc.level_db))
-    def step_loss():
-        batch = torch.from_numpy(random_inputs(rng, tc.batch, cfg.K, tc.T, cfg.fs,
-                                               cfg.scale, tc.level_db))
-        return _loss(model, S, batch, warm)
 
-    fitted = fit(model, step_loss, lambda: _loss(model, S, val, warm), lr=tc.lr,
+    def loss_over_sets(batch):
+        return sum(_loss(model, S, batch, warm) for S in Ss) / len(Ss)
+
+    def step_loss():
+        return loss_over_sets(torch.from_numpy(random_inputs(
+            rng, tc.batch, cfg.K, tc.T, cfg.fs, cfg.scale, tc.level_db)))
+
+    fitted = fit(model, step_loss, lambda: loss_over_sets(val), lr=tc.lr,
                  epochs=tc.epochs, steps_per_epoch=tc.steps_per_epoch, patience=tc.patience,
-                 desc='DecNet training', progress=progress)
+                 desc='DecNet training' + (f' over {len(sets)} sets' if also else ''),
+                 progress=progress)
     info = {**fitted, 'init': init, 'train_config': dataclasses.asdict(tc)}
     return model, info
 
@@ -122,7 +143,7 @@ def tensors_of(model: DecNet) -> dict[str, np.ndarray]:
     return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
 
 
-def save(model: DecNet, info: dict, ps: PathSet, out) -> pathlib.Path:
+def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathlib.Path:
     from .. import decoupling
     from .report import decoupling_report
 
@@ -133,6 +154,10 @@ def save(model: DecNet, info: dict, ps: PathSet, out) -> pathlib.Path:
             'paths_sha256': ps.digest(), 'fs': ps.fs, **info,
             'decoupling_db': decoupling_report(net, ps),
             'decoupled_plant': {**summ, **decoupling.curves(plant)}}
+    if also:  # robust training: every set's hash (each loads without an override)
+        meta['trained_on'] = [{'name': o.name, 'sha256': o.digest(),
+                               'decoupling_db': decoupling_report(net, o)}
+                              for o in (ps, *also)]
     out = checkpoint.save(out, tensors_of(model), meta)
     decoupling.plot(plant, out / 'decoupling.png', summ['band_hz'],
                     f'S * DecNet on {ps.name!r} against z^-{model.cfg.tau}')
