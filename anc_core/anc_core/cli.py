@@ -165,11 +165,31 @@ def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
            'convergence_time_s': metrics.convergence_time(t, emse),
            'emse_db': {'step_s': 0.01, 'values': [round(float(v), 2) for v in
                                                   metrics.db(emse)]},
-           'diverged': bool(not np.all(np.isfinite(res.e))),
            'realtime_factor': round(res.realtime_factor, 1),
            'macs_per_sample': res.macs_per_sample}
+    out.update(divergence(res))
+    if res.seconds >= 180:  # long runs: does the steady state hold? (EMSE, 1-s windows)
+        tw, ew = metrics.emse_linear(res.e, res.eta, res.fs, 1.0)
+        out['emse_windows_db'] = {
+            '60-120 s': round(float(metrics.db(np.mean(ew[(tw >= 60) & (tw < 120)]))), 2),
+            'last 60 s': round(float(metrics.db(np.mean(ew[tw >= res.seconds - 60]))), 2)}
     out.update(extra or {})
     return json_safe(out)
+
+
+def divergence(res: engine.RunResult) -> dict:
+    """The divergence rule: a run diverged when any output is not finite, or when the
+    error power over its last 10 % is above the disturbance power there (louder than no
+    control) on any mic."""
+    finite = all(np.all(np.isfinite(getattr(res, k))) for k in ('e', 'u'))
+    if not finite:
+        return {'diverged': True, 'diverged_why': 'non-finite drive or error samples'}
+    nr = metrics.nr_db(res.d, res.e)
+    worse = [k + 1 for k, v in enumerate(nr) if v < 0]
+    if worse:
+        return {'diverged': True, 'diverged_why': f'louder than no control at mic(s) '
+                                                   f'{worse} over the last 10 %'}
+    return {'diverged': False}
 
 
 def cmd_run(a) -> int:
@@ -177,23 +197,35 @@ def cmd_run(a) -> int:
     n = int(round(a.seconds * ps.fs))
     sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
     cfg = _config(a)
-    res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
     out = pathlib.Path(a.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f'--out {out}: exists and is not a directory')
     out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / 'signals.npz', **{k: getattr(res, k).astype(np.float32)
-                                      for k in ('x', 'd', 'e', 'u', 'eta')},
-             fs=np.int64(ps.fs))
+    with np.errstate(all='ignore'):
+        res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
     summary = summarize(res, {'paths': {'name': ps.name, 'sha256': ps.digest()},
                               'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
-                              'L': cfg.L,
-                              'leakage': cfg.leakage})
+                              'L': cfg.L, 'leakage': res.leakage})
+    with np.errstate(over='ignore'):
+        arrays = {k: getattr(res, k).astype(np.float32) for k in ('x', 'd', 'e', 'u', 'eta')}
+    if all(np.all(np.isfinite(v)) for v in arrays.values()):
+        np.savez(out / 'signals.npz', **arrays, fs=np.int64(ps.fs))
+    else:  # never a NaN/Inf in a file: the summary says why there are no signals
+        (out / 'signals.npz').unlink(missing_ok=True)
+        summary['signals'] = 'not written: samples beyond float32 range or not finite'
+        if not summary['diverged']:
+            summary.update(diverged=True, diverged_why='samples beyond float32 range')
     write_json(out / 'summary.json', summary)
-    if summary['diverged']:
-        print(f'anc: warning: {a.algorithm} diverged (mu {res.mu:g} too large?)',
-              file=sys.stderr)
+    win = summary.get('emse_windows_db')
     print(f'{a.algorithm}: NR per mic {summary["nr_db"]} dB (last 10 %), steady EMSE '
-          f'{summary["steady_state_emse_db"]} dB, {summary["realtime_factor"]}x real time '
-          f'-> {out}')
+          f'{summary["steady_state_emse_db"]} dB'
+          + (f', EMSE 60-120 s {win["60-120 s"]} dB, last 60 s {win["last 60 s"]} dB'
+             if win else '')
+          + f', {summary["realtime_factor"]}x real time -> {out}')
+    if summary['diverged']:
+        print(f'anc: {a.algorithm} diverged: {summary["diverged_why"]} (mu {res.mu:g} too '
+              f'large?); exit 3', file=sys.stderr)
+        return 3
     return 0
 
 

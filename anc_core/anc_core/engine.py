@@ -38,6 +38,7 @@ class RunResult:
     frame_size: int
     wall_s: float
     macs_per_sample: int
+    leakage: float = 0.0
 
     @property
     def seconds(self) -> float:
@@ -175,4 +176,4 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
     wall = time.perf_counter() - t0
     return RunResult(x=x, d=d, e=e, u=u, eta=eta, fs=paths.fs, algorithm=algorithm,
                      mu=ctrl.mu, normalized=ctrl.normalized, frame_size=frame_size, wall_s=wall,
-                     macs_per_sample=ctrl.macs_per_sample())
+                     macs_per_sample=ctrl.macs_per_sample(), leakage=ctrl.leakage)

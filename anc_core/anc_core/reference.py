@@ -1,7 +1,8 @@
 """Straightforward per-sample numpy implementations, for tests and benchmarks only.
 
-These are the textbook loops the compiled kernels are checked against (max abs
-difference below 1e-9) and timed beside in ``make bench``.
+These are the textbook loops the compiled kernels are checked against (CFxLMS: max abs
+difference below 1e-9; the float32 DecNet: to float32 rounding) and timed beside in
+``make bench``.
 """
 
 from __future__ import annotations
@@ -46,3 +47,34 @@ def cfxlms_numpy(P: np.ndarray, S: np.ndarray, S_hat: np.ndarray, x: np.ndarray,
         xfh[:, :, 0] = S_hat @ xh[:Ls]
         W -= mu * np.einsum('k,kl,kli->li', e[:, i], mask, xfh)
     return e, u
+
+
+def decnet_numpy(A: np.ndarray, c: np.ndarray, B: np.ndarray, b_out: np.ndarray,
+                 scale: float, y_w: np.ndarray) -> np.ndarray:
+    """DecNet sample by sample in plain numpy: returns u (K, n) for y_w (K, n), from zero
+    history.
+
+    The matrices are a :class:`anc_core.decnet.infer.DecNetInference`'s (``net.A, net.c,
+    net.B, net.b_out, net.scale``), the sigmoid written as 0.5 tanh(z / 2) + 0.5 with the
+    halvings folded into them. For every sample n and input channel j: the last D samples
+    of y_j / scale (oldest first) times A[j] (D, K*H) plus c[j], tanh, times B[j]
+    (K*H, K); summed over j, plus b_out, times scale. No batching over time: one
+    (D,) x (D, K*H) and one (K*H,) x (K*H, K) float32 product per channel and sample (the
+    room DecNet, K=2 D=32 H=512: 65 536 MAC and 2048 tanh per sample).
+    """
+    K, D, _ = A.shape
+    y_w = np.asarray(y_w, dtype=np.float64)
+    n = y_w.shape[1]
+    hist = np.zeros((K, D - 1 + n), dtype=np.float32)
+    hist[:, D - 1:] = (y_w * (1.0 / scale)).astype(np.float32)
+    u = np.empty((K, n))
+    for i in range(n):
+        acc = b_out.copy()
+        for j in range(K):
+            z = hist[j, i:i + D] @ A[j]
+            z += c[j]
+            np.tanh(z, out=z)
+            acc += z @ B[j]
+        u[:, i] = acc
+    u *= scale
+    return u

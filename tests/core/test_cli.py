@@ -96,3 +96,24 @@ def test_fig5_quick(tmp_path):
         assert m['above_wiener_db'] > -1.0
     assert 'decnet_lms' in s['decoupling_db']
     assert (tmp_path / 'fig5.png').exists()
+
+
+def test_a_diverged_run_says_so_and_writes_no_nan(tmp_path, capsys):
+    """A step far too large: exit 3, diverged with the reason, and no NaN/Inf in any file
+    (signals.npz is not written); a step that ends louder than no control is diverged too."""
+    out = tmp_path / 'big'
+    rc = cli.main(['run', '--algorithm', 'c_fxlms', '--paths', 'freefield', '--seconds', '2',
+                   '--mu', '1e9', '--L', '32', '--out', str(out)])
+    assert rc == 3 and 'diverged' in capsys.readouterr().err
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['diverged'] and 'non-finite' in s['diverged_why']
+    assert not (out / 'signals.npz').exists()
+    out2 = tmp_path / 'louder'
+    rc = cli.main(['run', '--algorithm', 'c_fxlms', '--paths', 'room', '--seconds', '2',
+                   '--mu', '0.05', '--L', '32', '--out', str(out2)])
+    s = json.loads((out2 / 'summary.json').read_text())
+    assert s['diverged'] == (min(s['nr_db']) < 0 or not np.all(np.isfinite(s['nr_db'])))
+    assert rc == (3 if s['diverged'] else 0)
+    if (out2 / 'signals.npz').exists():
+        with np.load(out2 / 'signals.npz') as z:
+            assert all(np.all(np.isfinite(z[k])) for k in ('x', 'd', 'e', 'u', 'eta'))
