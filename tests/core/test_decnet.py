@@ -252,3 +252,34 @@ def test_joint_least_squares_inverse_of_one_set_is_its_own(freefield):
     G1 = inverse.ls_inverse(freefield.secondary, 16, 4)
     G2 = inverse.ls_inverse([freefield.secondary, freefield.secondary], 16, 4)
     np.testing.assert_allclose(G1, G2, atol=1e-10)
+
+
+@pytest.mark.parametrize('edit, message', [
+    (lambda m: m['config'].update(scale=float('nan')), 'scale must be a finite'),
+    (lambda m: m['config'].update(fs=48000), 'fs 48000'),
+    (lambda m: m['config'].update(tau=-3), 'tau must be an integer in'),
+    (lambda m: m['config'].update(tau=40), 'below the primary'),
+    (lambda m: m.update(tensors_sha256='0' * 64), 'do not match the SHA-256'),
+])
+def test_checkpoint_is_verified(ff_model, freefield, tmp_path, edit, message):
+    import shutil
+    _, _, d = ff_model
+    bad = tmp_path / 'bad'
+    shutil.copytree(d, bad)
+    meta = json.loads((bad / 'decnet.json').read_text())
+    edit(meta)
+    (bad / 'decnet.json').write_text(json.dumps(meta))
+    with pytest.raises(checkpoint.CheckpointError, match=message):
+        checkpoint.load(bad, freefield)
+
+
+def test_flipped_weight_bits_are_refused(ff_model, freefield, tmp_path):
+    import shutil
+    _, _, d = ff_model
+    bad = tmp_path / 'flipped'
+    shutil.copytree(d, bad)
+    w = bytearray((bad / 'decnet.safetensors').read_bytes())
+    w[-100] ^= 0x10  # inside the last tensor's data
+    (bad / 'decnet.safetensors').write_bytes(bytes(w))
+    with pytest.raises(checkpoint.CheckpointError, match='SHA-256'):
+        checkpoint.load(bad, freefield)

@@ -1,11 +1,17 @@
 """DecNet checkpoints: ``decnet.safetensors`` (weights) + ``decnet.json`` (config, the path
-set's hash, the training curve). Never a pickle. Loading needs no torch."""
+set's hash, the training curve, and ``tensors_sha256``: a SHA-256 over every tensor's name,
+dtype, shape and bytes). Never a pickle. Loading needs no torch; it verifies the hash (a
+checkpoint written before the hash existed loads with a warning) and the config's ranges
+(fs equal to the set's, tau below its primary delay, a finite scale > 0, sizes in range)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import pathlib
 import shutil
+import sys
 import tempfile
 
 import numpy as np
@@ -22,6 +28,44 @@ TENSORS = ('W1', 'b1', 'W2', 'b2')
 
 class CheckpointError(ValueError):
     """A missing, corrupt or mismatched DecNet checkpoint."""
+
+
+def tensors_digest(tensors: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        a = np.ascontiguousarray(tensors[k])
+        h.update(f'{k}|{a.dtype.str}|{a.shape}|'.encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def check_config(config, ps: PathSet | None, where: str):
+    """The ranges of a DecNet config (and, with ``ps``, its fit to the set)."""
+    if not isinstance(config, dict):
+        raise CheckpointError(f'{where}: config must be a JSON object')
+    bounds = {'K': (1, 64), 'D': (1, 4096), 'H': (1, 65536), 'tau': (0, 4096),
+              'fs': (1, 384000)}
+    for k, (lo, hi) in bounds.items():
+        v = config.get(k)
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise CheckpointError(f'{where}: config {k} must be an integer in {lo}..{hi}, '
+                                  f'got {v!r}')
+    sc = config.get('scale')
+    if isinstance(sc, bool) or not isinstance(sc, (int, float)) or not math.isfinite(sc) \
+            or sc <= 0:
+        raise CheckpointError(f'{where}: config scale must be a finite number > 0, got '
+                              f'{sc!r}')
+    if ps is not None:
+        if config['fs'] != ps.fs:
+            raise CheckpointError(f'{where}: trained at fs {config["fs"]} Hz, the path set '
+                                  f'{ps.name!r} is at {ps.fs} Hz')
+        if config['K'] != ps.K:
+            raise CheckpointError(f'{where}: DecNet has K = {config["K"]}, the path set '
+                                  f'{ps.name!r} has K = {ps.K}')
+        pd = int(ps.direct_delays()['primary'].min())
+        if config['tau'] >= pd:
+            raise CheckpointError(f'{where}: tau {config["tau"]} must be below the primary '
+                                  f'direct-path delay ({pd} samples) of {ps.name!r}')
 
 
 def cached(d: pathlib.Path, name: str, build, announce: str = '') -> pathlib.Path:
@@ -49,6 +93,7 @@ def save(out: str | pathlib.Path, tensors: dict[str, np.ndarray], meta: dict,
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.ascontiguousarray(tensors[k], dtype=np.float32) for k in tensors}
+    meta = {**meta, 'tensors_sha256': tensors_digest(arrays)}
     tmp_w = out / f'.{name}.safetensors.tmp'
     save_file(arrays, str(tmp_w), metadata={'format': 'anc-' + name})
     tmp_w.replace(out / f'{name}.safetensors')
@@ -71,6 +116,15 @@ def load_raw(model_dir: str | pathlib.Path, name: str = 'decnet'):
         tensors = load_file(str(wf))
     except Exception as exc:  # safetensors raises its own error types
         raise CheckpointError(f'{wf}: not a readable safetensors file ({exc})') from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f'{mf}: must be a JSON object')
+    want = meta.get('tensors_sha256')
+    if want is None:
+        print(f'anc: warning: {mf} has no tensors_sha256 (written before checkpoints were '
+              f'hashed): its weights are not verified', file=sys.stderr)
+    elif tensors_digest(tensors) != want:
+        raise CheckpointError(f'{wf}: the weights do not match the SHA-256 in {mf.name} '
+                              f'(corrupt or edited file); retrain or restore it')
     return tensors, meta
 
 
@@ -99,6 +153,7 @@ def load(model_dir: str | pathlib.Path, ps: PathSet | None = None,
     if missing:
         raise CheckpointError(f'{model_dir}: checkpoint lacks tensors {missing}')
     check_paths(meta, ps, allow_mismatch, str(model_dir))
+    check_config(meta.get('config'), ps, str(model_dir))
     try:
         return DecNetInference(tensors, meta['config'])
     except (KeyError, ValueError) as exc:
