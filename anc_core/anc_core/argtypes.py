@@ -31,3 +31,34 @@ def positive_int(v: str) -> int:
     if i <= 0:
         raise argparse.ArgumentTypeError(f'must be a positive integer, got {v!r}')
     return i
+
+
+def int_in(lo: int, hi: int):
+    """An integer in lo..hi (the range is in the message)."""
+    def parse(v: str) -> int:
+        try:
+            i = int(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'not an integer: {v!r} (range {lo}..{hi})') \
+                from None
+        if not lo <= i <= hi:
+            raise argparse.ArgumentTypeError(f'{v} is out of range {lo}..{hi}')
+        return i
+    parse.__name__ = f'integer in {lo}..{hi}'
+    return parse
+
+
+def float_in(lo: float, hi: float, open_lo: bool = False):
+    """A finite number in [lo, hi] (or (lo, hi] with ``open_lo``)."""
+    def parse(v: str) -> float:
+        f = finite_float(v)
+        if not (lo < f if open_lo else lo <= f) or not f <= hi:
+            raise argparse.ArgumentTypeError(
+                f'{v} is out of range {"(" if open_lo else "["}{lo:g}, {hi:g}]')
+        return f
+    parse.__name__ = f'number in {lo:g}..{hi:g}'
+    return parse
+
+
+MAX_SECONDS = 86400.0  # one day of session
+SEED = int_in(0, 2 ** 32 - 1)

@@ -23,13 +23,14 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import json
+import os
 import pathlib
 import sys
 
 import numpy as np
 
 from . import controllers, engine, importer_cli, metrics, noise, paths, plant
-from .argtypes import finite_float, positive_float, positive_int
+from .argtypes import MAX_SECONDS, SEED, finite_float, float_in, int_in, positive_int
 from .controllers import ControllerConfig, ControllerError
 from .deep_manc import cli as deep_manc_cli
 from .jsonio import json_safe, write_json
@@ -39,16 +40,16 @@ from .plant import FrameError
 def _add_controller_args(p: argparse.ArgumentParser):
     p.add_argument('--mu', type=finite_float, default=None,
                    help='step size (default: the algorithm\'s own)')
-    p.add_argument('--L', type=positive_int, default=160, help='control filter taps')
+    p.add_argument('--L', type=int_in(1, 4096), default=160, help='control filter taps')
     p.add_argument('--normalized', action='store_true', help='normalized step (NFxLMS)')
     p.add_argument('--leakage', type=finite_float, default=None,
                    help='leakage in [0, 1) (default: the algorithm\'s own)')
     p.add_argument('--adapt-band', default='',
                    help="decnet_lms / inverse_fxlms: auto, off or LO-HI in Hz (default: "
                         "auto for decnet_lms, off for inverse_fxlms)")
-    p.add_argument('--frame-size', type=positive_int, default=1,
+    p.add_argument('--frame-size', type=int_in(1, 4096), default=1,
                    help='samples per drive/adapt frame (1 = per-sample; the graph uses 32)')
-    p.add_argument('--tau', type=int, default=None,
+    p.add_argument('--tau', type=int_in(0, 4096), default=None,
                    help='modelling delay of decnet_lms / inverse_fxlms (default: from the '
                         'model or the path set)')
     p.add_argument('--model-dir', default=None,
@@ -78,9 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f'one of {", ".join(controllers.available())}')
     r.add_argument('--paths', default='room', help='built-in name or .npz file')
     r.add_argument('--noise', default='white', help=f'one of {", ".join(noise.KINDS)}')
-    r.add_argument('--seconds', type=positive_float, default=10.0)
-    r.add_argument('--seed', type=int, default=0)
-    r.add_argument('--eta-db', type=finite_float, default=-40.0,
+    r.add_argument('--seconds', type=float_in(0, MAX_SECONDS, open_lo=True), default=10.0)
+    r.add_argument('--seed', type=SEED, default=0)
+    r.add_argument('--eta-db', type=float_in(-200, 0), default=-40.0,
                    help='background noise power relative to each mic\'s disturbance (dB); '
                         '-inf for none')
     _add_controller_args(r)
@@ -89,9 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser('compare', help='NR table of every algorithm on one session')
     c.add_argument('--paths', default='room')
     c.add_argument('--noise', default='white')
-    c.add_argument('--seconds', type=positive_float, default=60.0)
-    c.add_argument('--seed', type=int, default=0)
-    c.add_argument('--eta-db', type=finite_float, default=-40.0)
+    c.add_argument('--seconds', type=float_in(0, MAX_SECONDS, open_lo=True), default=60.0)
+    c.add_argument('--seed', type=SEED, default=0)
+    c.add_argument('--eta-db', type=float_in(-200, 0), default=-40.0)
     c.add_argument('--algorithms', default=None, help='comma-separated (default: all)')
     _add_controller_args(c)
     c.add_argument('--out', default=None)
@@ -103,11 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help='path set(s); several: one robust DecNet over all of them (the '
                          'first is the nominal one)')
     td.add_argument('--out', required=True)
-    td.add_argument('--epochs', type=positive_int, default=30)
-    td.add_argument('--seed', type=int, default=0)
-    td.add_argument('--D', type=positive_int, default=32, help='input taps per sub-network')
-    td.add_argument('--H', type=positive_int, default=512, help='hidden sigmoid units')
-    td.add_argument('--tau', type=int, default=None,
+    td.add_argument('--epochs', type=int_in(1, 10000), default=30)
+    td.add_argument('--seed', type=SEED, default=0)
+    td.add_argument('--D', type=int_in(1, 4096), default=32,
+                    help='input taps per sub-network')
+    td.add_argument('--H', type=int_in(1, 65536), default=512, help='hidden sigmoid units')
+    td.add_argument('--tau', type=int_in(0, 4096), default=None,
                     help='target delay (default: primary direct-path delay - 1)')
     td.add_argument('--init', choices=('linear', 'random'), default='linear')
     deep_manc_cli.add_train(tsub)
@@ -125,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     f5.add_argument('--out', required=True)
     f5.add_argument('--runs', type=positive_int, default=20)
     f5.add_argument('--quick', action='store_true')
-    f5.add_argument('--seconds', type=positive_float, default=None)
+    f5.add_argument('--seconds', type=float_in(0, MAX_SECONDS, open_lo=True), default=None)
     f5.add_argument('--paths', default='room', help='built-in name or .npz file')
     rb = esub.add_parser('robust', help='robust DecNet over jittered secondary paths: '
                                         'held-out sets and a secondary-path change')
@@ -381,9 +383,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f'max |theory - simulation| {s["max_theory_sim_gap_db"]:.2f} dB -> {a.out}')
         return 0
     except (paths.PathSetError, ControllerError, noise.NoiseError, FrameError,
-            ValueError) as exc:
+            ValueError, OSError) as exc:
+        if os.environ.get('ANC_DEBUG') == '1':
+            raise
         print(f'anc: error: {exc}', file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print('anc: interrupted', file=sys.stderr)
+        return 130
+    except Exception as exc:  # a bug, not bad input: one line, the traceback on demand
+        if os.environ.get('ANC_DEBUG') == '1':
+            raise
+        print(f'anc: internal error: {type(exc).__name__}: {exc} (run with ANC_DEBUG=1 for '
+              f'the traceback)', file=sys.stderr)
+        return 1
 
 
 if __name__ == '__main__':

@@ -69,26 +69,51 @@ def _tonal(n: int, fs: int, rng: np.random.Generator) -> np.ndarray:
                for f in (100.0, 200.0, 300.0) if f < fs / 2)
 
 
+MAX_WAV_RATE = 384_000
+MAX_WAV_CHANNELS = 64
+MIN_WAV_SAMPLES = 32  # after resampling: one frame of the graph
+
+
 def _wav(path: str, n: int, fs: int) -> np.ndarray:
-    from scipy import signal
-    from scipy.io import wavfile
+    """The WAV (or FLAC) file as a reference: mixed to mono, resampled to fs, looped to n
+    samples (with a warning that says how often). The header is checked before any
+    allocation: a rate of 1 Hz .. 384 kHz, 1 .. 64 channels, and samples at all."""
+    import soundfile
 
     p = pathlib.Path(path)
     if not p.is_file():
         raise NoiseError(f'WAV file not found: {path}')
     try:
-        rate, data = wavfile.read(p)
-    except (ValueError, OSError) as exc:
+        info = soundfile.info(str(p))
+    except (RuntimeError, OSError, ValueError) as exc:  # soundfile's LibsndfileError
         raise NoiseError(f'{path}: not a readable WAV file ({exc})') from None
-    data = np.asarray(data, dtype=np.float64)
-    if data.ndim == 2:
-        data = data.mean(axis=1)
-    if data.size == 0:
+    rate, frames, ch = int(info.samplerate), int(info.frames), int(info.channels)
+    if not 1 <= rate <= MAX_WAV_RATE:
+        raise NoiseError(f'{path}: sample rate {rate} Hz is outside 1 .. {MAX_WAV_RATE} Hz')
+    if not 1 <= ch <= MAX_WAV_CHANNELS:
+        raise NoiseError(f'{path}: {ch} channels (1 .. {MAX_WAV_CHANNELS} are read)')
+    if frames <= 0:
         raise NoiseError(f'{path}: WAV file has no samples')
-    if rate != fs:
-        g = np.gcd(int(rate), int(fs))
-        data = signal.resample_poly(data, fs // g, rate // g)
+    if frames > 1 << 31:
+        raise NoiseError(f'{path}: {frames} samples is more than this reader takes (2^31)')
+    try:
+        data, _ = soundfile.read(str(p), dtype='float64', always_2d=True)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise NoiseError(f'{path}: not a readable WAV file ({exc})') from None
+    data = data.mean(axis=1)
     if not np.all(np.isfinite(data)):
         raise NoiseError(f'{path}: WAV file contains NaN or Inf')
+    if rate != fs:
+        from scipy import signal
+
+        g = np.gcd(rate, int(fs))
+        data = signal.resample_poly(data, fs // g, rate // g)
+    if data.size < MIN_WAV_SAMPLES:
+        raise NoiseError(f'{path}: {data.size} samples at {fs} Hz; at least '
+                         f'{MIN_WAV_SAMPLES} (one frame) are needed')
     reps = int(np.ceil(n / data.size))
+    if reps > 1:
+        import warnings
+        warnings.warn(f'{path}: {data.size / fs:.3g} s of signal looped {reps} times to fill '
+                      f'{n / fs:.3g} s', stacklevel=2)
     return np.tile(data, reps)[:n]

@@ -62,3 +62,33 @@ def test_noise_errors(tmp_path):
     bad.write_bytes(b'RIFF0000WAVEjunk')
     with pytest.raises(noise.NoiseError, match='not a readable WAV'):
         noise.make(f'wav:{bad}', 10, 2000, np.random.default_rng(0))
+
+
+def _wav_bytes(rate: int, samples: np.ndarray) -> bytes:
+    import io
+    buf = io.BytesIO()
+    wavfile.write(buf, 8000, samples.astype(np.int16))
+    b = bytearray(buf.getvalue())
+    b[24:28] = int(rate).to_bytes(4, 'little')  # the header's rate, whatever it claims
+    b[28:32] = int(rate * 2).to_bytes(4, 'little')
+    return bytes(b)
+
+
+@pytest.mark.parametrize('rate, n, message', [
+    (8000, 0, 'no samples'),  # the 44-byte header alone
+    (400_000_000, 1000, 'outside 1 .. 384000'),  # checked before any allocation
+    (8000, 14, 'at least 32'),
+])
+def test_bad_wav_headers_and_lengths(tmp_path, rate, n, message):
+    f = tmp_path / 'x.wav'
+    f.write_bytes(_wav_bytes(rate, np.ones(n) * 1000))
+    with pytest.raises(noise.NoiseError, match=message):
+        noise.make(f'wav:{f}', 4000, 2000, np.random.default_rng(0))
+
+
+def test_short_wav_is_looped_with_a_warning(tmp_path):
+    f = tmp_path / 'short.wav'
+    f.write_bytes(_wav_bytes(2000, 1000 * np.sin(np.arange(400) / 3.0)))
+    with pytest.warns(UserWarning, match='looped 10 times'):
+        x = noise.make(f'wav:{f}', 4000, 2000, np.random.default_rng(0))
+    np.testing.assert_allclose(x[0, :400], x[0, 400:800])
