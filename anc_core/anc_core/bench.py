@@ -6,7 +6,8 @@ ratio to a straightforward per-sample numpy CFxLMS loop timed in the same run, a
 that the results are identical to it (max abs difference below 1e-9). Then DecNet-LMS and
 inverse FxLMS at frame sizes 1 and 32, DecNet training time, and DecNet-LMS's arithmetic
 rate (MACs/sample x 2 x fs x realtime factor) against a large float32 matmul timed in the
-same run.
+same run. Last, DecNet-LMS at frame 1 beside a plain numpy per-sample loop of its network
+alone (``reference.decnet_numpy``), alternated, over 4 s of white noise on the room.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .jsonio import write_json  # noqa: E402
 
 TARGET_RATIO = 50.0
 TARGET_RTF = 800.0
+TARGET_FRAME1_VS_NUMPY = 2.0  # decnet_lms at frame 1 vs the numpy per-sample DecNet loop
 
 
 def _median_rtf(fn, seconds: float, repeats: int) -> float:
@@ -49,6 +51,8 @@ def main(argv=None) -> int:
     ap.add_argument('--out', default='results/bench.json')
     ap.add_argument('--no-graph', action='store_true', help='skip the ROS graph part')
     ap.add_argument('--realtime-seconds', type=float, default=60.0)
+    ap.add_argument('--frame1-seconds', type=float, default=4.0,
+                    help='signal length of the DecNet frame-1 vs numpy comparison')
     ap.add_argument('--bag-only', action='store_true', help='only the recorder benchmark')
     a = ap.parse_args(argv)
     extra = _plugins()
@@ -108,6 +112,7 @@ def main(argv=None) -> int:
           f'{"met" if ok_same else "NOT met"})')
     report = {'rows': rows, 'c_fxlms_vs_numpy': ratio, 'max_abs_diff': maxdiff}
     ok_dec = bench_decoupled(ps, sig, a, report)
+    ok_dec &= bench_decnet_frame1(ps, a.frame1_seconds, report)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
         if 'graph' in extra:
@@ -210,6 +215,59 @@ def bench_decoupled(ps, sig, a, report) -> bool:
                    'decnet_macs_per_sample': macs, 'decnet_gflops': rate,
                    'matmul_peak_gflops': peak, 'frame32_gemm_ceiling_gflops': ceiling})
     return ok1 and ok32
+
+
+def bench_decnet_frame1(ps, seconds: float, report, repeats: int = 3) -> bool:
+    """decnet_lms at frame size 1 (``engine.run``, the fused compiled loop) beside a plain
+    numpy loop that evaluates the same network sample by sample (``reference.
+    decnet_numpy``: per sample and input channel one (D,) x (D, K*H) and one
+    (K*H,) x (K*H, K) float32 product and the tanh), over the same white-noise length,
+    alternated, median of ``repeats``. decnet_lms is timed over ``engine.run`` with its
+    controller built beforehand (the build, which measures the decoupled plant for the
+    adaptation band, is reported apart, and end to end). Target: >= 2x the numpy loop."""
+    cfg = ControllerConfig(L=160, mu=1.25e-4)
+    n = int(seconds * ps.fs)
+    sig = plant.make_signals(ps, 'white', n, seed=0)
+    small = plant.Signals(sig.x[:, :512], sig.d[:, :512], sig.eta[:, :512])
+    engine.run(ps, 'decnet_lms', small, cfg, frame_size=1)  # warm-up (trains on first use)
+    net = engine.make_controller('decnet_lms', ps, cfg).decoupler
+    y_w = net.scale * np.random.default_rng(1).standard_normal((net.K, n))
+    walls = {'numpy': [], 'decnet_lms': [], 'build': []}
+    ref = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ref = reference.decnet_numpy(net.A, net.c, net.B, net.b_out, net.scale, y_w)
+        walls['numpy'].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ctrl = engine.make_controller('decnet_lms', ps, cfg, sig.x)
+        walls['build'].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        engine.run(ps, 'decnet_lms', sig, cfg, frame_size=1, controller=ctrl)
+        walls['decnet_lms'].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in walls.items()}
+    net.reset()  # the per-sample kernel (frames below BATCH_MIN) against the numpy loop
+    m = min(n, 2000)
+    out = np.hstack([net(y_w[:, i:i + 4]) for i in range(0, m, 4)])
+    diff = float(np.max(np.abs(out - ref[:, :m])) / np.max(np.abs(ref[:, :m])))
+    rtf_np, rtf = seconds / med['numpy'], seconds / med['decnet_lms']
+    rtf_e2e = seconds / (med['decnet_lms'] + med['build'])
+    ratio = rtf / rtf_np
+    ok = ratio >= TARGET_FRAME1_VS_NUMPY
+    print(f'DecNet frame 1, {seconds:g} s white noise on {ps.name}, alternated, median of '
+          f'{repeats}:')
+    print(f'  numpy per-sample DecNet loop (network only) {rtf_np:8.1f}x real time')
+    print(f'  decnet_lms frame 1 (engine.run, fused)      {rtf:8.1f}x real time = '
+          f'{ratio:.2f}x the numpy loop (target {TARGET_FRAME1_VS_NUMPY:g}x: '
+          f'{"met" if ok else "NOT met"})')
+    print(f'  building the controller {med["build"]:.2f} s; end to end with it '
+          f'{rtf_e2e:.1f}x real time')
+    print(f'  per-sample kernel vs numpy loop: max |du| / max |u| = {diff:.1e}')
+    report['decnet_frame1'] = {
+        'seconds': seconds, 'repeats': repeats, 'numpy_loop_rtf': rtf_np,
+        'decnet_lms_frame1_rtf': rtf, 'ratio_vs_numpy': ratio,
+        'target_ratio': TARGET_FRAME1_VS_NUMPY, 'met': ok, 'build_s': med['build'],
+        'end_to_end_rtf': rtf_e2e, 'walls_s': walls, 'max_rel_diff_vs_numpy': diff}
+    return ok
 
 
 if __name__ == '__main__':

@@ -11,6 +11,8 @@
     anc experiment fig5 --out DIR [--runs N] [--quick] [--paths SET]
     anc experiment fig6 --out DIR [--quick] [--paths SET] [--switch-to SET]
     anc experiment robust --out DIR [--quick] [--paths SET]
+    anc sweep SPEC.yaml --out DIR [--workers N | --scheduler tcp://HOST:PORT] [--resume]
+    anc sweep report DIR
     anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph
     anc bag info BAG | anc bag repair BAG
     anc replay BAG [--rate R] [--topics T ...] [--loop]
@@ -135,6 +137,17 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument('--paths', default='room', help='built-in name (jittered by seed)')
     rb.add_argument('--quick', action='store_true')
     deep_manc_cli.add_experiment(esub)
+    sw = sub.add_parser('sweep', help='a study: the product of axes in SPEC.yaml, on local '
+                                      'workers or a Dask cluster; `anc sweep report DIR`')
+    sw.add_argument('spec', help="SPEC.yaml, or 'report'")
+    sw.add_argument('dir', nargs='?', help='with report: the sweep directory')
+    sw.add_argument('--out', help='the sweep directory (results.parquet, sweep.json)')
+    g = sw.add_mutually_exclusive_group()
+    g.add_argument('--workers', type=int_in(1, 1024), default=None,
+                   help='local worker processes (default: the number of cores)')
+    g.add_argument('--scheduler', default=None, help='tcp://HOST:PORT of a Dask scheduler')
+    sw.add_argument('--resume', action='store_true',
+                    help='continue a sweep in --out (the default when it exists)')
     # Commands of other packages (the ROS side: launch, param, bag, replay, rerun, analyze)
     # register themselves through the 'anc.commands' entry point, so that this package
     # imports none of them.
@@ -302,6 +315,26 @@ def cmd_train_decnet(a) -> int:
     return 0
 
 
+def cmd_sweep(a) -> int:
+    from . import sweep
+
+    if a.spec == 'report':
+        if not a.dir:
+            raise ValueError('anc sweep report DIR: say which sweep directory')
+        print(sweep.report(a.dir))
+        print(f'-> {pathlib.Path(a.dir) / "report.txt"}, nr_vs_mu.png, '
+              f'convergence_vs_emse.png')
+        return 0
+    if a.dir or not a.out:
+        raise ValueError('anc sweep SPEC.yaml --out DIR [--workers N | --scheduler ADDR]')
+    spec = sweep.Spec.load(a.spec)
+    print(f'anc sweep: {sweep.describe(spec)}', flush=True)
+    c = sweep.run(spec, a.out, workers=a.workers, scheduler=a.scheduler)
+    print(f'anc sweep: {c["ran"]} cells run ({c["failed"]} failed), {c["skipped"]} already '
+          f'done -> {pathlib.Path(a.out) / "results.parquet"}')
+    return 0 if not c['failed'] else 4
+
+
 def _decnet_words(ps) -> str | None:
     """What the cached default DecNet's report says of the LMS of Eq. (18), if cached."""
     from .decnet import config
@@ -361,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
                       f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '
                       f'Wiener), within 3 dB after {m["time_to_3db_s"]} s')
             print(f'-> {a.out}')
+        elif a.cmd == 'sweep':
+            return cmd_sweep(a)
         elif a.cmd == 'experiment' and a.exp == 'robust':
             from .experiments import robust
             s = robust.run(a.out, base=a.paths, quick=a.quick)

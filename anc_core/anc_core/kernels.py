@@ -20,6 +20,12 @@ The ``*_at`` variants index the 3-D/2-D arrays directly instead of taking row vi
 frame size 1 the views' reference counting cost more than the arithmetic (measured: the
 plant 70 -> 56 ns per sample; c_fxlms 375 -> 328 ns per sample).
 
+The DecNet kernel (``_decnet_frame``, shared by ``decnet_forward`` and the fused
+``decnet_closed_loop``, so the two agree bit for bit) is float32: the hidden layer's inner
+loop runs over the K*H hidden units contiguous in memory (eight window rows per pass),
+tanh is a vectorizable rational approximation (``tanh32``), and only FMA contraction is
+allowed, no reassociation (measured on the room DecNet: 26 -> 4 us per sample).
+
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
 """
@@ -342,7 +348,7 @@ def buffer_size(keep: int, frame: int) -> int:
 
 
 # tanh(x) for float32 as the rational function x p(x^2) / q(x^2) on x clamped to +-CLAMP
-# (Eigen's float tanh: the same coefficients; max abs error 3.3e-7 against the exact tanh
+# (the coefficients of Eigen's generic_fast_tanh_float; max abs error 3.3e-7 against tanh
 # over +-10, measured): branch-free float32 arithmetic that LLVM vectorizes, where
 # np.tanh in a numba loop is a scalar libm call (measured: 13.5 -> 0.8 us per 2048).
 _T_CLAMP = np.float32(7.90531110763549805)
@@ -437,9 +443,7 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
         for i in range(K):
             u[i, off + n] = 0.0
         for j in range(K):
-            cj = c[j]
-            for q in range(KH):
-                z[q] = cj[q]
+            src = c[j]  # the first pass starts from the bias, the next ones from z
             m = 0
             while m + 8 <= D:
                 e = end - m
@@ -460,7 +464,7 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
                 a6 = Ar[j, m + 6]
                 a7 = Ar[j, m + 7]
                 for q in range(KH):
-                    s = z[q] + a0[q] * v0
+                    s = src[q] + a0[q] * v0
                     s = s + a1[q] * v1
                     s = s + a2[q] * v2
                     s = s + a3[q] * v3
@@ -468,12 +472,14 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
                     s = s + a5[q] * v5
                     s = s + a6[q] * v6
                     z[q] = s + a7[q] * v7
+                src = z
                 m += 8
             while m < D:
                 v = buf[j, end - m]
                 a = Ar[j, m]
                 for q in range(KH):
-                    z[q] = z[q] + a[q] * v
+                    z[q] = src[q] + a[q] * v
+                src = z
                 m += 1
             for q in range(KH):
                 z[q] = tanh32(z[q])
