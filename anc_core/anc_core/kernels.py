@@ -443,7 +443,9 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
         for i in range(K):
             u[i, off + n] = 0.0
         for j in range(K):
-            src = c[j]  # the first pass starts from the bias, the next ones from z
+            cj = c[j]
+            for q in range(KH):
+                z[q] = cj[q]
             m = 0
             while m + 8 <= D:
                 e = end - m
@@ -464,7 +466,7 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
                 a6 = Ar[j, m + 6]
                 a7 = Ar[j, m + 7]
                 for q in range(KH):
-                    s = src[q] + a0[q] * v0
+                    s = z[q] + a0[q] * v0
                     s = s + a1[q] * v1
                     s = s + a2[q] * v2
                     s = s + a3[q] * v3
@@ -472,14 +474,12 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
                     s = s + a5[q] * v5
                     s = s + a6[q] * v6
                     z[q] = s + a7[q] * v7
-                src = z
                 m += 8
             while m < D:
                 v = buf[j, end - m]
                 a = Ar[j, m]
                 for q in range(KH):
-                    z[q] = src[q] + a[q] * v
-                src = z
+                    z[q] = z[q] + a[q] * v
                 m += 1
             for q in range(KH):
                 z[q] = tanh32(z[q])
