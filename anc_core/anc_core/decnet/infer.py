@@ -14,7 +14,8 @@ import numpy as np
 
 from .. import kernels
 
-# Frames shorter than this run the compiled per-sample kernel; longer ones are one batched
+# Frames shorter than this run the compiled per-sample kernel (``kernels.decnet_forward``;
+# its tanh is a float32 rational approximation, 3e-7 absolute); longer ones are one batched
 # evaluation (BLAS). The two differ only by float32 rounding; a given frame size always
 # takes the same path, so the engine and the graph compute the same numbers.
 BATCH_MIN = 8
