@@ -101,7 +101,7 @@ def summary(rep: dict, band: tuple[float, float] | None = None) -> dict:
     if band is not None and len(neg):
         words += (f'; decnet_lms adapts in {band[0]:.0f}-{band[1]:.0f} Hz (adapt_band '
                   f'auto), where the margin is at least {float(margin[inb].min()):.2f}')
-    return {'band_hz': None if band is None else [round(band[0], 2), round(band[1], 2)],
+    return {'band_hz': None if band is None else [float(band[0]), float(band[1])],
             'margin_min': round(float(margin.min()), 3),
             'margin_min_in_band': round(float(margin[inb].min()), 3),
             'direct_db_range_in_band': [round(float(rep['direct_db'][:, inb].min()), 2),

@@ -79,6 +79,11 @@ class SessionConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
                 raise SessionError(f'session {name} must be a number, got {v!r}')
+        if not isinstance(self.reference_rms, (list, tuple)) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool)
+                for v in self.reference_rms):
+            raise SessionError(f'session reference_rms must be a list of numbers, got '
+                               f'{self.reference_rms!r}')
         rms = tuple(float(v) for v in self.reference_rms)
         if rms and (len(rms) != self.R or not all(math.isfinite(v) and v > 0 for v in rms)):
             raise SessionError(f'session reference_rms must be {self.R} finite level(s) > 0, '

@@ -167,6 +167,10 @@ def test_decoupled_plant_report_on_free_field_is_flat(ff_model, freefield):
     assert (d / 'decoupling.png').stat().st_size > 10_000
     c = controllers.make('decnet_lms', ControllerConfig(model_dir=str(d)), freefield)
     assert c.band == (0.0, freefield.fs / 2)  # nothing to cut: no filter
+    # the band read from decnet.json is the one measured afresh
+    from anc_core import decoupling
+    rep = decoupling.decoupled_plant(checkpoint.load(d, freefield), freefield)
+    assert decoupling.adaptation_band(rep['f'], rep['margin'], freefield.fs) == c.band
 
 
 def test_adaptation_band_edges():

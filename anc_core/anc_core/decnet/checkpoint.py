@@ -155,6 +155,8 @@ def load(model_dir: str | pathlib.Path, ps: PathSet | None = None,
     check_paths(meta, ps, allow_mismatch, str(model_dir))
     check_config(meta.get('config'), ps, str(model_dir))
     try:
-        return DecNetInference(tensors, meta['config'])
+        net = DecNetInference(tensors, meta['config'])
+        net.meta = meta
+        return net
     except (KeyError, ValueError) as exc:
         raise CheckpointError(f'{model_dir}: inconsistent checkpoint ({exc})') from None

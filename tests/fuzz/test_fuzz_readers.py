@@ -1,0 +1,227 @@
+"""Fuzzing of every reader and decoder but the bags (tests/fuzz/test_fuzz_bag.py): the frame
+codec, SessionConfig JSON, path-set .npz, checkpoints, WAV, CLI arguments.
+
+The property for each: a clear error of the reader's own type, or a correct result; never
+another exception, a hang (each example under a deadline), or NaN in an output.
+``ANC_FUZZ_EXAMPLES`` sets the examples per test (``make fuzz``: 2000 each); the default
+keeps ``make test`` short.
+"""
+
+import io
+import json
+import os
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from anc_core import noise, paths
+from anc_core.session import SessionConfig, SessionError
+
+N_EXAMPLES = int(os.environ.get('ANC_FUZZ_EXAMPLES', '40'))
+FUZZ = settings(max_examples=N_EXAMPLES, deadline=2000, derandomize=False,
+                suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                       HealthCheck.too_slow])
+
+
+def flips(data: bytes):
+    """A strategy of byte strings derived from ``data``: flips, truncations, insertions."""
+    n = len(data)
+
+    @st.composite
+    def edit(draw):
+        b = bytearray(data)
+        kind = draw(st.sampled_from(['flip', 'truncate', 'insert', 'overwrite']))
+        if kind == 'flip':
+            for _ in range(draw(st.integers(1, 50))):
+                i = draw(st.integers(0, n - 1))
+                b[i] ^= 1 << draw(st.integers(0, 7))
+        elif kind == 'truncate':
+            b = b[:draw(st.integers(0, n - 1))]
+        elif kind == 'insert':
+            i = draw(st.integers(0, n))
+            b[i:i] = draw(st.binary(min_size=1, max_size=64))
+        else:
+            i = draw(st.integers(0, n - 1))
+            junk = draw(st.binary(min_size=1, max_size=64))
+            b[i:i + len(junk)] = junk
+        return bytes(b)
+    return edit()
+
+
+# -- frame codec ---------------------------------------------------------------------------
+@FUZZ
+@given(enc=st.sampled_from(['32FC1', '64FC1', 'mono8', '', '32FC2']),
+       h=st.integers(-1, 5), w=st.integers(-1, 70), step=st.integers(-4, 400),
+       big=st.integers(0, 2), data=st.binary(max_size=600),
+       special=st.sampled_from([None, np.nan, np.inf, 1e30]))
+def test_codec_decodes_or_refuses(enc, h, w, step, big, data, special):
+    from sensor_msgs.msg import Image
+
+    from anc_bringup import codec
+    if special is not None and len(data) >= 8:
+        data = np.full(len(data) // 4, special, dtype=np.float32).tobytes()
+    try:
+        msg = Image(encoding=enc, height=max(h, 0), width=max(w, 0), step=max(step, 0),
+                    is_bigendian=big % 2, data=data)
+    except (AssertionError, ValueError, TypeError):
+        return  # the message type itself refuses the field
+    try:
+        a = codec.from_msg(msg, 2, 32, 'drive')
+    except codec.CodecError as exc:
+        assert str(exc)
+        return
+    assert a.shape == (2, 32) and np.all(np.isfinite(a))
+
+
+# -- SessionConfig -------------------------------------------------------------------------
+def _good_session() -> dict:
+    return SessionConfig(fs=2000, K=2, R=1, N=32, paths='room', paths_name='room',
+                         paths_sha256='ab' * 32, reference_rms=(1.0,)).to_dict()
+
+
+JSONVAL = st.recursive(st.none() | st.booleans() | st.integers(-10 ** 6, 10 ** 6)
+                       | st.floats(allow_nan=True) | st.text(max_size=8),
+                       lambda c: st.lists(c, max_size=3)
+                       | st.dictionaries(st.text(max_size=5), c, max_size=3), max_leaves=6)
+
+
+@FUZZ
+@given(edits=st.dictionaries(st.sampled_from(sorted(_good_session())), JSONVAL, max_size=4),
+       drop=st.lists(st.sampled_from(sorted(_good_session())), max_size=2))
+def test_session_config_parses_or_refuses(edits, drop):
+    d = {**_good_session(), **edits}
+    for k in drop:
+        d.pop(k, None)
+    try:
+        cfg = SessionConfig.from_json(json.dumps(d))
+    except SessionError as exc:
+        assert str(exc)
+        return
+    except ValueError as exc:  # json.dumps of NaN is JSON-invalid text only for strict
+        pytest.fail(f'not a SessionError: {exc!r}')
+    assert SessionConfig.from_json(cfg.to_json()) == cfg
+    assert cfg.fs >= 1 and cfg.N >= 1 and np.isfinite(cfg.seconds)
+
+
+@FUZZ
+@given(text=st.text(max_size=80))
+def test_session_config_from_any_text(text):
+    try:
+        SessionConfig.from_json(text)
+    except SessionError:
+        pass
+
+
+# -- path sets -----------------------------------------------------------------------------
+@pytest.fixture(scope='module')
+def npz_bytes(tmp_path_factory):
+    ps = paths.builtin('freefield')
+    f = tmp_path_factory.mktemp('ps') / 'ff.npz'
+    ps.save(f)
+    return f.read_bytes()
+
+
+@FUZZ
+@given(data=st.data())
+def test_path_set_loads_or_refuses(npz_bytes, tmp_path_factory, data):
+    blob = data.draw(flips(npz_bytes))
+    f = tmp_path_factory.mktemp('fz') / 'x.npz'
+    f.write_bytes(blob)
+    try:
+        ps = paths.load(f)
+    except paths.PathSetError as exc:
+        assert str(exc)
+        return
+    assert np.all(np.isfinite(ps.primary)) and np.all(np.isfinite(ps.secondary))
+    assert ps.fs > 0 and ps.K >= 1
+
+
+# -- checkpoints ---------------------------------------------------------------------------
+@pytest.fixture(scope='module')
+def ckpt(tmp_path_factory):
+    from anc_core.decnet import train
+    ps = paths.builtin('freefield')
+    cfg = train.default_config(ps, D=8, H=8)
+    model, info = train.train(ps, cfg, train.TrainConfig(epochs=1, steps_per_epoch=1,
+                                                         batch=2, T=64), progress=False)
+    d = train.save(model, info, ps, tmp_path_factory.mktemp('ck') / 'm')
+    return ps, d
+
+
+@FUZZ
+@given(data=st.data(), which=st.sampled_from(['decnet.safetensors', 'decnet.json']))
+def test_checkpoint_loads_or_refuses(ckpt, tmp_path_factory, data, which):
+    from anc_core.decnet import checkpoint
+    ps, d = ckpt
+    bad = tmp_path_factory.mktemp('fzck') / 'm'
+    shutil.copytree(d, bad)
+    (bad / which).write_bytes(data.draw(flips((d / which).read_bytes())))
+    good = checkpoint.load(d, ps)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            net = checkpoint.load(bad, ps)
+    except checkpoint.CheckpointError as exc:
+        assert str(exc)
+        return
+    # accepted: then it computes what the intact one computes (a JSON edit that kept the
+    # meaning, such as whitespace or the loss curve)
+    y = np.random.default_rng(0).standard_normal((ps.K, 64))
+    np.testing.assert_array_equal(net(y), good(y))
+
+
+# -- WAV -----------------------------------------------------------------------------------
+@pytest.fixture(scope='module')
+def wav_bytes():
+    from scipy.io import wavfile
+    buf = io.BytesIO()
+    wavfile.write(buf, 4000, (8000 * np.sin(np.arange(800) / 5.0)).astype(np.int16))
+    return buf.getvalue()
+
+
+@FUZZ
+@given(data=st.data())
+def test_wav_reference_or_refuses(wav_bytes, tmp_path_factory, data):
+    f = tmp_path_factory.mktemp('wav') / 'x.wav'
+    f.write_bytes(data.draw(flips(wav_bytes)))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            x = noise.make(f'wav:{f}', 2000, 2000, np.random.default_rng(0))
+    except noise.NoiseError as exc:
+        assert str(exc)
+        return
+    assert x.shape == (1, 2000) and np.all(np.isfinite(x))
+    assert abs(float(x.std()) - 1.0) < 1e-6
+
+
+# -- CLI arguments -------------------------------------------------------------------------
+WORDS = ['run', 'compare', 'train', 'decnet', 'sweep', 'paths', 'show', 'experiment',
+         'fig5', '--algorithm', 'c_fxlms', 'nope', '--mu', '--L', '--seconds',
+         '--frame-size', '--tau', '--leakage', '--adapt-band', '--seed', '--eta-db',
+         '--D', '--H', '--out', '--paths', '0', '-1', '1e9', 'nan', 'inf', '1e-300', '4097',
+         '99999999999', 'x', '--normalized', 'auto', '300-100']
+
+
+@FUZZ
+@given(argv=st.lists(st.sampled_from(WORDS), min_size=1, max_size=8))
+def test_cli_arguments_parse_or_refuse(argv):
+    """The argument layer: argparse refuses (exit 2) with a message, or the controller
+    configuration builds or raises its own error; nothing else."""
+    from anc_core import cli
+    from anc_core.controllers import ControllerError
+    p = cli.build_parser()
+    try:
+        a = p.parse_args(argv)
+    except SystemExit as exc:
+        assert exc.code == 2 or exc.code == 0
+        return
+    if hasattr(a, 'mu') and hasattr(a, 'L'):
+        try:
+            cli._config(a)
+        except ControllerError as exc:
+            assert str(exc)
