@@ -34,13 +34,15 @@ TRAIN_SEEDS = (1, 2, 3, 4)
 HELD_OUT = (11, 12, 13)
 
 
-def robust_model(base: paths.PathSet, also: list, tc, progress: bool) -> pathlib.Path:
+def robust_model(base: paths.PathSet, also: list, tc, progress: bool,
+                 tau: int | None = None) -> pathlib.Path:
     """The robust DecNet over ``base`` and ``also``, in the first-use cache (keyed by every
-    set's hash and the training configuration)."""
+    set's hash and the training configuration); ``tau`` defaults to the largest causal one
+    for every set."""
     from ..decnet import checkpoint, train
 
     sets = [base, *also]
-    tau = min(train.default_tau(o) for o in sets)
+    tau = min(train.default_tau(o) for o in sets) if tau is None else tau
     cfg = train.default_config(base, tau=tau)
     blob = json.dumps([[o.digest() for o in sets], dataclasses.asdict(cfg),
                        dataclasses.asdict(tc)], sort_keys=True)
@@ -68,10 +70,13 @@ def run(out, base: str = 'room', quick: bool = False, progress: bool = True) -> 
     train_seeds = TRAIN_SEEDS[:2] if quick else TRAIN_SEEDS
     held = HELD_OUT[:1] if quick else HELD_OUT
     jit = {s: paths.builtin(base, seed=s) for s in (*train_seeds, *held)}
+    # one tau for every DecNet: causal on every set (the jitters move the primary direct
+    # sound by up to 4 samples)
     tau = min(train.default_tau(o) for o in (nominal, *jit.values()))
     models = {'nominal': train.ensure(nominal, train.default_config(nominal, tau=tau), tc,
                                       progress=progress),
-              'robust': robust_model(nominal, [jit[s] for s in train_seeds], tc, progress)}
+              'robust': robust_model(nominal, [jit[s] for s in train_seeds], tc, progress,
+                                     tau)}
     seconds = 10.0 if quick else 60.0
     rows = []
     for s in tqdm(held, desc='robust: held-out sets', disable=not progress):
