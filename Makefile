@@ -8,7 +8,7 @@ PKGS := anc_core anc_bringup anc_sim_node anc_controller_node
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)
 
-.PHONY: demo compare test lint bench fig4 fig5 fig6 colcon clean venv
+.PHONY: demo compare test lint bench fuzz fig4 fig5 fig6 colcon clean venv
 
 venv: $(STAMP)
 
@@ -35,6 +35,10 @@ compare: $(STAMP)
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q tests
+
+# The fuzz campaign: every reader and decoder, 2000 generated cases per test (minutes).
+fuzz: $(STAMP)
+	ANC_FUZZ_EXAMPLES=2000 $(BIN)/python -m pytest -q tests/fuzz
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -113,6 +113,8 @@ def main(argv=None) -> int:
     report = {'rows': rows, 'c_fxlms_vs_numpy': ratio, 'max_abs_diff': maxdiff}
     ok_dec = bench_decoupled(ps, sig, a, report)
     ok_dec &= bench_decnet_frame1(ps, a.frame1_seconds, report)
+    from . import bench_sweep
+    ok_dec &= bench_sweep.run(report)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
         if 'graph' in extra:
