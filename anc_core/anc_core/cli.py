@@ -194,13 +194,14 @@ def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
 
 def divergence(res: engine.RunResult) -> dict:
     """The divergence rule: a run diverged when any output is not finite, or when the
-    error power over its last 10 % is above the disturbance power there (louder than no
-    control) on any mic."""
+    error power over its last 10 % is more than 0.1 dB above what the mic hears without
+    control there (d + eta: louder than no control) on any mic."""
     finite = all(np.all(np.isfinite(getattr(res, k))) for k in ('e', 'u'))
     if not finite:
         return {'diverged': True, 'diverged_why': 'non-finite drive or error samples'}
-    nr = metrics.nr_db(res.d, res.e)
-    worse = [k + 1 for k, v in enumerate(nr) if v < 0]
+    # against what the mics hear without control (d + eta), with 0.1 dB of tolerance
+    nr = metrics.nr_db(res.d + res.eta, res.e)
+    worse = [k + 1 for k, v in enumerate(nr) if v < -0.1]
     if worse:
         return {'diverged': True, 'diverged_why': f'louder than no control at mic(s) '
                                                    f'{worse} over the last 10 %'}
@@ -216,11 +217,19 @@ def cmd_run(a) -> int:
     if out.exists() and not out.is_dir():
         raise ValueError(f'--out {out}: exists and is not a directory')
     out.mkdir(parents=True, exist_ok=True)
+    guard = None
     with np.errstate(all='ignore'):
-        res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
+        if a.frame_size > 1:  # the graph's runtimes: guard, clip and back-offs included
+            res, rt = engine.run_guarded(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
+            guard = {k: int(v) for k, v in rt.stats.items()}
+            res.leakage = rt.ctrl.leakage
+        else:  # per sample: the fused compiled loop (no guard; divergence is detected)
+            res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
     summary = summarize(res, {'paths': {'name': ps.name, 'sha256': ps.digest()},
                               'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
-                              'L': cfg.L, 'leakage': res.leakage})
+                              'L': cfg.L, 'leakage': res.leakage,
+                              'runtime': 'guarded (as the graph)' if guard is not None else
+                              'fused engine, unguarded', 'guard': guard})
     with np.errstate(over='ignore'):
         arrays = {k: getattr(res, k).astype(np.float32) for k in ('x', 'd', 'e', 'u', 'eta')}
     if all(np.all(np.isfinite(v)) for v in arrays.values()):
@@ -237,6 +246,10 @@ def cmd_run(a) -> int:
           + (f', EMSE 60-120 s {win["60-120 s"]} dB, last 60 s {win["last 60 s"]} dB'
              if win else '')
           + f', {summary["realtime_factor"]}x real time -> {out}')
+    if guard and guard.get('guard_trips'):
+        print(f'anc: the guard tripped {guard["guard_trips"]} times and backed the step off '
+              f'{guard.get("back_offs", 0)} times (mu now {res.mu:g}); see summary.json',
+              file=sys.stderr)
     if summary['diverged']:
         print(f'anc: {a.algorithm} diverged: {summary["diverged_why"]} (mu {res.mu:g} too '
               f'large?); exit 3', file=sys.stderr)

@@ -117,3 +117,17 @@ def test_a_diverged_run_says_so_and_writes_no_nan(tmp_path, capsys):
     if (out2 / 'signals.npz').exists():
         with np.load(out2 / 'signals.npz') as z:
             assert all(np.all(np.isfinite(z[k])) for k in ('x', 'd', 'e', 'u', 'eta'))
+
+
+def test_a_framed_run_is_guarded_as_the_graph(tmp_path, capsys):
+    """--frame-size > 1 runs the graph's runtimes: a diverging step trips the guard, which
+    backs off and holds; the run ends no louder than no control and writes finite signals."""
+    out = tmp_path / 'g'
+    rc = cli.main(['run', '--algorithm', 'c_fxlms', '--paths', 'room', '--seconds', '4',
+                   '--frame-size', '32', '--mu', '50', '--out', str(out)])
+    assert rc == 0 and 'the guard tripped' in capsys.readouterr().err
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['guard']['guard_trips'] > 0 and s['guard']['back_offs'] > 0
+    assert min(s['nr_db']) > -0.1 and not s['diverged']
+    with np.load(out / 'signals.npz') as z:
+        assert all(np.all(np.isfinite(z[k])) for k in ('e', 'u'))
