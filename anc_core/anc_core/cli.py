@@ -131,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     f5.add_argument('--quick', action='store_true')
     f5.add_argument('--seconds', type=float_in(0, MAX_SECONDS, open_lo=True), default=None)
     f5.add_argument('--paths', default='room', help='built-in name or .npz file')
+    f5.add_argument('--workers', type=int_in(1, 1024), default=None,
+                    help='local worker processes for the runs (default: every core)')
     rb = esub.add_parser('robust', help='robust DecNet over jittered secondary paths: '
                                         'held-out sets and a secondary-path change')
     rb.add_argument('--out', required=True)
@@ -401,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         elif a.cmd == 'experiment' and a.exp == 'fig5':
             from .experiments import fig5
             s = fig5.run(a.out, runs=a.runs, quick=a.quick, seconds=a.seconds,
-                         paths_name=a.paths)
+                         paths_name=a.paths, workers=a.workers)
             for alg, m in s['methods'].items():
                 print(f'{alg:<14} mu {m["mu"] if m["mu"] else "-":<10} steady EMSE '
                       f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '

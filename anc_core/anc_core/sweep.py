@@ -231,6 +231,31 @@ def prepare(ps_name: str, algorithm: str, cell: dict) -> str:
     return f'{algorithm} on {ps.name}: ready'
 
 
+def parallel_map(fn, items, workers: int | None = None, progress: bool = True,
+                 desc: str = '') -> list:
+    """[fn(*item) for item in items] on local Dask worker processes (the machinery of
+    ``anc sweep``; ``workers`` defaults to the number of cores, 1 runs in this process), in
+    the order of ``items``, with a progress bar."""
+    from tqdm import tqdm
+
+    items = list(items)
+    workers = min(workers or os.cpu_count() or 1, max(len(items), 1))
+    if workers <= 1:
+        return [fn(*it) for it in tqdm(items, desc=desc, disable=not progress)]
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=40,
+                      env={'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1'}) as cluster, \
+            Client(cluster) as client:
+        futs = [client.submit(fn, *it, pure=False) for it in items]
+        where = {f.key: i for i, f in enumerate(futs)}
+        out = [None] * len(items)
+        for f in tqdm(as_completed(futs), total=len(futs), desc=desc, disable=not progress):
+            out[where[f.key]] = f.result()
+    return out
+
+
 # -- the sweep directory --------------------------------------------------------------------
 def _write_atomic(path: pathlib.Path, data: bytes):
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')

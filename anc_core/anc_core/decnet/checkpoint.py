@@ -26,6 +26,9 @@ META = 'decnet.json'
 TENSORS = ('W1', 'b1', 'W2', 'b2')
 
 
+_WARNED: set[str] = set()
+
+
 class CheckpointError(ValueError):
     """A missing, corrupt or mismatched DecNet checkpoint."""
 
@@ -120,8 +123,10 @@ def load_raw(model_dir: str | pathlib.Path, name: str = 'decnet'):
         raise CheckpointError(f'{mf}: must be a JSON object')
     want = meta.get('tensors_sha256')
     if want is None:
-        print(f'anc: warning: {mf} has no tensors_sha256 (written before checkpoints were '
-              f'hashed): its weights are not verified', file=sys.stderr)
+        if str(mf) not in _WARNED:  # once per file and process
+            _WARNED.add(str(mf))
+            print(f'anc: warning: {mf} has no tensors_sha256 (written before checkpoints '
+                  f'were hashed): its weights are not verified', file=sys.stderr)
     elif tensors_digest(tensors) != want:
         raise CheckpointError(f'{wf}: the weights do not match the SHA-256 in {mf.name} '
                               f'(corrupt or edited file); retrain or restore it')

@@ -20,7 +20,6 @@ import json
 import pathlib
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import controllers, engine, metrics, paths, plant
 from ..controllers import ControllerConfig
@@ -41,24 +40,23 @@ def _emse(ps, alg, sig, cfg):
     return t, v, res
 
 
-def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float,
-            noise_kind: str = 'white') -> dict:
-    """The tuning rule of the module docstring for one method (normalized steps)."""
-    cls = controllers.REGISTRY[alg]
-    mu0 = cls.default_mu
+def _tune_cell(ps, alg, mu, n, cfg_base, noise_kind):
+    """One step of the tuning grid: the steady-state EMSE (dB; inf when not finite)."""
     sig = plant.make_signals(ps, noise_kind, n, TUNE_SEED)
-    table = []
-    for k in range(-4, 4):
-        mu = mu0 * 2.0 ** k
-        if mu >= 2.0:
-            table.append({'mu': mu, 'steady_db': float('inf'), 'stable': False})
-            continue
-        cfg = dataclasses.replace(cfg_base, mu=mu, normalized=True)
-        with np.errstate(all='ignore'):
-            _, v, _ = _emse(ps, alg, sig, cfg)
-        steady = metrics.steady_state_db(v) if np.all(np.isfinite(v)) else np.inf
-        table.append({'mu': mu, 'steady_db': float(steady),
-                      'stable': bool(np.isfinite(steady) and steady < off_steady_db - 10)})
+    cfg = dataclasses.replace(cfg_base, mu=mu, normalized=True)
+    with np.errstate(all='ignore'):
+        _, v, _ = _emse(ps, alg, sig, cfg)
+    return float(metrics.steady_state_db(v)) if np.all(np.isfinite(v)) else float('inf')
+
+
+def _grid(alg) -> list[float]:
+    mu0 = controllers.REGISTRY[alg].default_mu
+    return [mu0 * 2.0 ** k for k in range(-4, 4)]
+
+
+def _choose(alg, table, off_steady_db) -> dict:
+    for r in table:
+        r['stable'] = bool(np.isfinite(r['steady_db']) and r['steady_db'] < off_steady_db - 10)
     stable = [r for r in table if r['stable']]
     if not stable:
         raise RuntimeError(f'{alg}: no stable step size in the tuning grid')
@@ -67,8 +65,16 @@ def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float,
     return {'mu': chosen, 'grid': table}
 
 
+def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float,
+            noise_kind: str = 'white') -> dict:
+    """The tuning rule of the module docstring for one method (normalized steps)."""
+    table = [{'mu': mu, 'steady_db': float('inf') if mu >= 2.0 else
+              _tune_cell(ps, alg, mu, n, cfg_base, noise_kind)} for mu in _grid(alg)]
+    return _choose(alg, table, off_steady_db)
+
+
 def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int = 160,
-                progress: bool = True) -> dict[str, dict]:
+                progress: bool = True, workers: int | None = None) -> dict[str, dict]:
     """The tuning rule's step for every adaptive method in ``algs``, cached in the model
     cache per path set (SHA-256), noise, run length, L and default steps."""
     from ..decnet import checkpoint
@@ -87,8 +93,16 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
         off_sig = plant.make_signals(ps, noise_kind, n, TUNE_SEED)
         _, off_v, _ = _emse(ps, 'off', off_sig, base)
         off_db = metrics.steady_state_db(off_v)
-        for alg in tqdm(todo, desc=f'fig5: tuning mu on {ps.name}', disable=not progress):
-            cached[alg] = tune_mu(ps, alg, n, base, off_db, noise_kind)
+        from ..sweep import parallel_map
+        cells = [(ps, alg, mu, n, base, noise_kind) for alg in todo for mu in _grid(alg)
+                 if mu < 2.0]
+        steady = parallel_map(_tune_cell, cells, workers, progress,
+                              f'fig5: tuning mu on {ps.name}')
+        got = {(c[1], c[2]): v for c, v in zip(cells, steady, strict=True)}
+        for alg in todo:
+            cached[alg] = _choose(alg, [{'mu': mu, 'steady_db': got.get((alg, mu),
+                                                                          float('inf'))}
+                                        for mu in _grid(alg)], off_db)
         f.parent.mkdir(parents=True, exist_ok=True)
         tmp = f.with_suffix('.tmp')
         tmp.write_text(json.dumps(cached, indent=1))
@@ -101,8 +115,22 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
     return {a: cached[a] for a in adaptive}
 
 
+def _mc_run(ps, seed, n, algs, mus, extra_cfg):
+    """One Monte Carlo run: every method on the signals of ``seed``; (t, {alg: (EMSE curve,
+    MAC/sample)})."""
+    sig = plant.make_signals(ps, 'white', n, seed=seed)
+    got = {}
+    for alg in algs:
+        t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mus[alg], normalized=True,
+                                                         **extra_cfg.get(alg, {})))
+        got[alg] = (v, res.macs_per_sample)
+    return t, got
+
+
 def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
-        paths_name: str = 'room', progress: bool = True) -> dict:
+        paths_name: str = 'room', progress: bool = True, workers: int | None = None) -> dict:
+    """Fig. 5; the tuning grid and the Monte Carlo runs run on ``workers`` local processes
+    (default: every core) through :func:`anc_core.sweep.parallel_map`."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if quick:
@@ -116,7 +144,10 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
     _, off_v, _ = _emse(ps, 'off', off_sig, base)
     off_db = metrics.steady_state_db(off_v)
     algs = methods()
-    tuning = tuned_steps(ps, algs, n, 'white', 160, progress)
+    for alg in algs:  # models trained once, here, before the workers need them
+        if controllers.REGISTRY[alg].needs_training(base, ps) and alg != 'deep_manc':
+            engine.make_controller(alg, ps, base, off_sig.x)
+    tuning = tuned_steps(ps, algs, n, 'white', 160, progress, workers)
 
     extra_cfg = {}
     if 'deep_manc' in algs:  # the paper trains Deep MANC on the noise type: white here
@@ -126,14 +157,16 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
             ps, tc=tc, noise_kind='white', progress=progress))}
     curves = {a: [] for a in algs + ['wiener']}
     extra = {}
-    for r in tqdm(range(runs), desc='fig5: Monte Carlo runs', disable=not progress):
-        sig = plant.make_signals(ps, 'white', n, seed=r)
-        for alg in algs + ['wiener']:
-            mu = tuning[alg]['mu'] if alg in tuning else None
-            t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mu, normalized=True,
-                                                             **extra_cfg.get(alg, {})))
+    from ..sweep import parallel_map
+    mus = {a: tuning[a]['mu'] if a in tuning else None for a in algs + ['wiener']}
+    runs_out = parallel_map(_mc_run, [(ps, r, n, algs + ['wiener'], mus, extra_cfg)
+                                      for r in range(runs)], workers, progress,
+                            'fig5: Monte Carlo runs')
+    t = runs_out[0][0]
+    for _, got in runs_out:
+        for alg, (v, macs) in got.items():
             curves[alg].append(v)
-            extra.setdefault(alg, {'macs_per_sample': res.macs_per_sample})
+            extra.setdefault(alg, {'macs_per_sample': macs})
     mean = {a: np.mean(np.array(v), axis=0) for a, v in curves.items()}
     summary = {'runs': runs, 'seconds': seconds, 'paths': ps.name,
                'paths_sha256': ps.digest(), 'L': 160, 'step': 'normalized',
