@@ -1,5 +1,9 @@
 """The bag commands of ``anc``: ``bag info``, ``bag repair``, ``replay``, ``rerun``, ``analyze``
-(parsed by anc_bringup.cli, run here because they need the ROS message types)."""
+(parsed by anc_bringup.cli, run here because they need the ROS message types).
+
+Every one of them opens the bag through ``bag.BagReader``, which verifies it (CRCs, summary,
+metadata.yaml): a damaged bag is refused with one line naming the file, the place and
+``anc bag repair`` (exit 2, no traceback); a tolerated deviation prints ``anc: warning:``."""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import warnings
 
 import yaml
 
@@ -51,12 +56,29 @@ def _analyze(a) -> int:
     return 0
 
 
+def _show(message, category, filename, lineno, file=None, line=None):
+    print(f'anc: warning: {message}', file=sys.stderr)
+
+
 def run(a, ros_args) -> int:
+    with warnings.catch_warnings():
+        warnings.simplefilter('always', bag.BagWarning)
+        warnings.showwarning = _show
+        return _run(a, ros_args)
+
+
+def _run(a, ros_args) -> int:
     try:
         if a.cmd == 'bag' and a.bag_cmd == 'info':
             print(bag.info_text(a.bag))
         elif a.cmd == 'bag' and a.bag_cmd == 'repair':
-            print(json.dumps(bag.repair(a.bag), indent=1))
+            rep = bag.repair(a.bag)
+            print(json.dumps(rep, indent=1))
+            print(f'anc bag repair: {a.bag}: {rep["action"]}'
+                  + ('' if rep['healthy'] else
+                     f' ({rep["recovered_messages"]} messages in {rep["recovered_chunks"]} '
+                     f'chunks recovered; {rep["dropped_chunks"]} chunks, '
+                     f'{rep["dropped_bytes"]} bytes dropped)'), file=sys.stderr)
         elif a.cmd == 'replay':
             return _replay(a, ros_args)
         elif a.cmd == 'rerun':

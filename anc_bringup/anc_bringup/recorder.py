@@ -5,8 +5,18 @@ RELIABLE, KEEP_LAST ``queue_depth``; /anc/config TRANSIENT_LOCAL (so a late star
 it). Each topic's channel is created at its first message, with the offered QoS profiles
 and type hash of its publishers as the graph reports them. Counts what it wrote per topic,
 checks the stamps of the frame topics for gaps (a lost frame), and on SIGINT/SIGTERM
-finalizes the bag and prints one JSON report line. A SIGKILL leaves complete chunks on
-disk (flushed every ``flush_period_s``): ``anc bag repair`` recovers them.
+finalizes the bag and prints one JSON report line.
+
+Loss on SIGKILL is bounded by ``max_loss_s`` seconds of *session* time: the open chunk is
+closed (compressed, written, flushed to the OS, and fsynced by a helper thread) before a
+frame or /clock message whose stamp would make the stamps buffered in it span
+``max_loss_s`` or more, and whenever it reaches ``chunk_kib``. A SIGKILL therefore loses
+only the open chunk: less than ``max_loss_s`` of stamps, i.e. at most
+``max_loss_s * fs / N + 1`` frames of each frame topic (with the messages logged between
+them), plus what was still in flight to the recorder; ``anc bag repair`` recovers every
+complete chunk. The stamps are the session's (the frames' header stamps, /clock), not the
+wall clock, so the bound holds at any lockstep speed; a session that stalls keeps its
+open chunk until the next frame (or SIGINT/SIGTERM, which finalize the bag).
 """
 
 from __future__ import annotations
@@ -30,6 +40,8 @@ TYPES = {qos.REFERENCE: 'sensor_msgs/msg/Image', qos.ERROR: 'sensor_msgs/msg/Ima
 DEFAULT_TOPICS = [qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE, qos.CONFIG,
                   qos.METRICS, qos.DIAGNOSTICS, qos.CLOCK]
 FRAME_TOPICS = {qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE}
+# Topics whose messages carry the session time first (std_msgs/Header, or /clock's Time).
+STAMPED_TOPICS = FRAME_TOPICS | {qos.CLOCK}
 
 
 def _import_type(type_name: str):
@@ -64,14 +76,21 @@ class Recorder(Node):
         self.declare_parameter('chunk_kib', 256, d(description='chunk size in KiB, 16..65536'))
         self.declare_parameter('queue_depth', 2000, d(description='subscription depth of the '
                                                                   'frame topics, 50..100000'))
-        self.declare_parameter('flush_period_s', 0.5, d(description='flush interval, s'))
+        self.declare_parameter('flush_period_s', 0.5, d(description='interval of a flush of '
+                                                                     'Python\'s buffer to the '
+                                                                     'OS, s'))
+        self.declare_parameter('max_loss_s', 1.0, d(
+            description='session seconds a SIGKILL may lose at most: the open chunk is '
+                        'written (and fsynced) before the stamps in it span this much, '
+                        '0.01..60'))
         self.declare_parameter('wait_for', [''], d(
             description='topics whose publishers must be matched before the other topics '
                         'are subscribed (a lockstep simulator waits for the recorder\'s '
                         'subscriptions, so nothing of the controller is missed)'))
         g = {n: self.get_parameter(n).value for n in ('output', 'topics', 'compression',
                                                       'chunk_kib', 'queue_depth',
-                                                      'flush_period_s', 'wait_for')}
+                                                      'flush_period_s', 'wait_for',
+                                                      'max_loss_s')}
         if not g['output']:
             raise ValueError('parameter output (the bag directory) is required')
         if not 16 <= int(g['chunk_kib']) <= 65536:
@@ -80,12 +99,16 @@ class Recorder(Node):
             raise ValueError(f'queue_depth must be in 50..100000, got {g["queue_depth"]}')
         if not 0.05 <= float(g['flush_period_s']) <= 60:
             raise ValueError(f'flush_period_s must be in 0.05..60, got {g["flush_period_s"]}')
+        if not 0.01 <= float(g['max_loss_s']) <= 60:
+            raise ValueError(f'max_loss_s must be in 0.01..60, got {g["max_loss_s"]}')
+        self.max_loss_s = float(g['max_loss_s'])
         topics = list(g['topics'])
         bad = [t for t in topics if not t.startswith('/')]
         if bad:
             raise ValueError(f'topics must be absolute names, got {bad}')
         self.writer = bag.BagWriter(g['output'], compression=g['compression'],
-                                    chunk_size=int(g['chunk_kib']) * 1024)
+                                    chunk_size=int(g['chunk_kib']) * 1024,
+                                    max_span_s=self.max_loss_s, fsync=True)
         self.depth = int(g['queue_depth'])
         self.first = [t for t in g['wait_for'] if t]
         missing = sorted(set(self.first) - set(topics))
@@ -141,9 +164,15 @@ class Recorder(Node):
         if topic not in self.writer.topics:
             profiles, h = self.endpoint_info(topic)
             self.writer.add_topic(topic, type_name, profiles, h)
-        self.writer.write(topic, data, now)
-        if topic in FRAME_TOPICS:
-            self.check_gap(topic, data)
+        stamp = None
+        if topic in STAMPED_TOPICS:
+            try:
+                stamp = frame_stamp_ns(data)
+            except ValueError:
+                pass
+        self.writer.write(topic, data, now, stamp=stamp)
+        if topic in FRAME_TOPICS and stamp is not None:
+            self.check_gap(topic, stamp)
         elif topic == qos.CONFIG:
             try:
                 cfg = json.loads(cdr_string(data))
@@ -151,11 +180,7 @@ class Recorder(Node):
             except (ValueError, KeyError, struct.error, ZeroDivisionError):
                 pass
 
-    def check_gap(self, topic: str, data: bytes):
-        try:
-            st = frame_stamp_ns(data)
-        except ValueError:
-            return
+    def check_gap(self, topic: str, st: int):
         last = self.last_stamp.get(topic)
         self.last_stamp[topic] = st
         if last is None:
@@ -173,6 +198,7 @@ class Recorder(Node):
         return {'bag': str(self.writer.path),
                 'topics': {t.name: t.count for t in self.writer.topics.values()},
                 'messages': sum(t.count for t in self.writer.topics.values()),
+                'chunks': self.writer.chunks, 'max_loss_s': self.max_loss_s,
                 'stamp_gaps': self.gaps, 'lost_frames': self.dropped,
                 'first_stamp_s': {t: v / 1e9 for t, v in self.first_stamp.items()},
                 'never_seen': sorted(set(self.subs) - set(self.writer.topics))

@@ -47,7 +47,7 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
     res, rt = engine.run_guarded(ps, algorithm, plant.Signals(s.x, s.d, eta),
                                  cfg or ControllerConfig(), frame_size=s.N)
     out = pathlib.Path(out)
-    with bag.BagReader(src) as r:
+    with bag.BagReader(src, verify='read') as r:  # session.load verified the whole file
         topics = dict(r.topics)
         t0 = r.start
     w = bag.BagWriter(out)

@@ -4,12 +4,15 @@ truncated bags, repair, and killing the recorder."""
 
 from __future__ import annotations
 
+import json
+import os
 import pathlib
 import shutil
 import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -17,7 +20,7 @@ import yaml
 from anc_bringup.recorder import TYPES
 from mcap.reader import make_reader
 
-from anc_bringup import bag, launcher, qos, session
+from anc_bringup import bag, codec, launcher, qos, session
 from anc_core import analysis, engine, paths, plant
 from anc_core.controllers import ControllerConfig
 
@@ -201,7 +204,7 @@ def _recorder(out, extra=None):
     return graph.start('anc_bringup.recorder', 'anc_record', params)
 
 
-@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize('sig', [signal.SIGTERM], ids=['SIGTERM'])  # SIGKILL: see below
 def test_killing_the_recorder_mid_session(tmp_path, sig):
     out = tmp_path / 'killed'
     rec = _recorder(out, {'wait_for': [qos.DRIVE]})
@@ -220,11 +223,14 @@ def test_killing_the_recorder_mid_session(tmp_path, sig):
             graph.stop(ctrl)
     finally:
         text = graph.stop(rec)
-    if sig == signal.SIGTERM:
+    if sig == signal.SIGTERM:  # finalized: summary, metadata.yaml, every CRC
         report = graph.json_lines(text, 'anc_record')[-1]['anc_record']
-        with bag.BagReader(out) as r:
+        with bag.BagReader(out, verify='deep') as r:
             counts = {t.name: t.count for t in r.topics.values()}
+            assert r.integrity.startswith('ok: summary CRC, data section CRC')
+            assert len(r.chunk_indexes) == report['chunks']
         assert counts == report['topics'] and report['lost_frames'] == 0
+        assert bag.repair(out)['healthy']  # and repair leaves it as it is
     else:
         with pytest.raises(bag.BagError, match='repair'):
             bag.BagReader(out)
@@ -234,6 +240,322 @@ def test_killing_the_recorder_mid_session(tmp_path, sig):
     for t in FRAME_TOPICS:  # a gap-free prefix of the session
         assert s.frames[t] > 10
         assert not s.missing[t] or min(s.missing[t]) >= s.frames[t] - 2
+
+
+MAX_LOSS_S = 1.0
+
+
+def _watcher(topics):
+    """An independent subscriber in this process: the last frame index seen per topic."""
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    rclpy.init()
+    node = rclpy.create_node('frame_watch')
+    last = dict.fromkeys(topics, -1)
+    prof = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                      depth=1000)
+
+    def on(topic):
+        def cb(msg):
+            last[topic] = max(last[topic], codec.sample_index(msg.header.stamp, FS) // N)
+        return cb
+
+    for t in topics:
+        node.create_subscription(Image, t, on(t), prof)
+    return rclpy, node, last
+
+
+def _spin(rclpy, node, until, timeout: float):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end and not until():
+        rclpy.spin_once(node, timeout_sec=0.05)
+
+
+def test_sigkill_loses_at_most_max_loss_s_and_the_simulator_survives(tmp_path):
+    """The recorder is SIGKILLed mid-session (the simulator paused first, so that the
+    frames it has published are known and all of them have reached the recorder): repair
+    recovers a gap-free prefix, and the frames lost are the open chunk only, at most
+    max_loss_s of session (+ one frame). The simulator, resumed, ends its session cleanly
+    without the recorder."""
+    out = tmp_path / 'killed'
+    seconds = 40.0
+    rec = _recorder(out, {'wait_for': [qos.DRIVE], 'max_loss_s': MAX_LOSS_S,
+                          'chunk_kib': 4096})
+    rclpy, node, seen = _watcher(FRAME_TOPICS)
+    sim_rc = None
+    try:
+        # min_subscribers 3: the controller (or the simulator itself), the recorder and
+        # this watcher.
+        with graph.graph({'seconds': seconds, 'mode': 'lockstep', 'min_subscribers': 3,
+                          'drive_timeout_s': 60.0}, {'algorithm': 'c_fxlms'}) as (ctrl, sim):
+            _spin(rclpy, node, lambda: seen[qos.ERROR] * N >= 12 * FS, 180)
+            assert seen[qos.ERROR] * N >= 12 * FS, seen
+            os.kill(sim.pid, signal.SIGSTOP)
+            try:  # let every published frame reach the watcher and the recorder
+                quiet, t_end = [time.monotonic(), dict(seen)], time.monotonic() + 10
+
+                def settled():
+                    if seen != quiet[1]:
+                        quiet[:] = [time.monotonic(), dict(seen)]
+                    return time.monotonic() - quiet[0] > 1.0
+
+                _spin(rclpy, node, settled, t_end - time.monotonic())
+                published = dict(seen)
+                t_kill = time.monotonic()
+                rec.send_signal(signal.SIGKILL)
+                rec.wait(20)
+            finally:
+                os.kill(sim.pid, signal.SIGCONT)
+            sim_rc = sim.wait(180)
+            sim_out = sim.stdout.read()
+            resumed_s = time.monotonic() - t_kill
+            graph.stop(ctrl)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        graph.stop(rec)
+    # The simulator survived the recorder's death: the whole session, no drive timeout.
+    assert sim_rc == 0, sim_out[-3000:]
+    sim_rep = graph.json_lines(sim_out, 'nr_db')[-1]
+    assert sim_rep['frames'] == int(seconds * FS) // N and sim_rep['drive_timeouts'] == 0
+    with pytest.raises(bag.BagError, match='anc bag repair'):
+        bag.BagReader(out)
+    rep = bag.repair(out)
+    assert rep['recovered_chunks'] > 5 and rep['dropped_chunks'] == 0
+    s = session.load(out)
+    bound = MAX_LOSS_S * FS / N  # 62.5 frames of 16 ms
+    lost = {}
+    for t in FRAME_TOPICS:
+        # a gap-free prefix (frames past it, e.g. the deferred disturbance of the last
+        # frame, count as missing in the session reader)
+        assert all(b >= s.frames[t] for b in s.missing[t]), (t, s.missing[t][:5])
+        lost[t] = published[t] + 1 - s.frames[t]
+        assert 0 <= lost[t] <= bound + 1, (t, lost[t], bound)
+    worst = max(lost.values())
+    print(json.dumps({'sigkill_loss_frames': lost, 'worst_s': worst * N / FS,
+                      'bound_s': MAX_LOSS_S, 'published_frames': published,
+                      'recovered': {t: s.frames[t] for t in FRAME_TOPICS},
+                      'repair': {k: rep[k] for k in ('recovered_messages', 'recovered_chunks',
+                                                     'dropped_bytes', 'stopped_at')},
+                      'sim_after_kill_s': round(resumed_s, 2),
+                      'sim_warnings': [ln for ln in sim_out.splitlines()
+                                       if '[WARN]' in ln or '[ERROR]' in ln][:5]}))
+
+
+def test_the_writer_loses_at_most_max_loss_s_wherever_it_is_killed(tmp_path):
+    """The SIGKILL bound, deterministic and at its worst: a session written frame by frame
+    (/clock and the four frame topics, 62.5 frames/s) with max_loss_s = 1; just before each
+    chunk is closed (the most a kill can lose), the file as the OS has it is repaired: the
+    frames lost per topic are those of the open chunk, 63 at most (stamps spanning 0.992 s,
+    1.008 s of samples: the bound + one frame), and no fewer are written per chunk."""
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    out = tmp_path / 'w'
+    w = bag.BagWriter(out, max_span_s=MAX_LOSS_S, chunk_size=1 << 30, fsync=True)
+    topics = (qos.CLOCK, *FRAME_TOPICS)
+    for t in topics:
+        w.add_topic(t, TYPES[t])
+    f = out / 'w_0.mcap'
+    frame = np.zeros((2, N), dtype=np.float32)
+    counts, snap, closes, worst = dict.fromkeys(topics, 0), b'', 0, dict.fromkeys(topics, 0)
+    for b in range(int(10 * FS) // N):
+        stamp = b * N * 1_000_000_000 // FS
+        for t in topics:
+            msg = Clock(clock=codec.stamp_of(b * N, FS)) if t == qos.CLOCK else \
+                codec.to_msg(frame, b * N, FS, t)
+            before = dict(counts)
+            w.write(t, serialize_message(msg), 1_000 + stamp, stamp=stamp)
+            counts[t] += 1
+            if w.chunks == closes:
+                continue
+            # A chunk was closed by this write: killed just before it, the bag was `snap`.
+            closes = w.chunks
+            d = tmp_path / f'kill{closes}'
+            d.mkdir()
+            (d / 'kill_0.mcap').write_bytes(snap)
+            try:
+                bag.repair(d)
+                with bag.BagReader(d) as r:
+                    got = {t: r.topics[t].count if t in r.topics else 0 for t in topics}
+            except bag.BagError:
+                got = dict.fromkeys(topics, 0)  # nothing on disk yet
+            for t in topics:
+                worst[t] = max(worst[t], before[t] - got[t])
+            snap = f.read_bytes()
+    w.close()
+    assert closes >= 9
+    for t in topics:
+        assert worst[t] <= MAX_LOSS_S * FS / N + 1
+        assert worst[t] == 63, worst  # the bound is what it says, and no tighter
+
+
+def _flip_chunk(src: pathlib.Path, dst: pathlib.Path, k: int | None = None, n: int = 50):
+    """A copy of bag ``src`` with ``n`` bytes flipped inside the compressed data of chunk
+    ``k`` (the middle one by default); returns (chunk index, its offset, chunk count)."""
+    shutil.copytree(src, dst)
+    f = dst / f'{src.name}_0.mcap'
+    with open(f, 'rb') as fh:
+        s = make_reader(fh).get_summary()
+    chunks = sorted(s.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    k = len(chunks) // 2 if k is None else k
+    c = chunks[k]
+    start = c.chunk_start_offset + c.chunk_length - c.compressed_size  # the zstd frame
+    data = bytearray(f.read_bytes())
+    for i in range(n):
+        data[start + 20 + i * 3] ^= 0x5A
+    f.write_bytes(bytes(data))
+    return k, c.chunk_start_offset, len(chunks)
+
+
+def test_a_corrupt_chunk_is_refused_by_every_command(recorded, tmp_path, capfd):
+    """50 flipped bytes inside a compressed chunk (before: read without complaint, `anc
+    analyze` reported NR 748 dB): every reader refuses with one line naming the file, the
+    chunk and `anc bag repair`; exit 2, no traceback, no output written."""
+    from anc_core import cli
+
+    bad = tmp_path / 'session'
+    k, off, n = _flip_chunk(recorded, bad)
+    where = f'chunk {k} of {n} (offset {off},'
+    for verify in ('file', 'read', 'deep'):
+        with pytest.raises(bag.BagError) as exc:
+            with bag.BagReader(bad, verify=verify) as r:
+                list(r.messages())
+        assert where in str(exc.value) and f'anc bag repair {bad}' in str(exc.value)
+    capfd.readouterr()
+    for argv in (['bag', 'info', str(bad)],
+                 ['analyze', str(bad), '--out', str(tmp_path / 'an')],
+                 ['rerun', str(bad), '--algorithm', 'dc_fxlms', '--out', str(tmp_path / 'rr')],
+                 ['replay', str(bad), '--rate', '0']):
+        code = cli.main(argv)
+        o = capfd.readouterr()
+        text = o.out + o.err
+        assert code == 2, (argv, text)
+        assert where in text and 'anc bag repair' in text and 'Traceback' not in text, text
+        assert 'NR overall' not in text
+    assert not (tmp_path / 'an').exists() and not (tmp_path / 'rr').exists()
+
+
+def test_repair_recovers_exactly_the_intact_chunks_around_a_corrupt_one(recorded, tmp_path):
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    bad = tmp_path / 'session'
+    k, off, n = _flip_chunk(recorded, bad)
+    with open(recorded / 'session_0.mcap', 'rb') as fh:  # the mcap library's own reading
+        summary = make_reader(fh).get_summary()
+        c = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[k]
+        fh.seek(c.chunk_start_offset + 9)
+        in_chunk = [(summary.channels[m.channel_id].topic, m.log_time, m.data)
+                    for m in breakup_chunk(Chunk.read(ReadDataStream(fh)))
+                    if isinstance(m, Message)]
+    with bag.BagReader(recorded) as r:
+        want = [(m.topic, m.log_time, m.data) for m in r.messages()]
+    want = [m for m in want if m not in in_chunk]
+    rep = bag.repair(bad)
+    assert rep['dropped_chunks'] == 1 and rep['dropped_chunk_offsets'] == [off]
+    assert rep['recovered_chunks'] == n - 1 and rep['dropped_bytes'] == c.chunk_length
+    assert rep['recovered_messages'] == len(want) and in_chunk
+    with bag.BagReader(bad, verify='deep') as r:
+        assert [(m.topic, m.log_time, m.data) for m in r.messages()] == want
+    assert (bad / 'session_0.mcap.damaged').exists()
+
+
+def test_repair_leaves_a_healthy_bag_untouched(recorded, tmp_path, capfd):
+    from anc_core import cli
+
+    b = tmp_path / 'session'
+    shutil.copytree(recorded, b)
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in b.iterdir()}
+    assert cli.main(['bag', 'repair', str(b)]) == 0
+    o = capfd.readouterr()
+    assert 'healthy' in o.err and json.loads(o.out)['changed'] == []
+    after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in b.iterdir()}
+    assert after == before  # no rename to *.damaged, no rewrite
+
+
+@pytest.mark.parametrize('cut', [10, 29, 37, 60])
+def test_repair_of_a_file_whose_last_record_is_truncated(recorded, tmp_path, capfd, cut):
+    """The last 10..60 bytes missing (the footer, part of the summary): every chunk is
+    recovered (before: a struct.error traceback)."""
+    from anc_core import cli
+
+    b = tmp_path / 'session'
+    shutil.copytree(recorded, b)
+    f = b / 'session_0.mcap'
+    f.write_bytes(f.read_bytes()[:-cut])
+    with bag.BagReader(recorded) as r:
+        want = [(m.topic, m.log_time, m.data) for m in r.messages()]
+        nchunks = len(r.chunk_indexes)
+    with pytest.raises(bag.BagError, match='no MCAP footer'):
+        bag.BagReader(b)
+    assert cli.main(['bag', 'repair', str(b)]) == 0
+    rep = json.loads(capfd.readouterr().out)
+    assert rep['recovered_messages'] == len(want) and rep['recovered_chunks'] == nchunks
+    assert rep['dropped_chunks'] == 0 and rep['dropped_bytes'] == 0
+    with bag.BagReader(b, verify='deep') as r:
+        assert [(m.topic, m.log_time, m.data) for m in r.messages()] == want
+
+
+def _edit_metadata(b: pathlib.Path, edit):
+    doc = yaml.safe_load((b / 'metadata.yaml').read_text())
+    edit(doc['rosbag2_bagfile_information'])
+    (b / 'metadata.yaml').write_text(yaml.safe_dump(doc, sort_keys=False))
+
+
+def _topic(info, name):
+    return [t for t in info['topics_with_message_count']
+            if t['topic_metadata']['name'] == name][0]
+
+
+@pytest.mark.parametrize('edit, field', [
+    (lambda i: _topic(i, qos.ERROR).update(message_count=_topic(i, qos.ERROR)
+                                           ['message_count'] + 1),
+     f'topics_with_message_count[{qos.ERROR}].message_count'),
+    (lambda i: _topic(i, qos.DRIVE)['topic_metadata'].update(type='std_msgs/msg/String'),
+     f'topics_with_message_count[{qos.DRIVE}].topic_metadata.type'),
+    (lambda i: i.update(topics_with_message_count=i['topics_with_message_count'][1:]),
+     'topics_with_message_count lacks'),
+    (lambda i: i.update(message_count=i['message_count'] - 1), 'message_count is'),
+    (lambda i: i.update(version=10), 'version is 10'),
+    (lambda i: i.update(storage_identifier='sqlite3'), 'storage_identifier'),
+])
+def test_metadata_yaml_is_checked_against_the_mcap(recorded, tmp_path, edit, field):
+    b = tmp_path / 'session'
+    shutil.copytree(recorded, b)
+    _edit_metadata(b, edit)
+    with pytest.raises(bag.BagError) as exc:
+        bag.BagReader(b)
+    assert field in str(exc.value) and 'metadata.yaml' in str(exc.value), str(exc.value)
+    mcap = (b / 'session_0.mcap').read_bytes()
+    rep = bag.repair(b)  # the MCAP verifies: only metadata.yaml is rewritten
+    assert rep['changed'] == ['metadata.yaml'] and (b / 'metadata.yaml.damaged').exists()
+    assert (b / 'session_0.mcap').read_bytes() == mcap
+    assert (b / 'metadata.yaml').read_text() == (recorded / 'metadata.yaml').read_text()
+
+
+def test_what_rosbag2_tolerates_is_a_named_warning(recorded, tmp_path, capfd):
+    from anc_core import cli
+
+    b = tmp_path / 'session'
+    shutil.copytree(recorded, b)
+    _edit_metadata(b, lambda i: i['starting_time'].update(nanoseconds_since_epoch=5))
+    with pytest.warns(bag.BagWarning, match='starting_time'):
+        bag.BagReader(b).close()
+    (b / 'metadata.yaml').unlink()  # the MCAP alone is readable, as rosbag2 reads it
+    with pytest.warns(bag.BagWarning, match='no metadata.yaml'), bag.BagReader(b) as r:
+        assert r.message_count == sum(t.count for t in r.topics.values())
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        assert cli.main(['bag', 'info', str(b)]) == 0
+    assert 'anc: warning: ' in capfd.readouterr().err
+    assert bag.repair(b)['changed'] == ['metadata.yaml']
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        bag.BagReader(b).close()
 
 
 def test_replay_round_trip(recorded, tmp_path):
