@@ -231,6 +231,24 @@ def prepare(ps_name: str, algorithm: str, cell: dict) -> str:
     return f'{algorithm} on {ps.name}: ready'
 
 
+def _local_cluster(n: int):
+    """n single-threaded worker processes on this machine. The workers' statistical
+    profiler is off: it samples every thread's stack every 10 ms, which halved the speed of
+    the engine's Python frame loop (measured: decnet_lms at frame 32, 30x against 62-76x
+    real time)."""
+    import dask
+    from dask.distributed import LocalCluster
+
+    with dask.config.set({'distributed.worker.profile.enabled': False}):
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                            dashboard_address=None, silence_logs=40,
+                            env={'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1',
+                                 'NUMBA_NUM_THREADS': '1',
+                                 'DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED': 'False',
+                                 'DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL': '1s',
+                                 'DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL': '2s'})
+
+
 def parallel_map(fn, items, workers: int | None = None, progress: bool = True,
                  desc: str = '') -> list:
     """[fn(*item) for item in items] on local Dask worker processes (the machinery of
@@ -242,12 +260,9 @@ def parallel_map(fn, items, workers: int | None = None, progress: bool = True,
     workers = min(workers or os.cpu_count() or 1, max(len(items), 1))
     if workers <= 1:
         return [fn(*it) for it in tqdm(items, desc=desc, disable=not progress)]
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import Client, as_completed
 
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=40,
-                      env={'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1'}) as cluster, \
-            Client(cluster) as client:
+    with _local_cluster(workers) as cluster, Client(cluster) as client:
         futs = [client.submit(fn, *it, pure=False) for it in items]
         where = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(items)
@@ -314,7 +329,7 @@ def versions() -> dict:
 def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = None,
         progress: bool = True, flush_s: float = 2.0) -> dict:
     """Run every cell of ``spec`` not yet journalled in ``out``; returns counts."""
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import Client, as_completed
     from tqdm import tqdm
 
     out = pathlib.Path(out)
@@ -352,10 +367,7 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
         client = Client(scheduler, timeout='20s')
     else:
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=40,
-                               env={'OPENBLAS_NUM_THREADS': '1', 'OMP_NUM_THREADS': '1',
-                                    'NUMBA_NUM_THREADS': '1'})
+        cluster = _local_cluster(n)
         client = Client(cluster)
     try:
         need = {}  # (paths, algorithm, noise, tau) -> a cell: models once per path set
