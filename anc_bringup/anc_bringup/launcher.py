@@ -22,6 +22,7 @@ import yaml
 SIM = 'anc_sim'
 CTRL = 'anc_controller'
 REC = 'anc_record'
+EXIT_RECORDING_LOST = 5  # the session completed, its recorder died during it
 
 
 def build_params(params_file: str | None, sim: dict, ctrl: dict) -> dict:
@@ -93,6 +94,7 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
                 [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
                  *extra], env=_env(), stdout=out)
         code = 0
+        rec_died = False
         while True:
             if terminated:
                 code = 128 + signal.SIGTERM
@@ -100,11 +102,12 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             if procs[SIM].poll() is not None:
                 code = procs[SIM].returncode
                 break
-            if REC in procs and procs[REC].poll() is not None:
-                print(f'anc launch: {REC} exited with {procs[REC].returncode}; stopping',
-                      file=sys.stderr)
-                code = procs[REC].returncode or 1
-                break
+            if REC in procs and not rec_died and procs[REC].poll() is not None:
+                # The session goes on without it; what reached the disk is recoverable.
+                rec_died = True
+                print(f'anc launch: {REC} exited with {procs[REC].returncode}; the session '
+                      f'goes on unrecorded (`anc bag repair {record}` recovers what was '
+                      f'written; exit {EXIT_RECORDING_LOST} at the end)', file=sys.stderr)
             if procs[CTRL].poll() is not None:
                 print(f'anc launch: {CTRL} exited with {procs[CTRL].returncode}; stopping',
                       file=sys.stderr)
@@ -118,9 +121,11 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         if REC in procs and code == 0:
             time.sleep(0.5)  # the last frames in flight reach the recorder
         for name in (SIM, CTRL, REC):
-            if name in procs:
+            if name in procs and not (name == REC and rec_died):
                 rc = _stop(procs[name])
                 if code == 0 and rc not in (0, -signal.SIGINT):
-                    code = rc
+                    code = rc if rc > 0 else 1
+        if code == 0 and rec_died:
+            code = EXIT_RECORDING_LOST
         os.unlink(tmp.name)
     return code

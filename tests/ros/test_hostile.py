@@ -238,3 +238,42 @@ def test_enabled_false_keeps_the_cabin_quiet_of_drives(tmp_path):
     assert rep['drive_timeouts'] == 0
     assert not np.any(z['u'])  # faded out from the start, and holding
     assert ctrl[-1]['anc_controller']['adapted'] == 0
+
+
+def test_a_killed_recorder_leaves_the_session_running(tmp_path):
+    """SIGKILL of anc_record under anc launch: the session goes on to its end (the
+    simulator's report), the launcher exits 5 (recording lost), repair recovers the bag."""
+    bag = tmp_path / 'bag'
+    launch = subprocess.Popen([sys.executable, '-m', 'anc_core.cli', 'launch', '--seconds',
+                               '120', '--algorithm', 'c_fxlms', '--record', str(bag)],
+                              env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, start_new_session=True)
+    try:
+        rec = None
+        t_end = time.monotonic() + 60
+        while rec is None and time.monotonic() < t_end:
+            for k in subprocess.run(['pgrep', '-P', str(launch.pid)], capture_output=True,
+                                    text=True).stdout.split():
+                try:
+                    if 'recorder' in open(f'/proc/{k}/cmdline').read():
+                        rec = int(k)
+                except OSError:
+                    pass
+            time.sleep(0.2)
+        assert rec is not None
+        def size():  # the session has started once chunks reach the disk
+            return sum(f.stat().st_size for f in bag.glob('*.mcap'))
+        while size() < 150_000 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        os.kill(rec, signal.SIGKILL)
+        out, _ = launch.communicate(timeout=240)
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGKILL)
+            launch.wait()
+    assert launch.returncode == 5, out[-2000:]
+    assert 'goes on unrecorded' in out and 'Traceback' not in out
+    reports = [j for j in json_lines(out) if 'nr_db' in j]
+    assert reports and reports[-1]['frames'] == 120 * 2000 // 32
+    from anc_core import cli
+    assert cli.main(['bag', 'repair', str(bag)]) == 0
