@@ -218,7 +218,10 @@ def cmd_run(a) -> int:
     out = pathlib.Path(a.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f'--out {out}: exists and is not a directory')
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f'--out {out}: cannot create it ({exc.strerror})') from None
     guard = None
     with np.errstate(all='ignore'):
         if a.frame_size > 1:  # the graph's runtimes: guard, clip and back-offs included

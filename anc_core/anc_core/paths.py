@@ -157,6 +157,9 @@ class PathSet:
 
 
 def _as_float_array(a: Any, what: str) -> np.ndarray:
+    if np.iscomplexobj(a):
+        raise PathSetError(f'{what} holds complex values: impulse responses must be real '
+                           f'(take the real part, or the inverse FFT of a spectrum, first)')
     try:
         arr = np.array(a, dtype=np.float64)
     except (TypeError, ValueError) as exc:

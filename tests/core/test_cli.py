@@ -131,3 +131,28 @@ def test_a_framed_run_is_guarded_as_the_graph(tmp_path, capsys):
     assert min(s['nr_db']) > -0.1 and not s['diverged']
     with np.load(out / 'signals.npz') as z:
         assert all(np.all(np.isfinite(z[k])) for k in ('e', 'u'))
+
+
+def test_bad_arguments_name_their_range_and_bad_files_their_problem(tmp_path, capsys):
+    from anc_core import paths
+    for argv, message in ((['run', '--L', '100000000', '--out', str(tmp_path / 'a')],
+                           'out of range 1..4096'),
+                          (['train', 'decnet', '--D', '100000000', '--out', str(tmp_path)],
+                           'out of range 1..4096'),
+                          (['run', '--seconds', '0', '--out', str(tmp_path / 'b')],
+                           'out of range')):
+        try:
+            rc = cli.main(argv)
+        except SystemExit as exc:
+            rc = exc.code
+        assert rc == 2 and message in capsys.readouterr().err
+    assert cli.main(['run', '--algorithm', 'off', '--seconds', '1', '--out',
+                     '/proc/no/such']) == 2
+    assert '--out /proc/no/such: cannot create it' in capsys.readouterr().err
+    f = tmp_path / 'ps.npz'
+    paths.builtin('freefield').save(f)
+    z = dict(np.load(f))
+    z['secondary'] = z['secondary'] * (1 + 1j)
+    np.savez(tmp_path / 'complex.npz', **z)
+    assert cli.main(['paths', 'show', str(tmp_path / 'complex.npz')]) == 2
+    assert 'complex values' in capsys.readouterr().err
