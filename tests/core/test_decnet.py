@@ -287,3 +287,22 @@ def test_flipped_weight_bits_are_refused(ff_model, freefield, tmp_path):
     (bad / 'decnet.safetensors').write_bytes(bytes(w))
     with pytest.raises(checkpoint.CheckpointError, match='SHA-256'):
         checkpoint.load(bad, freefield)
+
+
+def test_an_unhashed_cached_model_is_adopted_and_others_only_warned(ff_model, freefield,
+                                                                    tmp_path, capsys):
+    import shutil
+
+    from anc_core.cache import cache_dir
+    _, _, d = ff_model
+    for where in (cache_dir() / 'decnet-unhashed-test', tmp_path / 'elsewhere'):
+        shutil.rmtree(where, ignore_errors=True)
+        shutil.copytree(d, where)
+        meta = json.loads((where / 'decnet.json').read_text())
+        meta.pop('tensors_sha256')
+        (where / 'decnet.json').write_text(json.dumps(meta))
+        checkpoint.load(where, freefield)
+        assert 'not verified' in capsys.readouterr().err
+        now = json.loads((where / 'decnet.json').read_text())
+        assert ('tensors_sha256' in now) == (where.parent == cache_dir())
+    shutil.rmtree(cache_dir() / 'decnet-unhashed-test')

@@ -42,6 +42,21 @@ def tensors_digest(tensors: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _adopt(d: pathlib.Path, mf: pathlib.Path, meta: dict, tensors) -> bool:
+    """A model of our own first-use cache written before checkpoints were hashed: record
+    the hash of its weights as they are now (from then on they are verified)."""
+    try:
+        if d.resolve().parent != cache_dir().resolve():
+            return False
+        tmp = mf.with_name(f'.{mf.name}.adopt.tmp')
+        tmp.write_text(json.dumps({**meta, 'tensors_sha256': tensors_digest(tensors)},
+                                  indent=1))
+        tmp.replace(mf)
+        return True
+    except OSError:
+        return False
+
+
 def check_config(config, ps: PathSet | None, where: str):
     """The ranges of a DecNet config (and, with ``ps``, its fit to the set)."""
     if not isinstance(config, dict):
@@ -123,10 +138,13 @@ def load_raw(model_dir: str | pathlib.Path, name: str = 'decnet'):
         raise CheckpointError(f'{mf}: must be a JSON object')
     want = meta.get('tensors_sha256')
     if want is None:
+        adopted = _adopt(d, mf, meta, tensors)
         if str(mf) not in _WARNED:  # once per file and process
             _WARNED.add(str(mf))
             print(f'anc: warning: {mf} has no tensors_sha256 (written before checkpoints '
-                  f'were hashed): its weights are not verified', file=sys.stderr)
+                  f'were hashed): its weights are not verified'
+                  + ('; the first-use cache now records their hash' if adopted else ''),
+                  file=sys.stderr)
     elif tensors_digest(tensors) != want:
         raise CheckpointError(f'{wf}: the weights do not match the SHA-256 in {mf.name} '
                               f'(corrupt or edited file); retrain or restore it')
