@@ -11,10 +11,10 @@ pushes the weights the wrong way (slowly: a drift that shows after tens of secon
 where it is near zero the weights are not held.
 
 :func:`adaptation_band` takes the band where ``min Re eig M(w)`` is at least
-``threshold`` (from the first such frequency scanning up from DC to the last scanning down
-from Nyquist); :class:`BandFilter` is the fixed 2nd-order Butterworth band-pass the
-decoupled controllers put on their reference, so that the LMS adapts, and drives, only
-where the decoupling holds. Band-limiting x band-limits y_w and the regressor x(n - tau)
+min(``threshold``, half the best margin) (from the first such frequency scanning up from DC
+to the last scanning down from Nyquist); :class:`BandFilter` is the fixed 2nd-order
+Butterworth band-pass the decoupled controllers put on their reference, so that the LMS
+adapts, and drives, only where the decoupling holds. Band-limiting x band-limits y_w and the regressor x(n - tau)
 alike: the update is still Eq. (18), with no per-path prefiltering and no crosstalk model.
 """
 
@@ -67,11 +67,11 @@ def decoupled_plant(decoupler, ps: PathSet, n: int = 16384, seed: int = 12345,
 
 def adaptation_band(f: np.ndarray, margin: np.ndarray, fs: int,
                     threshold: float = THRESHOLD) -> tuple[float, float]:
-    """(lo, hi) Hz: lo = the first frequency whose margin reaches ``threshold`` scanning up
-    (0 when it is the lowest bin: no high-pass), hi = the last one scanning down (fs / 2
-    when it is the highest bin: no low-pass). A poor decoupler whose margin never reaches
-    ``threshold`` gets half its best margin as the threshold; raises ValueError when the
-    margin is nowhere positive."""
+    """(lo, hi) Hz: lo = the first frequency whose margin reaches min(``threshold``, half
+    the best margin) scanning up (0 when it is the lowest bin: no high-pass), hi = the last
+    one scanning down (fs / 2 when it is the highest bin: no low-pass). Raises ValueError
+    when the margin is nowhere positive. (On ``room`` the best margin is 1.09: the band
+    starts where the margin reaches 0.55, at 54.7 Hz; 600-s runs hold within 0.6 dB.)"""
     best = float(np.max(margin))
     if not best > 0:
         raise ValueError(f'the decoupled plant has no frequency with a positive stability '

@@ -27,7 +27,7 @@ from ..jsonio import write_json
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc']
 TUNE_SEED = 1000
-TUNING_VERSION = 2  # bumped when a controller's update changes (2: decnet_lms band, leakage)
+TUNING_VERSION = 3  # bumped when a controller's update changes (3: decnet_lms band rule)
 
 
 def methods() -> list[str]:
