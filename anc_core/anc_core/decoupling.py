@@ -11,11 +11,12 @@ pushes the weights the wrong way (slowly: a drift that shows after tens of secon
 where it is near zero the weights are not held.
 
 :func:`adaptation_band` takes the band where ``min Re eig M(w)`` is at least
-min(``threshold``, half the best margin) (from the first such frequency scanning up from DC
-to the last scanning down from Nyquist); :class:`BandFilter` is the fixed 2nd-order
-Butterworth band-pass the decoupled controllers put on their reference, so that the LMS
-adapts, and drives, only where the decoupling holds. Band-limiting x band-limits y_w and the regressor x(n - tau)
-alike: the update is still Eq. (18), with no per-path prefiltering and no crosstalk model.
+min(``threshold``, half the best margin), from the first such frequency scanning up from DC
+to the last scanning down from Nyquist; :class:`BandFilter` is the fixed 2nd-order
+Butterworth band-pass that the decoupled controllers put on their reference, so that the
+LMS adapts, and drives, only where the decoupling holds. Band-limiting x band-limits y_w
+and the regressor x(n - tau) alike: the update is still Eq. (18), with no per-path
+prefiltering and no crosstalk model.
 """
 
 from __future__ import annotations
