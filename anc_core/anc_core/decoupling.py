@@ -27,6 +27,7 @@ from .paths import PathSet
 from .plant import StreamingFIR
 
 THRESHOLD = 0.7  # min Re eig M(w) that the adaptation band keeps
+BLOCK = 1024  # samples per decoupler call in the measurement
 ORDER = 2  # of each edge of the band-pass
 
 
@@ -47,7 +48,10 @@ def decoupled_plant(decoupler, ps: PathSet, n: int = 16384, seed: int = 12345,
         y_w = np.zeros((K, n))
         y_w[j] = level * rng.standard_normal(n)
         decoupler.reset()
-        u = decoupler(y_w)
+        # in blocks: one call over all n samples would hold DecNet's hidden layer for all
+        # of them at once (K x n x K*H float32: 134 MB at n = 16384 on `room`)
+        u = np.concatenate([decoupler(y_w[:, a:a + BLOCK]) for a in range(0, n, BLOCK)],
+                           axis=1)
         decoupler.reset()
         y = StreamingFIR(ps.secondary)(u)
         f, pxx = signal.welch(y_w[j], fs=fs, nperseg=nperseg)
@@ -167,23 +171,38 @@ def plot(rep: dict, path, band: tuple[float, float] | None = None, title: str = 
     plt.close(fig)
 
 
+def butter2(kind: str, fc: float, fs: float) -> np.ndarray:
+    """A 2nd-order Butterworth high- or low-pass biquad (1, 6), the bilinear transform with
+    the cutoff prewarped: the filter of scipy.signal.butter(2, fc, kind, fs=fs) (a test
+    says so), without importing scipy at a controller's start."""
+    k = np.tan(np.pi * fc / fs)
+    norm = 1.0 / (1.0 + np.sqrt(2.0) * k + k * k)
+    a1 = 2.0 * (k * k - 1.0) * norm
+    a2 = (1.0 - np.sqrt(2.0) * k + k * k) * norm
+    if kind == 'highpass':
+        b = np.array([1.0, -2.0, 1.0]) * norm
+    elif kind == 'lowpass':
+        b = np.array([1.0, 2.0, 1.0]) * k * k * norm
+    else:
+        raise ValueError(f'kind must be highpass or lowpass, got {kind!r}')
+    return np.array([[b[0], b[1], b[2], 1.0, a1, a2]])
+
+
 class BandFilter:
     """The fixed band-pass on the reference of a decoupled controller (streaming, with
     state). ``band`` (lo, hi) Hz: lo 0 = no high-pass, hi >= fs / 2 = no low-pass."""
 
     def __init__(self, band: tuple[float, float], fs: int, R: int):
-        from scipy import signal
-
         lo, hi = float(band[0]), float(band[1])
         if not 0 <= lo < hi:
             raise ValueError(f'adaptation band {lo:g}-{hi:g} Hz: need 0 <= lo < hi')
         sos = []
         if lo > 0:
-            sos.append(signal.butter(ORDER, lo, 'highpass', fs=fs, output='sos'))
+            sos.append(butter2('highpass', lo, fs))
         if hi < 0.5 * fs:
-            sos.append(signal.butter(ORDER, hi, 'lowpass', fs=fs, output='sos'))
+            sos.append(butter2('lowpass', hi, fs))
         self.band, self.fs = (lo, hi), fs
-        self.sos = np.vstack(sos) if sos else None
+        self.sos = np.ascontiguousarray(np.vstack(sos)) if sos else None
         self.R = R
         self.reset()
 
@@ -193,9 +212,11 @@ class BandFilter:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.sos is None:
             return x
-        from scipy import signal
+        from . import kernels
 
-        y, self.zi = signal.sosfilt(self.sos, x, axis=-1, zi=self.zi)
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        y = np.empty_like(x)
+        kernels.sos_filter(self.sos, self.zi, x, y)
         return y
 
     def state(self) -> dict:

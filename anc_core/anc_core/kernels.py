@@ -540,3 +540,21 @@ def fir_decoupled_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, 
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                          S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N
+
+
+@numba.njit(**_JIT)
+def sos_filter(sos, zi, x, y):
+    """Cascade of biquads, transposed direct form II (as scipy.signal.sosfilt): ``sos``
+    (S, 6) rows b0 b1 b2 a0 a1 a2 with a0 = 1, state ``zi`` (S, R, 2) updated in place,
+    x and y (R, n)."""
+    S = sos.shape[0]
+    R, n = x.shape
+    for r in range(R):
+        for i in range(n):
+            v = x[r, i]
+            for k in range(S):
+                out = sos[k, 0] * v + zi[k, r, 0]
+                zi[k, r, 0] = sos[k, 1] * v - sos[k, 4] * out + zi[k, r, 1]
+                zi[k, r, 1] = sos[k, 2] * v - sos[k, 5] * out
+                v = out
+            y[r, i] = v

@@ -306,3 +306,17 @@ def test_an_unhashed_cached_model_is_adopted_and_others_only_warned(ff_model, fr
         now = json.loads((where / 'decnet.json').read_text())
         assert ('tensors_sha256' in now) == (where.parent == cache_dir())
     shutil.rmtree(cache_dir() / 'decnet-unhashed-test')
+
+
+def test_band_filter_is_scipys_butterworth_and_streams():
+    from scipy import signal
+
+    from anc_core import decoupling
+    for kind, fc in (('highpass', 54.6875), ('lowpass', 945.0), ('highpass', 3.0)):
+        ref = signal.butter(2, fc, kind, fs=2000, output='sos')
+        np.testing.assert_allclose(decoupling.butter2(kind, fc, 2000), ref, rtol=1e-9,
+                                   atol=1e-12)
+    f = decoupling.BandFilter((60.0, 900.0), 2000, 2)
+    x = np.random.default_rng(1).standard_normal((2, 3000))
+    y = np.hstack([f(x[:, a:a + 7]) for a in range(0, 3000, 7)])  # any framing
+    np.testing.assert_allclose(y, signal.sosfilt(f.sos, x, axis=-1), rtol=0, atol=1e-12)

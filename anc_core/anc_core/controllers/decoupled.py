@@ -103,9 +103,15 @@ class DecoupledLMS(LinearFx):
                 return float(stored[0]), float(stored[1])
             rep = decoupling.decoupled_plant(self.decoupler, ps)
             try:
-                return decoupling.adaptation_band(rep['f'], rep['margin'], ps.fs)
+                band = decoupling.adaptation_band(rep['f'], rep['margin'], ps.fs)
             except ValueError as exc:
                 raise ControllerError(f'{self.name} on {ps.name!r}: {exc}') from None
+            if meta and meta.get('paths_sha256') == ps.digest() and \
+                    getattr(self, 'model_dir', None):
+                from ..decnet import checkpoint
+                checkpoint.adopt_plant(self.model_dir, {**decoupling.summary(rep, band),
+                                                        **decoupling.curves(rep)})
+            return band
         return mode
 
     @property

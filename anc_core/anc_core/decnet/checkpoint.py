@@ -57,6 +57,25 @@ def _adopt(d: pathlib.Path, mf: pathlib.Path, meta: dict, tensors) -> bool:
         return False
 
 
+def adopt_plant(model_dir, plant: dict) -> bool:
+    """Record the measured decoupled plant in a first-use-cache checkpoint written before
+    decnet.json carried it (then the next build reads its band instead of measuring)."""
+    d = pathlib.Path(model_dir)
+    mf = d / META
+    try:
+        if d.resolve().parent != cache_dir().resolve():
+            return False
+        meta = json.loads(mf.read_text())
+        if meta.get('decoupled_plant'):
+            return False
+        tmp = mf.with_name(f'.{mf.name}.plant.tmp')
+        tmp.write_text(json.dumps({**meta, 'decoupled_plant': plant}, indent=1))
+        tmp.replace(mf)
+        return True
+    except (OSError, ValueError):
+        return False
+
+
 def check_config(config, ps: PathSet | None, where: str):
     """The ranges of a DecNet config (and, with ``ps``, its fit to the set)."""
     if not isinstance(config, dict):
