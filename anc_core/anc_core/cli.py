@@ -370,7 +370,9 @@ def _decnet_words(ps) -> str | None:
         net = checkpoint.load(d, ps)
     except checkpoint.CheckpointError:
         return None
-    dp = decoupling.summary(decoupling.decoupled_plant(net, ps))
+    dp = net.meta.get('decoupled_plant') if net.meta.get('paths_sha256') == ps.digest() \
+        else None  # measured at training (or recorded at the first build)
+    dp = dp or decoupling.summary(decoupling.decoupled_plant(net, ps))
     return None if not dp else f'  DecNet (cached, {d.name}): {dp["stability"]}'
 
 

@@ -114,19 +114,21 @@ class Spec:
         if not isinstance(record, list) or any(r not in RECORD for r in record):
             raise SweepError(f'{where}: record must be a list of {", ".join(RECORD)}')
         spec = cls(clean_axes, clean_fixed, tuple(record))
-        for c in spec.cells():
-            if c['algorithm'] not in controllers.REGISTRY:
-                raise SweepError(f'{where}: unknown algorithm {c["algorithm"]!r}; valid: '
-                                 f'{", ".join(controllers.available())}')
-            if not (c['noise'] in ('white', 'car', 'tonal') or c['noise'].startswith('wav:')):
-                raise SweepError(f'{where}: unknown noise {c["noise"]!r}; use one of '
-                                 f'{", ".join(noise.KINDS)}')
-            break
-        for alg in clean_axes.get('algorithm', []):
+        for alg in spec.values('algorithm'):
             if alg not in controllers.REGISTRY:
                 raise SweepError(f'{where}: unknown algorithm {alg!r}; valid: '
                                  f'{", ".join(controllers.available())}')
+        for kind in spec.values('noise'):
+            if not (kind in ('white', 'car', 'tonal') or kind.startswith('wav:')):
+                raise SweepError(f'{where}: unknown noise {kind!r}; use one of '
+                                 f'{", ".join(noise.KINDS)}')
         return spec
+
+    def values(self, name: str) -> list:
+        """Every value ``name`` takes in the cells (an axis, fixed, or the default)."""
+        if name in self.axes:
+            return list(self.axes[name])
+        return [self.fixed.get(name, AXES[name][2])]
 
     def size(self) -> int:
         return math.prod(len(v) for v in self.axes.values())
@@ -343,15 +345,16 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
             raise SweepError(f'{out}: holds a sweep of another spec; use another --out')
     _write_atomic(meta_f, json.dumps({'spec': spec.as_dict(), 'versions': versions(),
                                       'cells': spec.size()}, indent=1).encode())
-    digests = {}
+    sets = {}  # each path set resolved once
+    for name in spec.values('paths'):
+        try:
+            sets[name] = paths.resolve(name)
+        except (paths.PathSetError, ValueError) as exc:
+            raise SweepError(f'paths {name!r}: {exc}') from None
+    digests = {name: ps.digest() for name, ps in sets.items()}
     todo = []
     done = done_rows(out)
     for c in spec.cells():
-        if c['paths'] not in digests:
-            try:
-                digests[c['paths']] = paths.resolve(c['paths']).digest()
-            except (paths.PathSetError, ValueError) as exc:
-                raise SweepError(f'paths {c["paths"]!r}: {exc}') from None
         cid = cell_id(c, digests[c['paths']])
         if cid not in done:
             todo.append((cid, c))
@@ -374,7 +377,7 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
         for _, c in todo:
             k = (c['paths'], c['algorithm'], c['noise'], c['tau'])
             if k not in need and controllers.REGISTRY[c['algorithm']].needs_training(
-                    _cfg(c), paths.resolve(c['paths'])):
+                    _cfg(c), sets[c['paths']]):
                 need[k] = c
         if need:  # trained before the cells that use them, not once per worker
             prep = [client.submit(prepare, c['paths'], c['algorithm'], c, pure=False)

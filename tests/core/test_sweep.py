@@ -133,3 +133,9 @@ def test_a_killed_sweep_resumes_with_every_row_once(tmp_path):
     assert len(ids) == 12 and len(set(ids)) == 12
     assert sorted((r['algorithm'], r['seed']) for r in rows) == sorted(
         (a, s) for a in ('dc_fxlms', 'c_fxlms') for s in range(6))
+
+
+def test_a_bad_value_anywhere_on_an_axis_is_refused(tmp_path, capsys):
+    rc = cli.main(['sweep', str(write(tmp_path, 'axes: {noise: [white, pink]}')), '--out',
+                   str(tmp_path / 'o')])
+    assert rc == 2 and "unknown noise 'pink'" in capsys.readouterr().err

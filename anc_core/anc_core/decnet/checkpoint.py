@@ -42,38 +42,33 @@ def tensors_digest(tensors: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _adopt(d: pathlib.Path, mf: pathlib.Path, meta: dict, tensors) -> bool:
-    """A model of our own first-use cache written before checkpoints were hashed: record
-    the hash of its weights as they are now (from then on they are verified)."""
+def _amend_cached(mf: pathlib.Path, key: str, value) -> bool:
+    """Add ``key`` to the JSON ``mf`` of a model in our own first-use cache that was written
+    without it (atomically); any other checkpoint is left as it is."""
     try:
-        if d.resolve().parent != cache_dir().resolve():
-            return False
-        tmp = mf.with_name(f'.{mf.name}.adopt.tmp')
-        tmp.write_text(json.dumps({**meta, 'tensors_sha256': tensors_digest(tensors)},
-                                  indent=1))
-        tmp.replace(mf)
-        return True
-    except OSError:
-        return False
-
-
-def adopt_plant(model_dir, plant: dict) -> bool:
-    """Record the measured decoupled plant in a first-use-cache checkpoint written before
-    decnet.json carried it (then the next build reads its band instead of measuring)."""
-    d = pathlib.Path(model_dir)
-    mf = d / META
-    try:
-        if d.resolve().parent != cache_dir().resolve():
+        if mf.parent.resolve().parent != cache_dir().resolve():
             return False
         meta = json.loads(mf.read_text())
-        if meta.get('decoupled_plant'):
+        if meta.get(key):
             return False
-        tmp = mf.with_name(f'.{mf.name}.plant.tmp')
-        tmp.write_text(json.dumps({**meta, 'decoupled_plant': plant}, indent=1))
+        tmp = mf.with_name(f'.{mf.name}.{key}.tmp')
+        tmp.write_text(json.dumps({**meta, key: value}, indent=1))
         tmp.replace(mf)
         return True
     except (OSError, ValueError):
         return False
+
+
+def _adopt(mf: pathlib.Path, tensors) -> bool:
+    """A cached model written before checkpoints were hashed: record the hash of its
+    weights as they are now (from then on they are verified)."""
+    return _amend_cached(mf, 'tensors_sha256', tensors_digest(tensors))
+
+
+def adopt_plant(model_dir, plant: dict) -> bool:
+    """Record the measured decoupled plant in a cached checkpoint written before decnet.json
+    carried it (then the next build reads its band instead of measuring)."""
+    return _amend_cached(pathlib.Path(model_dir) / META, 'decoupled_plant', plant)
 
 
 def check_config(config, ps: PathSet | None, where: str):
@@ -157,7 +152,7 @@ def load_raw(model_dir: str | pathlib.Path, name: str = 'decnet'):
         raise CheckpointError(f'{mf}: must be a JSON object')
     want = meta.get('tensors_sha256')
     if want is None:
-        adopted = _adopt(d, mf, meta, tensors)
+        adopted = _adopt(mf, tensors)
         if str(mf) not in _WARNED:  # once per file and process
             _WARNED.add(str(mf))
             print(f'anc: warning: {mf} has no tensors_sha256 (written before checkpoints '
