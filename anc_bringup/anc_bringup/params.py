@@ -83,3 +83,17 @@ def exit_with_parent(sig: int = signal.SIGTERM):
         return
     if os.getppid() != parent:
         os.kill(os.getpid(), sig)
+
+
+def stop_on_signals(done, sigs=(signal.SIGINT, signal.SIGTERM)):
+    """Make the first SIGINT or SIGTERM set ``done`` (a ``threading.Event``): the node ends
+    its work at the next frame, with its report and files, instead of being interrupted
+    wherever it stands; a second one interrupts it (KeyboardInterrupt). For nodes that
+    init rclpy with ``SignalHandlerOptions.NO``."""
+    def on_signal(signum, frame):
+        if done.is_set():
+            raise KeyboardInterrupt
+        done.set()
+
+    for sig in sigs:
+        signal.signal(sig, on_signal)

@@ -94,7 +94,10 @@ class SimRuntime:
         self.ee = np.zeros(self.K)
         self.tail_n = 0
         window = max(int(window_s * self.fs / self.N), 1)
-        self.frame_power = collections.deque(maxlen=window) if self.nframes is None else None
+        # per-frame powers of the last window: the NR of an endless session, or of one
+        # stopped before its tail
+        self.frame_power = np.zeros((window, 2, self.K))  # a ring: frame b at b % window
+        self.powered = 0  # frames in it
 
     # -- the frame cycle ---------------------------------------------------------------------
     def frames(self, first: int = 0, extra: int = 0):
@@ -179,25 +182,27 @@ class SimRuntime:
                 self.dd += np.sum(d[:, a:] ** 2, axis=1)
                 self.ee += np.sum(e[:, a:] ** 2, axis=1)
                 self.tail_n += self.N - a
-        else:
-            self.frame_power.append((np.sum(d ** 2, axis=1), np.sum(e ** 2, axis=1)))
+        ring = self.frame_power
+        ring[b % len(ring), 0] = np.einsum('kn,kn->k', d, d)
+        ring[b % len(ring), 1] = np.einsum('kn,kn->k', e, e)
+        self.powered = min(self.powered + 1, len(ring))
         self.counts['frames'] = b + 1
         return e
 
     # -- the report --------------------------------------------------------------------------
     def nr_db(self) -> np.ndarray | None:
-        """Per-mic NR over the last 10 % of the session (of the kept window when endless);
-        None before any frame."""
-        if self.tail_from is not None:
-            if not self.tail_n:
-                return None
+        """Per-mic NR over the last 10 % of the session; of the frames in the kept window
+        when the session is endless or was stopped before its last 10 %. None before any
+        frame."""
+        if self.tail_n:
             dd, ee = self.dd, self.ee
         else:
-            if not self.frame_power:
+            if not self.powered:
                 return None
-            p = list(self.frame_power)[int(round(len(self.frame_power) * 0.9)):]
-            dd = np.sum([a for a, _ in p], axis=0)
-            ee = np.sum([c for _, c in p], axis=0)
+            last = self.counts['frames'] - 1  # the newest frame; the ring is in frame order
+            idx = (last - np.arange(self.powered)[::-1]) % len(self.frame_power)
+            p = self.frame_power[idx][int(round(self.powered * 0.9)):]
+            dd, ee = p[:, 0].sum(axis=0), p[:, 1].sum(axis=0)
         with np.errstate(divide='ignore'):
             return 10 * np.log10(dd) - 10 * np.log10(ee)
 

@@ -26,12 +26,13 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import coerce, descriptor, exit_with_parent
+from anc_bringup.params import coerce, descriptor, exit_with_parent, stop_on_signals
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -132,6 +133,7 @@ class SimNode(Node):
         self.done = threading.Event()
         self.t_start = time.perf_counter()
         self.exit_code = 0
+        self.saved = False
         self.pub_cfg.publish(String(data=self.session.to_json()))
         self.get_logger().info(
             f'{g["mode"]} session: {ps.name} ({ps.digest()[:12]}), {g["noise"]}, '
@@ -217,6 +219,8 @@ class SimNode(Node):
     def run_lockstep(self, ex):
         try:
             if not self.wait_for_controller(ex, self.cfg['startup_timeout_s']):
+                if self.done.is_set():
+                    return  # stopped before the session began
                 self.get_logger().error('no controller on /anc/reference and /anc/drive')
                 self.exit_code = 3
                 return
@@ -229,11 +233,13 @@ class SimNode(Node):
                 timeout = self.cfg['startup_timeout_s'] if b == 0 else \
                     self.cfg['drive_timeout_s']
                 t_end = time.monotonic() + timeout
-                while not self.rt.has(b):
+                while not self.rt.has(b) and not self.done.is_set():
                     left = t_end - time.monotonic()
                     if left <= 0:
                         break
                     ex.spin_once(timeout_sec=min(left, 0.1))
+                if self.done.is_set() and not self.rt.has(b):
+                    break  # stopped (SIGINT/SIGTERM) while waiting: frame b is not played
                 u, verdict = self.rt.lockstep_drive(
                     b, not self.rt.has(b) and self.count_publishers(qos.DRIVE) == 0)
                 if verdict == 'vanished':
@@ -309,7 +315,7 @@ class SimNode(Node):
         nr = self.rt.nr_db()
         if nr is not None:
             self.get_logger().info(
-                'NR per mic over the last 10 %' + ('' if self.rt.nframes else
+                'NR per mic over the last 10 %' + ('' if self.rt.tail_n else
                                                    ' of the kept window') + ': ' + ', '.join(
                     f'mic {k + 1} {v:.2f} dB' for k, v in enumerate(nr))
                 + f"; frames {self.counts['frames']}, drive timeouts "
@@ -324,6 +330,7 @@ class SimNode(Node):
         self.publish_diagnostics()
         if self.cfg['save']:
             self.rt.save(self.cfg['save'])
+            self.saved = True
 
     def publish_diagnostics(self):
         st = DiagnosticStatus(name='anc_sim', hardware_id=self.ps.name)
@@ -339,11 +346,14 @@ class SimNode(Node):
 
 def main(args=None):
     exit_with_parent()
-    rclpy.init(args=args)
+    # SIGINT/SIGTERM end the session at the next frame, with its report and save file
+    # (rclpy's own handler would shut the context down under a publish in progress).
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = SimNode()
+        stop_on_signals(node.done)
         gc.freeze()  # start-up objects leave the collector's work (fewer pauses)
         # lockstep spins in this thread only: the events executor is the fastest there.
         # realtime publishes from its clock thread: the standard executor is thread-safe.
@@ -352,7 +362,8 @@ def main(args=None):
         if node.cfg['mode'] == 'lockstep':
             node.run_lockstep(ex)
         else:
-            if not node.wait_for_controller(ex, node.cfg['startup_timeout_s']):
+            if not node.wait_for_controller(ex, node.cfg['startup_timeout_s']) \
+                    and not node.done.is_set():
                 node.get_logger().warn('no controller yet: starting the clock anyway')
             worker = threading.Thread(target=node.run_realtime, daemon=True)
             worker.start()
@@ -361,9 +372,10 @@ def main(args=None):
             worker.join()
         code = node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
+        # a second signal: no report; the signals kept so far are still saved
         if node is not None:
             node.done.set()
-            if node.cfg['save']:
+            if node.cfg['save'] and not node.saved:
                 node.rt.save(node.cfg['save'])
     except (ValueError, OSError) as exc:
         print(f'anc_sim: error: {exc}', flush=True)

@@ -290,8 +290,10 @@ def test_sigkill_loses_at_most_max_loss_s_and_the_simulator_survives(tmp_path):
         # this watcher.
         with graph.graph({'seconds': seconds, 'mode': 'lockstep', 'min_subscribers': 3,
                           'drive_timeout_s': 60.0}, {'algorithm': 'c_fxlms'}) as (ctrl, sim):
-            _spin(rclpy, node, lambda: seen[qos.ERROR] * N >= 12 * FS, 180)
-            assert seen[qos.ERROR] * N >= 12 * FS, seen
+            # 12 s of session seen on every topic (on a loaded machine the watcher may
+            # discover one publisher seconds after another)
+            _spin(rclpy, node, lambda: min(seen.values()) * N >= 12 * FS, 180)
+            assert min(seen.values()) * N >= 12 * FS, seen
             os.kill(sim.pid, signal.SIGSTOP)
             try:  # let every published frame reach the watcher and the recorder
                 quiet, t_end = [time.monotonic(), dict(seen)], time.monotonic() + 10

@@ -227,7 +227,11 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
                 p.wait()
     assert answered < 5.0  # validated at once; the model is trained in a worker
     assert any(sw.get('new') == 'decnet_lms' for sw in swaps), ctrl_out[-3000:]
+    # SIGINT ends the session at the next frame: its report, then its save file
+    reports = json_lines(sim_out, 'nr_db')
+    assert save.exists() and reports, sim_out[-3000:]
     counts = json.loads(str(np.load(save)['counts']))
+    assert counts == {k: reports[-1][k] for k in counts}
     assert counts['drive_timeouts'] == 0, sim_out[-2000:]
     assert counts['frames'] > 1000
 
