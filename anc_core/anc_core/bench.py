@@ -115,6 +115,7 @@ def main(argv=None) -> int:
     ok_dec &= bench_decnet_frame1(ps, a.frame1_seconds, report)
     from . import bench_sweep
     ok_dec &= bench_sweep.run(report)
+    ok_dec &= bench_block_edges(report)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
         if 'graph' in extra:
@@ -126,6 +127,46 @@ def main(argv=None) -> int:
     write_json(out, report)
     print(f'-> {out}')
     return 0 if (ok_same and (ok_ratio or ok_rtf) and ok_dec and ok_graph) else 1
+
+
+TARGET_EDGE_FRACTION = 0.2  # of the frame period: the longest signal draw at a block edge
+
+
+def bench_block_edges(report, seconds: float = 250.0, pace: float = 20.0) -> bool:
+    """The simulator's clock side of a frame (``SignalStream.frame``) over a session that
+    crosses two 120-s block edges, paced at ``pace`` x real time as a wall-clock simulator
+    would call it: the longest call after frame 0 (which draws the first block at start-up)
+    without and with prefetch, side by side."""
+    ps = paths.builtin('room')
+    N = 32
+    period = N / ps.fs
+    n = int(seconds * ps.fs) // N * N
+    worst = {}
+    for prefetch in (False, True):
+        st = plant.SignalStream(ps, 'car', 0, prefetch=prefetch, total=n)
+        times = []
+        t_next = time.perf_counter()
+        for a in range(0, n, N):
+            t0 = time.perf_counter()
+            st.frame(a, N)
+            times.append(time.perf_counter() - t0)
+            t_next += period / pace
+            delay = t_next - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        st.close()
+        times = np.array(times[1:])  # frame 0 draws the first block at start-up
+        worst[prefetch] = {'max_ms': 1e3 * float(times.max()),
+                           'p999_ms': 1e3 * float(np.percentile(times, 99.9))}
+    frac = worst[True]['max_ms'] / (1e3 * period)
+    print(f'simulator signals over {seconds:g} s (two 120-s block edges, car noise, room, '
+          f'frame {N}, paced at {pace:g}x): longest frame draw {worst[False]["max_ms"]:.1f} ms '
+          f'without prefetch, {worst[True]["max_ms"]:.2f} ms with it '
+          f'({100 * frac:.1f} % of the {1e3 * period:.0f}-ms period; target < '
+          f'{100 * TARGET_EDGE_FRACTION:.0f} %: '
+          f'{"met" if frac < TARGET_EDGE_FRACTION else "NOT met"})')
+    report['block_edges'] = {'without_prefetch': worst[False], 'with_prefetch': worst[True]}
+    return frac < TARGET_EDGE_FRACTION
 
 
 def _plugins() -> dict:

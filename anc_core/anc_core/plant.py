@@ -8,6 +8,7 @@ disturbance and the background noise of a session from one seed.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -192,10 +193,16 @@ class SignalStream:
     paths on the first block. A path
     change ``switch = (other, n0)`` runs both primary filters all along and switches the
     output at n0, like :func:`make_signals`.
+
+    ``prefetch``: draw the next block in a worker thread once half of the current one has
+    been served, so that a wall-clock caller never waits for a block (30-50 ms on `room`,
+    2-3 frame periods) at a block edge. The samples are the same either way; ``total``
+    (samples; None = endless) stops it drawing past the session's end.
     """
 
     def __init__(self, paths: PathSet, noise_kind: str, seed: int, eta_db: float = -40.0,
-                 switch: tuple[PathSet, int] | None = None, block: int | None = None):
+                 switch: tuple[PathSet, int] | None = None, block: int | None = None,
+                 prefetch: bool = False, total: int | None = None):
         if switch is not None:
             _check_switch(paths, switch, None)
         self.paths, self.kind = paths, noise_kind
@@ -209,19 +216,41 @@ class SignalStream:
         self.n = 0  # samples produced so far
         self.x = self.d = self.eta = np.zeros((0, 0))
         self.base = 0  # sample index of the current block's first sample
+        self.total = total
+        self.pool = None
+        if prefetch:
+            import concurrent.futures
 
-    def _next_block(self):
+            self.pool = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix='signal-block')
+        self.ahead = None  # the next block's Future, while prefetching
+        # the thread that drew each of the last blocks
+        self.drawn_by: collections.deque[str] = collections.deque(maxlen=16)
+
+    def _draw(self, start: int):
+        """The block that starts at sample ``start`` (blocks are drawn in order)."""
+        import threading
+
+        self.drawn_by.append(threading.current_thread().name)
         x = noise.make(self.kind, self.block, self.paths.fs, self.rng, R=self.paths.R)
         d = self.fir(x)
         if self.scale is None:  # the level set by the first paths, as in make_signals
             self.scale = eta_scale(d, self.eta_db)
         if self.fir2 is not None:
             d2 = self.fir2(x)
-            n0 = self.switch[1] - self.n
+            n0 = self.switch[1] - start
             if n0 < self.block:
                 d[:, max(n0, 0):] = d2[:, max(n0, 0):]
         eta = self.scale[:, None] * self.rng.standard_normal(d.shape)
-        self.base, self.x, self.d, self.eta = self.n, x, d, eta
+        return x, d, eta
+
+    def _next_block(self):
+        if self.ahead is not None:
+            blk, self.ahead = self.ahead.result(), None
+        else:
+            blk = self._draw(self.n)
+        self.base = self.n
+        self.x, self.d, self.eta = blk
         self.n += self.block
 
     def frame(self, start: int, N: int):
@@ -234,7 +263,17 @@ class SignalStream:
                 start = self.n
             self._next_block()
         parts.append(self._slice(start, start + N))
+        if (self.pool is not None and self.ahead is None
+                and start + N >= self.base + self.block // 2
+                and (self.total is None or self.n < self.total)):
+            self.ahead = self.pool.submit(self._draw, self.n)
         return tuple(np.concatenate([p[i] for p in parts], axis=1) for i in range(3))
+
+    def close(self):
+        """Stop prefetching (a block being drawn is finished and dropped)."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool, self.ahead = None, None
 
     def _slice(self, a, b):
         i, j = a - self.base, b - self.base

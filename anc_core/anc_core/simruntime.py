@@ -56,16 +56,20 @@ class SimRuntime:
             switch = plant.parse_scenario(session.scenario, self.fs)
             n = int(round(session.seconds * self.fs))
             self.nframes = -(-n // self.N)
+            # prefetch: the next 120-s block is drawn in a worker thread, so that a
+            # wall-clock session never waits 30-50 ms for it at a block edge
             self.stream = plant.SignalStream(
                 ps, session.noise, session.seed, _eta_db(session), switch=switch,
-                block=min(self.nframes * self.N, plant.block_samples(self.fs)))
+                block=min(self.nframes * self.N, plant.block_samples(self.fs)),
+                prefetch=True, total=self.nframes * self.N)
             keep = self.nframes if keep_signals else 0
         else:
             self.nframes = None
             self.stream = plant.SignalStream(ps, session.noise, session.seed,
                                              _eta_db(session),
                                              switch=plant.parse_scenario(session.scenario,
-                                                                         self.fs))
+                                                                         self.fs),
+                                             prefetch=True)
             keep = int(window_s * self.fs / self.N) if keep_signals else 0
         # NR over the last 10 % of the samples, as metrics.nr_db on the whole session
         self.tail_from = None if self.nframes is None else \
@@ -211,6 +215,10 @@ class SimRuntime:
             return {k: np.zeros((self.R if k == 'x' else self.K, 0)) for k in NAMES}
         return {k: np.hstack([f[i] for f in self.rec]) for i, k in enumerate(NAMES)}
 
+    def close(self):
+        """Stop drawing signals ahead (the session is over)."""
+        self.stream.close()
+
     def save(self, path: str):
         """x, d, eta, u, e of the kept frames (.npz), with the session and the counters."""
         kept = len(self.rec) if self.rec is not None else 0
@@ -235,3 +243,6 @@ class _Given:
     def frame(self, start: int, N: int):
         sl = slice(start, start + N)
         return self.x[:, sl], self.d[:, sl], self.eta[:, sl]
+
+    def close(self):
+        pass

@@ -382,6 +382,7 @@ def main(args=None):
         code = 2
     finally:
         if node is not None:
+            node.rt.close()
             node.destroy_node()
         rclpy.try_shutdown()
     return code

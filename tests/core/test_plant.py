@@ -121,6 +121,25 @@ def test_long_sessions_are_the_stream_and_short_ones_one_block(room, kind, monke
                                   StreamingFIR(moved.primary)(long.x)[:, 2100:3000])
 
 
+@pytest.mark.parametrize('kind', ['white', 'car'])
+def test_a_prefetching_stream_gives_the_same_samples_drawn_off_the_callers_thread(room, kind):
+    """Prefetch moves the block draws (30-50 ms each on `room`) into a worker thread: a
+    wall-clock caller never draws at a block edge, and the samples are the same."""
+    import threading
+    moved = paths.builtin('room-moved')
+    plain = plant.SignalStream(room, kind, 4, switch=(moved, 2100), block=1000)
+    ahead = plant.SignalStream(room, kind, 4, switch=(moved, 2100), block=1000,
+                               prefetch=True, total=4000)
+    for a in range(0, 4000, 50):
+        for p, q in zip(plain.frame(a, 50), ahead.frame(a, 50), strict=True):
+            np.testing.assert_array_equal(p, q)
+    me = threading.current_thread().name
+    assert list(plain.drawn_by) == [me] * 4
+    assert list(ahead.drawn_by)[0] == me  # the first block, at start-up
+    assert all(t != me for t in list(ahead.drawn_by)[1:]) and len(ahead.drawn_by) == 4
+    ahead.close()
+
+
 @pytest.mark.parametrize('frame', [1, 32])
 def test_secondary_switch_in_the_engine(room, frame):
     """A switch to the same S changes nothing (fused and frame loop alike); a switch to
