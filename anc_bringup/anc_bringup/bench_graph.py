@@ -102,7 +102,8 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
         rt[alg] = session({'seconds': realtime_seconds, 'mode': 'realtime'},
                           {'algorithm': alg}, timeout=realtime_seconds * 3 + 120)
         print(f'realtime mode {realtime_seconds:g} s, {alg}: deadline misses '
-              f'{rt[alg]["deadline_misses"]} of {rt[alg]["frames"]} frames, NR '
+              f'{rt[alg]["deadline_misses"]} of {rt[alg]["frames"]} frames (clock slips '
+              f'{rt[alg].get("clock_slips", 0)}), NR '
               f'{rt[alg]["nr_db"]} dB (target 0 misses: '
               f'{"met" if rt[alg]["deadline_misses"] == 0 else "NOT met"})')
         ok &= rt[alg]['deadline_misses'] == 0

@@ -10,7 +10,9 @@
   bounded table;
 - ``take(b) -> u or None``: the drive of frame b when it has to play (older ones dropped
   and counted late);
-- ``finish(b, u) -> e_b``: e = d + S * u + eta through the plant.
+- ``finish(b, u) -> e_b``: e = d + S * u + eta through the plant;
+- ``FrameClock``: the wall-clock ticks of a realtime session, which slip when the simulator
+  itself oversleeps a tick.
 
 Memory does not grow with the session: the signals are drawn in blocks of
 ``BLOCK_S`` seconds (a session up to that long is one block, the same samples as
@@ -34,6 +36,39 @@ from .session import SessionConfig
 
 WINDOW_S = 600.0  # an endless session keeps this much for its report and save
 NAMES = ('x', 'd', 'eta', 'u', 'e')
+
+
+class FrameClock:
+    """The ticks of a realtime session: tick b is due at ``t0 + b * period``, plus the
+    slips so far.
+
+    The simulator stands for the cabin's audio interface, whose clock does not stop when the
+    simulator's process does. When the simulator wakes for a tick more than one period late
+    (its own process was descheduled, or held the interpreter), the clock slips by that
+    lateness, and the slip is counted. Without the slip it would play the ticks it overslept
+    back to back, each with no time left for its drive: one 30-ms stall of the simulator
+    cost 6 deadline misses that way. A late controller is not excused: its drive must still
+    arrive before the next tick of the (slipped) clock. ``slip=False`` keeps the strict
+    schedule.
+    """
+
+    def __init__(self, period: float, t0: float, slip: bool = True):
+        self.period, self.t0, self.slip = float(period), float(t0), bool(slip)
+        self.slips = 0
+        self.slipped_s = 0.0
+
+    def due(self, b: int) -> float:
+        return self.t0 + b * self.period
+
+    def woke(self, b: int, now: float) -> bool:
+        """The simulator woke for tick b at ``now``: True when the clock slipped."""
+        lag = now - self.due(b)
+        if self.slip and lag > self.period:
+            self.t0 += lag
+            self.slips += 1
+            self.slipped_s += lag
+            return True
+        return False
 
 
 class SimRuntime:
@@ -87,7 +122,8 @@ class SimRuntime:
         self.lock = threading.Lock()  # offer() runs on the executor, take() on the clock
         self.drives: dict[int, np.ndarray] = {}
         self.counts = {'frames': 0, 'drive_timeouts': 0, 'deadline_misses': 0,
-                       'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0}
+                       'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0,
+                       'clock_slips': 0}
         self.in_flight = 0
         self.current = None
         self.max_timeouts = int(max_timeouts)

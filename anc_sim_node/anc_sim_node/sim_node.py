@@ -40,7 +40,7 @@ from std_msgs.msg import String
 from anc_bringup import codec, qos
 from anc_core import paths, runtime
 from anc_core.session import SessionConfig
-from anc_core.simruntime import SimRuntime
+from anc_core.simruntime import FrameClock, SimRuntime
 
 
 def _desc(text, ptype, read_only=True, frange=None, irange=None):
@@ -81,6 +81,9 @@ class SimNode(Node):
             'scenario': ('', _desc("'' or 'switch:PATHS@SECONDS': primary paths change", S)),
             'io_latency_frames': (0, _desc('realtime only: extra frames between drive and '
                                            'playback', I, irange=(0, 64))),
+            'clock_slip': (True, _desc('realtime only: when the simulator itself wakes more '
+                                       'than a frame late, its clock slips (counted) instead '
+                                       'of playing the overslept frames back to back', _B)),
             'drive_timeout_s': (5.0, _desc('lockstep: how long to wait for a drive frame', D,
                                            frange=(0.01, 3600.0))),
             'startup_timeout_s': (120.0, _desc('how long to wait for the controller (and '
@@ -280,16 +283,22 @@ class SimNode(Node):
             while not self.rt.has(0) and time.monotonic() < t_end and \
                     not self.done.is_set():
                 time.sleep(0.001)
-            t0 = self.t_start = time.perf_counter() - period
+            self.t_start = time.perf_counter() - period
+            clock = FrameClock(period, self.t_start, self.cfg['clock_slip'])
             # No cycle collection while the clock runs: the recording holds many small
             # arrays, and a full collection stalled the clock for ~100 ms (6 missed frames).
             gc.disable()
             for b in self.rt.frames(1, extra=1):
                 if self.done.is_set():
                     break
-                delay = t0 + b * period - time.perf_counter()
+                delay = clock.due(b) - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
+                if clock.woke(b, time.perf_counter()):
+                    self.counts['clock_slips'] = clock.slips
+                    self.warn_every('slip', f'the simulator itself woke late for frame {b}: '
+                                            f'its clock slipped ({clock.slips} slips, '
+                                            f'{1e3 * clock.slipped_s:.0f} ms in all)')
                 j = b - 1 - lat  # play frame b - 1 with the drive computed for frame j
                 u, missed = self.rt.realtime_drive(j)
                 if missed:

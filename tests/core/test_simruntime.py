@@ -143,3 +143,46 @@ def test_lockstep_ends_after_timeouts_in_a_row_and_realtime_counts_misses(room):
     assert not missed
     got, missed = rt.realtime_drive(1)
     assert missed and not got.any() and rt.counts['deadline_misses'] == 1 and rt.missed == [1]
+
+
+def _virtual_realtime(room, slip, stalls, latency):
+    """The node's realtime loop in virtual time: tick b wakes at its due time (later when
+    the simulator stalls: ``stalls[b]`` seconds), plays frame b - 1 with the drives that
+    have arrived, then publishes reference b; the controller's drive for frame b arrives
+    ``latency(b)`` seconds after that reference."""
+    from anc_core.simruntime import FrameClock
+    sim = SimRuntime(session(room, seconds=4.0), room)
+    period = 32 / room.fs
+    clock = FrameClock(period, 0.0, slip=slip)
+    u = np.full((room.K, 32), 0.01)
+    sim.start(0)
+    arrivals = [(latency(0), 0)]
+    for b in sim.frames(1, extra=1):
+        now = max(clock.due(b), 0.0) + stalls.get(b, 0.0)
+        clock.woke(b, now)
+        for t, j in [a for a in arrivals if a[0] <= now]:
+            arrivals.remove((t, j))
+            assert sim.offer(j, u, 'S1/C') == ''
+        got, _ = sim.realtime_drive(b - 1)
+        sim.finish(b - 1, got)
+        if b < sim.nframes:
+            sim.start(b)
+            arrivals.append((now + latency(b), b))
+    return sim.counts['deadline_misses'], clock
+
+
+def test_a_late_simulator_slips_its_clock_and_a_late_controller_still_misses(room):
+    """A stall of the simulator itself (30 ms, 100 ms) costs deadline misses on a strict
+    clock, none on a slipping one; a controller whose drives come 20 ms late (more than a
+    period) misses them on either clock."""
+    stalls = {50: 0.030, 120: 0.100}
+    fast = lambda b: 0.001  # noqa: E731
+    strict, _ = _virtual_realtime(room, False, stalls, fast)
+    slipped, clock = _virtual_realtime(room, True, stalls, fast)
+    assert strict >= 2 and slipped == 0
+    assert clock.slips == 2 and clock.slipped_s == pytest.approx(0.130, abs=0.001)
+    late = lambda b: 0.020 if 80 <= b < 85 else 0.001  # noqa: E731
+    for slip in (False, True):
+        misses, clock = _virtual_realtime(room, slip, {}, late)
+        assert misses == 5 and clock.slips == 0
+    assert _virtual_realtime(room, True, {}, fast)[0] == 0
