@@ -1,6 +1,7 @@
 """Graph part of ``make bench``: lockstep realtime factor, per-frame controller compute time
-against the frame period, realtime-mode deadline misses, the start-up time of ``anc launch``
-to the first drive, and each node's peak resident memory in a 600-s session."""
+against the frame period, realtime-mode deadline misses (also while a swap's model trains),
+the start-up time of ``anc launch`` to the first drive, and each node's peak resident memory
+in a 600-s session."""
 
 from __future__ import annotations
 
@@ -108,6 +109,8 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
               f'{"met" if rt[alg]["deadline_misses"] == 0 else "NOT met"})')
         ok &= rt[alg]['deadline_misses'] == 0
     report.update({'lockstep_rtf': lock, 'frame_compute_ms': comp, 'realtime': rt})
+    report['training_swap'] = ts = training_swap(realtime_seconds)
+    ok &= ts['deadline_misses'] == 0 and ts['controller_peak_mb'] < 250
     report['startup_and_memory'] = sm = startup_and_memory()
     pk = sm['peak_mb']
     ok &= (sm['first_drive_s'] < 2.0 and pk['controller_600s'] < 250
@@ -188,3 +191,51 @@ def startup_and_memory() -> dict:
           f'target < the 1-s session + {SIM_GROWTH_MB} MB: '
           f'{"met" if sim_ok else "NOT met"})')
     return {'first_drive_s': first, 'peak_mb': peak}
+
+
+def training_swap(seconds: float = 60.0, at_s: float = 8.0) -> dict:
+    """A realtime c_fxlms session with an empty model cache and, ``at_s`` seconds after the
+    nodes start, a swap to decnet_lms, whose DecNet must train first: deadline misses while
+    it trains, the frame the swap landed at, and the controller's peak memory."""
+    from anc_bringup import paramtool
+
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    with tempfile.TemporaryDirectory(prefix='anc-empty-cache-') as cache:
+        env['ANC_CACHE_DIR'] = cache
+        c = subprocess.Popen([sys.executable, '-m', 'anc_controller_node.controller_node'],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+        s = subprocess.Popen([sys.executable, '-m', 'anc_sim_node.sim_node', '--ros-args',
+                              '-p', f'seconds:={float(seconds)}', '-p', 'mode:=realtime'],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+        try:
+            time.sleep(at_s)
+            ok, why = paramtool.set_('anc_controller', 'algorithm', 'decnet_lms')
+            out, _ = s.communicate(timeout=seconds * 3 + 120)
+        finally:
+            for p in (s, c):
+                if p.poll() is None:
+                    p.send_signal(2)
+                    try:
+                        p.wait(30)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        p.wait()
+        cout = c.stdout.read()
+    rep = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
+    summ = [json.loads(x)['anc_controller'] for x in cout.splitlines()
+            if x.startswith('{"anc_controller"')]
+    if not (ok and rep and summ):
+        raise RuntimeError(f'the training swap session failed: {why or out[-500:]}')
+    res = {'deadline_misses': rep[-1]['deadline_misses'], 'frames': rep[-1]['frames'],
+           'clock_slips': rep[-1].get('clock_slips', 0), 'algorithm': summ[-1]['algorithm'],
+           'last_swap': summ[-1]['last_swap'], 'controller_peak_mb': summ[-1]['peak_rss_mb']}
+    met = res['deadline_misses'] == 0 and res['controller_peak_mb'] < 250
+    print(f'realtime {seconds:g} s, c_fxlms -> decnet_lms at {at_s:g} s with an empty cache '
+          f'(DecNet trains meanwhile): deadline misses {res["deadline_misses"]} of '
+          f'{res["frames"]} (clock slips {res["clock_slips"]}), {res["last_swap"]}, '
+          f'controller peak {res["controller_peak_mb"]:.0f} MB (targets 0 misses, < 250 MB: '
+          f'{"met" if met else "NOT met"})')
+    return res

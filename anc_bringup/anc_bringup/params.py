@@ -4,9 +4,7 @@ that YAML or the command line typed differently; and the nodes' tie to their lau
 from __future__ import annotations
 
 import math
-import os
 import signal
-import sys
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -14,6 +12,8 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     ParameterType,
 )
+
+from anc_core.procs import exit_with_parent  # noqa: F401  (the nodes' tie to a launcher)
 
 TYPE_NAMES = {ParameterType.PARAMETER_STRING: 'a string',
               ParameterType.PARAMETER_INTEGER: 'an integer',
@@ -67,22 +67,6 @@ def coerce(name: str, value, spec: tuple):
     if rng and not rng[0] <= value <= rng[1]:
         raise ValueError(want)
     return value
-
-
-def exit_with_parent(sig: int = signal.SIGTERM):
-    """Ask the kernel to send ``sig`` to this process when its parent (a launcher) dies,
-    however it dies (Linux PR_SET_PDEATHSIG); exit at once if it is already gone."""
-    if not sys.platform.startswith('linux'):
-        return
-    import ctypes
-
-    parent = os.getppid()
-    try:
-        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, int(sig), 0, 0, 0)  # 1 = PDEATHSIG
-    except OSError:
-        return
-    if os.getppid() != parent:
-        os.kill(os.getpid(), sig)
 
 
 def stop_on_signals(done, sigs=(signal.SIGINT, signal.SIGTERM)):

@@ -14,8 +14,8 @@ rejections, skipped updates, fades, each with its frame index).
 Controllers are built in a worker thread, never in a parameter callback or on the
 executor: a swap is validated at once (unknown names, ranges, a checkpoint that does not
 exist) and applied at the frame boundary after its controller is ready (training a model on
-first use included); until then the current controller keeps driving, and /diagnostics
-says ``preparing``.
+first use included: in a process of its own, :func:`anc_core.procs.prepare_in_subprocess`);
+until then the current controller keeps driving, and /diagnostics says ``preparing``.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, qos
-from anc_core import controllers, paths, runtime
+from anc_core import controllers, paths, procs, runtime
 from anc_core.cache import holds_model
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
 from anc_core.session import SessionConfig, SessionError
@@ -189,6 +189,12 @@ class ControllerNode(Node):
     def make(self, p: dict) -> controllers.Controller:
         return self.make_from(p['algorithm'], controller_config(p))
 
+    def train_and_make(self, p: dict) -> controllers.Controller:
+        """The worker's job: train the model in a process of its own (torch and the
+        training loop never share this interpreter with the frames), then load it."""
+        procs.prepare_in_subprocess(p['algorithm'], controller_config(p), self.ps)
+        return self.make(p)
+
     def make_from(self, algorithm: str, cfg: ControllerConfig) -> controllers.Controller:
         ctrl = controllers.make(algorithm, cfg,
                                 ControllerContext(self.ps, reference_rms=self.reference_rms()))
@@ -210,7 +216,7 @@ class ControllerNode(Node):
         except (ControllerError, ValueError):
             slow = False
         if slow:
-            fut = self.worker.submit(self.make, p)
+            fut = self.worker.submit(self.train_and_make, p)
             self.state = f'preparing {what} (training its model on first use)'
         else:
             try:
@@ -354,6 +360,7 @@ class ControllerNode(Node):
                 'held': rt.held if rt else False,
                 'next_frame': rt.next_drive if rt else 0,
                 'last_swap': self.last_swap, 'rejected_parameters': self.rejected_params,
+                'peak_rss_mb': _peak_rss_mb(),
                 **(rt.stats if rt else {})}
 
     def publish_status(self):
@@ -368,6 +375,19 @@ class ControllerNode(Node):
                 self.session.publish_disturbance else 'none (no /anc/disturbance)'}
         st.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
         self.pub_diag.publish(self.diag_array(st, self.rt.next_drive if self.rt else -1))
+
+
+def _peak_rss_mb() -> float | None:
+    """This process's peak resident memory (VmHWM: of its own address space; getrusage's
+    maxrss can carry the forking parent's over exec)."""
+    try:
+        with open('/proc/self/status') as f:
+            for line in f:
+                if line.startswith('VmHWM:'):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        pass
+    return None
 
 
 def main(args=None):

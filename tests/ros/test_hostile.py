@@ -227,6 +227,10 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
                 p.wait()
     assert answered < 5.0  # validated at once; the model is trained in a worker
     assert any(sw.get('new') == 'decnet_lms' for sw in swaps), ctrl_out[-3000:]
+    # the model trained in a process of its own: the controller never held torch (which
+    # alone takes it past 400 MB)
+    summary = json_lines(ctrl_out, 'anc_controller')[-1]['anc_controller']
+    assert summary['algorithm'] == 'decnet_lms' and summary['peak_rss_mb'] < 300, summary
     # SIGINT ends the session at the next frame: its report, then its save file
     reports = json_lines(sim_out, 'nr_db')
     assert save.exists() and reports, sim_out[-3000:]

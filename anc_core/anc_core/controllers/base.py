@@ -119,6 +119,11 @@ class Controller:
         """Whether building this controller would first train a model (slow)."""
         return False
 
+    @classmethod
+    def prepare(cls, cfg: ControllerConfig, ps: PathSet) -> None:
+        """Train and cache the model that building needs (slow; see ``needs_training``),
+        so that building afterwards only loads it. Nothing to do by default."""
+
     def __init__(self, cfg: ControllerConfig, ctx: ControllerContext):
         self.cfg = cfg
         self.ctx = ctx

@@ -191,6 +191,13 @@ class DecNetLMS(DecoupledLMS):
         except ValueError:
             return False  # a bad tau: the build reports it
 
+    @classmethod
+    def prepare(cls, cfg, ps) -> None:
+        if cls.needs_training(cfg, ps):
+            from ..decnet import config, train
+            kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
+            train.ensure(ps, config.default_config(ps, **kw))
+
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
 

@@ -31,6 +31,12 @@ class DeepMANCController(Controller):
             ps, train.default_config(ps), train.TrainConfig(), train.DEFAULT_NOISE),
             'deep_manc')
 
+    @classmethod
+    def prepare(cls, cfg, ps) -> None:
+        if cls.needs_training(cfg, ps):
+            from ..deep_manc import train
+            train.ensure(ps)
+
     def __init__(self, cfg, ctx):
         from ..decnet import checkpoint
         from ..deep_manc import infer, train
