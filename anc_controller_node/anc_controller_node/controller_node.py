@@ -234,7 +234,7 @@ class ControllerNode(Node):
         self.building = None
         try:
             ctrl = fut.result()
-        except (ControllerError, ValueError, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001  (a failed build or training: the node goes on)
             msg = f'cannot build {what}: {exc}'
             self.get_logger().error(msg)
             if self.rt.ctrl is None:  # nothing to fall back on: stop, do not run 'off'
@@ -414,6 +414,7 @@ def main(args=None):
                 node.publish_status()
             # One machine-readable line for supervisors and tests.
             print(json.dumps({'anc_controller': node.summary()}), flush=True)
+            procs.stop_training()  # a model in training: its process ends with the node
             node.worker.shutdown(wait=False, cancel_futures=True)
             node.destroy_node()
         rclpy.try_shutdown()

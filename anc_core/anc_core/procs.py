@@ -9,11 +9,11 @@ trains, and the serving process never loads torch (its memory stays that of infe
 
 from __future__ import annotations
 
-import concurrent.futures
 import multiprocessing
 import os
 import signal
 import sys
+import threading
 
 from .controllers import REGISTRY, ControllerConfig, ControllerError
 from .paths import PathSet
@@ -35,30 +35,75 @@ def exit_with_parent(sig: int = signal.SIGTERM):
         os.kill(os.getpid(), sig)
 
 
-def _trainer_init():
+def _train(conn, algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
+    """The training process: one thread (the other core stays with the session that goes on
+    meanwhile); sends back None, or the exception it raised."""
+    # SIGTERM (stop_training, or the parent's death) exits through Python, so that what
+    # the child holds (its semaphores, a half-written cache entry) is cleaned up
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     exit_with_parent()
-    # one thread: the other core stays with the session that goes on meanwhile
     os.environ['OPENBLAS_NUM_THREADS'] = '1'
-    import torch
+    try:
+        import torch
 
-    torch.set_num_threads(1)
+        torch.set_num_threads(1)
+        REGISTRY[algorithm].prepare(cfg, ps)
+        conn.send(None)
+    except Exception as exc:  # noqa: BLE001  (every failure goes back; SystemExit exits)
+        try:
+            conn.send(exc)
+        except Exception:  # noqa: BLE001  (an exception that does not pickle)
+            conn.send(ControllerError(f'{type(exc).__name__}: {exc}'))
+    finally:
+        conn.close()
 
 
-def _prepare(algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
-    REGISTRY[algorithm].prepare(cfg, ps)
+_LIVE: set = set()  # training processes in flight
+_LOCK = threading.Lock()
 
 
 def prepare_in_subprocess(algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
     """Train and cache the model that ``algorithm`` needs on ``ps``, in a spawned process
     (one torch thread) that dies with the caller; returns when the model is in the cache.
-    Errors of the training come back as they were raised there."""
+    An error of the training is raised here as it was raised there; a training stopped by
+    :func:`stop_training` (or killed) raises ControllerError."""
     if algorithm not in REGISTRY:
         raise ControllerError(f'unknown algorithm {algorithm!r}')
     ctx = multiprocessing.get_context('spawn')
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_train, args=(child, algorithm, cfg, ps), daemon=True,
+                       name=f'anc-train-{algorithm}')
+    with _LOCK:
+        proc.start()
+        _LIVE.add(proc)
+    child.close()
     try:
-        with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx,
-                                                    initializer=_trainer_init) as pool:
-            pool.submit(_prepare, algorithm, cfg, ps).result()
-    except concurrent.futures.process.BrokenProcessPool as exc:
-        raise ControllerError(f'the process training the model for {algorithm} died '
-                              f'({exc})') from None
+        try:
+            result = parent.recv()  # EOFError when the process ends without an answer
+        except EOFError:
+            result = None
+            proc.join()
+            if proc.exitcode != 0:
+                raise ControllerError(f'the process training the model for {algorithm} '
+                                      f'ended (exit code {proc.exitcode})') from None
+        proc.join()
+        if result is not None:
+            raise result
+    finally:
+        parent.close()
+        with _LOCK:
+            _LIVE.discard(proc)
+
+
+def stop_training(grace_s: float = 2.0) -> None:
+    """End every training process in flight (a node shutting down): SIGTERM, and SIGKILL
+    for one still there after ``grace_s``."""
+    with _LOCK:
+        live = list(_LIVE)
+    for proc in live:
+        proc.terminate()
+    for proc in live:
+        proc.join(grace_s)
+        if proc.exitcode is None:
+            proc.kill()
+            proc.join(grace_s)

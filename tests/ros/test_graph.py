@@ -196,7 +196,15 @@ def test_realtime_mode_controls_with_few_deadline_misses(tmp_path):
     assert 3.9 < rep['wall_s'] < 6.0
     # a loaded CI machine may miss the odd deadline; the bench asserts 0 over 60 s
     assert rep['deadline_misses'] <= 0.05 * rep['frames']
-    assert min(rep['nr_db']) > 10
+    # attenuation over the last second where the controller's drive played (a missed
+    # deadline plays silence, and that frame is the disturbance: counted above)
+    N = 32
+    d, e, u = (z[k][:, -62 * N:].reshape(z[k].shape[0], -1, N) for k in ('d', 'e', 'u'))
+    played = np.any(u != 0, axis=(0, 2))
+    assert played.sum() >= 0.9 * played.size
+    nr = 10 * np.log10((d[:, played] ** 2).sum(axis=(1, 2))
+                       / (e[:, played] ** 2).sum(axis=(1, 2)))
+    assert min(nr) > 10, (nr, rep)
 
 
 def test_until_stopped_session_streams_and_saves_on_sigint(tmp_path):
