@@ -16,6 +16,7 @@ import time
 import numpy as np
 import yaml
 
+from anc_bringup import launcher
 from anc_core import controllers, paths, plant
 from anc_core.controllers import ControllerConfig
 
@@ -40,13 +41,7 @@ def session(sim: dict, ctrl: dict, timeout: float = 600) -> dict:
         out, _ = s.communicate(timeout=timeout)
     finally:
         for p in (s, c):
-            if p.poll() is None:
-                p.send_signal(2)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            launcher._stop(p, 10)
         os.unlink(f.name)
     lines = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
     if not lines:
@@ -110,7 +105,8 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
         ok &= rt[alg]['deadline_misses'] == 0
     report.update({'lockstep_rtf': lock, 'frame_compute_ms': comp, 'realtime': rt})
     report['training_swap'] = ts = training_swap(realtime_seconds)
-    ok &= ts['deadline_misses'] == 0 and ts['controller_peak_mb'] < 250
+    ok &= (ts['deadline_misses'] == 0 and ts['controller_peak_mb'] < 250
+           and ts['algorithm'] == 'decnet_lms')
     report['startup_and_memory'] = sm = startup_and_memory()
     pk = sm['peak_mb']
     ok &= (sm['first_drive_s'] < 2.0 and pk['controller_600s'] < 250
@@ -216,13 +212,7 @@ def training_swap(seconds: float = 60.0, at_s: float = 8.0) -> dict:
             out, _ = s.communicate(timeout=seconds * 3 + 120)
         finally:
             for p in (s, c):
-                if p.poll() is None:
-                    p.send_signal(2)
-                    try:
-                        p.wait(30)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
-                        p.wait()
+                launcher._stop(p, 30)
         cout = c.stdout.read()
     rep = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
     summ = [json.loads(x)['anc_controller'] for x in cout.splitlines()
@@ -232,10 +222,12 @@ def training_swap(seconds: float = 60.0, at_s: float = 8.0) -> dict:
     res = {'deadline_misses': rep[-1]['deadline_misses'], 'frames': rep[-1]['frames'],
            'clock_slips': rep[-1].get('clock_slips', 0), 'algorithm': summ[-1]['algorithm'],
            'last_swap': summ[-1]['last_swap'], 'controller_peak_mb': summ[-1]['peak_rss_mb']}
-    met = res['deadline_misses'] == 0 and res['controller_peak_mb'] < 250
+    met = (res['deadline_misses'] == 0 and res['controller_peak_mb'] < 250
+           and res['algorithm'] == 'decnet_lms')  # the swap landed within the session
     print(f'realtime {seconds:g} s, c_fxlms -> decnet_lms at {at_s:g} s with an empty cache '
           f'(DecNet trains meanwhile): deadline misses {res["deadline_misses"]} of '
           f'{res["frames"]} (clock slips {res["clock_slips"]}), {res["last_swap"]}, '
-          f'controller peak {res["controller_peak_mb"]:.0f} MB (targets 0 misses, < 250 MB: '
+          f'controller peak {res["controller_peak_mb"]:.0f} MB (targets: landed, 0 misses, '
+          f'< 250 MB: '
           f'{"met" if met else "NOT met"})')
     return res

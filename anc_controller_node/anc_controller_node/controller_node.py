@@ -412,9 +412,12 @@ def main(args=None):
         if node is not None:
             if rclpy.ok():
                 node.publish_status()
+            # a model in training: its process ends with the node (and its progress bar,
+            # on the same stream, is left without a newline)
+            stopped = procs.stop_training()
             # One machine-readable line for supervisors and tests.
-            print(json.dumps({'anc_controller': node.summary()}), flush=True)
-            procs.stop_training()  # a model in training: its process ends with the node
+            print(('\n' if stopped else '') + json.dumps({'anc_controller': node.summary()}),
+                  flush=True)
             node.worker.shutdown(wait=False, cancel_futures=True)
             node.destroy_node()
         rclpy.try_shutdown()

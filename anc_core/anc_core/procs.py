@@ -95,9 +95,9 @@ def prepare_in_subprocess(algorithm: str, cfg: ControllerConfig, ps: PathSet) ->
             _LIVE.discard(proc)
 
 
-def stop_training(grace_s: float = 2.0) -> None:
+def stop_training(grace_s: float = 2.0) -> int:
     """End every training process in flight (a node shutting down): SIGTERM, and SIGKILL
-    for one still there after ``grace_s``."""
+    for one still there after ``grace_s``. Returns how many there were."""
     with _LOCK:
         live = list(_LIVE)
     for proc in live:
@@ -107,3 +107,4 @@ def stop_training(grace_s: float = 2.0) -> None:
         if proc.exitcode is None:
             proc.kill()
             proc.join(grace_s)
+    return len(live)
