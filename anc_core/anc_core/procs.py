@@ -36,13 +36,17 @@ def exit_with_parent(sig: int = signal.SIGTERM):
 
 
 def _train(conn, algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
-    """The training process: one thread (the other core stays with the session that goes on
-    meanwhile); sends back None, or the exception it raised."""
+    """The training process: one thread at a lower priority (the session goes on meanwhile,
+    and its frames come first); sends back None, or the exception it raised."""
     # SIGTERM (stop_training, or the parent's death) exits through Python, so that what
     # the child holds (its semaphores, a half-written cache entry) is cleaned up
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     exit_with_parent()
     os.environ['OPENBLAS_NUM_THREADS'] = '1'
+    try:
+        os.nice(10)  # below the session's processes: their frames come first
+    except OSError:
+        pass
     try:
         import torch
 
