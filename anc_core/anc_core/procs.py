@@ -85,11 +85,9 @@ def prepare_in_subprocess(algorithm: str, cfg: ControllerConfig, ps: PathSet) ->
         try:
             result = parent.recv()  # EOFError when the process ends without an answer
         except EOFError:
-            result = None
             proc.join()
-            if proc.exitcode != 0:
-                raise ControllerError(f'the process training the model for {algorithm} '
-                                      f'ended (exit code {proc.exitcode})') from None
+            raise ControllerError(f'the process training the model for {algorithm} ended '
+                                  f'without an answer (exit code {proc.exitcode})') from None
         proc.join()
         if result is not None:
             raise result
