@@ -25,19 +25,23 @@ def test_a_training_error_comes_back_and_a_training_stops_at_once(tmp_path, monk
     out = {}
 
     def train():
-        t0 = time.monotonic()
         try:
             procs.prepare_in_subprocess('decnet_lms', ControllerConfig(), room)
             out['result'] = 'trained'
         except ControllerError as exc:
             out['result'] = str(exc)
-        out['s'] = time.monotonic() - t0
+        out['end'] = time.monotonic()
 
     th = threading.Thread(target=train)
     th.start()
-    time.sleep(3.0)  # spawned and training (DecNet takes 15-30 s here)
-    procs.stop_training()
-    th.join(10)
+    t_end = time.monotonic() + 60
+    while not multiprocessing.active_children() and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert multiprocessing.active_children(), 'the training process did not start'
+    time.sleep(2.0)  # training (DecNet takes 15-30 s here)
+    t_stop = time.monotonic()
+    assert procs.stop_training() == 1
+    th.join(30)
     assert not th.is_alive() and 'ended' in out['result'], out
-    assert out['s'] < 8.0
+    assert out['end'] - t_stop < 5.0  # SIGTERM, or SIGKILL after 2 s
     assert not multiprocessing.active_children()  # the training process is gone
