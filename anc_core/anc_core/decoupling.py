@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 from .paths import PathSet
 from .plant import StreamingFIR
 
@@ -212,8 +213,6 @@ class BandFilter:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.sos is None:
             return x
-        from . import kernels
-
         x = np.ascontiguousarray(x, dtype=np.float64)
         y = np.empty_like(x)
         kernels.sos_filter(self.sos, self.zi, x, y)

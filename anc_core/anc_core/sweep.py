@@ -227,8 +227,7 @@ def prepare(ps_name: str, algorithm: str, cell: dict) -> str:
     cls = controllers.REGISTRY[algorithm]
     cfg = _cfg(cell)
     if cls.needs_training(cfg, ps):
-        sig = plant.make_signals(ps, cell['noise'], ps.fs, 0)
-        engine.make_controller(algorithm, ps, cfg, sig.x)  # trains on first use
+        cls.prepare(cfg, ps)
         return f'{algorithm} on {ps.name}: prepared'
     return f'{algorithm} on {ps.name}: ready'
 

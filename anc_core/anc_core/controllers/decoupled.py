@@ -180,23 +180,27 @@ class DecNetLMS(DecoupledLMS):
     default_band = 'auto'
     default_leakage = 1e-5  # relative: about (1 - mu 1e-5) per sample
 
+    @staticmethod
+    def _decnet_config(cfg, ps):
+        """The DecNet config of the first-use cache for this controller config."""
+        from ..decnet import config
+        return config.default_config(ps, **({} if cfg.tau is None else {'tau': int(cfg.tau)}))
+
     @classmethod
     def needs_training(cls, cfg, ps) -> bool:
         if cfg.model_dir is not None:
             return False
         from ..decnet import config
-        kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
         try:
-            return config.cached_model_dir(ps, config.default_config(ps, **kw)) is None
+            return config.cached_model_dir(ps, cls._decnet_config(cfg, ps)) is None
         except ValueError:
             return False  # a bad tau: the build reports it
 
     @classmethod
     def prepare(cls, cfg, ps) -> None:
         if cls.needs_training(cfg, ps):
-            from ..decnet import config, train
-            kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
-            train.ensure(ps, config.default_config(ps, **kw))
+            from ..decnet import train
+            train.ensure(ps, cls._decnet_config(cfg, ps))
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
@@ -204,8 +208,7 @@ class DecNetLMS(DecoupledLMS):
         ps = ctx.paths
         if cfg.model_dir is None:
             from ..decnet import config
-            kw = {} if cfg.tau is None else {'tau': int(cfg.tau)}
-            dcfg = config.default_config(ps, **kw)
+            dcfg = self._decnet_config(cfg, ps)
             model_dir = config.cached_model_dir(ps, dcfg)
             if model_dir is None:  # train on first use (this is where torch comes in)
                 from ..decnet import train

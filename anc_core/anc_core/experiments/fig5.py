@@ -145,8 +145,8 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
     off_db = metrics.steady_state_db(off_v)
     algs = methods()
     for alg in algs:  # models trained once, here, before the workers need them
-        if controllers.REGISTRY[alg].needs_training(base, ps) and alg != 'deep_manc':
-            engine.make_controller(alg, ps, base, off_sig.x)
+        if alg != 'deep_manc':
+            controllers.REGISTRY[alg].prepare(base, ps)
     tuning = tuned_steps(ps, algs, n, 'white', 160, progress, workers)
 
     extra_cfg = {}
