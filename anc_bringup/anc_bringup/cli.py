@@ -18,6 +18,16 @@ def register(sub, add_controller_args, controller_config):
     la.add_argument('--mode', choices=('lockstep', 'realtime'), default=None)
     la.add_argument('--paths', default=None)
     la.add_argument('--noise', default=None)
+    la.add_argument('--secondary-model', default=None,
+                    help="the controller's secondary-path model: paths (the announced set), "
+                         "identify (measured by the controller) or FILE.npz (default: paths "
+                         "when the controller can read the set, identify otherwise)")
+    la.add_argument('--secondary-change', default=None,
+                    help="the plant's secondary paths change: SPEC@S, delay:N@S or gain:DB@S")
+    la.add_argument('--identify-seconds', type=positive_float, default=None,
+                    help='start-up identification length (s)')
+    la.add_argument('--aux-db', type=float, default=None,
+                    help='auxiliary noise at the mics relative to the error level (dB)')
     la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
     la.add_argument('--record', default=None, help='record the session to this bag dir')
     la.set_defaults(func=cmd_launch)
@@ -66,9 +76,11 @@ def register(sub, add_controller_args, controller_config):
 def cmd_launch(a) -> int:
     from . import launcher
 
-    sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise}
-    return launcher.launch(sim, {'algorithm': a.algorithm}, a.params_file, a.ros_args,
-                           a.record)
+    sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise,
+           'secondary_change': a.secondary_change}
+    ctrl = {'algorithm': a.algorithm, 'secondary_model': a.secondary_model,
+            'identify_seconds': a.identify_seconds, 'aux_db': a.aux_db}
+    return launcher.launch(sim, ctrl, a.params_file, a.ros_args, a.record)
 
 
 def cmd_param(a) -> int:

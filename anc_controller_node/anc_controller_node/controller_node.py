@@ -48,7 +48,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, qos
-from anc_core import controllers, paths, procs, runtime
+from anc_core import controllers, identify, paths, procs, runtime
 from anc_core.cache import holds_model
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
 from anc_core.session import SessionConfig, SessionError
@@ -77,7 +77,17 @@ SPEC = {  # name: (default, type, description, range)
     'enabled': (True, B, 'false fades the drives to zero over fade_frames (the controller '
                          'holds), true fades them back', None),
     'fade_frames': (8, I, 'frames of the enable/disable fade', (0, 100000)),
+    'secondary_model': ('', S, "the secondary-path model: paths (the announced set), "
+                               "identify (measured here with auxiliary noise at start and "
+                               "tracked online), FILE.npz (a calibration or a nominal set); "
+                               "'' = paths when the announced set is readable here and "
+                               "matches its SHA-256, identify otherwise", None),
+    'identify_seconds': (3.0, D, 'identify: seconds of auxiliary noise at start-up',
+                         (0.5, 600.0)),
+    'aux_db': (-20.0, D, 'identify: auxiliary noise at the mics relative to the error level '
+                         'at start-up and after a change (dB)', (-60.0, 0.0)),
 }
+SESSION = {'secondary_model', 'identify_seconds', 'aux_db'}  # fixed once a session runs
 REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
            'reference_rms', 'adapt_band'}
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
@@ -90,6 +100,26 @@ def controller_config(p: dict) -> ControllerConfig:
                             leakage=None if p['leakage'] < 0 else float(p['leakage']),
                             tau=None if p['tau'] < 0 else int(p['tau']),
                             model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'])
+
+
+def identify_config(p: dict) -> identify.IdentifyConfig:
+    """ROS parameter values -> IdentifyConfig (raises ControllerError)."""
+    try:
+        return identify.IdentifyConfig(seconds=float(p['identify_seconds']),
+                                       aux_db=float(p['aux_db']))
+    except identify.IdentifyError as exc:
+        raise ControllerError(str(exc)) from None
+
+
+def check_secondary_model(sm: str):
+    """'', paths, identify, or a readable path-set file."""
+    if sm in ('', 'paths', 'identify'):
+        return
+    try:
+        paths.load(sm)
+    except paths.PathSetError as exc:
+        raise ControllerError(f"secondary_model must be '', paths, identify or a path-set "
+                              f".npz: {exc}") from None
 
 
 def check_model_dir(d: str):
@@ -125,7 +155,9 @@ class ControllerNode(Node):
         self.create_timer(1.0, self.publish_status)
         self.create_timer(0.05, self.pump)
         self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
-        self.building = None  # (future, changed names, warm, what)
+        self.building = None  # (future, changed names, warm, what, model)
+        self.mode = ''  # paths | file | identify, once the session is known
+        self.nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran
         self.session: SessionConfig | None = None
         self.ps = None
         self.rt: runtime.ControllerRuntime | None = None
@@ -148,6 +180,8 @@ class ControllerNode(Node):
                                   f'reference); use it with anc run')
         controller_config(p)
         check_model_dir(p['model_dir'])
+        identify_config(p)
+        check_secondary_model(p['secondary_model'])
 
     def on_set(self, params) -> SetParametersResult:
         new = dict(self.p)
@@ -155,6 +189,10 @@ class ControllerNode(Node):
             for prm in params:
                 if prm.name in SPEC:
                     new[prm.name] = coerce(prm.name, prm.value, SPEC[prm.name])
+                    if prm.name in SESSION and self.session is not None and \
+                            new[prm.name] != self.p[prm.name]:
+                        raise ControllerError(f'{prm.name} is fixed for the session that '
+                                              f'runs; restart the controller to change it')
             self.validate(new)
         except (ControllerError, ValueError) as exc:
             self.last_event = f'rejected parameters: {exc}'
@@ -183,21 +221,29 @@ class ControllerNode(Node):
     def output_limit(self) -> float:
         if self.p['output_limit'] > 0:
             return float(self.p['output_limit'])
+        if self.ps is None:  # identify, before the first model: the aux noise alone plays
+            return identify.PROVISIONAL_LIMIT
         return controllers.default_output_limit(self.ps, self.reference_rms())
 
     # -- building controllers (worker thread) ------------------------------------------
     def make(self, p: dict) -> controllers.Controller:
         return self.make_from(p['algorithm'], controller_config(p))
 
-    def train_and_make(self, p: dict) -> controllers.Controller:
+    def train_and_make(self, algorithm: str, cfg: ControllerConfig,
+                       ps: paths.PathSet) -> controllers.Controller:
         """The worker's job: train the model in a process of its own (torch and the
         training loop never share this interpreter with the frames), then load it."""
-        procs.prepare_in_subprocess(p['algorithm'], controller_config(p), self.ps)
-        return self.make(p)
+        procs.prepare_in_subprocess(algorithm, cfg, ps)
+        return self.make_from(algorithm, cfg, ps)
 
-    def make_from(self, algorithm: str, cfg: ControllerConfig) -> controllers.Controller:
+    def make_from(self, algorithm: str, cfg: ControllerConfig,
+                  ps: paths.PathSet | None = None) -> controllers.Controller:
+        """``algorithm`` on the secondary-path model ``ps`` (default: the current one)."""
+        ps = ps or self.ps
+        if ps is None:
+            raise ControllerError('no secondary-path model yet (identifying)')
         ctrl = controllers.make(algorithm, cfg,
-                                ControllerContext(self.ps, reference_rms=self.reference_rms()))
+                                ControllerContext(ps, reference_rms=self.reference_rms()))
         # Load every compiled kernel now, not during the first frames of a session.
         ctrl.drive(np.zeros((self.ps.R, self.session.N)))
         ctrl.adapt(np.zeros((self.ps.K, self.session.N)))
@@ -207,31 +253,51 @@ class ControllerNode(Node):
     def build(self, changed: set, warm: bool):
         """A controller whose model is ready is built at once (milliseconds); one that
         must train first is built in the worker while the current one keeps driving."""
+        if self.ps is None:  # identifying: the controller is built on the model it finds
+            return
         p = dict(self.p)
-        what = f'{p["algorithm"]} ({", ".join(sorted(changed))})'
+        self.build_one(p['algorithm'], controller_config(p), changed, warm)
+
+    def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
+                  model: paths.PathSet | None = None):
+        ps = model or self.ps
+        what = f'{algorithm} ({", ".join(sorted(changed))})'
         fut = concurrent.futures.Future()
         try:
-            slow = controllers.REGISTRY[p['algorithm']].needs_training(controller_config(p),
-                                                                         self.ps)
+            slow = controllers.REGISTRY[algorithm].needs_training(cfg, ps)
         except (ControllerError, ValueError):
             slow = False
         if slow:
-            fut = self.worker.submit(self.train_and_make, p)
+            fut = self.worker.submit(self.train_and_make, algorithm, cfg, ps)
             self.state = f'preparing {what} (training its model on first use)'
         else:
             try:
-                fut.set_result(self.make(p))
+                fut.set_result(self.make_from(algorithm, cfg, ps))
             except (ControllerError, ValueError, OSError) as exc:
                 fut.set_exception(exc)
-        self.building = (fut, changed, warm, what)
+        self.building = (fut, changed, warm, what, model)
         if not slow:
             self.collect()
 
+    def on_model(self, upd):
+        """The self-calibration measured a model: rebuild on it (a fallback on the same
+        model drives while a controller that must train is trained)."""
+        self.ps = upd.paths
+        self.rt.output_limit = self.output_limit()
+        alg = self.p['algorithm']
+        plan = identify.rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
+        for a, c, warm, _slow in plan:
+            self.build_one(a, c, {'secondary_model'}, warm, upd.paths)
+        self.get_logger().info(f'secondary-path model ({upd.reason}) in use: '
+                               + ' then '.join(a for a, *_ in plan))
+
     def collect(self):
-        fut, changed, warm, what = self.building
+        fut, changed, warm, what, model = self.building
         if not fut.done():
             return
         self.building = None
+        if model is not None and model is not self.ps:
+            return  # built for a model that a newer one replaced
         try:
             ctrl = fut.result()
         except Exception as exc:  # noqa: BLE001  (a failed build or training: the node goes on)
@@ -242,19 +308,16 @@ class ControllerNode(Node):
             self.state = msg
             return
         gc.freeze()  # what building allocated (a model) leaves the collector's work
-        self.rt.request_swap(ctrl, changed, warm)
+        self.rt.request_swap(ctrl, changed, warm, model)
+        if getattr(ctrl, 'model_dir', None):
+            self.nets[ctrl.name] = ctrl.model_dir
         self.state = 'running'
 
     # -- session ------------------------------------------------------------------------
     def on_config(self, msg: String):
         try:
             cfg = SessionConfig.from_json(msg.data)
-            ps = paths.resolve(cfg.paths, fs=cfg.fs)
-            if ps.digest() != cfg.paths_sha256:
-                raise SessionError(f'path set {cfg.paths!r} here differs from the '
-                                   f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
-            if (ps.K, ps.R) != (cfg.K, cfg.R):
-                raise SessionError('K/R of /anc/config do not match the path set')
+            mode, ps = self.resolve_model(cfg)
         except (ValueError, KeyError, TypeError) as exc:
             self.state = f'bad /anc/config: {exc}'
             self.get_logger().error(self.state)
@@ -263,21 +326,56 @@ class ControllerNode(Node):
             if cfg != self.session:
                 self.get_logger().error('a new /anc/config: restart the controller node')
             return
-        self.session, self.ps = cfg, ps
+        self.session, self.ps, self.mode = cfg, ps, mode
         for name in ('fs', 'K', 'R', 'N'):
             self.declare_parameter('session_' + name, getattr(cfg, name), descriptor(
                 f'{name} of the session (from /anc/config)', I, read_only=True))
+        selfcal = None
+        if mode == 'identify':
+            selfcal = identify.SelfCal(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
                                             runtime.GuardConfig(guard_db=self.p['guard_db']),
-                                            build=self.make_from)
+                                            build=self.make_from, selfcal=selfcal)
         if not self.p['enabled']:
             self.rt.set_enabled(False, 0)
         self.build({'algorithm'}, warm=False)
+        if mode == 'identify':
+            self.state = 'identifying the secondary paths'
         early, self.early = list(self.early), collections.deque(maxlen=256)
         for cb, m in early:  # frames that came before the configuration
             cb(m)
-        self.get_logger().info(f'session {ps.name}: K {ps.K}, N {cfg.N}, {cfg.mode}; '
-                               f'building {self.p["algorithm"]}')
+        self.get_logger().info(f'session {cfg.paths_name}: K {cfg.K}, N {cfg.N}, {cfg.mode}; '
+                               f'secondary-path model: {mode}'
+                               + (f' ({ps.name})' if mode == 'file' else '')
+                               + f'; {self.p["algorithm"]}')
+
+    def resolve_model(self, cfg: SessionConfig) -> tuple[str, paths.PathSet | None]:
+        """The secondary-path model of the session: ('paths', the announced set),
+        ('file', a model file) or ('identify', None). Under identify the announced set is
+        never opened."""
+        sm = self.p['secondary_model']
+        if sm == 'identify':
+            return 'identify', None
+        if sm not in ('', 'paths'):
+            m = paths.load(sm)
+            if (m.K, m.R, m.fs) != (cfg.K, cfg.R, cfg.fs):
+                raise SessionError(f'secondary_model {sm}: K {m.K}, R {m.R}, fs {m.fs} do '
+                                   f'not fit the session (K {cfg.K}, R {cfg.R}, fs {cfg.fs})')
+            return 'file', m
+        try:
+            ps = paths.resolve(cfg.paths, fs=cfg.fs)
+            if ps.digest() != cfg.paths_sha256:
+                raise SessionError(f'path set {cfg.paths!r} here differs from the '
+                                   f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
+            if (ps.K, ps.R) != (cfg.K, cfg.R):
+                raise SessionError('K/R of /anc/config do not match the path set')
+        except (ValueError, OSError) as exc:
+            if sm == 'paths':
+                raise
+            self.get_logger().warn(f'the announced path set is not usable here ({exc}): '
+                                   f'the controller identifies its secondary paths')
+            return 'identify', None
+        return 'paths', ps
 
     def on_frame(self, what: str):
         rows = 'R' if what == 'reference' else 'K'
@@ -308,6 +406,9 @@ class ControllerNode(Node):
         for b, u in self.rt.step(time.monotonic()):
             self.pub_drive.publish(codec.to_msg(u, b * self.session.N, self.session.fs,
                                                 f'drive@{self.session.source}/{self.token}'))
+        upd = self.rt.take_model_update()
+        if upd is not None:
+            self.on_model(upd)
         events, mets = self.rt.drain()
         for ev in events:
             self.publish_event(ev)
@@ -334,13 +435,13 @@ class ControllerNode(Node):
             self.last_swap = str(ev)
         text = str(ev) + (f' ({extra["count"]} rejected since the last report)' if extra
                           else '')
-        if ev.kind in ('swap', 'fade'):
+        if ev.kind in ('swap', 'fade', 'identified'):
             self.get_logger().info(text)
         else:
             self.get_logger().warn(text)
         st = DiagnosticStatus(name='anc_controller/event', hardware_id='anc',
                               message=text, level=DiagnosticStatus.OK if ev.kind in
-                              ('swap', 'fade') else DiagnosticStatus.WARN)
+                              ('swap', 'fade', 'identified') else DiagnosticStatus.WARN)
         st.values = [KeyValue(key=k, value=v) for k, v in {**ev.as_dict(), **extra}.items()]
         self.pub_diag.publish(self.diag_array(st, ev.frame))
 
@@ -360,6 +461,8 @@ class ControllerNode(Node):
                 'held': rt.held if rt else False,
                 'next_frame': rt.next_drive if rt else 0,
                 'last_swap': self.last_swap, 'rejected_parameters': self.rejected_params,
+                'secondary_model': self.mode,
+                'model': f'{self.ps.name} {self.ps.digest()[:12]}' if self.ps else '',
                 'peak_rss_mb': _peak_rss_mb(),
                 **(rt.stats if rt else {})}
 

@@ -65,42 +65,98 @@ def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
                                                                reference_rms=rms))
 
 
-def run_guarded(paths: PathSet, algorithm: str, sig: Signals,
+def resolve_model(spec, plant_paths: PathSet) -> PathSet | str:
+    """The controller's secondary-path model: 'paths' (or None, '') = the plant's own set
+    (the paper's known-S assumption), 'identify' = measured by the controller, a PathSet
+    or a path-set spec (built-in, NAME~SEED, .npz) = that model (a stale calibration)."""
+    from . import paths as paths_mod
+
+    if spec is None or (isinstance(spec, str) and spec in ('', 'paths')):
+        return plant_paths
+    if isinstance(spec, str) and spec == 'identify':
+        return 'identify'
+    try:
+        model = spec if isinstance(spec, PathSet) else paths_mod.resolve(spec)
+    except paths_mod.PathSetError as exc:
+        raise controllers.ControllerError(f'secondary model {spec!r}: {exc}') from None
+    if (model.K, model.R, model.fs) != (plant_paths.K, plant_paths.R, plant_paths.fs):
+        raise controllers.ControllerError(
+            f'secondary model {model.name!r} has K {model.K}, R {model.R}, fs {model.fs}; '
+            f'the session has K {plant_paths.K}, R {plant_paths.R}, fs {plant_paths.fs}')
+    return model
+
+
+def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                 cfg: ControllerConfig | None = None, frame_size: int = 32,
                 output_limit: float = 0.0, guard=None, swaps: dict | None = None,
-                publish_disturbance: bool = True):
+                publish_disturbance: bool = True, secondary_model=None,
+                secondary_change: str = '', identify_cfg=None, noise: str = 'white',
+                seconds: float = 0.0, seed: int = 0, eta_db: float = -40.0):
     """The lockstep session of the graph, offline: the two runtimes of the nodes,
-    ``ControllerRuntime`` and ``SimRuntime`` (on the given signals), frame by frame.
+    ``ControllerRuntime`` and ``SimRuntime`` (on the given signals, or with ``sig`` None
+    on the signals the simulator draws from noise, seconds, seed, eta_db), frame by frame.
 
     ``swaps`` = {frame: (algorithm, ControllerConfig, warm)} requested before that frame.
-    ``output_limit`` 0 = the default for the set and the reference level. Returns
-    (RunResult, runtime) (the runtime holds the events and counters)."""
-    from . import runtime
+    ``output_limit`` 0 = the default for the set and the reference level.
+    ``secondary_model``: see :func:`resolve_model`; with 'identify' the controller never
+    sees ``paths``: it measures its model (:class:`anc_core.identify.SelfCal`, settings
+    ``identify_cfg``), and a controller whose model must train lands after the training's
+    measured wall time, as it would in the graph (a fallback drives meanwhile).
+    ``secondary_change``: the plant's secondary paths change (``plant.CHANGE_FORMS``).
+    Returns (RunResult, runtime) (the runtime holds the events and counters)."""
+    from . import identify, runtime
     from .session import SessionConfig
     from .simruntime import SimRuntime
 
     cfg = cfg or ControllerConfig()
-    x = np.ascontiguousarray(sig.x, dtype=np.float64)
     N = int(frame_size)
     source = 'offline'
     sim = SimRuntime(SessionConfig(fs=paths.fs, K=paths.K, R=paths.R, N=N, paths=paths.name,
                                    paths_name=paths.name, paths_sha256=paths.digest(),
-                                   publish_disturbance=publish_disturbance, source=source),
+                                   publish_disturbance=publish_disturbance, source=source,
+                                   secondary_change=secondary_change, noise=noise,
+                                   seconds=float(seconds), seed=int(seed),
+                                   eta_db=float(eta_db)),
                      paths, keep_signals=True, signals=sig)
     session = sim.session
+    rms = np.asarray(session.reference_rms)
+    x = None if sig is None else np.ascontiguousarray(sig.x, dtype=np.float64)
+    model = resolve_model(secondary_model, paths)
+    selfcal = None
+    if model == 'identify':
+        selfcal = identify.SelfCal(identify_cfg or identify.IdentifyConfig(), paths.fs,
+                                   paths.K, paths.R, N, truth=sim.secondary_at)
+        model = None
+    world = {'model': model}
 
     def build(alg, c):
-        return make_controller(alg, paths, c, x)
+        if world['model'] is None:
+            raise controllers.ControllerError('no secondary-path model yet')
+        if x is None:
+            return controllers.make(alg, c, ControllerContext(world['model'],
+                                                              reference_rms=rms))
+        return make_controller(alg, world['model'], c, x)
 
-    limit = output_limit or controllers.default_output_limit(
-        paths, np.asarray(session.reference_rms))
+    def limit_for(ps):
+        return output_limit or controllers.default_output_limit(ps, rms)
+
     rt = runtime.ControllerRuntime(
-        session, build(algorithm, cfg), limit, guard or runtime.GuardConfig(), build=build)
+        session, build(algorithm, cfg) if model is not None else None,
+        limit_for(model) if model is not None else identify.PROVISIONAL_LIMIT,
+        guard or runtime.GuardConfig(), build=build, selfcal=selfcal)
+    target = (algorithm, cfg)
+    landing: dict[int, tuple] = {}  # frame -> (controller, warm, model): slow builds
+    nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran (warm starts)
     t0 = time.perf_counter()
     for b in sim.frames():
         if swaps and b in swaps:
             alg, c, warm = swaps[b]
+            target = (alg, c)
             rt.request_swap(build(alg, c), {'algorithm'}, warm)
+        if b in landing:
+            ctrl, warm, m = landing.pop(b)
+            if m is world['model']:  # not overtaken by a newer model
+                rt.request_swap(ctrl, {'secondary_model'}, warm, m)
         xb, db = sim.start(b)
         rt.reference(b, xb, source)
         (_, ub), = rt.step(0.0)
@@ -111,11 +167,29 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals,
         if publish_disturbance:
             rt.disturbance(b, db, source)
         rt.step(0.0)
+        upd = rt.take_model_update()
+        if upd is not None:
+            world['model'] = upd.paths
+            rt.output_limit = limit_for(upd.paths)
+            if getattr(rt.ctrl, 'model_dir', None) and rt.ctrl.name == target[0]:
+                nets[target[0]] = rt.ctrl.model_dir
+            for alg, c, warm, slow in identify.rebuild_plan(*target, upd,
+                                                            nets.get(target[0])):
+                tb = time.perf_counter()
+                ctrl = build(alg, c)
+                if slow:  # lands after its measured build time, as in the graph
+                    late = int(np.ceil((time.perf_counter() - tb) / session.period_s))
+                    landing[b + 1 + late] = (ctrl, warm, upd.paths)
+                else:
+                    rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths)
     wall = time.perf_counter() - t0
     r = sim.recorded()
+    ctrl = rt.ctrl
     res = RunResult(x=r['x'], d=r['d'], e=r['e'], u=r['u'], eta=r['eta'], fs=paths.fs,
-                    algorithm=rt.ctrl.name, mu=rt.ctrl.mu, normalized=rt.ctrl.normalized,
-                    frame_size=N, wall_s=wall, macs_per_sample=rt.ctrl.macs_per_sample())
+                    algorithm=ctrl.name if ctrl else algorithm,
+                    mu=ctrl.mu if ctrl else 0.0, normalized=ctrl.normalized if ctrl else True,
+                    frame_size=N, wall_s=wall,
+                    macs_per_sample=ctrl.macs_per_sample() if ctrl else 0)
     return res, rt
 
 

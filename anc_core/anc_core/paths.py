@@ -217,16 +217,25 @@ def load(path: str | pathlib.Path, fs: int | None = None) -> PathSet:
 
 
 def resolve(spec: str | pathlib.Path | PathSet, fs: int | None = None) -> PathSet:
-    """A built-in name or a ``.npz`` file name -> validated :class:`PathSet`."""
+    """A built-in name, ``NAME~SEED`` (the built-in set with every position jittered by
+    up to 5 cm, seed SEED: another seat) or a ``.npz`` file name -> validated
+    :class:`PathSet`."""
+    name, tilde, seed = str(spec).partition('~')
     if isinstance(spec, PathSet):
         ps = spec
     elif str(spec) in BUILTIN_NAMES:
         ps = builtin(str(spec))
+    elif tilde and name in BUILTIN_NAMES:
+        if not seed.isdigit():
+            raise PathSetError(f'path set {str(spec)!r}: the jitter seed after ~ must be an '
+                               f'integer >= 0')
+        ps = builtin(name, seed=int(seed))
+        ps = PathSet(ps.primary, ps.secondary, ps.fs, dict(ps.meta, name=str(spec)))
     elif str(spec).endswith('.npz') or pathlib.Path(spec).exists():
         ps = load(spec)
     else:
         raise PathSetError(f'unknown path set {str(spec)!r}: use one of '
-                           f'{", ".join(BUILTIN_NAMES)} or a .npz file')
+                           f'{", ".join(BUILTIN_NAMES)} (NAME~SEED: jittered) or a .npz file')
     if fs is not None and int(fs) != ps.fs:
         raise PathSetError(f'fs mismatch: path set {ps.name!r} is {ps.fs} Hz, '
                            f'expected {int(fs)} Hz')

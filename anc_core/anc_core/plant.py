@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 
 import numpy as np
 
@@ -69,13 +70,27 @@ class StreamingFIR:
 
 
 class Plant:
-    """Primary paths P (K, R, Lp) and secondary paths S (K, K, Ls) as streaming filters."""
+    """Primary paths P (K, R, Lp) and secondary paths S (K, K, Ls) as streaming filters.
 
-    def __init__(self, paths: PathSet):
+    ``secondary_taps``: hold S zero-padded to this length, so that
+    :meth:`change_secondary` can later switch to secondary paths up to that long (a
+    device's latency makes them longer); the loudspeakers' past drives stay in the
+    paths' history across a change."""
+
+    def __init__(self, paths: PathSet, secondary_taps: int = 0):
         self.paths = paths
         self.K, self.R = paths.K, paths.R
         self.primary = StreamingFIR(paths.primary)
-        self.secondary = StreamingFIR(paths.secondary)
+        self.taps = max(int(secondary_taps), paths.Ls)
+        self.secondary = StreamingFIR(_pad_taps(paths.secondary, self.taps))
+
+    def change_secondary(self, S: np.ndarray):
+        """From the next sample on, the secondary paths are ``S`` (K, K, <= taps)."""
+        S = np.asarray(S, dtype=np.float64)
+        if S.shape[:2] != (self.K, self.K) or S.shape[2] > self.taps:
+            raise ValueError(f'secondary change: paths of shape {S.shape} do not fit the '
+                             f'plant ({self.K}, {self.K}, <= {self.taps})')
+        self.secondary.h = np.ascontiguousarray(_pad_taps(S, self.taps))
 
     def reset(self):
         self.primary.reset()
@@ -160,6 +175,81 @@ def make_signals(paths: PathSet, noise_kind: str, n: int, seed: int,
         d2 = StreamingFIR(switch[0].primary)(x)
         d[:, switch[1]:] = d2[:, switch[1]:]
     return Signals(x, d, eta)
+
+
+def _pad_taps(S: np.ndarray, L: int) -> np.ndarray:
+    S = np.asarray(S, dtype=np.float64)
+    if S.shape[2] >= L:
+        return S
+    return np.concatenate([S, np.zeros(S.shape[:2] + (L - S.shape[2],))], axis=2)
+
+
+@dataclasses.dataclass(frozen=True)
+class SecondaryChange:
+    """The plant's secondary paths become ``S`` at sample ``n0`` (``text``: as given)."""
+
+    S: np.ndarray
+    n0: int
+    text: str
+
+    def frame(self, N: int) -> int:
+        """The first frame of N samples played on the new paths (the first that starts at
+        or after n0)."""
+        return -(-self.n0 // N)
+
+
+CHANGE_FORMS = "'SPEC@SECONDS' (a path set: built-in, NAME~SEED or .npz), " \
+               "'delay:N@SECONDS' or 'gain:DB@SECONDS'"
+
+
+def parse_secondary_change(text: str, ps: PathSet) -> SecondaryChange | None:
+    """'' -> None; 'SPEC@T' (the secondary paths of path set SPEC), 'delay:N@T' (N more
+    samples on every secondary path: a device's latency) or 'gain:DB@T' (every secondary
+    path DB louder) -> the change, from T seconds on."""
+    from . import paths as paths_mod
+
+    text = (text or '').strip()
+    if not text:
+        return None
+    what, sep, when = text.rpartition('@')
+    if not sep or not what:
+        raise ValueError(f'secondary change {text!r}: expected {CHANGE_FORMS}')
+    try:
+        t = float(when)
+    except ValueError:
+        raise ValueError(f'secondary change {text!r}: {when!r} is not a time in seconds') \
+            from None
+    if not (math.isfinite(t) and t >= 0):
+        raise ValueError(f'secondary change {text!r}: the time must be >= 0 s')
+    S = ps.secondary
+    if what.startswith('delay:'):
+        try:
+            n = int(what[6:])
+        except ValueError:
+            n = -1
+        if not 0 <= n <= 4096:
+            raise ValueError(f'secondary change {text!r}: delay must be an integer number '
+                             f'of samples in 0 .. 4096')
+        S2 = np.concatenate([np.zeros(S.shape[:2] + (n,)), S], axis=2)
+    elif what.startswith('gain:'):
+        try:
+            g = float(what[5:])
+        except ValueError:
+            g = math.nan
+        if not (math.isfinite(g) and -60 <= g <= 60):
+            raise ValueError(f'secondary change {text!r}: gain must be a number of dB in '
+                             f'-60 .. 60')
+        S2 = S * 10 ** (g / 20)
+    else:
+        try:
+            other = paths_mod.resolve(what, fs=ps.fs)
+        except paths_mod.PathSetError as exc:
+            raise ValueError(f'secondary change {text!r}: {exc}') from None
+        if other.K != ps.K:
+            raise ValueError(f'secondary change {text!r}: {other.name!r} has K = {other.K}, '
+                             f'the plant K = {ps.K}')
+        S2 = other.secondary
+    return SecondaryChange(np.ascontiguousarray(S2), int(round(t * ps.fs)), text)
 
 
 def parse_scenario(text: str, fs: int):

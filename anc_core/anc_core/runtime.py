@@ -32,6 +32,7 @@ Time is an input (``now``, seconds on any monotonic clock); nothing here sleeps 
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from collections.abc import Callable
@@ -52,6 +53,7 @@ from .session import (
     Swap,
 )
 
+PRIME_SAMPLES = 1024  # reference history handed to a controller swapped in cold
 RESYNC = 8  # consecutive far-ahead frames from the session's source that move the clock
 
 
@@ -101,7 +103,8 @@ class ControllerRuntime:
     def __init__(self, session: SessionConfig, ctrl: Controller | None, output_limit: float,
                  guard: GuardConfig = GuardConfig(), window: int = 64,
                  error_wait_s: float = 2.0,
-                 build: Callable[[str, ControllerConfig], Controller] | None = None):
+                 build: Callable[[str, ControllerConfig], Controller] | None = None,
+                 selfcal=None):
         if not (math.isfinite(output_limit) and output_limit > 0):
             raise ControllerError(f'output_limit must be > 0, got {output_limit!r}')
         self.s = session
@@ -111,6 +114,13 @@ class ControllerRuntime:
         self.window = int(window)
         self.error_wait_s = float(error_wait_s)
         self.build = build  # (algorithm, config) -> a fresh controller, for back-offs
+        # anc_core.identify.SelfCal: the controller measures its secondary paths (aux noise
+        # on the drives, a model fitted on what was sent and heard); None = a given model
+        self.selfcal = selfcal
+        self.sent: dict[int, tuple[np.ndarray, np.ndarray, bool]] = {}  # b -> (x, u, ctl)
+        self.model_update = None
+        self.recent: collections.deque = collections.deque()  # the last reference frames
+        self.recent_n = 0
         self.realtime = session.mode == 'realtime'
         self.next_drive = 0
         self.ahead: list[int] = []
@@ -122,7 +132,7 @@ class ControllerRuntime:
         self.epow: dict[int, np.ndarray] = {}
         self.source = session.source or None  # the locked source token
         self.wait_since: float | None = None
-        self.pending: tuple[Controller, set, bool] | None = None
+        self.pending: tuple[Controller, set, bool, object] | None = None
         self.events: list[Event] = []
         self.metrics: list[Metric] = []
         self.mute_next = False
@@ -225,9 +235,17 @@ class ControllerRuntime:
 
     # -- control requests ----------------------------------------------------------------
     def request_swap(self, ctrl: Controller, changed: set | frozenset = frozenset(),
-                     warm: bool = False):
-        """``ctrl`` takes over at the next drive (``warm``: with the current weights)."""
-        self.pending = (ctrl, set(changed), bool(warm))
+                     warm: bool = False, model=None):
+        """``ctrl`` takes over at the next drive (``warm``: with the current weights);
+        ``model``: the identified path set it was built on (the self-calibration tracks
+        against it from then on)."""
+        self.pending = (ctrl, set(changed), bool(warm), model)
+
+    def take_model_update(self):
+        """A model the self-calibration measured (an :class:`anc_core.identify.ModelUpdate`)
+        that the controllers must be rebuilt on, once; None when there is none."""
+        upd, self.model_update = self.model_update, None
+        return upd
 
     def set_enabled(self, on: bool, fade_frames: int = 8):
         """Fade the drives to zero (off) or back to full (on) over ``fade_frames`` frames,
@@ -255,7 +273,8 @@ class ControllerRuntime:
                     if self.refs and self.wait_since is None:
                         self.wait_since = now
                     return out
-            if not self.refs or (self.ctrl is None and self.pending is None):
+            if not self.refs or (self.ctrl is None and self.pending is None
+                                 and self.selfcal is None):
                 return out  # (no controller yet: frames wait in the window)
             b = min(self.refs)
             if b > self.next_drive:
@@ -277,9 +296,13 @@ class ControllerRuntime:
         if self.pending is not None:
             self._apply_pending(b)
         N = x.shape[1]
+        self.next_drive = b + 1
+        self._remember(x)
+        if self.ctrl is None:  # self-calibration before its first model: aux noise only
+            self.expect, self.expect_adapts = b, False
+            return self._finish_drive(b, x, np.zeros((self.s.K, N)), False)
         u = self.ctrl.drive(x)
         self.expect, self.expect_adapts = b, True
-        self.next_drive = b + 1
         reason = ''
         if not np.all(np.isfinite(u)):
             reason = 'controller output is NaN/Inf'
@@ -296,9 +319,26 @@ class ControllerRuntime:
         g = self._gains(N)
         if g is not None:
             u = u * g
+        ctl = self.selfcal is None or self.selfcal.control_on
+        if not ctl:  # the self-calibration holds the controller muted (a model is missing)
+            u = np.zeros_like(u)
+        return self._finish_drive(b, x, u, ctl)
+
+    def _finish_drive(self, b: int, x: np.ndarray, u: np.ndarray, ctl: bool) -> np.ndarray:
+        if self.selfcal is not None:
+            u = u + self.selfcal.aux(b)
         np.clip(u, -self.output_limit, self.output_limit, out=u)
         self.zero_drive[b] = not np.any(u)
+        if self.selfcal is not None:
+            self.sent[b] = (x, u, ctl)
         return u
+
+    def _remember(self, x: np.ndarray):
+        """Keep the last ``PRIME_SAMPLES`` of the reference (see ``_apply_pending``)."""
+        self.recent.append(x)
+        self.recent_n += x.shape[1]
+        while self.recent_n - self.recent[0].shape[1] >= PRIME_SAMPLES:
+            self.recent_n -= self.recent.popleft().shape[1]
 
     def _gains(self, N: int) -> np.ndarray | None:
         if self.gain == self.gain_target and self.gain == 1.0:
@@ -325,7 +365,11 @@ class ControllerRuntime:
         for old in [k for k in self.epow if k < b - 1]:
             self._emit_metric(old, force=True)
         self._emit_metric(b)
+        ctl = self._observe(b, e)
         if not self.expect_adapts:
+            return
+        if not ctl:  # muted by the self-calibration: the controller holds
+            self.ctrl.skip_adapt()
             return
         reason = self._guard(epow)
         if reason:
@@ -338,7 +382,23 @@ class ControllerRuntime:
         self.ctrl.adapt(e)
         self.stats['adapted'] += 1
 
+    def _observe(self, b: int, e: np.ndarray | None) -> bool:
+        """Hand the closed frame to the self-calibration; whether control drove it."""
+        if self.selfcal is None:
+            return True
+        x, u, ctl = self.sent.pop(b, (None, None, True))
+        for old in [k for k in self.sent if k < b]:
+            del self.sent[old]
+        if x is not None:
+            self.selfcal.observe(b, x, u, e)
+            self.events.extend(self.selfcal.drain())
+            upd = self.selfcal.take_update()
+            if upd is not None:
+                self.model_update = upd
+        return ctl
+
     def _skip(self, b: int, why: str):
+        self._observe(b, None)
         self.expect = None
         self.wait_since = None
         if self.expect_adapts:
@@ -410,13 +470,22 @@ class ControllerRuntime:
         self.mute_next = True
 
     def _apply_pending(self, b: int):
-        ctrl, changed, warm = self.pending
+        ctrl, changed, warm, model = self.pending
         self.pending = None
         old = self.ctrl
+        if model is not None and self.selfcal is not None:
+            self.selfcal.adopted(model)
         if warm and old is not None and type(old) is type(ctrl):
             ctrl.load_state(old.state())
         else:
             warm = False
+            if old is not None and self.recent:
+                # a cold controller mid-session starts with the reference history the
+                # session has (its regressors and step normalization full, not empty:
+                # an empty history under a full error makes the first normalized steps
+                # huge); the weights stay zero
+                ctrl.drive(np.concatenate(list(self.recent), axis=1))
+                ctrl.skip_adapt()
         self.ctrl = ctrl
         self.held = False
         self.backoffs = 0

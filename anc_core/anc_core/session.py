@@ -3,7 +3,8 @@
 ``SessionConfig`` is what the simulator (or a real stack's audio I/O) announces on
 ``/anc/config`` and what a bag records: one typed, validated, versioned class with
 ``to_json`` / ``from_json``; every reader of ``/anc/config`` uses it. Events (``Swap``,
-``GuardTrip``, ``BackOff``, ``Hold``, ``Gap``, ``Rejected``, ``Skipped``, ``Fade``) carry the
+``GuardTrip``, ``BackOff``, ``Hold``, ``Gap``, ``Rejected``, ``Skipped``, ``Fade``,
+``Identified``, ``ChangeDetected``) carry the
 frame index they happened at and turn into key-value pairs for ``/diagnostics``
 (:meth:`Event.as_dict`), so analysis reads them back without parsing prose.
 
@@ -30,8 +31,9 @@ class SessionError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class SessionConfig:
-    """fs, channel counts, frame size, the path set (spec, name, SHA-256), the scenario,
-    timing mode, noise, seed, length, background level, the reference level, whether
+    """fs, channel counts, frame size, the path set (spec, name, SHA-256), the scenario
+    (a primary-path switch) and the secondary-path change of the plant, timing mode,
+    noise, seed, length, background level, the reference level, whether
     ``/anc/disturbance`` is published, and the session's source token (the suffix of every
     frame's ``frame_id``, so that frames of another session or publisher are told apart)."""
 
@@ -51,6 +53,7 @@ class SessionConfig:
     reference_rms: tuple = ()
     publish_disturbance: bool = True
     source: str = ''
+    secondary_change: str = ''  # the plant's secondary paths change (plant.CHANGE_FORMS)
     version: int = VERSION
     extra: dict = dataclasses.field(default_factory=dict)  # keys of newer writers, kept
 
@@ -68,7 +71,8 @@ class SessionConfig:
         if self.mode not in MODES:
             raise SessionError(f'session mode must be one of {", ".join(MODES)}, got '
                                f'{self.mode!r}')
-        for name in ('paths', 'paths_name', 'paths_sha256', 'scenario', 'noise', 'source'):
+        for name in ('paths', 'paths_name', 'paths_sha256', 'scenario', 'noise', 'source',
+                     'secondary_change'):
             if not isinstance(getattr(self, name), str):
                 raise SessionError(f'session {name} must be a string, got '
                                    f'{getattr(self, name)!r}')
@@ -207,8 +211,38 @@ class Fade(Event):
     frames: int = 0
 
 
+@dataclasses.dataclass(frozen=True)
+class Identified(Event):
+    """A secondary-path model measured by the controller (:mod:`anc_core.identify`):
+    ``reason`` start-up / change / drift, the seconds of data, the taps of S_hat, the SNR
+    of the fit (aux noise at the mics over the residual, worst mic), the bulk delays
+    (samples), the misalignment per path s_11, s_12, ... in dB where the truth is known
+    for metrics ('' in a real stack), the change against the controller's model, and
+    whether the controllers are rebuilt on it."""
+
+    kind: ClassVar[str] = 'identified'
+    reason: str = ''
+    seconds: float = 0.0
+    taps: int = 0
+    snr_db: float = 0.0
+    secondary_delay: int = 0
+    primary_delay: int = 0
+    misalignment_db: str = ''
+    change_db: float = 0.0
+    rebuild: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class ChangeDetected(Event):
+    """The model's prediction residual rose by ``rise_db``: the plant changed."""
+
+    kind: ClassVar[str] = 'change_detected'
+    rise_db: float = 0.0
+    action: str = ''
+
+
 EVENT_TYPES = {c.kind: c for c in (Swap, GuardTrip, BackOff, Hold, Gap, Rejected, Skipped,
-                                   Fade)}
+                                   Fade, Identified, ChangeDetected)}
 
 
 def event_from_dict(d: dict[str, str]) -> Event:

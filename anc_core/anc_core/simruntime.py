@@ -10,7 +10,8 @@
   bounded table;
 - ``take(b) -> u or None``: the drive of frame b when it has to play (older ones dropped
   and counted late);
-- ``finish(b, u) -> e_b``: e = d + S * u + eta through the plant;
+- ``finish(b, u) -> e_b``: e = d + S * u + eta through the plant (whose secondary paths
+  change at the frame of ``session.secondary_change``, when there is one);
 - ``FrameClock``: the wall-clock ticks of a realtime session, which slip when the simulator
   itself oversleeps a tick.
 
@@ -113,7 +114,11 @@ class SimRuntime:
         rms = np.sqrt(np.mean(self.stream.x ** 2, axis=1))
         self.session = SessionConfig.from_dict(
             {**session.to_dict(), 'reference_rms': [float(v) for v in rms]})
-        self.plant = plant.Plant(ps)
+        # the plant's secondary paths change at a frame boundary (the first frame that
+        # starts at or after the change's sample)
+        self.change = plant.parse_secondary_change(session.secondary_change, ps)
+        self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
+        self.changed = False
         self.plant.error(np.zeros((self.K, self.N)), np.zeros((self.K, self.N)))  # warm-up
         self.plant.reset()
         self.limit = float(max_drive) or 100 * controllers.default_output_limit(
@@ -213,6 +218,9 @@ class SimRuntime:
     def finish(self, b: int, u: np.ndarray) -> np.ndarray:
         """Play drive u for the frame in flight (b): returns the error frame e_b."""
         x, d, eta = self.current
+        if self.change is not None and not self.changed and b >= self.change.frame(self.N):
+            self.plant.change_secondary(self.change.S)
+            self.changed = True
         e = self.plant.error(u, d, eta)
         if self.rec is not None:
             self.rec.append((x, d, eta, np.asarray(u, dtype=np.float64), e))
@@ -228,6 +236,12 @@ class SimRuntime:
         self.powered = min(self.powered + 1, len(ring))
         self.counts['frames'] = b + 1
         return e
+
+    def secondary_at(self, b: int) -> np.ndarray:
+        """The plant's secondary paths while frame b plays (the truth: for metrics only)."""
+        if self.change is not None and b >= self.change.frame(self.N):
+            return self.change.S
+        return self.ps.secondary
 
     # -- the report --------------------------------------------------------------------------
     def nr_db(self) -> np.ndarray | None:

@@ -79,6 +79,10 @@ class SimNode(Node):
                                     'disturbance (dB); -200 = none', D,
                                     frange=(-200.0, 0.0))),
             'scenario': ('', _desc("'' or 'switch:PATHS@SECONDS': primary paths change", S)),
+            'secondary_change': ('', _desc("'' or SPEC@SECONDS (a path set's secondary paths; "
+                                           "NAME~SEED: a jittered seat), delay:N@SECONDS or "
+                                           "gain:DB@SECONDS: the plant's secondary paths "
+                                           "change", S)),
             'io_latency_frames': (0, _desc('realtime only: extra frames between drive and '
                                            'playback', I, irange=(0, 64))),
             'clock_slip': (True, _desc('realtime only: when the simulator itself wakes more '
@@ -116,7 +120,8 @@ class SimNode(Node):
             fs=ps.fs, K=ps.K, R=ps.R, N=g['frame_size'], paths=g['paths'], paths_name=ps.name,
             paths_sha256=ps.digest(), scenario=g['scenario'], mode=g['mode'],
             noise=g['noise'], seed=g['seed'], seconds=g['seconds'], eta_db=g['eta_db'],
-            publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12]),
+            publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12],
+            secondary_change=g['secondary_change']),
             ps, max_drive=g['max_drive'], keep_signals=bool(g['save']),
             max_timeouts=g['max_drive_timeouts'])
         self.session = self.rt.session

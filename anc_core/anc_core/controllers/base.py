@@ -52,6 +52,9 @@ class ControllerConfig:
     inverse_length: int = 64  # taps of each inverse filter (inverse_fxlms)
     inverse_beta: float = 1e-3  # regularization of the inversion, relative to mean |S|^2
     adapt_band: str = ''  # '', 'auto', 'off' or 'LO-HI' Hz (decoupled controllers)
+    # decnet_lms on a model it has no network for: its training starts from this
+    # checkpoint (the network in use before the paths changed) where that helps
+    warm_from: str | None = None
 
     def __post_init__(self):
         if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:

@@ -192,7 +192,8 @@ class DecNetLMS(DecoupledLMS):
             return False
         from ..decnet import config
         try:
-            return config.cached_model_dir(ps, cls._decnet_config(cfg, ps)) is None
+            return config.cached_model_dir(ps, cls._decnet_config(cfg, ps),
+                                           warm_from=cfg.warm_from) is None
         except ValueError:
             return False  # a bad tau: the build reports it
 
@@ -200,7 +201,7 @@ class DecNetLMS(DecoupledLMS):
     def prepare(cls, cfg, ps) -> None:
         if cls.needs_training(cfg, ps):
             from ..decnet import train
-            train.ensure(ps, cls._decnet_config(cfg, ps))
+            train.ensure(ps, cls._decnet_config(cfg, ps), warm_from=cfg.warm_from)
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
@@ -209,10 +210,10 @@ class DecNetLMS(DecoupledLMS):
         if cfg.model_dir is None:
             from ..decnet import config
             dcfg = self._decnet_config(cfg, ps)
-            model_dir = config.cached_model_dir(ps, dcfg)
+            model_dir = config.cached_model_dir(ps, dcfg, warm_from=cfg.warm_from)
             if model_dir is None:  # train on first use (this is where torch comes in)
                 from ..decnet import train
-                model_dir = train.ensure(ps, dcfg)
+                model_dir = train.ensure(ps, dcfg, warm_from=cfg.warm_from)
         else:
             model_dir = cfg.model_dir
         try:

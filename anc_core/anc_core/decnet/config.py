@@ -85,15 +85,30 @@ def default_config(ps: PathSet, **overrides) -> DecNetConfig:
     return cfg
 
 
-def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig) -> str:
-    blob = json.dumps([dataclasses.asdict(cfg), dataclasses.asdict(tc)], sort_keys=True)
+def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig,
+              warm_from: str | None = None) -> str:
+    parts = [dataclasses.asdict(cfg), dataclasses.asdict(tc)]
+    if warm_from is not None:  # a warm start: the starting weights are part of the model
+        parts.append(_weights_id(warm_from))
+    blob = json.dumps(parts, sort_keys=True)
     return f'decnet-{ps.name}-{ps.digest()[:12]}-{hashlib.sha256(blob.encode()).hexdigest()[:8]}'
+
+
+def _weights_id(model_dir: str) -> str:
+    """The identity of a checkpoint's weights (its recorded SHA-256, else its path)."""
+    try:
+        meta = json.loads((pathlib.Path(model_dir) / 'decnet.json').read_text())
+        return str(meta.get('tensors_sha256') or pathlib.Path(model_dir).resolve())
+    except (OSError, ValueError):
+        return str(pathlib.Path(model_dir).resolve())
 
 
 def cached_model_dir(ps: PathSet, cfg: DecNetConfig | None = None,
                      tc: TrainConfig = TrainConfig(),
-                     root: pathlib.Path | None = None) -> pathlib.Path | None:
+                     root: pathlib.Path | None = None,
+                     warm_from: str | None = None) -> pathlib.Path | None:
     """The first-use cache's model directory for (ps, cfg, tc) if it holds a model."""
     cfg = cfg or default_config(ps)
-    d = (pathlib.Path(root) if root is not None else cache_dir()) / cache_key(ps, cfg, tc)
+    d = (pathlib.Path(root) if root is not None else cache_dir()) / cache_key(ps, cfg, tc,
+                                                                              warm_from)
     return d if holds_model(d, 'decnet') else None

@@ -103,11 +103,15 @@ def check_sets(ps: PathSet, also) -> list[PathSet]:
 
 def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # noqa: B008
           progress: bool = True, init: str = 'linear',
-          also: tuple = ()) -> tuple[DecNet, dict]:
+          also: tuple = (), warm_from: str | None = None) -> tuple[DecNet, dict]:
     """Train DecNet on ``ps``; ``init`` 'linear' (see :func:`linearized_init`) or 'random'.
 
     ``also``: more secondary-path sets (robust training, e.g. head positions): every step's
-    loss is the mean over all sets of the same loss, with the same target."""
+    loss is the mean over all sets of the same loss, with the same target.
+    ``warm_from``: a checkpoint directory of the same config (the network in use before
+    the paths changed): training starts from its weights when they decouple ``ps`` better
+    than the linear initialization does (both measured on the validation batch), else
+    from the linear one; ``info['init']`` says which."""
     sets = check_sets(ps, also)
     for o in sets:
         check_tau(o, cfg.tau)
@@ -127,6 +131,9 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
     def loss_over_sets(batch):
         return sum(_loss(model, S, batch, warm) for S in Ss) / len(Ss)
 
+    if warm_from is not None:
+        init = _warm_start(model, warm_from, lambda: float(loss_over_sets(val)), init)
+
     def step_loss():
         return loss_over_sets(torch.from_numpy(random_inputs(
             rng, tc.batch, cfg.K, tc.T, cfg.fs, cfg.scale, tc.level_db)))
@@ -137,6 +144,23 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
                  progress=progress)
     info = {**fitted, 'init': init, 'train_config': dataclasses.asdict(tc)}
     return model, info
+
+
+def _warm_start(model: DecNet, model_dir: str, val_loss, init: str) -> str:
+    """Load the weights of ``model_dir`` into ``model`` if they give a lower validation
+    loss than its current (initialized) weights; returns the init used."""
+    tensors, meta = checkpoint.load_raw(model_dir)
+    if meta.get('config') != dataclasses.asdict(model.cfg):
+        return init  # another architecture or tau: nothing to start from
+    with torch.no_grad():
+        before = {k: t.detach().clone() for k, t in model.state_dict().items()}
+        loss_init = val_loss()
+        model.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in
+                               tensors.items()})
+        if val_loss() < loss_init:
+            return f'warm ({pathlib.Path(model_dir).name})'
+        model.load_state_dict(before)
+    return init
 
 
 def tensors_of(model: DecNet) -> dict[str, np.ndarray]:
@@ -166,15 +190,18 @@ def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathl
 
 def ensure(ps: PathSet, cfg: DecNetConfig | None = None,
            tc: TrainConfig = TrainConfig(),  # noqa: B008  (frozen)
-           root: pathlib.Path | None = None, progress: bool = True) -> pathlib.Path:
-    """The cached model for (ps, cfg, tc); trained deterministically on first use."""
+           root: pathlib.Path | None = None, progress: bool = True,
+           warm_from: str | None = None) -> pathlib.Path:
+    """The cached model for (ps, cfg, tc) (and the warm start, when given); trained
+    deterministically on first use."""
     cfg = cfg or default_config(ps)
     root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
 
     def build(tmp):
-        model, info = train(ps, cfg, tc, progress=progress)
+        model, info = train(ps, cfg, tc, progress=progress, warm_from=warm_from)
         save(model, info, ps, tmp)
 
-    return checkpoint.cached(root / cache_key(ps, cfg, tc), 'decnet', build,
+    key = cache_key(ps, cfg, tc, warm_from)
+    return checkpoint.cached(root / key, 'decnet', build,
                              f'anc: training DecNet for path set {ps.name!r}'
                              if progress else '')

@@ -1,0 +1,513 @@
+"""Secondary-path identification: the controller measures its own plant.
+
+The controller knows what a real stack knows: the reference x it reads, the drives u it
+sent, and the error e it hears. It models the microphones jointly as
+
+    e_k(n) = sum_l s_kl * u_l(n) + sum_r p_kr * x_r(n) + eta_k(n)
+
+and estimates S (K, K, Ls) and P (K, R, Lp) together by exponentially weighted least
+squares (:class:`JointLS`). The regressor is the drive actually sent (control plus the
+auxiliary noise v, clipped as played), so the model holds whatever the controller does;
+the auxiliary noise, uncorrelated per speaker and with x, is what makes S identifiable
+while the control part of u is a filtered x. Modelling the disturbance through x is what
+frees the estimate from the primary noise: what is left is eta and the unmodelled parts,
+so the auxiliary noise can be 20 dB or more below the disturbance and S still comes out
+within -30 dB on the built-in sets in a few seconds (``anc identify``, tests).
+
+:class:`SelfCal` is the schedule the controller runtime runs (the same code offline and in
+the graph):
+
+  quiet     the first ``QUIET_S`` of the session: silence, the error level is measured;
+  start-up  ``seconds`` of auxiliary noise alone, its level ``aux_db`` below the measured
+            error level at the loudest microphone (re-aimed at every solve from the model
+            so far; the first probe is 40 dB lower still, so no set is ever blasted);
+            then the model is handed over (:class:`ModelUpdate`) and control starts;
+  track     control runs; the auxiliary noise goes on ``track_db`` below the current error
+            level (its residual is part of the error the session reports); the model's
+            prediction residual is watched: a rise of ``detect_db`` over its running level
+            for two solves in a row is a change (``ChangeDetected``): the controller is
+            muted at once (the cabin is never left with a controller on a wrong model);
+  re-identify  ``max(seconds / 2, 1 s)`` of auxiliary noise at ``aux_db`` with a fresh
+            estimate; a model that differs from the controller's by more than
+            ``rebuild_db`` (misalignment) is handed over (the controllers are rebuilt on
+            it); otherwise control resumes on the model it had.
+
+A slow drift (the tracked model leaving the controller's by ``rebuild_db`` with no jump
+of the residual) is handed over too, without muting (``reason`` 'drift').
+
+Every model handed over comes with an :class:`anc_core.session.Identified` event (its fit,
+SNR, delays and, when the truth is known for metrics, its misalignment per path).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from .paths import PathSet
+from .session import ChangeDetected, Event, Identified
+
+# The drive clip before any model exists (the aux noise is all that plays, and its level is
+# bounded by the schedule); the controller's clip follows from the first model.
+PROVISIONAL_LIMIT = 1e30
+FALLBACK = 'c_fxlms'  # drives on a new model while the requested controller trains
+QUIET_S = 0.25  # silence at the start of a session: the error level without any drive
+PROBE_DB = -40.0  # the first auxiliary level, below the target, before any model exists
+DETECT_FAST_S = 0.03  # the change detector's short residual average
+DETECT_SLOW_S = 2.0  # its running level
+DETECT_ARM_S = 0.5  # after a model is adopted, the detector learns its level this long
+MAX_STEP_DB = 20.0  # the auxiliary level rises by at most this much per solve
+
+
+class IdentifyError(ValueError):
+    """A bad identification setting, or a model that does not fit the session."""
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifyConfig:
+    """Settings of the identification (ROS parameters ``identify_seconds``, ``aux_db``).
+
+    ``taps`` (S_hat) and ``primary_taps`` (P_hat): 0 = 32 ms and 64 ms at fs (64 and 128
+    taps at 2 kHz: the built-in secondary paths with 16 ms of device latency to spare).
+    """
+
+    seconds: float = 3.0  # start-up identification, s
+    aux_db: float = -20.0  # start-up and re-identification: aux at the mics vs the error
+    track_db: float = -15.0  # while control runs: aux at the mics vs the current error
+    taps: int = 0
+    primary_taps: int = 0
+    forget_s: float = 5.0  # memory of the tracking estimate
+    solve_s: float = 0.25  # how often the model is solved and the residual checked
+    detect_db: float = 10.0  # residual rise that flags a change
+    rebuild_db: float = -15.0  # misalignment vs the controller's model that rebuilds it
+    online: bool = True  # track and re-identify while control runs
+    seed: int = 0
+
+    def __post_init__(self):
+        checks = {'seconds': (0.5, 600.0), 'aux_db': (-60.0, 0.0), 'track_db': (-60.0, 0.0),
+                  'forget_s': (0.5, 3600.0), 'solve_s': (0.01, 10.0),
+                  'detect_db': (1.0, 60.0), 'rebuild_db': (-60.0, 0.0)}
+        for name, (lo, hi) in checks.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not \
+                    (math.isfinite(v) and lo <= v <= hi):
+                raise IdentifyError(f'{name} must be a number in {lo:g} .. {hi:g}, got {v!r}')
+        for name in ('taps', 'primary_taps'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or not 0 <= v <= 8192:
+                raise IdentifyError(f'{name} must be an integer in 0 .. 8192 (0 = from fs), '
+                                    f'got {v!r}')
+
+    def secondary_taps(self, fs: int) -> int:
+        return int(self.taps) or max(int(round(0.032 * fs)), 8)
+
+    def primary_length(self, fs: int) -> int:
+        return int(self.primary_taps) or max(int(round(0.064 * fs)), 16)
+
+
+# -- the estimator --------------------------------------------------------------------------
+
+def lagged(hist: np.ndarray, new: np.ndarray, L: int) -> np.ndarray:
+    """Regressor rows of a block: (C, L-1) history and (C, B) new samples -> (B, C*L),
+    column c*L + j = signal c at lag j."""
+    full = np.concatenate([hist, new], axis=1)
+    w = np.lib.stride_tricks.sliding_window_view(full, L, axis=1)[..., ::-1]  # (C, B, L)
+    return w.transpose(1, 0, 2).reshape(new.shape[1], -1)
+
+
+class JointLS:
+    """Exponentially weighted least squares of e on [u lags 0..Ls-1, x lags 0..Lp-1],
+    all microphones at once (they share the regressor). ``forget`` per sample."""
+
+    def __init__(self, K: int, R: int, Ls: int, Lp: int, forget: float = 1.0):
+        self.K, self.R, self.Ls, self.Lp = K, R, Ls, Lp
+        self.M = K * Ls + R * Lp
+        self.forget = float(forget)
+        self.hu = np.zeros((K, Ls - 1))
+        self.hx = np.zeros((R, Lp - 1))
+        self.reset()
+
+    def reset(self):
+        """Forget every equation (the histories of u and x stay)."""
+        self.G = np.zeros((self.M, self.M))
+        self.C = np.zeros((self.M, self.K))
+        self.ee = np.zeros(self.K)
+        self.weight = 0.0  # sum of the equations' weights
+
+    def rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Regressor rows of the block (x, u), without consuming it."""
+        return np.hstack([lagged(self.hu, u, self.Ls), lagged(self.hx, x, self.Lp)])
+
+    def update(self, x: np.ndarray, u: np.ndarray, e: np.ndarray | None) -> np.ndarray:
+        """Consume a block: x (R, B), u (K, B), e (K, B) or None (lost: the histories
+        advance, no equation is added). Returns its regressor rows (B, M)."""
+        A = self.rows(x, u)
+        if self.Ls > 1:
+            self.hu = np.concatenate([self.hu, u], axis=1)[:, -(self.Ls - 1):]
+        if self.Lp > 1:
+            self.hx = np.concatenate([self.hx, x], axis=1)[:, -(self.Lp - 1):]
+        if e is not None:
+            lam = self.forget ** A.shape[0]
+            self.G *= lam
+            self.C *= lam
+            self.ee *= lam
+            self.G += A.T @ A
+            self.C += A.T @ e.T
+            self.ee += np.einsum('kn,kn->k', e, e)
+            self.weight = lam * self.weight + A.shape[0]
+        return A
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(S_hat (K, K, Ls), P_hat (K, R, Lp), residual power per mic of the fit)."""
+        M = self.M
+        G = self.G + np.eye(M) * (1e-9 * np.trace(self.G) / M + 1e-300)
+        try:
+            theta = np.linalg.solve(G, self.C)  # (M, K)
+        except np.linalg.LinAlgError:
+            theta = np.linalg.lstsq(G, self.C, rcond=None)[0]
+        K, R, Ls, Lp = self.K, self.R, self.Ls, self.Lp
+        S = theta[:K * Ls].T.reshape(K, K, Ls)
+        P = theta[K * Ls:].T.reshape(K, R, Lp)
+        # residual energy of the weighted equations: e'e - 2 theta'C + theta'G theta
+        res = self.ee - np.einsum('mk,mk->k', theta, self.C)
+        res = np.maximum(res, 0.0) / max(self.weight, 1.0)
+        return S, P, res
+
+    @staticmethod
+    def predict(A: np.ndarray, S: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """The model's error for the regressor rows A: (K, B)."""
+        K = S.shape[0]
+        theta = np.concatenate([S.reshape(K, -1), P.reshape(K, -1)], axis=1)  # (K, M)
+        return (A @ theta.T).T
+
+
+# -- measures -------------------------------------------------------------------------------
+
+def _pad_to(a: np.ndarray, L: int) -> np.ndarray:
+    return np.concatenate([a, np.zeros(a.shape[:-1] + (L - a.shape[-1],))], axis=-1) \
+        if a.shape[-1] < L else a
+
+
+def misalignment_db(S_hat: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Per path: 10 log10(|s_hat - s|^2 / |s|^2), both zero-padded to one length (K, K)."""
+    L = max(S_hat.shape[-1], S.shape[-1])
+    a, b = _pad_to(np.asarray(S_hat, float), L), _pad_to(np.asarray(S, float), L)
+    num = np.sum((a - b) ** 2, axis=-1)
+    den = np.maximum(np.sum(b ** 2, axis=-1), 1e-30)
+    return 10 * np.log10(np.maximum(num / den, 1e-30))
+
+
+def relative_change_db(S_new: np.ndarray, S_old: np.ndarray) -> float:
+    """How far a model moved: 10 log10(|S_new - S_old|^2 / |S_old|^2) over all paths."""
+    L = max(S_new.shape[-1], S_old.shape[-1])
+    a, b = _pad_to(np.asarray(S_new, float), L), _pad_to(np.asarray(S_old, float), L)
+    return float(10 * np.log10(max(np.sum((a - b) ** 2) / max(np.sum(b ** 2), 1e-30),
+                                   1e-30)))
+
+
+def model_pathset(S: np.ndarray, P: np.ndarray, fs: int, meta: dict) -> PathSet:
+    """The identified model as a path set (what every controller builds from)."""
+    return PathSet(P, S, fs, dict({'name': 'identified', 'source': 'identified'}, **meta))
+
+
+# -- the schedule -------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class ModelUpdate:
+    """A model for the controllers: build them on ``paths``. ``reason``: 'start-up',
+    'change' (the controller is muted until a controller on it is swapped in) or 'drift'."""
+
+    frame: int
+    paths: PathSet
+    reason: str
+    change_db: float  # vs the model the controller had (nan at start-up)
+
+
+class SelfCal:
+    """The identification schedule of one session (see the module docstring).
+
+    The runtime calls ``aux(b)`` for the noise to add to drive b, ``observe(b, x, u, e)``
+    when frame b closes (``e`` None: its error frame was lost), reads ``control_on``, takes
+    ``take_update()`` and calls ``adopted(paths)`` once a controller on a model drives.
+    ``truth(frame) -> S`` (optional) is for metrics only: the misalignment in the events.
+    ``start`` (a PathSet) skips the start-up identification: control starts at once on it
+    and online tracking checks it.
+    """
+
+    def __init__(self, cfg: IdentifyConfig, fs: int, K: int, R: int, N: int,
+                 truth: Callable[[int], np.ndarray] | None = None,
+                 start: PathSet | None = None):
+        self.cfg, self.fs, self.K, self.R, self.N = cfg, int(fs), int(K), int(R), int(N)
+        self.truth = truth
+        self.Ls, self.Lp = cfg.secondary_taps(fs), cfg.primary_length(fs)
+        lam = math.exp(-1.0 / (cfg.forget_s * fs))
+        self.est = JointLS(K, R, self.Ls, self.Lp, forget=1.0)  # start-up: no forgetting
+        self.lam = lam
+        self.rng = np.random.default_rng(cfg.seed + 7919)
+        self.sigma = 0.0  # RMS of the auxiliary noise per speaker
+        self.events: list[Event] = []
+        self.update: ModelUpdate | None = None
+        self.model: PathSet | None = None  # the model the controller runs on
+        self.S_m = self.P_m = None
+        self.quiet_frames = max(int(round(QUIET_S * fs / N)), 1)
+        self.solve_frames = max(int(round(cfg.solve_s * fs / N)), 1)
+        self.level = None  # (K,) error power without any drive
+        self.e_level = None  # (K,) smoothed error power (the track phase)
+        self.res_level = self.res_fast = None  # the change detector (track phase)
+        self.track_n = 0
+        self.phase_start = 0
+        self.since_solve = 0
+        self.block: list = []
+        self.drift_solves = 0
+        if start is not None:
+            if (start.K, start.R, start.fs) != (self.K, self.R, self.fs):
+                raise IdentifyError(f'model {start.name!r} has K {start.K}, R {start.R}, '
+                                    f'fs {start.fs}; the session K {K}, R {R}, fs {fs}')
+            self.phase = 'track'
+            self._adopt_arrays(start)
+            self.model = start
+            self.est.forget = lam
+        else:
+            self.phase = 'quiet'
+
+    # -- what the runtime asks ----------------------------------------------------------
+    @property
+    def control_on(self) -> bool:
+        """Whether the controller may drive (and adapt) now."""
+        return self.phase == 'track'
+
+    def aux(self, b: int) -> np.ndarray:
+        """The auxiliary noise of drive b (K, N): zero in the quiet phase."""
+        if self.phase == 'quiet' or self.sigma <= 0 or \
+                (self.phase == 'track' and not self.cfg.online):
+            return np.zeros((self.K, self.N))
+        return self.sigma * self.rng.standard_normal((self.K, self.N))
+
+    def take_update(self) -> ModelUpdate | None:
+        upd, self.update = self.update, None
+        return upd
+
+    def adopted(self, ps: PathSet):
+        """A controller built on ``ps`` drives now: track against it."""
+        self.model = ps
+        self._adopt_arrays(ps)
+        if self.phase == 'awaiting':
+            self._to_track()
+
+    def drain(self) -> list[Event]:
+        ev, self.events = self.events, []
+        return ev
+
+    # -- frames ---------------------------------------------------------------------------
+    def observe(self, b: int, x: np.ndarray, u: np.ndarray, e: np.ndarray | None):
+        """Frame b closed: its reference, the drive sent and its error (None: lost)."""
+        A = self.est.update(x, u, e)
+        if e is not None:
+            epow = np.mean(e ** 2, axis=1)
+            self.block.append(epow)
+            if self.phase == 'track' and self.S_m is not None and self.cfg.online:
+                r = e - JointLS.predict(A, self.S_m, self.P_m)
+                if self._detect(b, np.mean(r ** 2, axis=1), x.shape[1]):
+                    return
+        self.since_solve += 1
+        if self.phase == 'quiet':
+            if b + 1 >= self.quiet_frames and self.block:
+                self.level = np.mean(self.block, axis=0)
+                self.block = []
+                self.sigma = self._sigma_for(None, self.level, self.cfg.aux_db + PROBE_DB)
+                self._enter('start-up', b)
+            return
+        if self.since_solve >= self.solve_frames:
+            self.since_solve = 0
+            self._tick(b)
+
+    def _enter(self, phase: str, b: int | None):
+        self.phase = phase
+        self.phase_start = b + 1 if b is not None else self.phase_start
+        self.since_solve = 0
+        self.block = []
+
+    def _elapsed_s(self, b: int) -> float:
+        return (b + 1 - self.phase_start) * self.N / self.fs
+
+    def _sigma_for(self, S: np.ndarray | None, level: np.ndarray, db: float) -> float:
+        """The per-speaker RMS that puts the aux noise ``db`` below ``level`` at the
+        loudest mic (with S None: as if every path had unit gain)."""
+        gain = np.full(self.K, float(self.K)) if S is None else \
+            np.sum(S ** 2, axis=(1, 2))  # (K,) aux power at mic k per unit variance
+        target = 10 ** (db / 10) * np.asarray(level, float)
+        s2 = float(np.min(target / np.maximum(gain, 1e-30)))
+        s = math.sqrt(max(s2, 0.0))
+        if self.sigma > 0:  # at most MAX_STEP_DB up per solve
+            s = min(s, self.sigma * 10 ** (MAX_STEP_DB / 20))
+        return s
+
+    def _tick(self, b: int):
+        epow = np.mean(self.block, axis=0) if self.block else None
+        self.block = []
+        if self.phase in ('start-up', 're-identify'):
+            S, P, res = self.est.solve()
+            ref = self.level if self.phase == 'start-up' or epow is None else epow
+            self.sigma = self._sigma_for(S, ref, self.cfg.aux_db)
+            need = self.cfg.seconds if self.phase == 'start-up' else \
+                max(self.cfg.seconds / 2, 1.0)
+            if self._elapsed_s(b) >= need:
+                self._identified(b, S, P, res)
+            return
+        if self.phase != 'track' or not self.cfg.online:
+            return
+        # track: aim the aux noise, watch the residual, compare the tracked model
+        if epow is not None:
+            self.e_level = epow if self.e_level is None else 0.5 * self.e_level + 0.5 * epow
+        S, P, res = self.est.solve()
+        if self.e_level is not None:
+            self.sigma = self._sigma_for(S if self.est.weight > self.fs else self.S_m,
+                                         self.e_level, self.cfg.track_db)
+        # a slow drift: the tracked model leaves the controller's (with enough data)
+        if self.est.weight >= self.cfg.forget_s * self.fs * 0.5 and self.S_m is not None:
+            dist = relative_change_db(S, self.S_m)
+            self.drift_solves = self.drift_solves + 1 if dist > self.cfg.rebuild_db else 0
+            if self.drift_solves >= max(int(1.0 / self.cfg.solve_s), 2):
+                self.drift_solves = 0
+                self._hand_over(b, S, P, res, 'drift', dist)
+
+    def _detect(self, b: int, rp: np.ndarray, n: int) -> bool:
+        """The change detector, per frame: the model's prediction residual, smoothed over
+        ``DETECT_FAST_S``, against its running level (``DETECT_SLOW_S``; held while the
+        fast one is high). A rise of ``detect_db`` at any mic is a change: mute, and
+        re-identify with a fresh estimate."""
+        af = min(1.0, n / (DETECT_FAST_S * self.fs))
+        self.res_fast = rp if self.res_fast is None else (1 - af) * self.res_fast + af * rp
+        self.track_n += n
+        if self.track_n < DETECT_ARM_S * self.fs:  # arming: the level of this model
+            self.res_level = self.res_fast if self.res_level is None else \
+                np.maximum(self.res_level, self.res_fast)
+            return False
+        high = self.res_fast > self.res_level * 10 ** (self.cfg.detect_db / 10)
+        if not np.any(high):
+            a = min(1.0, n / (DETECT_SLOW_S * self.fs))
+            self.res_level = (1 - a) * self.res_level + a * self.res_fast
+            return False
+        rise = float(10 * np.log10(np.max(self.res_fast / np.maximum(self.res_level,
+                                                                     1e-30))))
+        self.events.append(ChangeDetected(b, round(rise, 1), 'muted; re-identifying'))
+        self.est.forget = 1.0
+        self.est.reset()
+        ref = self.level if self.level is not None else self.e_level
+        self._enter('re-identify', b)
+        self.sigma = self._sigma_for(self.S_m, ref, self.cfg.aux_db)
+        return True
+
+    def _identified(self, b: int, S, P, res):
+        reason = 'start-up' if self.phase == 'start-up' else 'change'
+        dist = float('nan') if self.S_m is None else relative_change_db(S, self.S_m)
+        if reason == 'change' and dist <= self.cfg.rebuild_db:
+            # the secondary paths did not move (a primary change or a noise burst): the
+            # controller resumes on its model, whose primary part is refreshed
+            self._event(b, S, P, res, 'change: secondary paths unchanged', dist, False)
+            self.P_m = P
+            self._to_track()
+            return
+        self._hand_over(b, S, P, res, reason, dist)
+        self.phase = 'awaiting'  # muted until a controller on it drives
+
+    def _to_track(self):
+        self._enter('track', None)
+        self.est.forget = self.lam
+        self._disarm()
+
+    def _disarm(self):
+        self.res_level = self.res_fast = None
+        self.track_n = 0
+
+    def _hand_over(self, b, S, P, res, reason, dist):
+        seconds = self._elapsed_s(b) if reason != 'drift' else self.cfg.forget_s
+        meta = {'identified_at_s': round((b + 1) * self.N / self.fs, 3),
+                'reason': reason, 'seconds': round(seconds, 3), 'aux_db': self.cfg.aux_db,
+                'model_snr_db': self._snr(S, res)}
+        ps = model_pathset(S, P, self.fs, meta)
+        self._event(b, S, P, res, reason, dist, True)
+        self.update = ModelUpdate(b, ps, reason, dist)
+        if reason == 'drift':
+            self.S_m, self.P_m = S, P  # tracked against from now on
+            self._disarm()
+
+    def _snr(self, S, res) -> float:
+        aux = self.sigma ** 2 * np.sum(S ** 2, axis=(1, 2))
+        return round(float(10 * np.log10(np.min(aux / np.maximum(res, 1e-30)))), 1)
+
+    def _event(self, b, S, P, res, reason, dist, rebuild):
+        mis = ''
+        if self.truth is not None:
+            m = misalignment_db(S, self.truth(b))
+            mis = ','.join(f'{v:.1f}' for v in m.ravel())
+        ps = PathSet(P, S, self.fs)
+        dl = ps.direct_delays()
+        self.events.append(Identified(
+            b, reason, round(self._elapsed_s(b) if reason != 'drift' else
+                             self.cfg.forget_s, 3), self.Ls, self._snr(S, res),
+            int(dl['secondary'].min()), int(dl['primary'].min()), mis,
+            round(dist, 1) if math.isfinite(dist) else float('nan'), bool(rebuild)))
+
+    def _adopt_arrays(self, ps: PathSet):
+        """The model's arrays at the estimate's lengths (zero-padded, or truncated: a model
+        file longer than the estimate is predicted with its first taps)."""
+        self.S_m = _pad_to(np.asarray(ps.secondary, float), self.Ls)[..., :self.Ls]
+        self.P_m = _pad_to(np.asarray(ps.primary, float), self.Lp)[..., :self.Lp]
+
+
+def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
+                 warm_from: str | None = None) -> list[tuple]:
+    """What to build on a new model, in order: [(algorithm, config, warm, slow)].
+
+    A controller that must train first (DecNet on a model it has not seen) comes second,
+    marked slow; ``FALLBACK`` (c_fxlms, on the same model: milliseconds to build) drives
+    until it lands, so the cabin is controlled, on the measured model, meanwhile. The
+    weights carry over (warm) only across a drift, never across a change (weights
+    adapted to the old paths can be louder than no control on the new ones).
+    ``warm_from``: the checkpoint of the network in use before (a DecNet's training
+    starts from it where that helps)."""
+    from .controllers import REGISTRY, ControllerConfig
+
+    warm = update.reason == 'drift'
+    if warm_from is not None and cfg.model_dir is None:
+        cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
+    try:
+        slow = REGISTRY[algorithm].needs_training(cfg, update.paths)
+    except (ValueError, KeyError):
+        slow = False
+    if not slow:
+        return [(algorithm, cfg, warm, False)]
+    fallback = ControllerConfig(L=cfg.L)
+    return [(FALLBACK, fallback, False, False), (algorithm, cfg, False, True)]
+
+
+# -- offline identification -----------------------------------------------------------------
+
+def identify_offline(plant_paths: PathSet, noise_kind: str, seconds: float, seed: int = 0,
+                     cfg: IdentifyConfig | None = None, eta_db: float = -40.0,
+                     frame: int = 32):
+    """``anc identify``: start-up identification on a simulated plant (control off).
+    Returns (model PathSet, the Identified event, per-path misalignment (K, K) dB)."""
+    from . import plant
+
+    cfg = dataclasses.replace(cfg or IdentifyConfig(), seconds=float(seconds))
+    ps = plant_paths
+    total_s = QUIET_S + cfg.seconds + 2 * cfg.solve_s
+    n = int(math.ceil(total_s * ps.fs / frame)) * frame
+    sig = plant.make_signals(ps, noise_kind, n, seed, eta_db)
+    pl = plant.Plant(ps)
+    sc = SelfCal(cfg, ps.fs, ps.K, ps.R, frame, truth=lambda b: ps.secondary)
+    for b in range(n // frame):
+        sl = slice(b * frame, (b + 1) * frame)
+        v = sc.aux(b)
+        e = pl.error(v, sig.d[:, sl], sig.eta[:, sl])
+        sc.observe(b, sig.x[:, sl], v, e)
+        upd = sc.take_update()
+        if upd is not None:
+            ev = [e for e in sc.drain() if isinstance(e, Identified)][-1]
+            return upd.paths, ev, misalignment_db(upd.paths.secondary, ps.secondary)
+    raise IdentifyError('the identification did not finish (session too short)')
