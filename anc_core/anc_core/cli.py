@@ -4,6 +4,8 @@
     anc paths show FILE.npz [--png OUT.png]
     anc paths import --out FILE.npz --fs HZ --Lp N --Ls N --primary SRC.. --secondary SRC..
     anc run --algorithm NAME --paths SET --noise KIND --seconds S --seed N --out DIR
+            [--secondary-model paths|identify|FILE] [--secondary-change SPEC@S]
+    anc identify --paths SET --seconds T [--noise KIND] [--aux-db DB] --out MODEL.npz
     anc compare [--paths SET] [--seconds S] [--out DIR]      # NR table, all algorithms
     anc train decnet --paths SET [SET ...] --out DIR [--epochs N] [--seed N]
     anc train deep_manc --paths SET --noise KIND --out DIR [--epochs N] [--seed N]
@@ -11,6 +13,7 @@
     anc experiment fig5 --out DIR [--runs N] [--quick] [--paths SET]
     anc experiment fig6 --out DIR [--quick] [--paths SET] [--switch-to SET]
     anc experiment robust --out DIR [--quick] [--paths SET]
+    anc experiment selfcal --out DIR [--quick]
     anc sweep SPEC.yaml --out DIR [--workers N | --scheduler tcp://HOST:PORT] [--resume]
     anc sweep report DIR
     anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph
@@ -49,8 +52,10 @@ def _add_controller_args(p: argparse.ArgumentParser):
     p.add_argument('--adapt-band', default='',
                    help="decnet_lms / inverse_fxlms: auto, off or LO-HI in Hz (default: "
                         "auto for decnet_lms, off for inverse_fxlms)")
-    p.add_argument('--frame-size', type=int_in(1, 4096), default=1,
-                   help='samples per drive/adapt frame (1 = per-sample; the graph uses 32)')
+    p.add_argument('--frame-size', type=int_in(1, 4096), default=None,
+                   help='samples per drive/adapt frame (default 1 = per-sample; 32, the '
+                        "graph's, for anc run with a secondary model other than paths or a "
+                        'secondary change)')
     p.add_argument('--tau', type=int_in(0, 4096), default=None,
                    help='modelling delay of decnet_lms / inverse_fxlms (default: from the '
                         'model or the path set)')
@@ -58,6 +63,21 @@ def _add_controller_args(p: argparse.ArgumentParser):
                    help='DecNet checkpoint directory (default: cached, trained on first use)')
     p.add_argument('--allow-model-mismatch', action='store_true',
                    help='accept a DecNet trained for another path set')
+
+
+def _add_model_args(p: argparse.ArgumentParser):
+    p.add_argument('--secondary-model', default='paths',
+                   help="the controller's secondary-path model: paths (the plant's own, "
+                        "the paper's known S), identify (measured by the controller with "
+                        "auxiliary noise, tracked online), or a path-set spec or .npz (a "
+                        "stale calibration); anything but paths runs the graph's runtime")
+    p.add_argument('--secondary-change', default='',
+                   help="the plant's secondary paths change: SPEC@SECONDS (a path set: "
+                        "built-in, NAME~SEED or .npz), delay:N@SECONDS or gain:DB@SECONDS")
+    p.add_argument('--identify-seconds', type=float_in(0.5, 600), default=3.0,
+                   help='identify: seconds of auxiliary noise at start-up')
+    p.add_argument('--aux-db', type=float_in(-60, 0), default=-20.0,
+                   help='identify: auxiliary noise at the mics relative to the error (dB)')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,7 +107,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help='background noise power relative to each mic\'s disturbance (dB); '
                         '-inf for none')
     _add_controller_args(r)
+    _add_model_args(r)
     r.add_argument('--out', required=True)
+
+    idp = sub.add_parser('identify', help='measure the secondary paths of a simulated plant '
+                                          'with auxiliary noise, the primary noise present')
+    idp.add_argument('--paths', default='room', help='the plant: built-in, NAME~SEED or .npz')
+    idp.add_argument('--noise', default='white', help=f'one of {", ".join(noise.KINDS)}')
+    idp.add_argument('--seconds', type=float_in(0.5, 600), default=3.0,
+                     help='seconds of auxiliary noise')
+    idp.add_argument('--aux-db', type=float_in(-60, 0), default=-20.0,
+                     help='auxiliary noise at the loudest mic relative to its error level')
+    idp.add_argument('--seed', type=SEED, default=0)
+    idp.add_argument('--eta-db', type=float_in(-200, 0), default=-40.0)
+    idp.add_argument('--out', required=True, help='the model, a path-set .npz')
 
     c = sub.add_parser('compare', help='NR table of every algorithm on one session')
     c.add_argument('--paths', default='room')
@@ -223,18 +256,31 @@ def cmd_run(a) -> int:
     except OSError as exc:
         raise ValueError(f'--out {out}: cannot create it ({exc.strerror})') from None
     guard = None
+    events = []
+    modelled = a.secondary_model != 'paths' or bool(a.secondary_change)
+    if a.frame_size is None:
+        a.frame_size = 32 if modelled else 1
+    graph_runtime = a.frame_size > 1 or modelled
     with np.errstate(all='ignore'):
-        if a.frame_size > 1:  # the graph's runtimes: guard, clip and back-offs included
-            res, rt = engine.run_guarded(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
+        if graph_runtime:  # the graph's runtimes: guard, clip, back-offs, self-calibration
+            from . import identify
+            res, rt = engine.run_guarded(
+                ps, a.algorithm, sig, cfg, frame_size=a.frame_size,
+                secondary_model=a.secondary_model, secondary_change=a.secondary_change,
+                identify_cfg=identify.IdentifyConfig(seconds=a.identify_seconds,
+                                                     aux_db=a.aux_db))
             guard = {k: int(v) for k, v in rt.stats.items()}
-            res.leakage = rt.ctrl.leakage
+            res.leakage = rt.ctrl.leakage if rt.ctrl else 0.0
+            events = [ev.as_dict() for ev in rt.events if ev.kind in EVENTS_KEPT]
         else:  # per sample: the fused compiled loop (no guard; divergence is detected)
             res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
     summary = summarize(res, {'paths': {'name': ps.name, 'sha256': ps.digest()},
                               'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
                               'L': cfg.L, 'leakage': res.leakage,
+                              'secondary_model': a.secondary_model,
+                              'secondary_change': a.secondary_change,
                               'runtime': 'guarded (as the graph)' if guard is not None else
-                              'fused engine, unguarded', 'guard': guard})
+                              'fused engine, unguarded', 'guard': guard, 'events': events})
     with np.errstate(over='ignore'):
         arrays = {k: getattr(res, k).astype(np.float32) for k in ('x', 'd', 'e', 'u', 'eta')}
     if all(np.all(np.isfinite(v)) for v in arrays.values()):
@@ -245,6 +291,9 @@ def cmd_run(a) -> int:
         if not summary['diverged']:
             summary.update(diverged=True, diverged_why='samples beyond float32 range')
     write_json(out / 'summary.json', summary)
+    for ev in events:
+        if ev['event'] in ('identified', 'change_detected'):
+            print('  ' + ', '.join(f'{k} {v}' for k, v in ev.items()))
     win = summary.get('emse_windows_db')
     print(f'{a.algorithm}: NR per mic {summary["nr_db"]} dB (last 10 %), steady EMSE '
           f'{summary["steady_state_emse_db"]} dB'
@@ -259,6 +308,34 @@ def cmd_run(a) -> int:
         print(f'anc: {a.algorithm} diverged: {summary["diverged_why"]} (mu {res.mu:g} too '
               f'large?); exit 3', file=sys.stderr)
         return 3
+    return 0
+
+
+EVENTS_KEPT = ('identified', 'change_detected', 'swap', 'guard_trip', 'back_off', 'hold')
+
+
+def cmd_identify(a) -> int:
+    from . import identify
+
+    ps = paths.resolve(a.paths)
+    out = pathlib.Path(a.out)
+    if out.suffix != '.npz':
+        raise ValueError(f'--out {out}: the model is a path-set file: name it *.npz')
+    model, ev, mis = identify.identify_offline(
+        ps, a.noise, a.seconds, a.seed, identify.IdentifyConfig(aux_db=a.aux_db),
+        eta_db=a.eta_db)
+    meta = dict(model.meta, name=out.stem, plant=ps.name, plant_sha256=ps.digest(),
+                noise=a.noise, misalignment_db=np.round(mis, 2).tolist())
+    model = paths.PathSet(model.primary, model.secondary, model.fs, meta)
+    model.save(out)
+    print(f'identified {ps.name!r} ({a.noise} noise present) in {ev.seconds:g} s of '
+          f'auxiliary noise {a.aux_db:g} dB below the error: S_hat {model.secondary.shape}, '
+          f'fit SNR {ev.snr_db} dB, bulk delays: secondary {ev.secondary_delay}, primary '
+          f'{ev.primary_delay} samples')
+    for k in range(ps.K):
+        print('  ' + '  '.join(f's{k + 1}{m + 1} {mis[k, m]:6.1f} dB' for m in range(ps.K))
+              + '  (misalignment against the plant)')
+    print(f'-> {out}')
     return 0
 
 
@@ -294,6 +371,7 @@ def cmd_compare(a) -> int:
                                   f'{", ".join(controllers.available())}')
     n = int(round(a.seconds * ps.fs))
     sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
+    a.frame_size = a.frame_size or 1
     rows = compare(ps, sig, algs, _config(a), a.frame_size)
     print(f'paths {ps.name} ({ps.digest()[:12]}), noise {a.noise}, {a.seconds:g} s, '
           f'seed {a.seed}, eta {a.eta_db:g} dB, L {a.L}, frame {a.frame_size}; '
@@ -401,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f'wrote {paths.plot(ps, a.png)}')
         elif a.cmd == 'run':
             return cmd_run(a)
+        elif a.cmd == 'identify':
+            return cmd_identify(a)
         elif a.cmd == 'compare':
             return cmd_compare(a)
         elif a.cmd == 'train' and a.net == 'decnet':

@@ -56,6 +56,7 @@ PROVISIONAL_LIMIT = 1e30
 FALLBACK = 'c_fxlms'  # drives on a new model while the requested controller trains
 QUIET_S = 0.25  # silence at the start of a session: the error level without any drive
 PROBE_DB = -40.0  # the first auxiliary level, below the target, before any model exists
+MIN_BLOCK = 64  # samples: the estimator's smallest update
 DETECT_FAST_S = 0.03  # the change detector's short residual average
 DETECT_SLOW_S = 2.0  # its running level
 DETECT_ARM_S = 0.5  # after a model is adopted, the detector learns its level this long
@@ -253,7 +254,9 @@ class SelfCal:
         self.model: PathSet | None = None  # the model the controller runs on
         self.S_m = self.P_m = None
         self.quiet_frames = max(int(round(QUIET_S * fs / N)), 1)
-        self.solve_frames = max(int(round(cfg.solve_s * fs / N)), 1)
+        self.solve_samples = max(int(round(cfg.solve_s * fs)), 1)
+        self.gather: list = []  # frames waiting to make a block of MIN_BLOCK samples
+        self.gathered = 0
         self.level = None  # (K,) error power without any drive
         self.e_level = None  # (K,) smoothed error power (the track phase)
         self.res_level = self.res_fast = None  # the change detector (track phase)
@@ -303,16 +306,40 @@ class SelfCal:
 
     # -- frames ---------------------------------------------------------------------------
     def observe(self, b: int, x: np.ndarray, u: np.ndarray, e: np.ndarray | None):
-        """Frame b closed: its reference, the drive sent and its error (None: lost)."""
+        """Frame b closed: its reference, the drive sent and its error (None: lost).
+        Frames shorter than ``MIN_BLOCK`` are gathered into blocks of at least that many
+        samples first (the estimate is the same; the cost per sample is not)."""
+        if e is None:
+            self._flush()
+            self._block(b, x, u, None)
+            return
+        self.gather.append((x, u, e))
+        self.gathered += x.shape[1]
+        if self.gathered >= MIN_BLOCK:
+            xs, us, es = (np.concatenate([f[i] for f in self.gather], axis=1)
+                          for i in range(3))
+            self.gather, self.gathered = [], 0
+            self._block(b, xs, us, es)
+
+    def _flush(self):
+        if self.gather:
+            xs, us, es = (np.concatenate([f[i] for f in self.gather], axis=1)
+                          for i in range(3))
+            self.gather, self.gathered = [], 0
+            self.est.update(xs, us, es)  # (a lost frame follows: no phase step here)
+
+    def _block(self, b: int, x: np.ndarray, u: np.ndarray, e: np.ndarray | None):
+        """A block that ends with frame b."""
         A = self.est.update(x, u, e)
+        n = x.shape[1]
         if e is not None:
             epow = np.mean(e ** 2, axis=1)
             self.block.append(epow)
             if self.phase == 'track' and self.S_m is not None and self.cfg.online:
                 r = e - JointLS.predict(A, self.S_m, self.P_m)
-                if self._detect(b, np.mean(r ** 2, axis=1), x.shape[1]):
+                if self._detect(b, np.mean(r ** 2, axis=1), n):
                     return
-        self.since_solve += 1
+        self.since_solve += n
         if self.phase == 'quiet':
             if b + 1 >= self.quiet_frames and self.block:
                 self.level = np.mean(self.block, axis=0)
@@ -320,7 +347,7 @@ class SelfCal:
                 self.sigma = self._sigma_for(None, self.level, self.cfg.aux_db + PROBE_DB)
                 self._enter('start-up', b)
             return
-        if self.since_solve >= self.solve_frames:
+        if self.since_solve >= self.solve_samples:
             self.since_solve = 0
             self._tick(b)
 

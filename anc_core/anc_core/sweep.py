@@ -55,7 +55,15 @@ AXES = {  # name: (type, check, default)
     'seconds': (float, lambda v: 0 < v <= 86400, 10.0),
     'frame_size': (int, lambda v: 1 <= v <= 4096, 1),
     'seed': (int, lambda v: 0 <= v < 2 ** 32, 0),
+    # the controller's secondary-path model (paths | identify | a path-set spec) and the
+    # plant's secondary-path change (plant.CHANGE_FORMS): cells with either run the
+    # graph's runtime (engine.run_guarded) at their frame size
+    'secondary_model': (str, None, 'paths'),
+    'secondary_change': (str, None, ''),
 }
+# axes added after sweeps existed: at their default they stay out of the cell id, so that
+# a sweep directory written before them resumes without recomputing its cells
+LATER_AXES = ('secondary_model', 'secondary_change')
 RECORD = ('emse_curve',)
 CURVE_POINTS = 200  # decimated EMSE curve per row (record: [emse_curve])
 
@@ -122,6 +130,19 @@ class Spec:
             if not (kind in ('white', 'car', 'tonal') or kind.startswith('wav:')):
                 raise SweepError(f'{where}: unknown noise {kind!r}; use one of '
                                  f'{", ".join(noise.KINDS)}')
+        for m in spec.values('secondary_model'):
+            if m not in ('paths', 'identify'):
+                try:
+                    paths.resolve(m)
+                except paths.PathSetError as exc:
+                    raise SweepError(f'{where}: secondary_model {m!r}: paths, identify or a '
+                                     f'path set ({exc})') from None
+        for ch in spec.values('secondary_change'):
+            for p in spec.values('paths'):
+                try:
+                    plant.parse_secondary_change(ch, paths.resolve(p))
+                except ValueError as exc:
+                    raise SweepError(f'{where}: {exc}') from None
         return spec
 
     def values(self, name: str) -> list:
@@ -173,6 +194,8 @@ def _value(name: str, v, where: str):
 
 
 def cell_id(cell: dict, digest: str) -> str:
+    cell = {k: v for k, v in cell.items()
+            if not (k in LATER_AXES and v == AXES[k][2])}
     blob = json.dumps({**cell, 'paths_sha256': digest}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
@@ -193,8 +216,14 @@ def run_cell(cell: dict, record: tuple = ()) -> dict:
         eta = -np.inf if cell['eta_db'] <= -200 else cell['eta_db']
         sig = plant.make_signals(ps, cell['noise'], n, cell['seed'], eta)
         with np.errstate(all='ignore'):
-            res = engine.run(ps, cell['algorithm'], sig, _cfg(cell),
-                             frame_size=cell['frame_size'])
+            if cell['secondary_model'] != 'paths' or cell['secondary_change']:
+                res, _ = engine.run_guarded(ps, cell['algorithm'], sig, _cfg(cell),
+                                            frame_size=cell['frame_size'],
+                                            secondary_model=cell['secondary_model'],
+                                            secondary_change=cell['secondary_change'])
+            else:
+                res = engine.run(ps, cell['algorithm'], sig, _cfg(cell),
+                                 frame_size=cell['frame_size'])
         t, emse = metrics.emse_linear(res.e, res.eta, ps.fs)
         nr = metrics.nr_db(res.d, res.e)
         finite = bool(np.all(np.isfinite(res.e)))
@@ -374,10 +403,13 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
     try:
         need = {}  # (paths, algorithm, noise, tau) -> a cell: models once per path set
         for _, c in todo:
-            k = (c['paths'], c['algorithm'], c['noise'], c['tau'])
+            if c['secondary_model'] == 'identify':
+                continue  # its model is measured in the cell (and trained there)
+            model = c['paths'] if c['secondary_model'] == 'paths' else c['secondary_model']
+            k = (model, c['algorithm'], c['noise'], c['tau'])
             if k not in need and controllers.REGISTRY[c['algorithm']].needs_training(
-                    _cfg(c), sets[c['paths']]):
-                need[k] = c
+                    _cfg(c), paths.resolve(model)):
+                need[k] = dict(c, paths=model)
         if need:  # trained before the cells that use them, not once per worker
             prep = [client.submit(prepare, c['paths'], c['algorithm'], c, pure=False)
                     for c in need.values()]
