@@ -171,6 +171,15 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument('--out', required=True)
     rb.add_argument('--paths', default='room', help='built-in name (jittered by seed)')
     rb.add_argument('--quick', action='store_true')
+    sc = esub.add_parser('selfcal', help='every controller with the exact, a stale and an '
+                                         'identified secondary-path model; a change at 35 s')
+    sc.add_argument('--out', required=True)
+    sc.add_argument('--quick', action='store_true')
+    sc.add_argument('--workers', type=int_in(1, 1024), default=None,
+                    help='local worker processes (default: every core)')
+    sc.add_argument('--algorithms', default=None,
+                    help='comma-separated (default: dc_fxlms, c_fxlms, inverse_fxlms, '
+                         'decnet_lms)')
     deep_manc_cli.add_experiment(esub)
     sw = sub.add_parser('sweep', help='a study: the product of axes in SPEC.yaml, on local '
                                       'workers or a Dask cluster; `anc sweep report DIR`')
@@ -308,6 +317,39 @@ def cmd_run(a) -> int:
         print(f'anc: {a.algorithm} diverged: {summary["diverged_why"]} (mu {res.mu:g} too '
               f'large?); exit 3', file=sys.stderr)
         return 3
+    return 0
+
+
+def cmd_selfcal(a) -> int:
+    from .experiments import selfcal
+
+    algs = tuple(a.algorithms.split(',')) if a.algorithms else selfcal.CONTROLLERS
+    for alg in algs:
+        if alg not in controllers.REGISTRY:
+            raise ControllerError(f'unknown algorithm {alg!r}: valid ones are '
+                                  f'{", ".join(controllers.available())}')
+    s = selfcal.run(a.out, quick=a.quick, workers=a.workers, algorithms=algs)
+    for r in s['identification']:
+        print(f'identify {r["plant"]:<9} {r["noise"]:<6} {r["seconds"]:>4g} s: worst path '
+              f'{r["worst_misalignment_db"]:6.1f} dB (fit SNR {r["snr_db"]} dB)')
+    print(f'{"plant":<14} {"algorithm":<14} ' + ' '.join(f'{m:>9}' for m in
+                                                         ('exact', 'stale', 'identify')))
+    keys = list(dict.fromkeys((r['plant'], r['algorithm']) for r in s['startup']))
+    for pl, alg in keys:
+        v = {r['model']: r for r in s['startup'] if (r['plant'], r['algorithm']) == (pl, alg)}
+        cells = ['-' if m not in v else 'error' if v[m]['error'] else
+                 f'{v[m]["nr_db_mean"]:.2f}' for m in ('paths', 'stale', 'identify')]
+        print(f'{pl:<14} {alg:<14} ' + ' '.join(f'{c:>9}' for c in cells))
+    for r in s['change']:
+        if r['error']:
+            print(f'change {r["change"]}, {r["algorithm"]} ({r["model"]}): {r["error"]}')
+            continue
+        print(f'change {r["change"]:<8} {r["algorithm"]:<14} {r["model"]:<9} before '
+              f'{r["nr_before_db"]:6.2f} dB, end {r["nr_end_db"]:6.2f} dB, back within 3 dB '
+              f'after {r["recovery_s"]} s, louder than off for {r["louder_s"]} s at most'
+              + (f', DecNet retrained and landed after {r["retrained_landed_after_s"]} s'
+                 if r['retrained_landed_after_s'] is not None else ''))
+    print(f'-> {a.out}')
     return 0
 
 
@@ -508,6 +550,8 @@ def main(argv: list[str] | None = None) -> int:
                       f'{v["emse_before_db"]:.2f}, first second after '
                       f'{v["emse_first_second_after_db"]:.2f}, end {v["emse_after_db"]:.2f} dB')
             print(f'-> {a.out}')
+        elif a.cmd == 'experiment' and a.exp == 'selfcal':
+            return cmd_selfcal(a)
         elif a.cmd == 'experiment' and a.exp == 'fig4':
             from .experiments import fig4
             s = fig4.run(a.out, quick=a.quick, seed=a.seed, paths_name=a.paths,

@@ -479,7 +479,7 @@ class ControllerRuntime:
             ctrl.load_state(old.state())
         else:
             warm = False
-            if old is not None and self.recent:
+            if self.recent:
                 # a cold controller mid-session starts with the reference history the
                 # session has (its regressors and step normalization full, not empty:
                 # an empty history under a full error makes the first normalized steps
