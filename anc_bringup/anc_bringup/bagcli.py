@@ -47,12 +47,17 @@ def _analyze(a) -> int:
     summ = analysis.analyze(ps, s.fs, s.d, s.e, s.u, a.out, s.algorithms, s.guard_trips,
                             {t: len(v) for t, v in dropped.items()}, wav=a.wav,
                             title=f'{a.bag}',
-                            extra={'bag': a.bag, 'config': s.config, 'frames': s.frames})
+                            extra={'bag': a.bag, 'config': s.config, 'frames': s.frames,
+                                   'self_calibration': s.selfcal})
     print(f'NR overall per mic {summ["nr_db_overall"]} dB, final {summ["nr_db_final"]} dB; '
           f'steady EMSE {summ["emse_steady_db"]} dB; switches '
           f'{[(x["t_s"], x["algorithm"]) for x in summ["algorithm_switches"]]}; '
           f'guard trips {summ["guard_trips"]}; dropped frames {summ["dropped_frames"] or 0}'
           f' -> {a.out}')
+    for ev in s.selfcal:  # the controller measured its secondary paths
+        rest = ', '.join(f'{k} {v}' for k, v in ev.items() if k not in ('t_s', 'event',
+                                                                         'frame'))
+        print(f'  {ev["t_s"]:8.2f} s  {ev["event"]}: {rest}')
     return 0
 
 

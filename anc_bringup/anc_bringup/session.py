@@ -30,6 +30,9 @@ class Session:
     algorithms: list  # [(sample, algorithm, mu)] from the controller's diagnostics
     guard_trips: int
     source: str
+    # the self-calibration's events (identified, change_detected), as key-value dicts with
+    # the time t_s of their frame
+    selfcal: list = dataclasses.field(default_factory=list)
 
 
 def _frame(reader: bag.BagReader, data: bytes, topic: str, rows: int, N: int, fs: int):
@@ -75,7 +78,7 @@ def load(path) -> Session:
             for b, fr in frames[t].items():
                 a[:, b * N:(b + 1) * N] = fr
             arrays[t] = a
-        algorithms, trips, first_status = [], 0, None
+        algorithms, trips, first_status, selfcal = [], 0, None, []
         for data in diagnostics:
             for st in deserialize_message(data, DiagnosticArray).status:
                 kv = {v.key: v.value for v in st.values}
@@ -87,6 +90,8 @@ def load(path) -> Session:
                             algorithms.append(entry)
                     elif kv.get('event') == 'guard_trip':
                         trips += 1
+                    elif kv.get('event') in ('identified', 'change_detected'):
+                        selfcal.append({'t_s': int(kv.get('frame', 0)) * N / fs, **kv})
                     continue
                 if st.name != 'anc_controller':
                     continue
@@ -102,4 +107,5 @@ def load(path) -> Session:
     return Session(config=cfg, fs=fs, N=N, x=arrays[qos.REFERENCE],
                    d=arrays[qos.DISTURBANCE], e=arrays[qos.ERROR], u=arrays[qos.DRIVE],
                    frames={t: len(f) for t, f in frames.items()}, missing=missing,
-                   algorithms=algorithms, guard_trips=trips, source=str(path))
+                   algorithms=algorithms, guard_trips=trips, source=str(path),
+                   selfcal=selfcal)

@@ -116,6 +116,8 @@ def main(argv=None) -> int:
     from . import bench_sweep
     ok_dec &= bench_sweep.run(report)
     ok_dec &= bench_block_edges(report)
+    from . import bench_identify
+    ok_dec &= bench_identify.run(report)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
         if 'graph' in extra:

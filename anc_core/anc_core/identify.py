@@ -177,6 +177,19 @@ class JointLS:
         res = np.maximum(res, 0.0) / max(self.weight, 1.0)
         return S, P, res
 
+    def fit_db(self, S: np.ndarray, res: np.ndarray) -> np.ndarray:
+        """The misalignment each path of ``S`` should have, from the estimate's own
+        covariance (residual power x (A'A)^-1), without the truth: (K, K) dB."""
+        M, K, Ls = self.M, self.K, self.Ls
+        G = self.G + np.eye(M) * (1e-9 * np.trace(self.G) / M + 1e-300)
+        try:
+            var = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls).sum(axis=1)  # (K,) per l
+        except np.linalg.LinAlgError:
+            return np.zeros((K, K))
+        num = res[:, None] * var[None, :]
+        return 10 * np.log10(np.maximum(num, 1e-30) /
+                             np.maximum(np.sum(S ** 2, axis=-1), 1e-30))
+
     @staticmethod
     def predict(A: np.ndarray, S: np.ndarray, P: np.ndarray) -> np.ndarray:
         """The model's error for the regressor rows A: (K, B)."""
@@ -473,10 +486,11 @@ class SelfCal:
             mis = ','.join(f'{v:.1f}' for v in m.ravel())
         ps = PathSet(P, S, self.fs)
         dl = ps.direct_delays()
+        fit = ','.join(f'{v:.1f}' for v in self.est.fit_db(S, res).ravel())
         self.events.append(Identified(
             b, reason, round(self._elapsed_s(b) if reason != 'drift' else
                              self.cfg.forget_s, 3), self.Ls, self._snr(S, res),
-            int(dl['secondary'].min()), int(dl['primary'].min()), mis,
+            int(dl['secondary'].min()), int(dl['primary'].min()), fit, mis,
             round(dist, 1) if math.isfinite(dist) else float('nan'), bool(rebuild)))
 
     def _adopt_arrays(self, ps: PathSet):

@@ -216,9 +216,10 @@ class Identified(Event):
     """A secondary-path model measured by the controller (:mod:`anc_core.identify`):
     ``reason`` start-up / change / drift, the seconds of data, the taps of S_hat, the SNR
     of the fit (aux noise at the mics over the residual, worst mic), the bulk delays
-    (samples), the misalignment per path s_11, s_12, ... in dB where the truth is known
-    for metrics ('' in a real stack), the change against the controller's model, and
-    whether the controllers are rebuilt on it."""
+    (samples), per path s_11, s_12, ... the misalignment in dB that the estimate's own
+    covariance predicts (``fit_db``, known without the truth) and the one measured against
+    the truth where it is known for metrics (``misalignment_db``; '' in a real stack), the
+    change against the controller's model, and whether the controllers are rebuilt on it."""
 
     kind: ClassVar[str] = 'identified'
     reason: str = ''
@@ -227,6 +228,7 @@ class Identified(Event):
     snr_db: float = 0.0
     secondary_delay: int = 0
     primary_delay: int = 0
+    fit_db: str = ''  # per path: the misalignment expected from the estimate's covariance
     misalignment_db: str = ''
     change_db: float = 0.0
     rebuild: bool = False

@@ -24,13 +24,15 @@ def env() -> dict:
     return e
 
 
-def start(module: str, node: str, params: dict, cmd: list[str] | None = None):
+def start(module: str, node: str, params: dict, cmd: list[str] | None = None,
+          cwd=None):
     f = tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False)
     with f:
         yaml.safe_dump({node: {'ros__parameters': params}}, f)
     argv = cmd or [sys.executable, '-m', module]
     return subprocess.Popen(argv + ['--ros-args', '--params-file', f.name], env=env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=cwd)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 15.0) -> str:
@@ -52,11 +54,11 @@ def json_lines(text: str, key: str | None = None) -> list[dict]:
 
 
 @contextlib.contextmanager
-def graph(sim_params: dict, ctrl_params: dict, sim_cmd=None, ctrl_cmd=None):
+def graph(sim_params: dict, ctrl_params: dict, sim_cmd=None, ctrl_cmd=None, sim_cwd=None):
     procs = []
     try:
         procs.append(start(CTRL, 'anc_controller', ctrl_params, ctrl_cmd))
-        procs.append(start(SIM, 'anc_sim', sim_params, sim_cmd))
+        procs.append(start(SIM, 'anc_sim', sim_params, sim_cmd, cwd=sim_cwd))
         yield procs[0], procs[1]
     finally:
         for p in procs:

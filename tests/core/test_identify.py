@@ -1,0 +1,265 @@
+"""Secondary-path identification and the self-calibrating controller (no DDS)."""
+
+import numpy as np
+import pytest
+
+from anc_core import controllers, engine, identify, metrics, paths, plant
+from anc_core.controllers import ControllerConfig, ControllerError
+from anc_core.experiments.selfcal import latency_set, longest_louder_s, recovery_s
+from anc_core.identify import IdentifyConfig, IdentifyError, JointLS, SelfCal
+from anc_core.paths import PathSet
+
+
+def _scaled(ps: PathSet, gs: float, gp: float) -> PathSet:
+    return PathSet(ps.primary * gp, ps.secondary * gs, ps.fs, dict(ps.meta, name='scaled'))
+
+
+# -- the estimator ---------------------------------------------------------------------------
+
+def test_joint_ls_recovers_random_paths_exactly_without_noise():
+    rng = np.random.default_rng(3)
+    K, R, Ls, Lp, n = 2, 2, 8, 12, 4000
+    S, P = rng.standard_normal((K, K, Ls)), rng.standard_normal((K, R, Lp))
+    x, u = rng.standard_normal((R, n)), rng.standard_normal((K, n))
+    e = plant.StreamingFIR(S)(u) + plant.StreamingFIR(P)(x)
+    est = JointLS(K, R, Ls, Lp)
+    for a in range(0, n, 37):  # frames of any size
+        est.update(x[:, a:a + 37], u[:, a:a + 37], e[:, a:a + 37])
+    S_hat, P_hat, res = est.solve()
+    assert np.all(identify.misalignment_db(S_hat, S) < -100)
+    assert np.all(identify.misalignment_db(P_hat, P) < -100)
+    assert np.all(res < 1e-6 * np.mean(e ** 2))  # (e'e - theta'C: cancellation)
+
+
+def test_joint_ls_blocks_equal_one_whole_update():
+    rng = np.random.default_rng(4)
+    x, u, e = rng.standard_normal((1, 512)), rng.standard_normal((2, 512)), \
+        rng.standard_normal((2, 512))
+    # (without forgetting: with it, the weights step per block, not per sample)
+    a, b = JointLS(2, 1, 16, 24), JointLS(2, 1, 16, 24)
+    a.update(x, u, e)
+    for i in range(0, 512, 64):
+        b.update(x[:, i:i + 64], u[:, i:i + 64], e[:, i:i + 64])
+    np.testing.assert_allclose(a.G, b.G, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(a.C, b.C, rtol=1e-10, atol=1e-9)
+
+
+# -- start-up identification against the truth ----------------------------------------------
+
+@pytest.mark.parametrize('name', ['room', 'room-far'])
+@pytest.mark.parametrize('kind', ['white', 'car'])
+def test_startup_identification_within_minus_20_db_on_every_path(name, kind):
+    ps = paths.builtin(name)
+    model, ev, mis = identify.identify_offline(ps, kind, 3.0, seed=2)
+    assert mis.shape == (ps.K, ps.K)
+    assert np.all(mis <= -20.0), mis
+    # the bulk delays of the secondary paths come out as they are
+    np.testing.assert_array_equal(model.direct_delays()['secondary'],
+                                  ps.direct_delays()['secondary'])
+    assert model.secondary.shape == (ps.K, ps.K, IdentifyConfig().secondary_taps(ps.fs))
+    assert model.meta['source'] == 'identified' and ev.snr_db > 10
+    # the misalignment the estimate's own covariance predicts (no truth needed) is the
+    # measured one
+    fit = np.array([float(v) for v in ev.fit_db.split(',')]).reshape(ps.K, ps.K)
+    assert np.all(np.abs(fit - mis) < 3.0), (fit, mis)
+
+
+def test_identification_aims_the_aux_level_whatever_the_gains():
+    """Secondary paths 40 dB louder and primary 20 dB quieter than room: the aux noise still
+    lands at aux_db below the error at the loudest mic, and the model is as good."""
+    base = paths.builtin('room')
+    for gs, gp in ((1.0, 1.0), (100.0, 0.1)):
+        ps = _scaled(base, gs, gp)
+        N = 32
+        n = int(4.0 * ps.fs) // N * N
+        sig = plant.make_signals(ps, 'white', n, seed=1)
+        pl, aux_fir = plant.Plant(ps), plant.StreamingFIR(ps.secondary)
+        sc = SelfCal(IdentifyConfig(seconds=3.0), ps.fs, ps.K, ps.R, N)
+        ratio = []
+        for b in range(n // N):
+            sl = slice(b * N, (b + 1) * N)
+            v = sc.aux(b)
+            y = aux_fir(v)
+            e = pl.error(v, sig.d[:, sl], sig.eta[:, sl])
+            if b * N > 2.0 * ps.fs:  # the level is aimed by then
+                ratio.append(np.mean(y ** 2, axis=1) / np.mean(sig.d[:, sl] ** 2, axis=1))
+            sc.observe(b, sig.x[:, sl], v, e)
+            upd = sc.take_update()
+            if upd is not None:
+                break
+        assert upd is not None
+        aux_db = 10 * np.log10(np.max(np.mean(ratio, axis=0)))
+        assert -21.5 < aux_db < -18.5, (gs, aux_db)
+        assert np.all(identify.misalignment_db(upd.paths.secondary, ps.secondary) < -20)
+
+
+# -- secondary changes of the plant ----------------------------------------------------------
+
+def test_every_secondary_change_form(room):
+    d = plant.parse_secondary_change('delay:3@0.5', room)
+    assert d.n0 == 1000 and d.S.shape == (2, 2, room.Ls + 3)
+    np.testing.assert_array_equal(d.S[..., 3:], room.secondary)
+    assert not np.any(d.S[..., :3])
+    g = plant.parse_secondary_change('gain:6@1', room)
+    np.testing.assert_allclose(g.S, room.secondary * 10 ** 0.3)
+    j = plant.parse_secondary_change('room~12@2.5', room)
+    np.testing.assert_array_equal(j.S, paths.builtin('room', seed=12).secondary)
+    assert j.n0 == 5000 and j.frame(32) == 157
+    assert plant.parse_secondary_change('', room) is None
+    for bad, word in (('delay:x@1', 'delay'), ('gain:100@1', 'gain'), ('room@', 'time'),
+                      ('@1', 'expected'), ('nosuch@1', 'unknown path set'),
+                      ('delay:3@-1', '>= 0'), ('room~x@1', 'seed'),
+                      ('delay:3', 'expected')):
+        with pytest.raises(ValueError, match=word):
+            plant.parse_secondary_change(bad, room)
+
+
+def test_the_plant_plays_the_changed_paths_with_the_drives_history(room):
+    """e after the change = d + S2 * u + eta, S2 acting on the drives from before too."""
+    from anc_core.session import SessionConfig
+    from anc_core.simruntime import SimRuntime
+
+    N, seconds = 32, 1.0
+    cfg = SessionConfig(fs=room.fs, K=2, R=1, N=N, paths='room', paths_name='room',
+                        paths_sha256=room.digest(), seconds=seconds,
+                        secondary_change='delay:5@0.5')
+    sim = SimRuntime(cfg, room, keep_signals=True)
+    rng = np.random.default_rng(0)
+    for b in sim.frames():
+        sim.start(b)
+        sim.finish(b, rng.standard_normal((2, N)))
+    r = sim.recorded()
+    S2 = plant.parse_secondary_change('delay:5@0', room).S
+    n0 = -(-1000 // N) * N
+    y1 = plant.StreamingFIR(room.secondary)(r['u'])
+    y2 = plant.StreamingFIR(S2)(r['u'])
+    np.testing.assert_allclose(r['e'][:, :n0], (r['d'] + y1 + r['eta'])[:, :n0], atol=1e-12)
+    np.testing.assert_allclose(r['e'][:, n0:], (r['d'] + y2 + r['eta'])[:, n0:], atol=1e-12)
+
+
+# -- the self-calibrating controller ---------------------------------------------------------
+
+def _session(ps, alg, model, change='', seconds=20.0, **kw):
+    with np.errstate(all='ignore'):
+        return engine.run_guarded(ps, alg, None, frame_size=32, secondary_model=model,
+                                  secondary_change=change, seconds=seconds, seed=0, **kw)
+
+
+@pytest.mark.parametrize('alg', ['dc_fxlms', 'c_fxlms', 'inverse_fxlms'])
+def test_identify_reaches_the_known_s_reduction(room, alg):
+    known, _ = _session(room, alg, 'paths')
+    ident, rt = _session(room, alg, 'identify')
+    nr_k, nr_i = metrics.nr_db(known.d, known.e), metrics.nr_db(ident.d, ident.e)
+    assert np.all(nr_k > 20)  # the known-S run works at all
+    assert np.all(nr_i > nr_k - 1.5), (nr_k, nr_i)
+    kinds = [e.kind for e in rt.events]
+    assert kinds.count('identified') == 1 and 'change_detected' not in kinds
+    # every controller that ran was built on the measured model, never on the plant
+    assert rt.ctrl.ctx.paths.meta['source'] == 'identified'
+    assert rt.ctrl.ctx.paths.digest() != room.digest()
+
+
+def test_identify_never_gives_the_controller_the_plant(monkeypatch):
+    """The controller is built only on what the self-calibration measured."""
+    plant_ps = paths.resolve('room~12')
+    seen = []
+    real = engine.make_controller
+
+    def spy(alg, ps, cfg, x=None):
+        seen.append(ps)
+        return real(alg, ps, cfg, x)
+
+    monkeypatch.setattr(engine, 'make_controller', spy)
+    monkeypatch.setattr(controllers, 'make', lambda alg, cfg, ctx: (
+        seen.append(ctx.paths), controllers.REGISTRY[alg](cfg, ctx))[1])
+    res, rt = _session(plant_ps, 'c_fxlms', 'identify', seconds=8.0)
+    assert seen and all(p.digest() != plant_ps.digest() for p in seen)
+    assert np.all(metrics.nr_db(res.d, res.e) > 15)
+
+
+def test_a_stale_model_diverges_and_identify_recovers_on_a_latency():
+    """1 ms more on every secondary path: built on the nominal room the controller is held
+    muted by the guard; measuring its paths it reaches the known-S reduction."""
+    room = paths.builtin('room')
+    plant_ps = latency_set(room, 1.0)
+    stale, rts = _session(plant_ps, 'c_fxlms', room)
+    known, _ = _session(plant_ps, 'c_fxlms', 'paths')
+    ident, _ = _session(plant_ps, 'c_fxlms', 'identify')
+    nr_s, nr_k, nr_i = (metrics.nr_db(r.d, r.e) for r in (stale, known, ident))
+    assert rts.stats['guard_trips'] > 0 and np.all(nr_s < 3)
+    assert np.all(nr_i > nr_k - 2.0) and np.all(nr_k > 18)
+
+
+@pytest.mark.parametrize('change', ['delay:4', 'gain:6', 'room~12'])
+def test_a_secondary_change_is_detected_and_recovered(room, change):
+    at, seconds = 10.0, 40.0
+    res, rt = _session(room, 'c_fxlms', 'identify', f'{change}@{at:g}', seconds)
+    detected = [e for e in rt.events if e.kind == 'change_detected']
+    assert detected and detected[0].frame * 32 / room.fs - at < 0.2
+    before = 10 * np.log10(np.sum(res.d[:, 14000:20000] ** 2) /
+                           np.sum(res.e[:, 14000:20000] ** 2))
+    rec = recovery_s(res.d, res.e, room.fs, at, before - 3.0)
+    assert rec is not None and rec <= 20.0, rec
+    assert longest_louder_s(res.d + res.eta, res.e, room.fs) <= 1.0
+    rebuilt = [e for e in rt.events if e.kind == 'identified' and e.reason == 'change']
+    assert rebuilt and rebuilt[0].rebuild
+    if change.startswith('delay'):  # the measured model carries the device's latency
+        assert rebuilt[0].secondary_delay == 4 + int(room.direct_delays()['secondary'].min())
+    mis = [float(v) for v in rebuilt[0].misalignment_db.split(',')]
+    assert max(mis) < -20  # against the plant's new paths (the truth, for metrics)
+
+
+def test_a_swap_keeps_the_identified_model(room):
+    cfg = ControllerConfig()
+    res, rt = _session(room, 'c_fxlms', 'identify', seconds=12.0,
+                       swaps={300: ('dc_fxlms', cfg, False)})
+    assert rt.ctrl.name == 'dc_fxlms'
+    assert rt.ctrl.ctx.paths.meta['source'] == 'identified'
+    assert np.all(metrics.nr_db(res.d, res.e) > 15)
+
+
+def test_decnet_lms_identifies_trains_on_the_model_and_falls_back_meanwhile(room):
+    """DecNet trained on the measured model lands after its measured training time;
+    c_fxlms on the same model drives until then; the cabin is never louder than off."""
+    res, rt = _session(room, 'decnet_lms', 'identify', seconds=90.0)
+    swaps = [e for e in rt.events if e.kind == 'swap']
+    assert [s.new for s in swaps] == ['c_fxlms', 'decnet_lms']
+    assert swaps[1].frame > swaps[0].frame  # landed later, after training
+    assert rt.ctrl.ctx.paths.meta['source'] == 'identified'
+    assert longest_louder_s(res.d + res.eta, res.e, room.fs) <= 1.0
+    known, _ = _session(room, 'decnet_lms', 'paths', seconds=30.0)
+    tail = slice(-int(8 * room.fs), None)
+    nr_i = metrics.nr_db(res.d[:, tail], res.e[:, tail], tail=1.0)
+    nr_k = metrics.nr_db(known.d[:, tail], known.e[:, tail], tail=1.0)
+    assert np.all(nr_i > nr_k - 1.5), (nr_i, nr_k)
+
+
+# -- bad values ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize('kw', [{'aux_db': 5.0}, {'aux_db': -100.0}, {'seconds': 0.0},
+                                {'seconds': float('nan')}, {'taps': -1}, {'taps': 2.5},
+                                {'forget_s': 0.0}])
+def test_bad_identify_settings_are_refused(kw):
+    with pytest.raises(IdentifyError, match=next(iter(kw))):
+        IdentifyConfig(**kw)
+
+
+def test_a_model_file_of_another_k_or_fs_is_refused(room, tmp_path):
+    one = room.channel(0).save(tmp_path / 'k1.npz')
+    fs4 = PathSet(room.primary, room.secondary, 4000, {'name': 'fs4'}).save(
+        tmp_path / 'fs4.npz')
+    for f in (one, fs4):
+        with pytest.raises(ControllerError, match='secondary model'):
+            engine.resolve_model(str(f), room)
+    with pytest.raises(ControllerError, match='secondary model'):
+        engine.resolve_model('nosuch.npz', room)
+    with pytest.raises(IdentifyError, match='K 1'):
+        SelfCal(IdentifyConfig(), room.fs, 2, 1, 32, start=paths.load(one))
+
+
+def test_jittered_builtin_spec(room):
+    j = paths.resolve('room~11')
+    assert j.digest() == paths.builtin('room', seed=11).digest() != room.digest()
+    for bad in ('room~', 'room~-1', 'room~1.5'):
+        with pytest.raises(paths.PathSetError, match='seed'):
+            paths.resolve(bad)
