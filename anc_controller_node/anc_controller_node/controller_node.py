@@ -51,7 +51,7 @@ from anc_bringup import codec, qos
 from anc_core import controllers, identify, paths, procs, runtime
 from anc_core.cache import holds_model
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
-from anc_core.session import SessionConfig, SessionError
+from anc_core.session import BuildFailed, SessionConfig, SessionError
 
 S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
               ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
@@ -259,7 +259,7 @@ class ControllerNode(Node):
         self.build_one(p['algorithm'], controller_config(p), changed, warm)
 
     def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
-                  model: paths.PathSet | None = None):
+                  model: paths.PathSet | None = None, resume: bool = False):
         ps = model or self.ps
         what = f'{algorithm} ({", ".join(sorted(changed))})'
         fut = concurrent.futures.Future()
@@ -275,7 +275,7 @@ class ControllerNode(Node):
                 fut.set_result(self.make_from(algorithm, cfg, ps))
             except (ControllerError, ValueError, OSError) as exc:
                 fut.set_exception(exc)
-        self.building = (fut, changed, warm, what, model)
+        self.building = (fut, changed, warm, what, model, resume)
         if not slow:
             self.collect()
 
@@ -286,13 +286,13 @@ class ControllerNode(Node):
         self.rt.output_limit = self.output_limit()
         alg = self.p['algorithm']
         plan = identify.rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
-        for a, c, warm, _slow in plan:
-            self.build_one(a, c, {'secondary_model'}, warm, upd.paths)
+        for a, c, warm, _slow, resume in plan:
+            self.build_one(a, c, {'secondary_model'}, warm, upd.paths, resume)
         self.get_logger().info(f'secondary-path model ({upd.reason}) in use: '
                                + ' then '.join(a for a, *_ in plan))
 
     def collect(self):
-        fut, changed, warm, what, model = self.building
+        fut, changed, warm, what, model, resume = self.building
         if not fut.done():
             return
         self.building = None
@@ -303,12 +303,19 @@ class ControllerNode(Node):
         except Exception as exc:  # noqa: BLE001  (a failed build or training: the node goes on)
             msg = f'cannot build {what}: {exc}'
             self.get_logger().error(msg)
+            if model is not None:  # a measured model that does not admit it: the fallback
+                self.publish_event(BuildFailed(self.rt.next_drive, what, str(exc),
+                                               identify.FALLBACK))
+                if self.rt.ctrl is None or self.rt.ctrl.name != identify.FALLBACK:
+                    self.build_one(identify.FALLBACK, identify.fallback_for(
+                        controller_config(self.p)), changed, False, model)
+                return
             if self.rt.ctrl is None:  # nothing to fall back on: stop, do not run 'off'
                 self.fatal = msg
             self.state = msg
             return
         gc.freeze()  # what building allocated (a model) leaves the collector's work
-        self.rt.request_swap(ctrl, changed, warm, model)
+        self.rt.request_swap(ctrl, changed, warm, model, resume)
         if getattr(ctrl, 'model_dir', None):
             self.nets[ctrl.name] = ctrl.model_dir
         self.state = 'running'

@@ -345,8 +345,13 @@ def cmd_selfcal(a) -> int:
             print(f'change {r["change"]}, {r["algorithm"]} ({r["model"]}): {r["error"]}')
             continue
         print(f'change {r["change"]:<8} {r["algorithm"]:<14} {r["model"]:<9} before '
-              f'{r["nr_before_db"]:6.2f} dB, end {r["nr_end_db"]:6.2f} dB, back within 3 dB '
-              f'after {r["recovery_s"]} s, louder than off for {r["louder_s"]} s at most'
+              f'{r["nr_before_db"]:6.2f} dB, end {r["nr_end_db"]:6.2f} dB'
+              + (f' (exact model of the new paths: {r["nr_exact_after_db"]:.2f} dB)'
+                 if r['nr_exact_after_db'] is not None else '')
+              + f', back within 3 dB after {r["recovery_s"]} s'
+              + (f' ({r["recovery_vs_exact_s"]} s of the lower)'
+                 if r['nr_exact_after_db'] is not None else '')
+              + f', louder than off for {r["louder_s"]} s at most'
               + (f', DecNet retrained and landed after {r["retrained_landed_after_s"]} s'
                  if r['retrained_landed_after_s'] is not None else ''))
     print(f'-> {a.out}')

@@ -105,7 +105,7 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     ``secondary_change``: the plant's secondary paths change (``plant.CHANGE_FORMS``).
     Returns (RunResult, runtime) (the runtime holds the events and counters)."""
     from . import identify, runtime
-    from .session import SessionConfig
+    from .session import BuildFailed, SessionConfig
     from .simruntime import SimRuntime
 
     cfg = cfg or ControllerConfig()
@@ -154,9 +154,9 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
             target = (alg, c)
             rt.request_swap(build(alg, c), {'algorithm'}, warm)
         if b in landing:
-            ctrl, warm, m = landing.pop(b)
+            ctrl, warm, m, resume = landing.pop(b)
             if m is world['model']:  # not overtaken by a newer model
-                rt.request_swap(ctrl, {'secondary_model'}, warm, m)
+                rt.request_swap(ctrl, {'secondary_model'}, warm, m, resume)
         xb, db = sim.start(b)
         rt.reference(b, xb, source)
         (_, ub), = rt.step(0.0)
@@ -173,15 +173,23 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
             rt.output_limit = limit_for(upd.paths)
             if getattr(rt.ctrl, 'model_dir', None) and rt.ctrl.name == target[0]:
                 nets[target[0]] = rt.ctrl.model_dir
-            for alg, c, warm, slow in identify.rebuild_plan(*target, upd,
-                                                            nets.get(target[0])):
+            plan = identify.rebuild_plan(*target, upd, nets.get(target[0]))
+            for alg, c, warm, slow, resume in plan:
                 tb = time.perf_counter()
-                ctrl = build(alg, c)
+                try:
+                    ctrl = build(alg, c)
+                except (controllers.ControllerError, ValueError) as exc:
+                    # the measured model does not admit it: the fallback drives
+                    rt.events.append(BuildFailed(b, alg, str(exc), identify.FALLBACK))
+                    if not slow:
+                        rt.request_swap(build(identify.FALLBACK, identify.fallback_for(c)),
+                                        {'secondary_model'}, False, upd.paths)
+                    continue
                 if slow:  # lands after its measured build time, as in the graph
                     late = int(np.ceil((time.perf_counter() - tb) / session.period_s))
-                    landing[b + 1 + late] = (ctrl, warm, upd.paths)
+                    landing[b + 1 + late] = (ctrl, warm, upd.paths, resume)
                 else:
-                    rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths)
+                    rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths, resume)
     wall = time.perf_counter() - t0
     r = sim.recorded()
     ctrl = rt.ctrl

@@ -161,10 +161,15 @@ class JointLS:
             self.weight = lam * self.weight + A.shape[0]
         return A
 
+    def _regularized(self) -> np.ndarray:
+        """G with a tiny ridge relative to each regressor's own power: the drives and the
+        reference may differ in level by any factor (a ridge relative to the mean power
+        would shrink the weaker block: S 40 dB louder than P came out too small)."""
+        return self.G + np.diag(1e-9 * np.diag(self.G) + 1e-300)
+
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(S_hat (K, K, Ls), P_hat (K, R, Lp), residual power per mic of the fit)."""
-        M = self.M
-        G = self.G + np.eye(M) * (1e-9 * np.trace(self.G) / M + 1e-300)
+        G = self._regularized()
         try:
             theta = np.linalg.solve(G, self.C)  # (M, K)
         except np.linalg.LinAlgError:
@@ -180,8 +185,8 @@ class JointLS:
     def fit_db(self, S: np.ndarray, res: np.ndarray) -> np.ndarray:
         """The misalignment each path of ``S`` should have, from the estimate's own
         covariance (residual power x (A'A)^-1), without the truth: (K, K) dB."""
-        M, K, Ls = self.M, self.K, self.Ls
-        G = self.G + np.eye(M) * (1e-9 * np.trace(self.G) / M + 1e-300)
+        K, Ls = self.K, self.Ls
+        G = self._regularized()
         try:
             var = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls).sum(axis=1)  # (K,) per l
         except np.linalg.LinAlgError:
@@ -502,28 +507,47 @@ class SelfCal:
 
 def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
                  warm_from: str | None = None) -> list[tuple]:
-    """What to build on a new model, in order: [(algorithm, config, warm, slow)].
+    """What to build on a new model, in order: [(algorithm, config, warm, slow, resume)].
 
     A controller that must train first (DecNet on a model it has not seen) comes second,
     marked slow; ``FALLBACK`` (c_fxlms, on the same model: milliseconds to build) drives
     until it lands, so the cabin is controlled, on the measured model, meanwhile. The
-    weights carry over (warm) only across a drift, never across a change (weights
-    adapted to the old paths can be louder than no control on the new ones).
+    weights carry over (warm) only across a drift, never across a change (FxLMS weights
+    adapted to the old paths can be louder than no control on the new ones); a decoupled
+    controller (decnet_lms, inverse_fxlms) resumes the LMS weights it had (``resume``):
+    they filter the reference into the decoupled output, whatever S is. A decoupled
+    controller on a measured model adapts in the band where its decoupled plant, measured
+    on that model, has a margin (``adapt_band`` 'auto' unless one is given): the measured
+    model is not exact, and outside that band the LMS drifts (inverse_fxlms on a jittered
+    seat: 20 dB at 30 s, 15 dB at 120 s with the full band; 17 dB held with 'auto').
     ``warm_from``: the checkpoint of the network in use before (a DecNet's training
-    starts from it where that helps)."""
-    from .controllers import REGISTRY, ControllerConfig
+    starts from it where that helps). A driver whose target fails to build keeps (or
+    builds) ``FALLBACK``: see :func:`fallback_for`."""
+    from .controllers import REGISTRY
+    from .controllers.decoupled import DecoupledLMS
 
+    cls = REGISTRY[algorithm]
+    decoupled = issubclass(cls, DecoupledLMS)
     warm = update.reason == 'drift'
+    resume = decoupled and update.reason != 'start-up'
+    if decoupled and not cfg.adapt_band:
+        cfg = dataclasses.replace(cfg, adapt_band='auto')
     if warm_from is not None and cfg.model_dir is None:
         cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
     try:
-        slow = REGISTRY[algorithm].needs_training(cfg, update.paths)
-    except (ValueError, KeyError):
+        slow = cls.needs_training(cfg, update.paths)
+    except ValueError:
         slow = False
     if not slow:
-        return [(algorithm, cfg, warm, False)]
-    fallback = ControllerConfig(L=cfg.L)
-    return [(FALLBACK, fallback, False, False), (algorithm, cfg, False, True)]
+        return [(algorithm, cfg, warm, False, resume)]
+    return [(FALLBACK, fallback_for(cfg), False, False, False),
+            (algorithm, cfg, False, True, resume)]
+
+
+def fallback_for(cfg):
+    """The configuration of ``FALLBACK`` beside a controller configured by ``cfg``."""
+    from .controllers import ControllerConfig
+    return ControllerConfig(L=cfg.L)
 
 
 # -- offline identification -----------------------------------------------------------------

@@ -119,6 +119,7 @@ class ControllerRuntime:
         self.selfcal = selfcal
         self.sent: dict[int, tuple[np.ndarray, np.ndarray, bool]] = {}  # b -> (x, u, ctl)
         self.model_update = None
+        self.parked: dict[str, tuple] = {}  # name -> (state, tau) of a kind swapped out
         self.recent: collections.deque = collections.deque()  # the last reference frames
         self.recent_n = 0
         self.realtime = session.mode == 'realtime'
@@ -235,11 +236,12 @@ class ControllerRuntime:
 
     # -- control requests ----------------------------------------------------------------
     def request_swap(self, ctrl: Controller, changed: set | frozenset = frozenset(),
-                     warm: bool = False, model=None):
+                     warm: bool = False, model=None, resume: bool = False):
         """``ctrl`` takes over at the next drive (``warm``: with the current weights);
         ``model``: the identified path set it was built on (the self-calibration tracks
-        against it from then on)."""
-        self.pending = (ctrl, set(changed), bool(warm), model)
+        against it from then on); ``resume``: a cold controller of a kind that ran before
+        takes back the weights it had when it was swapped out (see ``parked``)."""
+        self.pending = (ctrl, set(changed), bool(warm), model, bool(resume))
 
     def take_model_update(self):
         """A model the self-calibration measured (an :class:`anc_core.identify.ModelUpdate`)
@@ -470,9 +472,12 @@ class ControllerRuntime:
         self.mute_next = True
 
     def _apply_pending(self, b: int):
-        ctrl, changed, warm, model = self.pending
+        ctrl, changed, warm, model, resume = self.pending
         self.pending = None
         old = self.ctrl
+        if old is not None and hasattr(old, 'load_weights'):
+            # the weights of the kind swapped out, for a later ``resume``
+            self.parked[old.name] = (old.state(), getattr(old, 'tau', None))
         if model is not None and self.selfcal is not None:
             self.selfcal.adopted(model)
         if warm and old is not None and type(old) is type(ctrl):
@@ -486,14 +491,16 @@ class ControllerRuntime:
                 # huge); the weights stay zero
                 ctrl.drive(np.concatenate(list(self.recent), axis=1))
                 ctrl.skip_adapt()
+            parked = self.parked.get(ctrl.name) if resume else None
+            resume = parked is not None and parked[1] == getattr(ctrl, 'tau', None) and \
+                ctrl.load_weights(parked[0])
         self.ctrl = ctrl
         self.held = False
         self.backoffs = 0
         self.last_trip_t = None
         self.stats['swaps'] += 1
         self.events.append(Swap(b, old.name if old is not None else '-', ctrl.name, ctrl.mu,
-                                warm,
-                                ','.join(sorted(changed))))
+                                warm, ','.join(sorted(changed)), bool(resume)))
 
     def _emit_metric(self, b: int, force: bool = False):
         if b not in self.epow:

@@ -163,6 +163,7 @@ class Swap(Event):
     mu: float = 0.0
     warm: bool = False
     changed: str = ''
+    resumed: bool = False  # a decoupled controller took back the weights it had before
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,8 +244,18 @@ class ChangeDetected(Event):
     action: str = ''
 
 
+@dataclasses.dataclass(frozen=True)
+class BuildFailed(Event):
+    """A controller could not be built on a measured model; ``instead`` drives."""
+
+    kind: ClassVar[str] = 'build_failed'
+    algorithm: str = ''
+    reason: str = ''
+    instead: str = ''
+
+
 EVENT_TYPES = {c.kind: c for c in (Swap, GuardTrip, BackOff, Hold, Gap, Rejected, Skipped,
-                                   Fade, Identified, ChangeDetected)}
+                                   Fade, Identified, ChangeDetected, BuildFailed)}
 
 
 def event_from_dict(d: dict[str, str]) -> Event:

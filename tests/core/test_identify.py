@@ -147,8 +147,13 @@ def _session(ps, alg, model, change='', seconds=20.0, **kw):
 
 @pytest.mark.parametrize('alg', ['dc_fxlms', 'c_fxlms', 'inverse_fxlms'])
 def test_identify_reaches_the_known_s_reduction(room, alg):
-    known, _ = _session(room, alg, 'paths')
-    ident, rt = _session(room, alg, 'identify')
+    # a decoupled controller on a measured model adapts in its measured band ('auto'):
+    # compared here with the same band on the exact model (it converges more slowly)
+    cfg = ControllerConfig(adapt_band='auto' if alg == 'inverse_fxlms' else '')
+    seconds = 40.0 if alg == 'inverse_fxlms' else 20.0
+    known, _ = engine.run_guarded(room, alg, None, cfg, frame_size=32, seconds=seconds)
+    ident, rt = engine.run_guarded(room, alg, None, cfg, frame_size=32, seconds=seconds,
+                                   secondary_model='identify')
     nr_k, nr_i = metrics.nr_db(known.d, known.e), metrics.nr_db(ident.d, ident.e)
     assert np.all(nr_k > 20)  # the known-S run works at all
     assert np.all(nr_i > nr_k - 1.5), (nr_k, nr_i)
@@ -263,3 +268,18 @@ def test_jittered_builtin_spec(room):
     for bad in ('room~', 'room~-1', 'room~1.5'):
         with pytest.raises(paths.PathSetError, match='seed'):
             paths.resolve(bad)
+
+
+def test_a_decoupler_that_cannot_be_causal_is_refused_and_c_fxlms_drives():
+    """5 ms of latency on room: the secondary paths take longer than the primary path, so
+    no decoupler to tau < primary delay exists. With the exact model the build says why;
+    with a measured one the fallback (c_fxlms, which learns the delay) drives instead."""
+    plant_ps = latency_set(paths.builtin('room'), 5.0)
+    for alg in ('decnet_lms', 'inverse_fxlms'):
+        with pytest.raises((ControllerError, ValueError), match='cannot decouple'):
+            _session(plant_ps, alg, 'paths', seconds=1.0)
+        res, rt = _session(plant_ps, alg, 'identify', seconds=15.0)
+        failed = [e for e in rt.events if e.kind == 'build_failed']
+        assert failed and failed[0].algorithm == alg and 'cannot decouple' in failed[0].reason
+        assert rt.ctrl.name == identify.FALLBACK
+        assert np.all(metrics.nr_db(res.d, res.e) > 5)  # c_fxlms on that plant: about 9 dB

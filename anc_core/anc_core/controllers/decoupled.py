@@ -73,10 +73,18 @@ class DecoupledLMS(LinearFx):
         self.decoupler = self._make_decoupler(cfg, ctx)
         self.tau = int(self.decoupler.tau)
         self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
-        pd = int(ctx.paths.direct_delays()['primary'].min())
+        dl = ctx.paths.direct_delays()
+        pd = int(dl['primary'].min())
         if self.tau >= pd:
             raise ControllerError(f'tau ({self.tau}) must be less than the primary '
                                   f'direct-path delay ({pd} samples) of {ctx.paths.name!r}')
+        sd = int(np.max(np.diagonal(dl['secondary'])))
+        if sd > self.tau:
+            raise ControllerError(
+                f'{self.name} cannot decouple {ctx.paths.name!r} causally: its secondary '
+                f'paths s_kk take up to {sd} samples, more than tau ({self.tau}), which the '
+                f'primary delay ({pd} samples) bounds; a controller that learns the delay '
+                f'(c_fxlms, dc_fxlms) still can')
         # The LMS sees the decoupled plant as a pure delay of tau: its "filtered reference"
         # is x(n - tau), so the compiled decentralized update is exactly Eq. (18).
         super().__init__(cfg, dataclasses.replace(
@@ -134,6 +142,15 @@ class DecoupledLMS(LinearFx):
         self._ensure(frame)
         x = np.ascontiguousarray(self.band_filter(x))  # causal and fixed: all at once
         self.decoupler.closed_loop(self._lms_args(), plant_s, x, d, eta, frame, u, e)
+
+    def load_weights(self, st) -> bool:
+        """Take the LMS weights of an earlier controller of this kind (their meaning, the
+        decoupled output's filter of the reference, does not depend on S); True if they
+        fit."""
+        if st['W'].shape != self.W.shape:
+            return False
+        self.W[...] = st['W']
+        return True
 
     def state(self):
         st = super().state()

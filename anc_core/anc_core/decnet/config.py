@@ -71,6 +71,11 @@ def check_tau(ps: PathSet, tau: int):
         raise ValueError(f'tau ({tau}) must be less than the primary direct-path delay '
                          f'({pd} samples) of path set {ps.name!r}, or the controller is '
                          f'not causal')
+    sd = int(np.max(np.diagonal(ps.direct_delays()['secondary'])))
+    if sd > tau:
+        raise ValueError(f'DecNet cannot decouple {ps.name!r} to a delay of tau ({tau}): its '
+                         f'secondary paths s_kk take up to {sd} samples (tau is bounded by '
+                         f'the primary delay, {pd} samples)')
 
 
 def default_config(ps: PathSet, **overrides) -> DecNetConfig:

@@ -15,9 +15,11 @@ secondary-path model (``anc experiment selfcal``).
 3. Change: the plant's secondary paths change at 35 s of 120 s (a jittered seat, 4
    samples of device latency, +6 dB); the stale model (``paths``: the controller keeps
    what it had) against ``identify`` (online tracking: change detection, mute,
-   re-identification, rebuild). NR over time, the NR before the change, the time to be
-   back within 3 dB of it for good, the longest stretch louder than no control, and when
-   a retrained DecNet landed.
+   re-identification, rebuild). NR over time, the NR before the change, the NR the same
+   controller reaches with the exact model of the changed plant (a session on it from the
+   start), the time to be back within 3 dB of the NR before for good (and of the lower of
+   the two: a controller that does worse on the new paths even when it knows them), the
+   longest stretch louder than no control, and when a retrained DecNet landed.
 
 Cells run on local worker processes (``anc_core.sweep.parallel_map``); a training in a
 cell counts its measured wall time as session time (the swap lands that much later), so
@@ -32,7 +34,7 @@ import pathlib
 
 import numpy as np
 
-from .. import engine, identify, metrics, paths
+from .. import engine, identify, metrics, paths, plant
 from ..jsonio import json_safe, write_json
 from ..paths import PathSet
 
@@ -123,10 +125,21 @@ def change_cell(change: str, alg: str, mode: str, seconds: float, at: float,
         before = _window_nr(res.d, res.e, room.fs, at - 5, at)
         ev = _events(rt)
         at_frame = int(at * room.fs / FRAME)
+        exact_after = None
+        if mode == 'identify':  # the reference: the exact model of the changed plant
+            S2 = plant.parse_secondary_change(f'{change}@0', room).S
+            moved = PathSet(room.primary, S2, room.fs, {'name': f'room, {change}'})
+            with np.errstate(all='ignore'):
+                ex, _ = engine.run_guarded(moved, alg, None, frame_size=FRAME,
+                                           seconds=seconds, seed=seed)
+            exact_after = round(float(np.mean(metrics.nr_db(ex.d, ex.e))), 2)
+        ref = before if exact_after is None else min(before, exact_after)
         row.update(
             nr_before_db=round(before, 2),
             nr_end_db=round(float(np.mean(metrics.nr_db(res.d, res.e))), 2),
+            nr_exact_after_db=exact_after,
             recovery_s=recovery_s(res.d, res.e, room.fs, at, before - 3.0),
+            recovery_vs_exact_s=recovery_s(res.d, res.e, room.fs, at, ref - 3.0),
             louder_s=longest_louder_s(res.d + res.eta, res.e, room.fs),
             retrained_landed_after_s=None if alg != 'decnet_lms' or mode != 'identify' else
             _after(_landing(ev, alg, room.fs, at_frame), at),
