@@ -223,12 +223,12 @@ def run(out, quick: bool = False, workers: int | None = None,
     changes = CHANGES[1:2] if quick else CHANGES
     ident = identification_table(quick)
     cells = []
-    for name, (plant, stale) in plants(quick).items():
+    for name, (plant_ps, stale) in plants(quick).items():
         for alg in algorithms:
-            cells.append((name, plant, alg, 'paths', 'paths', seconds, 0))
+            cells.append((name, plant_ps, alg, 'paths', 'paths', seconds, 0))
             if stale is not None:
-                cells.append((name, plant, alg, 'stale', stale, seconds, 0))
-            cells.append((name, plant, alg, 'identify', 'identify', seconds, 0))
+                cells.append((name, plant_ps, alg, 'stale', stale, seconds, 0))
+            cells.append((name, plant_ps, alg, 'identify', 'identify', seconds, 0))
     startup = parallel_map(startup_cell, cells, workers, progress, 'selfcal: start-up')
     ccells = [(ch, alg, mode, seconds, at, 0) for ch in changes for alg in algorithms
               for mode in ('paths', 'identify')]
