@@ -245,8 +245,8 @@ class ControllerNode(Node):
         ctrl = controllers.make(algorithm, cfg,
                                 ControllerContext(ps, reference_rms=self.reference_rms()))
         # Load every compiled kernel now, not during the first frames of a session.
-        ctrl.drive(np.zeros((self.ps.R, self.session.N)))
-        ctrl.adapt(np.zeros((self.ps.K, self.session.N)))
+        ctrl.drive(np.zeros((ps.R, self.session.N)))
+        ctrl.adapt(np.zeros((ps.K, self.session.N)))
         ctrl.reset()
         return ctrl
 
@@ -256,7 +256,10 @@ class ControllerNode(Node):
         if self.ps is None:  # identifying: the controller is built on the model it finds
             return
         p = dict(self.p)
-        self.build_one(p['algorithm'], controller_config(p), changed, warm)
+        cfg = controller_config(p)
+        if self.mode == 'identify':
+            cfg = identify.measured_config(p['algorithm'], cfg)
+        self.build_one(p['algorithm'], cfg, changed, warm)
 
     def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
                   model: paths.PathSet | None = None, resume: bool = False):

@@ -530,8 +530,7 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
     decoupled = issubclass(cls, DecoupledLMS)
     warm = update.reason == 'drift'
     resume = decoupled and update.reason != 'start-up'
-    if decoupled and not cfg.adapt_band:
-        cfg = dataclasses.replace(cfg, adapt_band='auto')
+    cfg = measured_config(algorithm, cfg)
     if warm_from is not None and cfg.model_dir is None:
         cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
     try:
@@ -542,6 +541,17 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
         return [(algorithm, cfg, warm, False, resume)]
     return [(FALLBACK, fallback_for(cfg), False, False, False),
             (algorithm, cfg, False, True, resume)]
+
+
+def measured_config(algorithm: str, cfg):
+    """``cfg`` for ``algorithm`` on a measured model: a decoupled controller adapts in the
+    band of its measured decoupled plant ('auto') unless a band is given."""
+    from .controllers import REGISTRY
+    from .controllers.decoupled import DecoupledLMS
+
+    if issubclass(REGISTRY[algorithm], DecoupledLMS) and not cfg.adapt_band:
+        return dataclasses.replace(cfg, adapt_band='auto')
+    return cfg
 
 
 def fallback_for(cfg):
