@@ -358,7 +358,8 @@ def cmd_selfcal(a) -> int:
     return 0
 
 
-EVENTS_KEPT = ('identified', 'change_detected', 'swap', 'guard_trip', 'back_off', 'hold')
+EVENTS_KEPT = ('identified', 'change_detected', 'swap', 'guard_trip', 'back_off', 'hold',
+               'build_failed')
 
 
 def cmd_identify(a) -> int:

@@ -195,6 +195,24 @@ class JointLS:
         return 10 * np.log10(np.maximum(num, 1e-30) /
                              np.maximum(np.sum(S ** 2, axis=-1), 1e-30))
 
+    def support(self, S: np.ndarray, res: np.ndarray, z: float = 4.0,
+                guard: int = 4) -> int:
+        """Taps of ``S`` worth keeping: up to the last one that stands ``z`` standard
+        deviations (from the estimate's covariance) above zero on any path, plus
+        ``guard``. What lies beyond is estimation noise: dropping it lowers the model's
+        misalignment and what is built on it costs less (DecNet trains on it)."""
+        K, Ls = self.K, self.Ls
+        G = self._regularized()
+        try:
+            d = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls)  # (l, t)
+        except np.linalg.LinAlgError:
+            return Ls
+        sd = np.sqrt(np.maximum(res[:, None, None] * d[None, :, :], 0.0))  # (k, l, t)
+        sig = np.nonzero(np.any(np.abs(S) > z * sd, axis=(0, 1)))[0]
+        if not len(sig):
+            return Ls
+        return int(min(Ls, sig[-1] + 1 + guard))
+
     @staticmethod
     def predict(A: np.ndarray, S: np.ndarray, P: np.ndarray) -> np.ndarray:
         """The model's error for the regressor rows A: (K, B)."""
@@ -473,8 +491,9 @@ class SelfCal:
         meta = {'identified_at_s': round((b + 1) * self.N / self.fs, 3),
                 'reason': reason, 'seconds': round(seconds, 3), 'aux_db': self.cfg.aux_db,
                 'model_snr_db': self._snr(S, res)}
-        ps = model_pathset(S, P, self.fs, meta)
-        self._event(b, S, P, res, reason, dist, True)
+        n = self.est.support(S, res)
+        ps = model_pathset(S[..., :n], P, self.fs, dict(meta, taps=n))
+        self._event(b, S, P, res, reason, dist, True, n)
         self.update = ModelUpdate(b, ps, reason, dist)
         if reason == 'drift':
             self.S_m, self.P_m = S, P  # tracked against from now on
@@ -484,7 +503,7 @@ class SelfCal:
         aux = self.sigma ** 2 * np.sum(S ** 2, axis=(1, 2))
         return round(float(10 * np.log10(np.min(aux / np.maximum(res, 1e-30)))), 1)
 
-    def _event(self, b, S, P, res, reason, dist, rebuild):
+    def _event(self, b, S, P, res, reason, dist, rebuild, taps=None):
         mis = ''
         if self.truth is not None:
             m = misalignment_db(S, self.truth(b))
@@ -494,7 +513,7 @@ class SelfCal:
         fit = ','.join(f'{v:.1f}' for v in self.est.fit_db(S, res).ravel())
         self.events.append(Identified(
             b, reason, round(self._elapsed_s(b) if reason != 'drift' else
-                             self.cfg.forget_s, 3), self.Ls, self._snr(S, res),
+                             self.cfg.forget_s, 3), taps or self.Ls, self._snr(S, res),
             int(dl['secondary'].min()), int(dl['primary'].min()), fit, mis,
             round(dist, 1) if math.isfinite(dist) else float('nan'), bool(rebuild)))
 

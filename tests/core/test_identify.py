@@ -56,7 +56,8 @@ def test_startup_identification_within_minus_20_db_on_every_path(name, kind):
     # the bulk delays of the secondary paths come out as they are
     np.testing.assert_array_equal(model.direct_delays()['secondary'],
                                   ps.direct_delays()['secondary'])
-    assert model.secondary.shape == (ps.K, ps.K, IdentifyConfig().secondary_taps(ps.fs))
+    # the model keeps the taps that stand out of the estimation noise: the paths' support
+    assert ps.Ls <= model.Ls <= IdentifyConfig().secondary_taps(ps.fs)
     assert model.meta['source'] == 'identified' and ev.snr_db > 10
     # the misalignment the estimate's own covariance predicts (no truth needed) is the
     # measured one

@@ -76,7 +76,8 @@ def _threads():
 
 def _events(rt) -> list[dict]:
     return [ev.as_dict() for ev in rt.events
-            if ev.kind in ('identified', 'change_detected', 'swap', 'guard_trip', 'hold')]
+            if ev.kind in ('identified', 'change_detected', 'swap', 'guard_trip', 'hold',
+                           'build_failed')]
 
 
 def startup_cell(name: str, plant: PathSet, alg: str, mode: str, model, seconds: float,
