@@ -285,6 +285,12 @@ class ControllerNode(Node):
     def on_model(self, upd):
         """The self-calibration measured a model: rebuild on it (a fallback on the same
         model drives while a controller that must train is trained)."""
+        if self.building is not None and self.building[4] is not None and \
+                not self.building[0].done():
+            # a model is training for a model this one replaces: drop it (queued: never
+            # starts; in training: its process is ended)
+            if not self.building[0].cancel():
+                procs.stop_training()
         self.ps = upd.paths
         self.rt.output_limit = self.output_limit()
         alg = self.p['algorithm']
@@ -525,8 +531,9 @@ def main(args=None):
         if node is not None:
             if rclpy.ok():
                 node.publish_status()
-            # a model in training: its process ends with the node (and its progress bar,
-            # on the same stream, is left without a newline)
+            # builds still queued never start; a model in training: its process ends with
+            # the node (and its progress bar, on the same stream, is left without a newline)
+            node.worker.shutdown(wait=False, cancel_futures=True)
             stopped = procs.stop_training()
             # One machine-readable line for supervisors and tests.
             print(('\n' if stopped else '') + json.dumps({'anc_controller': node.summary()}),

@@ -24,16 +24,18 @@ the graph):
             then the model is handed over (:class:`ModelUpdate`) and control starts;
   track     control runs; the auxiliary noise goes on ``track_db`` below the current error
             level (its residual is part of the error the session reports); the model's
-            prediction residual is watched: a rise of ``detect_db`` over its running level
-            for two solves in a row is a change (``ChangeDetected``): the controller is
-            muted at once (the cabin is never left with a controller on a wrong model);
+            prediction residual is watched frame by frame: a rise of ``detect_db`` over
+            its running level, held for ``DETECT_HOLD_S``, is a change (``ChangeDetected``):
+            the controller is muted at once (the cabin is never left with a controller on
+            a wrong model);
   re-identify  ``max(seconds / 2, 1 s)`` of auxiliary noise at ``aux_db`` with a fresh
             estimate; a model that differs from the controller's by more than
             ``rebuild_db`` (misalignment) is handed over (the controllers are rebuilt on
             it); otherwise control resumes on the model it had.
 
 A slow drift (the tracked model leaving the controller's by ``rebuild_db`` with no jump
-of the residual) is handed over too, without muting (``reason`` 'drift').
+of the residual, while the estimate's own predicted misalignment is ``DRIFT_MARGIN_DB``
+below that) is handed over too, without muting (``reason`` 'drift').
 
 Every model handed over comes with an :class:`anc_core.session.Identified` event (its fit,
 SNR, delays and, when the truth is known for metrics, its misalignment per path).
@@ -60,6 +62,10 @@ MIN_BLOCK = 64  # samples: the estimator's smallest update
 DETECT_FAST_S = 0.03  # the change detector's short residual average
 DETECT_SLOW_S = 2.0  # its running level
 DETECT_ARM_S = 0.5  # after a model is adopted, the detector learns its level this long
+DETECT_HOLD_S = 0.1  # the residual must stay high this long (a frame played as silence
+#                      in a realtime deadline miss is no change of the paths)
+DRIFT_MARGIN_DB = 6.0  # a drift counts when the estimate's own misalignment is this far
+#                        below rebuild_db
 MAX_STEP_DB = 20.0  # the auxiliary level rises by at most this much per solve
 
 
@@ -182,13 +188,15 @@ class JointLS:
         res = np.maximum(res, 0.0) / max(self.weight, 1.0)
         return S, P, res
 
-    def fit_db(self, S: np.ndarray, res: np.ndarray) -> np.ndarray:
-        """The misalignment each path of ``S`` should have, from the estimate's own
-        covariance (residual power x (A'A)^-1), without the truth: (K, K) dB."""
+    def fit_db(self, S: np.ndarray, res: np.ndarray, taps: int | None = None) -> np.ndarray:
+        """The misalignment each path of ``S`` (its first ``taps``) should have, from the
+        estimate's own covariance (residual power x (A'A)^-1), without the truth: (K, K)
+        dB."""
         K, Ls = self.K, self.Ls
+        n = Ls if taps is None else int(taps)
         G = self._regularized()
         try:
-            var = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls).sum(axis=1)  # (K,) per l
+            var = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls)[:, :n].sum(axis=1)
         except np.linalg.LinAlgError:
             return np.zeros((K, K))
         num = res[:, None] * var[None, :]
@@ -297,6 +305,7 @@ class SelfCal:
         self.e_level = None  # (K,) smoothed error power (the track phase)
         self.res_level = self.res_fast = None  # the change detector (track phase)
         self.track_n = 0
+        self.high_n = 0
         self.phase_start = 0
         self.since_solve = 0
         self.block: list = []
@@ -429,10 +438,13 @@ class SelfCal:
         if self.e_level is not None:
             self.sigma = self._sigma_for(S if self.est.weight > self.fs else self.S_m,
                                          self.e_level, self.cfg.track_db)
-        # a slow drift: the tracked model leaves the controller's (with enough data)
+        # a slow drift: the tracked model leaves the controller's (with enough data, and
+        # by more than its own uncertainty: a noisy estimate is no drift)
         if self.est.weight >= self.cfg.forget_s * self.fs * 0.5 and self.S_m is not None:
             dist = relative_change_db(S, self.S_m)
-            self.drift_solves = self.drift_solves + 1 if dist > self.cfg.rebuild_db else 0
+            sure = dist > self.cfg.rebuild_db and \
+                float(np.max(self.est.fit_db(S, res))) < self.cfg.rebuild_db - DRIFT_MARGIN_DB
+            self.drift_solves = self.drift_solves + 1 if sure else 0
             if self.drift_solves >= max(int(1.0 / self.cfg.solve_s), 2):
                 self.drift_solves = 0
                 self._hand_over(b, S, P, res, 'drift', dist)
@@ -453,7 +465,12 @@ class SelfCal:
         if not np.any(high):
             a = min(1.0, n / (DETECT_SLOW_S * self.fs))
             self.res_level = (1 - a) * self.res_level + a * self.res_fast
+            self.high_n = 0
             return False
+        self.high_n += n
+        if self.high_n < DETECT_HOLD_S * self.fs:  # a glitch (a lost or late frame) passes
+            return False
+        self.high_n = 0
         rise = float(10 * np.log10(np.max(self.res_fast / np.maximum(self.res_level,
                                                                      1e-30))))
         self.events.append(ChangeDetected(b, round(rise, 1), 'muted; re-identifying'))
@@ -484,7 +501,7 @@ class SelfCal:
 
     def _disarm(self):
         self.res_level = self.res_fast = None
-        self.track_n = 0
+        self.track_n = self.high_n = 0
 
     def _hand_over(self, b, S, P, res, reason, dist):
         seconds = self._elapsed_s(b) if reason != 'drift' else self.cfg.forget_s
@@ -504,16 +521,18 @@ class SelfCal:
         return round(float(10 * np.log10(np.min(aux / np.maximum(res, 1e-30)))), 1)
 
     def _event(self, b, S, P, res, reason, dist, rebuild, taps=None):
+        taps = taps or self.Ls
+        S = S[..., :taps]  # what is handed over
         mis = ''
         if self.truth is not None:
             m = misalignment_db(S, self.truth(b))
             mis = ','.join(f'{v:.1f}' for v in m.ravel())
         ps = PathSet(P, S, self.fs)
         dl = ps.direct_delays()
-        fit = ','.join(f'{v:.1f}' for v in self.est.fit_db(S, res).ravel())
+        fit = ','.join(f'{v:.1f}' for v in self.est.fit_db(S, res, taps).ravel())
         self.events.append(Identified(
             b, reason, round(self._elapsed_s(b) if reason != 'drift' else
-                             self.cfg.forget_s, 3), taps or self.Ls, self._snr(S, res),
+                             self.cfg.forget_s, 3), taps, self._snr(S, res),
             int(dl['secondary'].min()), int(dl['primary'].min()), fit, mis,
             round(dist, 1) if math.isfinite(dist) else float('nan'), bool(rebuild)))
 
