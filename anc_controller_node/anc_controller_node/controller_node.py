@@ -349,6 +349,7 @@ class ControllerNode(Node):
         selfcal = None
         if mode == 'identify':
             selfcal = identify.SelfCal(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
+            self.warm_up(cfg)
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
                                             runtime.GuardConfig(guard_db=self.p['guard_db']),
                                             build=self.make_from, selfcal=selfcal)
@@ -364,6 +365,22 @@ class ControllerNode(Node):
                                f'secondary-path model: {mode}'
                                + (f' ({ps.name})' if mode == 'file' else '')
                                + f'; {self.p["algorithm"]}')
+
+    def warm_up(self, cfg: SessionConfig):
+        """identify: the first model arrives mid-session. Load now, before any frame, what
+        building on it will need (the fallback's and a fast controller's compiled kernels,
+        the estimator's BLAS): measured, the first hand-over otherwise cost a burst of 20
+        realtime deadline misses."""
+        identify.warm_up(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
+        dummy = identify.placeholder_model(cfg.fs, cfg.K, cfg.R)
+        algs = {identify.FALLBACK, self.p['algorithm']}
+        for alg in sorted(algs):
+            try:
+                c = identify.measured_config(alg, controller_config(self.p))
+                if not controllers.REGISTRY[alg].needs_training(c, dummy):
+                    self.make_from(alg, c, dummy)
+            except (ControllerError, ValueError):
+                pass  # it cannot be built on pure delays: its own build reports
 
     def resolve_model(self, cfg: SessionConfig) -> tuple[str, paths.PathSet | None]:
         """The secondary-path model of the session: ('paths', the announced set),

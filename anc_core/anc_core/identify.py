@@ -188,32 +188,39 @@ class JointLS:
         res = np.maximum(res, 0.0) / max(self.weight, 1.0)
         return S, P, res
 
-    def fit_db(self, S: np.ndarray, res: np.ndarray, taps: int | None = None) -> np.ndarray:
+    def secondary_variance(self) -> np.ndarray | None:
+        """diag((A'A)^-1) of the S_hat taps, (K, Ls) per speaker l and tap (one inverse:
+        the residual power times it is each tap's variance); None if singular."""
+        try:
+            d = np.diag(np.linalg.inv(self._regularized()))
+        except np.linalg.LinAlgError:
+            return None
+        return d[:self.K * self.Ls].reshape(self.K, self.Ls)
+
+    def fit_db(self, S: np.ndarray, res: np.ndarray, taps: int | None = None,
+               var: np.ndarray | None = None) -> np.ndarray:
         """The misalignment each path of ``S`` (its first ``taps``) should have, from the
         estimate's own covariance (residual power x (A'A)^-1), without the truth: (K, K)
-        dB."""
+        dB. ``var``: :meth:`secondary_variance`, if at hand."""
         K, Ls = self.K, self.Ls
         n = Ls if taps is None else int(taps)
-        G = self._regularized()
-        try:
-            var = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls)[:, :n].sum(axis=1)
-        except np.linalg.LinAlgError:
+        var = self.secondary_variance() if var is None else var
+        if var is None:
             return np.zeros((K, K))
+        var = var[:, :n].sum(axis=1)
         num = res[:, None] * var[None, :]
         return 10 * np.log10(np.maximum(num, 1e-30) /
                              np.maximum(np.sum(S ** 2, axis=-1), 1e-30))
 
     def support(self, S: np.ndarray, res: np.ndarray, z: float = 4.0,
-                guard: int = 4) -> int:
+                guard: int = 4, var: np.ndarray | None = None) -> int:
         """Taps of ``S`` worth keeping: up to the last one that stands ``z`` standard
         deviations (from the estimate's covariance) above zero on any path, plus
         ``guard``. What lies beyond is estimation noise: dropping it lowers the model's
         misalignment and what is built on it costs less (DecNet trains on it)."""
-        K, Ls = self.K, self.Ls
-        G = self._regularized()
-        try:
-            d = np.diag(np.linalg.inv(G))[:K * Ls].reshape(K, Ls)  # (l, t)
-        except np.linalg.LinAlgError:
+        Ls = self.Ls
+        d = self.secondary_variance() if var is None else var  # (l, t)
+        if d is None:
             return Ls
         sd = np.sqrt(np.maximum(res[:, None, None] * d[None, :, :], 0.0))  # (k, l, t)
         sig = np.nonzero(np.any(np.abs(S) > z * sd, axis=(0, 1)))[0]
@@ -508,9 +515,10 @@ class SelfCal:
         meta = {'identified_at_s': round((b + 1) * self.N / self.fs, 3),
                 'reason': reason, 'seconds': round(seconds, 3), 'aux_db': self.cfg.aux_db,
                 'model_snr_db': self._snr(S, res)}
-        n = self.est.support(S, res)
+        var = self.est.secondary_variance()
+        n = self.est.support(S, res, var=var)
         ps = model_pathset(S[..., :n], P, self.fs, dict(meta, taps=n))
-        self._event(b, S, P, res, reason, dist, True, n)
+        self._event(b, S, P, res, reason, dist, True, n, var)
         self.update = ModelUpdate(b, ps, reason, dist)
         if reason == 'drift':
             self.S_m, self.P_m = S, P  # tracked against from now on
@@ -520,7 +528,7 @@ class SelfCal:
         aux = self.sigma ** 2 * np.sum(S ** 2, axis=(1, 2))
         return round(float(10 * np.log10(np.min(aux / np.maximum(res, 1e-30)))), 1)
 
-    def _event(self, b, S, P, res, reason, dist, rebuild, taps=None):
+    def _event(self, b, S, P, res, reason, dist, rebuild, taps=None, var=None):
         taps = taps or self.Ls
         S = S[..., :taps]  # what is handed over
         mis = ''
@@ -529,7 +537,7 @@ class SelfCal:
             mis = ','.join(f'{v:.1f}' for v in m.ravel())
         ps = PathSet(P, S, self.fs)
         dl = ps.direct_delays()
-        fit = ','.join(f'{v:.1f}' for v in self.est.fit_db(S, res, taps).ravel())
+        fit = ','.join(f'{v:.1f}' for v in self.est.fit_db(S, res, taps, var).ravel())
         self.events.append(Identified(
             b, reason, round(self._elapsed_s(b) if reason != 'drift' else
                              self.cfg.forget_s, 3), taps, self._snr(S, res),
@@ -596,6 +604,29 @@ def fallback_for(cfg):
     """The configuration of ``FALLBACK`` beside a controller configured by ``cfg``."""
     from .controllers import ControllerConfig
     return ControllerConfig(L=cfg.L)
+
+
+def warm_up(cfg: IdentifyConfig, fs: int, K: int, R: int, N: int):
+    """Run every numerical step of a self-calibration once on noise (the first BLAS
+    solve and inverse of a process take milliseconds more than the later ones): a
+    realtime session calls this before its clock starts."""
+    sc = SelfCal(dataclasses.replace(cfg, seconds=0.5), fs, K, R, N)
+    rng = np.random.default_rng(0)
+    for b in range(int(math.ceil((QUIET_S + 0.5 + 2 * cfg.solve_s) * fs / N))):
+        sc.observe(b, rng.standard_normal((R, N)), sc.aux(b) + 0.1 * rng.standard_normal(
+            (K, N)), rng.standard_normal((K, N)))
+        if sc.take_update() is not None:
+            return
+
+
+def placeholder_model(fs: int, K: int, R: int) -> PathSet:
+    """A path set of the session's shape (pure delays) to load a controller's compiled
+    kernels before any model is measured; never used to control."""
+    P = np.zeros((K, R, 32))
+    P[..., 16] = 1.0
+    S = np.zeros((K, K, 8))
+    S[np.arange(K), np.arange(K), 1] = 1.0
+    return PathSet(P, S, fs, {'name': 'placeholder'})
 
 
 # -- offline identification -----------------------------------------------------------------
