@@ -175,11 +175,13 @@ class JointLS:
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(S_hat (K, K, Ls), P_hat (K, R, Lp), residual power per mic of the fit)."""
+        import scipy.linalg
+
         G = self._regularized()
-        try:
-            theta = np.linalg.solve(G, self.C)  # (M, K)
-        except np.linalg.LinAlgError:
-            theta = np.linalg.lstsq(G, self.C, rcond=None)[0]
+        try:  # G is symmetric positive definite: Cholesky, half the work of LU
+            theta = scipy.linalg.solve(G, self.C, assume_a='pos', check_finite=False)
+        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            theta = np.linalg.lstsq(G, self.C, rcond=None)[0]  # (M, K)
         K, R, Ls, Lp = self.K, self.R, self.Ls, self.Lp
         S = theta[:K * Ls].T.reshape(K, K, Ls)
         P = theta[K * Ls:].T.reshape(K, R, Lp)
