@@ -25,7 +25,7 @@ def register(sub, add_controller_args, controller_config):
     la.add_argument('--secondary-change', default=None,
                     help="the plant's secondary paths change: SPEC@S, delay:N@S or gain:DB@S")
     la.add_argument('--identify-seconds', type=positive_float, default=None,
-                    help='start-up identification length (s)')
+                    help='start-up identification, at most (s; default 10)')
     la.add_argument('--aux-db', type=float, default=None,
                     help='auxiliary noise at the mics relative to the error level (dB)')
     la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')

@@ -82,7 +82,7 @@ SPEC = {  # name: (default, type, description, range)
                                "tracked online), FILE.npz (a calibration or a nominal set); "
                                "'' = paths when the announced set is readable here and "
                                "matches its SHA-256, identify otherwise", None),
-    'identify_seconds': (3.0, D, 'identify: seconds of auxiliary noise at start-up',
+    'identify_seconds': (10.0, D, 'identify: seconds of auxiliary noise at start-up, at most',
                          (0.5, 600.0)),
     'aux_db': (-20.0, D, 'identify: auxiliary noise at the mics relative to the error level '
                          'at start-up and after a change (dB)', (-60.0, 0.0)),
@@ -257,8 +257,6 @@ class ControllerNode(Node):
             return
         p = dict(self.p)
         cfg = controller_config(p)
-        if self.mode == 'identify':
-            cfg = identify.measured_config(p['algorithm'], cfg)
         self.build_one(p['algorithm'], cfg, changed, warm)
 
     def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
@@ -376,7 +374,7 @@ class ControllerNode(Node):
         algs = {identify.FALLBACK, self.p['algorithm']}
         for alg in sorted(algs):
             try:
-                c = identify.measured_config(alg, controller_config(self.p))
+                c = controller_config(self.p)
                 if not controllers.REGISTRY[alg].needs_training(c, dummy):
                     self.make_from(alg, c, dummy)
             except (ControllerError, ValueError):

@@ -74,8 +74,9 @@ def _add_model_args(p: argparse.ArgumentParser):
     p.add_argument('--secondary-change', default='',
                    help="the plant's secondary paths change: SPEC@SECONDS (a path set: "
                         "built-in, NAME~SEED or .npz), delay:N@SECONDS or gain:DB@SECONDS")
-    p.add_argument('--identify-seconds', type=float_in(0.5, 600), default=3.0,
-                   help='identify: seconds of auxiliary noise at start-up')
+    p.add_argument('--identify-seconds', type=float_in(0.5, 600), default=10.0,
+                   help='identify: seconds of auxiliary noise at start-up, at most (it stops '
+                        'once every path is predicted within -40 dB)')
     p.add_argument('--aux-db', type=float_in(-60, 0), default=-20.0,
                    help='identify: auxiliary noise at the mics relative to the error (dB)')
 

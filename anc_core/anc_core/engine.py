@@ -152,8 +152,6 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
         if swaps and b in swaps:
             alg, c, warm = swaps[b]
             target = (alg, c)
-            if selfcal is not None:
-                c = identify.measured_config(alg, c)
             rt.request_swap(build(alg, c), {'algorithm'}, warm)
         if b in landing:
             ctrl, warm, m, resume = landing.pop(b)

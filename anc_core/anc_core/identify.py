@@ -59,6 +59,7 @@ FALLBACK = 'c_fxlms'  # drives on a new model while the requested controller tra
 QUIET_S = 0.25  # silence at the start of a session: the error level without any drive
 PROBE_DB = -40.0  # the first auxiliary level, below the target, before any model exists
 MIN_BLOCK = 64  # samples: the estimator's smallest update
+MIN_IDENTIFY_S = 1.0  # the shortest identification (the auxiliary level is still rising before)
 DETECT_FAST_S = 0.03  # the change detector's short residual average
 DETECT_SLOW_S = 2.0  # its running level
 DETECT_ARM_S = 0.5  # after a model is adopted, the detector learns its level this long
@@ -81,7 +82,8 @@ class IdentifyConfig:
     taps at 2 kHz: the built-in secondary paths with 16 ms of device latency to spare).
     """
 
-    seconds: float = 3.0  # start-up identification, s
+    seconds: float = 10.0  # start-up identification, at most, s
+    target_db: float = -40.0  # ... or until every path's predicted misalignment is below
     aux_db: float = -20.0  # start-up and re-identification: aux at the mics vs the error
     track_db: float = -15.0  # while control runs: aux at the mics vs the current error
     taps: int = 0
@@ -94,7 +96,8 @@ class IdentifyConfig:
     seed: int = 0
 
     def __post_init__(self):
-        checks = {'seconds': (0.5, 600.0), 'aux_db': (-60.0, 0.0), 'track_db': (-60.0, 0.0),
+        checks = {'seconds': (0.5, 600.0), 'target_db': (-80.0, 0.0),
+                  'aux_db': (-60.0, 0.0), 'track_db': (-60.0, 0.0),
                   'forget_s': (0.5, 3600.0), 'solve_s': (0.01, 10.0),
                   'detect_db': (1.0, 60.0), 'rebuild_db': (-60.0, 0.0)}
         for name, (lo, hi) in checks.items():
@@ -435,7 +438,8 @@ class SelfCal:
             self.sigma = self._sigma_for(S, ref, self.cfg.aux_db)
             need = self.cfg.seconds if self.phase == 'start-up' else \
                 max(self.cfg.seconds / 2, 1.0)
-            if self._elapsed_s(b) >= need:
+            elapsed = self._elapsed_s(b)
+            if elapsed >= need or (elapsed >= MIN_IDENTIFY_S and self._good_enough(S, res)):
                 self._identified(b, S, P, res)
             return
         if self.phase != 'track' or not self.cfg.online:
@@ -457,6 +461,15 @@ class SelfCal:
             if self.drift_solves >= max(int(1.0 / self.cfg.solve_s), 2):
                 self.drift_solves = 0
                 self._hand_over(b, S, P, res, 'drift', dist)
+
+    def _good_enough(self, S, res) -> bool:
+        """Every path's predicted misalignment (on the taps the model keeps) is below
+        ``target_db``: the identification can stop before its ``seconds``."""
+        var = self.est.secondary_variance()
+        if var is None:
+            return False
+        n = self.est.support(S, res, var=var)
+        return float(np.max(self.est.fit_db(S[..., :n], res, n, var))) <= self.cfg.target_db
 
     def _detect(self, b: int, rp: np.ndarray, n: int) -> bool:
         """The change detector, per frame: the model's prediction residual, smoothed over
@@ -563,11 +576,7 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
     weights carry over (warm) only across a drift, never across a change (FxLMS weights
     adapted to the old paths can be louder than no control on the new ones); a decoupled
     controller (decnet_lms, inverse_fxlms) resumes the LMS weights it had (``resume``):
-    they filter the reference into the decoupled output, whatever S is. A decoupled
-    controller on a measured model adapts in the band where its decoupled plant, measured
-    on that model, has a margin (``adapt_band`` 'auto' unless one is given): the measured
-    model is not exact, and outside that band the LMS drifts (inverse_fxlms on a jittered
-    seat: 20 dB at 30 s, 15 dB at 120 s with the full band; 17 dB held with 'auto').
+    they filter the reference into the decoupled output, whatever S is.
     ``warm_from``: the checkpoint of the network in use before (a DecNet's training
     starts from it where that helps). A driver whose target fails to build keeps (or
     builds) ``FALLBACK``: see :func:`fallback_for`."""
@@ -578,7 +587,6 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
     decoupled = issubclass(cls, DecoupledLMS)
     warm = update.reason == 'drift'
     resume = decoupled and update.reason != 'start-up'
-    cfg = measured_config(algorithm, cfg)
     if warm_from is not None and cfg.model_dir is None:
         cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
     try:
@@ -589,17 +597,6 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
         return [(algorithm, cfg, warm, False, resume)]
     return [(FALLBACK, fallback_for(cfg), False, False, False),
             (algorithm, cfg, False, True, resume)]
-
-
-def measured_config(algorithm: str, cfg):
-    """``cfg`` for ``algorithm`` on a measured model: a decoupled controller adapts in the
-    band of its measured decoupled plant ('auto') unless a band is given."""
-    from .controllers import REGISTRY
-    from .controllers.decoupled import DecoupledLMS
-
-    if issubclass(REGISTRY[algorithm], DecoupledLMS) and not cfg.adapt_band:
-        return dataclasses.replace(cfg, adapt_band='auto')
-    return cfg
 
 
 def fallback_for(cfg):
@@ -640,7 +637,8 @@ def identify_offline(plant_paths: PathSet, noise_kind: str, seconds: float, seed
     Returns (model PathSet, the Identified event, per-path misalignment (K, K) dB)."""
     from . import plant
 
-    cfg = dataclasses.replace(cfg or IdentifyConfig(), seconds=float(seconds))
+    # the whole ``seconds`` (the lowest target_db: no early stop)
+    cfg = dataclasses.replace(cfg or IdentifyConfig(), seconds=float(seconds), target_db=-80.0)
     ps = plant_paths
     total_s = QUIET_S + cfg.seconds + 2 * cfg.solve_s
     n = int(math.ceil(total_s * ps.fs / frame)) * frame

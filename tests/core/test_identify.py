@@ -141,6 +141,7 @@ def test_the_plant_plays_the_changed_paths_with_the_drives_history(room):
 # -- the self-calibrating controller ---------------------------------------------------------
 
 def _session(ps, alg, model, change='', seconds=20.0, **kw):
+    kw.setdefault('identify_cfg', IdentifyConfig(seconds=3.0))  # short: tests of the schedule
     with np.errstate(all='ignore'):
         return engine.run_guarded(ps, alg, None, frame_size=32, secondary_model=model,
                                   secondary_change=change, seconds=seconds, seed=0, **kw)
@@ -148,14 +149,14 @@ def _session(ps, alg, model, change='', seconds=20.0, **kw):
 
 @pytest.mark.parametrize('alg', ['dc_fxlms', 'c_fxlms', 'inverse_fxlms'])
 def test_identify_reaches_the_known_s_reduction(room, alg):
-    # a decoupled controller on a measured model adapts in its measured band ('auto'):
-    # compared here with the same band on the exact model (it converges more slowly)
-    cfg = ControllerConfig(adapt_band='auto' if alg == 'inverse_fxlms' else '')
-    seconds = 40.0 if alg == 'inverse_fxlms' else 20.0
+    cfg = ControllerConfig()
+    seconds = 50.0 if alg == 'inverse_fxlms' else 30.0
     known, _ = engine.run_guarded(room, alg, None, cfg, frame_size=32, seconds=seconds)
     ident, rt = engine.run_guarded(room, alg, None, cfg, frame_size=32, seconds=seconds,
                                    secondary_model='identify')
-    nr_k, nr_i = metrics.nr_db(known.d, known.e), metrics.nr_db(ident.d, ident.e)
+    tail = slice(int(0.6 * known.d.shape[1]), None)  # identified and converged by then
+    nr_k = metrics.nr_db(known.d[:, tail], known.e[:, tail])
+    nr_i = metrics.nr_db(ident.d[:, tail], ident.e[:, tail])
     assert np.all(nr_k > 20)  # the known-S run works at all
     assert np.all(nr_i > nr_k - 1.5), (nr_k, nr_i)
     kinds = [e.kind for e in rt.events]

@@ -3,6 +3,7 @@
 import numpy as np
 
 from anc_core import engine, metrics, paths
+from anc_core.identify import IdentifyConfig
 
 from .graph import graph, json_lines, stop
 
@@ -17,7 +18,8 @@ def test_a_controller_that_cannot_read_the_plant_identifies_it(tmp_path):
     save = tmp_path / 'session.npz'
     sim = {'paths': 'plant.npz', 'seconds': 14.0, 'seed': 3,
            'secondary_change': 'delay:3@8', 'save': str(save)}
-    with graph(sim, {'algorithm': 'c_fxlms'}, sim_cwd=simdir) as (c, s):
+    with graph(sim, {'algorithm': 'c_fxlms', 'identify_seconds': 3.0},
+               sim_cwd=simdir) as (c, s):
         rc = s.wait(240)
         sim_out = s.stdout.read()
         ctrl_out = stop(c)
@@ -31,7 +33,8 @@ def test_a_controller_that_cannot_read_the_plant_identifies_it(tmp_path):
     # the same session offline: the same runtime code, the same seeds
     res, rt = engine.run_guarded(plant_ps, 'c_fxlms', None, frame_size=32,
                                  secondary_model='identify', secondary_change='delay:3@8',
-                                 seconds=14.0, seed=3)
+                                 seconds=14.0, seed=3,
+                                 identify_cfg=IdentifyConfig(seconds=3.0))
     frames = [ev.frame for ev in rt.events if ev.kind in ('identified', 'change_detected')]
     assert len(frames) == 3 and all(f'at frame {f}:' in ctrl_out for f in frames)
     # the frames on the wire are float32: the graph's model differs in the last bits
