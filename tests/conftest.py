@@ -6,9 +6,11 @@ import tempfile
 
 import pytest
 
-# One random DDS domain per test session, localhost only (for tests that start nodes).
-os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 200)))
-os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+# One random DDS domain per test session, localhost only (for tests that start nodes),
+# whatever the environment set: a domain shared with a running graph is no isolation.
+# 1..101: the domains whose ports stay below the ephemeral range on Linux.
+os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 101))
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 # Models trained on first use go to a per-session cache, never the user's.
 os.environ['ANC_CACHE_DIR'] = tempfile.mkdtemp(prefix='anc-test-cache-')
 

@@ -12,8 +12,10 @@ import numpy as np
 
 def cfxlms_numpy(P: np.ndarray, S: np.ndarray, S_hat: np.ndarray, x: np.ndarray,
                  eta: np.ndarray, L: int, mu: float, decentralized: bool = False,
-                 frame: int = 1):
+                 frame: int = 1, leakage: float = 0.0):
     """Closed-loop (C/DC)FxLMS, one reference: returns (e, u), each (K, n).
+
+    ``leakage`` (absolute step only): w <- (1 - mu leakage) w - mu e xf, per sample.
 
     ``frame`` > 1 freezes the weights over each frame for the drive (the contract of
     ``Controller.drive``) while the updates still run per sample.
@@ -45,7 +47,7 @@ def cfxlms_numpy(P: np.ndarray, S: np.ndarray, S_hat: np.ndarray, x: np.ndarray,
         u[:, i] = ui
         xfh[:, :, 1:] = xfh[:, :, :-1]
         xfh[:, :, 0] = S_hat @ xh[:Ls]
-        W -= mu * np.einsum('k,kl,kli->li', e[:, i], mask, xfh)
+        W = (1.0 - mu * leakage) * W - mu * np.einsum('k,kl,kli->li', e[:, i], mask, xfh)
     return e, u
 
 

@@ -26,14 +26,19 @@ def test_fused_engine_equals_frame_loop_exactly(room, sig_room, algorithm, frame
 
 @pytest.mark.parametrize('algorithm', ['c_fxlms', 'dc_fxlms'])
 @pytest.mark.parametrize('frame', [1, 32])
-def test_matches_textbook_numpy_loop(room, sig_room, algorithm, frame):
+@pytest.mark.parametrize('leakage', [0.0, 0.05])
+def test_matches_textbook_numpy_loop(room, sig_room, algorithm, frame, leakage):
+    # leakage 0.05 at mu 2e-3: the weights shrink by 1e-4 per sample, which moves the
+    # error by far more than the 1e-9 tolerance over 3000 samples
     mu = 2e-3
     n = 3000
     sig = plant.Signals(sig_room.x[:, :n], sig_room.d[:, :n], sig_room.eta[:, :n])
-    res = engine.run(room, algorithm, sig, ControllerConfig(L=160, mu=mu), frame_size=frame)
+    res = engine.run(room, algorithm, sig, ControllerConfig(L=160, mu=mu, leakage=leakage),
+                     frame_size=frame)
     e_ref, u_ref = reference.cfxlms_numpy(room.primary, room.secondary, room.secondary,
                                           sig.x, sig.eta, 160, mu,
-                                          decentralized=algorithm == 'dc_fxlms', frame=frame)
+                                          decentralized=algorithm == 'dc_fxlms', frame=frame,
+                                          leakage=leakage)
     assert np.max(np.abs(res.e - e_ref)) < 1e-9
     assert np.max(np.abs(res.u - u_ref)) < 1e-9
 
@@ -73,6 +78,30 @@ def test_centralized_fxlms_converges_on_room(room):
     assert np.all(metrics.nr_db(res.d, res.e) > 15)
     off = engine.run(room, 'off', sig)
     np.testing.assert_allclose(metrics.nr_db(off.d, off.e), 0, atol=0.01)
+
+
+def test_leakage_decays_the_weights_where_the_error_is_zero(room, sig_room):
+    # with a zero error the update is the leakage alone: w(n) = (1 - mu leak')^n w(0),
+    # leak' = leakage for an absolute step, about leakage (relative to the regressors'
+    # long-term power) for the normalized one
+    n, N = 3200, 32
+    for cfg, per_sample in ((ControllerConfig(L=64, mu=1e-3, leakage=0.2), 1 - 2e-4),
+                            (ControllerConfig(L=64, mu=0.05, leakage=4e-3, normalized=True),
+                             1 - 2e-4)):
+        for alg in ('dc_fxlms', 'c_fxlms'):
+            ctrl = controllers.make(alg, cfg, room)
+            W0 = np.random.default_rng(1).standard_normal(ctrl.W.shape)
+            ctrl.W[...] = W0
+            for b0 in range(0, n, N):
+                ctrl.drive(sig_room.x[:, b0:b0 + N])
+                ctrl.adapt(np.zeros((room.K, N)))
+            ratio = np.linalg.norm(ctrl.W) / np.linalg.norm(W0)
+            expect = per_sample ** n
+            assert ratio < 1.0, (alg, cfg, ratio)
+            if not cfg.normalized:
+                np.testing.assert_allclose(ratio, expect, rtol=1e-9)
+            else:  # eps and the power's running average make it approximate
+                assert abs(np.log(ratio) / np.log(expect) - 1) < 0.2, (alg, ratio, expect)
 
 
 def test_normalized_and_leaky_variants_converge(freefield):

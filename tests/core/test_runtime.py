@@ -203,6 +203,31 @@ def test_guard_contains_a_diverging_step_and_never_crashes(room, with_d):
     assert np.mean(metrics.nr_db(sig.d[:, -10_000:], e[:, -10_000:])) > -0.5  # held: off
 
 
+def test_guard_slow_criterion_catches_a_steady_6_db_too_loud(room):
+    # A controller whose weights are the negated converged ones plays +d instead of -d: the
+    # cabin is a steady 6 dB louder than no control, far below the fast criterion (30 dB),
+    # and the step is too small to adapt out of it. Only the slow criterion ("louder by
+    # louder_db for louder_s") can catch it: it must trip within louder_s (+ the 0.25-s
+    # smoothing), mute and reset, and the cabin is no louder than off afterwards.
+    frames = 625  # 10 s
+    sig = plant.make_signals(room, 'white', 2 * frames * N, seed=16)
+    rt = _runtime(room)
+    lockstep(room, rt, sig, frames)
+    W = rt.ctrl.W.copy()
+    rt = _runtime(room, cfg=ControllerConfig(L=64, mu=1e-9, normalized=False))
+    rt.ctrl.W[...] = -W
+    later = plant.Signals(*(a[:, frames * N:] for a in (sig.x, sig.d, sig.eta)))
+    e, _ = lockstep(room, rt, later, frames)
+    trips = [x for x in rt.events if isinstance(x, GuardTrip)]
+    assert trips and 'louder than no control' in trips[0].reason, rt.events[:3]
+    period = N / room.fs
+    assert trips[0].frame * period <= rt.guard.louder_s + 0.5, trips[0].frame
+    first = int(0.5 / period) * N  # the first half second: 6 dB louder, as built
+    assert np.mean(metrics.nr_db(later.d[:, :first], e[:, :first])) < -4
+    after = (trips[-1].frame + 2) * N
+    assert np.mean(metrics.nr_db(later.d[:, after:], e[:, after:])) > -0.5
+
+
 def test_guard_trip_on_nan_output_does_not_crash(room):
     class Broken(controllers.REGISTRY['c_fxlms']):
         name = ''

@@ -39,7 +39,7 @@ def test_colcon_build(tmp_path):
     compile(src, 'anc_graph.launch.py', 'exec')  # valid Python (launch itself is not here)
 
 
-def test_colcon_installed_executables_run_a_session(tmp_path):
+def test_colcon_installed_executables_run_a_session(tmp_path, monkeypatch):
     """What `ros2 run` executes: install/<pkg>/lib/<pkg>/<exe>, on the colcon install."""
     import glob
 
@@ -48,17 +48,15 @@ def test_colcon_installed_executables_run_a_session(tmp_path):
     colcon_build(tmp_path)
     inst = tmp_path / 'install'
     site = glob.glob(str(inst / '*' / 'lib' / 'python3*' / 'site-packages'))
-    os.environ['PYTHONPATH'] = os.pathsep.join(site + [os.environ.get('PYTHONPATH', '')])
-    try:
-        sim_exe = inst / 'anc_sim_node' / 'lib' / 'anc_sim_node' / 'anc_sim'
-        ctrl_exe = inst / 'anc_controller_node' / 'lib' / 'anc_controller_node' / 'anc_controller'
-        assert sim_exe.exists() and ctrl_exe.exists()
-        with graph({'seconds': 2.0}, {'algorithm': 'dc_fxlms'}, sim_cmd=[str(sim_exe)],
-                   ctrl_cmd=[str(ctrl_exe)]) as (c, s):
-            rc = s.wait(180)
-            text = s.stdout.read()
-            stop(c)
-        assert rc == 0, text
-        assert 'NR per mic' in text
-    finally:
-        os.environ.pop('PYTHONPATH', None)
+    # restored after the test, whatever the caller had set
+    monkeypatch.setenv('PYTHONPATH', os.pathsep.join(site + [os.environ.get('PYTHONPATH', '')]))
+    sim_exe = inst / 'anc_sim_node' / 'lib' / 'anc_sim_node' / 'anc_sim'
+    ctrl_exe = inst / 'anc_controller_node' / 'lib' / 'anc_controller_node' / 'anc_controller'
+    assert sim_exe.exists() and ctrl_exe.exists()
+    with graph({'seconds': 2.0}, {'algorithm': 'dc_fxlms'}, sim_cmd=[str(sim_exe)],
+               ctrl_cmd=[str(ctrl_exe)]) as (c, s):
+        rc = s.wait(180)
+        text = s.stdout.read()
+        stop(c)
+    assert rc == 0, text
+    assert 'NR per mic' in text

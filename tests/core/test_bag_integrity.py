@@ -1,0 +1,79 @@
+"""The bag reader's integrity checks, each alone: damage that only that check can see.
+
+A chunk whose content is intact but whose stored CRC is wrong decompresses and parses
+(nothing else fails), so only the chunk CRC check refuses it; a wrong data-section CRC in
+the DataEnd record leaves every chunk readable, so only the check at open refuses it.
+The field offsets come from the MCAP specification and the mcap library's summary."""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+from mcap.reader import make_reader
+
+from anc_bringup import bag
+
+TOPIC = ('/a', 'std_msgs/msg/String', 'string data')
+FOOTER = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, CRC
+MAGIC = 8
+
+
+def _write(root, compression: str):
+    d = root / f'b_{compression}'
+    w = bag.BagWriter(d, compression=compression, chunk_size=600)
+    w.add_topic(TOPIC[0], TOPIC[1], [{'reliability': 'reliable', 'depth': 10}],
+                'RIHS01_' + '0' * 64, definition=TOPIC[2])
+    msgs = []
+    for i in range(40):
+        data = bytes((i * 7 + j) % 5 for j in range(50))
+        log = 1_700_000_000_000_000_000 + i * 16_000_000
+        w.write(TOPIC[0], data, log, log, sequence=i)
+        msgs.append((log, data))
+    w.close()
+    return d, d / f'{d.name}_0.mcap', msgs
+
+
+def _read(d, verify):
+    with bag.BagReader(d, verify=verify) as r:
+        return [(m.log_time, m.data) for m in r.messages()]
+
+
+@pytest.mark.parametrize('compression', ['none', 'zstd'])
+def test_a_chunk_whose_stored_crc_is_wrong_is_refused_when_read(tmp_path, compression):
+    d, f, msgs = _write(tmp_path, compression)
+    assert _read(d, 'read') == msgs  # the intact bag reads back exactly
+    with open(f, 'rb') as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3
+    k = len(chunks) // 2
+    # Chunk record: opcode (1), length (8), start time (8), end time (8),
+    # uncompressed size (8), then the uncompressed CRC (4)
+    at = chunks[k].chunk_start_offset + 1 + 8 + 8 + 8 + 8
+    data = bytearray(f.read_bytes())
+    (stored,) = struct.unpack_from('<I', data, at)
+    assert stored != 0  # the writer wrote one
+    struct.pack_into('<I', data, at, stored ^ 0x00010000)
+    f.write_bytes(bytes(data))
+    with pytest.raises(bag.BagError, match='CRC mismatch') as exc:
+        _read(d, 'read')  # checks each chunk as it is read, not the data section
+    assert f'chunk {k} of {len(chunks)}' in str(exc.value), str(exc.value)
+
+
+@pytest.mark.parametrize('compression', ['none', 'zstd'])
+def test_a_wrong_data_section_crc_is_refused_at_open(tmp_path, compression):
+    d, f, msgs = _write(tmp_path, compression)
+    data = bytearray(f.read_bytes())
+    foot = len(data) - MAGIC - FOOTER
+    (summary_start,) = struct.unpack_from('<Q', data, foot + 9)
+    de = summary_start - (1 + 8 + 4)  # DataEnd: opcode 0x0F, length 8, data section CRC
+    assert data[de] == 0x0F and struct.unpack_from('<Q', data, de + 1)[0] == 4
+    (stored,) = struct.unpack_from('<I', data, de + 9)
+    assert stored != 0
+    struct.pack_into('<I', data, de + 9, stored ^ 0x1)
+    f.write_bytes(bytes(data))
+    assert _read(d, 'read') == msgs  # every chunk is intact: only the data CRC is wrong
+    with pytest.raises(bag.BagError, match='data section CRC mismatch'):
+        with bag.BagReader(d, verify='file'):
+            pass
