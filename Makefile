@@ -8,7 +8,7 @@ PKGS := anc_core anc_bringup anc_sim_node anc_controller_node
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)
 
-.PHONY: demo compare test lint bench fuzz fig4 fig5 fig6 colcon clean venv
+.PHONY: demo compare test lint bench fuzz mutate fig4 fig5 fig6 colcon clean venv
 
 venv: $(STAMP)
 
@@ -39,6 +39,13 @@ test: $(STAMP) lint
 # The fuzz campaign: every reader and decoder, 2000 generated cases per test (minutes).
 fuzz: $(STAMP)
 	ANC_FUZZ_EXAMPLES=2000 $(BIN)/python -m pytest -q tests/fuzz
+
+# The mutation campaign (cosmic-ray, pinned in requirements-mutate.txt) over the kernels,
+# runtimes, codec, session config, bag verifier, readers and identification: a seeded
+# sample per module within 45 minutes on two cores; report in results/mutate/report.md.
+mutate: $(STAMP)
+	$(BIN)/pip install -q --disable-pip-version-check -r requirements-mutate.txt
+	$(BIN)/python mutation/run.py --jobs 2 --minutes 45
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
