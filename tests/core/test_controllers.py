@@ -72,10 +72,21 @@ def test_wiener_is_the_bound_and_its_prediction_holds(room):
         assert np.mean(res.e[:, -8000:] ** 2) > 0.9 * np.mean(opt.e[:, -8000:] ** 2)
 
 
+def _tail_nr(res, frac=0.25):
+    n = res.d.shape[1]
+    tail = slice(n - int(frac * n), None)
+    return metrics.nr_db(res.d[:, tail], res.e[:, tail])
+
+
 def test_centralized_fxlms_converges_on_room(room):
+    # the default (normalized) step on room: within 2 dB of the Wiener bound of the same
+    # signals over the last 5 s of 20 (measured: 1.3 dB from it)
     sig = plant.make_signals(room, 'white', 2000 * 20, seed=4)
     res = engine.run(room, 'c_fxlms', sig)
-    assert np.all(metrics.nr_db(res.d, res.e) > 15)
+    opt = engine.run(room, 'wiener', sig, ControllerConfig(L=160))
+    nr, bound = _tail_nr(res), _tail_nr(opt)
+    assert np.all(bound > 20)
+    assert np.all(nr > bound - 2.0) and np.all(nr < bound + 0.5), (nr, bound)
     off = engine.run(room, 'off', sig)
     np.testing.assert_allclose(metrics.nr_db(off.d, off.e), 0, atol=0.01)
 
@@ -105,11 +116,15 @@ def test_leakage_decays_the_weights_where_the_error_is_zero(room, sig_room):
 
 
 def test_normalized_and_leaky_variants_converge(freefield):
+    # against the Wiener bound of the same run (the -40 dB background noise bounds it),
+    # over the last 2.5 s of 10 (measured: 0.3 and 0.6 dB from it)
     sig = plant.make_signals(freefield, 'white', 2000 * 10, seed=5)
-    for cfg in (ControllerConfig(L=32, normalized=True, mu=0.1),
-                ControllerConfig(L=32, mu=0.01, leakage=1e-4)):
-        res = engine.run(freefield, 'c_fxlms', sig, cfg)
-        assert np.all(metrics.nr_db(res.d, res.e) > 20), cfg
+    bound = _tail_nr(engine.run(freefield, 'wiener', sig, ControllerConfig(L=32)))
+    assert np.all(bound > 35)
+    for cfg, margin in ((ControllerConfig(L=32, normalized=True, mu=0.1), 1.0),
+                        (ControllerConfig(L=32, mu=0.01, leakage=1e-4), 1.5)):
+        nr = _tail_nr(engine.run(freefield, 'c_fxlms', sig, cfg))
+        assert np.all(nr > bound - margin), (cfg, nr, bound)
 
 
 def test_state_round_trip_continues_identically(room, sig_room):

@@ -77,6 +77,43 @@ def test_codec_decodes_or_refuses(enc, h, w, step, big, data, special):
     assert a.shape == (2, 32) and np.all(np.isfinite(a))
 
 
+@FUZZ
+@given(K=st.integers(1, 8), N=st.integers(1, 64), first=st.integers(0, 2 ** 40),
+       fs=st.sampled_from([2000, 4000, 44100, 48000]), seed=st.integers(0, 2 ** 32 - 1),
+       scale=st.floats(1e-6, 1e6), damage=st.sampled_from(
+           [None, 'encoding', 'height', 'width', 'step', 'bigendian', 'short', 'nan']))
+def test_codec_round_trip_of_valid_frames_and_single_damage(K, N, first, fs, seed, scale,
+                                                              damage):
+    """A valid frame decodes to exactly its float32 values and its sample index; one field
+    damaged, it is refused with a CodecError, never decoded into something else."""
+    from anc_bringup import codec
+    frame = np.random.default_rng(seed).standard_normal((K, N)) * scale
+    msg = codec.to_msg(frame, first, fs)
+    if damage is None:
+        a = codec.from_msg(msg, K, N, 'error')
+        np.testing.assert_array_equal(a, frame.astype(np.float32))
+        assert codec.sample_index(msg.header.stamp, fs) == first
+        return
+    if damage == 'encoding':
+        msg.encoding = '64FC1'
+    elif damage == 'height':
+        msg.height += 1
+    elif damage == 'width':
+        msg.width += 1
+    elif damage == 'step':
+        msg.step += 4
+    elif damage == 'bigendian':
+        msg.is_bigendian = 1
+    elif damage == 'short':
+        msg.data = bytes(msg.data)[:-4]
+    else:
+        raw = bytearray(msg.data)
+        raw[:4] = np.float32(np.nan).tobytes()
+        msg.data = bytes(raw)
+    with pytest.raises(codec.CodecError):
+        codec.from_msg(msg, K, N, 'error')
+
+
 # -- SessionConfig -------------------------------------------------------------------------
 def _good_session() -> dict:
     return SessionConfig(fs=2000, K=2, R=1, N=32, paths='room', paths_name='room',

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 
 import yaml
 
@@ -65,3 +66,43 @@ def graph(sim_params: dict, ctrl_params: dict, sim_cmd=None, ctrl_cmd=None, sim_
             if p.poll() is None:
                 p.kill()
             p.wait()
+
+
+def wait_for_frames(count: int, timeout: float) -> bool:
+    """Wait until the controller has published ``count`` more metrics frames (cold numba
+    caches can take a while on first use)."""
+    import rclpy
+    from std_msgs.msg import Float32MultiArray
+
+    from anc_bringup import qos
+
+    rclpy.init()
+    node = rclpy.create_node('frame_counter')
+    seen = []
+    node.create_subscription(Float32MultiArray, qos.METRICS, seen.append, qos.STATUS)
+    try:
+        t_end = time.monotonic() + timeout
+        while len(seen) < count and time.monotonic() < t_end:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        return len(seen) >= count
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def wait_for_node(name: str, timeout: float) -> bool:
+    """Wait until a node named ``name`` is in the graph (discovered)."""
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node('node_watch')
+    try:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if name in node.get_node_names():
+                return True
+            rclpy.spin_once(node, timeout_sec=0.2)
+        return False
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

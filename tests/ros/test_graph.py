@@ -8,29 +8,7 @@ import pytest
 from anc_core import controllers, engine, metrics, paths, plant
 from anc_core.controllers import ControllerConfig
 
-from .graph import graph, json_lines, stop
-
-
-def wait_for_frames(count: int, timeout: float) -> bool:
-    """Wait until the controller has published ``count`` metrics frames (cold numba caches
-    can take a while on first use)."""
-    import rclpy
-    from std_msgs.msg import Float32MultiArray
-
-    from anc_bringup import qos
-
-    rclpy.init()
-    node = rclpy.create_node('frame_counter')
-    seen = []
-    node.create_subscription(Float32MultiArray, qos.METRICS, seen.append, qos.STATUS)
-    try:
-        t_end = time.monotonic() + timeout
-        while len(seen) < count and time.monotonic() < t_end:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        return len(seen) >= count
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+from .graph import graph, json_lines, stop, wait_for_frames
 
 
 def run_session(tmp_path, sim, ctrl, timeout=180):
@@ -79,7 +57,7 @@ def test_runtime_swap_at_a_frame_boundary_and_invalid_swap_rejected(tmp_path):
         good, reason = paramtool.set_('anc_controller', 'algorithm', 'off')
         assert good, reason
         assert paramtool.get('anc_controller', 'algorithm') == 'off'
-        time.sleep(2.0)
+        assert wait_for_frames(60, timeout=60), 'no frames after the swap to off'
         sim_out = stop(s)
         ctrl = json_lines(stop(c), 'anc_controller')[-1]['anc_controller']
     assert save.exists(), sim_out
@@ -210,7 +188,7 @@ def test_realtime_mode_controls_with_few_deadline_misses(tmp_path):
 def test_until_stopped_session_streams_and_saves_on_sigint(tmp_path):
     save = tmp_path / 'endless.npz'
     with graph({'seconds': 0.0, 'save': str(save)}, {'algorithm': 'dc_fxlms'}) as (c, s):
-        time.sleep(12.0)
+        assert wait_for_frames(300, timeout=180), 'the session did not stream'
         assert s.poll() is None, 'seconds = 0 runs until stopped'
         stop(s)
         stop(c)

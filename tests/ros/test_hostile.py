@@ -13,7 +13,17 @@ import numpy as np
 
 from anc_core import metrics
 
-from .graph import CTRL, SIM, env, graph, json_lines, start, stop
+from .graph import (
+    CTRL,
+    SIM,
+    env,
+    graph,
+    json_lines,
+    start,
+    stop,
+    wait_for_frames,
+    wait_for_node,
+)
 from .test_graph import run_session
 
 
@@ -89,7 +99,7 @@ def test_a_second_controller_is_rejected_by_the_simulator(tmp_path):
                    cmd=[sys.executable, '-m', CTRL, '--ros-args', '-r',
                         '__node:=anc_controller_2'])
     try:
-        time.sleep(5.0)  # up and subscribed before the session starts
+        assert wait_for_node('anc_controller_2', 60)  # up before the session starts
         z, rep, _ = run_session(tmp_path, {'seconds': 60.0, 'seed': 3, 'save': str(save)},
                                 {'algorithm': 'c_fxlms'})
     finally:
@@ -101,7 +111,7 @@ def test_a_second_controller_is_rejected_by_the_simulator(tmp_path):
 
 def test_a_killed_controller_ends_the_session():
     with graph({'seconds': 3000.0, 'drive_timeout_s': 1.0}, {'algorithm': 'c_fxlms'}) as (c, s):
-        time.sleep(8.0)
+        assert wait_for_frames(50, timeout=180), 'the session did not start'
         assert s.poll() is None
         c.kill()
         c.wait()
@@ -119,7 +129,7 @@ def test_a_killed_launcher_takes_its_nodes_with_it(tmp_path):
                                '3000'], env=env(), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        time.sleep(10.0)
+        assert wait_for_frames(50, timeout=180), 'the launched session did not start'
         kids = subprocess.run(['pgrep', '-P', str(launch.pid)], capture_output=True,
                               text=True).stdout.split()
         assert len(kids) == 2, kids
@@ -196,7 +206,7 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
                           '-p', 'drive_timeout_s:=2.0', '-p', f'save:={save}'], env=e,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        time.sleep(6.0)
+        assert wait_for_frames(30, timeout=180), 'the session did not start'
         t0 = time.monotonic()
         ok, reason = paramtool.set_('anc_controller', 'algorithm', 'decnet_lms')
         answered = time.monotonic() - t0
@@ -215,7 +225,7 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
         finally:
             node.destroy_node()
             rclpy.try_shutdown()
-        time.sleep(2.0)
+        assert wait_for_frames(60, timeout=60), 'no frames after the swap'
         s.send_signal(signal.SIGINT)
         s.wait(30)
         sim_out = s.stdout.read()
