@@ -26,12 +26,14 @@ the next intact chunk) into a new file and keeps the damaged one beside it as
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import heapq
 import mmap
 import os
 import pathlib
 import re
+import shutil
 import struct
 import threading
 import warnings
@@ -67,7 +69,10 @@ def _share_dir(package: str) -> pathlib.Path:
     for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
         if prefix and (p := pathlib.Path(prefix, 'share', package)).is_dir():
             return p
-    raise BagError(f'message package {package!r} not found under AMENT_PREFIX_PATH')
+    raise BagError(f'message package {package!r} not found under AMENT_PREFIX_PATH '
+                   f'({os.environ.get("AMENT_PREFIX_PATH", "unset")!r}): set it to the prefix '
+                   f'whose share/ holds the ROS message packages (for the venv: its '
+                   f'directory)')
 
 
 def _msg_text(type_name: str) -> tuple[str, str]:
@@ -358,6 +363,44 @@ class BagWriter:
         write_metadata(self.path, info, fsync=self.syncer is not None)
         self.closed = True
         return info
+
+
+def check_new_bag(path) -> pathlib.Path:
+    """``path`` as a bag directory still to be made: BagError if it exists (and is not an
+    empty directory) or its parent cannot be written; nothing is created."""
+    p = pathlib.Path(path)
+    if p.exists() and (not p.is_dir() or any(p.iterdir())):
+        raise BagError(f'{p} exists and is not an empty directory; choose a new bag name '
+                       f'(nothing was overwritten)')
+    parent = next((q for q in p.absolute().parents if q.exists()), None)
+    if parent is None or not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise BagError(f'{p}: cannot create it ({parent} is not a writable directory)')
+    return p
+
+
+@contextlib.contextmanager
+def staged_bag(path):
+    """Write a new bag at ``path`` all or nothing: yields a BagWriter on a hidden directory
+    beside it, which is renamed to ``path`` when the block ends without an exception (the
+    writer closed) and removed otherwise, so that a failed command leaves no broken bag."""
+    p = check_new_bag(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f'.{p.name}.partial-{os.getpid()}')
+    shutil.rmtree(tmp, ignore_errors=True)
+    w = None
+    try:
+        w = BagWriter(tmp, file_name=_mcap_name(p))
+        yield w
+        w.close()
+        if p.is_dir():
+            p.rmdir()  # the empty directory check_new_bag accepted
+        tmp.rename(p)
+    except BaseException:
+        if w is not None and not w.closed:
+            with contextlib.suppress(Exception):
+                w.file.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def write_metadata(path: pathlib.Path, info: dict, fsync: bool = False):
@@ -1067,19 +1110,23 @@ class BagReader:
         self.close()
 
 
-def info_text(path) -> str:
+def info_text(path, session=None) -> str:
     """Topics, types, counts and duration, like ``ros2 bag info``, and the integrity check
-    (every chunk's CRC, the summary's and the data section's)."""
+    (every chunk's CRC, the summary's and the data section's). Duration is the span of the
+    log times (the recording's wall clock); ``session(reader)`` may add lines after it (the
+    session time, from the messages' own stamps). Chunks counts the MCAP chunk records in
+    the file, as ``repair`` does."""
     with BagReader(path, verify='deep') as r:
         dur = (r.end - r.start) / 1e9 if r.message_count else 0.0
         lines = [f'Files:             {r.file.name}',
                  f'Bag size:          {r.size / 1024:.1f} KiB',
                  'Storage id:        mcap',
-                 f'Duration:          {dur:.3f} s',
+                 f'Duration:          {dur:.3f} s (recording: the span of the log times)',
+                 *(session(r) if session else []),
                  f'Start:             {r.start / 1e9:.9f}',
                  f'End:               {r.end / 1e9:.9f}',
                  f'Messages:          {r.message_count}',
-                 f'Chunks:            {len(r.chunk_indexes)}',
+                 f'Chunks:            {len(r.chunk_indexes)} (MCAP chunk records)',
                  f'Integrity:         {r.integrity}']
         for i, t in enumerate(sorted(r.topics.values(), key=lambda t: t.name)):
             head = 'Topic information: ' if i == 0 else ' ' * 19
@@ -1207,6 +1254,7 @@ def _salvage(f: pathlib.Path) -> dict:
         channels: dict[int, Channel] = dict(summary.channels) if summary else {}
         loose: list = []  # records outside chunks: trusted only in a file without chunks
         messages: list[Message] = []
+        groups: list[int] = []  # where the messages of each intact chunk start
         good, bad, problems = 0, [], []
         dropped, data_end, stopped = 0, None, 'end of file'
         compression = ''
@@ -1267,6 +1315,7 @@ def _salvage(f: pathlib.Path) -> dict:
                     continue
                 good += 1
                 compression = compression or ch.compression
+                groups.append(len(messages))
                 for r in ch.records:
                     if isinstance(r, Message):
                         messages.append(r)
@@ -1288,6 +1337,7 @@ def _salvage(f: pathlib.Path) -> dict:
             data_ok = False
         n_loose = sum(isinstance(r, Message) for r in loose)
         if not good and not bad and (data_ok or not problems):
+            groups = [0]
             for r in loose:  # an unchunked file: its records outside chunks are its data
                 if isinstance(r, Message):
                     messages.append(r)
@@ -1299,7 +1349,8 @@ def _salvage(f: pathlib.Path) -> dict:
     finally:
         if isinstance(buf, mmap.mmap):
             buf.close()
-    return {'schemas': schemas, 'channels': channels, 'messages': messages, 'good': good,
+    return {'schemas': schemas, 'channels': channels, 'messages': messages,
+            'groups': groups, 'good': good,
             'bad': bad, 'dropped': dropped, 'problems': problems, 'stopped': stopped,
             'summary': summary is not None, 'loose_dropped': n_loose,
             'compression': 'zstd' if compression in ('zstd', 'lz4') else 'none'}
@@ -1374,7 +1425,10 @@ def repair(path) -> dict:
     meta = p / 'metadata.yaml'
     if meta.exists():
         _keep_aside(meta)
-    w = BagWriter(p, compression=s['compression'], into_existing=True, file_name=f.name)
+    # One chunk per intact chunk recovered (never split or merged by size): the rebuilt
+    # file has the chunks that were counted, as `anc bag info` counts them.
+    w = BagWriter(p, compression=s['compression'], into_existing=True, file_name=f.name,
+                  chunk_size=1 << 62)
     by_channel = {}
     for cid in sorted(known):
         ch = s['channels'][cid]
@@ -1387,15 +1441,22 @@ def repair(path) -> dict:
             ch.topic, sc.name, qos if isinstance(qos, list) else [],
             ch.metadata.get('topic_type_hash', ''),
             definition=sc.data.decode(errors='replace')).name
-    for m in keep:
-        w.write(by_channel[m.channel_id], m.data, m.log_time, m.publish_time, m.sequence)
+    bounds = [*s['groups'], len(s['messages'])]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        for m in s['messages'][a:b]:
+            if m.channel_id in known:
+                w.write(by_channel[m.channel_id], m.data, m.log_time, m.publish_time,
+                        m.sequence)
+        w.close_chunk()
     w.close()
     with warnings.catch_warnings():
         warnings.simplefilter('ignore', BagWarning)
         with BagReader(p, verify='deep') as check:
             assert check.message_count == len(keep), (check.message_count, len(keep))
+            chunks = len(check.chunk_indexes)
     return {**base, 'healthy': False, 'damage': damage, 'changed': [f.name, 'metadata.yaml'],
-            'recovered_messages': len(keep), 'recovered_chunks': s['good'],
+            'recovered_messages': len(keep), 'recovered_chunks': chunks,
+            'intact_chunks_found': s['good'],
             'topics': {t.name: t.count for t in w.topics.values()},
             'dropped_chunks': len(s['bad']), 'dropped_chunk_offsets': s['bad'][:20],
             'dropped_bytes': s['dropped'],

@@ -20,16 +20,15 @@ from . import bag
 
 
 def _replay(a, ros_args) -> int:
-    params = {'bag': a.bag, 'rate': float(a.rate), 'loop': bool(a.loop)}
+    params = {'bag': a.bag, 'rate': float(a.rate), 'pace': a.pace, 'loop': bool(a.loop)}
     if a.topics:
         params['topics'] = list(a.topics)
+    bag.BagReader(a.bag).close()  # a damaged bag is refused here, before any node starts
     with tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False) as f:
         yaml.safe_dump({'anc_replay': {'ros__parameters': params}}, f)
-    env = dict(os.environ)
-    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     try:
         return subprocess.call([sys.executable, '-m', 'anc_bringup.replay', '--ros-args',
-                                '--params-file', f.name, *ros_args], env=env)
+                                '--params-file', f.name, *ros_args])
     except KeyboardInterrupt:
         return 130
     finally:
@@ -38,10 +37,12 @@ def _replay(a, ros_args) -> int:
 
 def _analyze(a) -> int:
     from anc_core import analysis, paths
+    from anc_core.cli import check_out_dir
 
     from . import session
 
-    s = session.load(a.bag)
+    check_out_dir(a.out)  # before the bag is read
+    s = session.load(a.bag, progress=True)
     ps = paths.resolve(s.config['paths'], fs=s.fs)
     dropped = {t: v for t, v in s.missing.items() if v}
     summ = analysis.analyze(ps, s.fs, s.d, s.e, s.u, a.out, s.algorithms, s.guard_trips,
@@ -75,21 +76,24 @@ def run(a, ros_args) -> int:
 def _run(a, ros_args) -> int:
     try:
         if a.cmd == 'bag' and a.bag_cmd == 'info':
-            print(bag.info_text(a.bag))
+            from . import session
+            print(bag.info_text(a.bag, session=session.timeline))
         elif a.cmd == 'bag' and a.bag_cmd == 'repair':
             rep = bag.repair(a.bag)
             print(json.dumps(rep, indent=1))
             print(f'anc bag repair: {a.bag}: {rep["action"]}'
                   + ('' if rep['healthy'] else
                      f' ({rep["recovered_messages"]} messages in {rep["recovered_chunks"]} '
-                     f'chunks recovered; {rep["dropped_chunks"]} chunks, '
+                     f'chunks recovered (MCAP chunk records, as anc bag info counts them); '
+                     f'{rep["dropped_chunks"]} chunks, '
                      f'{rep["dropped_bytes"]} bytes dropped)'), file=sys.stderr)
         elif a.cmd == 'replay':
             return _replay(a, ros_args)
         elif a.cmd == 'rerun':
             from . import rerun
             out = a.out or f'{str(a.bag).rstrip("/")}-{a.algorithm}'
-            print(json.dumps(rerun.rerun(a.bag, a.algorithm, out, a.controller_config(a))))
+            print(json.dumps(rerun.rerun(a.bag, a.algorithm, out, a.controller_config(a),
+                                         progress=True)))
         elif a.cmd == 'analyze':
             return _analyze(a)
         return 0

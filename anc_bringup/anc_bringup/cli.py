@@ -7,14 +7,16 @@ from __future__ import annotations
 
 import sys
 
-from anc_core.argtypes import positive_float
+from anc_core.argtypes import float_in, positive_float
 
 
 def register(sub, add_controller_args, controller_config):
     """Add the ROS subcommands to the ``anc`` subparsers ``sub``."""
     la = sub.add_parser('launch', help='run the ROS 2 graph (simulator + controller)')
     la.add_argument('--algorithm', default=None)
-    la.add_argument('--seconds', type=positive_float, default=None)
+    la.add_argument('--seconds', type=float_in(0, 1e6), default=None,
+                    help='session length (default 60); 0 = until stopped (Ctrl-C or SIGTERM '
+                         'ends it: the report, the bag finalized, exit 0)')
     la.add_argument('--mode', choices=('lockstep', 'realtime'), default=None)
     la.add_argument('--paths', default=None)
     la.add_argument('--noise', default=None)
@@ -50,7 +52,12 @@ def register(sub, add_controller_args, controller_config):
                     'recording').add_argument('bag')
     rp = sub.add_parser('replay', help='republish a bag with its /clock (node anc_replay)')
     rp.add_argument('bag')
-    rp.add_argument('--rate', type=float, default=1.0, help='speed factor; 0 = unpaced')
+    rp.add_argument('--rate', type=float_in(0, 1000), default=1.0,
+                    help='speed factor; 0 = unpaced')
+    rp.add_argument('--pace', choices=('session', 'log'), default='session',
+                    help='session (default): by the session time of the frames and /clock '
+                         '(a 60-s session plays in 60 s / rate); log: by the recorded log '
+                         'times (the recording\'s wall clock)')
     rp.add_argument('--topics', nargs='+', default=None)
     rp.add_argument('--loop', action='store_true')
     rr = sub.add_parser('rerun', help='re-simulate a recorded session with another '

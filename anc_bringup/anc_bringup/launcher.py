@@ -5,12 +5,26 @@ Writes one ROS-format parameter YAML (``anc_sim:`` / ``anc_controller:`` with
 with ``--ros-args --params-file``, forwards extra ``--ros-args``, and shuts everything down
 cleanly when the simulator finishes, on Ctrl-C or on SIGTERM. The exit code is the first
 failure's (0 when both ended cleanly).
+
+Before anything starts (and before a ``--record`` bag exists), every parameter is checked
+against the nodes' tables (``graphparams``): its name (a misspelled one is refused with the
+nearest valid name), type, range and, for ``algorithm``, whether the graph runs it. A
+``-p NAME:=VALUE`` forwarded in ``--ros-args`` goes to the node(s) that have ``NAME``
+(``-p NODE:NAME:=VALUE`` to that node). A session that ends in a failure before any frame
+was recorded leaves no bag behind.
+
+``seconds`` 0 runs until stopped: Ctrl-C (SIGINT) or SIGTERM ends the session as its
+normal end (the simulator's report, the bag finalized) and the exit code is 0. The nodes
+run in process groups of their own, so that a terminal's Ctrl-C reaches the launcher only
+and it stops them in order: the simulator first (its report), then the controller and the
+recorder (the last frames in the bag); they die with the launcher however it dies.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -19,10 +33,14 @@ import time
 
 import yaml
 
-SIM = 'anc_sim'
-CTRL = 'anc_controller'
-REC = 'anc_record'
+from . import graphparams
+from .params import ParameterNameError, check_names, coerce, did_you_mean
+
+SIM = graphparams.SIM_NODE
+CTRL = graphparams.CONTROLLER_NODE
+REC = graphparams.RECORDER_NODE
 EXIT_RECORDING_LOST = 5  # the session completed, its recorder died during it
+WILDCARDS = ('/**', '**')
 
 
 def build_params(params_file: str | None, sim: dict, ctrl: dict) -> dict:
@@ -34,15 +52,85 @@ def build_params(params_file: str | None, sim: dict, ctrl: dict) -> dict:
             raise ValueError(f'{params_file}: not a readable parameter YAML ({exc})') from None
         if not isinstance(doc, dict):
             raise ValueError(f'{params_file}: expected a mapping of node names')
+        for node, entry in doc.items():
+            if not isinstance(entry, dict) or not isinstance(
+                    entry.get('ros__parameters', {}), dict):
+                raise ValueError(f'{params_file}: {node}: expected ros__parameters: a mapping '
+                                 f'of parameter names')
     for node, extra in ((SIM, sim), (CTRL, ctrl)):
         entry = doc.setdefault(node, {}).setdefault('ros__parameters', {})
         entry.update({k: v for k, v in extra.items() if v is not None})
     return doc
 
 
+def _valid(node: str) -> set[str]:
+    return set(graphparams.TABLES[node]) | set(graphparams.RCLPY_OWN)
+
+
+def route_ros_args(doc: dict, ros_args: list[str], nodes: tuple[str, ...]) -> list[str]:
+    """Move each ``-p NAME:=VALUE`` of ``ros_args`` into ``doc`` for the nodes among
+    ``nodes`` whose table has ``NAME`` (``-p NODE:NAME:=VALUE``: for NODE), valued as YAML
+    like rcl values it; rclpy's own parameters (``use_sim_time``) go to every node; the
+    rest of ``ros_args`` is returned unchanged. A name no node has is refused."""
+    rest, i = [], 0
+    while i < len(ros_args):
+        arg = ros_args[i]
+        if arg in ('-p', '--param') and i + 1 < len(ros_args) and ':=' in ros_args[i + 1]:
+            lhs, text = ros_args[i + 1].split(':=', 1)
+            node, _, name = lhs.rpartition(':')
+            value = yaml.safe_load(text) if text else ''
+            if node:
+                if node not in nodes:
+                    raise ValueError(f'-p {ros_args[i + 1]}: no node {node!r} in the graph '
+                                     f'({", ".join(nodes)})')
+                targets = [node]
+            else:
+                targets = [n for n in nodes if name in _valid(n)]
+                if not targets:
+                    every = sorted(set().union(*(_valid(n) for n in nodes)))
+                    raise ParameterNameError(
+                        f'-p {ros_args[i + 1]}: no node of the graph has a parameter '
+                        f'{name!r}{did_you_mean(name, every)}; their parameters are '
+                        + '; '.join(f'{n}: {", ".join(sorted(graphparams.TABLES[n]))}'
+                                    for n in nodes))
+            for n in targets:
+                doc.setdefault(n, {}).setdefault('ros__parameters', {})[name] = value
+            i += 2
+            continue
+        rest.append(arg)
+        i += 1
+    return rest
+
+
+def check(doc: dict, nodes: tuple[str, ...]):
+    """Every section of ``doc`` names a node of the graph and every parameter in it one of
+    that node's, of its type and range; the algorithm is one the graph runs. Raises
+    ValueError naming what is wrong (nothing has started yet)."""
+    for section, entry in doc.items():
+        params = (entry or {}).get('ros__parameters', {}) or {}
+        if section in WILDCARDS:  # every node gets these: only names every node has
+            common = set.intersection(*(_valid(n) for n in nodes))
+            check_names(f'{section} (every node)', params, common)
+            continue
+        node = str(section).lstrip('/')
+        if node not in nodes:
+            raise ValueError(f'parameters for {section!r}: no such node in the graph'
+                             f'{did_you_mean(node, nodes)}; its nodes are {", ".join(nodes)}')
+        check_names(node, params, _valid(node), graphparams.RESERVED.get(node))
+        table = graphparams.TABLES[node]
+        for name, value in params.items():
+            if name in table:
+                coerce(f'{node} {name}', value, table[name])
+        if node == CTRL and 'algorithm' in params:
+            graphparams.check_algorithm(coerce('algorithm', params['algorithm'],
+                                               table['algorithm']))
+        if node == SIM and 'mode' in params and params['mode'] not in graphparams.MODES:
+            raise ValueError(f'{SIM} mode must be {" or ".join(graphparams.MODES)}, got '
+                             f'{params["mode"]!r}')
+
+
 def _env() -> dict:
-    env = dict(os.environ)
-    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    env = dict(os.environ)  # AMENT_PREFIX_PATH: see anc_bringup/__init__.py
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env
 
@@ -58,46 +146,62 @@ def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     return proc.returncode
 
 
+def _frames_recorded(record: pathlib.Path) -> int | None:
+    """Frames of /anc/reference in the finalized bag, None if it cannot be read."""
+    from . import bag, qos
+
+    try:
+        with bag.BagReader(record, verify='read') as r:
+            t = r.topics.get(qos.REFERENCE)
+            return t.count if t else 0
+    except bag.BagError:
+        return None
+
+
 def launch(sim: dict, ctrl: dict, params_file: str | None = None,
            ros_args: list[str] | None = None, record: str | None = None,
            quiet: bool = False, record_params: dict | None = None) -> int:
     """Start the graph; with ``record`` also ``anc_record`` into that bag directory (it
     starts first, and the simulator waits for its subscriptions, so no frame is lost)."""
-    if record:
-        rec = pathlib.Path(record)
-        if rec.exists() and (not rec.is_dir() or any(rec.iterdir())):
-            raise ValueError(f'{rec} exists and is not empty: choose a new bag directory')
-        sim = {**sim, 'min_subscribers': 2}
+    nodes = (SIM, CTRL, REC) if record else (SIM, CTRL)
     doc = build_params(params_file, sim, ctrl)
+    extra = route_ros_args(doc, list(ros_args or []), nodes)
     if record:
-        doc[REC] = {'ros__parameters': {'output': str(record),
-                                        'wait_for': ['/anc/drive', '/anc/metrics'],
-                                        **(record_params or {})}}
+        doc.setdefault(REC, {}).setdefault('ros__parameters', {}).update(
+            {'output': str(record), 'wait_for': ['/anc/drive', '/anc/metrics'],
+             **(record_params or {})})
+        doc[SIM]['ros__parameters']['min_subscribers'] = 2
+    check(doc, nodes)
+    rec = made = None
+    if record:
+        from . import bag
+
+        rec = bag.check_new_bag(record)  # refused before anything starts
+        made = not rec.exists()
+    until_stopped = float(doc[SIM]['ros__parameters'].get('seconds', 60.0)) == 0
     tmp = tempfile.NamedTemporaryFile('w', suffix='.yaml', prefix='anc-params-', delete=False)
     with tmp:
         yaml.safe_dump(doc, tmp)
-    extra = list(ros_args or [])
     out = subprocess.DEVNULL if quiet else None
     procs = {}
-    terminated = []
+    stopped = []  # the signal that asked the launcher to stop
 
     def on_term(signum, frame):
-        terminated.append(signum)
+        stopped.append(signum)
 
     old = signal.signal(signal.SIGTERM, on_term)
+    code = 0
+    rec_died = False
     try:
-        nodes = [(CTRL, 'anc_controller_node.controller_node'), (SIM, 'anc_sim_node.sim_node')]
+        order = [(CTRL, 'anc_controller_node.controller_node'), (SIM, 'anc_sim_node.sim_node')]
         if record:
-            nodes.insert(0, (REC, 'anc_bringup.recorder'))
-        for name, module in nodes:
+            order.insert(0, (REC, 'anc_bringup.recorder'))
+        for name, module in order:
             procs[name] = subprocess.Popen(
                 [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
-                 *extra], env=_env(), stdout=out)
-        code = 0
-        rec_died = False
+                 *extra], env=_env(), stdout=out, process_group=0)
         while True:
-            if terminated:
-                code = 128 + signal.SIGTERM
+            if stopped:
                 break
             if procs[SIM].poll() is not None:
                 code = procs[SIM].returncode
@@ -115,9 +219,15 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
                 break
             time.sleep(0.05)
     except KeyboardInterrupt:
-        code = 130
+        stopped.append(signal.SIGINT)
     finally:
         signal.signal(signal.SIGTERM, old)
+        if stopped:
+            # The simulator ends the session at its next frame with its report; for an
+            # open-ended session (seconds 0) that is its normal end.
+            rc = _stop(procs[SIM]) if SIM in procs else 0
+            code = rc if until_stopped and rc not in (0, -signal.SIGINT) else \
+                0 if until_stopped else 128 + stopped[0]
         if REC in procs and code == 0:
             time.sleep(0.5)  # the last frames in flight reach the recorder
         for name in (SIM, CTRL, REC):
@@ -128,4 +238,8 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         if code == 0 and rec_died:
             code = EXIT_RECORDING_LOST
         os.unlink(tmp.name)
+        if rec is not None and code != 0 and made and rec.exists() \
+                and _frames_recorded(rec) == 0:
+            shutil.rmtree(rec, ignore_errors=True)  # a failed start: no empty bag left
+            print(f'anc launch: no frame was recorded; {rec} removed', file=sys.stderr)
     return code

@@ -1,10 +1,17 @@
 """Parameter descriptors with ranges, as the nodes declare them; typed coercion of values
-that YAML or the command line typed differently; and the nodes' tie to their launcher."""
+that YAML or the command line typed differently; the check that every parameter given to a
+node (``-p``, a params file) is one it has; and the nodes' tie to their launcher.
+
+The tables themselves (name: (default, type, description, range)) are in ``graphparams``;
+a node declares its table with :func:`declare`, which refuses a misspelled name with the
+nearest valid one before anything else happens."""
 
 from __future__ import annotations
 
+import difflib
 import math
 import signal
+from collections.abc import Iterable
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -18,7 +25,68 @@ from anc_core.procs import exit_with_parent  # noqa: F401  (the nodes' tie to a 
 TYPE_NAMES = {ParameterType.PARAMETER_STRING: 'a string',
               ParameterType.PARAMETER_INTEGER: 'an integer',
               ParameterType.PARAMETER_DOUBLE: 'a number',
-              ParameterType.PARAMETER_BOOL: 'true or false'}
+              ParameterType.PARAMETER_BOOL: 'true or false',
+              ParameterType.PARAMETER_STRING_ARRAY: 'a list of strings'}
+
+
+class ParameterNameError(ValueError):
+    """A parameter name that the node does not have; the message lists the valid ones."""
+
+
+def did_you_mean(name, valid: Iterable[str]) -> str:
+    """`` (did you mean 'X'?)`` for the valid name nearest to ``name``, or ''."""
+    near = difflib.get_close_matches(str(name), [str(v) for v in valid], n=1)
+    return f' (did you mean {near[0]!r}?)' if near else ''
+
+
+def unknown_names(node: str, unknown: Iterable[str], valid: Iterable[str],
+                  reserved: dict[str, str] | None = None) -> str:
+    """The message for parameters ``unknown`` given to ``node``: each with its nearest valid
+    name (or why it cannot be set, for a ``reserved`` one), then every valid name."""
+    valid = sorted(set(valid))
+    parts = []
+    for name in unknown:
+        if reserved and name in reserved:
+            parts.append(f'{name!r} ({reserved[name]})')
+            continue
+        parts.append(f'{name!r}{did_you_mean(name, valid)}')
+    many = 's' if len(parts) > 1 else ''
+    return (f'{node} has no parameter{many} {", ".join(parts)}; its parameters are '
+            f'{", ".join(valid)}')
+
+
+def check_names(node: str, given: Iterable[str], valid: Iterable[str],
+                reserved: dict[str, str] | None = None):
+    """Raise ParameterNameError when a name in ``given`` is not in ``valid``, or is one of
+    ``reserved`` (a parameter the node sets itself, e.g. from /anc/config)."""
+    valid = set(valid)
+    bad = [n for n in dict.fromkeys(given) if n not in valid or n in (reserved or {})]
+    if bad:
+        raise ParameterNameError(unknown_names(node, bad, valid - set(reserved or {}),
+                                               reserved))
+
+
+def declare(node, spec: dict, read_only: bool = False,
+            reserved: dict[str, str] | None = None) -> dict:
+    """Declare every parameter of ``spec`` (``name: (default, type, description, range)``)
+    on ``node`` and return their values, coerced (:func:`coerce`). First, every parameter
+    given to the node (``-p NAME:=VALUE``, a params file: the overrides rcl resolved for
+    this node's name) must be one of them or one that rclpy declares itself
+    (``use_sim_time``): a misspelled name raises ParameterNameError naming the nearest
+    valid one, instead of being ignored. ``reserved``: names the node declares later and
+    sets itself, refused with the reason."""
+    # rclpy keeps the overrides of the node's context here (no public accessor in Jazzy);
+    # declare_parameter reads them from the same place.
+    given = list(getattr(node, '_parameter_overrides', {}))
+    own = set(node.list_parameters([], 0).names)  # use_sim_time and rclpy's other own
+    check_names(node.get_name(), given, set(spec) | own | set(reserved or {}), reserved)
+    values = {}
+    for name, (default, ptype, text, rng) in spec.items():
+        rtext = f' (range {rng[0]:g} .. {rng[1]:g})' if rng else ''
+        node.declare_parameter(name, default, descriptor(text + rtext, ptype, read_only,
+                                                         dynamic=True))
+        values[name] = coerce(name, node.get_parameter(name).value, spec[name])
+    return values
 
 
 def descriptor(text: str, ptype: int, read_only: bool = False, frange=None,
@@ -42,6 +110,11 @@ def coerce(name: str, value, spec: tuple):
     _, ptype, _, rng = spec
     rtext = f' in {rng[0]:g} .. {rng[1]:g}' if rng else ''
     want = f'{name} must be {TYPE_NAMES[ptype]}{rtext}, got {value!r}'
+    if ptype == ParameterType.PARAMETER_STRING_ARRAY:
+        if not isinstance(value, (list, tuple)) or \
+                not all(isinstance(v, str) for v in value):
+            raise ValueError(want)
+        return list(value)
     if ptype == ParameterType.PARAMETER_STRING:
         if isinstance(value, bool):  # YAML 1.1: off/no/false -> False, on/yes/true -> True
             return 'off' if not value else 'on'

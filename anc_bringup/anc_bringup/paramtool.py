@@ -1,4 +1,7 @@
-"""``anc param get|set NODE NAME [VALUE]``: the parameter services that ``ros2 param`` uses."""
+"""``anc param get|set NODE NAME [VALUE]``: the parameter services that ``ros2 param`` uses.
+
+A name the node does not have is refused with the node's own list (its ListParameters
+service) and the nearest name, before anything is set."""
 
 from __future__ import annotations
 
@@ -7,8 +10,10 @@ import os
 import rclpy
 import yaml
 from rcl_interfaces.msg import ParameterType
-from rcl_interfaces.srv import GetParameters, SetParameters
+from rcl_interfaces.srv import GetParameters, ListParameters, SetParameters
 from rclpy.parameter import Parameter, parameter_value_to_python
+
+from .params import unknown_names
 
 
 def _call(node, srv_type, name: str, request, timeout: float):
@@ -22,15 +27,24 @@ def _call(node, srv_type, name: str, request, timeout: float):
     return fut.result()
 
 
+def _current(node, node_name: str, name: str, timeout: float):
+    """The parameter's current value message, or RuntimeError naming the node's parameters
+    and the nearest one when the node has no parameter ``name``."""
+    base = f'/{node_name.lstrip("/")}'
+    res = _call(node, GetParameters, f'{base}/get_parameters',
+                GetParameters.Request(names=[name]), timeout)
+    if res.values and res.values[0].type != ParameterType.PARAMETER_NOT_SET:
+        return res.values[0]
+    have = _call(node, ListParameters, f'{base}/list_parameters',
+                 ListParameters.Request(), timeout).result.names
+    raise RuntimeError(unknown_names(node_name, [name], have))
+
+
 def get(node_name: str, name: str, timeout: float = 5.0):
     rclpy.init()
     node = rclpy.create_node(f'anc_param_{os.getpid()}')
     try:
-        res = _call(node, GetParameters, f'/{node_name.lstrip("/")}/get_parameters',
-                    GetParameters.Request(names=[name]), timeout)
-        if not res.values or res.values[0].type == 0:
-            raise RuntimeError(f'{node_name} has no parameter {name!r}')
-        return parameter_value_to_python(res.values[0])
+        return parameter_value_to_python(_current(node, node_name, name, timeout))
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -42,9 +56,8 @@ def set_(node_name: str, name: str, text: str, timeout: float = 5.0) -> tuple[bo
     rclpy.init()
     node = rclpy.create_node(f'anc_param_{os.getpid()}')
     try:
-        cur = _call(node, GetParameters, f'/{node_name.lstrip("/")}/get_parameters',
-                    GetParameters.Request(names=[name]), timeout)
-        is_string = bool(cur.values) and cur.values[0].type == ParameterType.PARAMETER_STRING
+        is_string = _current(node, node_name, name, timeout).type == \
+            ParameterType.PARAMETER_STRING
         value = text if is_string else yaml.safe_load(text)
         req = SetParameters.Request(parameters=[Parameter(name, value=value)
                                                 .to_parameter_msg()])

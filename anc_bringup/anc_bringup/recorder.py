@@ -26,19 +26,18 @@ import struct
 import sys
 import time
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from . import bag, nodemain, qos
+from . import bag, graphparams, nodemain, qos
+from .params import declare
 
 TYPES = {qos.REFERENCE: 'sensor_msgs/msg/Image', qos.ERROR: 'sensor_msgs/msg/Image',
          qos.DRIVE: 'sensor_msgs/msg/Image', qos.DISTURBANCE: 'sensor_msgs/msg/Image',
          qos.CONFIG: 'std_msgs/msg/String', qos.METRICS: 'std_msgs/msg/Float32MultiArray',
          qos.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
          qos.CLOCK: 'rosgraph_msgs/msg/Clock'}
-DEFAULT_TOPICS = [qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE, qos.CONFIG,
-                  qos.METRICS, qos.DIAGNOSTICS, qos.CLOCK]
+DEFAULT_TOPICS = graphparams.RECORDER['topics'][0]
 FRAME_TOPICS = {qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE}
 # Topics whose messages carry the session time first (std_msgs/Header, or /clock's Time).
 STAMPED_TOPICS = FRAME_TOPICS | {qos.CLOCK}
@@ -67,53 +66,25 @@ def cdr_string(data: bytes) -> str:
 class Recorder(Node):
     def __init__(self):
         super().__init__('anc_record')
-        d = ParameterDescriptor
-        self.declare_parameter('output', '', d(description='bag directory to create (must '
-                                                            'not exist)'))
-        self.declare_parameter('topics', DEFAULT_TOPICS, d(description='topics to record'))
-        self.declare_parameter('compression', 'zstd', d(description='chunk compression: '
-                                                                     'zstd or none'))
-        self.declare_parameter('chunk_kib', 256, d(description='chunk size in KiB, 16..65536'))
-        self.declare_parameter('queue_depth', 2000, d(description='subscription depth of the '
-                                                                  'frame topics, 50..100000'))
-        self.declare_parameter('flush_period_s', 0.5, d(description='interval of a flush of '
-                                                                     'Python\'s buffer to the '
-                                                                     'OS, s'))
-        self.declare_parameter('max_loss_s', 1.0, d(
-            description='session seconds a SIGKILL may lose at most: the open chunk is '
-                        'written (and fsynced) before the stamps in it span this much, '
-                        '0.01..60'))
-        self.declare_parameter('wait_for', [''], d(
-            description='topics whose publishers must be matched before the other topics '
-                        'are subscribed (a lockstep simulator waits for the recorder\'s '
-                        'subscriptions, so nothing of the controller is missed)'))
-        g = {n: self.get_parameter(n).value for n in ('output', 'topics', 'compression',
-                                                      'chunk_kib', 'queue_depth',
-                                                      'flush_period_s', 'wait_for',
-                                                      'max_loss_s')}
+        g = declare(self, graphparams.RECORDER)  # names, types and ranges checked
         if not g['output']:
             raise ValueError('parameter output (the bag directory) is required')
-        if not 16 <= int(g['chunk_kib']) <= 65536:
-            raise ValueError(f'chunk_kib must be in 16..65536, got {g["chunk_kib"]}')
-        if not 50 <= int(g['queue_depth']) <= 100_000:
-            raise ValueError(f'queue_depth must be in 50..100000, got {g["queue_depth"]}')
-        if not 0.05 <= float(g['flush_period_s']) <= 60:
-            raise ValueError(f'flush_period_s must be in 0.05..60, got {g["flush_period_s"]}')
-        if not 0.01 <= float(g['max_loss_s']) <= 60:
-            raise ValueError(f'max_loss_s must be in 0.01..60, got {g["max_loss_s"]}')
+        if g['compression'] not in ('zstd', 'none'):
+            raise ValueError(f"compression must be zstd or none, got {g['compression']!r}")
         self.max_loss_s = float(g['max_loss_s'])
         topics = list(g['topics'])
         bad = [t for t in topics if not t.startswith('/')]
         if bad:
             raise ValueError(f'topics must be absolute names, got {bad}')
-        self.writer = bag.BagWriter(g['output'], compression=g['compression'],
-                                    chunk_size=int(g['chunk_kib']) * 1024,
-                                    max_span_s=self.max_loss_s, fsync=True)
         self.depth = int(g['queue_depth'])
         self.first = [t for t in g['wait_for'] if t]
         missing = sorted(set(self.first) - set(topics))
         if missing:
             raise ValueError(f'wait_for topics {missing} are not in topics')
+        # the bag is created once every parameter passed its checks
+        self.writer = bag.BagWriter(g['output'], compression=g['compression'],
+                                    chunk_size=int(g['chunk_kib']) * 1024,
+                                    max_span_s=self.max_loss_s, fsync=True)
         self.pending = [t for t in topics]
         self.subs = {}
         self.last_stamp: dict[str, int] = {}

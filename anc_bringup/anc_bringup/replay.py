@@ -2,8 +2,11 @@
 
 Every recorded topic (or those in ``topics``) gets a publisher of its recorded type with the
 reliability and durability its publishers offered; messages go out serialized, unchanged,
-paced by their recorded log times divided by ``rate`` (0 = as fast as possible), /clock
-included, so a controller or any ROS tool consumes them as if live. ``loop`` repeats the
+paced by the session time divided by ``rate`` (0 = as fast as possible), /clock included,
+so a controller or any ROS tool consumes them as if live: ``pace`` session (the default)
+follows the stamps of the frames and /clock, so that a 60-s session plays in 60 s / rate
+whatever the recording took (a lockstep session is recorded faster than real time);
+``pace`` log follows the recorded log times (the recording's own wall clock). ``loop`` repeats the
 bag; ``wait_for_subscribers`` holds the start until every topic has that many.
 """
 
@@ -13,12 +16,12 @@ import sys
 import time
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from . import bag, nodemain, qos
-from .recorder import _import_type
+from . import bag, graphparams, nodemain, qos
+from .params import declare
+from .recorder import STAMPED_TOPICS, _import_type, frame_stamp_ns
 
 
 def _qos(profiles: list[dict], topic: str = '') -> QoSProfile:
@@ -37,22 +40,12 @@ def _qos(profiles: list[dict], topic: str = '') -> QoSProfile:
 class Replay(Node):
     def __init__(self):
         super().__init__('anc_replay')
-        d = ParameterDescriptor
-        self.declare_parameter('bag', '', d(description='bag directory or .mcap file'))
-        self.declare_parameter('rate', 1.0, d(description='speed factor, 0 = unpaced, '
-                                                          '0..1000'))
-        self.declare_parameter('topics', [''], d(description='topics to play ([""] = all)'))
-        self.declare_parameter('loop', False, d(description='repeat the bag'))
-        self.declare_parameter('wait_for_subscribers', 0,
-                               d(description='subscribers each topic needs before playing'))
-        self.declare_parameter('wait_timeout_s', 30.0, d(description='max wait for them'))
-        g = {n: self.get_parameter(n).value for n in ('bag', 'rate', 'topics', 'loop',
-                                                      'wait_for_subscribers',
-                                                      'wait_timeout_s')}
+        g = declare(self, graphparams.REPLAY)  # names, types and ranges checked
         if not g['bag']:
             raise ValueError('parameter bag is required')
-        if not 0 <= float(g['rate']) <= 1000:
-            raise ValueError(f'rate must be in 0..1000, got {g["rate"]}')
+        if g['pace'] not in graphparams.PACES:
+            raise ValueError(f"pace must be {' or '.join(graphparams.PACES)}, got "
+                             f"{g['pace']!r}")
         self.g = g
         self.reader = bag.BagReader(g['bag'])
         wanted = [t for t in g['topics'] if t]
@@ -68,6 +61,19 @@ class Replay(Node):
         self.counts = dict.fromkeys(self.topics, 0)
         self.loops = 0
         self.play_s = 0.0
+        self.first_ns = self.last_ns = None
+        if float(g['rate']) == 0:
+            self.paced_by = 'unpaced'
+        elif g['pace'] == 'session' and STAMPED_TOPICS & set(self.reader.topics):
+            self.paced_by = (f'session time (stamps of '
+                             f'{", ".join(sorted(STAMPED_TOPICS & set(self.reader.topics)))})')
+        else:
+            self.paced_by = 'log time (as recorded)'
+            if g['pace'] == 'session':
+                self.get_logger().warn('no stamped topic (frames, /clock) in the bag: paced '
+                                       'by log time')
+        self.get_logger().info(f'replaying {g["bag"]} paced by {self.paced_by}'
+                               + (f' at rate {float(g["rate"]):g}' if g['rate'] else ''))
 
     def wait(self):
         n = int(self.g['wait_for_subscribers'])
@@ -82,25 +88,49 @@ class Replay(Node):
                                f'{self.g["wait_timeout_s"]} s')
 
     def play(self):
+        """Publish the messages in their recorded order, paced by session time (``pace``
+        session: the stamps of the frames and /clock, each other message going out with the
+        latest stamp before it) or by log time, divided by ``rate``."""
         rate = float(self.g['rate'])
+        by_session = self.g['pace'] == 'session'
+        stamped = STAMPED_TOPICS & set(self.reader.topics) if by_session else set()
+        read = sorted(set(self.topics) | stamped)
         t_start = time.monotonic()
         while rclpy.ok():
             t_wall0 = time.monotonic()
-            t_bag0 = None
-            for m in self.reader.messages(self.topics):
-                if t_bag0 is None:
-                    t_bag0 = m.log_time
-                if rate > 0:
-                    due = t_wall0 + (m.log_time - t_bag0) / 1e9 / rate
-                    delay = due - time.monotonic()
+            t0 = now = None
+            for m in self.reader.messages(read):
+                if not by_session:
+                    now = m.log_time
+                elif m.topic in stamped:
+                    try:
+                        st = frame_stamp_ns(m.data)
+                    except ValueError:
+                        st = None
+                    if st is not None:
+                        now = st if now is None else max(now, st)
+                        self.first_ns = st if self.first_ns is None else min(self.first_ns,
+                                                                              st)
+                        self.last_ns = now
+                if rate > 0 and now is not None:
+                    t0 = now if t0 is None else t0
+                    delay = t_wall0 + (now - t0) / 1e9 / rate - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                self.pubs[m.topic].publish(m.data)
-                self.counts[m.topic] += 1
+                if m.topic in self.pubs:
+                    self.pubs[m.topic].publish(m.data)
+                    self.counts[m.topic] += 1
             self.loops += 1
             self.play_s = time.monotonic() - t_start
             if not self.g['loop']:
                 return
+
+    def report(self) -> dict:
+        out = {'published': self.counts, 'loops': self.loops, 'play_s': round(self.play_s, 4),
+               'paced_by': self.paced_by, 'rate': float(self.g['rate'])}
+        if self.first_ns is not None:  # the span of the session's stamps (the last frame's
+            out['session_stamps_s'] = [self.first_ns / 1e9, self.last_ns / 1e9]  # start)
+        return out
 
 
 def _play(node: Replay):
@@ -110,10 +140,8 @@ def _play(node: Replay):
 
 
 def main(args=None):
-    return nodemain.run(
-        'anc_replay', Replay, _play,
-        lambda n: {'published': n.counts, 'loops': n.loops, 'play_s': round(n.play_s, 4)},
-        lambda n: n.reader.close(), (ValueError, TimeoutError, bag.BagError), args)
+    return nodemain.run('anc_replay', Replay, _play, Replay.report, lambda n: n.reader.close(),
+                        (ValueError, TimeoutError, bag.BagError), args)
 
 
 if __name__ == '__main__':

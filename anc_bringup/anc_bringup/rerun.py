@@ -6,7 +6,8 @@ recorded error and drives (exact up to the wire's float32 in lockstep; in realti
 missed drive was played as silence, so eta is approximate there, and a warning says so).
 The session is re-simulated by the offline engine, which runs the same controller code as
 the graph with the same frame size and gives the same numbers, and written as a new bag
-with the original's topics, stamps and QoS.
+with the original's topics, stamps and QoS. The new bag is written all or nothing: ``out``
+is checked before any work, and a failure leaves nothing there (``bag.staged_bag``).
 """
 
 from __future__ import annotations
@@ -20,16 +21,22 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
+from tqdm import tqdm
 
 from . import bag, codec, qos, session
 from .recorder import FRAME_TOPICS, TYPES
 
 
-def rerun(src, algorithm: str, out, cfg=None) -> dict:
-    from anc_core import engine, metrics, paths, plant
+def rerun(src, algorithm: str, out, cfg=None, progress: bool = False) -> dict:
+    """``progress``: bars (stderr) for reading, re-simulating and writing."""
+    from anc_core import controllers, engine, metrics, paths, plant
     from anc_core.controllers import ControllerConfig
 
-    s = session.load(src)
+    bag.check_new_bag(out)  # before any work: an existing bag is never overwritten
+    if algorithm not in controllers.REGISTRY:
+        raise controllers.ControllerError(f'unknown algorithm {algorithm!r}: valid ones are '
+                                          f'{", ".join(controllers.available())}')
+    s = session.load(src, progress=progress)
     c = s.config
     ps = paths.resolve(c['paths'], fs=s.fs)
     if ps.digest() != c.get('paths_sha256', ps.digest()):
@@ -44,13 +51,26 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
     eta = s.e - s.d - plant.StreamingFIR(ps.secondary)(s.u)
     # The controller node's runtime (clip, guard, back-offs), so that a rerun is what the
     # graph would have done with this controller.
-    res, rt = engine.run_guarded(ps, algorithm, plant.Signals(s.x, s.d, eta),
-                                 cfg or ControllerConfig(), frame_size=s.N)
+    with tqdm(total=s.x.shape[1] // s.N, desc=f'rerun {algorithm}', unit='frame',
+              disable=not progress, leave=False) as bar:
+        res, rt = engine.run_guarded(ps, algorithm, plant.Signals(s.x, s.d, eta),
+                                     cfg or ControllerConfig(), frame_size=s.N,
+                                     on_frame=lambda b, n: bar.update())
     out = pathlib.Path(out)
     with bag.BagReader(src, verify='read') as r:  # session.load verified the whole file
         topics = dict(r.topics)
         t0 = r.start
-    w = bag.BagWriter(out)
+    with bag.staged_bag(out) as w:
+        nb = _write(w, s, c, src, algorithm, res, rt, topics, t0, progress)
+    return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
+            'guard_trips': rt.stats['guard_trips'],
+            'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
+            'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],
+            'eta_rms': float(np.sqrt(np.mean(eta ** 2)))}
+
+
+def _write(w: bag.BagWriter, s, c: dict, src, algorithm: str, res, rt, topics: dict, t0: int,
+           progress: bool) -> int:
     new_cfg = {**c, 'rerun_of': str(src), 'algorithm': algorithm}
     for name in (qos.CONFIG, qos.CLOCK, qos.DIAGNOSTICS, *FRAME_TOPICS):
         old = topics.get(name)
@@ -67,20 +87,16 @@ def rerun(src, algorithm: str, out, cfg=None) -> dict:
         est.values = [KeyValue(key=k, value=v) for k, v in ev.as_dict().items()]
         w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[est])),
                 t0 + max(ev.frame, 0) * s.N * 1_000_000_000 // s.fs)
-    nb = write_frames(w, res, s.N, s.fs, t0)
-    w.close()
-    return {'bag': str(out), 'algorithm': algorithm, 'mu': res.mu, 'frames': nb,
-            'guard_trips': rt.stats['guard_trips'],
-            'nr_db': [round(float(v), 3) for v in metrics.nr_db(res.d, res.e)],
-            'recorded_nr_db': [round(float(v), 3) for v in metrics.nr_db(s.d, s.e)],
-            'eta_rms': float(np.sqrt(np.mean(eta ** 2)))}
+    return write_frames(w, res, s.N, s.fs, t0, progress)
 
 
-def write_frames(w: bag.BagWriter, res, N: int, fs: int, t0: int) -> int:
+def write_frames(w: bag.BagWriter, res, N: int, fs: int, t0: int,
+                 progress: bool = False) -> int:
     """/clock and the four frame topics of an engine run, frame by frame, logged at the
     session's own pace (t0 + stamp): a bag as a realtime recording would be."""
     nb = res.x.shape[1] // N
-    for b in range(nb):
+    for b in tqdm(range(nb), desc=f'writing {w.file_name}', unit='frame',
+                  disable=not progress, leave=False):
         sl = slice(b * N, (b + 1) * N)
         ts = t0 + (b * N * 1_000_000_000) // fs
         w.write(qos.CLOCK, serialize_message(Clock(clock=codec.stamp_of(b * N, fs))), ts)

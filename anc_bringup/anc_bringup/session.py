@@ -10,10 +10,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
+from tqdm import tqdm
 
 from anc_core.session import SessionConfig, SessionError, event_from_dict
 
 from . import bag, codec, qos
+from .recorder import cdr_string, frame_stamp_ns
 
 
 @dataclasses.dataclass
@@ -44,8 +46,9 @@ def _frame(reader: bag.BagReader, data: bytes, topic: str, rows: int, N: int, fs
     return codec.sample_index(msg.header.stamp, fs) // N, a
 
 
-def load(path) -> Session:
-    """Read a bag recorded from the ANC graph (needs /anc/config and the frame topics)."""
+def load(path, progress: bool = False) -> Session:
+    """Read a bag recorded from the ANC graph (needs /anc/config and the frame topics);
+    ``progress``: a bar of the messages read (stderr)."""
     with bag.BagReader(path) as r:
         cfgs = [json.loads(deserialize_message(m.data, String).data)
                 for m in r.messages([qos.CONFIG])]
@@ -62,7 +65,10 @@ def load(path) -> Session:
         frames = {t: {} for t in rows}
         diagnostics = []
         # One pass over the bag for the frames and the diagnostics.
-        for m in r.messages([t for t in (*rows, qos.DIAGNOSTICS) if t in r.topics]):
+        wanted = [t for t in (*rows, qos.DIAGNOSTICS) if t in r.topics]
+        for m in tqdm(r.messages(wanted), total=sum(r.topics[t].count for t in wanted),
+                      desc=f'reading {r.dir.name if r.dir else r.file.name}', unit='msg',
+                      disable=not progress, leave=False):
             if m.topic in rows:
                 b, a = _frame(r, m.data, m.topic, rows[m.topic], N, fs)
                 frames[m.topic][b] = a
@@ -109,3 +115,38 @@ def load(path) -> Session:
                    frames={t: len(f) for t, f in frames.items()}, missing=missing,
                    algorithms=algorithms, guard_trips=trips, source=str(path),
                    selfcal=selfcal)
+
+
+def timeline(r: bag.BagReader) -> list[str]:
+    """``anc bag info``'s lines on the session time: the span that the frames' own stamps
+    cover (first frame to the end of the last one: N samples at fs, from /anc/config), the
+    simulated time of the session, beside the recording's log-time Duration (a lockstep
+    session is recorded in less wall time than it simulates). Empty for a bag without
+    /anc/reference frames."""
+    if qos.REFERENCE not in r.topics:
+        return []
+    fs = N = None
+    if qos.CONFIG in r.topics:
+        for m in r.messages([qos.CONFIG]):
+            try:
+                c = json.loads(cdr_string(m.data))
+                fs, N = int(c['fs']), int(c['N'])
+            except (ValueError, KeyError, TypeError, IndexError):
+                pass
+    stamps = []
+    for m in r.messages([qos.REFERENCE]):
+        try:
+            stamps.append(frame_stamp_ns(m.data))
+        except ValueError:
+            pass
+    if not stamps:
+        return []
+    lo, hi = min(stamps), max(stamps)
+    if fs and N and fs > 0 and N > 0:
+        span = (hi - lo) / 1e9 + N / fs
+        how = f'{len(stamps)} frames of {N} samples at {fs} Hz, from their stamps'
+    else:
+        span = (hi - lo) / 1e9
+        how = f'{len(stamps)} frames, first to last stamp (no /anc/config)'
+    return [f'Session time:      {span:.3f} s (simulated: {how}; '
+            f'{lo / 1e9:.3f} .. {hi / 1e9:.3f} s)']

@@ -38,7 +38,7 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import coerce, descriptor, exit_with_parent
+from anc_bringup.params import coerce, declare, descriptor, exit_with_parent
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.executors import ExternalShutdownException
@@ -47,46 +47,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
-from anc_bringup import codec, qos
+from anc_bringup import codec, graphparams, qos
 from anc_core import controllers, identify, paths, procs, runtime
 from anc_core.cache import holds_model
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError
 from anc_core.session import BuildFailed, SessionConfig, SessionError
 
-S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
-              ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
-SPEC = {  # name: (default, type, description, range)
-    'algorithm': ('c_fxlms', S, 'controller: ' + ', '.join(controllers.available()), None),
-    'mu': (-1.0, D, 'step size; -1 = the default normalized step; a given mu is absolute '
-                    'unless normalized', (-1.0, 100.0)),
-    'L': (160, I, 'control filter taps', (1, 4096)),
-    'normalized': (False, B, 'a given mu is a normalized step in [0, 2)', None),
-    'leakage': (-1.0, D, 'weight leakage in [0, 1); -1 = the algorithm\'s default',
-                (-1.0, 0.999)),
-    'adapt_band': ('', S, "decoupled controllers: '' = default, auto, off or LO-HI (Hz)",
-                   None),
-    'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
-    'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "
-                         "use)", None),
-    'output_limit': (0.0, D, 'drive clip; 0 = 50 x the RMS drive the path set needs',
-                     (0.0, 1e12)),
-    'reference_rms': (0.0, D, 'RMS of the reference; 0 = from /anc/config (1 if absent)',
-                      (0.0, 1e12)),
-    'guard_db': (30.0, D, 'trip when a frame\'s error power exceeds the pre-control level by '
-                          'this much (dB)', (0.0, 200.0)),
-    'enabled': (True, B, 'false fades the drives to zero over fade_frames (the controller '
-                         'holds), true fades them back', None),
-    'fade_frames': (8, I, 'frames of the enable/disable fade', (0, 100000)),
-    'secondary_model': ('', S, "the secondary-path model: paths (the announced set), "
-                               "identify (measured here with auxiliary noise at start and "
-                               "tracked online), FILE.npz (a calibration or a nominal set); "
-                               "'' = paths when the announced set is readable here and "
-                               "matches its SHA-256, identify otherwise", None),
-    'identify_seconds': (10.0, D, 'identify: seconds of auxiliary noise at start-up, at most',
-                         (0.5, 600.0)),
-    'aux_db': (-20.0, D, 'identify: auxiliary noise at the mics relative to the error level '
-                         'at start-up and after a change (dB)', (-60.0, 0.0)),
-}
+SPEC = graphparams.CONTROLLER  # name: (default, type, description, range)
 SESSION = {'secondary_model', 'identify_seconds', 'aux_db'}  # fixed once a session runs
 REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
            'reference_rms', 'adapt_band'}
@@ -135,11 +102,8 @@ def check_model_dir(d: str):
 class ControllerNode(Node):
     def __init__(self):
         super().__init__('anc_controller')
-        for name, (default, ptype, text, rng) in SPEC.items():
-            rtext = f' (range {rng[0]:g} .. {rng[1]:g})' if rng else ''
-            self.declare_parameter(name, default,
-                                   descriptor(text + rtext, ptype, dynamic=True))
-        self.p = {n: coerce(n, self.get_parameter(n).value, SPEC[n]) for n in SPEC}
+        # a name not in the table (or a session_* one, set from /anc/config) stops the node
+        self.p = declare(self, SPEC, reserved=graphparams.CONTROLLER_SESSION)
         self.validate(self.p)  # raises: a bad start-up value stops the node
         self.add_on_set_parameters_callback(self.on_set)
         self.add_post_set_parameters_callback(self.post_set)
@@ -172,12 +136,7 @@ class ControllerNode(Node):
 
     # -- parameters ---------------------------------------------------------------------
     def validate(self, p: dict):
-        if p['algorithm'] not in controllers.REGISTRY:
-            raise ControllerError(f'unknown algorithm {p["algorithm"]!r}: valid ones are '
-                                  f'{", ".join(controllers.available())}')
-        if controllers.REGISTRY[p['algorithm']].needs_input_stats:
-            raise ControllerError(f'{p["algorithm"]} is an offline oracle (needs the whole '
-                                  f'reference); use it with anc run')
+        graphparams.check_algorithm(p['algorithm'])  # the list says what the graph runs
         controller_config(p)
         check_model_dir(p['model_dir'])
         identify_config(p)
@@ -343,7 +302,8 @@ class ControllerNode(Node):
         self.session, self.ps, self.mode = cfg, ps, mode
         for name in ('fs', 'K', 'R', 'N'):
             self.declare_parameter('session_' + name, getattr(cfg, name), descriptor(
-                f'{name} of the session (from /anc/config)', I, read_only=True))
+                f'{name} of the session (from /anc/config)', ParameterType.PARAMETER_INTEGER,
+                read_only=True))
         selfcal = None
         if mode == 'identify':
             selfcal = identify.SelfCal(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)

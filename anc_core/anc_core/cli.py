@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.metadata
 import json
 import os
@@ -253,18 +254,34 @@ def divergence(res: engine.RunResult) -> dict:
     return {'diverged': False}
 
 
+def check_out_dir(path) -> pathlib.Path:
+    """``--out`` as a directory that can be made: ValueError if it exists as something
+    else or nothing above it can be written. Nothing is created (commands make it when
+    their work is done, so that a refused or failed command leaves no --out)."""
+    out = pathlib.Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f'--out {out}: exists and is not a directory')
+    parent = next((q for q in out.absolute().parents if q.exists()), None)
+    if not out.exists() and (parent is None or not parent.is_dir()
+                             or not os.access(parent, os.W_OK | os.X_OK)):
+        raise ValueError(f'--out {out}: cannot create it ({parent} is not a writable '
+                         f'directory)')
+    return out
+
+
+def make_out_dir(out: pathlib.Path):
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f'--out {out}: cannot create it ({exc.strerror})') from None
+
+
 def cmd_run(a) -> int:
     ps = paths.resolve(a.paths)
     n = int(round(a.seconds * ps.fs))
     sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
     cfg = _config(a)
-    out = pathlib.Path(a.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f'--out {out}: exists and is not a directory')
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f'--out {out}: cannot create it ({exc.strerror})') from None
+    out = check_out_dir(a.out)  # created once the run has succeeded, not before
     guard = None
     events = []
     modelled = a.secondary_model != 'paths' or bool(a.secondary_change)
@@ -293,6 +310,7 @@ def cmd_run(a) -> int:
                               'fused engine, unguarded', 'guard': guard, 'events': events})
     with np.errstate(over='ignore'):
         arrays = {k: getattr(res, k).astype(np.float32) for k in ('x', 'd', 'e', 'u', 'eta')}
+    make_out_dir(out)
     if all(np.all(np.isfinite(v)) for v in arrays.values()):
         np.savez(out / 'signals.npz', **arrays, fs=np.int64(ps.fs))
     else:  # never a NaN/Inf in a file: the summary says why there are no signals
@@ -503,86 +521,132 @@ def _decnet_words(ps) -> str | None:
     return None if not dp else f'  DecNet (cached, {d.name}): {dp["stability"]}'
 
 
+def _dispatch(a) -> int:
+    if hasattr(a, 'func'):  # commands wired by their own modules (and other packages)
+        return a.func(a)
+    if a.cmd == 'experiment' and a.exp in ('fig4', 'fig5', 'robust'):
+        check_out_dir(a.out)  # the inputs first: the experiment makes --out at its start
+        paths.resolve(a.paths)
+    if a.cmd == 'paths' and a.paths_cmd == 'build':
+        ps = paths.builtin(a.name, seed=a.seed)
+        print(f'wrote {ps.save(a.out)}')
+        print(paths.describe(ps))
+    elif a.cmd == 'paths' and a.paths_cmd == 'show':
+        ps = paths.resolve(a.file)
+        print(paths.describe(ps))
+        words = _decnet_words(ps)
+        print(words or '  DecNet: none cached for this set (decnet_lms trains one on first '
+                       'use; `anc train decnet` reports its decoupled plant)')
+        if a.png:
+            print(f'wrote {paths.plot(ps, a.png)}')
+    elif a.cmd == 'run':
+        return cmd_run(a)
+    elif a.cmd == 'identify':
+        return cmd_identify(a)
+    elif a.cmd == 'compare':
+        return cmd_compare(a)
+    elif a.cmd == 'train' and a.net == 'decnet':
+        return cmd_train_decnet(a)
+    elif a.cmd == 'experiment' and a.exp == 'fig5':
+        from .experiments import fig5
+        s = fig5.run(a.out, runs=a.runs, quick=a.quick, seconds=a.seconds,
+                     paths_name=a.paths, workers=a.workers)
+        for alg, m in s['methods'].items():
+            print(f'{alg:<14} mu {m["mu"] if m["mu"] else "-":<10} steady EMSE '
+                  f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '
+                  f'Wiener), within 3 dB after {m["time_to_3db_s"]} s')
+        print(f'-> {a.out}')
+    elif a.cmd == 'sweep':
+        return cmd_sweep(a)
+    elif a.cmd == 'experiment' and a.exp == 'robust':
+        from .experiments import robust
+        s = robust.run(a.out, base=a.paths, quick=a.quick)
+        for r in s['held_out_table']:
+            print(f'{r["set"]:<16} {r["decnet"]:<8} NR {r["nr_db"]} dB, direct residual '
+                  f'{r["direct_residual_db"]} dB, crosstalk {r["crosstalk_db"]} dB')
+        sw = s['secondary_switch']
+        for m, v in sw['methods'].items():
+            print(f'S -> {sw["to"]} at {sw["switch_s"]:g} s: {m:<28} before '
+                  f'{v["emse_before_db"]:.2f}, first second after '
+                  f'{v["emse_first_second_after_db"]:.2f}, end {v["emse_after_db"]:.2f} dB')
+        print(f'-> {a.out}')
+    elif a.cmd == 'experiment' and a.exp == 'selfcal':
+        return cmd_selfcal(a)
+    elif a.cmd == 'experiment' and a.exp == 'fig4':
+        from .experiments import fig4
+        s = fig4.run(a.out, quick=a.quick, seed=a.seed, paths_name=a.paths,
+                     channel=a.channel - 1)
+        for r in s['rows']:
+            print('  '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
+                            for k, v in r.items()))
+        print(f'max |theory - simulation| {s["max_theory_sim_gap_db"]:.2f} dB -> {a.out}')
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ros_args = []
     if '--ros-args' in argv:
         i = argv.index('--ros-args')
         argv, ros_args = argv[:i], argv[i + 1:]
-    a = build_parser().parse_args(argv)
-    a.ros_args = ros_args
+    out, code = None, None
     try:
-        if hasattr(a, 'func'):  # commands wired by their own modules (and other packages)
-            return a.func(a)
-        if a.cmd == 'paths' and a.paths_cmd == 'build':
-            ps = paths.builtin(a.name, seed=a.seed)
-            print(f'wrote {ps.save(a.out)}')
-            print(paths.describe(ps))
-        elif a.cmd == 'paths' and a.paths_cmd == 'show':
-            ps = paths.resolve(a.file)
-            print(paths.describe(ps))
-            words = _decnet_words(ps)
-            print(words or '  DecNet: none cached for this set (decnet_lms trains one on first '
-                           'use; `anc train decnet` reports its decoupled plant)')
-            if a.png:
-                print(f'wrote {paths.plot(ps, a.png)}')
-        elif a.cmd == 'run':
-            return cmd_run(a)
-        elif a.cmd == 'identify':
-            return cmd_identify(a)
-        elif a.cmd == 'compare':
-            return cmd_compare(a)
-        elif a.cmd == 'train' and a.net == 'decnet':
-            return cmd_train_decnet(a)
-        elif a.cmd == 'experiment' and a.exp == 'fig5':
-            from .experiments import fig5
-            s = fig5.run(a.out, runs=a.runs, quick=a.quick, seconds=a.seconds,
-                         paths_name=a.paths, workers=a.workers)
-            for alg, m in s['methods'].items():
-                print(f'{alg:<14} mu {m["mu"] if m["mu"] else "-":<10} steady EMSE '
-                      f'{m["steady_state_emse_db"]:7.2f} dB ({m["above_wiener_db"]:+.2f} vs '
-                      f'Wiener), within 3 dB after {m["time_to_3db_s"]} s')
-            print(f'-> {a.out}')
-        elif a.cmd == 'sweep':
-            return cmd_sweep(a)
-        elif a.cmd == 'experiment' and a.exp == 'robust':
-            from .experiments import robust
-            s = robust.run(a.out, base=a.paths, quick=a.quick)
-            for r in s['held_out_table']:
-                print(f'{r["set"]:<16} {r["decnet"]:<8} NR {r["nr_db"]} dB, direct residual '
-                      f'{r["direct_residual_db"]} dB, crosstalk {r["crosstalk_db"]} dB')
-            sw = s['secondary_switch']
-            for m, v in sw['methods'].items():
-                print(f'S -> {sw["to"]} at {sw["switch_s"]:g} s: {m:<28} before '
-                      f'{v["emse_before_db"]:.2f}, first second after '
-                      f'{v["emse_first_second_after_db"]:.2f}, end {v["emse_after_db"]:.2f} dB')
-            print(f'-> {a.out}')
-        elif a.cmd == 'experiment' and a.exp == 'selfcal':
-            return cmd_selfcal(a)
-        elif a.cmd == 'experiment' and a.exp == 'fig4':
-            from .experiments import fig4
-            s = fig4.run(a.out, quick=a.quick, seed=a.seed, paths_name=a.paths,
-                         channel=a.channel - 1)
-            for r in s['rows']:
-                print('  '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
-                                for k, v in r.items()))
-            print(f'max |theory - simulation| {s["max_theory_sim_gap_db"]:.2f} dB -> {a.out}')
-        return 0
+        a = build_parser().parse_args(argv)
+        a.ros_args = ros_args
+        out = _NewOut(a)
+        code = _dispatch(a)
+        sys.stdout.flush()  # a reader that went away shows here, not at the exit
+    except BrokenPipeError:
+        # `anc bag info BAG | head`: the reader closed the pipe; end quietly, as a command
+        # in a pipeline does (what is left of stdout goes nowhere; 128 + SIGPIPE)
+        with contextlib.suppress(OSError, ValueError):  # (a stdout without a descriptor)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        code = 141
     except (paths.PathSetError, ControllerError, noise.NoiseError, FrameError,
             ValueError, OSError) as exc:
         if os.environ.get('ANC_DEBUG') == '1':
             raise
         print(f'anc: error: {exc}', file=sys.stderr)
-        return 2
+        code = 2
     except KeyboardInterrupt:
         print('anc: interrupted', file=sys.stderr)
-        return 130
+        code = 130
     except Exception as exc:  # a bug, not bad input: one line, the traceback on demand
         if os.environ.get('ANC_DEBUG') == '1':
             raise
         print(f'anc: internal error: {type(exc).__name__}: {exc} (run with ANC_DEBUG=1 for '
               f'the traceback)', file=sys.stderr)
-        return 1
+        code = 1
+    finally:
+        if out is not None:
+            out.settle(code)
+    return code
+
+
+class _NewOut:
+    """The ``--out`` of a command that was not there before it ran: if the command ends in an
+    error or an interrupt (any exit but 0 and ``anc run``'s 3, a diverged run with its
+    summary), what it left there is removed, so that no half-written output looks like a
+    result. ``anc sweep`` keeps its directory (a sweep resumes from it)."""
+
+    RESULTS = (0, 3)
+
+    def __init__(self, a):
+        p = getattr(a, 'out', None)
+        self.path = pathlib.Path(p) if p and a.cmd != 'sweep' and not \
+            os.path.lexists(p) else None
+
+    def settle(self, code):
+        if self.path is None or code in self.RESULTS or not os.path.lexists(self.path):
+            return
+        import shutil
+
+        if self.path.is_dir() and not self.path.is_symlink():
+            shutil.rmtree(self.path, ignore_errors=True)
+        else:
+            self.path.unlink(missing_ok=True)
+        print(f'anc: {self.path}: removed what the failed command had written there',
+              file=sys.stderr)
 
 
 if __name__ == '__main__':

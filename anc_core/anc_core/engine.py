@@ -91,7 +91,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                 output_limit: float = 0.0, guard=None, swaps: dict | None = None,
                 publish_disturbance: bool = True, secondary_model=None,
                 secondary_change: str = '', identify_cfg=None, noise: str = 'white',
-                seconds: float = 0.0, seed: int = 0, eta_db: float = -40.0):
+                seconds: float = 0.0, seed: int = 0, eta_db: float = -40.0,
+                on_frame=None):
     """The lockstep session of the graph, offline: the two runtimes of the nodes,
     ``ControllerRuntime`` and ``SimRuntime`` (on the given signals, or with ``sig`` None
     on the signals the simulator draws from noise, seconds, seed, eta_db), frame by frame.
@@ -103,6 +104,7 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     ``identify_cfg``), and a controller whose model must train lands after the training's
     measured wall time, as it would in the graph (a fallback drives meanwhile).
     ``secondary_change``: the plant's secondary paths change (``plant.CHANGE_FORMS``).
+    ``on_frame(b, nframes)``: called after each frame (a progress bar).
     Returns (RunResult, runtime) (the runtime holds the events and counters)."""
     from . import identify, runtime
     from .session import BuildFailed, SessionConfig
@@ -190,6 +192,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                     landing[b + 1 + late] = (ctrl, warm, upd.paths, resume)
                 else:
                     rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths, resume)
+        if on_frame is not None:
+            on_frame(b, sim.nframes)
     wall = time.perf_counter() - t0
     r = sim.recorded()
     ctrl = rt.ctrl

@@ -26,9 +26,8 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import coerce, descriptor, exit_with_parent, stop_on_signals
+from anc_bringup.params import declare, exit_with_parent, stop_on_signals
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -37,82 +36,19 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from anc_bringup import codec, qos
+from anc_bringup import codec, graphparams, qos
 from anc_core import paths, runtime
 from anc_core.session import SessionConfig
 from anc_core.simruntime import FrameClock, SimRuntime
 
 
-def _desc(text, ptype, read_only=True, frange=None, irange=None):
-    return descriptor(text, ptype, read_only, frange, irange)  # structural: read-only
-
-
-def _range(desc):
-    if desc.floating_point_range:
-        r = desc.floating_point_range[0]
-        return (r.from_value, r.to_value)
-    if desc.integer_range:
-        r = desc.integer_range[0]
-        return (r.from_value, r.to_value)
-    return None
-
-
 class SimNode(Node):
     def __init__(self):
         super().__init__('anc_sim')
-        S, I, D, _B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
-                      ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
-        p = {
-            'paths': ('room', _desc('built-in path set (' + ', '.join(paths.BUILTIN_NAMES)
-                                    + ') or .npz', S)),
-            'noise': ('white', _desc('reference noise: white, car, tonal, wav:PATH', S)),
-            'fs': (0, _desc('sampling rate (Hz), checked against the path set; 0 = its own',
-                            I, irange=(0, 192000))),
-            'frame_size': (32, _desc('samples per frame N', I, irange=(1, 4096))),
-            'mode': ('lockstep', _desc('lockstep | realtime', S)),
-            'seconds': (60.0, _desc('session length (s); 0 = run until stopped (keeps the '
-                                    'last 10 minutes for the report)', D,
-                                    frange=(0.0, 1e6))),
-            'seed': (0, _desc('seed of the reference and background noise', I,
-                              irange=(0, 2 ** 31 - 1))),
-            'eta_db': (-40.0, _desc('background noise power relative to each mic\'s '
-                                    'disturbance (dB); -200 = none', D,
-                                    frange=(-200.0, 0.0))),
-            'scenario': ('', _desc("'' or 'switch:PATHS@SECONDS': primary paths change", S)),
-            'secondary_change': ('', _desc("'' or SPEC@SECONDS (a path set's secondary paths; "
-                                           "NAME~SEED: a jittered seat), delay:N@SECONDS or "
-                                           "gain:DB@SECONDS: the plant's secondary paths "
-                                           "change", S)),
-            'io_latency_frames': (0, _desc('realtime only: extra frames between drive and '
-                                           'playback', I, irange=(0, 64))),
-            'clock_slip': (True, _desc('realtime only: when the simulator itself wakes more '
-                                       'than a frame late, its clock slips (counted) instead '
-                                       'of playing the overslept frames back to back', _B)),
-            'drive_timeout_s': (5.0, _desc('lockstep: how long to wait for a drive frame', D,
-                                           frange=(0.01, 3600.0))),
-            'startup_timeout_s': (120.0, _desc('how long to wait for the controller (and '
-                                               'its first drive)', D, frange=(0.1, 3600.0))),
-            'min_subscribers': (1, _desc('lockstep: subscribers each frame topic must have '
-                                         'before the session starts (2 with a recorder)', I,
-                                         irange=(1, 16))),
-            'save': ('', _desc('write x, d, e, u, eta (.npz) here at the end; \'\' = no', S)),
-            'publish_disturbance': (True, _desc('publish /anc/disturbance (d without '
-                                                'control; a real stack has none)', _B)),
-            'max_drive_timeouts': (3, _desc('lockstep: end the session (exit 4) after this '
-                                            'many drive timeouts in a row', I,
-                                            irange=(1, 1000000))),
-            'max_drive': (0.0, _desc('drives with a larger sample are rejected; 0 = 100 x '
-                                     'the default output limit of the set', D,
-                                     frange=(0.0, 1e12))),
-        }
-        for name, (default, desc) in p.items():
-            self.declare_parameter(name, default, descriptor(
-                desc.description, desc.type, True, dynamic=True))
-        g = {name: coerce(name, self.get_parameter(name).value,
-                          (default, desc.type, '', _range(desc)))
-             for name, (default, desc) in p.items()}
+        # the table is graphparams.SIM; a name not in it stops the node (exit 2)
+        g = declare(self, graphparams.SIM, read_only=True)
         self.cfg = g
-        if g['mode'] not in ('lockstep', 'realtime'):
+        if g['mode'] not in graphparams.MODES:
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
         ps = paths.resolve(g['paths'], fs=g['fs'] or None)
         self.ps = ps

@@ -26,9 +26,10 @@ def test_run_writes_signals_and_summary(tmp_path, capsys):
 
 def test_run_rejects_bad_input(tmp_path, capsys):
     rc = cli.main(['run', '--algorithm', 'nope', '--paths', 'room', '--seconds', '1',
-                   '--out', str(tmp_path)])
+                   '--out', str(tmp_path / 'new')])
     assert rc == 2
-    assert 'valid ones are' in capsys.readouterr().err
+    assert "'nope'" in (err := capsys.readouterr().err) and 'valid ones are' in err
+    assert not (tmp_path / 'new').exists()  # refused: no --out made
     rc = cli.main(['run', '--algorithm', 'off', '--paths', str(tmp_path / 'x.npz'),
                    '--seconds', '1', '--out', str(tmp_path)])
     assert rc == 2
@@ -156,3 +157,22 @@ def test_bad_arguments_name_their_range_and_bad_files_their_problem(tmp_path, ca
     np.savez(tmp_path / 'complex.npz', **z)
     assert cli.main(['paths', 'show', str(tmp_path / 'complex.npz')]) == 2
     assert 'complex values' in capsys.readouterr().err
+
+
+def test_a_command_that_fails_leaves_no_out(tmp_path, capsys):
+    """A failure after the command made its --out (fig6 makes it at its start) removes what
+    it wrote; an --out that was there before is left alone; a diverged run (exit 3) keeps
+    its summary."""
+    out = tmp_path / 'f6'
+    assert cli.main(['experiment', 'fig6', '--quick', '--paths', 'freefield',
+                     '--out', str(out)]) == 2
+    assert 'switch-to' in capsys.readouterr().err and not out.exists()
+    before = tmp_path / 'there'
+    before.mkdir()
+    (before / 'keep.txt').write_text('mine')
+    assert cli.main(['experiment', 'fig6', '--quick', '--paths', 'freefield',
+                     '--out', str(before)]) == 2
+    assert (before / 'keep.txt').read_text() == 'mine'
+    assert cli.main(['run', '--algorithm', 'c_fxlms', '--paths', 'freefield', '--seconds', '1',
+                     '--mu', '1e9', '--L', '32', '--out', str(tmp_path / 'big')]) == 3
+    assert (tmp_path / 'big' / 'summary.json').is_file()
