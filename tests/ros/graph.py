@@ -68,10 +68,12 @@ def graph(sim_params: dict, ctrl_params: dict, sim_cmd=None, ctrl_cmd=None, sim_
             p.wait()
 
 
-def wait_for_frames(count: int, timeout: float) -> bool:
-    """Wait until the controller has published ``count`` more metrics frames (cold numba
-    caches can take a while on first use)."""
+def wait_for_frames(count: int, timeout: float, topic: str | None = None) -> bool:
+    """Wait until ``count`` more frames are seen: the controller's metrics frames, or with
+    ``topic`` the simulator's reference frames (cold numba caches can take a while on first
+    use)."""
     import rclpy
+    from sensor_msgs.msg import Image
     from std_msgs.msg import Float32MultiArray
 
     from anc_bringup import qos
@@ -79,7 +81,10 @@ def wait_for_frames(count: int, timeout: float) -> bool:
     rclpy.init()
     node = rclpy.create_node('frame_counter')
     seen = []
-    node.create_subscription(Float32MultiArray, qos.METRICS, seen.append, qos.STATUS)
+    if topic is None:
+        node.create_subscription(Float32MultiArray, qos.METRICS, seen.append, qos.STATUS)
+    else:
+        node.create_subscription(Image, topic, seen.append, qos.FRAMES)
     try:
         t_end = time.monotonic() + timeout
         while len(seen) < count and time.monotonic() < t_end:

@@ -129,7 +129,7 @@ def test_a_killed_launcher_takes_its_nodes_with_it(tmp_path):
                                '3000'], env=env(), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        assert wait_for_frames(50, timeout=180), 'the launched session did not start'
+        assert wait_for_node('anc_sim', 120) and wait_for_node('anc_controller', 120)
         kids = subprocess.run(['pgrep', '-P', str(launch.pid)], capture_output=True,
                               text=True).stdout.split()
         assert len(kids) == 2, kids
@@ -206,7 +206,8 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
                           '-p', 'drive_timeout_s:=2.0', '-p', f'save:={save}'], env=e,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        assert wait_for_frames(30, timeout=180), 'the session did not start'
+        # the session runs (reference frames flow) before the swap is asked for
+        assert wait_for_frames(100, timeout=180, topic='/anc/reference')
         t0 = time.monotonic()
         ok, reason = paramtool.set_('anc_controller', 'algorithm', 'decnet_lms')
         answered = time.monotonic() - t0
