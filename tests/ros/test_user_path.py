@@ -10,6 +10,7 @@ no --out after a refused command.
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import pathlib
@@ -40,6 +41,12 @@ def run(exe: str, *args, cwd, timeout: float = 180, **kw) -> subprocess.Complete
 
 def anc(*args, cwd, **kw) -> subprocess.CompletedProcess:
     return run('anc', *args, cwd=cwd, **kw)
+
+
+def anc_many(argvs, cwd) -> list[subprocess.CompletedProcess]:
+    """Independent ``anc`` commands side by side (each is mostly its start-up)."""
+    with concurrent.futures.ThreadPoolExecutor(3) as ex:
+        return list(ex.map(lambda argv: anc(*argv, cwd=cwd), argvs))
 
 
 def ok(p: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
@@ -120,17 +127,18 @@ def test_the_offline_commands_run_from_a_clean_environment(work):
     assert (work / 'sw' / 'results.parquet').is_file() and (work / 'sw' / 'report.txt').is_file()
 
     # the long ones: refused at once, naming the bad input, nothing left at --out
-    for argv, name in ((['train', 'decnet', '--paths', 'nope'], "'nope'"),
-                       (['train', 'deep_manc', '--paths', 'freefield', '--noise', 'nois'],
-                        'nois'),
-                       (['experiment', 'fig4', '--quick', '--paths', 'nope'], "'nope'"),
-                       (['experiment', 'fig5', '--quick', '--paths', 'nope'], "'nope'"),
-                       (['experiment', 'fig6', '--quick', '--paths', 'nope'], 'nope'),
-                       (['experiment', 'robust', '--quick', '--paths', 'nope'], "'nope'"),
-                       (['experiment', 'selfcal', '--quick', '--algorithms', 'c_fxlm'],
-                        "'c_fxlm'")):
-        out = work / f'refused-{argv[1]}'
-        refused(anc(*argv, '--out', out, cwd=work), name, out=out)
+    long = ((['train', 'decnet', '--paths', 'nope'], "'nope'"),
+            (['train', 'deep_manc', '--paths', 'freefield', '--noise', 'nois'], 'nois'),
+            (['experiment', 'fig4', '--quick', '--paths', 'nope'], "'nope'"),
+            (['experiment', 'fig5', '--quick', '--paths', 'nope'], "'nope'"),
+            (['experiment', 'fig6', '--quick', '--paths', 'nope'], 'nope'),
+            (['experiment', 'robust', '--quick', '--paths', 'nope'], "'nope'"),
+            (['experiment', 'selfcal', '--quick', '--algorithms', 'c_fxlm'], "'c_fxlm'"))
+    outs = [work / f'refused-{argv[1]}' for argv, _ in long]
+    for p, (_, name), out in zip(anc_many([[*argv, '--out', out] for (argv, _), out in
+                                           zip(long, outs, strict=True)], work),
+                                 long, outs, strict=True):
+        refused(p, name, out=out)
 
 
 def test_the_graph_and_bag_commands_run_from_a_clean_environment(work, recorded):
@@ -195,17 +203,19 @@ def test_launch_refuses_bad_parameters_before_anything_starts(work):
     the nearest valid name, and no bag directory made."""
     b = work / 'never'
     (work / 'typo.yaml').write_text('anc_controller:\n  ros__parameters:\n    algoritm: off\n')
-    refused(anc('launch', '--params-file', 'typo.yaml', '--record', b, cwd=work),
-            "'algoritm'", "did you mean 'algorithm'", out=b)
-    refused(anc('launch', '--seconds', 1, '--record', b, '--ros-args', '-p', 'frame_sise:=16',
-                cwd=work), "'frame_sise'", "did you mean 'frame_size'", out=b)
     from anc_bringup import graphparams
-    text = refused(anc('launch', '--algorithm', 'c_fxlsm', '--record', b, cwd=work),
-                   "'c_fxlsm'", out=b)
+    typo, dash_p, alg, oracle = anc_many(
+        [['launch', '--params-file', 'typo.yaml', '--record', b],
+         ['launch', '--seconds', 1, '--record', b, '--ros-args', '-p', 'frame_sise:=16'],
+         ['launch', '--algorithm', 'c_fxlsm', '--record', b],
+         ['launch', '--algorithm', 'wiener']], work)
+    refused(typo, "'algoritm'", "did you mean 'algorithm'", out=b)
+    refused(dash_p, "'frame_sise'", "did you mean 'frame_size'", out=b)
+    text = refused(alg, "'c_fxlsm'", out=b)
     listed = text.split('valid ones are ')[1].split()[:len(graphparams.graph_algorithms())]
     assert [a.strip(',') for a in listed] == graphparams.graph_algorithms()
     assert 'wiener' not in text  # the graph refuses it: it is not offered
-    refused(anc('launch', '--algorithm', 'wiener', cwd=work), 'offline oracle', 'anc run')
+    refused(oracle, 'offline oracle', 'anc run')
 
 
 @pytest.mark.parametrize('exe, args, bad, near', [
@@ -237,12 +247,10 @@ def test_an_open_ended_session_runs_until_stopped(work):
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         t_end = time.monotonic() + 120
-        got = None
-        while time.monotonic() < t_end and p.poll() is None:
-            got = anc('param', 'get', 'anc_controller', 'algorithm', cwd=work, timeout=60)
-            if got.returncode == 0:
-                break
-            time.sleep(1)
+        while time.monotonic() < t_end and p.poll() is None and \
+                sum(f.stat().st_size for f in b.glob('*.mcap')) < 20_000:
+            time.sleep(0.2)  # until frames reach the bag: the controller serves then
+        got = anc('param', 'get', 'anc_controller', 'algorithm', cwd=work, timeout=60)
         assert got is not None and got.returncode == 0 and got.stdout.strip() == 'c_fxlms'
         text = refused(anc('param', 'set', 'anc_controller', 'algoritm', 'off', cwd=work),
                        "'algoritm' (did you mean 'algorithm'?)")
