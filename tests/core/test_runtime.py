@@ -129,6 +129,9 @@ def test_a_lost_error_frame_is_skipped_and_counted(room):
     out = rt.step(0.7)
     assert [o[0] for o in out] == [1]
     assert rt.stats['skipped_updates'] == 1
+    skipped = [ev for ev in rt.events if type(ev).__name__ == 'Skipped']
+    # lockstep: lost, not late (a realtime session says '(late)')
+    assert [(ev.frame, ev.reason) for ev in skipped] == [(0, 'error frame missing')]
     e = pl.error(out[0][1], sig.d[:, N:2 * N], sig.eta[:, N:2 * N])
     assert rt.error(1, e, 'sim')
 
@@ -195,6 +198,9 @@ def test_guard_contains_a_diverging_step_and_never_crashes(room, with_d):
     assert any(isinstance(x, GuardTrip) for x in ev)
     assert any(isinstance(x, BackOff) for x in ev)
     assert any(isinstance(x, Hold) for x in ev)
+    # the counters the node reports are the events
+    assert rt.stats['guard_trips'] == sum(isinstance(x, GuardTrip) for x in ev)
+    assert rt.stats['back_offs'] == sum(isinstance(x, BackOff) for x in ev)
     # frames louder than no control (by 1 dB), in seconds
     d_pow = np.mean(sig.d.reshape(room.K, frames, N) ** 2, axis=2)
     e_pow = np.mean(e.reshape(room.K, frames, N) ** 2, axis=2)
@@ -209,23 +215,47 @@ def test_guard_slow_criterion_catches_a_steady_6_db_too_loud(room):
     # and the step is too small to adapt out of it. Only the slow criterion ("louder by
     # louder_db for louder_s") can catch it: it must trip within louder_s (+ the 0.25-s
     # smoothing), mute and reset, and the cabin is no louder than off afterwards.
+    # The flip comes after 2 s of good control, so the guard's smoothed level has to
+    # follow the error up from 24 dB below no control.
     frames = 625  # 10 s
     sig = plant.make_signals(room, 'white', 2 * frames * N, seed=16)
-    rt = _runtime(room)
+    rt = _runtime(room, cfg=ControllerConfig(L=160))
     lockstep(room, rt, sig, frames)
     W = rt.ctrl.W.copy()
-    rt = _runtime(room, cfg=ControllerConfig(L=64, mu=1e-9, normalized=False))
-    rt.ctrl.W[...] = -W
+    rt = _runtime(room, cfg=ControllerConfig(L=160, mu=1e-9, normalized=False))
+    rt.ctrl.W[...] = W
     later = plant.Signals(*(a[:, frames * N:] for a in (sig.x, sig.d, sig.eta)))
-    e, _ = lockstep(room, rt, later, frames)
+    good = 125  # 2 s
+
+    def flip(b, rt):
+        if b == good:
+            rt.ctrl.W[...] = -W
+
+    e, _ = lockstep(room, rt, later, frames, flip)
+    settled = slice(good // 2 * N, good * N)  # the second second of good control
+    assert np.mean(metrics.nr_db(later.d[:, settled], e[:, settled])) > 15
     trips = [x for x in rt.events if isinstance(x, GuardTrip)]
     assert trips and 'louder than no control' in trips[0].reason, rt.events[:3]
     period = N / room.fs
-    assert trips[0].frame * period <= rt.guard.louder_s + 0.5, trips[0].frame
-    first = int(0.5 / period) * N  # the first half second: 6 dB louder, as built
-    assert np.mean(metrics.nr_db(later.d[:, :first], e[:, :first])) < -4
+    assert 0 < (trips[0].frame - good) * period <= rt.guard.louder_s + 0.5, trips[0].frame
+    first = (good + int(0.5 / period)) * N  # the first half second: 6 dB louder, as built
+    assert np.mean(metrics.nr_db(later.d[:, good * N:first], e[:, good * N:first])) < -4
     after = (trips[-1].frame + 2) * N
     assert np.mean(metrics.nr_db(later.d[:, after:], e[:, after:])) > -0.5
+
+
+def test_the_pre_control_level_without_the_disturbance_topic(room):
+    # No /anc/disturbance: the level the guard compares with is that of the frames played
+    # with a silent drive (here every frame: the controller is off), an average of their
+    # error power, which is the disturbance's and the background's
+    frames = 200
+    sig = plant.make_signals(room, 'white', frames * N, seed=17)
+    rt = _runtime(room, alg='off', publish_disturbance=False)
+    lockstep(room, rt, sig, frames, with_d=False)
+    tail = slice((frames - 40) * N, None)
+    want = np.mean((sig.d[:, tail] + sig.eta[:, tail]) ** 2, axis=1)
+    assert rt.zero_frames == frames
+    np.testing.assert_allclose(rt.level(), want, rtol=0.25)
 
 
 def test_guard_trip_on_nan_output_does_not_crash(room):
