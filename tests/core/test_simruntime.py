@@ -186,3 +186,35 @@ def test_a_late_simulator_slips_its_clock_and_a_late_controller_still_misses(roo
         misses, clock = _virtual_realtime(room, slip, {}, late)
         assert misses == 5 and clock.slips == 0
     assert _virtual_realtime(room, True, {}, fast)[0] == 0
+
+
+def test_the_frame_clock_slips_only_past_a_period():
+    from anc_core.simruntime import FrameClock
+    c = FrameClock(0.016, t0=100.0)
+    assert c.woke(0, 100.010) is False and c.slips == 0  # late, within its period
+    assert c.woke(1, 100.016 + 0.030) is True  # 30 ms late: the clock slips by that
+    assert c.slips == 1 and c.slipped_s == pytest.approx(0.030)
+    assert c.due(2) == pytest.approx(100.0 + 2 * 0.016 + 0.030)
+    strict = FrameClock(0.016, t0=100.0, slip=False)
+    assert strict.woke(1, 100.5) is False and strict.due(2) == pytest.approx(100.032)
+
+
+def test_an_open_ended_session_reports_the_nr_of_its_last_frames(room):
+    # seconds 0 (until stopped): no tail is known in advance; the running NR is that of
+    # the last 10 % of the frames so far, from the ring of frame powers
+    from anc_core import controllers, runtime
+    sim = SimRuntime(session(room, seconds=0.0), room, keep_signals=True)
+    cfg = ControllerConfig()
+
+    def build(alg, c):
+        return controllers.make(alg, c, room)
+
+    limit = controllers.default_output_limit(room, np.asarray(sim.session.reference_rms))
+    rt = runtime.ControllerRuntime(sim.session, build('c_fxlms', cfg), limit,
+                                   runtime.GuardConfig(), build=build)
+    frames = iter(sim.frames())
+    lockstep(sim, rt, (next(frames) for _ in range(400)))
+    rec = sim.recorded()
+    want = metrics.nr_db(rec['d'], rec['e'])  # the last 10 % of the signals given
+    assert np.all(want > 5)  # it controls: a report of 0 dB would be wrong
+    np.testing.assert_allclose(sim.nr_db(), want, atol=0.05)
