@@ -10,9 +10,9 @@ checked by the node that uses it.
 
 from __future__ import annotations
 
-from rcl_interfaces.msg import ParameterType
+import functools
 
-from anc_core import controllers, paths
+from rcl_interfaces.msg import ParameterType
 
 from . import qos
 from .params import did_you_mean
@@ -25,47 +25,53 @@ SIM_NODE, CONTROLLER_NODE, RECORDER_NODE, REPLAY_NODE = ('anc_sim', 'anc_control
                                                          'anc_record', 'anc_replay')
 MODES = ('lockstep', 'realtime')
 
-SIM = {  # every one read-only: the session's structure
-    'paths': ('room', S, 'built-in path set (' + ', '.join(paths.BUILTIN_NAMES) + ') or .npz',
-              None),
-    'noise': ('white', S, 'reference noise: white, car, tonal, wav:PATH', None),
-    'fs': (0, I, 'sampling rate (Hz), checked against the path set; 0 = its own',
-           (0, 192000)),
-    'frame_size': (32, I, 'samples per frame N', (1, 4096)),
-    'mode': ('lockstep', S, 'lockstep | realtime', None),
-    'seconds': (60.0, D, 'session length (s); 0 = run until stopped (SIGINT or SIGTERM; '
-                         'keeps the last 10 minutes for the report)', (0.0, 1e6)),
-    'seed': (0, I, 'seed of the reference and background noise', (0, 2 ** 31 - 1)),
-    'eta_db': (-40.0, D, 'background noise power relative to each mic\'s disturbance (dB); '
-                         '-200 = none', (-200.0, 0.0)),
-    'scenario': ('', S, "'' or 'switch:PATHS@SECONDS': primary paths change", None),
-    'secondary_change': ('', S, "'' or SPEC@SECONDS (a path set's secondary paths; "
-                                "NAME~SEED: a jittered seat), delay:N@SECONDS or "
-                                "gain:DB@SECONDS: the plant's secondary paths change", None),
-    'io_latency_frames': (0, I, 'realtime only: extra frames between drive and playback',
-                          (0, 64)),
-    'clock_slip': (True, B, 'realtime only: when the simulator itself wakes more than a frame '
-                            'late, its clock slips (counted) instead of playing the '
-                            'overslept frames back to back', None),
-    'drive_timeout_s': (5.0, D, 'lockstep: how long to wait for a drive frame',
-                        (0.01, 3600.0)),
-    'startup_timeout_s': (120.0, D, 'how long to wait for the controller (and its first '
-                                    'drive)', (0.1, 3600.0)),
-    'min_subscribers': (1, I, 'lockstep: subscribers each frame topic must have before the '
-                              'session starts (2 with a recorder)', (1, 16)),
-    'save': ('', S, 'write x, d, e, u, eta (.npz) here at the end; \'\' = no', None),
-    'publish_disturbance': (True, B, 'publish /anc/disturbance (d without control; a real '
-                                     'stack has none)', None),
-    'max_drive_timeouts': (3, I, 'lockstep: end the session (exit 4) after this many drive '
-                                 'timeouts in a row', (1, 1000000)),
-    'max_drive': (0.0, D, 'drives with a larger sample are rejected; 0 = 100 x the default '
-                          'output limit of the set', (0.0, 1e12)),
-}
+
+def _sim() -> dict:
+    from anc_core import paths
+
+    return {  # every one read-only: the session's structure
+        'paths': ('room', S, 'built-in path set (' + ', '.join(paths.BUILTIN_NAMES) + ') or .npz',
+                  None),
+        'noise': ('white', S, 'reference noise: white, car, tonal, wav:PATH', None),
+        'fs': (0, I, 'sampling rate (Hz), checked against the path set; 0 = its own',
+               (0, 192000)),
+        'frame_size': (32, I, 'samples per frame N', (1, 4096)),
+        'mode': ('lockstep', S, 'lockstep | realtime', None),
+        'seconds': (60.0, D, 'session length (s); 0 = run until stopped (SIGINT or SIGTERM; '
+                             'keeps the last 10 minutes for the report)', (0.0, 1e6)),
+        'seed': (0, I, 'seed of the reference and background noise', (0, 2 ** 31 - 1)),
+        'eta_db': (-40.0, D, 'background noise power relative to each mic\'s disturbance (dB); '
+                             '-200 = none', (-200.0, 0.0)),
+        'scenario': ('', S, "'' or 'switch:PATHS@SECONDS': primary paths change", None),
+        'secondary_change': ('', S, "'' or SPEC@SECONDS (a path set's secondary paths; "
+                                    "NAME~SEED: a jittered seat), delay:N@SECONDS or "
+                                    "gain:DB@SECONDS: the plant's secondary paths change", None),
+        'io_latency_frames': (0, I, 'realtime only: extra frames between drive and playback',
+                              (0, 64)),
+        'clock_slip': (True, B, 'realtime only: when the simulator itself wakes more than a frame '
+                                'late, its clock slips (counted) instead of playing the '
+                                'overslept frames back to back', None),
+        'drive_timeout_s': (5.0, D, 'lockstep: how long to wait for a drive frame',
+                            (0.01, 3600.0)),
+        'startup_timeout_s': (120.0, D, 'how long to wait for the controller (and its first '
+                                        'drive)', (0.1, 3600.0)),
+        'min_subscribers': (1, I, 'lockstep: subscribers each frame topic must have before the '
+                                  'session starts (2 with a recorder)', (1, 16)),
+        'save': ('', S, 'write x, d, e, u, eta (.npz) here at the end; \'\' = no', None),
+        'publish_disturbance': (True, B, 'publish /anc/disturbance (d without control; a real '
+                                         'stack has none)', None),
+        'max_drive_timeouts': (3, I, 'lockstep: end the session (exit 4) after this many drive '
+                                     'timeouts in a row', (1, 1000000)),
+        'max_drive': (0.0, D, 'drives with a larger sample are rejected; 0 = 100 x the default '
+                              'output limit of the set', (0.0, 1e12)),
+    }
 
 
 def graph_algorithms() -> list[str]:
     """The algorithms the controller node runs: the registry without the offline oracles
     (``wiener`` needs the whole reference in advance)."""
+    from anc_core import controllers
+
     return [n for n in controllers.available()
             if not controllers.REGISTRY[n].needs_input_stats]
 
@@ -73,6 +79,8 @@ def graph_algorithms() -> list[str]:
 def check_algorithm(name: str):
     """ValueError (a ControllerError) unless the controller node can run ``name``; the
     message lists exactly those it can."""
+    from anc_core import controllers
+
     valid = graph_algorithms()
     if name in valid:
         return
@@ -84,38 +92,39 @@ def check_algorithm(name: str):
                                       f'valid ones are {", ".join(valid)}')
 
 
-CONTROLLER = {
-    'algorithm': ('c_fxlms', S, 'controller: ' + ', '.join(graph_algorithms()), None),
-    'mu': (-1.0, D, 'step size; -1 = the default normalized step; a given mu is absolute '
-                    'unless normalized', (-1.0, 100.0)),
-    'L': (160, I, 'control filter taps', (1, 4096)),
-    'normalized': (False, B, 'a given mu is a normalized step in [0, 2)', None),
-    'leakage': (-1.0, D, 'weight leakage in [0, 1); -1 = the algorithm\'s default',
-                (-1.0, 0.999)),
-    'adapt_band': ('', S, "decoupled controllers: '' = default, auto, off or LO-HI (Hz)",
-                   None),
-    'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
-    'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "
-                         "use)", None),
-    'output_limit': (0.0, D, 'drive clip; 0 = 50 x the RMS drive the path set needs',
-                     (0.0, 1e12)),
-    'reference_rms': (0.0, D, 'RMS of the reference; 0 = from /anc/config (1 if absent)',
-                      (0.0, 1e12)),
-    'guard_db': (30.0, D, 'trip when a frame\'s error power exceeds the pre-control level by '
-                          'this much (dB)', (0.0, 200.0)),
-    'enabled': (True, B, 'false fades the drives to zero over fade_frames (the controller '
-                         'holds), true fades them back', None),
-    'fade_frames': (8, I, 'frames of the enable/disable fade', (0, 100000)),
-    'secondary_model': ('', S, "the secondary-path model: paths (the announced set), "
-                               "identify (measured here with auxiliary noise at start and "
-                               "tracked online), FILE.npz (a calibration or a nominal set); "
-                               "'' = paths when the announced set is readable here and "
-                               "matches its SHA-256, identify otherwise", None),
-    'identify_seconds': (10.0, D, 'identify: seconds of auxiliary noise at start-up, at most',
-                         (0.5, 600.0)),
-    'aux_db': (-20.0, D, 'identify: auxiliary noise at the mics relative to the error level '
-                         'at start-up and after a change (dB)', (-60.0, 0.0)),
-}
+def _controller() -> dict:
+    return {
+        'algorithm': ('c_fxlms', S, 'controller: ' + ', '.join(graph_algorithms()), None),
+        'mu': (-1.0, D, 'step size; -1 = the default normalized step; a given mu is absolute '
+                        'unless normalized', (-1.0, 100.0)),
+        'L': (160, I, 'control filter taps', (1, 4096)),
+        'normalized': (False, B, 'a given mu is a normalized step in [0, 2)', None),
+        'leakage': (-1.0, D, 'weight leakage in [0, 1); -1 = the algorithm\'s default',
+                    (-1.0, 0.999)),
+        'adapt_band': ('', S, "decoupled controllers: '' = default, auto, off or LO-HI (Hz)",
+                       None),
+        'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
+        'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "
+                             "use)", None),
+        'output_limit': (0.0, D, 'drive clip; 0 = 50 x the RMS drive the path set needs',
+                         (0.0, 1e12)),
+        'reference_rms': (0.0, D, 'RMS of the reference; 0 = from /anc/config (1 if absent)',
+                          (0.0, 1e12)),
+        'guard_db': (30.0, D, 'trip when a frame\'s error power exceeds the pre-control level by '
+                              'this much (dB)', (0.0, 200.0)),
+        'enabled': (True, B, 'false fades the drives to zero over fade_frames (the controller '
+                             'holds), true fades them back', None),
+        'fade_frames': (8, I, 'frames of the enable/disable fade', (0, 100000)),
+        'secondary_model': ('', S, "the secondary-path model: paths (the announced set), "
+                                   "identify (measured here with auxiliary noise at start and "
+                                   "tracked online), FILE.npz (a calibration or a nominal set); "
+                                   "'' = paths when the announced set is readable here and "
+                                   "matches its SHA-256, identify otherwise", None),
+        'identify_seconds': (10.0, D, 'identify: seconds of auxiliary noise at start-up, at most',
+                             (0.5, 600.0)),
+        'aux_db': (-20.0, D, 'identify: auxiliary noise at the mics relative to the error level '
+                             'at start-up and after a change (dB)', (-60.0, 0.0)),
+    }
 # Declared by the controller once /anc/config is in, read-only: not settable.
 CONTROLLER_SESSION = {f'session_{n}': 'read-only: set from /anc/config'
                       for n in ('fs', 'K', 'R', 'N')}
@@ -150,8 +159,24 @@ REPLAY = {
     'wait_timeout_s': (30.0, D, 'max wait for them', (0.0, 3600.0)),
 }
 
-TABLES = {SIM_NODE: SIM, CONTROLLER_NODE: CONTROLLER, RECORDER_NODE: RECORDER,
-          REPLAY_NODE: REPLAY}
+
+
+@functools.cache
+def _lazy(name: str):
+    if name == 'SIM':
+        return _sim()
+    if name == 'CONTROLLER':
+        return _controller()
+    return {SIM_NODE: _lazy('SIM'), CONTROLLER_NODE: _lazy('CONTROLLER'),
+            RECORDER_NODE: RECORDER, REPLAY_NODE: REPLAY}
+
+
+def __getattr__(name: str):
+    """SIM, CONTROLLER and TABLES are built on first use: their descriptions name the path
+    sets and algorithms of anc_core, which the recorder and replay need not load."""
+    if name in ('SIM', 'CONTROLLER', 'TABLES'):
+        return _lazy(name)
+    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
 RESERVED = {CONTROLLER_NODE: CONTROLLER_SESSION}
 # What rclpy declares on every node by itself.
 RCLPY_OWN = ('use_sim_time', 'start_type_description_service')

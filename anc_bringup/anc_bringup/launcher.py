@@ -34,7 +34,7 @@ import time
 import yaml
 
 from . import graphparams
-from .params import ParameterNameError, check_names, coerce, did_you_mean
+from .params import LAUNCHER_PID, ParameterNameError, check_names, coerce, did_you_mean
 
 SIM = graphparams.SIM_NODE
 CTRL = graphparams.CONTROLLER_NODE
@@ -132,6 +132,7 @@ def check(doc: dict, nodes: tuple[str, ...]):
 def _env() -> dict:
     env = dict(os.environ)  # AMENT_PREFIX_PATH: see anc_bringup/__init__.py
     env.setdefault('PYTHONUNBUFFERED', '1')
+    env[LAUNCHER_PID] = str(os.getpid())  # a node that starts after our death ends at once
     return env
 
 

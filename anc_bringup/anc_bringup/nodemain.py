@@ -1,5 +1,6 @@
 """The ``main`` of the tool nodes (recorder, replay): init, run, report one JSON line, and
-shut down cleanly on Ctrl-C, SIGTERM or a clear error (exit code 2)."""
+shut down cleanly on Ctrl-C, SIGTERM (also when their parent, a launcher, dies) or a clear
+error (exit code 2)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,12 @@ from collections.abc import Callable
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
+from .params import exit_with_parent
+
 
 def run(name: str, make: Callable, body: Callable, report: Callable, close: Callable,
         errors: tuple = (ValueError,), args=None) -> int:
+    exit_with_parent()  # a launcher that dies takes the node with it (SIGTERM: a clean end)
     rclpy.init(args=args)
     node = None
     code = 0

@@ -20,8 +20,6 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 
-from anc_core.procs import exit_with_parent  # noqa: F401  (the nodes' tie to a launcher)
-
 TYPE_NAMES = {ParameterType.PARAMETER_STRING: 'a string',
               ParameterType.PARAMETER_INTEGER: 'an integer',
               ParameterType.PARAMETER_DOUBLE: 'a number',
@@ -140,6 +138,25 @@ def coerce(name: str, value, spec: tuple):
     if rng and not rng[0] <= value <= rng[1]:
         raise ValueError(want)
     return value
+
+
+LAUNCHER_PID = 'ANC_LAUNCHER_PID'  # set by anc launch for the nodes it starts
+
+
+def exit_with_parent(sig: int = signal.SIGTERM):
+    """The nodes' tie to a launcher (``anc_core.procs.exit_with_parent``: ``sig`` when the
+    parent dies), imported when called: the recorder and replay, which use this module too,
+    do not load the core's controllers at start-up. A launcher that died while the node was
+    still starting (before the tie) is noticed too: ``anc launch`` names itself in
+    ANC_LAUNCHER_PID, and a node whose parent is no longer that process ends at once."""
+    import os
+
+    from anc_core.procs import exit_with_parent as tie
+
+    tie(sig)
+    launcher = os.environ.pop(LAUNCHER_PID, '')  # for this process only, not its children
+    if launcher.isdigit() and os.getppid() != int(launcher):
+        os.kill(os.getpid(), sig)
 
 
 def stop_on_signals(done, sigs=(signal.SIGINT, signal.SIGTERM)):

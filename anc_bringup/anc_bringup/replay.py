@@ -72,8 +72,9 @@ class Replay(Node):
             if g['pace'] == 'session':
                 self.get_logger().warn('no stamped topic (frames, /clock) in the bag: paced '
                                        'by log time')
-        self.get_logger().info(f'replaying {g["bag"]} paced by {self.paced_by}'
-                               + (f' at rate {float(g["rate"]):g}' if g['rate'] else ''))
+        self.get_logger().info(f'replaying {g["bag"]} ' + (
+            'unpaced (rate 0: as fast as possible)' if not g['rate'] else
+            f'at rate {float(g["rate"]):g}, paced by {self.paced_by}'))
 
     def wait(self):
         n = int(self.g['wait_for_subscribers'])

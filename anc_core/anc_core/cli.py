@@ -625,11 +625,12 @@ def main(argv: list[str] | None = None) -> int:
 
 class _NewOut:
     """The ``--out`` of a command that was not there before it ran: if the command ends in an
-    error or an interrupt (any exit but 0 and ``anc run``'s 3, a diverged run with its
-    summary), what it left there is removed, so that no half-written output looks like a
-    result. ``anc sweep`` keeps its directory (a sweep resumes from it)."""
+    error or an interrupt, what it left there is removed, so that no half-written output
+    looks like a result. Kept: 0, ``anc run``'s 3 (a diverged run, with its summary) and 141
+    (the reader of stdout went away: the files are what the command wrote). ``anc sweep``
+    keeps its directory (a sweep resumes from it)."""
 
-    RESULTS = (0, 3)
+    RESULTS = (0, 3, 141)
 
     def __init__(self, a):
         p = getattr(a, 'out', None)

@@ -81,7 +81,8 @@ class SimNode(Node):
         self.pub_cfg.publish(String(data=self.session.to_json()))
         self.get_logger().info(
             f'{g["mode"]} session: {ps.name} ({ps.digest()[:12]}), {g["noise"]}, '
-            f'{g["seconds"]:g} s, N = {self.N}, {self.rt.nframes} frames')
+            + (f'{g["seconds"]:g} s, N = {self.N}, {self.rt.nframes} frames' if g['seconds']
+               else f'N = {self.N}, until stopped (SIGINT or SIGTERM)'))
         self.create_timer(1.0, self.publish_diagnostics)
 
     @property
