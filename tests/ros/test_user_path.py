@@ -200,15 +200,20 @@ def test_the_graph_and_bag_commands_run_from_a_clean_environment(work, recorded)
 
 def test_launch_refuses_bad_parameters_before_anything_starts(work):
     """Misspelled names (params file, -p), an algorithm the graph does not run: exit 2 with
-    the nearest valid name, and no bag directory made."""
+    the nearest valid name, and no bag directory made; a value the simulator refuses once
+    started leaves no bag either."""
     b = work / 'never'
     (work / 'typo.yaml').write_text('anc_controller:\n  ros__parameters:\n    algoritm: off\n')
     from anc_bringup import graphparams
-    typo, dash_p, alg, oracle = anc_many(
+    b2 = work / 'never2'
+    typo, dash_p, alg, oracle, late = anc_many(
         [['launch', '--params-file', 'typo.yaml', '--record', b],
          ['launch', '--seconds', 1, '--record', b, '--ros-args', '-p', 'frame_sise:=16'],
          ['launch', '--algorithm', 'c_fxlsm', '--record', b],
-         ['launch', '--algorithm', 'wiener']], work)
+         ['launch', '--algorithm', 'wiener'],
+         # found bad by the simulator itself, after the recorder made its bag: removed
+         ['launch', '--paths', 'nope.npz', '--record', b2]], work)
+    refused(late, 'nope.npz', 'no frame was recorded', out=b2)
     refused(typo, "'algoritm'", "did you mean 'algorithm'", out=b)
     refused(dash_p, "'frame_sise'", "did you mean 'frame_size'", out=b)
     text = refused(alg, "'c_fxlsm'", out=b)
@@ -303,3 +308,31 @@ def test_launch_routes_each_forwarded_parameter_to_the_node_that_has_it():
         launcher.check({'anc_sim': {'ros__parameters': {'seconds': -1.0}}}, nodes)
     with pytest.raises(ValueError, match='session_fs.*read-only'):
         launcher.check({'anc_controller': {'ros__parameters': {'session_fs': 8000}}}, nodes)
+
+
+def test_a_launcher_killed_while_its_nodes_start_takes_them_with_it(work):
+    """SIGKILL of `anc launch` as soon as it has started its nodes (they are still importing,
+    before their tie to it): every node, the recorder included, ends within 15 s."""
+    p = subprocess.Popen([str(BIN / 'anc'), 'launch', '--seconds', '3000', '--record',
+                          str(work / 'killed')], cwd=work, env=clean_env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    kids: list[str] = []
+    try:
+        t_end = time.monotonic() + 60
+        while len(kids) < 3 and time.monotonic() < t_end and p.poll() is None:
+            kids = subprocess.run(['pgrep', '-P', str(p.pid)], capture_output=True,
+                                  text=True).stdout.split()
+            time.sleep(0.02)
+        assert len(kids) == 3, kids
+    finally:
+        p.kill()
+        p.wait()
+    alive, t_end = kids, time.monotonic() + 15
+    while alive and time.monotonic() < t_end:
+        time.sleep(0.2)
+        alive = [k for k in alive if os.path.exists(f'/proc/{k}') and
+                 'Z' not in open(f'/proc/{k}/stat').read().split()[2]]
+    for k in alive:  # not ours to leave behind
+        os.kill(int(k), signal.SIGKILL)
+    assert not alive, f'nodes still running after the launcher died: {alive}'
