@@ -81,7 +81,8 @@ def test_codec_decodes_or_refuses(enc, h, w, step, big, data, special):
 @given(K=st.integers(1, 8), N=st.integers(1, 64), first=st.integers(0, 2 ** 40),
        fs=st.sampled_from([2000, 4000, 44100, 48000]), seed=st.integers(0, 2 ** 32 - 1),
        scale=st.floats(1e-6, 1e6), damage=st.sampled_from(
-           [None, 'encoding', 'height', 'width', 'step', 'bigendian', 'short', 'nan']))
+           [None, 'encoding', 'height', 'width', 'step', 'bigendian', 'short', 'nan',
+            'channels', 'samples']))
 def test_codec_round_trip_of_valid_frames_and_single_damage(K, N, first, fs, seed, scale,
                                                               damage):
     """A valid frame decodes to exactly its float32 values and its sample index; one field
@@ -94,7 +95,14 @@ def test_codec_round_trip_of_valid_frames_and_single_damage(K, N, first, fs, see
         np.testing.assert_array_equal(a, frame.astype(np.float32))
         assert codec.sample_index(msg.header.stamp, fs) == first
         return
-    if damage == 'encoding':
+    want = {'step': f'expected {4 * N} for width {N}', 'short': f'expected {4 * K * N} ',
+            'height': f'expected {4 * (K + 1) * N} ',
+            'channels': f'{K + 1} channels, expected {K}',
+            'samples': f'{N + 1} samples, expected {N}', 'nan': 'NaN'}.get(damage, '')
+    if damage in ('channels', 'samples'):  # a well-formed frame of another shape
+        msg = codec.to_msg(np.zeros((K + (damage == 'channels'), N + (damage == 'samples'))),
+                           first, fs)
+    elif damage == 'encoding':
         msg.encoding = '64FC1'
     elif damage == 'height':
         msg.height += 1
@@ -110,8 +118,9 @@ def test_codec_round_trip_of_valid_frames_and_single_damage(K, N, first, fs, see
         raw = bytearray(msg.data)
         raw[:4] = np.float32(np.nan).tobytes()
         msg.data = bytes(raw)
-    with pytest.raises(codec.CodecError):
+    with pytest.raises(codec.CodecError, match='^error: ') as exc:
         codec.from_msg(msg, K, N, 'error')
+    assert want in str(exc.value), (damage, str(exc.value))  # it says what is wrong
 
 
 # -- SessionConfig -------------------------------------------------------------------------
