@@ -137,12 +137,21 @@ def run_module(name: str, tree: pathlib.Path, work: pathlib.Path, per_module: in
     total, chosen = _sample(db, per_module, seed)
     row.update(mutants=total, sampled=chosen)
     left = deadline - time.monotonic()
+    pristine = (tree / path).read_bytes()
     if left > 0:
+        proc = subprocess.Popen([shutil.which('cosmic-ray') or 'cosmic-ray', 'exec', str(cfg),
+                                 str(db)], cwd=tree, env=_env(tree), start_new_session=True,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            subprocess.run([shutil.which('cosmic-ray') or 'cosmic-ray', 'exec', str(cfg), str(db)],
-                           cwd=tree, env=_env(tree), capture_output=True, timeout=left)
+            proc.wait(timeout=left)
         except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, 9)  # cosmic-ray and the test run of its current mutant
+            proc.wait()
             row['stopped'] = 'time budget spent'
+        finally:
+            # a run stopped mid-mutant leaves the mutant in the file: never in the next
+            # module's tree
+            (tree / path).write_bytes(pristine)
     row.update(_results(db))
     return row
 
