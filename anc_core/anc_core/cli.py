@@ -16,9 +16,10 @@
     anc experiment selfcal --out DIR [--quick]
     anc sweep SPEC.yaml --out DIR [--workers N | --scheduler tcp://HOST:PORT] [--resume]
     anc sweep report DIR
-    anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph
+    anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph; S 0: until
+                                                                 # Ctrl-C
     anc bag info BAG | anc bag repair BAG
-    anc replay BAG [--rate R] [--topics T ...] [--loop]
+    anc replay BAG [--rate R] [--pace session|log] [--topics T ...] [--loop]
     anc rerun BAG --algorithm NAME --out BAG2
     anc analyze BAG --out DIR [--wav]
 """
