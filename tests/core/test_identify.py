@@ -149,11 +149,14 @@ def _session(ps, alg, model, change='', seconds=20.0, **kw):
 
 @pytest.mark.parametrize('alg', ['dc_fxlms', 'c_fxlms', 'inverse_fxlms'])
 def test_identify_reaches_the_known_s_reduction(room, alg):
+    # inverse_fxlms at the default identification (it needs its accuracy); the FxLMS
+    # controllers are as good on a 3-s one
     cfg = ControllerConfig()
-    seconds = 50.0 if alg == 'inverse_fxlms' else 30.0
+    seconds = 50.0 if alg == 'inverse_fxlms' else 20.0
+    icfg = None if alg == 'inverse_fxlms' else IdentifyConfig(seconds=3.0)
     known, _ = engine.run_guarded(room, alg, None, cfg, frame_size=32, seconds=seconds)
     ident, rt = engine.run_guarded(room, alg, None, cfg, frame_size=32, seconds=seconds,
-                                   secondary_model='identify')
+                                   secondary_model='identify', identify_cfg=icfg)
     tail = slice(int(0.6 * known.d.shape[1]), None)  # identified and converged by then
     nr_k = metrics.nr_db(known.d[:, tail], known.e[:, tail])
     nr_i = metrics.nr_db(ident.d[:, tail], ident.e[:, tail])

@@ -8,13 +8,12 @@ cases that must stay killed)."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 import pathlib
 import shutil
 import subprocess
 import sys
-
-import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -73,21 +72,32 @@ def _mutated_copy(tmp: pathlib.Path, rel: str, old: str, new: str) -> pathlib.Pa
     return tmp / 'site'
 
 
-@pytest.mark.parametrize('name', list(MUTANTS))
-def test_named_mutant_is_killed(name, tmp_path):
+def _survives(name: str, tmp: pathlib.Path) -> str:
+    """'' if the mutant is killed, else why not."""
     rel, old, new, tests = MUTANTS[name]
-    site = _mutated_copy(tmp_path, rel, old, new)
+    site = _mutated_copy(tmp, rel, old, new)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(site), os.environ.get('PYTHONPATH', '')]))
     env.pop('NUMBA_CACHE_DIR', None)  # the copy's own caches
     pkg = pathlib.Path(rel).parts[1]
     where = subprocess.run([sys.executable, '-c', f'import {pkg}; print({pkg}.__file__)'],
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-    assert where.stdout.strip().startswith(str(site)), where.stdout + where.stderr
+    if not where.stdout.strip().startswith(str(site)):
+        return f'{name}: the copy was not the one imported: {where.stdout + where.stderr}'
     run = subprocess.run([sys.executable, '-m', 'pytest', '-q', '-x', '-p', 'no:cacheprovider',
                           *tests], cwd=ROOT, env=env, capture_output=True, text=True,
                          timeout=600)
     out = run.stdout + run.stderr
     # 1: tests ran and failed (2-5: interrupted, internal error, usage, none collected)
-    assert run.returncode == 1, f'mutant {name!r} survived (rc {run.returncode}):\n{out[-3000:]}'
-    assert ' failed' in out, out[-3000:]
+    if run.returncode != 1 or ' failed' not in out:
+        return f'mutant {name!r} survived (rc {run.returncode}):\n{out[-3000:]}'
+    return ''
+
+
+def test_every_named_mutant_is_killed(tmp_path):
+    # two at a time: each is mostly a subprocess compiling and testing on one core
+    names = list(MUTANTS)
+    with concurrent.futures.ThreadPoolExecutor(2) as ex:
+        why = list(ex.map(lambda i: _survives(names[i], tmp_path / f'm{i}'),
+                          range(len(names))))
+    assert not any(why), '\n\n'.join(w for w in why if w)
