@@ -244,6 +244,17 @@ def test_guard_slow_criterion_catches_a_steady_6_db_too_loud(room):
     assert np.mean(metrics.nr_db(later.d[:, after:], e[:, after:])) > -0.5
 
 
+def test_a_silent_drive_never_trips_the_guard(room):
+    # 'off' plays zeros: the cabin is at its no-control level by definition, whatever the
+    # short-term fluctuations of the error power against the pre-control level estimated
+    # from those same frames (no /anc/disturbance; car noise, whose power swings most)
+    frames = 3750  # 60 s
+    sig = plant.make_signals(room, 'car', frames * N, seed=18)
+    rt = _runtime(room, alg='off', publish_disturbance=False)
+    lockstep(room, rt, sig, frames, with_d=False)
+    assert rt.stats['guard_trips'] == 0, [ev for ev in rt.events if isinstance(ev, GuardTrip)]
+
+
 def test_the_pre_control_level_without_the_disturbance_topic(room):
     # No /anc/disturbance: the level the guard compares with is that of the frames played
     # with a silent drive (here every frame: the controller is off), an average of their
