@@ -53,6 +53,10 @@ def test_a_session_equals_the_offline_guarded_run(room):
                                    runtime.GuardConfig(), build=build)
     e = lockstep(sim, rt, sim.frames())
     np.testing.assert_array_equal(e, res.e)
+    # a clean session: every frame played its drive, and nothing else is counted
+    assert sim.counts == {'frames': sim.nframes, 'drive_timeouts': 0, 'deadline_misses': 0,
+                          'malformed_drives': 0, 'late_drives': 0, 'rejected_drives': 0,
+                          'clock_slips': 0}
     rec = sim.recorded()
     np.testing.assert_array_equal(rec['x'], sig.x)
     np.testing.assert_array_equal(rec['u'], res.u)
