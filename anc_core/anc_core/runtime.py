@@ -480,15 +480,20 @@ class ControllerRuntime:
             self.parked[old.name] = (old.state(), getattr(old, 'tau', None))
         if model is not None and self.selfcal is not None:
             self.selfcal.adopted(model)
+        mapped = False
         if warm and old is not None and type(old) is type(ctrl):
             ctrl.load_state(old.state())
         else:
             warm = False
+            # a decoupled controller taking over from a linear one (the fallback that drove
+            # while DecNet trained) starts from the weights that play its drive
+            mapped = not (resume and ctrl.name in self.parked) and old is not None and hasattr(ctrl, 'adopt_drive') and \
+                ctrl.adopt_drive(old)
             if self.recent:
                 # a cold controller mid-session starts with the reference history the
                 # session has (its regressors and step normalization full, not empty:
                 # an empty history under a full error makes the first normalized steps
-                # huge); the weights stay zero
+                # huge); the weights stay as they are
                 ctrl.drive(np.concatenate(list(self.recent), axis=1))
                 ctrl.skip_adapt()
             parked = self.parked.get(ctrl.name) if resume else None
@@ -500,7 +505,7 @@ class ControllerRuntime:
         self.last_trip_t = None
         self.stats['swaps'] += 1
         self.events.append(Swap(b, old.name if old is not None else '-', ctrl.name, ctrl.mu,
-                                warm, ','.join(sorted(changed)), bool(resume)))
+                                warm, ','.join(sorted(changed)), bool(resume), mapped))
 
     def _emit_metric(self, b: int, force: bool = False):
         if b not in self.epow:

@@ -164,6 +164,7 @@ class Swap(Event):
     warm: bool = False
     changed: str = ''
     resumed: bool = False  # a decoupled controller took back the weights it had before
+    mapped: bool = False  # it started from the weights that play the outgoing one's drive
 
 
 @dataclasses.dataclass(frozen=True)

@@ -152,6 +152,30 @@ class DecoupledLMS(LinearFx):
         self.W[...] = st['W']
         return True
 
+    def adopt_drive(self, old) -> bool:
+        """Start from the weights with which this controller plays what ``old`` (a linear
+        Fx controller, e.g. the fallback that drove while DecNet trained) adds at the
+        microphones; True if they were taken.
+
+        ``old`` adds c_k = sum_l s_kl * w_l * x at mic k through its model S_hat; this
+        controller adds y_wk delayed by tau (S * G ~ z^-tau I), so w_k = c_k's filter
+        advanced by tau and cut to L. The band filter commutes with it: in the adaptation
+        band y_w then plays old's contribution, and a hand-over is not a cold start."""
+        W = getattr(old, 'W', None)
+        S = getattr(old, 'S_hat', None)
+        if isinstance(old, DecoupledLMS) or W is None or S is None or \
+                W.shape[:2] != (self.K, self.R) or S.shape[:2] != (self.K, self.K) or \
+                not np.any(W) or not np.all(np.isfinite(W)):
+            return False
+        L, tau = self.W.shape[2], self.tau
+        new = np.zeros_like(self.W)
+        for k in range(self.K):
+            for r in range(self.R):
+                c = sum(np.convolve(S[k, l], W[l, r]) for l in range(self.K))[tau:tau + L]
+                new[k, r, :c.size] = c
+        self.W[...] = new
+        return True
+
     def state(self):
         st = super().state()
         st.update(self.decoupler.state())
@@ -210,6 +234,7 @@ class DecNetLMS(DecoupledLMS):
         from ..decnet import config
         try:
             return config.cached_model_dir(ps, cls._decnet_config(cfg, ps),
+                                           config.train_config(cfg.warm_from),
                                            warm_from=cfg.warm_from) is None
         except ValueError:
             return False  # a bad tau: the build reports it
@@ -217,8 +242,9 @@ class DecNetLMS(DecoupledLMS):
     @classmethod
     def prepare(cls, cfg, ps) -> None:
         if cls.needs_training(cfg, ps):
-            from ..decnet import train
-            train.ensure(ps, cls._decnet_config(cfg, ps), warm_from=cfg.warm_from)
+            from ..decnet import config, train
+            train.ensure(ps, cls._decnet_config(cfg, ps), config.train_config(cfg.warm_from),
+                         warm_from=cfg.warm_from)
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
@@ -227,10 +253,11 @@ class DecNetLMS(DecoupledLMS):
         if cfg.model_dir is None:
             from ..decnet import config
             dcfg = self._decnet_config(cfg, ps)
-            model_dir = config.cached_model_dir(ps, dcfg, warm_from=cfg.warm_from)
+            tc = config.train_config(cfg.warm_from)
+            model_dir = config.cached_model_dir(ps, dcfg, tc, warm_from=cfg.warm_from)
             if model_dir is None:  # train on first use (this is where torch comes in)
                 from ..decnet import train
-                model_dir = train.ensure(ps, dcfg, warm_from=cfg.warm_from)
+                model_dir = train.ensure(ps, dcfg, tc, warm_from=cfg.warm_from)
         else:
             model_dir = cfg.model_dir
         try:

@@ -56,6 +56,19 @@ class TrainConfig:
                 raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
 
 
+# A retraining in service (a warm start from the network in use, after the paths changed)
+# stops after 2 epochs without improvement, not 4: on every set here training moves the
+# validation loss by less than 0.1 dB from its start (see docs/models.md), so the patience
+# epochs are what a retraining costs, and the cabin waits for it.
+RETRAIN_PATIENCE = 2
+
+
+def train_config(warm_from: str | None = None) -> TrainConfig:
+    """The training configuration of a first-use training (``warm_from`` None) or of a
+    retraining in service."""
+    return TrainConfig() if warm_from is None else TrainConfig(patience=RETRAIN_PATIENCE)
+
+
 def primary_delay(ps: PathSet) -> int:
     """The earliest primary direct-path delay (samples) of the set."""
     return int(ps.direct_delays()['primary'].min())
