@@ -31,7 +31,12 @@ the graph):
   re-identify  ``max(seconds / 2, 1 s)`` of auxiliary noise at ``aux_db`` with a fresh
             estimate; a model that differs from the controller's by more than
             ``rebuild_db`` (misalignment) is handed over (the controllers are rebuilt on
-            it); otherwise control resumes on the model it had.
+            it); otherwise control resumes on the model it had;
+  refine    after a change, once the estimate has run ``seconds`` in all (re-identification
+            and tracking, or less when it predicts ``target_db``), the tracked model is
+            handed over again (``reason`` 'refine'): a controller that must train
+            (DecNet) trains on it, not on the shorter re-identification, while the
+            fallback drives (see :func:`rebuild_plan`).
 
 A slow drift (the tracked model leaving the controller's by ``rebuild_db`` with no jump
 of the residual, while the estimate's own predicted misalignment is ``DRIFT_MARGIN_DB``
@@ -275,12 +280,15 @@ def model_pathset(S: np.ndarray, P: np.ndarray, fs: int, meta: dict) -> PathSet:
 @dataclasses.dataclass(frozen=True)
 class ModelUpdate:
     """A model for the controllers: build them on ``paths``. ``reason``: 'start-up',
-    'change' (the controller is muted until a controller on it is swapped in) or 'drift'."""
+    'change' (the controller is muted until a controller on it is swapped in), 'refine'
+    (the same paths, measured longer after a change) or 'drift'. ``refined``: a 'refine'
+    update of this model follows (a controller that must train waits for it)."""
 
     frame: int
     paths: PathSet
     reason: str
     change_db: float  # vs the model the controller had (nan at start-up)
+    refined: bool = False
 
 
 class SelfCal:
@@ -322,6 +330,7 @@ class SelfCal:
         self.since_solve = 0
         self.block: list = []
         self.drift_solves = 0
+        self.refining = False  # after a change: the tracked model is handed over again
         if start is not None:
             if (start.K, start.R, start.fs) != (self.K, self.R, self.fs):
                 raise IdentifyError(f'model {start.name!r} has K {start.K}, R {start.R}, '
@@ -451,6 +460,11 @@ class SelfCal:
         if self.e_level is not None:
             self.sigma = self._sigma_for(S if self.est.weight > self.fs else self.S_m,
                                          self.e_level, self.cfg.track_db)
+        if self.refining and (self._elapsed_s(b) >= self.cfg.seconds or
+                              self._good_enough(S, res)):
+            self.refining = False
+            self._hand_over(b, S, P, res, 'refine', relative_change_db(S, self.S_m))
+            return
         # a slow drift: the tracked model leaves the controller's (with enough data, and
         # by more than its own uncertainty: a noisy estimate is no drift)
         if self.est.weight >= self.cfg.forget_s * self.fs * 0.5 and self.S_m is not None:
@@ -498,6 +512,7 @@ class SelfCal:
         self.events.append(ChangeDetected(b, round(rise, 1), 'muted; re-identifying'))
         self.est.forget = 1.0
         self.est.reset()
+        self.refining = False
         ref = self.level if self.level is not None else self.e_level
         self._enter('re-identify', b)
         self.sigma = self._sigma_for(self.S_m, ref, self.cfg.aux_db)
@@ -513,6 +528,11 @@ class SelfCal:
             self.P_m = P
             self._to_track()
             return
+        # after a change the estimate goes on while the controller drives: it is handed
+        # over again, refined, once it has run ``seconds`` in all (unless it is good
+        # enough now, or nothing tracks)
+        self.refining = reason == 'change' and self.cfg.online and \
+            self._elapsed_s(b) < self.cfg.seconds and not self._good_enough(S, res)
         self._hand_over(b, S, P, res, reason, dist)
         self.phase = 'awaiting'  # muted until a controller on it drives
 
@@ -534,8 +554,8 @@ class SelfCal:
         n = self.est.support(S, res, var=var)
         ps = model_pathset(S[..., :n], P, self.fs, dict(meta, taps=n))
         self._event(b, S, P, res, reason, dist, True, n, var)
-        self.update = ModelUpdate(b, ps, reason, dist)
-        if reason == 'drift':
+        self.update = ModelUpdate(b, ps, reason, dist, refined=self.refining)
+        if reason in ('drift', 'refine'):
             self.S_m, self.P_m = S, P  # tracked against from now on
             self._disarm()
 
@@ -576,7 +596,10 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
     weights carry over (warm) only across a drift, never across a change (FxLMS weights
     adapted to the old paths can be louder than no control on the new ones); a decoupled
     controller (decnet_lms, inverse_fxlms) resumes the LMS weights it had (``resume``):
-    they filter the reference into the decoupled output, whatever S is.
+    they filter the reference into the decoupled output, whatever S is. After a change
+    the training waits for the refined model (``update.refined``): the re-identification
+    is short, and a DecNet trained on it decouples worse (on seat 12, 17.7 dB from a 5-s
+    model against 19.4 dB from a 10-s one); the fallback drives until then.
     ``warm_from``: the checkpoint of the network in use before (a DecNet's training
     starts from it where that helps). A driver whose target fails to build keeps (or
     builds) ``FALLBACK``: see :func:`fallback_for`."""
@@ -585,7 +608,7 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
 
     cls = REGISTRY[algorithm]
     decoupled = issubclass(cls, DecoupledLMS)
-    warm = update.reason == 'drift'
+    warm = update.reason in ('drift', 'refine')
     resume = decoupled and update.reason != 'start-up'
     if warm_from is not None and cfg.model_dir is None:
         cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
@@ -595,8 +618,10 @@ def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
         slow = False
     if not slow:
         return [(algorithm, cfg, warm, False, resume)]
-    return [(FALLBACK, fallback_for(cfg), False, False, False),
-            (algorithm, cfg, False, True, resume)]
+    fallback = (FALLBACK, fallback_for(cfg), warm, False, False)
+    if update.refined:  # the training waits for the refined model; the fallback drives
+        return [fallback]
+    return [fallback, (algorithm, cfg, False, True, resume)]
 
 
 def fallback_for(cfg):

@@ -486,8 +486,9 @@ class ControllerRuntime:
         else:
             warm = False
             # a decoupled controller taking over from a linear one (the fallback that drove
-            # while DecNet trained) starts from the weights that play its drive
-            mapped = not (resume and ctrl.name in self.parked) and old is not None and hasattr(ctrl, 'adopt_drive') and \
+            # while DecNet trained) starts from the weights that play its drive: those are
+            # adapted to the plant as it is now, so they win over any weights to resume
+            mapped = old is not None and hasattr(ctrl, 'adopt_drive') and \
                 ctrl.adopt_drive(old)
             if self.recent:
                 # a cold controller mid-session starts with the reference history the
@@ -496,7 +497,7 @@ class ControllerRuntime:
                 # huge); the weights stay as they are
                 ctrl.drive(np.concatenate(list(self.recent), axis=1))
                 ctrl.skip_adapt()
-            parked = self.parked.get(ctrl.name) if resume else None
+            parked = self.parked.get(ctrl.name) if resume and not mapped else None
             resume = parked is not None and parked[1] == getattr(ctrl, 'tau', None) and \
                 ctrl.load_weights(parked[0])
         self.ctrl = ctrl

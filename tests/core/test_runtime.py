@@ -410,3 +410,33 @@ def test_a_back_off_halves_the_step_it_had(room):
         offs = [ev for ev in rt.events if isinstance(ev, BackOff)]
         assert offs and offs[0].mu_new == cfg.mu / 2
         assert rt.ctrl.normalized is normalized and rt.ctrl.name == 'c_fxlms'
+
+
+def test_a_decoupled_controller_taking_over_from_c_fxlms_is_not_a_cold_start(room,
+                                                                            monkeypatch):
+    """inverse_fxlms swapped in after 15 s of c_fxlms starts from the weights that play
+    c_fxlms's drive through its decoupler (S * H ~ z^-tau I): the cabin stays quiet across
+    the hand-over, where the same swap from zero weights restarts near 0 dB."""
+    from anc_core.controllers.decoupled import DecoupledLMS
+
+    fs, at = room.fs, int(15 * room.fs / N)
+
+    def nr(window_s, **kw):
+        res, rt = engine.run_guarded(room, 'c_fxlms', None, frame_size=N, seconds=17,
+                                     seed=0, swaps={at: ('inverse_fxlms', ControllerConfig(),
+                                                         False)}, **kw)
+        s = at * N
+        before = np.mean(metrics.nr_db(res.d[:, s - 2 * fs:s], res.e[:, s - 2 * fs:s]))
+        after = np.mean(metrics.nr_db(res.d[:, s:s + int(window_s * fs)],
+                                      res.e[:, s:s + int(window_s * fs)]))
+        swap = [e for e in rt.events if isinstance(e, Swap)][-1]
+        return before, after, swap
+
+    before, mapped, swap = nr(0.5)
+    assert swap.new == 'inverse_fxlms' and swap.mapped and not swap.warm
+    assert before > 20.0
+    assert mapped > before - 8.0  # a hand-over, not a restart
+    monkeypatch.setattr(DecoupledLMS, 'adopt_drive', lambda self, old: False)
+    _, cold, swap = nr(0.5)
+    assert not swap.mapped
+    assert cold < 3.0 and mapped > cold + 10.0
