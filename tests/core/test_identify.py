@@ -217,6 +217,11 @@ def test_a_secondary_change_is_detected_and_recovered(room, change):
         assert rebuilt[0].secondary_delay == 4 + int(room.direct_delays()['secondary'].min())
     mis = [float(v) for v in rebuilt[0].misalignment_db.split(',')]
     assert max(mis) < -20  # against the plant's new paths (the truth, for metrics)
+    # measured on while control runs, the model is handed over again, closer to the truth
+    refined = [e for e in rt.events if e.kind == 'identified' and e.reason == 'refine']
+    assert len(refined) == 1 and refined[0].frame > rebuilt[0].frame
+    mis_r = [float(v) for v in refined[0].misalignment_db.split(',')]
+    assert max(mis_r) < max(mis) - 3.0
 
 
 def test_a_swap_keeps_the_identified_model(room):
