@@ -50,8 +50,9 @@ mutate: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# Reports every figure against its target and exits 0; CHECK=1 exits 1 on an unmet target.
 bench: $(STAMP)
-	$(BIN)/python -m anc_core.bench
+	$(BIN)/python -m anc_core.bench $(if $(CHECK),--check)
 
 fig4: $(STAMP)
 	$(BIN)/anc experiment fig4 --out results/fig4

@@ -54,6 +54,9 @@ def main(argv=None) -> int:
     ap.add_argument('--frame1-seconds', type=float, default=4.0,
                     help='signal length of the DecNet frame-1 vs numpy comparison')
     ap.add_argument('--bag-only', action='store_true', help='only the recorder benchmark')
+    ap.add_argument('--check', action='store_true',
+                    help='exit 1 when a target is not met (by default the benchmark '
+                         'reports every figure against its target and exits 0)')
     a = ap.parse_args(argv)
     extra = _plugins()
     if a.bag_only:
@@ -63,7 +66,7 @@ def main(argv=None) -> int:
         report = {}
         ok = extra['bag'](report)
         write_json(pathlib.Path(a.out), report)
-        return 0 if ok else 1
+        return _verdict(ok, a.check)
 
     ps = paths.builtin('room')
     n = int(a.seconds * ps.fs)
@@ -128,7 +131,15 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, report)
     print(f'-> {out}')
-    return 0 if (ok_same and (ok_ratio or ok_rtf) and ok_dec and ok_graph) else 1
+    return _verdict(ok_same and (ok_ratio or ok_rtf) and ok_dec and ok_graph, a.check)
+
+
+def _verdict(ok: bool, check: bool) -> int:
+    """The exit status: a benchmark reports (0), unless asked to check its targets."""
+    print('all targets met' if ok else
+          'some targets are NOT met (see above)' + ('' if check else
+                                                    '; make bench CHECK=1 fails on that'))
+    return 1 if check and not ok else 0
 
 
 TARGET_EDGE_FRACTION = 0.2  # of the frame period: the longest signal draw at a block edge
