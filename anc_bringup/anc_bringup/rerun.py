@@ -21,7 +21,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
-from tqdm import tqdm
+
+from anc_core.progress import progress_bar
 
 from . import bag, codec, qos, session
 from .recorder import FRAME_TOPICS, TYPES
@@ -51,7 +52,7 @@ def rerun(src, algorithm: str, out, cfg=None, progress: bool = False) -> dict:
     eta = s.e - s.d - plant.StreamingFIR(ps.secondary)(s.u)
     # The controller node's runtime (clip, guard, back-offs), so that a rerun is what the
     # graph would have done with this controller.
-    with tqdm(total=s.x.shape[1] // s.N, desc=f'rerun {algorithm}', unit='frame',
+    with progress_bar(total=s.x.shape[1] // s.N, desc=f'rerun {algorithm}', unit='frame',
               disable=not progress, leave=False) as bar:
         res, rt = engine.run_guarded(ps, algorithm, plant.Signals(s.x, s.d, eta),
                                      cfg or ControllerConfig(), frame_size=s.N,
@@ -95,7 +96,7 @@ def write_frames(w: bag.BagWriter, res, N: int, fs: int, t0: int,
     """/clock and the four frame topics of an engine run, frame by frame, logged at the
     session's own pace (t0 + stamp): a bag as a realtime recording would be."""
     nb = res.x.shape[1] // N
-    for b in tqdm(range(nb), desc=f'writing {w.file_name}', unit='frame',
+    for b in progress_bar(range(nb), desc=f'writing {w.file_name}', unit='frame',
                   disable=not progress, leave=False):
         sl = slice(b * N, (b + 1) * N)
         ts = t0 + (b * N * 1_000_000_000) // fs

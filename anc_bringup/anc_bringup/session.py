@@ -10,8 +10,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
-from tqdm import tqdm
 
+from anc_core.progress import progress_bar
 from anc_core.session import SessionConfig, SessionError, event_from_dict
 
 from . import bag, codec, qos
@@ -66,7 +66,7 @@ def load(path, progress: bool = False) -> Session:
         diagnostics = []
         # One pass over the bag for the frames and the diagnostics.
         wanted = [t for t in (*rows, qos.DIAGNOSTICS) if t in r.topics]
-        for m in tqdm(r.messages(wanted), total=sum(r.topics[t].count for t in wanted),
+        for m in progress_bar(r.messages(wanted), total=sum(r.topics[t].count for t in wanted),
                       desc=f'reading {r.dir.name if r.dir else r.file.name}', unit='msg',
                       disable=not progress, leave=False):
             if m.topic in rows:

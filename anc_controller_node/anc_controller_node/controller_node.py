@@ -38,7 +38,6 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import coerce, declare, descriptor, exit_with_parent
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.executors import ExternalShutdownException
@@ -48,6 +47,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, graphparams, qos
+from anc_bringup.params import coerce, declare, descriptor, exit_with_parent
 from anc_core import controllers, identify, paths, procs, runtime
 from anc_core.cache import holds_model
 from anc_core.controllers import ControllerConfig, ControllerContext, ControllerError

@@ -1,5 +1,5 @@
 """The training loop shared by DecNet and Deep MANC: Adam, learning rate halved on a
-validation plateau, early stop, best weights kept, a tqdm bar with the losses in dB."""
+validation plateau, early stop, best weights kept, a progress bar with the losses in dB."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ def fit(model, step_loss: Callable, val_loss: Callable, *, lr: float, epochs: in
     Stops when the validation loss has not improved by ``min_gain_db`` for ``patience``
     epochs and restores the best weights. Returns the loss curve and its summary."""
     import torch
-    from tqdm import tqdm
+
+    from .progress import progress_bar
 
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
@@ -27,7 +28,7 @@ def fit(model, step_loss: Callable, val_loss: Callable, *, lr: float, epochs: in
     best_state = {k: t.detach().clone() for k, t in model.state_dict().items()}
     curve = [{'epoch': 0, 'train_db': None, 'val_db': round(float(v0), 3), 'lr': lr}]
     t0 = time.perf_counter()
-    bar = tqdm(range(epochs), desc=desc, disable=not progress, unit='epoch')
+    bar = progress_bar(range(epochs), desc=desc, disable=not progress, unit='epoch')
     for epoch in bar:
         model.train()
         losses = []

@@ -284,19 +284,20 @@ def parallel_map(fn, items, workers: int | None = None, progress: bool = True,
     """[fn(*item) for item in items] on local Dask worker processes (the machinery of
     ``anc sweep``; ``workers`` defaults to the number of cores, 1 runs in this process), in
     the order of ``items``, with a progress bar."""
-    from tqdm import tqdm
+    from .progress import progress_bar
 
     items = list(items)
     workers = min(workers or os.cpu_count() or 1, max(len(items), 1))
     if workers <= 1:
-        return [fn(*it) for it in tqdm(items, desc=desc, disable=not progress)]
+        return [fn(*it) for it in progress_bar(items, desc=desc, disable=not progress)]
     from dask.distributed import Client, as_completed
 
     with _local_cluster(workers) as cluster, Client(cluster) as client:
         futs = [client.submit(fn, *it, pure=False) for it in items]
         where = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(items)
-        for f in tqdm(as_completed(futs), total=len(futs), desc=desc, disable=not progress):
+        for f in progress_bar(as_completed(futs), total=len(futs), desc=desc,
+                              disable=not progress):
             out[where[f.key]] = f.result()
     return out
 
@@ -360,7 +361,8 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
         progress: bool = True, flush_s: float = 2.0) -> dict:
     """Run every cell of ``spec`` not yet journalled in ``out``; returns counts."""
     from dask.distributed import Client, as_completed
-    from tqdm import tqdm
+
+    from .progress import progress_bar
 
     out = pathlib.Path(out)
     if out.exists() and not out.is_dir():
@@ -418,7 +420,7 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
                     print(f'anc sweep: {msg}', flush=True)
         futs = {client.submit(run_cell, c, spec.record, pure=False, key=f'cell-{cid}'): cid
                 for cid, c in todo}
-        bar = tqdm(total=len(todo), desc='anc sweep', disable=not progress, unit='cell')
+        bar = progress_bar(total=len(todo), desc='anc sweep', disable=not progress, unit='cell')
         last = time.monotonic()
         for fut in as_completed(futs):
             cid = futs[fut]

@@ -26,7 +26,6 @@ os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 import numpy as np  # noqa: E402
 import rclpy
-from anc_bringup.params import declare, exit_with_parent, stop_on_signals
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
@@ -37,6 +36,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from anc_bringup import codec, graphparams, qos
+from anc_bringup.params import declare, exit_with_parent, stop_on_signals
 from anc_core import paths, runtime
 from anc_core.session import SessionConfig
 from anc_core.simruntime import FrameClock, SimRuntime

@@ -17,10 +17,10 @@ import warnings
 import numpy as np
 import pytest
 import yaml
-from anc_bringup.recorder import TYPES
 from mcap.reader import make_reader
 
 from anc_bringup import bag, codec, launcher, qos, session
+from anc_bringup.recorder import TYPES
 from anc_core import analysis, engine, paths, plant
 from anc_core.controllers import ControllerConfig
 

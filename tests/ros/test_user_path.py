@@ -281,9 +281,8 @@ def test_an_open_ended_session_runs_until_stopped(work):
 
 
 def test_launch_routes_each_forwarded_parameter_to_the_node_that_has_it():
-    from anc_bringup.params import ParameterNameError
-
     from anc_bringup import launcher
+    from anc_bringup.params import ParameterNameError
 
     nodes = (launcher.SIM, launcher.CTRL)
     doc = launcher.build_params(None, {'seconds': 2.0}, {})

@@ -12,10 +12,10 @@ import json
 import pathlib
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import paths, theory
 from ..metrics import db
+from ..progress import progress_bar
 
 COLUMNS = ['L', 'theory_reverberant_db', 'sim_reverberant_db', 'theory_freefield_db',
            'sim_freefield_db']
@@ -44,7 +44,7 @@ def compute(lengths, n: int, seed: int = 0, progress: bool = True, paths_name: s
     cases = {'reverberant': ps.channel(channel),
              'freefield': free_field_of(ps, str(paths_name)).channel(channel)}
     rows = []
-    for L in tqdm(lengths, desc='fig4: sweep of L', disable=not progress):
+    for L in progress_bar(lengths, desc='fig4: sweep of L', disable=not progress):
         row = {'L': int(L)}
         for case, ps in cases.items():
             eps, dpow = theory.eq10_modeling_error(ps.primary[0, 0], ps.secondary[0, 0], L)

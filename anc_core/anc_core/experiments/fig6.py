@@ -24,11 +24,11 @@ import json
 import pathlib
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import controllers, engine, metrics, paths, plant
 from ..controllers import ControllerConfig
 from ..jsonio import write_json
+from ..progress import progress_bar
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'deep_manc', 'decnet_lms']
 NOISE = 'car'
@@ -110,7 +110,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
         model_dir = str(train.ensure(ps, tc=train.QUICK, progress=progress))
     algs = [a for a in (methods or METHODS) if a in controllers.REGISTRY]
     curves, info = {}, {}
-    for alg in tqdm(['off'] + algs, desc='fig6: methods', disable=not progress):
+    for alg in progress_bar(['off'] + algs, desc='fig6: methods', disable=not progress):
         mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
         cfg = ControllerConfig(L=L, mu=mu, normalized=True,
                                model_dir=model_dir if alg == 'deep_manc' else None)

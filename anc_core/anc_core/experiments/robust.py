@@ -23,11 +23,11 @@ import json
 import pathlib
 
 import numpy as np
-from tqdm import tqdm
 
 from .. import engine, metrics, paths, plant
 from ..controllers import ControllerConfig
 from ..jsonio import write_json
+from ..progress import progress_bar
 from . import fig6
 
 TRAIN_SEEDS = (1, 2, 3, 4)
@@ -79,7 +79,7 @@ def run(out, base: str = 'room', quick: bool = False, progress: bool = True) -> 
                                      tau)}
     seconds = 10.0 if quick else 60.0
     rows = []
-    for s in tqdm(held, desc='robust: held-out sets', disable=not progress):
+    for s in progress_bar(held, desc='robust: held-out sets', disable=not progress):
         ps = jit[s]
         exact = train.ensure(ps, train.default_config(ps, tau=tau), tc, progress=progress)
         sig = plant.make_signals(ps, 'white', int(seconds * ps.fs), 0)
@@ -115,7 +115,7 @@ def _secondary_switch(out, nominal, moved, models, quick, progress) -> dict:
             'decnet_lms (robust DecNet)': ('decnet_lms', models['robust'])}
     res_all = {}
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for label, (alg, d) in tqdm(runs.items(), desc='robust: secondary switch',
+    for label, (alg, d) in progress_bar(runs.items(), desc='robust: secondary switch',
                                 disable=not progress):
         cfg = ControllerConfig(model_dir=None if d is None else str(d))
         with np.errstate(all='ignore'):
