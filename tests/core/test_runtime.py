@@ -440,3 +440,101 @@ def test_a_decoupled_controller_taking_over_from_c_fxlms_is_not_a_cold_start(roo
     _, cold, swap = nr(0.5)
     assert not swap.mapped
     assert cold < 3.0 and mapped > cold + 10.0
+
+
+def test_a_cold_swap_is_primed_with_the_last_1024_reference_samples(room):
+    """docs/selfcal.md: a controller swapped in cold after frames have run starts from the
+    session's last 1024 reference samples (its regressors and step normalization full),
+    handed over in one call before its first drive; then it drives the frame it landed on."""
+    frames, at = 60, 40
+    sig = plant.make_signals(room, 'white', frames * N, seed=12)
+    new = controllers.make('c_fxlms', ControllerConfig(L=64), room)
+    seen = []
+    drive = new.drive
+
+    def spy(x):
+        seen.append(np.array(x))
+        return drive(x)
+
+    new.drive = spy
+
+    def swap(b, rt):
+        if b == at:
+            rt.request_swap(new, {'algorithm'})
+
+    lockstep(room, _runtime(room), sig, frames, swap)
+    np.testing.assert_array_equal(seen[0], sig.x[:, at * N - 1024:at * N])
+    np.testing.assert_array_equal(seen[1], sig.x[:, at * N:(at + 1) * N])
+
+
+def test_a_late_joiner_needs_the_8_consecutive_far_ahead_frames_the_manual_names(room):
+    """docs/graph.md: a late joiner resynchronizes after 8 consecutive far-ahead frames of
+    the session (none in its window meanwhile): 7 are strays, rejected, and move nothing;
+    a frame in the window restarts the count."""
+    rt = _runtime(room)
+    x = np.zeros((room.R, N))
+    for b in range(500, 507):  # 7 consecutive far-ahead frames
+        assert not rt.reference(b, x, 'sim')
+    assert rt.next_drive == 0 and rt.stats['gaps'] == 0 and rt.stats['rejected'] == 7
+    assert rt.reference(0, x, 'sim')  # the session clock is here after all
+    (b, _), = rt.step(0.0)
+    rt.error(b, np.zeros((room.K, N)), 'sim')
+    for b in range(507, 514):  # 7 more: a fresh count, still strays
+        assert not rt.reference(b, x, 'sim')
+    assert rt.next_drive == 1 and rt.stats['gaps'] == 0
+    assert rt.reference(514, x, 'sim')  # the 8th in a row moves the clock
+    assert rt.step(0.0)[0][0] == 514 and rt.stats['gaps'] == 1
+
+
+def test_a_lost_reference_frame_is_one_gap_counted_once(room):
+    """A reference frame that never comes: once the next one has waited error_wait_s the
+    runtime drives it, with one Gap event; the gap counter the node reports is the number
+    of Gap events."""
+    from anc_core.session import Gap
+    sig = plant.make_signals(room, 'white', 10 * N, seed=13)
+    rt = _runtime(room, error_wait_s=0.5)
+    pl = plant.Plant(room)
+    now = 0.0
+    for b in (0, 1, 4, 5):  # frames 2 and 3 are lost
+        sl = slice(b * N, (b + 1) * N)
+        rt.reference(b, sig.x[:, sl], 'sim')
+        out = rt.step(now)
+        if not out:
+            assert rt.step(now + 0.4) == []  # it waits error_wait_s for frame 2
+            out = rt.step(now + 0.6)
+        assert [o[0] for o in out] == [b]
+        rt.error(b, pl.error(out[0][1], sig.d[:, sl], sig.eta[:, sl]), 'sim')
+        rt.step(now)
+        now += 1.0
+    gaps = [ev for ev in rt.events if isinstance(ev, Gap)]
+    assert [(g.frame, g.missing) for g in gaps] == [(2, 2)]
+    assert rt.stats['gaps'] == len(gaps) == 1 and rt.stats['adapted'] == 4
+
+
+def test_a_swap_back_to_a_kind_that_ran_starts_cold_unless_asked_to_resume(room):
+    """``parked`` weights are taken back only on request (``resume=True``, a decoupled
+    controller after a change of S): a plain swap to a kind that ran before starts from
+    zero weights, as a fresh controller of it would."""
+    sig = plant.make_signals(room, 'white', 62 * N, seed=14)
+    for resume in (None, False, True):
+        rt = _runtime(room, alg='inverse_fxlms', cfg=ControllerConfig())
+
+        def to_off(b, rt):
+            if b == 60:
+                rt.request_swap(controllers.make('off', ControllerConfig(), room),
+                                {'algorithm'})
+
+        lockstep(room, rt, sig, 61, to_off)
+        parked = rt.parked['inverse_fxlms'][0]['W']
+        assert np.any(parked)  # 60 frames of adaptation, parked at the swap to off
+        back = controllers.make('inverse_fxlms', ControllerConfig(), room)
+        rt.request_swap(back, {'algorithm'}, **({} if resume is None else
+                                                {'resume': resume}))
+        rt.reference(61, sig.x[:, 61 * N:], 'sim')
+        assert [b for b, _ in rt.step(1.0)] == [61]  # it drives frame 61 (not adapted yet)
+        sw = [ev for ev in rt.events if isinstance(ev, Swap)][-1]
+        assert sw.new == 'inverse_fxlms' and sw.resumed is bool(resume)
+        if resume:
+            np.testing.assert_array_equal(back.W, parked)
+        else:
+            assert not np.any(back.W)
