@@ -222,3 +222,58 @@ def test_an_open_ended_session_reports_the_nr_of_its_last_frames(room):
     want = metrics.nr_db(rec['d'], rec['e'])  # the last 10 % of the signals given
     assert np.all(want > 5)  # it controls: a report of 0 dB would be wrong
     np.testing.assert_allclose(sim.nr_db(), want, atol=0.05)
+
+
+def test_eta_db_of_minus_200_is_no_background_noise(room):
+    """README: eta_db -200 means none. The error of a silent frame is then exactly the
+    disturbance; at -199 dB there is (a trace of) background noise."""
+    for eta_db, none in ((-200.0, True), (-199.0, False)):
+        sim = SimRuntime(session(room, seconds=0.5, eta_db=eta_db), room)
+        for b in range(3):
+            _, d = sim.start(b)
+            e = sim.finish(b, sim.silence())
+        assert np.array_equal(e, d) is none, eta_db
+
+
+def test_the_default_drive_bound_is_100_times_the_controllers_clip(room):
+    """README: max_drive 0 (the default) = 100 x the default output limit of the set. A
+    drive at the clip a controller runs with is accepted; one 101 times louder is not."""
+    from anc_core import controllers
+    sim = SimRuntime(session(room), room)
+    assert sim.limit == SimRuntime(session(room), room, max_drive=0.0).limit
+    clip = controllers.default_output_limit(room, np.asarray(sim.session.reference_rms))
+    u = np.full((room.K, 32), clip)
+    sim.start(0)
+    assert sim.offer(0, u, 'S1/C') == ''
+    assert 'magnitude' in sim.offer(1, 101 * u, 'S1/C')
+    assert SimRuntime(session(room), room, max_drive=2.0).limit == 2.0
+
+
+def test_without_save_nothing_is_kept_of_given_or_endless_signals(room, tmp_path):
+    """keep_signals False: neither a session on given signals (a bag rerun) nor an endless
+    one keeps any frame; a save then holds no samples and starts after the last frame."""
+    sig = plant.make_signals(room, 'white', 20 * 32, 0)
+    for sim in (SimRuntime(session(room), room, signals=sig),
+                SimRuntime(session(room, seconds=0.0), room)):
+        for b in range(10):
+            sim.start(b)
+            sim.finish(b, sim.silence())
+        assert sim.rec is None
+        assert all(v.shape[1] == 0 for v in sim.recorded().values())
+        sim.save(tmp_path / 's.npz')
+        sim.close()
+        saved = np.load(tmp_path / 's.npz')
+        assert saved['x'].shape == (room.R, 0) and int(saved['first_sample']) == 10 * 32
+
+
+def test_counters_start_at_zero_and_count_each_event(room):
+    """A malformed drive frame and a realtime deadline miss at the very first frame
+    (frame 0 is a frame like any other) are each counted once, from zero."""
+    sim = SimRuntime(session(room), room)
+    assert not any(sim.counts.values())
+    sim.malformed()
+    assert sim.counts['malformed_drives'] == 1
+    sim.start(0)
+    u, missed = sim.realtime_drive(0)  # no drive came for frame 0
+    assert missed and not u.any()
+    assert sim.counts['deadline_misses'] == 1 and sim.missed == [0]
