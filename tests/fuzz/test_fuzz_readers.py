@@ -123,6 +123,39 @@ def test_codec_round_trip_of_valid_frames_and_single_damage(K, N, first, fs, see
     assert want in str(exc.value), (damage, str(exc.value))  # it says what is wrong
 
 
+def test_codec_stamps_are_the_first_sample_time_in_canonical_form():
+    """header.stamp is the time of the frame's first sample: a builtin_interfaces Time with
+    0 <= nanosec < 1e9 and sec + nanosec / 1e9 = sample / fs (to the nanosecond, below),
+    for sample indices of any second of a long session; it reads back to the index."""
+    from anc_bringup import codec
+    for fs in (2000, 44100, 48000):
+        for sec in (0, 1, 2, 59, 3600, 86_400, 10 ** 7):
+            for k in (0, 1, fs // 2, fs - 1):
+                i = sec * fs + k
+                t = codec.stamp_of(i, fs)
+                assert 0 <= t.nanosec < 10 ** 9
+                assert t.sec * 10 ** 9 + t.nanosec == i * 10 ** 9 // fs, (fs, i)
+                assert t.sec == sec
+                assert codec.sample_index(t, fs) == i
+
+
+def test_codec_refuses_an_empty_or_wrong_shaped_frame_whatever_is_asked():
+    """A frame of zero channels or zero samples is refused as empty even when the reader
+    does not ask for a shape; a frame of another channel count is refused when it does."""
+    from sensor_msgs.msg import Image
+
+    from anc_bringup import codec
+    for h, w in ((0, 32), (2, 0), (0, 0)):
+        msg = Image(encoding='32FC1', height=h, width=w, step=4 * w, data=b'')
+        for channels, samples in ((None, None), (2, None), (None, 32)):
+            with pytest.raises(codec.CodecError, match='^f: empty frame'):
+                codec.from_msg(msg, channels, samples, 'f')
+    three = codec.to_msg(np.ones((3, 32)), 0, 2000)
+    with pytest.raises(codec.CodecError, match='^f: 3 channels, expected 2$'):
+        codec.from_msg(three, 2, 32, 'f')
+    assert codec.from_msg(three, None, 32, 'f').shape == (3, 32)
+
+
 # -- SessionConfig -------------------------------------------------------------------------
 def _good_session() -> dict:
     return SessionConfig(fs=2000, K=2, R=1, N=32, paths='room', paths_name='room',
