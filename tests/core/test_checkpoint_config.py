@@ -1,6 +1,10 @@
 """A DecNet checkpoint's config is checked field by field, at its documented bounds: the
 bound itself is accepted, one step beyond is refused with a message naming the field."""
 
+import json
+import re
+import shutil
+
 import pytest
 
 from anc_core.decnet import checkpoint
@@ -39,3 +43,89 @@ def test_the_config_must_fit_the_path_set(room):
                        ({'K': 3}, 'has K = 3'), ({'fs': 4000}, 'trained at fs 4000')):
         with pytest.raises(CheckpointError, match=words):
             checkpoint.check_config({**GOOD, **bad}, room, 'm')
+
+
+def _meta_file(d, meta):
+    d.mkdir(parents=True, exist_ok=True)
+    (d / checkpoint.META).write_text(json.dumps(meta))
+    return d / checkpoint.META
+
+
+def test_checkpoint_adopt_plant_records_a_missing_plant_once_in_the_cache_only(tmp_path):
+    """adopt_plant amends decnet.json of a model in the first-use cache that lacks the
+    measured plant, and says so (True); a plant already there is kept (False, the file
+    untouched), and so is any checkpoint outside the cache or one that cannot be read."""
+    from anc_core.cache import cache_dir
+    meta = {'config': GOOD, 'paths_name': 'room'}
+    d = cache_dir() / 'decnet-adopt-plant-test'
+    shutil.rmtree(d, ignore_errors=True)
+    mf = _meta_file(d, meta)
+    try:
+        assert checkpoint.adopt_plant(d, {'band_hz': [60.0, 900.0]}) is True
+        assert json.loads(mf.read_text()) == {**meta, 'decoupled_plant':
+                                              {'band_hz': [60.0, 900.0]}}
+        before = mf.read_bytes()
+        assert checkpoint.adopt_plant(str(d), {'band_hz': [1.0, 2.0]}) is False
+        assert mf.read_bytes() == before
+        mf.write_text('{not json')
+        assert checkpoint.adopt_plant(d, {'band_hz': [60.0, 900.0]}) is False
+        assert mf.read_text() == '{not json'
+        mf.unlink()
+        assert checkpoint.adopt_plant(d, {'band_hz': [60.0, 900.0]}) is False
+        assert not mf.exists()
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+    mine = _meta_file(tmp_path / 'mine', meta)  # the user's own checkpoint: never edited
+    assert checkpoint.adopt_plant(tmp_path / 'mine', {'band_hz': [60.0, 900.0]}) is False
+    assert json.loads(mine.read_text()) == meta
+
+
+def test_checkpoint_cache_builds_into_new_nested_and_shared_parents(tmp_path):
+    """cached() builds a model directory whose parents do not exist yet, then a second
+    model beside it (the parent exists now), and returns a built one without building."""
+    built = []
+
+    def build(tmp):
+        built.append(tmp)
+        for f in (checkpoint.WEIGHTS, checkpoint.META):
+            (tmp / f).write_text('x')
+
+    one, two = tmp_path / 'a' / 'b' / 'm1', tmp_path / 'a' / 'b' / 'm2'
+    assert checkpoint.cached(one, 'decnet', build) == one
+    assert checkpoint.cached(two, 'decnet', build) == two
+    assert checkpoint.cached(one, 'decnet', build) == one
+    assert len(built) == 2
+    for d in (one, two):
+        assert (d / checkpoint.WEIGHTS).is_file() and (d / checkpoint.META).is_file()
+    assert sorted(p.name for p in one.parent.iterdir()) == ['m1', 'm2']  # no temporaries
+
+
+def test_checkpoint_needs_both_files(tmp_path):
+    """A directory with the weights but no decnet.json, or the JSON but no weights, is
+    no checkpoint: refused with the loader's own error, naming both files."""
+    for present in (checkpoint.WEIGHTS, checkpoint.META):
+        d = tmp_path / present
+        d.mkdir()
+        (d / present).write_text('{}')
+        with pytest.raises(CheckpointError, match=r'no decnet checkpoint \(decnet.safetensors '
+                                                  r'and decnet.json needed\)'):
+            checkpoint.load(d)
+
+
+def test_checkpoint_of_another_set_is_refused_naming_both_sets_alike(room):
+    """The refusal names the trained set and the given one by short hashes of the same
+    length (prefixes of their SHA-256, to compare side by side), and counts the other sets
+    a checkpoint was trained on only when there are any."""
+    other = 'f' * 64
+    for trained_on, more in (([], ''), ([{'name': 'seat', 'sha256': other}], ''),
+                             ([{'name': 'seat', 'sha256': other},
+                               {'name': 'seat2', 'sha256': 'e' * 64}], '; and 1 more')):
+        meta = {'paths_sha256': other, 'paths_name': 'seat', 'trained_on': trained_on}
+        with pytest.raises(CheckpointError) as exc:
+            checkpoint.check_paths(meta, room, False, 'm')
+        msg = str(exc.value)
+        shas = re.findall(r'sha256 ([0-9a-f]+)', msg)
+        assert len(shas) == 2 and len(shas[0]) == len(shas[1]) >= 8, msg
+        assert other.startswith(shas[0]) and room.digest().startswith(shas[1])
+        assert f'sha256 {shas[0]}{more}), not for ' in msg, msg
+        checkpoint.check_paths(meta, room, True, 'm')  # allowed explicitly
