@@ -293,3 +293,86 @@ def test_a_decoupler_that_cannot_be_causal_is_refused_and_c_fxlms_drives():
         assert failed and failed[0].algorithm == alg and 'cannot decouple' in failed[0].reason
         assert rt.ctrl.name == identify.FALLBACK
         assert np.all(metrics.nr_db(res.d, res.e) > 5)  # c_fxlms on that plant: about 9 dB
+
+
+# -- measures and the schedule's timing --------------------------------------------------------
+
+def test_relative_change_is_the_distance_over_the_old_models_energy():
+    """10 log10(|S_new - S_old|^2 / |S_old|^2): a model 10 % off is -20 dB whatever its
+    gain and signs; models of different lengths compare as zero-padded (the taps one of
+    them lacks are zero)."""
+    rng = np.random.default_rng(8)
+    S = rng.standard_normal((2, 2, 12))
+    for c in (1e-3, 1.0, -50.0):
+        assert identify.relative_change_db(1.1 * c * S, c * S) == pytest.approx(-20.0)
+    tail = 0.01 * rng.standard_normal((2, 2, 4))
+    longer = np.concatenate([S, tail], axis=-1)
+    want = 10 * np.log10(np.sum(tail ** 2) / np.sum(S ** 2))
+    assert identify.relative_change_db(longer, S) == pytest.approx(want)
+    want_cut = 10 * np.log10(np.sum(S[..., 8:] ** 2) / np.sum(S ** 2))
+    assert identify.relative_change_db(S[..., :8], S) == pytest.approx(want_cut)
+
+
+def test_warm_up_runs_up_to_the_first_hand_over_for_any_solve_interval(monkeypatch):
+    """warm_up runs every numerical step of a self-calibration once, up to the hand-over
+    of its first model, with a solve every 0.25 s as with one every 2 s."""
+    handed = []
+    take = SelfCal.take_update
+
+    def spy(self):
+        upd = take(self)
+        if upd is not None:
+            handed.append(upd)
+        return upd
+
+    monkeypatch.setattr(SelfCal, 'take_update', spy)
+    for solve_s in (0.25, 2.0):
+        handed.clear()
+        identify.warm_up(IdentifyConfig(solve_s=solve_s), 2000, 2, 1, 32)
+        assert [u.reason for u in handed] == ['start-up'], solve_s
+
+
+def test_the_first_solve_of_start_up_comes_once_solve_s_has_passed():
+    """The model is solved (and the aux noise re-aimed) every solve_s: the first solve of
+    the start-up comes at the first frame boundary at or past solve_s into it, never one
+    frame earlier (here with intervals that are not a whole number of frames)."""
+    fs, N = 2000, 64
+    rng = np.random.default_rng(5)
+    for solve_s in (0.0645, 0.1, 0.25):
+        sc = SelfCal(IdentifyConfig(solve_s=solve_s), fs, 2, 1, N)
+        start = first = None
+        for b in range(100):
+            sigma = sc.sigma
+            sc.observe(b, rng.standard_normal((1, N)), sc.aux(b),
+                       rng.standard_normal((2, N)))
+            if start is None and sc.phase == 'start-up':
+                start = b + 1  # the first frame of the start-up
+            elif start is not None and sc.sigma != sigma:
+                first = b  # the frame whose close solved the model
+                break
+        n = round(solve_s * fs)
+        assert (first - start) * N < n <= (first + 1 - start) * N, (solve_s, start, first)
+
+
+def test_a_rise_built_within_a_fraction_of_the_running_average_is_a_change(room):
+    """docs/selfcal.md: a change is a rise of 10 dB of the prediction residual over its
+    running level (30-ms against 2-s averages), held for 0.1 s. A 13-dB rise in two steps
+    (7 dB, then 6 dB 0.4 s later) is a change: the 2-s level has barely followed the first
+    step; the same two steps 2 s apart are not (the level followed the first one)."""
+    from anc_core.session import ChangeDetected
+    fs, N = room.fs, 32
+    frame_s = N / fs
+    for apart_s, change in ((0.4, True), (2.0, False)):
+        # (the detector runs on every frame, apart from the solves: none in these 4 s)
+        sc = SelfCal(IdentifyConfig(solve_s=10.0), fs, room.K, room.R, N, start=room)
+        x, u = np.zeros((room.R, N)), np.zeros((room.K, N))  # the model predicts zero
+        t1 = 1.0  # (armed after 0.5 s on the steady level)
+        detected = []
+        for b in range(int((t1 + apart_s + 0.5) / frame_s)):
+            t = b * frame_s
+            p = 1.0 if t < t1 else 5.0 if t < t1 + apart_s else 20.0  # 0, 7, 13 dB
+            sc.observe(b, x, u, np.full((room.K, N), np.sqrt(p)))
+            detected += [ev for ev in sc.drain() if isinstance(ev, ChangeDetected)]
+        assert bool(detected) is change, (apart_s, detected)
+        if change:
+            assert t1 + apart_s < detected[0].frame * frame_s < t1 + apart_s + 0.2
