@@ -43,7 +43,7 @@ FRAME_TOPICS = {qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE}
 STAMPED_TOPICS = FRAME_TOPICS | {qos.CLOCK}
 
 
-def _import_type(type_name: str):
+def import_type(type_name: str):
     pkg, ns, name = type_name.split('/')
     mod = __import__(f'{pkg}.{ns}', fromlist=[name])
     return getattr(mod, name)
@@ -118,7 +118,7 @@ class Recorder(Node):
             type_name = TYPES.get(t) or (graph.get(t) or [None])[0]
             if type_name is None:
                 continue
-            cls = _import_type(type_name)
+            cls = import_type(type_name)
             self.subs[t] = self.create_subscription(
                 cls, t, lambda data, t=t, ty=type_name: self.on_message(t, ty, data),
                 self.qos_for(t), raw=True)

@@ -21,7 +21,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from . import bag, graphparams, nodemain, qos
 from .params import declare
-from .recorder import STAMPED_TOPICS, _import_type, frame_stamp_ns
+from .recorder import STAMPED_TOPICS, frame_stamp_ns, import_type
 
 
 def _qos(profiles: list[dict], topic: str = '') -> QoSProfile:
@@ -57,7 +57,7 @@ class Replay(Node):
         self.pubs = {}
         for t in self.topics:
             info = self.reader.topics[t]
-            self.pubs[t] = self.create_publisher(_import_type(info.type), t, _qos(info.qos, t))
+            self.pubs[t] = self.create_publisher(import_type(info.type), t, _qos(info.qos, t))
         self.counts = dict.fromkeys(self.topics, 0)
         self.loops = 0
         self.play_s = 0.0

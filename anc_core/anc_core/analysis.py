@@ -53,9 +53,8 @@ def summarize(ps: PathSet, fs: int, d, e, u, switches=(), guard_trips: int = 0,
 
 
 def plots(summary: dict, fs: int, d, e, out: pathlib.Path, title: str = ''):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from .plotting import pyplot
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(summary['emse_db']['t_s'], summary['emse_db']['db'], lw=0.8, label='EMSE')

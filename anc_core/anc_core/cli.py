@@ -40,6 +40,7 @@ from . import controllers, engine, importer_cli, metrics, noise, paths, plant
 from .argtypes import MAX_SECONDS, SEED, finite_float, float_in, int_in, positive_int
 from .controllers import ControllerConfig, ControllerError
 from .deep_manc import cli as deep_manc_cli
+from .experiments import cli as experiments_cli
 from .jsonio import json_safe, write_json
 from .plant import FrameError
 
@@ -183,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument('--algorithms', default=None,
                     help='comma-separated (default: dc_fxlms, c_fxlms, inverse_fxlms, '
                          'decnet_lms)')
-    deep_manc_cli.add_experiment(esub)
+    experiments_cli.add_fig6(esub)
     sw = sub.add_parser('sweep', help='a study: the product of axes in SPEC.yaml, on local '
                                       'workers or a Dask cluster; `anc sweep report DIR`')
     sw.add_argument('spec', help="SPEC.yaml, or 'report'")

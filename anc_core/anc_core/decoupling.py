@@ -141,9 +141,8 @@ def _ranges(freqs: np.ndarray, df: float) -> str:
 
 def plot(rep: dict, path, band: tuple[float, float] | None = None, title: str = ''):
     """decoupling.png: |G_kk| and |G_kl| against z^-tau, the phase error, and the margin."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from .plotting import pyplot
+    plt = pyplot()
 
     f = rep['f']
     fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)

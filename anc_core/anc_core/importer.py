@@ -496,7 +496,7 @@ def import_paths(primary: Sequence[str], secondary: Sequence[str],
                                 f'of {cfg.fs / r.fs:g}, above {MAX_UPSAMPLING}')
         picked.append(resample(h, r.fs, cfg.fs))  # (K, N') at cfg.fs
 
-    onsets = [paths._onset(h) for h in picked]  # (K,) each: the rule of direct_delays()
+    onsets = [paths.onset(h) for h in picked]  # (K,) each: the rule of direct_delays()
     trim = int(min(int(o.min()) for o in onsets)) if cfg.trim_common_delay else 0
 
     def cut(h, L):

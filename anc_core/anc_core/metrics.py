@@ -58,3 +58,28 @@ def convergence_time(t: np.ndarray, curve_lin: np.ndarray, tol_db: float = 3.0,
     if hit.size == 0:
         return float('nan')
     return float(t[hit[0] + k - 1])
+
+
+CHANGE_STEP_S = 0.01  # the EMSE window of a curve around a change (Fig. 6)
+CHANGE_SMOOTH = 25  # windows (0.25 s) of moving average for its recovery time
+
+
+def _window_db(t, v, a: float, b: float) -> float:
+    sel = (t >= a) & (t < b)
+    return float(db(np.mean(v[sel])))
+
+
+def change_summary(t, v, switch_s: float, seconds: float, tail_s: float) -> dict:
+    """An EMSE curve (t, v linear, windows of CHANGE_STEP_S) around a change at
+    ``switch_s``: the EMSE before it (last ``tail_s`` before), just after (first second),
+    after (last ``tail_s`` of the run: the post-change steady state), and the time after the
+    change until the smoothed EMSE is within 3 dB of that steady state."""
+    post = t >= switch_s
+    tp, vp = t[post] - switch_s, v[post]
+    tail = tail_s / max(seconds - switch_s, 1e-9)
+    return {'emse_before_db': round(_window_db(t, v, switch_s - tail_s, switch_s), 2),
+            'emse_first_second_after_db': round(_window_db(t, v, switch_s,
+                                                           switch_s + min(1.0, tail_s)), 2),
+            'emse_after_db': round(_window_db(t, v, seconds - tail_s, seconds + 1), 2),
+            'recovery_to_3db_s': round(convergence_time(tp, vp, tol_db=3.0,
+                                                        smooth=CHANGE_SMOOTH, tail=tail), 2)}

@@ -149,7 +149,7 @@ class PathSet:
 
     def direct_delays(self) -> dict[str, np.ndarray]:
         """Direct-path delay (samples) of every path: the first tap above -20 dB of its peak."""
-        return {'primary': _onset(self.primary), 'secondary': _onset(self.secondary)}
+        return {'primary': onset(self.primary), 'secondary': onset(self.secondary)}
 
     def energies_db(self) -> dict[str, np.ndarray]:
         return {'primary': _db(np.sum(self.primary ** 2, axis=-1)),
@@ -174,7 +174,7 @@ def _db(v: np.ndarray, floor: float = 1e-30) -> np.ndarray:
     return 10.0 * np.log10(np.maximum(v, floor))
 
 
-def _onset(h: np.ndarray, rel_db: float = -20.0) -> np.ndarray:
+def onset(h: np.ndarray, rel_db: float = -20.0) -> np.ndarray:
     mag = np.abs(h)
     thresh = mag.max(axis=-1, keepdims=True) * 10.0 ** (rel_db / 20.0)
     return np.argmax(mag >= thresh, axis=-1)
@@ -408,11 +408,11 @@ def stability_margin(ps: PathSet, nfft: int = 1024) -> dict[str, float]:
 def precursor_energy_db(ps: PathSet, guard: int = 4) -> np.ndarray:
     """Energy of each primary path more than ``guard`` taps before its direct sound,
     relative to the path's energy (dB): the causality check of a built set."""
-    onset = _onset(ps.primary)
-    out = np.empty(onset.shape)
-    for idx in np.ndindex(onset.shape):
+    first = onset(ps.primary)
+    out = np.empty(first.shape)
+    for idx in np.ndindex(first.shape):
         h = ps.primary[idx]
-        n0 = max(int(onset[idx]) - guard, 0)
+        n0 = max(int(first[idx]) - guard, 0)
         out[idx] = _db(np.sum(h[:n0] ** 2) / np.sum(h ** 2))
     return out
 
@@ -454,9 +454,8 @@ def describe(ps: PathSet) -> str:
 
 def plot(ps: PathSet, out: str | pathlib.Path) -> pathlib.Path:
     """Impulse responses and magnitude responses of every path, as a PNG."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from .plotting import pyplot
+    plt = pyplot()
 
     out = pathlib.Path(out)
     fig, ax = plt.subplots(2, 2, figsize=(11, 7))

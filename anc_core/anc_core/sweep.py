@@ -491,9 +491,8 @@ def _sd(a) -> str:
 
 
 def _plots(rows, axes, out):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from .plotting import pyplot
+    plt = pyplot()
 
     ok = [r for r in rows if r.get('error') is None and np.isfinite(r['nr_db_mean'])]
     fig, ax = plt.subplots(figsize=(7, 4.5))

@@ -16,7 +16,7 @@ import numpy as np
 
 from . import engine, plant
 from .controllers import ControllerConfig
-from .controllers.wiener import _xcorr
+from .controllers.wiener import xcorr
 from .paths import PathSet
 
 
@@ -35,13 +35,13 @@ def eq10_modeling_error(p: np.ndarray, s: np.ndarray, L: int,
     i_p = np.arange(Lp)
     i_l = np.arange(L)
     lag_pp = np.arange(-(Lp - 1), Lp)
-    g = _xcorr(delta, delta, rxx, lag_pp)
+    g = xcorr(delta, delta, rxx, lag_pp)
     R_P = g[i_p[None, :] - i_p[:, None] + Lp - 1]  # E[x(n-i) x(n-j)]
     lag_pk = np.arange(-(Lp - 1), L)
-    g = _xcorr(delta, s, rxx, lag_pk)
+    g = xcorr(delta, s, rxx, lag_pk)
     R_Pk = g[i_l[None, :] - i_p[:, None] + Lp - 1]  # E[x(n-i) x'(n-j)], (Lp, L)
     lag_kk = np.arange(-(L - 1), L)
-    g = _xcorr(s, s, rxx, lag_kk)
+    g = xcorr(s, s, rxx, lag_kk)
     R_kk = g[i_l[None, :] - i_l[:, None] + L - 1]  # (L, L)
     d_pow = float(p @ R_P @ p)
     v = R_Pk.T @ p

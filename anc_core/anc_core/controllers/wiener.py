@@ -31,7 +31,7 @@ def autocorr(x: np.ndarray, maxlag: int) -> np.ndarray:
     return r
 
 
-def _xcorr(ha: np.ndarray, hb: np.ndarray, rxx: np.ndarray, lags: np.ndarray) -> np.ndarray:
+def xcorr(ha: np.ndarray, hb: np.ndarray, rxx: np.ndarray, lags: np.ndarray) -> np.ndarray:
     """g(tau) = E[a(n) b(n - tau)] for a = ha * x, b = hb * x, at the given lags."""
     # c(delta) = sum_q ha[q + delta] hb[q], delta = -(Lb-1) .. La-1
     c = np.correlate(ha, hb, mode='full')
@@ -71,12 +71,12 @@ def wiener_solution(paths: PathSet, rxx: np.ndarray, L: int) -> WienerSolution:
     rv = np.zeros(K * L)
     i = np.arange(L)
     toe_idx = i[None, :] - i[:, None] + (L - 1)  # (i, j) -> lag j - i
-    d_pow = np.array([_xcorr(P[k], P[k], rxx, np.array([0]))[0] for k in range(K)])
+    d_pow = np.array([xcorr(P[k], P[k], rxx, np.array([0]))[0] for k in range(K)])
     for k in range(K):
         for l in range(K):
-            rv[l * L:(l + 1) * L] += _xcorr(P[k], S[k, l], rxx, i)
+            rv[l * L:(l + 1) * L] += xcorr(P[k], S[k, l], rxx, i)
             for m in range(K):
-                g = _xcorr(S[k, l], S[k, m], rxx, lags)
+                g = xcorr(S[k, l], S[k, m], rxx, lags)
                 Rm[l * L:(l + 1) * L, m * L:(m + 1) * L] += g[toe_idx]
     ridge = 1e-12 * np.trace(Rm) / len(Rm)
     w = -linalg.solve(Rm + ridge * np.eye(len(Rm)), rv, assume_a='pos')
@@ -86,9 +86,9 @@ def wiener_solution(paths: PathSet, rxx: np.ndarray, L: int) -> WienerSolution:
         rk = np.zeros(K * L)
         Rk = np.zeros((K * L, K * L))
         for l in range(K):
-            rk[l * L:(l + 1) * L] = _xcorr(P[k], S[k, l], rxx, i)
+            rk[l * L:(l + 1) * L] = xcorr(P[k], S[k, l], rxx, i)
             for m in range(K):
-                Rk[l * L:(l + 1) * L, m * L:(m + 1) * L] = _xcorr(S[k, l], S[k, m], rxx,
+                Rk[l * L:(l + 1) * L, m * L:(m + 1) * L] = xcorr(S[k, l], S[k, m], rxx,
                                                                   lags)[toe_idx]
         e_pow[k] = d_pow[k] + 2 * w @ rk + w @ Rk @ w
     return WienerSolution(W=w.reshape(K, 1, L), J_min=float(e_pow.sum()), d_power=d_pow,

@@ -77,9 +77,8 @@ def run(out: str | pathlib.Path, quick: bool = False, seed: int = 0, paths_name:
 
 
 def _plot(rows, png, what: str = ''):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from ..plotting import pyplot
+    plt = pyplot()
 
     L = [r['L'] for r in rows]
     fig, ax = plt.subplots(figsize=(7, 4.5))

@@ -209,9 +209,8 @@ def _level(ps) -> float:
 
 
 def _plot(t, mean, summary, png):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from ..plotting import pyplot
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 5))
     for alg, v in mean.items():

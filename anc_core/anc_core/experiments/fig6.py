@@ -33,8 +33,8 @@ from ..progress import progress_bar
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'deep_manc', 'decnet_lms']
 NOISE = 'car'
 L = 160
-STEP_S = 0.01  # EMSE window
-SMOOTH = 25  # windows (0.25 s) of moving average for the plot and the recovery time
+STEP_S = metrics.CHANGE_STEP_S  # EMSE window
+SMOOTH = metrics.CHANGE_SMOOTH  # windows of moving average for the plot and the recovery
 
 
 SWITCH_TO = {'room': 'room-moved', 'room-far': 'room-far-moved'}
@@ -69,26 +69,6 @@ def session(seconds: float, switch_s: float, seed: int = 0, eta_db: float = -40.
     n = int(round(seconds * ps.fs))
     sig = plant.make_signals(ps, NOISE, n, seed, eta_db, switch=(moved, n0))
     return ps, moved, n0, sig
-
-
-def _window(t, v, a: float, b: float) -> float:
-    sel = (t >= a) & (t < b)
-    return float(metrics.db(np.mean(v[sel])))
-
-
-def summarize_curve(t, v, switch_s: float, seconds: float, tail_s: float) -> dict:
-    """EMSE before the change (last ``tail_s`` before it), just after (first second),
-    after (last ``tail_s`` of the run: the post-change steady state), and the time after the
-    change until the smoothed EMSE is within 3 dB of that steady state."""
-    post = t >= switch_s
-    tp, vp = t[post] - switch_s, v[post]
-    tail = tail_s / max(seconds - switch_s, 1e-9)
-    return {'emse_before_db': round(_window(t, v, switch_s - tail_s, switch_s), 2),
-            'emse_first_second_after_db': round(_window(t, v, switch_s,
-                                                        switch_s + min(1.0, tail_s)), 2),
-            'emse_after_db': round(_window(t, v, seconds - tail_s, seconds + 1), 2),
-            'recovery_to_3db_s': round(metrics.convergence_time(tp, vp, tol_db=3.0,
-                                                                smooth=SMOOTH, tail=tail), 2)}
 
 
 def run(out, quick: bool = False, seconds: float | None = None, switch_s: float | None = None,
@@ -140,7 +120,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
                'methods': {}}
     for alg, v in curves.items():
         summary['methods'][alg] = {**info[alg],
-                                   **summarize_curve(t, v, switch_s, seconds, tail_s)}
+                                   **metrics.change_summary(t, v, switch_s, seconds, tail_s)}
     wb = summary['methods']['wiener']
     for m in summary['methods'].values():
         m['above_wiener_before_db'] = round(m['emse_before_db'] - wb['emse_before_db'], 2)
@@ -170,9 +150,8 @@ def _model_info(ps, model_dir) -> dict:
 
 
 def _plot(t, curves, summary, png):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from ..plotting import pyplot
+    plt = pyplot()
 
     k = np.ones(SMOOTH) / SMOOTH
     fig, ax = plt.subplots(figsize=(9, 5))

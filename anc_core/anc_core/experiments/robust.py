@@ -28,7 +28,6 @@ from .. import engine, metrics, paths, plant
 from ..controllers import ControllerConfig
 from ..jsonio import write_json
 from ..progress import progress_bar
-from . import fig6
 
 TRAIN_SEEDS = (1, 2, 3, 4)
 HELD_OUT = (11, 12, 13)
@@ -102,9 +101,8 @@ def run(out, base: str = 'room', quick: bool = False, progress: bool = True) -> 
 
 
 def _secondary_switch(out, nominal, moved, models, quick, progress) -> dict:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from ..plotting import pyplot
+    plt = pyplot()
 
     seconds, switch_s = (10.0, 5.0) if quick else (70.0, 35.0)
     n0 = int(switch_s * nominal.fs)
@@ -120,9 +118,9 @@ def _secondary_switch(out, nominal, moved, models, quick, progress) -> dict:
         cfg = ControllerConfig(model_dir=None if d is None else str(d))
         with np.errstate(all='ignore'):
             res = engine.run(nominal, alg, sig, cfg, secondary_switch=(moved.secondary, n0))
-        t, v = metrics.emse_linear(res.e, res.eta, nominal.fs, fig6.STEP_S)
-        res_all[label] = fig6.summarize_curve(t, v, switch_s, seconds, tail_s)
-        sm = np.convolve(v, np.ones(fig6.SMOOTH) / fig6.SMOOTH, mode='same')
+        t, v = metrics.emse_linear(res.e, res.eta, nominal.fs, metrics.CHANGE_STEP_S)
+        res_all[label] = metrics.change_summary(t, v, switch_s, seconds, tail_s)
+        sm = np.convolve(v, np.ones(metrics.CHANGE_SMOOTH) / metrics.CHANGE_SMOOTH, mode='same')
         ax.plot(t, metrics.db(sm), label=label, lw=1)
     ax.axvline(switch_s, color='k', lw=0.8, ls=':')
     ax.set_xlabel('time (s)')
@@ -139,9 +137,8 @@ def _secondary_switch(out, nominal, moved, models, quick, progress) -> dict:
 
 
 def _plot_table(rows, png):
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from ..plotting import pyplot
+    plt = pyplot()
 
     sets = sorted({r['set'] for r in rows})
     kinds = ['nominal', 'robust', 'exact']

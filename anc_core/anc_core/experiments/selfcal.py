@@ -261,7 +261,7 @@ def _csv(path, rows):
 
 
 def _plot_startup(rows, png):
-    from .plotting import pyplot
+    from ..plotting import pyplot
     plt = pyplot()
     names = list(dict.fromkeys(r['plant'] for r in rows))
     algs = list(dict.fromkeys(r['algorithm'] for r in rows))
@@ -289,7 +289,7 @@ def _plot_startup(rows, png):
 
 
 def _plot_change(rows, at, png):
-    from .plotting import pyplot
+    from ..plotting import pyplot
     plt = pyplot()
     changes = list(dict.fromkeys(r['change'] for r in rows))
     fig, axes = plt.subplots(len(changes), 1, figsize=(10, 3.2 * len(changes)),

@@ -1,4 +1,4 @@
-"""The experiments' matplotlib set-up: a headless backend, imported only when a figure is
+"""The matplotlib set-up of every figure: a headless backend, imported only when a figure is
 drawn."""
 
 from __future__ import annotations
