@@ -1,0 +1,69 @@
+"""The manual's parameter tables are the nodes' declared tables: every parameter a node
+declares is documented with its default, and nothing documented is missing from it."""
+
+from __future__ import annotations
+
+import pathlib
+import re
+
+import pytest
+
+from anc_bringup import graphparams
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+ROW = re.compile(r'^\| `([A-Za-z_]+)`(?:, `([A-Za-z_, `]+))? \| ([^|]*) \|')
+
+
+def _rows(doc: str, heading: str) -> dict[str, str]:
+    """name -> the default column of the first table after ``heading`` in ``doc``."""
+    text = (ROOT / doc).read_text()
+    i = text.index(heading)
+    rows, started = {}, False
+    for line in text[i:].splitlines()[1:]:
+        m = ROW.match(line)
+        if m:
+            started = True
+            names = [m.group(1)] + re.findall(r'[A-Za-z_]+', m.group(2) or '')
+            for n in names:
+                rows[n] = m.group(3).strip()
+        elif started and not line.startswith('|'):
+            break
+    return rows
+
+
+def _shown(v) -> str:
+    """A declared default as the tables print it."""
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, str):
+        return f'`{v}`' if v else "`''`"
+    return str(v)
+
+
+@pytest.mark.parametrize('doc, heading, table', [
+    ('README.md', '### anc_sim', 'SIM'),
+    ('README.md', '### anc_controller', 'CONTROLLER'),
+    ('docs/recording.md', '**anc_record**', 'RECORDER'),
+])
+def test_a_manual_table_lists_every_declared_parameter_with_its_default(doc, heading, table):
+    declared = dict(getattr(graphparams, table))
+    read_only = set(graphparams.CONTROLLER_SESSION) if table == 'CONTROLLER' else set()
+    declared.update({n: (None,) for n in read_only})  # declared once /anc/config is in
+    rows = _rows(doc, heading)
+    assert set(rows) == set(declared), (sorted(set(declared) - set(rows)),
+                                        sorted(set(rows) - set(declared)))
+    for name, (default, *_rest) in declared.items():
+        if name in read_only or isinstance(default, list):
+            continue  # 'from /anc/config'; lists are described in words
+        if rows[name] == '(required)':  # a value the node cannot start without
+            assert default == '', (name, default)
+            continue
+        assert rows[name] == _shown(default), (name, rows[name], default)
+
+
+def test_the_replay_parameters_the_manual_names_are_the_declared_ones():
+    text = (ROOT / 'docs/recording.md').read_text()
+    para = text[text.index('**anc_replay**'):text.index('Replaying a bag into')]
+    named = set(re.findall(r'`([a-z_]+)` \(|Parameters: `([a-z_]+)`|, `([a-z_]+)`', para))
+    named = {n for group in named for n in group if n}
+    assert set(graphparams.REPLAY) <= named | {'bag'}, set(graphparams.REPLAY) - named
