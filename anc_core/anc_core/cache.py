@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import pathlib
 
@@ -19,3 +21,12 @@ def cache_dir() -> pathlib.Path:
     if env:
         return pathlib.Path(env)
     return pathlib.Path(os.environ.get('XDG_CACHE_HOME', pathlib.Path.home() / '.cache')) / 'anc'
+
+
+def model_key(name: str, ps, parts: list, tag: str = '') -> str:
+    """The cache directory name of a model ``name`` trained on path set ``ps``: its name,
+    ``tag`` (e.g. the noise), its SHA-256 prefix and a hash of ``parts`` (the JSON-able
+    configurations and anything else the weights depend on)."""
+    blob = json.dumps(parts, sort_keys=True)
+    label = f'{ps.name}-{tag}' if tag else ps.name
+    return f'{name}-{label}-{ps.digest()[:12]}-{hashlib.sha256(blob.encode()).hexdigest()[:8]}'

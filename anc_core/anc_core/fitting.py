@@ -60,3 +60,8 @@ def fit(model, step_loss: Callable, val_loss: Callable, *, lr: float, epochs: in
     return {'curve': curve, 'best_val_db': float(best), 'init_val_db': round(float(v0), 3),
             'epochs_run': len(curve) - 1, 'stopped_early': len(curve) - 1 < epochs,
             'train_seconds': round(time.perf_counter() - t0, 1)}
+
+
+def tensors_of(model) -> dict[str, np.ndarray]:
+    """A torch model's parameters as numpy arrays (what a checkpoint stores)."""
+    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}

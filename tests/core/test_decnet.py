@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from anc_core import controllers, engine, inverse, metrics, paths, plant
+from anc_core import controllers, engine, fitting, inverse, metrics, paths, plant
 from anc_core.controllers import ControllerConfig, ControllerError
 from anc_core.decnet import checkpoint, train
 from anc_core.decnet.model import DecNet
@@ -41,8 +41,8 @@ def test_training_is_deterministic(freefield):
     cfg = train.default_config(freefield, D=8, H=16)
     a, _ = train.train(freefield, cfg, SMALL, progress=False)
     b, _ = train.train(freefield, cfg, SMALL, progress=False)
-    for k, v in train.tensors_of(a).items():
-        np.testing.assert_array_equal(v, train.tensors_of(b)[k])
+    for k, v in fitting.tensors_of(a).items():
+        np.testing.assert_array_equal(v, fitting.tensors_of(b)[k])
 
 
 def test_safetensors_round_trip_rebuilds_the_same_outputs(ff_model, freefield):

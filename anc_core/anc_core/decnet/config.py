@@ -4,13 +4,12 @@ torch: a controller whose DecNet is cached loads it (numpy) without importing to
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import pathlib
 
 import numpy as np
 
-from ..cache import cache_dir, holds_model
+from ..cache import cache_dir, holds_model, model_key
 from ..paths import PathSet
 
 
@@ -108,8 +107,7 @@ def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig,
     parts = [dataclasses.asdict(cfg), dataclasses.asdict(tc)]
     if warm_from is not None:  # a warm start: the starting weights are part of the model
         parts.append(_weights_id(warm_from))
-    blob = json.dumps(parts, sort_keys=True)
-    return f'decnet-{ps.name}-{ps.digest()[:12]}-{hashlib.sha256(blob.encode()).hexdigest()[:8]}'
+    return model_key('decnet', ps, parts)
 
 
 def _weights_id(model_dir: str) -> str:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from scipy import signal
 
-from ..fitting import fit
+from ..fitting import fit, tensors_of
 from ..paths import PathSet
 from . import checkpoint
 from .config import (  # noqa: F401  (re-exported: the torch-free part)
@@ -161,10 +161,6 @@ def _warm_start(model: DecNet, model_dir: str, val_loss, init: str) -> str:
             return f'warm ({pathlib.Path(model_dir).name})'
         model.load_state_dict(before)
     return init
-
-
-def tensors_of(model: DecNet) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
 
 
 def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathlib.Path:

@@ -14,16 +14,15 @@ on plateaus, early stop when the validation loss has not improved by 0.05 dB for
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import pathlib
 
 import numpy as np
 import torch
 
 from .. import noise
+from ..cache import model_key
 from ..decnet import checkpoint
-from ..fitting import fit
+from ..fitting import fit, tensors_of
 from ..paths import PathSet
 from ..plant import StreamingFIR
 from .model import DeepMANC, DeepMANCConfig, secondary_conv
@@ -151,10 +150,6 @@ def n_parameters(model: torch.nn.Module) -> int:
     return int(sum(p.numel() for p in model.parameters()))
 
 
-def tensors_of(model: DeepMANC) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
-
-
 def save(model: DeepMANC, info: dict, ps: PathSet, out) -> pathlib.Path:
     meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
             'paths_sha256': ps.digest(), 'fs': ps.fs, **info}
@@ -162,10 +157,8 @@ def save(model: DeepMANC, info: dict, ps: PathSet, out) -> pathlib.Path:
 
 
 def cache_key(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig, noise_kind: str) -> str:
-    blob = json.dumps([dataclasses.asdict(cfg), dataclasses.asdict(tc), noise_kind],
-                      sort_keys=True)
-    return (f'{NAME}-{ps.name}-{noise_kind}-{ps.digest()[:12]}-'
-            f'{hashlib.sha256(blob.encode()).hexdigest()[:8]}')
+    return model_key(NAME, ps, [dataclasses.asdict(cfg), dataclasses.asdict(tc), noise_kind],
+                     tag=noise_kind)
 
 
 def ensure(ps: PathSet, cfg: DeepMANCConfig | None = None, tc: TrainConfig = TrainConfig(),
