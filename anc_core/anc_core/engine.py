@@ -97,7 +97,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     ``ControllerRuntime`` and ``SimRuntime`` (on the given signals, or with ``sig`` None
     on the signals the simulator draws from noise, seconds, seed, eta_db), frame by frame.
 
-    ``swaps`` = {frame: (algorithm, ControllerConfig, warm)} requested before that frame.
+    ``swaps`` = {frame: (algorithm, ControllerConfig, warm[, handover])} requested before
+    that frame (``handover``: see ``ControllerRuntime.request_swap``).
     ``output_limit`` 0 = the default for the set and the reference level.
     ``secondary_model``: see :func:`resolve_model`; with 'identify' the controller never
     sees ``paths``: it measures its model (:class:`anc_core.identify.SelfCal`, settings
@@ -152,9 +153,10 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     t0 = time.perf_counter()
     for b in sim.frames():
         if swaps and b in swaps:
-            alg, c, warm = swaps[b]
+            alg, c, warm, *handover = swaps[b]
             target = (alg, c)
-            rt.request_swap(build(alg, c), {'algorithm'}, warm)
+            rt.request_swap(build(alg, c), {'algorithm'}, warm, handover=bool(handover and
+                                                                         handover[0]))
         if b in landing:
             ctrl, warm, m, resume = landing.pop(b)
             if m is world['model']:  # not overtaken by a newer model

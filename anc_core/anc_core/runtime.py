@@ -54,6 +54,15 @@ from .session import (
 )
 
 PRIME_SAMPLES = 1024  # reference history handed to a controller swapped in cold
+# A hand-over (a controller trained on a measured model lands while the fallback drives):
+# the new controller first adapts beside it on the model's prediction of its own error,
+# and takes over once that is within HANDOVER_MARGIN_DB of the error the cabin has, or
+# has stopped falling (by less than HANDOVER_PLATEAU_DB over the last HANDOVER_MIN_S):
+# at least HANDOVER_MIN_S, at most HANDOVER_MAX_S of session.
+HANDOVER_MIN_S = 1.0
+HANDOVER_MAX_S = 10.0
+HANDOVER_MARGIN_DB = 1.0
+HANDOVER_PLATEAU_DB = 0.3
 RESYNC = 8  # consecutive far-ahead frames from the session's source that move the clock
 
 
@@ -134,6 +143,7 @@ class ControllerRuntime:
         self.source = session.source or None  # the locked source token
         self.wait_since: float | None = None
         self.pending: tuple[Controller, set, bool, object] | None = None
+        self.handover: _HandOver | None = None  # a controller adapting beside the driver
         self.events: list[Event] = []
         self.metrics: list[Metric] = []
         self.mute_next = False
@@ -236,12 +246,18 @@ class ControllerRuntime:
 
     # -- control requests ----------------------------------------------------------------
     def request_swap(self, ctrl: Controller, changed: set | frozenset = frozenset(),
-                     warm: bool = False, model=None, resume: bool = False):
+                     warm: bool = False, model=None, resume: bool = False,
+                     handover: bool = False):
         """``ctrl`` takes over at the next drive (``warm``: with the current weights);
         ``model``: the identified path set it was built on (the self-calibration tracks
         against it from then on); ``resume``: a cold controller of a kind that ran before
-        takes back the weights it had when it was swapped out (see ``parked``)."""
-        self.pending = (ctrl, set(changed), bool(warm), model, bool(resume))
+        takes back the weights it had when it was swapped out (see ``parked``);
+        ``handover`` (implied by ``model``): a cold decoupled controller replacing a
+        linear one first adapts beside it, on the secondary-path model's prediction of the
+        error it would give, and takes over once that is as low as the cabin's (see
+        ``HANDOVER_*``): no dip at the swap."""
+        self.handover = None  # a newer request supersedes one adapting beside
+        self.pending = (ctrl, set(changed), bool(warm), model, bool(resume), bool(handover))
 
     def take_model_update(self):
         """A model the self-calibration measured (an :class:`anc_core.identify.ModelUpdate`)
@@ -305,6 +321,8 @@ class ControllerRuntime:
             return self._finish_drive(b, x, np.zeros((self.s.K, N)), False)
         u = self.ctrl.drive(x)
         self.expect, self.expect_adapts = b, True
+        if self.handover is not None:
+            self.handover.drive(b, x)
         reason = ''
         if not np.all(np.isfinite(u)):
             reason = 'controller output is NaN/Inf'
@@ -333,6 +351,8 @@ class ControllerRuntime:
         self.zero_drive[b] = not np.any(u)
         if self.selfcal is not None:
             self.sent[b] = (x, u, ctl)
+        if self.handover is not None:
+            self.handover.played(b, u, self.output_limit)
         return u
 
     def _remember(self, x: np.ndarray):
@@ -368,6 +388,12 @@ class ControllerRuntime:
             self._emit_metric(old, force=True)
         self._emit_metric(b)
         ctl = self._observe(b, e)
+        if self.handover is not None:
+            if not ctl or self.held:  # muted (a change) or held: the model is in doubt
+                self.handover = None
+            elif self.handover.close(b, e):
+                h, self.handover = self.handover, None
+                self.pending = (h.ctrl, h.changed, False, h.model, False, 'ready', h.frames)
         if not self.expect_adapts:
             return
         if not ctl:  # muted by the self-calibration: the controller holds
@@ -401,6 +427,8 @@ class ControllerRuntime:
 
     def _skip(self, b: int, why: str):
         self._observe(b, None)
+        if self.handover is not None:
+            self.handover.skip(b)
         self.expect = None
         self.wait_since = None
         if self.expect_adapts:
@@ -472,41 +500,60 @@ class ControllerRuntime:
         self.mute_next = True
 
     def _apply_pending(self, b: int):
-        ctrl, changed, warm, model, resume = self.pending
+        ctrl, changed, warm, model, resume, handover, *done = self.pending
         self.pending = None
         old = self.ctrl
-        if old is not None and hasattr(old, 'load_weights'):
-            # the weights of the kind swapped out, for a later ``resume``
-            self.parked[old.name] = (old.state(), getattr(old, 'tau', None))
-        if model is not None and self.selfcal is not None:
-            self.selfcal.adopted(model)
+        if handover == 'ready':  # it adapted beside the driver: it takes over as it is
+            self._install(b, ctrl, old, changed, model, False, False, True,
+                          done[0] * self.s.N / self.s.fs)
+            return
+        # a decoupled controller replacing a linear one that adapts and drives, on a
+        # measured model (the fallback that drove while DecNet trained) or when asked
+        linear = old is not None and old.adaptive and not hasattr(old, 'adopt_drive')
+        if (handover or model is not None) and not warm and linear and not self.held \
+                and hasattr(ctrl, 'adopt_drive'):
+            self._prepare_cold(ctrl, old, False)
+            S = (model.secondary if model is not None else ctrl.ctx.paths.secondary)
+            self.handover = _HandOver(ctrl, S, changed, model, self.s, self.output_limit)
+            return
         mapped = False
         if warm and old is not None and type(old) is type(ctrl):
             ctrl.load_state(old.state())
         else:
             warm = False
-            # a decoupled controller taking over from a linear one (the fallback that drove
-            # while DecNet trained) starts from the weights that play its drive: those are
-            # adapted to the plant as it is now, so they win over any weights to resume
-            mapped = old is not None and hasattr(ctrl, 'adopt_drive') and \
-                ctrl.adopt_drive(old)
-            if self.recent:
-                # a cold controller mid-session starts with the reference history the
-                # session has (its regressors and step normalization full, not empty:
-                # an empty history under a full error makes the first normalized steps
-                # huge); the weights stay as they are
-                ctrl.drive(np.concatenate(list(self.recent), axis=1))
-                ctrl.skip_adapt()
+            mapped = self._prepare_cold(ctrl, old, resume)
             parked = self.parked.get(ctrl.name) if resume and not mapped else None
             resume = parked is not None and parked[1] == getattr(ctrl, 'tau', None) and \
                 ctrl.load_weights(parked[0])
+        self._install(b, ctrl, old, changed, model, warm, bool(resume), mapped, 0.0)
+
+    def _prepare_cold(self, ctrl: Controller, old: Controller | None, resume: bool) -> bool:
+        """A cold controller mid-session: a decoupled one taking over from a linear one
+        (the fallback that drove while DecNet trained) starts from the weights that play
+        its drive (those are adapted to the plant as it is now, so they win over weights
+        to resume); it starts with the reference history the session has (its regressors
+        and step normalization full, not empty: an empty history under a full error makes
+        the first normalized steps huge). True if the weights were mapped."""
+        mapped = old is not None and hasattr(ctrl, 'adopt_drive') and ctrl.adopt_drive(old)
+        if self.recent:
+            ctrl.drive(np.concatenate(list(self.recent), axis=1))
+            ctrl.skip_adapt()
+        return bool(mapped)
+
+    def _install(self, b, ctrl, old, changed, model, warm, resumed, mapped, beside_s):
+        if old is not None and hasattr(old, 'load_weights'):
+            # the weights of the kind swapped out, for a later ``resume``
+            self.parked[old.name] = (old.state(), getattr(old, 'tau', None))
+        if model is not None and self.selfcal is not None:
+            self.selfcal.adopted(model)
         self.ctrl = ctrl
         self.held = False
         self.backoffs = 0
         self.last_trip_t = None
         self.stats['swaps'] += 1
         self.events.append(Swap(b, old.name if old is not None else '-', ctrl.name, ctrl.mu,
-                                warm, ','.join(sorted(changed)), bool(resume), mapped))
+                                warm, ','.join(sorted(changed)), resumed, mapped,
+                                round(beside_s, 3)))
 
     def _emit_metric(self, b: int, force: bool = False):
         if b not in self.epow:
@@ -560,3 +607,60 @@ class DriveGate:
         elif self.controller is None:
             self.controller = ctl
         return reason
+
+
+class _HandOver:
+    """A controller adapting beside the one that drives (see ``request_swap``): it sees
+    the reference, computes its drive (not played), and adapts on the error it would have
+    given, e_v = e - S_hat * u_played + S_hat * u_own, S_hat the model it is built on."""
+
+    def __init__(self, ctrl: Controller, S: np.ndarray, changed: set, model, session,
+                 output_limit: float):
+        from .plant import StreamingFIR
+
+        self.ctrl, self.changed, self.model = ctrl, set(changed), model
+        self.played_fir, self.own_fir = StreamingFIR(S), StreamingFIR(S)
+        self.own: dict[int, np.ndarray] = {}
+        self.delta: dict[int, np.ndarray] = {}
+        self.p_virtual = self.p_real = None
+        self.frames = 0
+        self.min_frames = max(int(math.ceil(HANDOVER_MIN_S * session.fs / session.N)), 1)
+        self.max_frames = max(int(math.ceil(HANDOVER_MAX_S * session.fs / session.N)), 1)
+        self.then: float | None = None  # p_virtual min_frames ago
+
+    def drive(self, b: int, x: np.ndarray):
+        u = self.ctrl.drive(x)
+        self.own[b] = u if np.all(np.isfinite(u)) else np.zeros_like(u)
+
+    def played(self, b: int, u: np.ndarray, limit: float):
+        own = self.own.pop(b, None)
+        if own is None:
+            return
+        own = np.clip(own, -limit, limit)
+        self.delta[b] = self.own_fir(own) - self.played_fir(u)
+
+    def skip(self, b: int):
+        if self.delta.pop(b, None) is not None:
+            self.ctrl.skip_adapt()
+
+    def close(self, b: int, e: np.ndarray) -> bool:
+        """Adapt on frame b's virtual error; True once it may take over."""
+        delta = self.delta.pop(b, None)
+        if delta is None:
+            return False
+        ev = e + delta
+        self.ctrl.adapt(ev)
+        self.frames += 1
+        pv, pr = float(np.mean(ev ** 2)), float(np.mean(e ** 2))
+        a = 0.1
+        self.p_virtual = pv if self.p_virtual is None else (1 - a) * self.p_virtual + a * pv
+        self.p_real = pr if self.p_real is None else (1 - a) * self.p_real + a * pr
+        if self.frames >= self.max_frames:
+            return True
+        if self.frames % self.min_frames:
+            return False
+        good = self.p_virtual <= self.p_real * 10 ** (HANDOVER_MARGIN_DB / 10)
+        flat = self.then is not None and \
+            self.p_virtual > self.then * 10 ** (-HANDOVER_PLATEAU_DB / 10)
+        self.then = self.p_virtual
+        return good or flat

@@ -165,6 +165,7 @@ class Swap(Event):
     changed: str = ''
     resumed: bool = False  # a decoupled controller took back the weights it had before
     mapped: bool = False  # it started from the weights that play the outgoing one's drive
+    beside_s: float = 0.0  # it adapted this long beside the outgoing one first (a hand-over)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -538,3 +538,30 @@ def test_a_swap_back_to_a_kind_that_ran_starts_cold_unless_asked_to_resume(room)
             np.testing.assert_array_equal(back.W, parked)
         else:
             assert not np.any(back.W)
+
+
+def test_a_hand_over_adapts_beside_the_driver_and_takes_over_without_a_dip(room):
+    """Asked as a hand-over, inverse_fxlms first adapts beside c_fxlms on the model's
+    prediction of its own error and takes over later, once that has settled: every
+    quarter-second stays within 6 dB of the NR before, where the swap at once dips
+    further (its mapped start is bounded by the decoupler's accuracy)."""
+    fs, at = room.fs, int(15 * room.fs / N)
+
+    def run(handover):
+        res, rt = engine.run_guarded(room, 'c_fxlms', None, frame_size=N, seconds=22,
+                                     seed=0, swaps={at: ('inverse_fxlms', ControllerConfig(),
+                                                         False, handover)})
+        s, q = at * N, fs // 4
+        before = np.mean(metrics.nr_db(res.d[:, s - 2 * fs:s], res.e[:, s - 2 * fs:s]))
+        worst = min(np.mean(metrics.nr_db(res.d[:, a:a + q], res.e[:, a:a + q]))
+                    for a in range(s, s + 5 * fs, q))
+        return before, worst, [e for e in rt.events if isinstance(e, Swap)][-1]
+
+    before, worst, swap = run(True)
+    assert swap.new == 'inverse_fxlms' and swap.mapped
+    assert 1.0 <= swap.beside_s <= 10.0 and swap.frame > at
+    assert swap.frame - at == pytest.approx(swap.beside_s * fs / N, abs=2)
+    assert worst > before - 6.0, (before, worst)
+    _, at_once, swap = run(False)
+    assert swap.beside_s == 0 and swap.frame == at
+    assert at_once < worst - 2.0, (at_once, worst)
