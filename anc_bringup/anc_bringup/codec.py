@@ -66,6 +66,17 @@ def from_msg(msg: Image, channels: int | None = None, samples: int | None = None
     return a
 
 
+
+def decode_frame(msg: Image, channels: int, samples: int, fs: int,
+                 what: str = 'frame') -> tuple[int, np.ndarray]:
+    """A frame off the wire: (frame index, float64 (channels, samples)), or CodecError
+    naming what is wrong (``from_msg``'s checks, and a stamp off the frame boundaries)."""
+    a = from_msg(msg, channels, samples, what)
+    idx = sample_index(msg.header.stamp, fs)
+    if idx % samples:
+        raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
+    return idx // samples, a
+
 def float_array(values) -> array.array:
     """Fast payload for Float32MultiArray.data (the per-element checks are slow)."""
     return array.array('f', np.ascontiguousarray(values, dtype=np.float32).tobytes())

@@ -376,16 +376,13 @@ class ControllerNode(Node):
                 self.early.append((cb, msg))
                 return
             try:
-                a = codec.from_msg(msg, getattr(self.session, rows), self.session.N, what)
-                idx = codec.sample_index(msg.header.stamp, self.session.fs)
-                if idx % self.session.N:
-                    raise codec.CodecError(f'{what}: stamp at sample {idx} is not on a '
-                                           f'frame boundary')
+                b, a = codec.decode_frame(msg, getattr(self.session, rows), self.session.N,
+                                          self.session.fs, what)
             except codec.CodecError as exc:
                 self.rt.malformed(what, str(exc))
             else:
                 token = runtime.split_frame_id(msg.header.frame_id)[1]
-                getattr(self.rt, what)(idx // self.session.N, a, token)
+                getattr(self.rt, what)(b, a, token)
             self.pump()
         return cb
 

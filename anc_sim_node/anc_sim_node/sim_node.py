@@ -92,18 +92,11 @@ class SimNode(Node):
     # -- wire --------------------------------------------------------------------------------
     def on_drive(self, msg: Image):
         try:
-            u = codec.from_msg(msg, self.K, self.N, 'drive')
+            b, u = codec.decode_frame(msg, self.K, self.N, self.fs, 'drive')
         except codec.CodecError as exc:
             self.rt.malformed()
             self.warn_every('malformed', str(exc))
             return
-        idx = codec.sample_index(msg.header.stamp, self.fs)
-        if idx % self.N:
-            self.rt.malformed()
-            self.warn_every('malformed', f'drive stamp at sample {idx} is not on a frame '
-                                         f'boundary')
-            return
-        b = idx // self.N
         why = self.rt.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1])
         if why:
             self.warn_every('rejected', f'rejected drive for frame {b}: {why} '

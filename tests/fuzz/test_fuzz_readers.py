@@ -156,6 +156,27 @@ def test_codec_refuses_an_empty_or_wrong_shaped_frame_whatever_is_asked():
     assert codec.from_msg(three, None, 32, 'f').shape == (3, 32)
 
 
+@settings(max_examples=int(os.environ.get('ANC_FUZZ_EXAMPLES', '100')), deadline=None)
+@given(N=st.sampled_from([1, 16, 32, 64]), fs=st.sampled_from([2000, 48000]),
+       b=st.integers(0, 10 ** 7), off=st.integers(0, 63))
+def test_decode_frame_places_a_frame_by_its_stamp_or_refuses_one_off_the_boundaries(
+        N, fs, b, off):
+    """The nodes' one decoder: a frame stamped at its first sample b * N is frame b; a
+    stamp between frame boundaries is refused, naming the sample."""
+    from anc_bringup import codec
+    x = np.arange(2 * N, dtype=float).reshape(2, N)
+    first = b * N + off % N
+    msg = codec.to_msg(x, first, fs)
+    if first % N:
+        with pytest.raises(codec.CodecError, match=f'^drive: stamp at sample {first} is not '
+                                                   f'on a frame boundary$'):
+            codec.decode_frame(msg, 2, N, fs, 'drive')
+    else:
+        got, a = codec.decode_frame(msg, 2, N, fs, 'drive')
+        assert got == b
+        np.testing.assert_array_equal(a, x)
+
+
 # -- SessionConfig -------------------------------------------------------------------------
 def _good_session() -> dict:
     return SessionConfig(fs=2000, K=2, R=1, N=32, paths='room', paths_name='room',
