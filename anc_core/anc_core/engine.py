@@ -114,12 +114,10 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     cfg = cfg or ControllerConfig()
     N = int(frame_size)
     source = 'offline'
-    sim = SimRuntime(SessionConfig(fs=paths.fs, K=paths.K, R=paths.R, N=N, paths=paths.name,
-                                   paths_name=paths.name, paths_sha256=paths.digest(),
-                                   publish_disturbance=publish_disturbance, source=source,
-                                   secondary_change=secondary_change, noise=noise,
-                                   seconds=float(seconds), seed=int(seed),
-                                   eta_db=float(eta_db)),
+    sim = SimRuntime(SessionConfig.for_paths(paths, N, publish_disturbance=publish_disturbance,
+                                             source=source, secondary_change=secondary_change,
+                                             noise=noise, seconds=float(seconds),
+                                             seed=int(seed), eta_db=float(eta_db)),
                      paths, keep_signals=True, signals=sig)
     session = sim.session
     rms = np.asarray(session.reference_rms)

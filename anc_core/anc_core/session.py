@@ -57,6 +57,15 @@ class SessionConfig:
     version: int = VERSION
     extra: dict = dataclasses.field(default_factory=dict)  # keys of newer writers, kept
 
+    @classmethod
+    def for_paths(cls, ps, N: int, **kw) -> SessionConfig:
+        """The session of path set ``ps`` (its fs, K, R, name and SHA-256) at frames of
+        ``N``; ``kw``: the other fields (``paths``: the name it was given by, if not its
+        own)."""
+        kw.setdefault('paths', ps.name)
+        return cls(fs=ps.fs, K=ps.K, R=ps.R, N=int(N), paths_name=ps.name,
+                   paths_sha256=ps.digest(), **kw)
+
     def __post_init__(self):
         for name in ('fs', 'K', 'R', 'N', 'seed', 'version'):
             v = getattr(self, name)

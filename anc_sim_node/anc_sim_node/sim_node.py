@@ -52,9 +52,8 @@ class SimNode(Node):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
         ps = paths.resolve(g['paths'], fs=g['fs'] or None)
         self.ps = ps
-        self.rt = SimRuntime(SessionConfig(
-            fs=ps.fs, K=ps.K, R=ps.R, N=g['frame_size'], paths=g['paths'], paths_name=ps.name,
-            paths_sha256=ps.digest(), scenario=g['scenario'], mode=g['mode'],
+        self.rt = SimRuntime(SessionConfig.for_paths(
+            ps, g['frame_size'], paths=g['paths'], scenario=g['scenario'], mode=g['mode'],
             noise=g['noise'], seed=g['seed'], seconds=g['seconds'], eta_db=g['eta_db'],
             publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12],
             secondary_change=g['secondary_change']),

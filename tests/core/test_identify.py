@@ -121,9 +121,7 @@ def test_the_plant_plays_the_changed_paths_with_the_drives_history(room):
     from anc_core.simruntime import SimRuntime
 
     N, seconds = 32, 1.0
-    cfg = SessionConfig(fs=room.fs, K=2, R=1, N=N, paths='room', paths_name='room',
-                        paths_sha256=room.digest(), seconds=seconds,
-                        secondary_change='delay:5@0.5')
+    cfg = SessionConfig.for_paths(room, N, seconds=seconds, secondary_change='delay:5@0.5')
     sim = SimRuntime(cfg, room, keep_signals=True)
     rng = np.random.default_rng(0)
     for b in sim.frames():

@@ -23,8 +23,7 @@ N = 32
 
 
 def _session(ps, **kw):
-    return SessionConfig(fs=ps.fs, K=ps.K, R=ps.R, N=N, paths=ps.name, paths_name=ps.name,
-                         paths_sha256=ps.digest(), **kw)
+    return SessionConfig.for_paths(ps, N, **kw)
 
 
 def _runtime(ps, alg='c_fxlms', cfg=None, **kw):

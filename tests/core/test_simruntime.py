@@ -13,8 +13,7 @@ from anc_core.simruntime import SimRuntime
 
 
 def session(ps, seconds=2.0, **kw):
-    return SessionConfig(fs=ps.fs, K=ps.K, R=ps.R, N=32, paths=ps.name, paths_name=ps.name,
-                         paths_sha256=ps.digest(), seconds=seconds, source='S1', **kw)
+    return SessionConfig.for_paths(ps, 32, seconds=seconds, source='S1', **kw)
 
 
 @pytest.fixture(scope='module')
