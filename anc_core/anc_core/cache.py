@@ -11,7 +11,7 @@ import pathlib
 
 def holds_model(d: str | pathlib.Path, name: str) -> bool:
     """Whether directory ``d`` holds the checkpoint ``name`` (NAME.safetensors and
-    NAME.json, see :mod:`anc_core.decnet.checkpoint`)."""
+    NAME.json, see :mod:`anc_core.checkpoint`)."""
     d = pathlib.Path(d)
     return (d / f'{name}.safetensors').is_file() and (d / f'{name}.json').is_file()
 

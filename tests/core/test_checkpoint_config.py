@@ -7,8 +7,9 @@ import shutil
 
 import pytest
 
+from anc_core import checkpoint as store
+from anc_core.checkpoint import CheckpointError
 from anc_core.decnet import checkpoint
-from anc_core.decnet.checkpoint import CheckpointError
 
 GOOD = {'K': 2, 'D': 64, 'H': 32, 'tau': 5, 'fs': 2000, 'scale': 1.0}
 BOUNDS = {'K': (1, 64), 'D': (1, 4096), 'H': (1, 65536), 'tau': (0, 4096),
@@ -91,9 +92,9 @@ def test_checkpoint_cache_builds_into_new_nested_and_shared_parents(tmp_path):
             (tmp / f).write_text('x')
 
     one, two = tmp_path / 'a' / 'b' / 'm1', tmp_path / 'a' / 'b' / 'm2'
-    assert checkpoint.cached(one, 'decnet', build) == one
-    assert checkpoint.cached(two, 'decnet', build) == two
-    assert checkpoint.cached(one, 'decnet', build) == one
+    assert store.cached(one, 'decnet', build) == one
+    assert store.cached(two, 'decnet', build) == two
+    assert store.cached(one, 'decnet', build) == one
     assert len(built) == 2
     for d in (one, two):
         assert (d / checkpoint.WEIGHTS).is_file() and (d / checkpoint.META).is_file()
@@ -122,10 +123,10 @@ def test_checkpoint_of_another_set_is_refused_naming_both_sets_alike(room):
                                {'name': 'seat2', 'sha256': 'e' * 64}], '; and 1 more')):
         meta = {'paths_sha256': other, 'paths_name': 'seat', 'trained_on': trained_on}
         with pytest.raises(CheckpointError) as exc:
-            checkpoint.check_paths(meta, room, False, 'm')
+            store.check_paths(meta, room, False, 'm')
         msg = str(exc.value)
         shas = re.findall(r'sha256 ([0-9a-f]+)', msg)
         assert len(shas) == 2 and len(shas[0]) == len(shas[1]) >= 8, msg
         assert other.startswith(shas[0]) and room.digest().startswith(shas[1])
         assert f'sha256 {shas[0]}{more}), not for ' in msg, msg
-        checkpoint.check_paths(meta, room, True, 'm')  # allowed explicitly
+        store.check_paths(meta, room, True, 'm')  # allowed explicitly

@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from anc_core import cli, controllers, engine, metrics, plant
+from anc_core import checkpoint, cli, controllers, engine, metrics, plant
 from anc_core.controllers import ControllerConfig, ControllerError
-from anc_core.decnet import checkpoint
 from anc_core.deep_manc import infer, train
 from anc_core.deep_manc.model import DeepMANC, DeepMANCConfig
 from anc_core.experiments import fig5

@@ -5,9 +5,9 @@ models are trained on first use for any set (not only the built-ins)."""
 import numpy as np
 import pytest
 
-from anc_core import controllers, engine, metrics, paths, plant
+from anc_core import checkpoint, controllers, engine, metrics, paths, plant
 from anc_core.controllers import ControllerConfig
-from anc_core.decnet import checkpoint, train
+from anc_core.decnet import train
 from anc_core.paths import PathSet
 
 ADAPTIVE = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms']

@@ -38,7 +38,7 @@ class DeepMANCController(Controller):
             train.ensure(ps)
 
     def __init__(self, cfg, ctx):
-        from ..decnet import checkpoint
+        from .. import checkpoint
         from ..deep_manc import infer, train
 
         ps = ctx.paths

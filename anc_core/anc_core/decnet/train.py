@@ -18,9 +18,10 @@ import numpy as np
 import torch
 from scipy import signal
 
+from .. import checkpoint
+from ..cache import cache_dir
 from ..fitting import fit, tensors_of
 from ..paths import PathSet
-from . import checkpoint
 from .config import (  # noqa: F401  (re-exported: the torch-free part)
     TrainConfig,
     cache_key,
@@ -30,6 +31,7 @@ from .config import (  # noqa: F401  (re-exported: the torch-free part)
     default_tau,
     primary_delay,
 )
+from .infer import DecNetInference
 from .model import DecNet, DecNetConfig, secondary_conv
 
 
@@ -167,7 +169,7 @@ def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathl
     from .. import decoupling
     from .report import decoupling_report
 
-    net = checkpoint.DecNetInference(tensors_of(model), dataclasses.asdict(model.cfg))
+    net = DecNetInference(tensors_of(model), dataclasses.asdict(model.cfg))
     plant = decoupling.decoupled_plant(net, ps)
     summ = decoupling.summary(plant)
     meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
@@ -191,7 +193,7 @@ def ensure(ps: PathSet, cfg: DecNetConfig | None = None,
     """The cached model for (ps, cfg, tc) (and the warm start, when given); trained
     deterministically on first use."""
     cfg = cfg or default_config(ps)
-    root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
+    root = pathlib.Path(root) if root is not None else cache_dir()
 
     def build(tmp):
         model, info = train(ps, cfg, tc, progress=progress, warm_from=warm_from)

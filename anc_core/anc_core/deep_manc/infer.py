@@ -88,7 +88,7 @@ class DeepMANCInference:
 
 def load(model_dir, ps=None, allow_mismatch: bool = False) -> DeepMANCInference:
     """Rebuild Deep MANC from ``model_dir``; refuses a checkpoint of another path set."""
-    from ..decnet import checkpoint
+    from .. import checkpoint
 
     tensors, meta = checkpoint.load_raw(model_dir, name='deep_manc')
     checkpoint.check_paths(meta, ps, allow_mismatch, str(model_dir))

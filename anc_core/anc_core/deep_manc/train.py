@@ -19,9 +19,8 @@ import pathlib
 import numpy as np
 import torch
 
-from .. import noise
-from ..cache import model_key
-from ..decnet import checkpoint
+from .. import checkpoint, noise
+from ..cache import cache_dir, model_key
 from ..fitting import fit, tensors_of
 from ..paths import PathSet
 from ..plant import StreamingFIR
@@ -166,7 +165,7 @@ def ensure(ps: PathSet, cfg: DeepMANCConfig | None = None, tc: TrainConfig = Tra
            progress: bool = True) -> pathlib.Path:
     """The cached model for (ps, cfg, tc, noise); trained deterministically on first use."""
     cfg = cfg or default_config(ps)
-    root = pathlib.Path(root) if root is not None else checkpoint.cache_dir()
+    root = pathlib.Path(root) if root is not None else cache_dir()
 
     def build(tmp):
         model, info = train(ps, cfg, tc, noise_kind, progress=progress)

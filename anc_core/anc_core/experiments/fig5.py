@@ -77,7 +77,7 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
                 progress: bool = True, workers: int | None = None) -> dict[str, dict]:
     """The tuning rule's step for every adaptive method in ``algs``, cached in the model
     cache per path set (SHA-256), noise, run length, L and default steps."""
-    from ..decnet import checkpoint
+    from ..cache import cache_dir
 
     base = ControllerConfig(L=L)
     adaptive = [a for a in algs if controllers.REGISTRY[a].default_mu > 0]
@@ -85,7 +85,7 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
                       'n': n, 'L': L,
                       'seed': TUNE_SEED, 'defaults': {a: controllers.REGISTRY[a].default_mu
                                                       for a in adaptive}}, sort_keys=True)
-    f = (checkpoint.cache_dir() / 'tuning' /
+    f = (cache_dir() / 'tuning' /
          f'{ps.name}-{noise_kind}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json')
     cached = json.loads(f.read_text()) if f.is_file() else {}
     todo = [a for a in adaptive if a not in cached]

@@ -139,7 +139,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
 
 
 def _model_info(ps, model_dir) -> dict:
-    from ..decnet import checkpoint
+    from .. import checkpoint
     from ..deep_manc import train
 
     d = model_dir or train.ensure(ps, progress=False)

@@ -38,14 +38,16 @@ def robust_model(base: paths.PathSet, also: list, tc, progress: bool,
     """The robust DecNet over ``base`` and ``also``, in the first-use cache (keyed by every
     set's hash and the training configuration); ``tau`` defaults to the largest causal one
     for every set."""
-    from ..decnet import checkpoint, train
+    from .. import checkpoint
+    from ..cache import cache_dir
+    from ..decnet import train
 
     sets = [base, *also]
     tau = min(train.default_tau(o) for o in sets) if tau is None else tau
     cfg = train.default_config(base, tau=tau)
     blob = json.dumps([[o.digest() for o in sets], dataclasses.asdict(cfg),
                        dataclasses.asdict(tc)], sort_keys=True)
-    d = checkpoint.cache_dir() / f'decnet-robust-{base.name}-' \
+    d = cache_dir() / f'decnet-robust-{base.name}-' \
         f'{hashlib.sha256(blob.encode()).hexdigest()[:16]}'
 
     def build(tmp):
