@@ -564,3 +564,193 @@ def test_a_hand_over_adapts_beside_the_driver_and_takes_over_without_a_dip(room)
     _, at_once, swap = run(False)
     assert swap.beside_s == 0 and swap.frame == at
     assert at_once < worst - 2.0, (at_once, worst)
+
+
+# -- the metrics, the guard's boundaries, the wait for an error, the hand-over's margin ------
+
+def _one_frame(rt, b, x, e, d=None, now=0.0):
+    """Drive frame b on reference x, hand back its error e (and disturbance d): the drive."""
+    rt.reference(b, x, 'sim')
+    (got, u), = rt.step(now)
+    assert got == b
+    rt.error(b, e, 'sim')
+    if d is not None:
+        rt.disturbance(b, d, 'sim')
+    rt.step(now)
+    return u
+
+
+def test_each_frames_metric_is_published_with_its_nr_as_its_disturbance_arrives(room):
+    """With /anc/disturbance (the session default), the metric of frame b comes out as soon
+    as both its error and its disturbance are in, carrying the frame's NR, 10 log10 of the
+    disturbance power over the error power per mic."""
+    sig = plant.make_signals(room, 'white', 30 * N, seed=21)
+    rt = _runtime(room)
+    pl = plant.Plant(room)
+    for b in range(30):
+        sl = slice(b * N, (b + 1) * N)
+        rt.reference(b, sig.x[:, sl], 'sim')
+        (_, u), = rt.step(0.0)
+        e = pl.error(u, sig.d[:, sl], sig.eta[:, sl])
+        rt.error(b, e, 'sim')
+        assert rt.step(0.0) == []  # frame b closes; its metric waits for its disturbance
+        rt.disturbance(b, sig.d[:, sl], 'sim')
+        _, metrics_ = rt.drain()
+        assert [m.frame for m in metrics_] == [b]
+        want = 10 * np.log10(np.mean(sig.d[:, sl] ** 2, axis=1) / np.mean(e ** 2, axis=1))
+        assert metrics_[0].nr_db is not None
+        np.testing.assert_allclose(metrics_[0].nr_db, want, rtol=1e-9)
+
+
+def test_the_fast_guard_trips_and_reports_the_excess_over_the_pre_control_level(room):
+    """An error frame 40 dB above the disturbance level (guard_db 30) trips the guard at
+    once, and the trip's reason states the excess in dB (10 log10 of the power ratio)."""
+    rt = _runtime(room, cfg=ControllerConfig(L=64, mu=1e-9, normalized=False))
+    x = np.ones((room.R, N))
+    d = np.full((room.K, N), 0.1)  # power 0.01: far from 1, so a ratio is not a product
+    for b in range(10):
+        _one_frame(rt, b, x, d.copy(), d)
+    assert rt.stats['guard_trips'] == 0
+    _one_frame(rt, 10, x, 100 * d, d)  # 40 dB louder than the disturbance
+    trips = [ev for ev in rt.events if isinstance(ev, GuardTrip)]
+    assert [t.frame for t in trips] == [10]
+    assert trips[0].reason.startswith('error power 40.0 dB above'), trips[0].reason
+
+
+def test_one_silent_frame_gives_the_guard_its_level_without_the_disturbance_topic(room):
+    """Without /anc/disturbance the pre-control level is that of the silent-drive frames,
+    from the first one on: a controller whose second frame is 40 dB louder than the first
+    (silent, zero weights) trips the guard on that frame."""
+    rng = np.random.default_rng(22)
+    rt = _runtime(room, publish_disturbance=False)
+    e0 = 0.1 * rng.standard_normal((room.K, N))
+    u0 = _one_frame(rt, 0, rng.standard_normal((room.R, N)), e0)
+    assert not np.any(u0) and rt.zero_frames == 1
+    u1 = _one_frame(rt, 1, rng.standard_normal((room.R, N)), 100 * e0)
+    assert np.any(u1)  # the controller drives: not a silent frame
+    assert [ev.frame for ev in rt.events if isinstance(ev, GuardTrip)] == [1]
+
+
+def test_an_error_is_awaited_from_when_the_next_reference_is_there(room):
+    """The runtime gives up on an error frame error_wait_s after the next frame is ready,
+    not after the drive: a source that pauses between frames (its error comes with the next
+    reference) loses no update."""
+    rng = np.random.default_rng(23)
+    rt = _runtime(room, error_wait_s=0.5)
+    rt.reference(0, rng.standard_normal((room.R, N)), 'sim')
+    assert [b for b, _ in rt.step(0.0)] == [0]
+    assert rt.step(0.0) == []  # idle: nothing to drive, the error of frame 0 is awaited
+    rt.reference(1, rng.standard_normal((room.R, N)), 'sim')  # 10 s later
+    assert rt.step(10.0) == []  # frame 1 waits for the error of frame 0 ...
+    assert rt.error(0, 0.01 * rng.standard_normal((room.K, N)), 'sim')  # ... which comes
+    assert [b for b, _ in rt.step(10.1)] == [1]
+    assert rt.stats['skipped_updates'] == 0 and rt.stats['adapted'] == 1
+
+
+def test_a_controller_with_weights_plays_its_drive_from_the_first_frame(room):
+    """Nothing is muted at the start of a session: the first drive is the controller's."""
+    import copy
+    rng = np.random.default_rng(24)
+    ctrl = controllers.make('c_fxlms', ControllerConfig(L=64), room)
+    ctrl.W[...] = 1e-3 * rng.standard_normal(ctrl.W.shape)
+    twin = copy.deepcopy(ctrl)
+    rt = runtime.ControllerRuntime(_session(room), ctrl, 10.0)
+    x = rng.standard_normal((room.R, N))
+    u = _one_frame(rt, 0, x, np.zeros((room.K, N)))
+    want = twin.drive(x)
+    assert np.any(want)
+    np.testing.assert_allclose(u, want, rtol=0, atol=1e-12)
+
+
+def test_errors_for_other_frames_than_the_one_in_flight_are_refused(room):
+    """While frame b is in flight, an error for a later frame is rejected (not driven yet)
+    and one for an earlier frame is a late frame; neither is taken for frame b."""
+    rng = np.random.default_rng(25)
+    rt = _runtime(room)
+    x = rng.standard_normal((room.R, 3 * N))
+    for b in range(2):
+        _one_frame(rt, b, x[:, b * N:(b + 1) * N], 0.01 * np.ones((room.K, N)))
+    rt.reference(2, x[:, 2 * N:], 'sim')
+    assert [b for b, _ in rt.step(0.0)] == [2]
+    assert not rt.error(3, np.zeros((room.K, N)), 'sim')
+    assert [ev.reason for ev in rt.events if isinstance(ev, Rejected)] == \
+        ['for a frame that was not driven yet']
+    assert not rt.error(1, np.zeros((room.K, N)), 'sim')
+    assert rt.stats['late_frames'] == 1 and rt.errors == {}
+    assert rt.error(2, np.zeros((room.K, N)), 'sim')
+
+
+def test_guard_config_accepts_the_ranges_its_errors_name():
+    """guard_db 0 .. 200 dB and louder_db 0 .. 60 dB, both ends included."""
+    for g, lo in ((0.0, 0.0), (200.0, 60.0)):
+        runtime.GuardConfig(guard_db=g, louder_db=lo)
+    with pytest.raises(ValueError, match='louder_db'):
+        runtime.GuardConfig(louder_db=60.5)
+    with pytest.raises(ValueError, match='guard_db'):
+        runtime.GuardConfig(guard_db=200.5)
+
+
+def test_a_diverging_controller_backs_off_max_backoffs_times_then_is_held(room):
+    """Repeated trips halve the step max_backoffs times; the next repeated trip holds the
+    drive muted."""
+    sig = plant.make_signals(room, 'white', 40 * N, seed=26)
+    rt = _runtime(room, cfg=ControllerConfig(L=64, mu=50.0),
+                  guard=runtime.GuardConfig(guard_db=0.0, max_backoffs=2))
+    lockstep(room, rt, sig, 40)
+    kinds = [type(ev).__name__ for ev in rt.events if isinstance(ev, (BackOff, Hold))]
+    assert kinds[:3] == ['BackOff', 'BackOff', 'Hold'], kinds
+    assert rt.stats['back_offs'] == 2
+
+
+class _Beside:
+    """A stand-in controller beside the driver: its drive is ``own`` per frame."""
+
+    def __init__(self, own):
+        self.own = own
+
+    def drive(self, x):
+        return np.full((2, x.shape[1]), self.own)
+
+    def adapt(self, e):
+        pass
+
+    def skip_adapt(self):
+        pass
+
+
+def _ready_at(room, worse_db):
+    """The frame count at which a controller beside, whose virtual error is a steady
+    ``worse_db`` above the cabin's, may take over (S_hat = I: e_v = e + its drive)."""
+    S = np.zeros((2, 2, 1))
+    S[0, 0, 0] = S[1, 1, 0] = 1.0
+    a = 10 ** (worse_db / 20) - 1  # e = 1: e_v = 1 + a, (1 + a)^2 = worse_db above
+    ho = runtime._HandOver(_Beside(a), S, set(), None, _session(room), 10.0)
+    x, e = np.ones((1, N)), np.ones((2, N))
+    for b in range(ho.max_frames + 1):
+        ho.drive(b, x)
+        ho.played(b, np.zeros((2, N)), 10.0)
+        if ho.close(b, e):
+            return b + 1, ho.min_frames
+    raise AssertionError('never ready')
+
+
+def test_a_hand_over_waits_while_the_controller_beside_is_worse_than_the_cabin(room):
+    """request_swap: the controller beside takes over once its (virtual) error is as low as
+    the cabin's, within a dB: 0.5 dB above is ready at the first check (after
+    HANDOVER_MIN_S); 1.5 dB above is not, and takes over only at the next check, because it
+    has stopped falling."""
+    at, first = _ready_at(room, 0.5)
+    assert at == first == int(np.ceil(1.0 * room.fs / N))
+    at, first = _ready_at(room, 1.5)
+    assert at == 2 * first
+
+
+def test_a_swap_recorded_before_hand_overs_reads_as_a_plain_cold_swap():
+    """A swap event of an older bag lacks the fields added since (resumed, mapped,
+    beside_s): it reads back as what those controllers did, a cold start from zero weights
+    with no time beside the outgoing controller."""
+    old = {'event': 'swap', 'frame': '40', 'old': 'c_fxlms', 'new': 'inverse_fxlms',
+           'mu': '0.1', 'warm': 'False', 'changed': 'algorithm'}
+    ev = event_from_dict(old)
+    assert ev == Swap(40, 'c_fxlms', 'inverse_fxlms', 0.1, False, 'algorithm')
+    assert ev.resumed is False and ev.mapped is False and ev.beside_s == 0.0

@@ -276,3 +276,47 @@ def test_counters_start_at_zero_and_count_each_event(room):
     u, missed = sim.realtime_drive(0)  # no drive came for frame 0
     assert missed and not u.any()
     assert sim.counts['deadline_misses'] == 1 and sim.missed == [0]
+
+
+def test_the_nr_of_a_session_is_over_its_last_10_percent_of_samples(room):
+    """sim.nr_db() is metrics.nr_db of the whole session (its last 10 % of samples), also
+    where that tail starts inside a frame (2 s at 2 kHz: sample 3600, frame 112.5)."""
+    from anc_core import controllers, runtime
+    sim = SimRuntime(session(room, seconds=2.0), room, keep_signals=True)
+    assert sim.nframes * 32 * 0.9 % 32  # the tail starts mid-frame
+    build = lambda alg, c: controllers.make(alg, c, room)  # noqa: E731
+    limit = controllers.default_output_limit(room, np.asarray(sim.session.reference_rms))
+    rt = runtime.ControllerRuntime(sim.session, build('c_fxlms', ControllerConfig()), limit,
+                                   runtime.GuardConfig(), build=build)
+    lockstep(sim, rt, sim.frames())
+    rec = sim.recorded()
+    np.testing.assert_allclose(sim.nr_db(), metrics.nr_db(rec['d'], rec['e']), rtol=1e-9)
+
+
+def test_the_secondary_paths_change_at_the_frame_the_session_names(room):
+    """secondary_change 'gain:6@0.5': the frames from the first one starting at or after
+    0.5 s play the drives through the doubled paths, those before through the set's own."""
+    sim = SimRuntime(session(room, seconds=1.0, secondary_change='gain:6@0.5'), room,
+                     keep_signals=True)
+    rng = np.random.default_rng(0)
+    for b in sim.frames():
+        sim.start(b)
+        sim.finish(b, rng.standard_normal((room.K, 32)))
+    r = sim.recorded()
+    n0 = -(-int(0.5 * room.fs) // 32) * 32
+    y = r['e'] - r['d'] - r['eta']
+    S2 = plant.parse_secondary_change('gain:6@0', room).S
+    np.testing.assert_allclose(y[:, :n0], plant.StreamingFIR(room.secondary)(r['u'])[:, :n0],
+                               atol=1e-12)
+    np.testing.assert_allclose(y[:, n0:], plant.StreamingFIR(S2)(r['u'])[:, n0:], atol=1e-12)
+
+
+def test_the_report_keeps_the_first_20_deadline_missed_frames(room):
+    """Every deadline miss is counted; the report lists the first 20 missed frames."""
+    sim = SimRuntime(session(room), room)
+    for j in range(25):
+        sim.start(j)
+        got, missed = sim.realtime_drive(j)
+        assert missed and not got.any()
+        sim.finish(j, got)
+    assert sim.counts['deadline_misses'] == 25 and sim.missed == list(range(20))
