@@ -374,3 +374,13 @@ def test_a_rise_built_within_a_fraction_of_the_running_average_is_a_change(room)
         assert bool(detected) is change, (apart_s, detected)
         if change:
             assert t1 + apart_s < detected[0].frame * frame_s < t1 + apart_s + 0.2
+
+
+def test_identify_config_is_immutable():
+    """IdentifyConfig is a frozen setting: a session's settings cannot be changed under it."""
+    import dataclasses
+
+    from anc_core.identify import IdentifyConfig
+    cfg = IdentifyConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.aux_db = 0.0

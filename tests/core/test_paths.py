@@ -146,3 +146,14 @@ def test_describe_reports_margin_and_causality(room):
     assert 'stability margin' in text and 'DCFxLMS can converge' in text
     assert 'causality: primary direct sound after' in text
     json.dumps(room.meta)  # meta stays JSON-serialisable
+
+
+def test_the_reference_count_is_the_primary_paths_second_axis():
+    """A path set's R is its number of references (primary (K, R, Lp)), not its length."""
+    import numpy as np
+
+    from anc_core.paths import PathSet
+    rng = np.random.default_rng(0)
+    ps = PathSet(0.1 * rng.standard_normal((2, 3, 50)), 0.1 * rng.standard_normal((2, 2, 40)),
+                 2000)
+    assert (ps.K, ps.R, ps.Lp, ps.Ls) == (2, 3, 50, 40)
