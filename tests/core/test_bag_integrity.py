@@ -77,3 +77,49 @@ def test_a_wrong_data_section_crc_is_refused_at_open(tmp_path, compression):
     with pytest.raises(bag.BagError, match='data section CRC mismatch'):
         with bag.BagReader(d, verify='file'):
             pass
+
+
+def test_qos_durations_are_written_as_rosbag2_writes_them():
+    """A finite duration is whole seconds and the nanoseconds left over (below 1e9);
+    unset (0) and infinite are written 0 / 0, as rosbag2 writes them."""
+    from rclpy.duration import Duration
+    from rclpy.qos import QoSProfile
+
+    q = bag.qos_dict(QoSProfile(depth=5, deadline=Duration(seconds=1, nanoseconds=500_000_000),
+                                lifespan=Duration(seconds=3, nanoseconds=999_999_999)))
+    assert q['depth'] == 5
+    assert q['deadline'] == {'sec': 1, 'nsec': 500_000_000}
+    assert q['lifespan'] == {'sec': 3, 'nsec': 999_999_999}
+    assert q['liveliness_lease_duration'] == {'sec': 0, 'nsec': 0}
+
+
+def test_bag_info_aligns_the_topic_lines_as_ros2_bag_info_does(tmp_path):
+    """Every topic line's fields start in the column of the first one's."""
+    d = tmp_path / 'two'
+    w = bag.BagWriter(d)
+    for name in ('/a', '/b', '/c'):
+        w.add_topic(name, TOPIC[1], [], '', definition=TOPIC[2])
+        w.write(name, b'\x00' * 8, 1_000, 1_000)
+    w.close()
+    lines = [ln for ln in bag.info_text(d).splitlines() if 'Topic: ' in ln]
+    assert len(lines) == 3 and lines[0].startswith('Topic information: Topic: /a |')
+    assert {ln.index('Topic: ') for ln in lines} == {len('Topic information: ')}
+
+
+def test_repair_reports_the_bytes_it_dropped_as_the_corrupt_chunk_took(tmp_path):
+    """A corrupt chunk in the middle: repair keeps every other chunk and reports as
+    dropped exactly the bytes of the chunk record it skipped (its message indexes are
+    rebuilt, not lost)."""
+    d, f, msgs = _write(tmp_path, 'none')
+    with open(f, 'rb') as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    k = len(chunks) // 2
+    data = bytearray(f.read_bytes())
+    at = chunks[k].chunk_start_offset + 1 + 8 + 8 + 8 + 8  # its CRC
+    data[at] ^= 0xFF
+    f.write_bytes(bytes(data))
+    rep = bag.repair(d)
+    assert rep['dropped_chunks'] == 1
+    assert rep['dropped_bytes'] == chunks[k].chunk_length
+    assert rep['recovered_messages'] < len(msgs)
