@@ -35,8 +35,13 @@ def test_a_controller_that_cannot_read_the_plant_identifies_it(tmp_path):
                                  secondary_model='identify', secondary_change='delay:3@8',
                                  seconds=14.0, seed=3,
                                  identify_cfg=IdentifyConfig(seconds=3.0))
+    # start-up, the change, its re-identification and the refined model, at the same frames
+    kinds = [(ev.kind, getattr(ev, 'reason', '')) for ev in rt.events
+             if ev.kind in ('identified', 'change_detected')]
+    assert kinds == [('identified', 'start-up'), ('change_detected', ''),
+                     ('identified', 'change'), ('identified', 'refine')]
     frames = [ev.frame for ev in rt.events if ev.kind in ('identified', 'change_detected')]
-    assert len(frames) == 3 and all(f'at frame {f}:' in ctrl_out for f in frames)
+    assert all(f'at frame {f}:' in ctrl_out for f in frames)
     # the frames on the wire are float32: the graph's model differs in the last bits
     rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
     assert rel < 1e-3, rel
