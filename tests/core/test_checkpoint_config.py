@@ -130,3 +130,45 @@ def test_checkpoint_of_another_set_is_refused_naming_both_sets_alike(room):
         assert other.startswith(shas[0]) and room.digest().startswith(shas[1])
         assert f'sha256 {shas[0]}{more}), not for ' in msg, msg
         store.check_paths(meta, room, True, 'm')  # allowed explicitly
+
+
+def test_the_tensor_hash_covers_every_tensors_name_shape_and_bytes():
+    """tensors_sha256 changes with any tensor's bytes, name, dtype or shape, and not with
+    the order the tensors are given in."""
+    import numpy as np
+    a = {'W1': np.zeros((2, 3), np.float32), 'b1': np.ones(3, np.float32)}
+    h = store.tensors_digest(a)
+    assert store.tensors_digest(dict(reversed(list(a.items())))) == h
+    for other in ({**a, 'b1': np.array([1, 1, 2], np.float32)},
+                  {'W1': a['W1'], 'b2': a['b1']},
+                  {**a, 'W1': a['W1'].reshape(3, 2)},
+                  {**a, 'b1': a['b1'].astype(np.float64)}):
+        assert store.tensors_digest(other) != h
+
+
+def test_an_unhashed_checkpoint_warns_and_says_whether_the_cache_now_records_it(tmp_path,
+                                                                             capsys):
+    """A checkpoint written before checkpoints were hashed loads with a warning; only one
+    in the first-use cache gets its hash recorded, and only then does the warning say so."""
+    import numpy as np
+
+    from anc_core.cache import cache_dir
+    tensors = {'w': np.arange(4, dtype=np.float32)}
+    for d, cached in ((cache_dir() / 'decnet-unhashed-test', True),
+                      (tmp_path / 'mine', False)):
+        shutil.rmtree(d, ignore_errors=True)
+        try:
+            store.save(d, tensors, {'paths_name': 'room'})
+            mf = d / 'decnet.json'
+            meta = json.loads(mf.read_text())
+            del meta['tensors_sha256']
+            mf.write_text(json.dumps(meta))
+            capsys.readouterr()
+            store.load_raw(d)
+            err = capsys.readouterr().err
+            assert 'has no tensors_sha256' in err
+            assert ('the first-use cache now records their hash' in err) is cached
+            assert ('tensors_sha256' in json.loads(mf.read_text())) is cached
+        finally:
+            if cached:
+                shutil.rmtree(d, ignore_errors=True)
