@@ -123,3 +123,33 @@ def test_repair_reports_the_bytes_it_dropped_as_the_corrupt_chunk_took(tmp_path)
     assert rep['dropped_chunks'] == 1
     assert rep['dropped_bytes'] == chunks[k].chunk_length
     assert rep['recovered_messages'] < len(msgs)
+
+
+def test_a_message_definition_carries_every_dependency_as_rosbag2_concatenates_them():
+    """The schema of a type holds its .msg text, then each type it uses (depth first, once)
+    after a line of 80 '=' and 'MSG: pkg/Type'."""
+    text = bag.message_definition('diagnostic_msgs/msg/DiagnosticArray')
+    deps = [ln[5:] for ln in text.splitlines() if ln.startswith('MSG: ')]
+    assert set(deps) == {'std_msgs/Header', 'builtin_interfaces/Time',
+                         'diagnostic_msgs/DiagnosticStatus', 'diagnostic_msgs/KeyValue'}
+    assert len(deps) == len(set(deps))
+    assert text.count('\n' + '=' * 80 + '\nMSG: ') == len(deps)
+
+
+@pytest.mark.parametrize('size', [6, 50])
+def test_a_chunk_is_closed_at_the_first_message_that_fills_chunk_size(tmp_path, size):
+    """Chunks after the first hold message records only; each is closed by the message
+    that brings it to chunk_size bytes: its uncompressed size is at least chunk_size and
+    less than chunk_size plus one record (31 bytes of header and the data)."""
+    d = tmp_path / f'c{size}'
+    w = bag.BagWriter(d, compression='none', chunk_size=600)
+    w.add_topic(TOPIC[0], TOPIC[1], [], '', definition=TOPIC[2])
+    for i in range(200):
+        w.write(TOPIC[0], bytes(size), 1_000 + i, 1_000 + i)
+    w.close()
+    with open(d / f'{d.name}_0.mcap', 'rb') as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 4
+    for c in chunks[1:-1]:
+        assert 600 <= c.uncompressed_size < 600 + 31 + size, (size, c.uncompressed_size)
