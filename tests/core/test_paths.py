@@ -157,3 +157,36 @@ def test_the_reference_count_is_the_primary_paths_second_axis():
     ps = PathSet(0.1 * rng.standard_normal((2, 3, 50)), 0.1 * rng.standard_normal((2, 2, 40)),
                  2000)
     assert (ps.K, ps.R, ps.Lp, ps.Ls) == (2, 3, 50, 40)
+
+
+def test_the_free_field_has_the_spherical_spreading_of_its_layout():
+    """Every free-field path is one tap of gain 1/(4 pi r) at the delay r / c of its
+    source-to-mic distance (the layout in the set's metadata)."""
+    ps = paths.builtin('freefield')
+    mics, spk = np.array(ps.meta['mics']), np.array(ps.meta['speakers'])
+    src = np.array(ps.meta['primary_source'])
+    for k in range(ps.K):
+        for h, pos in [(ps.primary[k, 0], src)] + [(ps.secondary[k, l], spk[l])
+                                                     for l in range(ps.K)]:
+            r = np.linalg.norm(mics[k] - pos)
+            assert np.count_nonzero(h) == 1
+            assert h.max() == pytest.approx(1 / (4 * np.pi * r), rel=1e-3)
+            assert int(np.argmax(h)) == round(r / paths.SPEED_OF_SOUND * ps.fs)
+
+
+def test_describe_names_the_set_by_the_first_16_hex_digits_of_its_sha256(room):
+    first = paths.describe(room).splitlines()[0]
+    assert first.split('sha256 ')[1].split()[0] == room.digest()[:16]
+
+
+def test_a_built_in_set_is_read_back_from_the_disk_cache(tmp_path, monkeypatch):
+    """A built set is kept under the cache directory and, in a new process (an empty
+    in-memory cache), read from there rather than built again."""
+    monkeypatch.setenv('ANC_CACHE_DIR', str(tmp_path))
+    monkeypatch.setattr(paths, '_CACHE', {})
+    built = paths.builtin('freefield')
+    (f,) = (tmp_path / 'paths').glob('freefield-*.npz')
+    PathSet(2 * built.primary, built.secondary, built.fs, dict(built.meta)).save(f)
+    monkeypatch.setattr(paths, '_CACHE', {})
+    again = paths.builtin('freefield')
+    np.testing.assert_array_equal(again.primary, 2 * built.primary)
