@@ -384,3 +384,36 @@ def test_identify_config_is_immutable():
     cfg = IdentifyConfig()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.aux_db = 0.0
+
+
+@pytest.mark.parametrize('online', [True, False])
+def test_the_aux_noise_plays_at_start_up_and_while_tracking_only_when_online(room, online):
+    """The auxiliary noise: silent in the quiet phase, playing during the start-up
+    identification whether or not the model is tracked online, and during control only
+    when it is (online=False: control runs on the start-up model with nothing added)."""
+    sc = SelfCal(IdentifyConfig(seconds=1.0, online=online), room.fs, room.K, room.R, 32,
+                 start=None)
+    rng = np.random.default_rng(0)
+    phases = {}
+    for b in range(400):
+        v = sc.aux(b)
+        phases.setdefault(sc.phase, []).append(float(np.max(np.abs(v))))
+        e = rng.standard_normal((room.K, 32)) + v[::-1]
+        sc.observe(b, rng.standard_normal((room.R, 32)), v, e)
+        if sc.take_update() is not None:
+            sc.adopted(sc.model or identify.placeholder_model(room.fs, room.K, room.R))
+    assert max(phases['quiet']) == 0.0
+    assert max(phases['start-up']) > 0.0
+    assert 'track' in phases and (max(phases['track']) > 0.0) is online
+
+
+def test_an_exact_estimate_of_a_silent_path_has_no_misalignment():
+    """A path with no energy (a speaker that does not reach a mic) estimated as zero is
+    no error (the floor, -300 dB), not NaN; any estimate of it is an error above it."""
+    S = np.zeros((2, 2, 8))
+    S[0, 0, 1] = S[1, 1, 1] = 1.0
+    m = identify.misalignment_db(S.copy(), S)
+    assert np.all(np.isfinite(m)) and np.all(m <= -300.0)
+    off = S.copy()
+    off[0, 1, 3] = 1e-3
+    assert identify.misalignment_db(off, S)[0, 1] > 0
