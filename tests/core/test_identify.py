@@ -417,3 +417,21 @@ def test_an_exact_estimate_of_a_silent_path_has_no_misalignment():
     off = S.copy()
     off[0, 1, 3] = 1e-3
     assert identify.misalignment_db(off, S)[0, 1] > 0
+
+
+def test_with_a_given_model_the_first_tracking_solve_comes_after_solve_s(room):
+    """A session that starts on a model (``start``) tracks from its first frame: the aux
+    noise is first aimed at the close of the frame that completes solve_s of signal,
+    here exactly 8 frames of 64 samples."""
+    fs, N = room.fs, 64
+    rng = np.random.default_rng(6)
+    sc = SelfCal(IdentifyConfig(solve_s=8 * N / fs), fs, room.K, room.R, N, start=room)
+    assert sc.phase == 'track' and sc.sigma == 0
+    first = None
+    for b in range(20):
+        sc.observe(b, rng.standard_normal((room.R, N)), sc.aux(b),
+                   rng.standard_normal((room.K, N)))
+        if sc.sigma > 0:
+            first = b
+            break
+    assert first == 7
