@@ -153,3 +153,22 @@ def test_a_chunk_is_closed_at_the_first_message_that_fills_chunk_size(tmp_path, 
     assert len(chunks) >= 4
     for c in chunks[1:-1]:
         assert 600 <= c.uncompressed_size < 600 + 31 + size, (size, c.uncompressed_size)
+
+
+def test_repair_of_an_unfinalized_bag_reads_its_message_indexes_as_valid(tmp_path):
+    """A recording cut off before its summary (the recorder killed after its last chunk):
+    every record up to the cut is valid (chunks and their 16-byte message-index entries),
+    so repair recovers every message and reports nothing unreadable and nothing dropped."""
+    d, f, msgs = _write(tmp_path, 'none')
+    with open(f, 'rb') as fh:
+        r = make_reader(fh)
+        chunks = sorted(r.get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    last = chunks[-1]
+    cut = last.chunk_start_offset + last.chunk_length + last.message_index_length
+    f.write_bytes(f.read_bytes()[:cut])
+    (d / 'metadata.yaml').unlink()
+    rep = bag.repair(d)
+    assert rep['recovered_messages'] == len(msgs)
+    assert rep['dropped_bytes'] == 0 and rep['dropped_chunks'] == 0
+    assert not any('unreadable' in p for p in rep['problems']), rep['problems']
+    assert _read(d, 'deep') == msgs
