@@ -190,3 +190,27 @@ def test_a_built_in_set_is_read_back_from_the_disk_cache(tmp_path, monkeypatch):
     monkeypatch.setattr(paths, '_CACHE', {})
     again = paths.builtin('freefield')
     np.testing.assert_array_equal(again.primary, 2 * built.primary)
+
+
+def test_the_path_set_figure_shows_each_kind_of_path_in_its_panel(room, tmp_path,
+                                                                  monkeypatch):
+    """`anc paths show --png`: impulse responses above (primary left, secondary right,
+    labelled by sample), magnitude responses below (labelled by frequency), one line per
+    path in each panel."""
+    from matplotlib.figure import Figure
+    seen = []
+    save = Figure.savefig
+    monkeypatch.setattr(Figure, 'savefig', lambda fig, *a, **k: (seen.append(fig),
+                                                                  save(fig, *a, **k)))
+    assert paths.plot(room, tmp_path / 'p.png').is_file()
+    (fig,) = seen
+    axes = fig.get_axes()
+    assert len(axes) == 4
+    (p_ir, s_ir), (p_mag, s_mag) = axes[:2], axes[2:]
+    assert p_ir.get_title() == 'primary impulse responses'
+    assert s_ir.get_title().startswith('secondary impulse responses')
+    assert [len(a.get_lines()) for a in axes] == [room.K * room.R, room.K * room.K,
+                                                  room.K * room.R, room.K * room.K]
+    assert p_ir.get_xlabel() == s_ir.get_xlabel() == 'sample'
+    assert p_mag.get_xlabel() == s_mag.get_xlabel() == 'frequency (Hz)'
+    assert len(s_ir.get_lines()[0].get_xdata()) == room.Ls
