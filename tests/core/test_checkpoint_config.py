@@ -154,7 +154,7 @@ def test_an_unhashed_checkpoint_warns_and_says_whether_the_cache_now_records_it(
 
     from anc_core.cache import cache_dir
     tensors = {'w': np.arange(4, dtype=np.float32)}
-    for d, cached in ((cache_dir() / 'decnet-unhashed-test', True),
+    for d, cached in ((cache_dir() / 'decnet-unhashed-warning-test', True),
                       (tmp_path / 'mine', False)):
         shutil.rmtree(d, ignore_errors=True)
         try:
