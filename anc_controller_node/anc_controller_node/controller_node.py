@@ -203,10 +203,7 @@ class ControllerNode(Node):
             raise ControllerError('no secondary-path model yet (identifying)')
         ctrl = controllers.make(algorithm, cfg,
                                 ControllerContext(ps, reference_rms=self.reference_rms()))
-        # Load every compiled kernel now, not during the first frames of a session.
-        ctrl.drive(np.zeros((ps.R, self.session.N)))
-        ctrl.adapt(np.zeros((ps.K, self.session.N)))
-        ctrl.reset()
+        ctrl.warm(self.session.N)  # its compiled kernels now, not in a frame of the session
         return ctrl
 
     def build(self, changed: set, warm: bool):

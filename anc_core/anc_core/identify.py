@@ -42,15 +42,24 @@ A slow drift (the tracked model leaving the controller's by ``rebuild_db`` with 
 of the residual, while the estimate's own predicted misalignment is ``DRIFT_MARGIN_DB``
 below that) is handed over too, without muting (``reason`` 'drift').
 
+Every ``solve_s`` the model is solved on a worker thread (:meth:`JointLS.solve_later`),
+off the frame path: the solve and the inverse of its covariance take 5-30 ms on two busy
+cores, more than a 16-ms frame can spare. Its result is acted on when the frame
+``SOLVE_LAG_S`` later closes (waiting for it only if it is later still), so every decision
+falls on the same frame offline and in the graph, however fast the thread ran.
+
 Every model handed over comes with an :class:`anc_core.session.Identified` event (its fit,
 SNR, delays and, when the truth is known for metrics, its misalignment per path).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+import os
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -73,6 +82,8 @@ DETECT_HOLD_S = 0.1  # the residual must stay high this long (a frame played as 
 DRIFT_MARGIN_DB = 6.0  # a drift counts when the estimate's own misalignment is this far
 #                        below rebuild_db
 MAX_STEP_DB = 20.0  # the auxiliary level rises by at most this much per solve
+SOLVE_LAG_S = 0.1  # a solve's result is acted on this long after it was asked for (it
+#                    runs off the frame path: a 256 x 256 solve and inverse take 5-30 ms)
 
 
 class IdentifyError(ValueError):
@@ -183,29 +194,22 @@ class JointLS:
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(S_hat (K, K, Ls), P_hat (K, R, Lp), residual power per mic of the fit)."""
-        import scipy.linalg
+        sol = _solve_normal(self._regularized(), self.C, self.ee, self.weight,
+                            self.K, self.Ls, self.Lp, with_var=False)
+        return sol.S, sol.P, sol.res
 
-        G = self._regularized()
-        try:  # G is symmetric positive definite: Cholesky, half the work of LU
-            theta = scipy.linalg.solve(G, self.C, assume_a='pos', check_finite=False)
-        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
-            theta = np.linalg.lstsq(G, self.C, rcond=None)[0]  # (M, K)
-        K, R, Ls, Lp = self.K, self.R, self.Ls, self.Lp
-        S = theta[:K * Ls].T.reshape(K, K, Ls)
-        P = theta[K * Ls:].T.reshape(K, R, Lp)
-        # residual energy of the weighted equations: e'e - 2 theta'C + theta'G theta
-        res = self.ee - np.einsum('mk,mk->k', theta, self.C)
-        res = np.maximum(res, 0.0) / max(self.weight, 1.0)
-        return S, P, res
+    def solve_later(self) -> concurrent.futures.Future:
+        """The :class:`Solution` of the equations so far (with the S_hat taps' variance),
+        solved on a worker thread (the solve and the inverse take milliseconds, more
+        than a frame's budget on a busy machine); the estimate goes on meanwhile."""
+        return _solver().submit(_solve_normal, self._regularized(), self.C.copy(),
+                                self.ee.copy(), self.weight, self.K, self.Ls, self.Lp,
+                                True)
 
     def secondary_variance(self) -> np.ndarray | None:
         """diag((A'A)^-1) of the S_hat taps, (K, Ls) per speaker l and tap (one inverse:
         the residual power times it is each tap's variance); None if singular."""
-        try:
-            d = np.diag(np.linalg.inv(self._regularized()))
-        except np.linalg.LinAlgError:
-            return None
-        return d[:self.K * self.Ls].reshape(self.K, self.Ls)
+        return _secondary_variance(self._regularized(), self.K, self.Ls)
 
     def fit_db(self, S: np.ndarray, res: np.ndarray, taps: int | None = None,
                var: np.ndarray | None = None) -> np.ndarray:
@@ -244,6 +248,51 @@ class JointLS:
         K = S.shape[0]
         theta = np.concatenate([S.reshape(K, -1), P.reshape(K, -1)], axis=1)  # (K, M)
         return (A @ theta.T).T
+
+
+class Solution(NamedTuple):
+    """One solve of the normal equations: S_hat (K, K, Ls), P_hat (K, R, Lp), the
+    residual power per mic, and diag((A'A)^-1) of the S_hat taps (K, Ls) or None."""
+    S: np.ndarray
+    P: np.ndarray
+    res: np.ndarray
+    var: np.ndarray | None
+
+
+def _solve_normal(G: np.ndarray, C: np.ndarray, ee: np.ndarray, weight: float, K: int,
+                  Ls: int, Lp: int, with_var: bool) -> Solution:
+    import scipy.linalg
+
+    try:  # G is symmetric positive definite: Cholesky, half the work of LU
+        theta = scipy.linalg.solve(G, C, assume_a='pos', check_finite=False)
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        theta = np.linalg.lstsq(G, C, rcond=None)[0]  # (M, K)
+    S = theta[:K * Ls].T.reshape(K, K, Ls)
+    P = theta[K * Ls:].T.reshape(K, -1, Lp)
+    # residual energy of the weighted equations: e'e - 2 theta'C + theta'G theta
+    res = ee - np.einsum('mk,mk->k', theta, C)
+    res = np.maximum(res, 0.0) / max(weight, 1.0)
+    return Solution(S, P, res, _secondary_variance(G, K, Ls) if with_var else None)
+
+
+def _secondary_variance(G: np.ndarray, K: int, Ls: int) -> np.ndarray | None:
+    try:
+        d = np.diag(np.linalg.inv(G))
+    except np.linalg.LinAlgError:
+        return None
+    return d[:K * Ls].reshape(K, Ls)
+
+
+_SOLVER: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None
+
+
+def _solver() -> concurrent.futures.ThreadPoolExecutor:
+    """The process's solve thread (one; a forked child makes its own)."""
+    global _SOLVER
+    if _SOLVER is None or _SOLVER[0] != os.getpid():
+        _SOLVER = (os.getpid(), concurrent.futures.ThreadPoolExecutor(
+            1, thread_name_prefix='anc-identify-solve'))
+    return _SOLVER[1]
 
 
 # -- measures -------------------------------------------------------------------------------
@@ -331,6 +380,10 @@ class SelfCal:
         self.block: list = []
         self.drift_solves = 0
         self.refining = False  # after a change: the tracked model is handed over again
+        # the solve in flight: (future, the frame its result is due, phase, epoch, epow)
+        self.pending: tuple | None = None
+        self.solve_lag = max(int(round(SOLVE_LAG_S * fs / N)), 1)  # frames
+        self.epoch = 0  # bumped when the estimate is reset: older solves are dropped
         if start is not None:
             if (start.K, start.R, start.fs) != (self.K, self.R, self.fs):
                 raise IdentifyError(f'model {start.name!r} has K {start.K}, R {start.R}, '
@@ -378,14 +431,16 @@ class SelfCal:
         if e is None:
             self._flush()
             self._block(b, x, u, None)
-            return
-        self.gather.append((x, u, e))
-        self.gathered += x.shape[1]
-        if self.gathered >= MIN_BLOCK:
-            xs, us, es = (np.concatenate([f[i] for f in self.gather], axis=1)
-                          for i in range(3))
-            self.gather, self.gathered = [], 0
-            self._block(b, xs, us, es)
+        else:
+            self.gather.append((x, u, e))
+            self.gathered += x.shape[1]
+            if self.gathered >= MIN_BLOCK:
+                xs, us, es = (np.concatenate([f[i] for f in self.gather], axis=1)
+                              for i in range(3))
+                self.gather, self.gathered = [], 0
+                self._block(b, xs, us, es)
+        if self.pending is not None and b >= self.pending[1]:
+            self._collect(b)
 
     def _flush(self):
         if self.gather:
@@ -415,7 +470,7 @@ class SelfCal:
             return
         if self.since_solve >= self.solve_samples:
             self.since_solve = 0
-            self._tick(b)
+            self._submit(b)
 
     def _enter(self, phase: str, b: int | None):
         self.phase = phase
@@ -438,52 +493,71 @@ class SelfCal:
             s = min(s, self.sigma * 10 ** (MAX_STEP_DB / 20))
         return s
 
-    def _tick(self, b: int):
+    def _submit(self, b: int):
+        """Time to solve: the solve runs on the solve thread, and its result is acted on
+        when frame ``b + solve_lag`` closes, whatever the thread's speed (so a session
+        offline and one in the graph take the same decisions at the same frames)."""
         epow = np.mean(self.block, axis=0) if self.block else None
         self.block = []
+        if self.phase not in ('start-up', 're-identify') and \
+                (self.phase != 'track' or not self.cfg.online):
+            return
+        if self.pending is not None:  # the last one is not yet due (solve_s < the lag)
+            self._collect(b)
+            if self.phase not in ('start-up', 're-identify', 'track'):
+                return
+        self.pending = (self.est.solve_later(), b + self.solve_lag, self.phase,
+                        self.epoch, epow)
+
+    def _collect(self, b: int):
+        """Act on the solve in flight (waiting for it, if it is late)."""
+        fut, _, phase, epoch, epow = self.pending
+        self.pending = None
+        sol = fut.result()
+        if phase == self.phase and epoch == self.epoch:  # else: the estimate was reset
+            self._tick(b, sol, epow)
+
+    def _tick(self, b: int, sol: Solution, epow: np.ndarray | None):
+        S, res = sol.S, sol.res
         if self.phase in ('start-up', 're-identify'):
-            S, P, res = self.est.solve()
             ref = self.level if self.phase == 'start-up' or epow is None else epow
             self.sigma = self._sigma_for(S, ref, self.cfg.aux_db)
             need = self.cfg.seconds if self.phase == 'start-up' else \
                 max(self.cfg.seconds / 2, 1.0)
             elapsed = self._elapsed_s(b)
-            if elapsed >= need or (elapsed >= MIN_IDENTIFY_S and self._good_enough(S, res)):
-                self._identified(b, S, P, res)
-            return
-        if self.phase != 'track' or not self.cfg.online:
+            if elapsed >= need or (elapsed >= MIN_IDENTIFY_S and self._good_enough(sol)):
+                self._identified(b, sol)
             return
         # track: aim the aux noise, watch the residual, compare the tracked model
         if epow is not None:
             self.e_level = epow if self.e_level is None else 0.5 * self.e_level + 0.5 * epow
-        S, P, res = self.est.solve()
         if self.e_level is not None:
             self.sigma = self._sigma_for(S if self.est.weight > self.fs else self.S_m,
                                          self.e_level, self.cfg.track_db)
         if self.refining and (self._elapsed_s(b) >= self.cfg.seconds or
-                              self._good_enough(S, res)):
+                              self._good_enough(sol)):
             self.refining = False
-            self._hand_over(b, S, P, res, 'refine', relative_change_db(S, self.S_m))
+            self._hand_over(b, sol, 'refine', relative_change_db(S, self.S_m))
             return
         # a slow drift: the tracked model leaves the controller's (with enough data, and
         # by more than its own uncertainty: a noisy estimate is no drift)
         if self.est.weight >= self.cfg.forget_s * self.fs * 0.5 and self.S_m is not None:
             dist = relative_change_db(S, self.S_m)
-            sure = dist > self.cfg.rebuild_db and \
-                float(np.max(self.est.fit_db(S, res))) < self.cfg.rebuild_db - DRIFT_MARGIN_DB
+            sure = dist > self.cfg.rebuild_db and float(np.max(
+                self.est.fit_db(S, res, var=sol.var))) < self.cfg.rebuild_db - DRIFT_MARGIN_DB
             self.drift_solves = self.drift_solves + 1 if sure else 0
             if self.drift_solves >= max(int(1.0 / self.cfg.solve_s), 2):
                 self.drift_solves = 0
-                self._hand_over(b, S, P, res, 'drift', dist)
+                self._hand_over(b, sol, 'drift', dist)
 
-    def _good_enough(self, S, res) -> bool:
+    def _good_enough(self, sol: Solution) -> bool:
         """Every path's predicted misalignment (on the taps the model keeps) is below
         ``target_db``: the identification can stop before its ``seconds``."""
-        var = self.est.secondary_variance()
-        if var is None:
+        if sol.var is None:
             return False
-        n = self.est.support(S, res, var=var)
-        return float(np.max(self.est.fit_db(S[..., :n], res, n, var))) <= self.cfg.target_db
+        n = self.est.support(sol.S, sol.res, var=sol.var)
+        return float(np.max(self.est.fit_db(sol.S[..., :n], sol.res, n, sol.var))) <= \
+            self.cfg.target_db
 
     def _detect(self, b: int, rp: np.ndarray, n: int) -> bool:
         """The change detector, per frame: the model's prediction residual, smoothed over
@@ -512,19 +586,21 @@ class SelfCal:
         self.events.append(ChangeDetected(b, round(rise, 1), 'muted; re-identifying'))
         self.est.forget = 1.0
         self.est.reset()
+        self.epoch += 1
         self.refining = False
         ref = self.level if self.level is not None else self.e_level
         self._enter('re-identify', b)
         self.sigma = self._sigma_for(self.S_m, ref, self.cfg.aux_db)
         return True
 
-    def _identified(self, b: int, S, P, res):
+    def _identified(self, b: int, sol: Solution):
+        S, P = sol.S, sol.P
         reason = 'start-up' if self.phase == 'start-up' else 'change'
         dist = float('nan') if self.S_m is None else relative_change_db(S, self.S_m)
         if reason == 'change' and dist <= self.cfg.rebuild_db:
             # the secondary paths did not move (a primary change or a noise burst): the
             # controller resumes on its model, whose primary part is refreshed
-            self._event(b, S, P, res, 'change: secondary paths unchanged', dist, False)
+            self._event(b, sol, 'change: secondary paths unchanged', dist, False)
             self.P_m = P
             self._to_track()
             return
@@ -532,8 +608,8 @@ class SelfCal:
         # over again, refined, once it has run ``seconds`` in all (unless it is good
         # enough now, or nothing tracks)
         self.refining = reason == 'change' and self.cfg.online and \
-            self._elapsed_s(b) < self.cfg.seconds and not self._good_enough(S, res)
-        self._hand_over(b, S, P, res, reason, dist)
+            self._elapsed_s(b) < self.cfg.seconds and not self._good_enough(sol)
+        self._hand_over(b, sol, reason, dist)
         self.phase = 'awaiting'  # muted until a controller on it drives
 
     def _to_track(self):
@@ -545,15 +621,15 @@ class SelfCal:
         self.res_level = self.res_fast = None
         self.track_n = self.high_n = 0
 
-    def _hand_over(self, b, S, P, res, reason, dist):
+    def _hand_over(self, b, sol: Solution, reason, dist):
+        S, P, res = sol.S, sol.P, sol.res
         seconds = self._elapsed_s(b) if reason != 'drift' else self.cfg.forget_s
         meta = {'identified_at_s': round((b + 1) * self.N / self.fs, 3),
                 'reason': reason, 'seconds': round(seconds, 3), 'aux_db': self.cfg.aux_db,
                 'model_snr_db': self._snr(S, res)}
-        var = self.est.secondary_variance()
-        n = self.est.support(S, res, var=var)
+        n = self.est.support(S, res, var=sol.var)
         ps = model_pathset(S[..., :n], P, self.fs, dict(meta, taps=n))
-        self._event(b, S, P, res, reason, dist, True, n, var)
+        self._event(b, sol, reason, dist, True, n)
         self.update = ModelUpdate(b, ps, reason, dist, refined=self.refining)
         if reason in ('drift', 'refine'):
             self.S_m, self.P_m = S, P  # tracked against from now on
@@ -563,7 +639,8 @@ class SelfCal:
         aux = self.sigma ** 2 * np.sum(S ** 2, axis=(1, 2))
         return round(float(10 * np.log10(np.min(aux / np.maximum(res, 1e-30)))), 1)
 
-    def _event(self, b, S, P, res, reason, dist, rebuild, taps=None, var=None):
+    def _event(self, b, sol: Solution, reason, dist, rebuild, taps=None):
+        S, P, res, var = sol
         taps = taps or self.Ls
         S = S[..., :taps]  # what is handed over
         mis = ''
@@ -636,7 +713,7 @@ def warm_up(cfg: IdentifyConfig, fs: int, K: int, R: int, N: int):
     realtime session calls this before its clock starts."""
     sc = SelfCal(dataclasses.replace(cfg, seconds=0.5), fs, K, R, N)
     rng = np.random.default_rng(0)
-    for b in range(int(math.ceil((QUIET_S + 0.5 + 2 * cfg.solve_s) * fs / N))):
+    for b in range(int(math.ceil((QUIET_S + 0.5 + 2 * cfg.solve_s + SOLVE_LAG_S) * fs / N))):
         sc.observe(b, rng.standard_normal((R, N)), sc.aux(b) + 0.1 * rng.standard_normal(
             (K, N)), rng.standard_normal((K, N)))
         if sc.take_update() is not None:
@@ -665,7 +742,7 @@ def identify_offline(plant_paths: PathSet, noise_kind: str, seconds: float, seed
     # the whole ``seconds`` (the lowest target_db: no early stop)
     cfg = dataclasses.replace(cfg or IdentifyConfig(), seconds=float(seconds), target_db=-80.0)
     ps = plant_paths
-    total_s = QUIET_S + cfg.seconds + 2 * cfg.solve_s
+    total_s = QUIET_S + cfg.seconds + 2 * cfg.solve_s + SOLVE_LAG_S
     n = int(math.ceil(total_s * ps.fs / frame)) * frame
     sig = plant.make_signals(ps, noise_kind, n, seed, eta_db)
     pl = plant.Plant(ps)

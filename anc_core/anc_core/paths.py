@@ -161,7 +161,7 @@ def _as_float_array(a: Any, what: str) -> np.ndarray:
         raise PathSetError(f'{what} holds complex values: impulse responses must be real '
                            f'(take the real part, or the inverse FFT of a spectrum, first)')
     try:
-        arr = np.array(a, dtype=np.float64)
+        arr = np.array(a, dtype=np.float64, order='C')  # (numba kernels: one layout)
     except (TypeError, ValueError) as exc:
         raise PathSetError(f'{what} is not a numeric array: {exc}') from None
     if not np.all(np.isfinite(arr)):

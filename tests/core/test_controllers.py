@@ -188,3 +188,23 @@ def test_macs_per_sample(room):
     # drive K*L, filtered references K*K*Ls, updates K*K*L (decentralized: K instead of K*K)
     assert c.macs_per_sample() == 2 * 160 + 4 * (32 + 160)
     assert dc.macs_per_sample() == 2 * 160 + 2 * (32 + 160)
+
+
+@pytest.mark.parametrize('algorithm', ['dc_fxlms', 'c_fxlms', 'inverse_fxlms'])
+def test_a_warmed_controller_runs_as_a_fresh_one(room, sig_room, algorithm):
+    """warm (a drive, an update and a skipped update on silence, for a realtime node's
+    kernels) leaves nothing behind: the warmed controller's drives and updates on a
+    session equal a fresh one's, sample for sample."""
+    cfg = ControllerConfig(L=64, normalized=True, mu=0.05)
+    fresh, warmed = (controllers.make(algorithm, cfg, room) for _ in range(2))
+    warmed.drive(sig_room.x[:, :32])  # some history first: warm must clear it too
+    warmed.adapt(sig_room.d[:, :32])
+    warmed.warm(16)
+    pl = {c: plant.Plant(room) for c in ('fresh', 'warmed')}
+    for a in range(0, 3200, 32):
+        sl = slice(a, a + 32)
+        us = [c.drive(sig_room.x[:, sl]) for c in (fresh, warmed)]
+        np.testing.assert_array_equal(us[0], us[1])
+        for c, u, k in ((fresh, us[0], 'fresh'), (warmed, us[1], 'warmed')):
+            c.adapt(pl[k].error(u, sig_room.d[:, sl], sig_room.eta[:, sl]))
+    assert np.any(us[0])

@@ -330,26 +330,87 @@ def test_warm_up_runs_up_to_the_first_hand_over_for_any_solve_interval(monkeypat
         assert [u.reason for u in handed] == ['start-up'], solve_s
 
 
-def test_the_first_solve_of_start_up_comes_once_solve_s_has_passed():
+def test_the_first_solve_of_start_up_comes_once_solve_s_has_passed(monkeypatch):
     """The model is solved (and the aux noise re-aimed) every solve_s: the first solve of
-    the start-up comes at the first frame boundary at or past solve_s into it, never one
-    frame earlier (here with intervals that are not a whole number of frames)."""
+    the start-up is asked for at the first frame boundary at or past solve_s into it,
+    never one frame earlier (here with intervals that are not a whole number of frames),
+    and acted on (the aux level moves) ``solve_lag`` frames later."""
     fs, N = 2000, 64
     rng = np.random.default_rng(5)
+    asked = []
+    solve_later = JointLS.solve_later
+
+    def spy(self):
+        asked.append(frame)
+        return solve_later(self)
+
+    monkeypatch.setattr(JointLS, 'solve_later', spy)
     for solve_s in (0.0645, 0.1, 0.25):
         sc = SelfCal(IdentifyConfig(solve_s=solve_s), fs, 2, 1, N)
         start = first = None
-        for b in range(100):
+        asked.clear()
+        for frame in range(100):
             sigma = sc.sigma
-            sc.observe(b, rng.standard_normal((1, N)), sc.aux(b),
+            sc.observe(frame, rng.standard_normal((1, N)), sc.aux(frame),
                        rng.standard_normal((2, N)))
             if start is None and sc.phase == 'start-up':
-                start = b + 1  # the first frame of the start-up
+                start = frame + 1  # the first frame of the start-up
             elif start is not None and sc.sigma != sigma:
-                first = b  # the frame whose close solved the model
+                first = frame  # the frame whose close acted on the solve
                 break
         n = round(solve_s * fs)
-        assert (first - start) * N < n <= (first + 1 - start) * N, (solve_s, start, first)
+        b = asked[0]  # the frame whose close asked for the solve
+        assert (b - start) * N < n <= (b + 1 - start) * N, (solve_s, start, b)
+        assert sc.solve_lag == round(identify.SOLVE_LAG_S * fs / N)
+        assert first == b + sc.solve_lag, (solve_s, b, first)
+
+
+def test_the_solve_runs_off_the_frame_path_and_its_speed_changes_no_decision(room,
+                                                                             monkeypatch):
+    """The solves run on the solve thread, never on the thread that hands in the frames,
+    and a solve thread ten times slower than a frame takes every decision (the aux level,
+    the hand-over, its model) at the same frame with the same numbers."""
+    import threading
+    import time
+
+    fs, N = room.fs, 32
+    solve = identify._solve_normal
+    threads = []
+
+    def slow(*a):
+        threads.append(threading.current_thread().name)
+        if slow.delay:
+            time.sleep(slow.delay)
+        return solve(*a)
+
+    monkeypatch.setattr(identify, '_solve_normal', slow)
+
+    def session(delay):
+        slow.delay = delay
+        threads.clear()
+        rng = np.random.default_rng(8)
+        pl = plant.Plant(room)
+        sc = SelfCal(IdentifyConfig(seconds=1.5), fs, room.K, room.R, N)
+        trace = []
+        for b in range(int(2.5 * fs / N)):
+            v = sc.aux(b)
+            x = rng.standard_normal((room.R, N))
+            e = pl.error(v, 0.1 * rng.standard_normal((room.K, N)),
+                         1e-3 * rng.standard_normal((room.K, N)))
+            sc.observe(b, x, v, e)
+            trace.append(sc.sigma)
+            upd = sc.take_update()
+            if upd is not None:
+                return trace, b, upd.paths.secondary
+        raise AssertionError('no hand-over')
+
+    fast_trace, fast_b, fast_S = session(0.0)
+    assert threads and threading.current_thread().name not in threads
+    assert all(t.startswith('anc-identify-solve') for t in threads)
+    slow_trace, slow_b, slow_S = session(10 * N / fs)
+    assert slow_b == fast_b
+    assert slow_trace == fast_trace
+    np.testing.assert_array_equal(slow_S, fast_S)
 
 
 def test_a_rise_built_within_a_fraction_of_the_running_average_is_a_change(room):
@@ -420,9 +481,10 @@ def test_an_exact_estimate_of_a_silent_path_has_no_misalignment():
 
 
 def test_with_a_given_model_the_first_tracking_solve_comes_after_solve_s(room):
-    """A session that starts on a model (``start``) tracks from its first frame: the aux
-    noise is first aimed at the close of the frame that completes solve_s of signal,
-    here exactly 8 frames of 64 samples."""
+    """A session that starts on a model (``start``) tracks from its first frame: the
+    first solve is asked for at the close of the frame that completes solve_s of signal,
+    here exactly 8 frames of 64 samples, and the aux noise aimed ``solve_lag`` (3) frames
+    later."""
     fs, N = room.fs, 64
     rng = np.random.default_rng(6)
     sc = SelfCal(IdentifyConfig(solve_s=8 * N / fs), fs, room.K, room.R, N, start=room)
@@ -434,4 +496,5 @@ def test_with_a_given_model_the_first_tracking_solve_comes_after_solve_s(room):
         if sc.sigma > 0:
             first = b
             break
-    assert first == 7
+    assert sc.solve_lag == 3
+    assert first == 7 + 3

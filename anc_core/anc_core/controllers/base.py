@@ -169,6 +169,15 @@ class Controller:
         n, self._pending = self._pending, None
         self._skip(n)
 
+    def warm(self, N: int):
+        """Load the process's compiled kernels for this controller (a drive, an update and
+        a skipped update on frames of N samples of silence), then start over; a realtime
+        node warms a controller it will swap in, so its first frame costs no compile."""
+        for close in (lambda: self.adapt(np.zeros((self.K, N))), self.skip_adapt):
+            self.drive(np.zeros((self.R, N)))
+            close()
+        self.reset()
+
     def state(self) -> dict[str, np.ndarray]:
         return {}
 
