@@ -219,7 +219,7 @@ class DecNetLMS(DecoupledLMS):
     order = 4
     default_mu = 0.16  # normalized, half the Fig. 5 rule's step on `room` and `room-far`
     default_band = 'auto'
-    default_leakage = 1e-5  # relative: about (1 - mu 1e-5) per sample
+    default_leakage = 1e-4  # relative: about (1 - mu 1e-4) per sample
 
     @staticmethod
     def _decnet_config(cfg, ps):
