@@ -76,7 +76,7 @@ def tune_mu(ps, alg, n, cfg_base: ControllerConfig, off_steady_db: float,
 def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int = 160,
                 progress: bool = True, workers: int | None = None) -> dict[str, dict]:
     """The tuning rule's step for every adaptive method in ``algs``, cached in the model
-    cache per path set (SHA-256), noise, run length, L and default steps."""
+    cache per path set (SHA-256), noise, run length, L, default steps and leakages."""
     from ..cache import cache_dir
 
     base = ControllerConfig(L=L)
@@ -84,7 +84,9 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
     key = json.dumps({'version': TUNING_VERSION, 'paths': ps.digest(), 'noise': noise_kind,
                       'n': n, 'L': L,
                       'seed': TUNE_SEED, 'defaults': {a: controllers.REGISTRY[a].default_mu
-                                                      for a in adaptive}}, sort_keys=True)
+                                                      for a in adaptive},
+                      'leakage': {a: controllers.REGISTRY[a].default_leakage
+                                  for a in adaptive}}, sort_keys=True)
     f = (cache_dir() / 'tuning' /
          f'{ps.name}-{noise_kind}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json')
     cached = json.loads(f.read_text()) if f.is_file() else {}
