@@ -35,14 +35,15 @@ def tensors_digest(tensors: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def amend_cached(mf: pathlib.Path, key: str, value) -> bool:
+def amend_cached(mf: pathlib.Path, key: str, value, stale=None) -> bool:
     """Add ``key`` to the JSON ``mf`` of a model in our own first-use cache that was written
-    without it (atomically); any other checkpoint is left as it is."""
+    without it, or where ``stale(old value)`` says so (atomically); any other checkpoint
+    is left as it is."""
     try:
         if mf.parent.resolve().parent != cache_dir().resolve():
             return False
         meta = json.loads(mf.read_text())
-        if meta.get(key):
+        if meta.get(key) and (stale is None or not stale(meta[key])):
             return False
         tmp = mf.with_name(f'.{mf.name}.{key}.tmp')
         tmp.write_text(json.dumps({**meta, key: value}, indent=1))

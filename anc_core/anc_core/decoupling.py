@@ -12,7 +12,8 @@ where it is near zero the weights are not held.
 
 :func:`adaptation_band` takes the band where ``min Re eig M(w)`` is at least
 min(``threshold``, half the best margin), from the first such frequency scanning up from DC
-to the last scanning down from Nyquist; :class:`BandFilter` is the fixed 2nd-order
+to the last scanning down from Nyquist (an edge only where the margin beyond it falls below
+half that: a filter costs the disturbance it removes); :class:`BandFilter` is the fixed 2nd-order
 Butterworth band-pass that the decoupled controllers put on their reference, so that the
 LMS adapts, and drives, only where the decoupling holds. Band-limiting x band-limits y_w
 and the regressor x(n - tau) alike: the update is still Eq. (18), with no per-path
@@ -30,6 +31,9 @@ from .plant import StreamingFIR
 THRESHOLD = 0.7  # min Re eig M(w) that the adaptation band keeps
 BLOCK = 1024  # samples per decoupler call in the measurement
 ORDER = 2  # of each edge of the band-pass
+# The version of the rule of :func:`adaptation_band`, stored with the band in a checkpoint:
+# a band stored under another rule is measured afresh.
+BAND_RULE = 2
 
 
 def decoupled_plant(decoupler, ps: PathSet, n: int = 16384, seed: int = 12345,
@@ -73,19 +77,25 @@ def decoupled_plant(decoupler, ps: PathSet, n: int = 16384, seed: int = 12345,
 
 def adaptation_band(f: np.ndarray, margin: np.ndarray, fs: int,
                     threshold: float = THRESHOLD) -> tuple[float, float]:
-    """(lo, hi) Hz: lo = the first frequency whose margin reaches min(``threshold``, half
-    the best margin) scanning up (0 when it is the lowest bin: no high-pass), hi = the last
-    one scanning down (fs / 2 when it is the highest bin: no low-pass). Raises ValueError
-    when the margin is nowhere positive. (On ``room`` the best margin is 1.09: the band
-    starts where the margin reaches 0.55, at 54.7 Hz; 600-s runs hold within 0.6 dB.)"""
+    """(lo, hi) Hz: lo = the first frequency whose margin reaches t = min(``threshold``,
+    half the best margin) scanning up, hi = the last one scanning down. An edge filter is
+    placed only where the margin beyond it falls below t / 2: lo is 0 (no high-pass) and hi
+    fs / 2 (no low-pass) when it stays above that out there (stable, only slower to
+    converge), since a filter costs the disturbance it removes from control: a low-pass at
+    992 Hz (fs 2 kHz) took 4.5 dB of NR from white noise, one at 950 Hz 10 dB. Raises
+    ValueError when the margin is nowhere positive. (On ``room`` the best margin is 1.09:
+    the band starts where the margin reaches 0.55, at 54.7 Hz, below which it falls to
+    -0.03; 600-s runs hold within 0.6 dB.)"""
+    margin = np.asarray(margin, dtype=float)
     best = float(np.max(margin))
     if not best > 0:
         raise ValueError(f'the decoupled plant has no frequency with a positive stability '
                          f'margin (best {best:.2f}): the LMS of Eq. (18) cannot adapt on it')
-    ok = np.asarray(margin) >= min(threshold, 0.5 * best)
+    t = min(threshold, 0.5 * best)
+    ok = margin >= t
     i, j = int(np.argmax(ok)), len(ok) - 1 - int(np.argmax(ok[::-1]))
-    lo = 0.0 if i == 0 else float(f[i])
-    hi = fs / 2 if j == len(ok) - 1 else float(f[j])
+    lo = 0.0 if i == 0 or margin[:i].min() >= 0.5 * t else float(f[i])
+    hi = fs / 2 if j == len(ok) - 1 or margin[j + 1:].min() >= 0.5 * t else float(f[j])
     return lo, hi
 
 
@@ -108,6 +118,7 @@ def summary(rep: dict, band: tuple[float, float] | None = None) -> dict:
         words += (f'; decnet_lms adapts in {band[0]:.0f}-{band[1]:.0f} Hz (adapt_band '
                   f'auto), where the margin is at least {float(margin[inb].min()):.2f}')
     return {'band_hz': None if band is None else [float(band[0]), float(band[1])],
+            'band_rule': BAND_RULE,
             'margin_min': round(float(margin.min()), 3),
             'margin_min_in_band': round(float(margin[inb].min()), 3),
             'direct_db_range_in_band': [round(float(rep['direct_db'][:, inb].min()), 2),

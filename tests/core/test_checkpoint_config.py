@@ -54,8 +54,9 @@ def _meta_file(d, meta):
 
 def test_checkpoint_adopt_plant_records_a_missing_plant_once_in_the_cache_only(tmp_path):
     """adopt_plant amends decnet.json of a model in the first-use cache that lacks the
-    measured plant, and says so (True); a plant already there is kept (False, the file
-    untouched), and so is any checkpoint outside the cache or one that cannot be read."""
+    measured plant, or holds one whose band an older rule chose, and says so (True); a
+    plant already there is kept (False, the file untouched), and so is any checkpoint
+    outside the cache or one that cannot be read."""
     from anc_core.cache import cache_dir
     meta = {'config': GOOD, 'paths_name': 'room'}
     d = cache_dir() / 'decnet-adopt-plant-test'
@@ -68,6 +69,13 @@ def test_checkpoint_adopt_plant_records_a_missing_plant_once_in_the_cache_only(t
         before = mf.read_bytes()
         assert checkpoint.adopt_plant(str(d), {'band_hz': [1.0, 2.0]}) is False
         assert mf.read_bytes() == before
+        # a band an older rule chose is replaced by the current rule's; the same rule's
+        # is kept
+        new = {'band_hz': [50.0, 1000.0], 'band_rule': 2}
+        assert checkpoint.adopt_plant(d, new) is True
+        assert json.loads(mf.read_text())['decoupled_plant'] == new
+        assert checkpoint.adopt_plant(d, {'band_hz': [1.0, 2.0], 'band_rule': 2}) is False
+        assert json.loads(mf.read_text())['decoupled_plant'] == new
         mf.write_text('{not json')
         assert checkpoint.adopt_plant(d, {'band_hz': [60.0, 900.0]}) is False
         assert mf.read_text() == '{not json'

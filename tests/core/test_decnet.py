@@ -173,14 +173,50 @@ def test_decoupled_plant_report_on_free_field_is_flat(ff_model, freefield):
     assert decoupling.adaptation_band(rep['f'], rep['margin'], freefield.fs) == c.band
 
 
+def test_a_band_stored_by_an_older_rule_is_measured_afresh(ff_model, freefield, tmp_path):
+    """decnet_lms reads the band stored in decnet.json only when the current rule chose
+    it; a band an older rule stored is measured afresh (here the free field's whole
+    axis, not the stored 100-500 Hz)."""
+    import shutil
+
+    from anc_core import decoupling
+    _, _, d = ff_model
+    for rule, want in ((decoupling.BAND_RULE, (100.0, 500.0)),
+                       (decoupling.BAND_RULE - 1, (0.0, freefield.fs / 2)), (None, None)):
+        m = tmp_path / f'rule-{rule}'
+        shutil.copytree(d, m)
+        meta = json.loads((m / 'decnet.json').read_text())
+        plant = dict(meta['decoupled_plant'], band_hz=[100.0, 500.0])
+        if rule is None:
+            plant.pop('band_rule', None)
+            want = (0.0, freefield.fs / 2)
+        else:
+            plant['band_rule'] = rule
+        (m / 'decnet.json').write_text(json.dumps(dict(meta, decoupled_plant=plant)))
+        c = controllers.make('decnet_lms', ControllerConfig(model_dir=str(m),
+                                                            allow_model_mismatch=True),
+                             freefield)
+        assert c.band == want, rule
+
+
 def test_adaptation_band_edges():
+    """The band's edges: where the margin reaches min(0.7, half the best) scanning in
+    from either end, an edge filter only where the margin beyond it falls below half of
+    that (a dip that stays above is left in: stable, and a filter costs NR)."""
     from anc_core import decoupling
     f = np.arange(0, 1001, 10.0)
     margin = np.where(f < 50, -0.2, 1.0)
-    margin[f > 900] = 0.3
+    margin[f > 900] = 0.3  # below the threshold 0.5, above its half: no low-pass
+    assert decoupling.adaptation_band(f, margin, 2000) == (50.0, 1000.0)
+    margin[f > 950] = 0.2  # below the half, beyond 950 Hz: the edge at the crossing
     assert decoupling.adaptation_band(f, margin, 2000) == (50.0, 900.0)
     assert decoupling.adaptation_band(f, np.ones_like(f), 2000) == (0.0, 1000.0)
-    assert decoupling.adaptation_band(f, 0.5 * margin, 2000) == (50.0, 900.0)  # at 0.25
+    # best 0.5: threshold 0.25, half 0.125; -0.1 below 50 Hz, 0.1 beyond 950 Hz
+    assert decoupling.adaptation_band(f, 0.5 * margin, 2000) == (50.0, 900.0)
+    shallow = np.where(f < 50, 0.3, 1.0)  # a dip to 0.3 at the low end: no high-pass
+    assert decoupling.adaptation_band(f, shallow, 2000) == (0.0, 1000.0)
+    # only the Nyquist bin falls (to 0): the edge is the last bin that holds
+    assert decoupling.adaptation_band(f, np.where(f < 1000, 1.0, 0.0), 2000) == (0.0, 990.0)
     with pytest.raises(ValueError, match='no frequency with a positive'):
         decoupling.adaptation_band(f, -np.ones_like(f), 2000)
     with pytest.raises(ValueError, match='LO-HI'):

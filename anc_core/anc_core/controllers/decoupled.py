@@ -103,11 +103,13 @@ class DecoupledLMS(LinearFx):
         if mode == 'off':
             return (0.0, ps.fs / 2)
         if mode == 'auto':
-            # The band stored at training for this very set (the same measurement), else
-            # measured now (about 0.3 s for DecNet).
+            # The band stored at training for this very set (the same measurement) by
+            # this rule, else measured now (about 0.3 s for DecNet).
             meta = getattr(self.decoupler, 'meta', None) or {}
-            stored = (meta.get('decoupled_plant') or {}).get('band_hz')
-            if stored and meta.get('paths_sha256') == ps.digest():
+            plant = meta.get('decoupled_plant') or {}
+            stored = plant.get('band_hz')
+            if stored and meta.get('paths_sha256') == ps.digest() and \
+                    plant.get('band_rule') == decoupling.BAND_RULE:
                 return float(stored[0]), float(stored[1])
             rep = decoupling.decoupled_plant(self.decoupler, ps)
             try:

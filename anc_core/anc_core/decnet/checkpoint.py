@@ -18,8 +18,10 @@ TENSORS = ('W1', 'b1', 'W2', 'b2')
 
 def adopt_plant(model_dir, plant: dict) -> bool:
     """Record the measured decoupled plant in a cached checkpoint written before decnet.json
-    carried it (then the next build reads its band instead of measuring)."""
-    return amend_cached(pathlib.Path(model_dir) / META, 'decoupled_plant', plant)
+    carried it, or whose band an older rule chose (then the next build reads its band
+    instead of measuring)."""
+    return amend_cached(pathlib.Path(model_dir) / META, 'decoupled_plant', plant,
+                        stale=lambda old: old.get('band_rule') != plant.get('band_rule'))
 
 
 def check_config(config, ps: PathSet | None, where: str):
