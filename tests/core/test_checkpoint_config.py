@@ -180,3 +180,25 @@ def test_an_unhashed_checkpoint_warns_and_says_whether_the_cache_now_records_it(
         finally:
             if cached:
                 shutil.rmtree(d, ignore_errors=True)
+
+
+def test_the_epoch_cap_of_first_use_trainings_is_read_checked_and_keyed(monkeypatch, room):
+    """$ANC_DECNET_EPOCHS caps the epochs of a first-use training and of a retraining
+    (the suite sets 1), a bad value is refused naming the variable, and a capped training
+    is cached under a key of its own (never served as the full one)."""
+    from anc_core.decnet import config
+    monkeypatch.setenv(config.EPOCHS_ENV, '3')
+    assert config.train_config().epochs == 3
+    assert config.train_config('some/net').epochs == 3
+    assert config.train_config('some/net').patience == config.RETRAIN_PATIENCE
+    capped = config.cache_key(room, config.default_config(room), config.train_config())
+    monkeypatch.setenv(config.EPOCHS_ENV, '1000')  # a cap above the training's own: none
+    assert config.train_config().epochs == config.TrainConfig().epochs
+    monkeypatch.delenv(config.EPOCHS_ENV)
+    assert config.train_config() == config.TrainConfig()
+    full = config.cache_key(room, config.default_config(room), config.train_config())
+    assert capped != full
+    for bad in ('0', '-2', 'two', '1.5'):
+        monkeypatch.setenv(config.EPOCHS_ENV, bad)
+        with pytest.raises(ValueError, match=config.EPOCHS_ENV):
+            config.train_config()

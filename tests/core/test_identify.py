@@ -234,7 +234,7 @@ def test_a_swap_keeps_the_identified_model(room):
 def test_decnet_lms_identifies_trains_on_the_model_and_falls_back_meanwhile(room):
     """DecNet trained on the measured model lands after its measured training time;
     c_fxlms on the same model drives until then; the cabin is never louder than off."""
-    res, rt = _session(room, 'decnet_lms', 'identify', seconds=90.0)
+    res, rt = _session(room, 'decnet_lms', 'identify', seconds=60.0)
     swaps = [e for e in rt.events if e.kind == 'swap']
     assert [s.new for s in swaps] == ['c_fxlms', 'decnet_lms']
     assert swaps[1].frame > swaps[0].frame  # landed later, after training

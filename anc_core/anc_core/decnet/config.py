@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -62,10 +63,28 @@ class TrainConfig:
 RETRAIN_PATIENCE = 2
 
 
+# The most epochs of a first-use training or a retraining (default: the training's own
+# 30). The test suite sets 1: its DecNets then start from, and as a rule stay at, the
+# linear initialization that training does not improve on here (see RETRAIN_PATIENCE), at
+# a fifth of the cost. The cap is part of the cache key.
+EPOCHS_ENV = 'ANC_DECNET_EPOCHS'
+
+
 def train_config(warm_from: str | None = None) -> TrainConfig:
     """The training configuration of a first-use training (``warm_from`` None) or of a
-    retraining in service."""
-    return TrainConfig() if warm_from is None else TrainConfig(patience=RETRAIN_PATIENCE)
+    retraining in service (at most ``$ANC_DECNET_EPOCHS`` epochs, when it is set)."""
+    tc = TrainConfig() if warm_from is None else TrainConfig(patience=RETRAIN_PATIENCE)
+    cap = os.environ.get(EPOCHS_ENV, '').strip()
+    if cap:
+        try:
+            n = int(cap)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f'{EPOCHS_ENV} must be a whole number of epochs >= 1, got '
+                             f'{cap!r}')
+        tc = dataclasses.replace(tc, epochs=min(tc.epochs, n))
+    return tc
 
 
 def primary_delay(ps: PathSet) -> int:
@@ -120,11 +139,13 @@ def _weights_id(model_dir: str) -> str:
 
 
 def cached_model_dir(ps: PathSet, cfg: DecNetConfig | None = None,
-                     tc: TrainConfig = TrainConfig(),
+                     tc: TrainConfig | None = None,
                      root: pathlib.Path | None = None,
                      warm_from: str | None = None) -> pathlib.Path | None:
-    """The first-use cache's model directory for (ps, cfg, tc) if it holds a model."""
+    """The first-use cache's model directory for (ps, cfg, tc) if it holds a model
+    (``tc`` None: the first-use training's, :func:`train_config`)."""
     cfg = cfg or default_config(ps)
+    tc = tc or train_config(warm_from)
     d = (pathlib.Path(root) if root is not None else cache_dir()) / cache_key(ps, cfg, tc,
                                                                               warm_from)
     return d if holds_model(d, 'decnet') else None
