@@ -380,10 +380,11 @@ class SelfCal:
         self.block: list = []
         self.drift_solves = 0
         self.refining = False  # after a change: the tracked model is handed over again
-        # the solve in flight: (future, the frame its result is due, phase, epoch, epow)
+        # the solve in flight: (future, the frame its result is due, phase, epow); a solve
+        # of another phase than the one it is due in is dropped (a change resets the
+        # estimate only in leaving the track phase)
         self.pending: tuple | None = None
         self.solve_lag = max(int(round(SOLVE_LAG_S * fs / N)), 1)  # frames
-        self.epoch = 0  # bumped when the estimate is reset: older solves are dropped
         if start is not None:
             if (start.K, start.R, start.fs) != (self.K, self.R, self.fs):
                 raise IdentifyError(f'model {start.name!r} has K {start.K}, R {start.R}, '
@@ -506,15 +507,14 @@ class SelfCal:
             self._collect(b)
             if self.phase not in ('start-up', 're-identify', 'track'):
                 return
-        self.pending = (self.est.solve_later(), b + self.solve_lag, self.phase,
-                        self.epoch, epow)
+        self.pending = (self.est.solve_later(), b + self.solve_lag, self.phase, epow)
 
     def _collect(self, b: int):
         """Act on the solve in flight (waiting for it, if it is late)."""
-        fut, _, phase, epoch, epow = self.pending
+        fut, _, phase, epow = self.pending
         self.pending = None
         sol = fut.result()
-        if phase == self.phase and epoch == self.epoch:  # else: the estimate was reset
+        if phase == self.phase:  # else: the phase ended (a model, or a change)
             self._tick(b, sol, epow)
 
     def _tick(self, b: int, sol: Solution, epow: np.ndarray | None):
@@ -586,7 +586,6 @@ class SelfCal:
         self.events.append(ChangeDetected(b, round(rise, 1), 'muted; re-identifying'))
         self.est.forget = 1.0
         self.est.reset()
-        self.epoch += 1
         self.refining = False
         ref = self.level if self.level is not None else self.e_level
         self._enter('re-identify', b)

@@ -16,9 +16,10 @@ def _scaled(ps: PathSet, gs: float, gp: float) -> PathSet:
 
 # -- the estimator ---------------------------------------------------------------------------
 
-def test_joint_ls_recovers_random_paths_exactly_without_noise():
+@pytest.mark.parametrize('Ls, Lp', [(8, 12), (2, 2), (1, 3)])
+def test_joint_ls_recovers_random_paths_exactly_without_noise(Ls, Lp):
     rng = np.random.default_rng(3)
-    K, R, Ls, Lp, n = 2, 2, 8, 12, 4000
+    K, R, n = 2, 2, 4000
     S, P = rng.standard_normal((K, K, Ls)), rng.standard_normal((K, R, Lp))
     x, u = rng.standard_normal((R, n)), rng.standard_normal((K, n))
     e = plant.StreamingFIR(S)(u) + plant.StreamingFIR(P)(x)
@@ -251,10 +252,53 @@ def test_decnet_lms_identifies_trains_on_the_model_and_falls_back_meanwhile(room
 
 @pytest.mark.parametrize('kw', [{'aux_db': 5.0}, {'aux_db': -100.0}, {'seconds': 0.0},
                                 {'seconds': float('nan')}, {'taps': -1}, {'taps': 2.5},
-                                {'forget_s': 0.0}])
+                                {'forget_s': 0.0}, {'solve_s': 0.0}, {'solve_s': 0.005},
+                                {'taps': 8193}, {'primary_taps': 8193}])
 def test_bad_identify_settings_are_refused(kw):
     with pytest.raises(IdentifyError, match=next(iter(kw))):
         IdentifyConfig(**kw)
+
+
+def test_the_longest_settings_are_accepted():
+    """The ranges' ends are in them: 8192 taps, a solve every 0.01 s."""
+    cfg = IdentifyConfig(taps=8192, primary_taps=8192, solve_s=0.01)
+    assert cfg.secondary_taps(2000) == cfg.primary_length(2000) == 8192
+
+
+def test_the_model_keeps_the_taps_up_to_the_last_significant_one_plus_the_guard():
+    """support: with exact data every nonzero tap stands out; the model keeps up to the
+    last one, plus ``guard`` taps (here: taps 0..5 nonzero of 16, guard 4 -> 10)."""
+    rng = np.random.default_rng(9)
+    K, R, Ls, Lp, n = 2, 1, 16, 4, 3000
+    S = np.zeros((K, K, Ls))
+    S[..., :6] = rng.standard_normal((K, K, 6))
+    P = rng.standard_normal((K, R, Lp))
+    x, u = rng.standard_normal((R, n)), rng.standard_normal((K, n))
+    e = plant.StreamingFIR(S)(u) + plant.StreamingFIR(P)(x) + \
+        1e-6 * rng.standard_normal((K, n))
+    est = JointLS(K, R, Ls, Lp)
+    est.update(x, u, e)
+    S_hat, _, res = est.solve()
+    assert est.support(S_hat, res, guard=4) == 10
+    assert est.support(S_hat, res, guard=0) == 6
+    assert est.support(S_hat, res, guard=40) == Ls
+
+
+def test_a_session_on_an_unchanged_model_hands_nothing_over(room):
+    """Started on the exact model of an unchanged plant (``start``), the self-calibration
+    tracks for 12 s (longer than its identify_seconds) and hands over no model: no
+    refinement, no drift, no change."""
+    fs, N = room.fs, 32
+    pl = plant.Plant(room)
+    sig = plant.make_signals(room, 'white', int(12 * fs), seed=4)
+    sc = SelfCal(IdentifyConfig(seconds=5.0), fs, room.K, room.R, N, start=room)
+    for b in range(int(12 * fs / N)):
+        sl = slice(b * N, (b + 1) * N)
+        v = sc.aux(b)
+        e = pl.error(v, sig.d[:, sl], sig.eta[:, sl])
+        sc.observe(b, sig.x[:, sl], v, e)
+        assert sc.take_update() is None, b
+    assert sc.phase == 'track' and sc.sigma > 0
 
 
 def test_a_model_file_of_another_k_or_fs_is_refused(room, tmp_path):
@@ -435,6 +479,9 @@ def test_a_rise_built_within_a_fraction_of_the_running_average_is_a_change(room)
         assert bool(detected) is change, (apart_s, detected)
         if change:
             assert t1 + apart_s < detected[0].frame * frame_s < t1 + apart_s + 0.2
+            # the rise it reports: at least the 10 dB that flags it, at most the 13 dB
+            # from the steady level to the last
+            assert 10.0 <= detected[0].rise_db <= 10 * np.log10(20.0) + 0.05
 
 
 def test_identify_config_is_immutable():
