@@ -484,6 +484,15 @@ def test_a_rise_built_within_a_fraction_of_the_running_average_is_a_change(room)
             assert 10.0 <= detected[0].rise_db <= 10 * np.log10(20.0) + 0.05
 
 
+def test_a_model_update_is_immutable(room):
+    """A ModelUpdate is handed from the self-calibration to the runtime and the build: no
+    one may change it on the way."""
+    import dataclasses
+    upd = identify.ModelUpdate(3, room, 'start-up', float('nan'))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        upd.reason = 'drift'
+
+
 def test_identify_config_is_immutable():
     """IdentifyConfig is a frozen setting: a session's settings cannot be changed under it."""
     import dataclasses
