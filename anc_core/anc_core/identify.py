@@ -500,14 +500,19 @@ class SelfCal:
         offline and one in the graph take the same decisions at the same frames)."""
         epow = np.mean(self.block, axis=0) if self.block else None
         self.block = []
-        if self.phase not in ('start-up', 're-identify') and \
-                (self.phase != 'track' or not self.cfg.online):
+        if not self._solves():
             return
         if self.pending is not None:  # the last one is not yet due (solve_s < the lag)
             self._collect(b)
-            if self.phase not in ('start-up', 're-identify', 'track'):
+            if not self._solves():
                 return
         self.pending = (self.est.solve_later(), b + self.solve_lag, self.phase, epow)
+
+    def _solves(self) -> bool:
+        """Whether the phase uses a solve (start-up and re-identification; tracking when
+        online)."""
+        return self.phase in ('start-up', 're-identify') or \
+            (self.phase == 'track' and self.cfg.online)
 
     def _collect(self, b: int):
         """Act on the solve in flight (waiting for it, if it is late)."""

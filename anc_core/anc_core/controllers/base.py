@@ -173,9 +173,11 @@ class Controller:
         """Load the process's compiled kernels for this controller (a drive, an update and
         a skipped update on frames of N samples of silence), then start over; a realtime
         node warms a controller it will swap in, so its first frame costs no compile."""
-        for close in (lambda: self.adapt(np.zeros((self.K, N))), self.skip_adapt):
-            self.drive(np.zeros((self.R, N)))
-            close()
+        x = np.zeros((self.R, N))
+        self.drive(x)
+        self.adapt(np.zeros((self.K, N)))
+        self.drive(x)
+        self.skip_adapt()
         self.reset()
 
     def state(self) -> dict[str, np.ndarray]:
