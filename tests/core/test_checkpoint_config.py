@@ -184,13 +184,15 @@ def test_an_unhashed_checkpoint_warns_and_says_whether_the_cache_now_records_it(
 
 def test_the_epoch_cap_of_first_use_trainings_is_read_checked_and_keyed(monkeypatch, room):
     """$ANC_DECNET_EPOCHS caps the epochs of a first-use training and of a retraining
-    (the suite sets 1), a bad value is refused naming the variable, and a capped training
+    (the suite sets 0: the initialization, untrained), a bad value is refused naming the variable, and a capped training
     is cached under a key of its own (never served as the full one)."""
     from anc_core.decnet import config
     monkeypatch.setenv(config.EPOCHS_ENV, '3')
     assert config.train_config().epochs == 3
     assert config.train_config('some/net').epochs == 3
     assert config.train_config('some/net').patience == config.RETRAIN_PATIENCE
+    monkeypatch.setenv(config.EPOCHS_ENV, '0')
+    assert config.train_config().epochs == 0
     capped = config.cache_key(room, config.default_config(room), config.train_config())
     monkeypatch.setenv(config.EPOCHS_ENV, '1000')  # a cap above the training's own: none
     assert config.train_config().epochs == config.TrainConfig().epochs
@@ -198,7 +200,19 @@ def test_the_epoch_cap_of_first_use_trainings_is_read_checked_and_keyed(monkeypa
     assert config.train_config() == config.TrainConfig()
     full = config.cache_key(room, config.default_config(room), config.train_config())
     assert capped != full
-    for bad in ('0', '-2', 'two', '1.5'):
+    for bad in ('-1', 'two', '1.5'):
         monkeypatch.setenv(config.EPOCHS_ENV, bad)
         with pytest.raises(ValueError, match=config.EPOCHS_ENV):
             config.train_config()
+
+
+def test_a_checkpoint_is_saved_into_a_directory_whose_parents_do_not_exist(tmp_path):
+    """``anc train decnet --out runs/new/dir``: the directories are made, and the weights
+    and metadata read back as written (hash checked)."""
+    import numpy as np
+
+    out = tmp_path / 'runs' / 'new' / 'dir'
+    w = {'a': np.arange(6, dtype=np.float32).reshape(2, 3)}
+    store.save(out, w, {'config': GOOD}, name='decnet')
+    tensors, meta = store.load_raw(out, 'decnet')
+    assert np.array_equal(tensors['a'], w['a']) and meta['config'] == GOOD

@@ -253,7 +253,8 @@ def test_decnet_lms_identifies_trains_on_the_model_and_falls_back_meanwhile(room
 @pytest.mark.parametrize('kw', [{'aux_db': 5.0}, {'aux_db': -100.0}, {'seconds': 0.0},
                                 {'seconds': float('nan')}, {'taps': -1}, {'taps': 2.5},
                                 {'forget_s': 0.0}, {'solve_s': 0.0}, {'solve_s': 0.005},
-                                {'taps': 8193}, {'primary_taps': 8193}])
+                                {'taps': 8193}, {'primary_taps': 8193},
+                                {'target_db': 0.5}, {'target_db': -81.0}])
 def test_bad_identify_settings_are_refused(kw):
     with pytest.raises(IdentifyError, match=next(iter(kw))):
         IdentifyConfig(**kw)
@@ -554,3 +555,53 @@ def test_with_a_given_model_the_first_tracking_solve_comes_after_solve_s(room):
             break
     assert sc.solve_lag == 3
     assert first == 7 + 3
+
+
+def test_jointls_with_one_tap_each_keeps_no_history_and_solves_exactly():
+    """Ls = Lp = 1 (a gain per path): the histories stay empty over any number of blocks,
+    and the solve recovers the gains."""
+    rng = np.random.default_rng(3)
+    K, R = 2, 1
+    S, P = rng.standard_normal((K, K, 1)), rng.standard_normal((K, R, 1))
+    est = JointLS(K, R, 1, 1)
+    for _ in range(5):
+        x, u = rng.standard_normal((R, 32)), rng.standard_normal((K, 32))
+        e = np.einsum('kl,ln->kn', S[..., 0], u) + np.einsum('kr,rn->kn', P[..., 0], x)
+        est.update(x, u, e)
+    assert est.hx.shape == (R, 0) and est.hu.shape == (K, 0)
+    S_hat, P_hat, _ = est.solve()
+    np.testing.assert_allclose(S_hat, S, atol=1e-8)
+    np.testing.assert_allclose(P_hat, P, atol=1e-8)
+
+
+def test_jointls_forgets_per_sample_as_a_weighted_least_squares_does():
+    """With forgetting, JointLS's solve is the least-squares fit with every equation of a
+    block weighted forget ** (samples that came after the block), computed here from the
+    rows directly (numpy lstsq on the weighted rows): two systems in turn, so the
+    weighting decides the answer."""
+    rng = np.random.default_rng(5)
+    K, R, Ls, Lp, B = 2, 1, 4, 3, 16
+    forget = 0.99
+    est = JointLS(K, R, Ls, Lp, forget=forget)
+    rows, targets, sizes = [], [], []
+    for i in range(12):
+        S = rng.standard_normal((K, K, Ls)) if i % 6 == 0 else S
+        P = rng.standard_normal((K, R, Lp)) if i % 6 == 0 else P
+        x, u = rng.standard_normal((R, B)), rng.standard_normal((K, B))
+        A = est.rows(x, u)
+        e = (A @ np.concatenate([S.transpose(1, 2, 0).reshape(K * Ls, K),
+                                 P.transpose(1, 2, 0).reshape(R * Lp, K)])).T
+        e += 0.3 * rng.standard_normal(e.shape)
+        est.update(x, u, e)
+        rows.append(A)
+        targets.append(e.T)
+        sizes.append(B)
+    later = np.cumsum(sizes[::-1])[::-1] - sizes  # samples after each block
+    w = np.concatenate([np.full(n, np.sqrt(forget ** a)) for n, a in zip(sizes, later)])
+    theta, *_ = np.linalg.lstsq(np.vstack(rows) * w[:, None],
+                                np.vstack(targets) * w[:, None], rcond=None)
+    S_hat, P_hat, _ = est.solve()
+    S_ls = theta[:K * Ls].reshape(K, Ls, K).transpose(2, 0, 1)
+    P_ls = theta[K * Ls:].reshape(R, Lp, K).transpose(2, 0, 1)
+    np.testing.assert_allclose(S_hat, S_ls, atol=1e-6)
+    np.testing.assert_allclose(P_hat, P_ls, atol=1e-6)

@@ -108,6 +108,7 @@ GOOD = dict(primary=np.ones((2, 1, 8)), secondary=np.ones((2, 2, 4)), fs=np.int6
     (dict(secondary=np.full((2, 2, 4), np.nan)), 'non-finite'),
     (dict(primary=np.array([[[1.0, np.inf]], [[1.0, 0.0]]])), 'non-finite'),
     (dict(fs=np.int64(-5)), 'fs must be a positive integer'),
+    (dict(fs=np.int64(0)), 'fs must be a positive integer'),
     (dict(fs=np.array([1, 2])), 'fs must be a scalar'),
     (dict(meta=np.array('{not json')), 'meta is not valid JSON'),
     (dict(secondary=np.zeros((2, 2, 4))), 'all zero'),
@@ -214,3 +215,11 @@ def test_the_path_set_figure_shows_each_kind_of_path_in_its_panel(room, tmp_path
     assert p_ir.get_xlabel() == s_ir.get_xlabel() == 'sample'
     assert p_mag.get_xlabel() == s_mag.get_xlabel() == 'frequency (Hz)'
     assert len(s_ir.get_lines()[0].get_xdata()) == room.Ls
+
+
+def test_a_channel_is_named_by_the_mic_number_the_reports_use(room):
+    """Channel k of a set is its mic/speaker k + 1, as in the reports' 'mic 1', 'mic 2'."""
+    for k in range(room.K):
+        ch = room.channel(k)
+        assert ch.name == f'{room.name}[ch{k + 1}]' and ch.K == 1
+        assert np.array_equal(ch.secondary[0, 0], room.secondary[k, k])

@@ -73,7 +73,12 @@ def test_session_config_round_trip_and_errors(room):
     assert SessionConfig.from_dict(d).extra == {'rerun_of': 'bags/x'}
     for bad, msg in [({'version': 42}, 'version 42'), ({'N': 0}, 'N must be'),
                      ({'mode': 'fast'}, 'mode must be'), ({'fs': '2000'}, 'fs must be'),
-                     ({'reference_rms': [1, 2]}, 'reference_rms')]:
+                     ({'reference_rms': [1, 2]}, 'reference_rms'),
+                     ({'reference_rms': [-1.0]}, 'reference_rms'),
+                     ({'reference_rms': [0.0]}, 'reference_rms'),
+                     ({'seconds': '60'}, 'seconds must be a number'),
+                     ({'seconds': True}, 'seconds must be a number'),
+                     ({'eta_db': float('nan')}, 'eta_db must be a number')]:
         with pytest.raises(SessionError, match=msg):
             SessionConfig.from_dict({**s.to_dict(), **bad})
     with pytest.raises(SessionError, match='lacks'):
@@ -200,6 +205,9 @@ def test_guard_contains_a_diverging_step_and_never_crashes(room, with_d):
     # the counters the node reports are the events
     assert rt.stats['guard_trips'] == sum(isinstance(x, GuardTrip) for x in ev)
     assert rt.stats['back_offs'] == sum(isinstance(x, BackOff) for x in ev)
+    # as the manual says (docs/graph.md): after 4 halvings the next trip holds
+    kinds = [x.kind for x in ev if isinstance(x, (BackOff, Hold))]
+    assert kinds[:5] == ['back_off'] * 4 + ['hold'], kinds
     # frames louder than no control (by 1 dB), in seconds
     d_pow = np.mean(sig.d.reshape(room.K, frames, N) ** 2, axis=2)
     e_pow = np.mean(e.reshape(room.K, frames, N) ** 2, axis=2)
