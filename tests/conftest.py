@@ -13,9 +13,10 @@ os.environ['ROS_DOMAIN_ID'] = str(random.SystemRandom().randint(1, 101))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 # Models trained on first use go to a per-session cache, never the user's.
 os.environ['ANC_CACHE_DIR'] = tempfile.mkdtemp(prefix='anc-test-cache-')
-# DecNets trained on first use (and retrained) run one epoch from their linear
-# initialization, which training does not improve on (anc_core.decnet.config.EPOCHS_ENV).
-os.environ['ANC_DECNET_EPOCHS'] = '1'
+# DecNets trained on first use (and retrained) keep their linear initialization (no
+# epoch), which training does not improve on (anc_core.decnet.config.EPOCHS_ENV); the
+# training loop itself is tested with explicit configurations.
+os.environ['ANC_DECNET_EPOCHS'] = '0'
 
 
 @pytest.fixture(scope='session')

@@ -20,8 +20,9 @@ def fit(model, step_loss: Callable, val_loss: Callable, *, lr: float, epochs: in
 
     from .progress import progress_bar
 
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
+    if epochs > 0:  # (torch.optim's first use imports torch._dynamo: seconds)
+        opt = torch.optim.Adam(model.parameters(), lr=lr)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=2)
     with torch.no_grad():
         v0 = 10 * np.log10(float(val_loss()))
     best, stale = v0, 0

@@ -51,7 +51,9 @@ class TrainConfig:
     level_db: tuple = (-20.0, 10.0)
 
     def __post_init__(self):
-        for name in ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience'):
+        if self.epochs < 0:  # 0: the initialization as it is, validated, untrained
+            raise ValueError(f'epochs must be >= 0, got {self.epochs!r}')
+        for name in ('steps_per_epoch', 'batch', 'T', 'patience'):
             if getattr(self, name) <= 0:
                 raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
 
@@ -64,9 +66,10 @@ RETRAIN_PATIENCE = 2
 
 
 # The most epochs of a first-use training or a retraining (default: the training's own
-# 30). The test suite sets 1: its DecNets then start from, and as a rule stay at, the
-# linear initialization that training does not improve on here (see RETRAIN_PATIENCE), at
-# a fifth of the cost. The cap is part of the cache key.
+# 30). 0 keeps the initialization (the linear one, or a warm start that decouples better)
+# untrained. The test suite sets 0: its DecNets are the linear initialization that
+# training does not improve on here (see RETRAIN_PATIENCE), at a fraction of the cost.
+# The cap is part of the cache key.
 EPOCHS_ENV = 'ANC_DECNET_EPOCHS'
 
 
@@ -76,12 +79,9 @@ def train_config(warm_from: str | None = None) -> TrainConfig:
     tc = TrainConfig() if warm_from is None else TrainConfig(patience=RETRAIN_PATIENCE)
     cap = os.environ.get(EPOCHS_ENV, '').strip()
     if cap:
-        try:
-            n = int(cap)
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise ValueError(f'{EPOCHS_ENV} must be a whole number of epochs >= 1, got '
+        n = int(cap) if cap.isdigit() else -1
+        if n < 0:
+            raise ValueError(f'{EPOCHS_ENV} must be a whole number of epochs >= 0, got '
                              f'{cap!r}')
         tc = dataclasses.replace(tc, epochs=min(tc.epochs, n))
     return tc
