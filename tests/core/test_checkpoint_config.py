@@ -184,8 +184,9 @@ def test_an_unhashed_checkpoint_warns_and_says_whether_the_cache_now_records_it(
 
 def test_the_epoch_cap_of_first_use_trainings_is_read_checked_and_keyed(monkeypatch, room):
     """$ANC_DECNET_EPOCHS caps the epochs of a first-use training and of a retraining
-    (the suite sets 0: the initialization, untrained), a bad value is refused naming the variable, and a capped training
-    is cached under a key of its own (never served as the full one)."""
+    (the suite sets 0: the initialization, untrained), a bad value is refused naming the
+    variable, and a capped training is cached under a key of its own (never served as the
+    full one)."""
     from anc_core.decnet import config
     monkeypatch.setenv(config.EPOCHS_ENV, '3')
     assert config.train_config().epochs == 3

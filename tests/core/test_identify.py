@@ -585,8 +585,8 @@ def test_jointls_forgets_per_sample_as_a_weighted_least_squares_does():
     est = JointLS(K, R, Ls, Lp, forget=forget)
     rows, targets, sizes = [], [], []
     for i in range(12):
-        S = rng.standard_normal((K, K, Ls)) if i % 6 == 0 else S
-        P = rng.standard_normal((K, R, Lp)) if i % 6 == 0 else P
+        if i % 6 == 0:
+            S, P = rng.standard_normal((K, K, Ls)), rng.standard_normal((K, R, Lp))
         x, u = rng.standard_normal((R, B)), rng.standard_normal((K, B))
         A = est.rows(x, u)
         e = (A @ np.concatenate([S.transpose(1, 2, 0).reshape(K * Ls, K),
@@ -597,7 +597,8 @@ def test_jointls_forgets_per_sample_as_a_weighted_least_squares_does():
         targets.append(e.T)
         sizes.append(B)
     later = np.cumsum(sizes[::-1])[::-1] - sizes  # samples after each block
-    w = np.concatenate([np.full(n, np.sqrt(forget ** a)) for n, a in zip(sizes, later)])
+    w = np.concatenate([np.full(n, np.sqrt(forget ** a)) for n, a in
+                        zip(sizes, later, strict=True)])
     theta, *_ = np.linalg.lstsq(np.vstack(rows) * w[:, None],
                                 np.vstack(targets) * w[:, None], rcond=None)
     S_hat, P_hat, _ = est.solve()
