@@ -15,7 +15,6 @@ import functools
 from rcl_interfaces.msg import ParameterType
 
 from . import qos
-from .params import did_you_mean
 
 S, I, D, B, SA = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
                   ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL,
@@ -68,28 +67,17 @@ def _sim() -> dict:
 
 
 def graph_algorithms() -> list[str]:
-    """The algorithms the controller node runs: the registry without the offline oracles
-    (``wiener`` needs the whole reference in advance)."""
-    from anc_core import controllers
+    """The algorithms the controller node runs (``anc_core.host``, loaded on first use)."""
+    from anc_core import host
 
-    return [n for n in controllers.available()
-            if not controllers.REGISTRY[n].needs_input_stats]
+    return host.graph_algorithms()
 
 
 def check_algorithm(name: str):
-    """ValueError (a ControllerError) unless the controller node can run ``name``; the
-    message lists exactly those it can."""
-    from anc_core import controllers
+    """ControllerError (a ValueError) unless the controller node can run ``name``."""
+    from anc_core import host
 
-    valid = graph_algorithms()
-    if name in valid:
-        return
-    if name in controllers.REGISTRY:
-        raise controllers.ControllerError(
-            f'{name} is an offline oracle (it needs the whole reference): use it with '
-            f'anc run; the graph runs {", ".join(valid)}')
-    raise controllers.ControllerError(f'unknown algorithm {name!r}{did_you_mean(name, valid)}: '
-                                      f'valid ones are {", ".join(valid)}')
+    host.check_algorithm(name)
 
 
 def _controller() -> dict:

@@ -1,6 +1,7 @@
-"""The ``main`` of the tool nodes (recorder, replay): init, run, report one JSON line, and
-shut down cleanly on Ctrl-C, SIGTERM (also when their parent, a launcher, dies) or a clear
-error (exit code 2)."""
+"""The ``main`` of the nodes (controller, recorder, replay): init, run, report one JSON
+line on stdout, and shut down cleanly on Ctrl-C, SIGTERM (also when their parent, a
+launcher, dies) or a clear error (on stderr, exit code 2). The simulator has a main of its
+own: a signal ends its session at the next frame, with its report and save file."""
 
 from __future__ import annotations
 

@@ -8,7 +8,6 @@ nearest valid one before anything else happens."""
 
 from __future__ import annotations
 
-import difflib
 import math
 import signal
 from collections.abc import Iterable
@@ -20,6 +19,8 @@ from rcl_interfaces.msg import (
     ParameterType,
 )
 
+from anc_core.argtypes import did_you_mean  # noqa: F401  (re-exported)
+
 TYPE_NAMES = {ParameterType.PARAMETER_STRING: 'a string',
               ParameterType.PARAMETER_INTEGER: 'an integer',
               ParameterType.PARAMETER_DOUBLE: 'a number',
@@ -29,12 +30,6 @@ TYPE_NAMES = {ParameterType.PARAMETER_STRING: 'a string',
 
 class ParameterNameError(ValueError):
     """A parameter name that the node does not have; the message lists the valid ones."""
-
-
-def did_you_mean(name, valid: Iterable[str]) -> str:
-    """`` (did you mean 'X'?)`` for the valid name nearest to ``name``, or ''."""
-    near = difflib.get_close_matches(str(name), [str(v) for v in valid], n=1)
-    return f' (did you mean {near[0]!r}?)' if near else ''
 
 
 def unknown_names(node: str, unknown: Iterable[str], valid: Iterable[str],

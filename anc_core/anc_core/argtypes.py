@@ -1,9 +1,17 @@
-"""argparse value types shared by the ``anc`` commands (clear errors for bad numbers)."""
+"""argparse value types shared by the ``anc`` commands (clear errors for bad numbers), and
+the nearest valid name for a misspelled one."""
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import math
+
+
+def did_you_mean(name, valid) -> str:
+    """`` (did you mean 'X'?)`` for the valid name nearest to ``name``, or ''."""
+    near = difflib.get_close_matches(str(name), [str(v) for v in valid], n=1)
+    return f' (did you mean {near[0]!r}?)' if near else ''
 
 
 def finite_float(v: str) -> float:

@@ -1,0 +1,365 @@
+"""What a controller process does around its :class:`~anc_core.runtime.ControllerRuntime`:
+the parameters' meaning, the session's secondary-path model, and the building of
+controllers (a swap asked for by a parameter, a model measured by the self-calibration).
+
+The controller node is a ROS adapter over this class (declare, decode, publish); the
+decisions are here, without ROS. A controller whose model is ready is built at once
+(milliseconds); one that must train first is trained in a process of its own
+(:func:`anc_core.procs.prepare_in_subprocess`) from a worker thread, while the current one
+keeps driving, and is handed to the runtime when it is ready, at a frame boundary.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import gc
+from collections.abc import Callable
+
+from . import controllers, identify, paths, procs, runtime
+from .argtypes import did_you_mean
+from .cache import holds_model
+from .controllers import ControllerConfig, ControllerContext, ControllerError
+from .session import BuildFailed, SessionConfig, SessionError
+
+SESSION = {'secondary_model', 'identify_seconds', 'aux_db'}  # fixed once a session runs
+REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
+           'reference_rms', 'adapt_band'}
+WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
+
+
+def graph_algorithms() -> list[str]:
+    """The algorithms a controller process runs: the registry without the offline oracles
+    (``wiener`` needs the whole reference in advance)."""
+    return [n for n in controllers.available()
+            if not controllers.REGISTRY[n].needs_input_stats]
+
+
+def check_algorithm(name: str):
+    """ControllerError unless a controller process can run ``name``; the message lists
+    exactly those it can."""
+    valid = graph_algorithms()
+    if name in valid:
+        return
+    if name in controllers.REGISTRY:
+        raise ControllerError(f'{name} is an offline oracle (it needs the whole reference): '
+                              f'use it with anc run; the graph runs {", ".join(valid)}')
+    raise ControllerError(f'unknown algorithm {name!r}{did_you_mean(name, valid)}: valid '
+                          f'ones are {", ".join(valid)}')
+
+
+def controller_config(p: dict) -> ControllerConfig:
+    """Parameter values (-1 or '' for a default) -> ControllerConfig (ControllerError)."""
+    return ControllerConfig(L=int(p['L']), mu=None if p['mu'] < 0 else float(p['mu']),
+                            normalized=bool(p['normalized']),
+                            leakage=None if p['leakage'] < 0 else float(p['leakage']),
+                            tau=None if p['tau'] < 0 else int(p['tau']),
+                            model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'])
+
+
+def identify_config(p: dict) -> identify.IdentifyConfig:
+    """Parameter values -> IdentifyConfig (raises ControllerError)."""
+    try:
+        return identify.IdentifyConfig(seconds=float(p['identify_seconds']),
+                                       aux_db=float(p['aux_db']))
+    except identify.IdentifyError as exc:
+        raise ControllerError(str(exc)) from None
+
+
+def check_secondary_model(sm: str):
+    """'', paths, identify, or a readable path-set file."""
+    if sm in ('', 'paths', 'identify'):
+        return
+    try:
+        paths.load(sm)
+    except paths.PathSetError as exc:
+        raise ControllerError(f"secondary_model must be '', paths, identify or a path-set "
+                              f".npz: {exc}") from None
+
+
+def check_model_dir(d: str):
+    """A given model_dir must hold a checkpoint (checked before any session)."""
+    if d and not any(holds_model(d, n) for n in ('decnet', 'deep_manc')):
+        raise ControllerError(f'model_dir {d!r}: no DecNet or Deep MANC checkpoint there '
+                              f'(decnet.safetensors + decnet.json, or deep_manc.*); prepare '
+                              f'one with `anc train decnet --paths SET --out {d}`')
+
+
+def validate(p: dict):
+    """Every parameter's meaning beyond its type and range (ControllerError)."""
+    check_algorithm(p['algorithm'])
+    controller_config(p)
+    check_model_dir(p['model_dir'])
+    identify_config(p)
+    check_secondary_model(p['secondary_model'])
+
+
+class _Log:
+    info = warn = error = staticmethod(lambda text: None)
+
+
+class ControllerHost:
+    """The parameters ``p`` (validated), and once :meth:`start` has a session: its model
+    (``mode``: paths, file or identify), the runtime ``rt`` and the builds in flight.
+    ``log``: an object with ``info``, ``warn`` and ``error`` (the node's logger)."""
+
+    def __init__(self, p: dict, log=None):
+        validate(p)  # a bad start-up value stops the process
+        self.p = dict(p)
+        self.log = log or _Log()
+        self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
+        self.building = None  # (future, changed names, warm, what, model, resume)
+        self.mode = ''  # paths | file | identify, once the session is known
+        self.nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran
+        self.session: SessionConfig | None = None
+        self.ps: paths.PathSet | None = None
+        self.rt: runtime.ControllerRuntime | None = None
+        self.fatal = ''
+        self.state = 'waiting for /anc/config'
+        self.on_event: Callable = lambda ev: None  # events the host itself raises
+
+    # -- parameters -------------------------------------------------------------------------
+    def check(self, new: dict):
+        """Refuse (ControllerError) a set of values that cannot run, or that changes what
+        is fixed for the session."""
+        for name in SESSION:
+            if self.session is not None and new[name] != self.p[name]:
+                raise ControllerError(f'{name} is fixed for the session that runs; restart '
+                                      f'the controller to change it')
+        validate(new)
+
+    def apply(self, values: dict):
+        """Accepted values: the runtime's limits now; a swap (or a rebuild) when they
+        change the controller."""
+        changed = {n for n, v in values.items() if n in self.p}
+        self.p.update({n: values[n] for n in changed})
+        if self.rt is None:
+            return
+        self.rt.output_limit = self.output_limit()
+        self.rt.guard = runtime.GuardConfig(guard_db=self.p['guard_db'])
+        if 'enabled' in changed or 'fade_frames' in changed:
+            self.rt.set_enabled(self.p['enabled'], self.p['fade_frames'])
+        if changed & REBUILD:
+            self.build(changed & REBUILD, warm=changed & REBUILD <= WARM)
+
+    def reference_rms(self) -> float:
+        if self.p['reference_rms'] > 0:
+            return float(self.p['reference_rms'])
+        return controllers.reference_level(self.session.reference_rms or None)
+
+    def output_limit(self) -> float:
+        if self.p['output_limit'] > 0:
+            return float(self.p['output_limit'])
+        if self.ps is None:  # identify, before the first model: the aux noise alone plays
+            return identify.PROVISIONAL_LIMIT
+        return controllers.default_output_limit(self.ps, self.reference_rms())
+
+    # -- the session ------------------------------------------------------------------------
+    def start(self, cfg: SessionConfig) -> bool:
+        """The session announced on /anc/config: resolve its model, make the runtime and
+        build the controller. False for a repeated announcement (a different one is
+        logged: the process must restart); ValueError for one that cannot run here."""
+        if self.session is not None:
+            if cfg != self.session:
+                self.log.error('a new /anc/config: restart the controller node')
+            return False
+        mode, ps = self.resolve_model(cfg)
+        self.session, self.ps, self.mode = cfg, ps, mode
+        selfcal = None
+        if mode == 'identify':
+            selfcal = identify.SelfCal(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
+            self.warm_up(cfg)
+        self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
+                                            runtime.GuardConfig(guard_db=self.p['guard_db']),
+                                            build=self.make_from, selfcal=selfcal)
+        if not self.p['enabled']:
+            self.rt.set_enabled(False, 0)
+        self.build({'algorithm'}, warm=False)
+        if mode == 'identify':
+            self.state = 'identifying the secondary paths'
+        self.log.info(f'session {cfg.paths_name}: K {cfg.K}, N {cfg.N}, {cfg.mode}; '
+                      f'secondary-path model: {mode}' + (f' ({ps.name})' if mode == 'file'
+                                                         else '')
+                      + f'; {self.p["algorithm"]}')
+        return True
+
+    def resolve_model(self, cfg: SessionConfig) -> tuple[str, paths.PathSet | None]:
+        """The secondary-path model of the session: ('paths', the announced set),
+        ('file', a model file) or ('identify', None). Under identify the announced set is
+        never opened."""
+        sm = self.p['secondary_model']
+        if sm == 'identify':
+            return 'identify', None
+        if sm not in ('', 'paths'):
+            m = paths.load(sm)
+            if (m.K, m.R, m.fs) != (cfg.K, cfg.R, cfg.fs):
+                raise SessionError(f'secondary_model {sm}: K {m.K}, R {m.R}, fs {m.fs} do '
+                                   f'not fit the session (K {cfg.K}, R {cfg.R}, fs {cfg.fs})')
+            return 'file', m
+        try:
+            ps = paths.resolve(cfg.paths, fs=cfg.fs)
+            if ps.digest() != cfg.paths_sha256:
+                raise SessionError(f'path set {cfg.paths!r} here differs from the '
+                                   f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
+            if (ps.K, ps.R) != (cfg.K, cfg.R):
+                raise SessionError('K/R of /anc/config do not match the path set')
+        except (ValueError, OSError) as exc:
+            if sm == 'paths':
+                raise
+            self.log.warn(f'the announced path set is not usable here ({exc}): the '
+                          f'controller identifies its secondary paths')
+            return 'identify', None
+        return 'paths', ps
+
+    def warm_up(self, cfg: SessionConfig):
+        """identify: the first model arrives mid-session. Load now, before any frame, what
+        building on it will need (the fallback's and a fast controller's compiled kernels,
+        the estimator's BLAS): measured, the first hand-over otherwise cost a burst of 20
+        realtime deadline misses."""
+        identify.warm_up(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
+        dummy = identify.placeholder_model(cfg.fs, cfg.K, cfg.R)
+        for alg in sorted({identify.FALLBACK, self.p['algorithm']}):
+            try:
+                c = controller_config(self.p)
+                if not controllers.REGISTRY[alg].needs_training(c, dummy):
+                    self.make_from(alg, c, dummy)
+            except (ControllerError, ValueError):
+                pass  # it cannot be built on pure delays: its own build reports
+
+    def pump(self, now: float, send: Callable):
+        """Between frames: collect a finished build, ``send(frame, drive)`` the runtime's
+        due drives, then rebuild on a model the runtime measured."""
+        if self.rt is None:
+            return
+        if self.building is not None:
+            self.collect()
+        for b, u in self.rt.step(now):
+            send(b, u)
+        upd = self.rt.take_model_update()
+        if upd is not None:
+            self.on_model(upd)
+
+    def close(self) -> int:
+        """Builds still queued never start; a model in training: its process ends. Returns
+        how many training processes were stopped."""
+        self.worker.shutdown(wait=False, cancel_futures=True)
+        return procs.stop_training()
+
+    # -- building controllers ---------------------------------------------------------------
+    def make_from(self, algorithm: str, cfg: ControllerConfig,
+                  ps: paths.PathSet | None = None) -> controllers.Controller:
+        """``algorithm`` on the secondary-path model ``ps`` (default: the current one)."""
+        ps = ps or self.ps
+        if ps is None:
+            raise ControllerError('no secondary-path model yet (identifying)')
+        ctrl = controllers.make(algorithm, cfg,
+                                ControllerContext(ps, reference_rms=self.reference_rms()))
+        ctrl.warm(self.session.N)  # its compiled kernels now, not in a frame of the session
+        return ctrl
+
+    def train_and_make(self, algorithm: str, cfg: ControllerConfig,
+                       ps: paths.PathSet) -> controllers.Controller:
+        """The worker's job: train the model in a process of its own (torch and the
+        training loop never share this interpreter with the frames), then load it."""
+        procs.prepare_in_subprocess(algorithm, cfg, ps)
+        return self.make_from(algorithm, cfg, ps)
+
+    def build(self, changed: set, warm: bool):
+        if self.ps is None:  # identifying: the controller is built on the model it finds
+            return
+        self.build_one(self.p['algorithm'], controller_config(self.p), changed, warm)
+
+    def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
+                  model: paths.PathSet | None = None, resume: bool = False):
+        ps = model or self.ps
+        what = f'{algorithm} ({", ".join(sorted(changed))})'
+        fut = concurrent.futures.Future()
+        try:
+            slow = controllers.REGISTRY[algorithm].needs_training(cfg, ps)
+        except (ControllerError, ValueError):
+            slow = False
+        if slow:
+            fut = self.worker.submit(self.train_and_make, algorithm, cfg, ps)
+            self.state = f'preparing {what} (training its model on first use)'
+        else:
+            try:
+                fut.set_result(self.make_from(algorithm, cfg, ps))
+            except (ControllerError, ValueError, OSError) as exc:
+                fut.set_exception(exc)
+        self.building = (fut, changed, warm, what, model, resume)
+        if not slow:
+            self.collect()
+
+    def on_model(self, upd):
+        """The self-calibration measured a model: rebuild on it (a fallback on the same
+        model drives while a controller that must train is trained)."""
+        if self.building is not None and self.building[4] is not None and \
+                not self.building[0].done():
+            # a model is training for a model this one replaces: drop it (queued: never
+            # starts; in training: its process is ended)
+            if not self.building[0].cancel():
+                procs.stop_training()
+        self.ps = upd.paths
+        self.rt.output_limit = self.output_limit()
+        alg = self.p['algorithm']
+        plan = identify.rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
+        for a, c, warm, _slow, resume in plan:
+            self.build_one(a, c, {'secondary_model'}, warm, upd.paths, resume)
+        self.log.info(f'secondary-path model ({upd.reason}) in use: '
+                      + ' then '.join(a for a, *_ in plan))
+
+    def collect(self):
+        fut, changed, warm, what, model, resume = self.building
+        if not fut.done():
+            return
+        self.building = None
+        if model is not None and model is not self.ps:
+            return  # built for a model that a newer one replaced
+        try:
+            ctrl = fut.result()
+        except Exception as exc:  # noqa: BLE001  (a failed build or training: the node goes on)
+            msg = f'cannot build {what}: {exc}'
+            self.log.error(msg)
+            if model is not None:  # a measured model that does not admit it: the fallback
+                self.on_event(BuildFailed(self.rt.next_drive, what, str(exc),
+                                          identify.FALLBACK))
+                if self.rt.ctrl is None or self.rt.ctrl.name != identify.FALLBACK:
+                    self.build_one(identify.FALLBACK, identify.fallback_for(
+                        controller_config(self.p)), changed, False, model)
+                return
+            if self.rt.ctrl is None:  # nothing to fall back on: stop, do not run 'off'
+                self.fatal = msg
+            self.state = msg
+            return
+        gc.freeze()  # what building allocated (a model) leaves the collector's work
+        self.rt.request_swap(ctrl, changed, warm, model, resume)
+        if getattr(ctrl, 'model_dir', None):
+            self.nets[ctrl.name] = ctrl.model_dir
+        self.state = 'running'
+
+    # -- reporting --------------------------------------------------------------------------
+    def summary(self) -> dict:
+        rt, c = self.rt, self.rt.ctrl if self.rt else None
+        return {'algorithm': c.name if c else self.p['algorithm'],
+                'mu': c.mu if c else None,
+                'normalized': bool(c.normalized) if c else None,
+                'output_limit': rt.output_limit if rt else None,
+                'reference_rms': self.reference_rms() if self.session else None,
+                'held': rt.held if rt else False,
+                'next_frame': rt.next_drive if rt else 0,
+                'secondary_model': self.mode,
+                'model': f'{self.ps.name} {self.ps.digest()[:12]}' if self.ps else '',
+                'peak_rss_mb': peak_rss_mb(),
+                **(rt.stats if rt else {})}
+
+
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory (VmHWM: of its own address space; getrusage's
+    maxrss can carry the forking parent's over exec)."""
+    try:
+        with open('/proc/self/status') as f:
+            for line in f:
+                if line.startswith('VmHWM:'):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        pass
+    return None

@@ -1,0 +1,80 @@
+"""anc_core.host: what the controller node decides around its runtime (the parameters'
+meaning, the session's model, builds and swaps), without DDS."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from anc_bringup import graphparams
+from anc_core import host
+from anc_core.controllers import ControllerError
+from anc_core.session import SessionConfig
+
+
+def params(**kw) -> dict:
+    return {**{k: v[0] for k, v in graphparams.CONTROLLER.items()}, **kw}
+
+
+def session(ps, **kw) -> SessionConfig:
+    return SessionConfig.for_paths(ps, 32, source='s', reference_rms=[1.0], **kw)
+
+
+def test_bad_values_are_refused_with_what_is_valid(tmp_path):
+    with pytest.raises(ControllerError, match="did you mean 'c_fxlms'.*valid ones are"):
+        host.ControllerHost(params(algorithm='c_fxlsm'))
+    with pytest.raises(ControllerError, match='offline oracle'):
+        host.ControllerHost(params(algorithm='wiener'))
+    with pytest.raises(ControllerError, match='no DecNet or Deep MANC checkpoint'):
+        host.ControllerHost(params(model_dir=str(tmp_path)))
+    with pytest.raises(ControllerError, match='secondary_model'):
+        host.ControllerHost(params(secondary_model=str(tmp_path / 'none.npz')))
+    assert host.graph_algorithms() and 'wiener' not in host.graph_algorithms()
+
+
+def test_a_session_builds_its_controller_and_fixes_its_model_settings(freefield):
+    h = host.ControllerHost(params())
+    assert h.start(session(freefield)) and h.mode == 'paths' and h.ps is freefield
+    assert h.state == 'running' and h.rt is not None
+    assert not h.start(session(freefield))  # a repeated announcement changes nothing
+    with pytest.raises(ControllerError, match='secondary_model is fixed'):
+        h.check(params(secondary_model='identify'))
+    h.check(params(mu=0.5, normalized=True))  # a step can change
+
+
+def test_a_step_change_rebuilds_warm_and_an_algorithm_change_cold(freefield):
+    h = host.ControllerHost(params())
+    h.start(session(freefield))
+    swaps = []
+    h.rt.request_swap = lambda ctrl, changed, warm, *a: swaps.append((ctrl.name, changed,
+                                                                      warm))
+    h.apply({'mu': 0.5, 'normalized': True})
+    h.apply({'algorithm': 'dc_fxlms'})
+    h.apply({'guard_db': 12.0})  # the guard's level only: no rebuild
+    assert swaps == [('c_fxlms', {'mu', 'normalized'}, True),
+                     ('dc_fxlms', {'algorithm'}, False)]
+    assert h.rt.guard.guard_db == 12.0
+
+
+def test_an_announced_set_that_differs_here_is_identified_or_refused(freefield):
+    moved = dataclasses.replace(freefield, secondary=freefield.secondary * 1.01)
+    cfg = dataclasses.replace(session(freefield), paths_sha256=moved.digest())
+    h = host.ControllerHost(params())
+    log = []
+    h.log = type('L', (), {'info': log.append, 'warn': log.append, 'error': log.append})
+    assert h.start(cfg) and h.mode == 'identify' and h.ps is None
+    assert any('identifies its secondary paths' in t for t in log)
+    with pytest.raises(ValueError, match='differs from the simulator'):
+        host.ControllerHost(params(secondary_model='paths')).start(cfg)
+
+
+def test_a_model_file_must_fit_the_session(freefield, room, tmp_path):
+    f = room.save(tmp_path / 'room.npz')
+    fast = dataclasses.replace(freefield, fs=2 * freefield.fs)
+    with pytest.raises(ValueError, match='do not fit the session'):
+        host.ControllerHost(params(secondary_model=str(f))).start(session(fast))
+    h = host.ControllerHost(params(secondary_model=str(f)))
+    assert h.start(session(room)) and h.mode == 'file'
+    assert np.array_equal(h.ps.secondary, room.secondary)
