@@ -1,7 +1,9 @@
-"""JSON output helpers: NaN/Inf become null so that every file is standard JSON."""
+"""Output files: JSON with NaN/Inf as null (every file standard JSON), and the learning
+curves of the experiments as CSV."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import pathlib
@@ -27,4 +29,18 @@ def json_safe(v):
 def write_json(path: str | pathlib.Path, obj, indent: int = 1) -> pathlib.Path:
     path = pathlib.Path(path)
     path.write_text(json.dumps(json_safe(obj), indent=indent, allow_nan=False))
+    return path
+
+
+def write_curves(path: str | pathlib.Path, t: np.ndarray, curves: dict) -> pathlib.Path:
+    """``time_s`` and one column per curve (name: a power curve, written in dB), 3
+    decimals, in the dict's order."""
+    from .metrics import db
+
+    path = pathlib.Path(path)
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['time_s', *curves])
+        for i in range(len(t)):
+            w.writerow([f'{t[i]:.3f}'] + [f'{db(c[i]):.3f}' for c in curves.values()])
     return path

@@ -13,7 +13,6 @@ per path set (by its SHA-256), noise, run length and L.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import json
@@ -23,7 +22,7 @@ import numpy as np
 
 from .. import controllers, engine, metrics, paths, plant
 from ..controllers import ControllerConfig
-from ..jsonio import write_json
+from ..jsonio import write_curves, write_json
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc']
 TUNE_SEED = 1000
@@ -185,12 +184,7 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
             'macs_per_sample': extra[alg]['macs_per_sample'],
             'tuning_grid': tuning.get(alg, {}).get('grid')}
     summary['decoupling_db'] = _decoupling(ps, algs)
-    with open(out / 'fig5.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['time_s'] + algs + ['wiener'])
-        for i in range(len(t)):
-            w.writerow([f'{t[i]:.3f}'] + [f'{metrics.db(mean[a][i]):.3f}'
-                                          for a in algs + ['wiener']])
+    write_curves(out / 'fig5.csv', t, {a: mean[a] for a in algs + ['wiener']})
     write_json(out / 'fig5_summary.json', summary)
     _plot(t, mean, summary, out / 'fig5.png')
     return summary

@@ -19,7 +19,6 @@ the session's reference autocorrelation).
 
 from __future__ import annotations
 
-import csv
 import json
 import pathlib
 
@@ -27,7 +26,7 @@ import numpy as np
 
 from .. import controllers, engine, metrics, paths, plant
 from ..controllers import ControllerConfig
-from ..jsonio import write_json
+from ..jsonio import write_curves, write_json
 from ..progress import progress_bar
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'deep_manc', 'decnet_lms']
@@ -127,12 +126,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
         m['above_wiener_after_db'] = round(m['emse_after_db'] - wb['emse_after_db'], 2)
     if 'deep_manc' in algs:
         summary['deep_manc_model'] = _model_info(ps, model_dir)
-    names = list(curves)
-    with open(out / 'fig6.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['time_s'] + names)
-        for i in range(len(t)):
-            w.writerow([f'{t[i]:.3f}'] + [f'{metrics.db(curves[a][i]):.3f}' for a in names])
+    write_curves(out / 'fig6.csv', t, curves)
     write_json(out / 'fig6_summary.json', summary)
     _plot(t, curves, summary, out / 'fig6.png')
     return summary
