@@ -17,14 +17,13 @@ import pathlib
 import sys
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from anc_core.progress import progress_bar
 
-from . import bag, codec, qos, session
+from . import bag, codec, diag, qos, session
 from .recorder import FRAME_TOPICS, TYPES
 
 
@@ -77,16 +76,11 @@ def _write(w: bag.BagWriter, s, c: dict, src, algorithm: str, res, rt, topics: d
         old = topics.get(name)
         w.add_topic(name, TYPES[name], old.qos if old else [], old.type_hash if old else '')
     w.write(qos.CONFIG, serialize_message(String(data=json.dumps(new_cfg))), t0)
-    st = DiagnosticStatus(name='anc_controller', hardware_id='anc', message='rerun')
-    st.values = [KeyValue(key='algorithm', value=algorithm),
-                 KeyValue(key='mu', value=f'{res.mu:g}'),
-                 KeyValue(key='guard_trips', value=str(rt.stats['guard_trips']))]
-    w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[st])), t0)
+    st = diag.status('anc_controller', 'rerun', {'algorithm': algorithm, 'mu': f'{res.mu:g}',
+                                                 'guard_trips': rt.stats['guard_trips']})
+    w.write(qos.DIAGNOSTICS, serialize_message(diag.array(st)), t0)
     for ev in rt.events:  # the runtime's events, as the node publishes them
-        est = DiagnosticStatus(name='anc_controller/event', hardware_id='anc',
-                               message=str(ev))
-        est.values = [KeyValue(key=k, value=v) for k, v in ev.as_dict().items()]
-        w.write(qos.DIAGNOSTICS, serialize_message(DiagnosticArray(status=[est])),
+        w.write(qos.DIAGNOSTICS, serialize_message(diag.array(diag.event_status(ev))),
                 t0 + max(ev.frame, 0) * s.N * 1_000_000_000 // s.fs)
     return write_frames(w, res, s.N, s.fs, t0, progress)
 
