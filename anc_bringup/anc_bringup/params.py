@@ -74,26 +74,32 @@ def declare(node, spec: dict, read_only: bool = False,
     own = set(node.list_parameters([], 0).names)  # use_sim_time and rclpy's other own
     check_names(node.get_name(), given, set(spec) | own | set(reserved or {}), reserved)
     values = {}
+    overrides = getattr(node, '_parameter_overrides', {})
     for name, (default, ptype, text, rng) in spec.items():
+        if name in overrides:  # our message (name, type, range) before rclpy's own checks
+            coerce(name, overrides[name].value, spec[name])
         rtext = f' (range {rng[0]:g} .. {rng[1]:g})' if rng else ''
         node.declare_parameter(name, default, descriptor(text + rtext, ptype, read_only,
-                                                         dynamic=True))
+                                                         dynamic=True, rng=rng))
         values[name] = coerce(name, node.get_parameter(name).value, spec[name])
     return values
 
 
-def descriptor(text: str, ptype: int, read_only: bool = False, frange=None,
-               irange=None, dynamic: bool = False) -> ParameterDescriptor:
-    """``dynamic``: accept any type at declaration and let :func:`coerce` check it (so that
-    ``algorithm:=off``, which YAML reads as false, and ``seconds:=60``, an integer, work)."""
-    if dynamic:
-        return ParameterDescriptor(description=text, read_only=read_only,
-                                   dynamic_typing=True)
-    d = ParameterDescriptor(description=text, type=ptype, read_only=read_only)
-    if frange:
-        d.floating_point_range = [FloatingPointRange(from_value=frange[0], to_value=frange[1])]
-    if irange:
-        d.integer_range = [IntegerRange(from_value=irange[0], to_value=irange[1], step=1)]
+def descriptor(text: str, ptype: int, read_only: bool = False, dynamic: bool = False,
+               rng: tuple | None = None) -> ParameterDescriptor:
+    """The descriptor ROS sees (``ros2 param describe``): the description, read-only, and
+    ``rng`` as the integer or floating-point range of the declared type. ``dynamic``: any
+    type is accepted at declaration and :func:`coerce` checks it (so that ``algorithm:=off``,
+    which YAML reads as false, and ``seconds:=60``, an integer, work); rclpy then checks
+    the range of a value of the declared type."""
+    d = ParameterDescriptor(description=text, read_only=read_only, dynamic_typing=dynamic)
+    if not dynamic:
+        d.type = ptype
+    if rng and ptype == ParameterType.PARAMETER_DOUBLE:
+        d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]),
+                                                     to_value=float(rng[1]))]
+    elif rng and ptype == ParameterType.PARAMETER_INTEGER:
+        d.integer_range = [IntegerRange(from_value=int(rng[0]), to_value=int(rng[1]), step=1)]
     return d
 
 

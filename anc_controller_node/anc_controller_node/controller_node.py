@@ -39,6 +39,7 @@ from anc_core.host import ControllerHost
 from anc_core.session import SessionConfig
 
 SPEC = graphparams.CONTROLLER  # name: (default, type, description, range)
+INTEGER = ParameterType.PARAMETER_INTEGER
 
 
 class ControllerNode(Node):
@@ -66,9 +67,7 @@ class ControllerNode(Node):
         self.every = diag.Every(1.0)
         self.last_nr = None
 
-    @property
-    def rt(self) -> runtime.ControllerRuntime | None:
-        return self.host.rt
+    rt = property(lambda self: self.host.rt)  # the runtime, once /anc/config is in
 
     # -- parameters -----------------------------------------------------------------------
     def on_set(self, params) -> SetParametersResult:
@@ -98,11 +97,9 @@ class ControllerNode(Node):
             return
         if not started:
             return
-        cfg = self.host.session
-        for name in ('fs', 'K', 'R', 'N'):
-            self.declare_parameter('session_' + name, getattr(cfg, name), descriptor(
-                f'{name} of the session (from /anc/config)', ParameterType.PARAMETER_INTEGER,
-                read_only=True))
+        for n in ('fs', 'K', 'R', 'N'):
+            self.declare_parameter(f'session_{n}', getattr(self.host.session, n), descriptor(
+                f'{n} of the session (from /anc/config)', INTEGER, read_only=True))
         early, self.early = list(self.early), collections.deque(maxlen=256)
         for cb, m in early:  # frames that came before the configuration
             cb(m)
@@ -147,8 +144,7 @@ class ControllerNode(Node):
                 return
             extra = {'count': str(n)}
         self.last_event = str(ev)
-        if ev.kind == 'swap':
-            self.last_swap = str(ev)
+        self.last_swap = str(ev) if ev.kind == 'swap' else self.last_swap
         text = str(ev) + (f' ({n} rejected since the last report)' if extra else '')
         if ev.kind in diag.QUIET:  # (rclpy: one severity per call site)
             self.get_logger().info(text)

@@ -67,3 +67,51 @@ def test_the_replay_parameters_the_manual_names_are_the_declared_ones():
     named = set(re.findall(r'`([a-z_]+)` \(|Parameters: `([a-z_]+)`|, `([a-z_]+)`', para))
     named = {n for group in named for n in group if n}
     assert set(graphparams.REPLAY) <= named | {'bag'}, set(graphparams.REPLAY) - named
+
+
+@pytest.fixture
+def rcl():
+    import rclpy
+
+    rclpy.init()
+    yield rclpy
+    rclpy.try_shutdown()
+
+
+def test_ros_sees_each_declared_range_and_enforces_it_on_a_set(rcl):
+    """`ros2 param describe` shows every table range as the integer or floating-point range
+    of its parameter, and a set out of range is refused naming the parameter."""
+    from rclpy.parameter import Parameter
+
+    from anc_bringup.params import declare
+
+    node = rcl.create_node('anc_param_ranges')
+    try:
+        declare(node, graphparams.CONTROLLER)
+        for name, (_, _, _, rng) in graphparams.CONTROLLER.items():
+            d = node.describe_parameter(name)
+            got = d.integer_range or d.floating_point_range
+            if rng is None:
+                assert not got, name
+                continue
+            assert (got[0].from_value, got[0].to_value) == rng, name
+        res = node.set_parameters([Parameter('mu', value=500.0)])[0]
+        assert not res.successful and 'mu' in res.reason
+        assert node.get_parameter('mu').value == graphparams.CONTROLLER['mu'][0]
+        assert node.set_parameters([Parameter('mu', value=0.5)])[0].successful
+    finally:
+        node.destroy_node()
+
+
+def test_an_out_of_range_start_up_value_is_refused_with_the_tables_message(rcl):
+    from rclpy.parameter import Parameter
+
+    from anc_bringup.params import declare
+
+    node = rcl.create_node('anc_param_ranges2', parameter_overrides=[
+        Parameter('frame_size', value=0)])
+    try:
+        with pytest.raises(ValueError, match=r'frame_size must be an integer in 1 \.\. 4096'):
+            declare(node, graphparams.SIM, read_only=True)
+    finally:
+        node.destroy_node()
