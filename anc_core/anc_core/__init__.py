@@ -1,15 +1,23 @@
 """anc_core: the DSP of the DecNet-LMS ANC reference implementation (no ROS imports).
 
 What lives where:
-  paths        path-set format (.npz), validation, built-in sets (room, freefield, room-moved)
+  paths        path-set format (.npz), validation, built-in sets (room, freefield, ...)
   noise        reference-noise generators (white, car, tonal, WAV)
   plant        streaming FIR plant with explicit state; session signals (x, d, eta)
   kernels      compiled (numba) streaming kernels shared by plant, controllers, engine
-  controllers  the registry: off, dc_fxlms, c_fxlms, wiener (drive/adapt contract)
-  engine       offline closed-loop sessions, frame by frame
+  controllers  the registry: off, dc_fxlms, c_fxlms, inverse_fxlms, decnet_lms, deep_manc,
+               wiener (drive/adapt contract)
+  decnet, deep_manc  the two networks: training, checkpoints, inference
+  identify     the controller's own secondary-path measurement and tracking
+  session      the session's configuration and events, as the graph carries them
+  runtime      the controller's frame cycle: acceptance, swaps, fades, clip, guard
+  host         around it: parameters' meaning, the session's model, builds (the node's core)
+  simruntime   the simulator's frame cycle: plant, drive gate, counts
+  simloop      the simulator's lockstep and realtime sessions (the node's core)
+  engine       offline closed-loop sessions, frame by frame (the same two runtimes)
   metrics      NR, EMSE learning curves, convergence time
   theory       Eq. (10) prefiltering modeling error, theory and simulation
-  experiments  reproductions of the paper's figures
+  experiments  reproductions of the paper's figures, and studies
   cli          the ``anc`` command line
 
 Usage::
