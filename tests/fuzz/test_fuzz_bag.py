@@ -96,9 +96,15 @@ class Sample:
         self.bytes = self.file.read_bytes()
         self.meta = (self.dir / 'metadata.yaml').read_bytes()
         size = len(self.bytes)
-        # Top-level records (the mcap library's own parser for the chunks' content).
-        self.records = [(off, op, end) for off, op, _, end in
-                        bag._records(self.bytes, 8, size - 8)]
+        # Top-level records, framed by the mcap library's own data stream (and the chunks'
+        # content by its own parser).
+        self.records = []
+        s = ReadDataStream(io.BytesIO(self.bytes[8:size - 8]))
+        while s.count < size - 16:
+            off = 8 + s.count
+            op, n = s.read1(), s.read8()
+            s.read(n)
+            self.records.append((off, op, off + 9 + n))
         self.chunks, self.chunk_msgs = [], []
         index = {e[2]: k for k, e in enumerate(self.expected)}
         for off, op, end in self.records:

@@ -1,0 +1,492 @@
+"""Reading rosbag2 bags (MCAP storage) with the ``mcap`` package, verifying what is read.
+
+``BagReader`` opens a bag directory (or a bare ``.mcap``) and refuses a damaged bag with
+one ``BagError`` that names the file, the place (chunk index and byte offset) and ``anc bag
+repair``: the MCAP structure (magic, header, footer, the summary's CRC and consistency),
+the data section's CRC at open (or, for a file written without one, every chunk), each
+chunk's CRC and its fields against the summary's chunk index as it is read, the message
+counts against the statistics, and ``metadata.yaml`` against the MCAP (counts per topic,
+types, version, storage). The records are parsed, and the chunk CRCs checked, by mcap
+(``bagmcap`` holds the checks mcap does not make). What rosbag2 itself tolerates (a missing
+``metadata.yaml``: the MCAP alone is readable; start and duration differing from the
+messages) is a ``BagWarning`` naming the field.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import heapq
+import os
+import pathlib
+import warnings
+from collections.abc import Iterable, Iterator
+
+import yaml
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Header, Message
+from mcap.stream_reader import StreamReader
+
+from .bagmcap import (
+    DATA_END,
+    MAGIC,
+    PARSE_ERRORS,
+    TAIL,
+    Corrupt,
+    Window,
+    check_summary,
+    chunk_records,
+    crc_up_to,
+    parse_summary,
+    read_footer,
+    reason,
+    record_at,
+    stream,
+)
+
+VERSION = 9  # of rosbag2's metadata: the version written, and the newest read
+
+
+class BagError(ValueError):
+    """A missing, malformed, truncated, corrupt or unfinalized bag; the message says which
+    file, where, and what to do."""
+
+
+class BagWarning(UserWarning):
+    """Something rosbag2 itself tolerates (e.g. no metadata.yaml); the message names it."""
+
+
+@dataclasses.dataclass
+class Topic:
+    name: str
+    type: str
+    qos: list[dict]
+    type_hash: str = ''
+    count: int = 0
+    channel_id: int = -1
+
+
+@dataclasses.dataclass
+class BagMessage:
+    topic: str
+    type: str
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+def channel_qos(ch: Channel) -> list:
+    """The offered QoS profiles in a channel's metadata (rosbag2's YAML); [] if there are
+    none or they do not parse."""
+    try:
+        qos = yaml.safe_load(ch.metadata.get('offered_qos_profiles', '') or '[]')
+    except (yaml.YAMLError, RecursionError):
+        return []
+    return qos if isinstance(qos, list) else []
+
+
+def _hint(target) -> str:
+    return f'`anc bag repair {target}` recovers the intact chunks'
+
+
+def read_metadata(meta: pathlib.Path) -> tuple[dict, pathlib.Path]:
+    """(rosbag2_bagfile_information, the storage file it names) of a metadata.yaml."""
+    try:
+        doc = yaml.safe_load(meta.read_text())
+        info = doc['rosbag2_bagfile_information']
+        files = info['relative_file_paths']
+    except (yaml.YAMLError, ValueError, KeyError, TypeError, IndexError,
+            RecursionError) as exc:
+        raise BagError(f'{meta}: not a rosbag2 metadata file ({exc!r})') from None
+    if not isinstance(info, dict):
+        raise BagError(f'{meta}: not a rosbag2 metadata file (no mapping)')
+    if info.get('storage_identifier') != 'mcap':
+        raise BagError(f'{meta}: storage_identifier {info.get("storage_identifier")!r} is not '
+                       f'mcap')
+    if not isinstance(files, list) or len(files) != 1 or not isinstance(files[0], str):
+        raise BagError(f'{meta}: relative_file_paths {files!r}: only single-file bags are '
+                       f'supported')
+    f = meta.parent / files[0]
+    if not f.is_file():
+        raise BagError(f'{meta}: relative_file_paths names {files[0]}, which is missing')
+    return info, f
+
+
+def _locate(path):
+    """(mcap file, bag directory or None, metadata.yaml or None, its information or None,
+    warnings) for a bag directory or a bare .mcap file."""
+    p = pathlib.Path(path)
+    if p.is_file():
+        return p, None, None, None, []
+    if not p.is_dir():
+        raise BagError(f'{p}: no such bag (directory or .mcap file)')
+    meta = p / 'metadata.yaml'
+    if meta.is_file():
+        info, f = read_metadata(meta)
+        return f, p, meta, info, []
+    mcaps = sorted(p.glob('*.mcap'))
+    if len(mcaps) == 1:
+        return mcaps[0], p, None, None, [
+            f'{p}: no metadata.yaml; reading {mcaps[0].name} alone, as rosbag2 reads a bare '
+            f'.mcap (`anc bag repair {p}` writes the metadata)']
+    if mcaps:
+        raise BagError(f'{p}: no metadata.yaml and {len(mcaps)} .mcap files; only '
+                       f'single-file bags are supported')
+    raise BagError(f'{p}: not a bag (no metadata.yaml, no .mcap)')
+
+
+def _as_int(v):
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def _get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(k)
+    return d
+
+
+class BagReader:
+    """Reads a finalized bag (directory or bare .mcap), verifying what it reads.
+
+    ``verify``: ``'file'`` (default) checks at open the data section's CRC, or, in a file
+    written without one, every chunk, so that a damaged bag is refused before anything is
+    read from it; ``'deep'`` checks the data section CRC and every chunk, and the message
+    counts against the statistics (``anc bag info``, ``repair``); ``'read'`` checks each
+    chunk only when it is read. In every mode each chunk read is checked (CRC, every field
+    against the summary's chunk index), the summary is CRC-checked at open, and a
+    ``metadata.yaml`` is checked against the MCAP."""
+
+    def __init__(self, path, verify: str = 'file'):
+        if verify not in ('read', 'file', 'deep'):
+            raise ValueError(f'verify must be read, file or deep, got {verify!r}')
+        self.warnings: list[str] = []
+        self.crcs = True  # False once a summary or chunk without a CRC is seen
+        self.file, self.dir, self.meta_path, self.metadata, pending = _locate(path)
+        self.target = self.dir or self.file
+        self.integrity = 'not verified'
+        self._fh = open(self.file, 'rb')  # noqa: SIM115
+        try:
+            self._open()
+            if self.metadata is not None:
+                pending += self._check_metadata()
+            if verify != 'read':
+                self.verify(deep=verify == 'deep')
+        except BaseException:
+            self._fh.close()
+            raise
+        if not self.summary_crc:
+            pending.append(f'{self.file}: written without a summary CRC: its index cannot '
+                           f'be verified')
+        for w in pending:
+            self._warn(w)
+
+    # -- structure ------------------------------------------------------------------------
+    def _bad(self, what: str) -> BagError:
+        return BagError(f'{self.file}: {what}; {_hint(self.target)}')
+
+    def _warn(self, msg: str):
+        self.warnings.append(msg)
+        warnings.warn(msg, BagWarning, stacklevel=3)
+
+    def _open(self):
+        fh = self._fh
+        self.size = size = os.fstat(fh.fileno()).st_size
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise self._bad('not an MCAP file (no MCAP magic at its start)')
+        op, n, _ = record_at(fh, len(MAGIC), size) if size >= len(MAGIC) + 9 else (0, 0, 0)
+        if op != Opcode.HEADER:
+            raise self._bad('no MCAP header record after the magic')
+        self.data_start = len(MAGIC) + 9 + n
+        if self.data_start > size:
+            raise self._bad('the file ends inside its header record (truncated at start)')
+        with self._reading('header record'):
+            header = Header.read(stream(fh, len(MAGIC) + 9, self.data_start))
+        if header.profile != 'ros2':
+            raise BagError(f'{self.file}: MCAP profile {header.profile!r}, expected ros2')
+        self.library = header.library
+        if size < self.data_start + DATA_END + TAIL:
+            raise self._bad(f'{size} bytes: the file ends before any summary (the recording '
+                            f'was interrupted, or the file is truncated)')
+        with self._reading():
+            footer, summary = read_footer(fh, size, self.data_start + DATA_END)
+        start = footer.summary_start
+        self.data_end = start - DATA_END
+        op, n, de = record_at(fh, self.data_end, start)
+        if op != Opcode.DATA_END or n != DATA_END - 9:
+            raise self._bad(f'no data-end record before the summary (offset {self.data_end})')
+        self.data_crc = DataEnd.read(de).data_section_crc
+        with self._reading(f'summary section (offset {start})'):
+            s = parse_summary(summary)
+            check_summary(s, self.data_start, self.data_end)
+        self.summary_crc = bool(footer.summary_crc)
+        if not self.summary_crc:
+            self.crcs = False
+        self.summary = s
+        self.chunk_indexes = sorted(s.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        self.topics: dict[str, Topic] = {}
+        self.encodings: dict[str, str] = {}
+        stats = s.statistics.channel_message_counts
+        for cid, ch in sorted(s.channels.items()):
+            sc = s.schemas.get(ch.schema_id)
+            t = self.topics.get(ch.topic)
+            if t is None:
+                self.topics[ch.topic] = Topic(
+                    ch.topic, sc.name if sc else '', channel_qos(ch),
+                    ch.metadata.get('topic_type_hash', ''), int(stats.get(cid, 0)), cid)
+                self.encodings[ch.topic] = ch.message_encoding
+            else:  # a second channel of the topic (rosbag2 writes one): counts add up
+                t.count += int(stats.get(cid, 0))
+        st = s.statistics
+        self.start, self.end = st.message_start_time, st.message_end_time
+        self.message_count = st.message_count
+
+    @contextlib.contextmanager
+    def _reading(self, where: str = ''):
+        """The one place where what mcap raises while reading (and our checks' Corrupt)
+        becomes a BagError: it names the file, ``where`` (e.g. the chunk, its index and
+        byte offset), what is wrong, and ``anc bag repair``."""
+        try:
+            yield
+        except BagError:
+            raise
+        except PARSE_ERRORS as exc:
+            raise self._bad(f'{where}: {reason(exc)}' if where else reason(exc)) from None
+
+    def _check_metadata(self) -> list[str]:
+        """Errors (raised, naming each field) and warnings (returned) of metadata.yaml
+        against the MCAP's summary."""
+        info, errors, warns = self.metadata, [], []
+        v = _as_int(info.get('version'))
+        if v is None or not 1 <= v <= VERSION:
+            errors.append(f'version is {info.get("version")!r}, this reader knows rosbag2 '
+                          f'metadata versions 1..{VERSION}')
+        if info.get('compression_format') or info.get('compression_mode'):
+            errors.append(f'compression_format {info.get("compression_format")!r}: rosbag2 '
+                          f'file or message compression is not supported (chunk compression '
+                          f'is)')
+        total = info.get('message_count')
+        if _as_int(total) != self.message_count:
+            errors.append(f'message_count is {total!r}, the MCAP has {self.message_count}')
+        listed = info.get('topics_with_message_count')
+        if not isinstance(listed, list):
+            errors.append('topics_with_message_count is missing or not a list')
+            listed = []
+        seen = set()
+        for k, e in enumerate(listed):
+            tm = _get(e, 'topic_metadata')
+            name = _get(tm, 'name')
+            if not isinstance(name, str):
+                errors.append(f'topics_with_message_count[{k}] has no topic_metadata.name')
+                continue
+            if name in seen:
+                errors.append(f'topics_with_message_count lists {name} twice')
+                continue
+            seen.add(name)
+            t = self.topics.get(name)
+            field = f'topics_with_message_count[{name}]'
+            if t is None:
+                errors.append(f'{field}: the MCAP has no such topic')
+                continue
+            if tm.get('type') != t.type:
+                errors.append(f'{field}.topic_metadata.type is {tm.get("type")!r}, the MCAP '
+                              f'has {t.type!r}')
+            if tm.get('serialization_format') != self.encodings[name]:
+                errors.append(f'{field}.topic_metadata.serialization_format is '
+                              f'{tm.get("serialization_format")!r}, the MCAP has '
+                              f'{self.encodings[name]!r}')
+            if _as_int(_get(e, 'message_count')) != t.count:
+                errors.append(f'{field}.message_count is {_get(e, "message_count")!r}, the '
+                              f'MCAP has {t.count}')
+        for name in sorted(set(self.topics) - seen):
+            errors.append(f'topics_with_message_count lacks {name} '
+                          f'({self.topics[name].count} messages in the MCAP)')
+        files = info.get('files')
+        if files is not None:
+            f0 = files[0] if isinstance(files, list) and len(files) == 1 else None
+            if not isinstance(f0, dict):
+                errors.append(f'files is {files!r}, expected one entry')
+            else:
+                if f0.get('path') != self.file.name:
+                    errors.append(f'files[0].path is {f0.get("path")!r}, the bag\'s file is '
+                                  f'{self.file.name}')
+                if _as_int(f0.get('message_count')) != self.message_count:
+                    errors.append(f'files[0].message_count is {f0.get("message_count")!r}, '
+                                  f'the MCAP has {self.message_count}')
+        if errors:
+            raise BagError(f'{self.meta_path} does not describe {self.file.name}: '
+                           + '; '.join(errors[:8])
+                           + (f'; and {len(errors) - 8} more' if len(errors) > 8 else '')
+                           + f'; `anc bag repair {self.dir}` rewrites it from the MCAP')
+        # Informational in rosbag2 (the player reads the messages' own times): warnings.
+        start = self.start if self.message_count else 0
+        dur = self.end - self.start if self.message_count else 0
+        got = _get(info, 'starting_time', 'nanoseconds_since_epoch')
+        if got != start:
+            warns.append(f'{self.meta_path}: starting_time.nanoseconds_since_epoch is {got!r}, '
+                         f'the first message is logged at {start}')
+        got = _get(info, 'duration', 'nanoseconds')
+        if got != dur:
+            warns.append(f'{self.meta_path}: duration.nanoseconds is {got!r}, the messages '
+                         f'span {dur}')
+        return warns
+
+    # -- verification ---------------------------------------------------------------------
+    def verify(self, deep: bool = False) -> str:
+        """Check the file (see the class); raises BagError naming the first damage."""
+        n = len(self.chunk_indexes)
+        if self.data_crc and crc_up_to(self._fh, self.data_end) != self.data_crc:
+            for i in range(n):
+                self._chunk(i)  # names the damaged chunk, if it is one
+            raise self._bad(f'data section CRC mismatch (offset {self.data_start}..'
+                            f'{self.data_end}) outside its {n} chunks, which verify')
+        checked = []
+        if self.data_crc:
+            checked.append('data section CRC')
+        if deep or not self.data_crc:
+            counts: dict[int, int] = {}
+            if n:
+                for i in range(n):
+                    for m in self._chunk(i):
+                        counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
+            else:
+                for m in self._linear(None):
+                    counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
+            self._check_counts(counts, None)
+            checked.append(f'{n} chunk CRCs')
+        self.integrity = ('ok: ' + ', '.join(['summary CRC', *checked]) if self.crcs
+                          else 'unverifiable: written without CRCs')
+        return self.integrity
+
+    def _check_counts(self, counts: dict[int, int], cids):
+        expected = self.summary.statistics.channel_message_counts
+        for cid in (self.summary.channels if cids is None else cids):
+            if counts.get(cid, 0) != expected.get(cid, 0):
+                topic = self.summary.channels[cid].topic
+                raise self._bad(f'{counts.get(cid, 0)} messages of {topic} in the chunks, '
+                                f'the statistics count {expected.get(cid, 0)}')
+
+    def _chunk(self, i: int) -> list[Message]:
+        """The messages of chunk ``i`` (file order), checked."""
+        ci = self.chunk_indexes[i]
+        off, length = ci.chunk_start_offset, ci.chunk_length
+        with self._reading(f'chunk {i} of {len(self.chunk_indexes)} (offset {off}, {length} '
+                           f'bytes) is corrupt'):
+            op, n, s = record_at(self._fh, off, off + length)
+            if op != Opcode.CHUNK:
+                raise Corrupt(f'no chunk record there (opcode {op:#04x})')
+            if n != length - 9:
+                raise Corrupt('its record length differs from the chunk index')
+            chunk = Chunk.read(s)
+            msgs = [r for r in chunk_records(chunk, ci) if isinstance(r, Message)]
+            listed = ci.message_index_offsets
+            for m in msgs:
+                if m.channel_id not in self.summary.channels:
+                    raise Corrupt(f'a message of channel {m.channel_id}, which the summary '
+                                  f'does not have')
+                if listed and m.channel_id not in listed:
+                    raise Corrupt(f'a message of channel {m.channel_id}, which its index '
+                                  f'does not list')
+        if not chunk.uncompressed_crc and self.crcs:
+            self.crcs = False
+            self._warn(f'{self.file}: chunk {i} (offset {off}) was written without a CRC: '
+                       f'its content cannot be verified')
+        return msgs
+
+    def _linear(self, cids) -> list[Message]:
+        """Messages of a file without chunk indexes, in the order of their log times."""
+        out = []
+        w = Window(self._fh, self.data_start, self.data_end + DATA_END)
+        with self._reading('data section'):
+            for r in StreamReader(w, skip_magic=True, emit_chunks=True).records:
+                if isinstance(r, DataEnd):
+                    if w.pos != w.end:
+                        raise Corrupt('a data-end record inside the data section')
+                    break
+                for m in chunk_records(r) if isinstance(r, Chunk) else [r]:
+                    if not isinstance(m, Message):
+                        continue
+                    if m.channel_id not in self.summary.channels:
+                        raise Corrupt(f'a message of unknown channel {m.channel_id}')
+                    if cids is None or m.channel_id in cids:
+                        out.append(m)
+            else:
+                raise Corrupt('no data-end record')
+        out.sort(key=lambda m: m.log_time)
+        return out
+
+    # -- messages -------------------------------------------------------------------------
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+        """The messages (of ``topics``), in log time order, each chunk checked as it is
+        read; raises BagError at the first damage."""
+        chans, schemas = self.summary.channels, self.summary.schemas
+        cids = None if topics is None else \
+            {cid for cid, ch in chans.items() if ch.topic in set(topics)}
+
+        def out(m: Message) -> BagMessage:
+            ch = chans[m.channel_id]
+            sc = schemas.get(ch.schema_id)
+            return BagMessage(ch.topic, sc.name if sc else '', m.log_time, m.publish_time,
+                              m.data)
+
+        counts: dict[int, int] = {}
+        if not self.chunk_indexes:
+            for m in self._linear(cids):
+                counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
+                yield out(m)
+            self._check_counts(counts, cids)
+            return
+        # A heap as the mcap reader orders them: log time, then chunk offset, then place.
+        heap = [(ci.message_start_time, ci.chunk_start_offset, -1, i)
+                for i, ci in enumerate(self.chunk_indexes)
+                if cids is None or not ci.message_index_offsets
+                or cids & ci.message_index_offsets.keys()]
+        heapq.heapify(heap)
+        while heap:
+            _, off, j, item = heapq.heappop(heap)
+            if j < 0:
+                for k, m in enumerate(self._chunk(item)):
+                    if cids is None or m.channel_id in cids:
+                        heapq.heappush(heap, (m.log_time, off, k, m))
+            else:
+                counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
+                yield out(item)
+        self._check_counts(counts, cids)
+
+    def definitions(self) -> dict[str, str]:
+        return {s.name: s.data.decode(errors='replace') for s in self.summary.schemas.values()}
+
+    def close(self):
+        self._fh.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def info_text(path, session=None) -> str:
+    """Topics, types, counts and duration, like ``ros2 bag info``, and the integrity check
+    (every chunk's CRC, the summary's and the data section's). Duration is the span of the
+    log times (the recording's wall clock); ``session(reader)`` may add lines after it (the
+    session time, from the messages' own stamps). Chunks counts the MCAP chunk records in
+    the file, as ``repair`` does."""
+    with BagReader(path, verify='deep') as r:
+        dur = (r.end - r.start) / 1e9 if r.message_count else 0.0
+        lines = [f'Files:             {r.file.name}',
+                 f'Bag size:          {r.size / 1024:.1f} KiB',
+                 'Storage id:        mcap',
+                 f'Duration:          {dur:.3f} s (recording: the span of the log times)',
+                 *(session(r) if session else []),
+                 f'Start:             {r.start / 1e9:.9f}',
+                 f'End:               {r.end / 1e9:.9f}',
+                 f'Messages:          {r.message_count}',
+                 f'Chunks:            {len(r.chunk_indexes)} (MCAP chunk records)',
+                 f'Integrity:         {r.integrity}']
+        for i, t in enumerate(sorted(r.topics.values(), key=lambda t: t.name)):
+            head = 'Topic information: ' if i == 0 else ' ' * 19
+            lines.append(f'{head}Topic: {t.name} | Type: {t.type} | Count: {t.count} | '
+                         f'Serialization Format: {r.encodings[t.name]}')
+    return '\n'.join(lines)
