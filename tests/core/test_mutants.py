@@ -43,14 +43,14 @@ MUTANTS = {
         ['tests/core/test_runtime.py::test_guard_slow_criterion_catches_a_steady_6_db_too_'
          'loud']),
     'bag chunk CRC check skipped': (
-        'anc_bringup/anc_bringup/bag.py',
-        'if crc and zlib.crc32(raw) != crc:',
-        'if False:',
+        'anc_bringup/anc_bringup/bagmcap.py',
+        'records = breakup_chunk(plain, validate_crc=True)',
+        'records = breakup_chunk(plain, validate_crc=False)',
         ['tests/core/test_bag_integrity.py::test_a_chunk_whose_stored_crc_is_wrong_is_refused_'
          'when_read']),
     'bag data-section CRC check at open skipped': (
-        'anc_bringup/anc_bringup/bag.py',
-        'if self.data_crc and not self._data_crc_ok():',
+        'anc_bringup/anc_bringup/bagread.py',
+        'if self.data_crc and crc_up_to(self._fh, self.data_end) != self.data_crc:',
         'if False:',
         ['tests/core/test_bag_integrity.py::test_a_wrong_data_section_crc_is_refused_at_open']),
 }
