@@ -8,10 +8,11 @@ chunk's header against the summary's chunk index and its messages' times within 
 chunk's; decompression bounded by the size the chunk states (mcap's zstd and lz4 calls are
 unbounded, so that a corrupt size could exhaust memory); reads bounded by the record they
 are in (mcap reads short without noticing, and allocates first what a corrupt length
-claims); and the data section's CRC, a plain CRC of the bytes (mcap's ``StreamReader``
-checks it too, but parses every record on the way: 150 times slower on a bag of a million
-messages). ``reason`` says in a few words what an exception of mcap's, or ``Corrupt`` of ours,
-found; the readers turn it into a ``BagError`` naming the file and the place.
+claims). The data section's CRC is ours too, one pass over its bytes: mcap's
+``StreamReader`` checks it, but parses every record on the way (2.6 s against 0.02 s for a
+bag of a million messages). ``reason`` says in a few words what an exception of mcap's, or
+``Corrupt`` of ours, found; the readers turn it into a ``BagError`` naming the file and
+the place.
 """
 
 from __future__ import annotations

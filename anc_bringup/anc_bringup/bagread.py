@@ -195,7 +195,7 @@ class BagReader:
         self.size = size = os.fstat(fh.fileno()).st_size
         if fh.read(len(MAGIC)) != MAGIC:
             raise self._bad('not an MCAP file (no MCAP magic at its start)')
-        op, n, _ = record_at(fh, len(MAGIC), size) if size >= len(MAGIC) + 9 else (0, 0, 0)
+        op, n, _ = record_at(fh, len(MAGIC), size) if size >= len(MAGIC) + 9 else (None, 0, 0)
         if op != Opcode.HEADER:
             raise self._bad('no MCAP header record after the magic')
         self.data_start = len(MAGIC) + 9 + n
