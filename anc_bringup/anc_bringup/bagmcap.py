@@ -26,6 +26,7 @@ from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import (
+    Attachment,
     Channel,
     Chunk,
     ChunkIndex,
@@ -109,6 +110,23 @@ def record_at(src, at: int, end: int) -> tuple[int, int, ReadDataStream]:
     return s.read1(), s.read8(), s
 
 
+def written_again(records: list[McapRecord], raw: bytes):
+    """Bytes that no CRC vouches for (a chunk's content, a summary, a data section written
+    without one) must be their records as mcap writes them, byte for byte: mcap's parsers
+    do not notice a record that ends before its fields do, or one they do not know."""
+    pos = 0
+    for r in records:
+        b = record_bytes(r)
+        if isinstance(r, Attachment):  # mcap writes the CRC it computes, not the one it read
+            b = b[:-4] + raw[pos + len(b) - 4:pos + len(b)]
+        if raw[pos:pos + len(b)] != b:
+            raise Corrupt(f'the record at offset {pos} is not the {type(r).__name__} its '
+                          f'fields make')
+        pos += len(b)
+    if pos != len(raw):
+        raise Corrupt(f'{len(raw) - pos} bytes after its last record')
+
+
 def crc_up_to(fh, end: int) -> int:
     """The CRC of the file's bytes up to ``end``: the data section's, as DataEnd holds it."""
     crc, pos = 0, 0
@@ -175,6 +193,8 @@ def chunk_records(chunk: Chunk, expect: ChunkIndex | None = None) -> list[McapRe
         raise Corrupt(f'it decompresses to {len(raw)} bytes, its header says {size}')
     plain = dataclasses.replace(chunk, compression='', data=raw)
     records = breakup_chunk(plain, validate_crc=True)
+    if not chunk.uncompressed_crc:
+        written_again(records, raw)
     for m in records:
         if isinstance(m, Message) and not start <= m.log_time <= end:
             raise Corrupt(f'a message logged at {m.log_time} lies outside the chunk\'s '
@@ -210,12 +230,16 @@ def read_footer(fh, size: int, lo: int) -> tuple[Footer, bytes]:
     return footer, summary
 
 
-def parse_summary(data: bytes) -> Summary:
-    """The summary section ``data`` (up to the end of the file) by mcap's stream reader."""
+def parse_summary(data: bytes, crc: bool = True) -> Summary:
+    """The summary section ``data`` (up to the end of the file) by mcap's stream reader;
+    ``crc``: whether its CRC was checked (else its bytes are checked record by record)."""
     s = Summary()
     reader = StreamReader(Window(io.BytesIO(data), 0, len(data)), skip_magic=True,
                           emit_chunks=True)
-    for r in reader.records:
+    records = list(reader.records)
+    if not crc:
+        written_again(records, data[:-len(MAGIC)])
+    for r in records:
         if isinstance(r, Schema):
             s.schemas[r.id] = r
         elif isinstance(r, Channel):

@@ -42,6 +42,7 @@ from .bagmcap import (
     reason,
     record_at,
     stream,
+    written_again,
 )
 
 VERSION = 9  # of rosbag2's metadata: the version written, and the newest read
@@ -218,7 +219,7 @@ class BagReader:
             raise self._bad(f'no data-end record before the summary (offset {self.data_end})')
         self.data_crc = DataEnd.read(de).data_section_crc
         with self._reading(f'summary section (offset {start})'):
-            s = parse_summary(summary)
+            s = parse_summary(summary, crc=bool(footer.summary_crc))
             check_summary(s, self.data_start, self.data_end)
         self.summary_crc = bool(footer.summary_crc)
         if not self.summary_crc:
@@ -399,11 +400,14 @@ class BagReader:
         out = []
         w = Window(self._fh, self.data_start, self.data_end + DATA_END)
         with self._reading('data section'):
+            records = []
             for r in StreamReader(w, skip_magic=True, emit_chunks=True).records:
+                records.append(r)
                 if isinstance(r, DataEnd):
-                    if w.pos != w.end:
-                        raise Corrupt('a data-end record inside the data section')
                     break
+            self._fh.seek(self.data_start)
+            written_again(records, self._fh.read(w.end - self.data_start))
+            for r in records:
                 for m in chunk_records(r) if isinstance(r, Chunk) else [r]:
                     if not isinstance(m, Message):
                         continue
@@ -411,8 +415,6 @@ class BagReader:
                         raise Corrupt(f'a message of unknown channel {m.channel_id}')
                     if cids is None or m.channel_id in cids:
                         out.append(m)
-            else:
-                raise Corrupt('no data-end record')
         out.sort(key=lambda m: m.log_time)
         return out
 

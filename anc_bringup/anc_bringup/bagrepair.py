@@ -45,8 +45,8 @@ from .bagmcap import (
     read_footer,
     reason,
     record_at,
-    record_bytes,
     stream,
+    written_again,
 )
 from .bagread import BagError, BagReader, BagWarning, channel_qos, read_metadata
 from .bagwrite import BagWriter, bag_info_dict, write_metadata
@@ -139,12 +139,7 @@ def _data_record(op: int, buf, pos: int, end: int, size: int):
         raise Corrupt('a footer before the end of the file')
     s = stream(buf, pos + 9, end)
     rec = cls.read(s, end - pos - 9) if cls is Message else cls.read(s)
-    again = record_bytes(rec)
-    if cls is Attachment:  # mcap writes the CRC it computes, not the one it read
-        again = again[:-4] + buf[end - 4:end]
-    if again != buf[pos:end]:
-        raise Corrupt(f'its fields do not fill it exactly ({end - pos} bytes, written again '
-                      f'{len(again)})')
+    written_again([rec], buf[pos:end])
     return rec
 
 
