@@ -111,9 +111,10 @@ def record_at(src, at: int, end: int) -> tuple[int, int, ReadDataStream]:
 
 
 def written_again(records: list[McapRecord], raw: bytes):
-    """Bytes that no CRC vouches for (a chunk's content, a summary, a data section written
-    without one) must be their records as mcap writes them, byte for byte: mcap's parsers
-    do not notice a record that ends before its fields do, or one they do not know."""
+    """Bytes that no CRC vouches for (a chunk's content or a summary written without one,
+    records outside chunks read without the data section's CRC) must be their records as
+    mcap writes them, byte for byte: mcap's parsers do not notice a record that ends before
+    its fields do, or one they do not know."""
     pos = 0
     for r in records:
         b = record_bytes(r)
