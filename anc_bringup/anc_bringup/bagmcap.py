@@ -196,10 +196,11 @@ def chunk_records(chunk: Chunk, expect: ChunkIndex | None = None) -> list[McapRe
     records = breakup_chunk(plain, validate_crc=True)
     if not chunk.uncompressed_crc:
         written_again(records, raw)
-    for m in records:
-        if isinstance(m, Message) and not start <= m.log_time <= end:
-            raise Corrupt(f'a message logged at {m.log_time} lies outside the chunk\'s '
-                          f'time range {start}..{end}')
+    times = [m.log_time for m in records if isinstance(m, Message)]
+    if times and not start <= min(times) <= max(times) <= end:
+        t = next(t for t in times if not start <= t <= end)
+        raise Corrupt(f'a message logged at {t} lies outside the chunk\'s time range '
+                      f'{start}..{end}')
     return records
 
 
