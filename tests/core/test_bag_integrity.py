@@ -125,6 +125,39 @@ def test_repair_reports_the_bytes_it_dropped_as_the_corrupt_chunk_took(tmp_path)
     assert rep['recovered_messages'] < len(msgs)
 
 
+def test_repair_skips_unreadable_bytes_to_the_next_intact_chunk_and_counts_them(tmp_path):
+    """Bytes that frame no record, between two chunks: repair resyncs on the next intact
+    chunk, keeps every message, and reports as dropped exactly the bytes it skipped."""
+    d, f, msgs = _write(tmp_path, 'none')
+    with open(f, 'rb') as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    at = chunks[1].chunk_start_offset
+    junk = bytes([0x06]) + b'\xff' * 99  # a chunk opcode whose length runs past the file
+    data = f.read_bytes()
+    f.write_bytes(data[:at] + junk + data[at:])
+    rep = bag.repair(d)
+    assert rep['dropped_bytes'] == len(junk), rep
+    assert any(f'skipped {len(junk)} bytes to the intact chunk at offset {at + len(junk)}' in p
+               for p in rep['problems']), rep['problems']
+    assert _read(d, 'file') == msgs
+
+
+def test_repair_recovers_a_chunk_whose_length_field_runs_past_the_file(tmp_path):
+    """Only a chunk's record length is damaged (it claims more than the file holds): its
+    own fields still frame it, so repair recovers every message and drops no byte."""
+    d, f, msgs = _write(tmp_path, 'none')
+    with open(f, 'rb') as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    data = bytearray(f.read_bytes())
+    struct.pack_into('<Q', data, chunks[1].chunk_start_offset + 1, 2 ** 40)
+    f.write_bytes(bytes(data))
+    rep = bag.repair(d)
+    assert rep['recovered_messages'] == len(msgs) and rep['dropped_bytes'] == 0, rep
+    assert _read(d, 'file') == msgs
+
+
 def test_a_message_definition_carries_every_dependency_as_rosbag2_concatenates_them():
     """The schema of a type holds its .msg text, then each type it uses (depth first, once)
     after a line of 80 '=' and 'MSG: pkg/Type'."""
