@@ -138,8 +138,10 @@ def test_repair_skips_unreadable_bytes_to_the_next_intact_chunk_and_counts_them(
     f.write_bytes(data[:at] + junk + data[at:])
     rep = bag.repair(d)
     assert rep['dropped_bytes'] == len(junk), rep
-    assert any(f'skipped {len(junk)} bytes to the intact chunk at offset {at + len(junk)}' in p
-               for p in rep['problems']), rep['problems']
+    said = f'a truncated record at offset {at} (opcode 0x06: {len(data) + len(junk) - at} ' \
+        f'of {9 + 2 ** 64 - 1} bytes): skipped {len(junk)} bytes to the intact chunk at ' \
+        f'offset {at + len(junk)}'
+    assert said in rep['problems'], rep['problems']
     assert _read(d, 'file') == msgs
 
 
@@ -205,3 +207,18 @@ def test_repair_of_an_unfinalized_bag_reads_its_message_indexes_as_valid(tmp_pat
     assert rep['dropped_bytes'] == 0 and rep['dropped_chunks'] == 0
     assert not any('unreadable' in p for p in rep['problems']), rep['problems']
     assert _read(d, 'deep') == msgs
+
+
+def test_a_bag_whose_metadata_names_a_missing_file_is_refused_naming_it(tmp_path):
+    d, f, _ = _write(tmp_path, 'none')
+    f.unlink()
+    with pytest.raises(bag.BagError, match=f'relative_file_paths names {f.name}, which is '
+                                           f'missing'):
+        _read(d, 'read')
+
+
+def test_a_parse_error_without_text_is_named_by_its_kind():
+    from anc_bringup import bagmcap
+
+    assert bagmcap.reason(ValueError('a bad length')) == 'a bad length'
+    assert bagmcap.reason(ValueError()) == 'ValueError'
