@@ -222,3 +222,30 @@ def test_a_parse_error_without_text_is_named_by_its_kind():
 
     assert bagmcap.reason(ValueError('a bad length')) == 'a bad length'
     assert bagmcap.reason(ValueError()) == 'ValueError'
+
+
+def test_repair_lists_at_most_20_problems_and_counts_them_all(tmp_path):
+    """A recording damaged in 24 places: every skipped byte is counted, the report lists
+    the first 20 problems."""
+    d = tmp_path / 'many'
+    w = bag.BagWriter(d, compression='none', chunk_size=300)
+    w.add_topic(TOPIC[0], TOPIC[1], [{'reliability': 'reliable', 'depth': 10}],
+                'RIHS01_' + '0' * 64, definition=TOPIC[2])
+    msgs = []
+    for i in range(200):
+        log = 1_700_000_000_000_000_000 + i * 16_000_000
+        w.write(TOPIC[0], bytes([i % 251]) * 50, log, log, sequence=i)
+        msgs.append(log)
+    w.close()
+    f = d / 'many_0.mcap'
+    with open(f, 'rb') as fh:
+        starts = sorted(c.chunk_start_offset for c in make_reader(fh).get_summary().chunk_indexes)
+    assert len(starts) > 24
+    junk = bytes([0x06]) + b'\xff' * 19
+    data = f.read_bytes()
+    for at in sorted(starts[1:25], reverse=True):
+        data = data[:at] + junk + data[at:]
+    f.write_bytes(data)
+    rep = bag.repair(d)
+    assert rep['dropped_bytes'] == 24 * len(junk) and len(rep['problems']) == 20, rep
+    assert [t for t, _ in _read(d, 'file')] == msgs
