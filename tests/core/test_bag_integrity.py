@@ -249,3 +249,35 @@ def test_repair_lists_at_most_20_problems_and_counts_them_all(tmp_path):
     rep = bag.repair(d)
     assert rep['dropped_bytes'] == 24 * len(junk) and len(rep['problems']) == 20, rep
     assert [t for t, _ in _read(d, 'file')] == msgs
+
+
+def test_a_warning_points_at_the_callers_line(tmp_path):
+    """A bag without metadata.yaml reads with a BagWarning attributed to the line that
+    opened it (not to the bag module)."""
+    import inspect
+    import warnings
+
+    d, _, _ = _write(tmp_path, 'none')
+    (d / 'metadata.yaml').unlink()
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter('always')
+        r = bag.BagReader(d)  # the line the warning names
+        line = inspect.currentframe().f_lineno - 1
+        r.close()
+    got = [w for w in rec if issubclass(w.category, bag.BagWarning)]
+    assert got and (got[0].filename, got[0].lineno) == (__file__, line)
+
+
+def test_a_metadata_file_wrong_in_many_places_lists_8_and_counts_the_rest(tmp_path):
+    import yaml
+
+    d, _, _ = _write(tmp_path, 'none')
+    meta = d / 'metadata.yaml'
+    doc = yaml.safe_load(meta.read_text())
+    info = doc['rosbag2_bagfile_information']
+    info['topics_with_message_count'] += [
+        {'topic_metadata': {'name': f'/ghost{i}', 'type': TOPIC[1]}, 'message_count': 1}
+        for i in range(11)]
+    meta.write_text(yaml.safe_dump(doc))
+    with pytest.raises(bag.BagError, match=r'no such topic; and 3 more; `anc bag repair'):
+        _read(d, 'read')
