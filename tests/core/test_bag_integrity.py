@@ -281,3 +281,85 @@ def test_a_metadata_file_wrong_in_many_places_lists_8_and_counts_the_rest(tmp_pa
     meta.write_text(yaml.safe_dump(doc))
     with pytest.raises(bag.BagError, match=r'no such topic; and 3 more; `anc bag repair'):
         _read(d, 'read')
+
+
+def test_repair_recovers_an_interrupted_recording_written_without_chunks(tmp_path):
+    """An MCAP written without chunks (mcap's own writer, an attachment among its records)
+    and cut after its last message (no summary, no footer): repair recovers every message
+    from the records outside chunks."""
+    from mcap.writer import Writer
+
+    d = tmp_path / 'flat'
+    d.mkdir()
+    f = d / 'flat_0.mcap'
+    with open(f, 'wb') as fh:
+        w = Writer(fh, use_chunking=False, enable_crcs=True)
+        w.start(profile='ros2', library='test')
+        sid = w.register_schema(TOPIC[1], 'ros2msg', TOPIC[2].encode())
+        cid = w.register_channel(TOPIC[0], 'cdr', sid, {
+            'offered_qos_profiles': '', 'topic_type_hash': 'RIHS01_' + '0' * 64})
+        w.add_attachment(1, 1, 'calibration.txt', 'text/plain', b'gain 1.0')
+        msgs = []
+        for i in range(12):
+            log = 1_700_000_000_000_000_000 + i * 16_000_000
+            data = bytes([0, 1, 0, 0, 4, 0, 0, 0]) + bytes([65 + i, 66, 67, 0])
+            w.add_message(cid, log, data, log, sequence=i)
+            msgs.append((log, data))
+        cut = fh.tell()
+        w.finish()
+    f.write_bytes(f.read_bytes()[:cut])
+    rep = bag.repair(d)
+    assert rep['recovered_messages'] == len(msgs), rep
+    assert _read(d, 'file') == msgs
+
+
+def test_repair_of_a_bag_whose_every_chunk_is_corrupt_keeps_its_topics(tmp_path):
+    """Every chunk corrupt, the summary intact: nothing to recover but the topics, so
+    repair writes a bag of those topics without messages (and keeps the damaged file)."""
+    d, f, msgs = _write(tmp_path, 'none')
+    with open(f, 'rb') as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    data = bytearray(f.read_bytes())
+    for c in chunks:
+        data[c.chunk_start_offset + 1 + 8 + 8 + 8 + 8] ^= 0xFF  # its CRC
+    f.write_bytes(bytes(data))
+    rep = bag.repair(d)
+    assert rep['recovered_messages'] == 0 and rep['dropped_bytes'] > 0, rep
+    with bag.BagReader(d, verify='file') as r:
+        assert r.message_count == 0 and list(r.topics) == [TOPIC[0]]
+
+
+def test_a_bag_without_messages_gets_metadata_of_zero_duration(tmp_path):
+    import yaml
+
+    d = tmp_path / 'empty'
+    w = bag.BagWriter(d, compression='none')
+    w.add_topic(TOPIC[0], TOPIC[1], [{'reliability': 'reliable', 'depth': 10}],
+                'RIHS01_' + '0' * 64, definition=TOPIC[2])
+    w.close()
+    (d / 'metadata.yaml').unlink()
+    rep = bag.repair(d)
+    assert rep['changed'] == ['metadata.yaml'], rep
+    info = yaml.safe_load((d / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert info['duration']['nanoseconds'] == 0 and info['message_count'] == 0
+
+
+def test_a_chunk_without_crc_whose_record_mcap_would_skip_is_refused(tmp_path):
+    """No CRC vouches for a chunk written without one: a message record whose opcode was
+    damaged into one mcap does not know (and would skip) is refused, not silently lost."""
+    d, f, msgs = _write(tmp_path, 'none')
+    with open(f, 'rb') as fh:
+        c = sorted(make_reader(fh).get_summary().chunk_indexes,
+                   key=lambda c: c.chunk_start_offset)[1]
+    data = bytearray(f.read_bytes())
+    at = c.chunk_start_offset + 1 + 8 + 8 + 8 + 8
+    struct.pack_into('<I', data, at, 0)  # "written without a CRC"
+    comp_len = struct.unpack_from('<I', data, at + 4)[0]
+    body = at + 4 + 4 + comp_len + 8  # the chunk's records
+    assert data[body] in (0x03, 0x04, 0x05)
+    while data[body] != 0x05:  # to its first message record
+        body += 9 + struct.unpack_from('<Q', data, body + 1)[0]
+    data[body] = 0x7E
+    f.write_bytes(bytes(data))
+    with pytest.raises(bag.BagError, match='chunk 1 of'):
+        _read(d, 'read')
