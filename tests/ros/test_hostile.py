@@ -125,9 +125,11 @@ def test_a_killed_controller_ends_the_session():
 
 
 def test_a_killed_launcher_takes_its_nodes_with_it(tmp_path):
+    # TMPDIR: the params file a killed launcher cannot remove stays in the test's folder
     launch = subprocess.Popen([sys.executable, '-m', 'anc_core.cli', 'launch', '--seconds',
-                               '3000'], env=env(), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
+                               '3000'], env={**env(), 'TMPDIR': str(tmp_path)},
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
     try:
         assert wait_for_node('anc_sim', 120) and wait_for_node('anc_controller', 120)
         kids = subprocess.run(['pgrep', '-P', str(launch.pid)], capture_output=True,

@@ -312,8 +312,10 @@ def test_launch_routes_each_forwarded_parameter_to_the_node_that_has_it():
 def test_a_launcher_killed_while_its_nodes_start_takes_them_with_it(work):
     """SIGKILL of `anc launch` as soon as it has started its nodes (they are still importing,
     before their tie to it): every node, the recorder included, ends within 15 s."""
+    # TMPDIR: the params file a killed launcher cannot remove stays in the test's folder
     p = subprocess.Popen([str(BIN / 'anc'), 'launch', '--seconds', '3000', '--record',
-                          str(work / 'killed')], cwd=work, env=clean_env(),
+                          str(work / 'killed')], cwd=work,
+                         env={**clean_env(), 'TMPDIR': str(work)},
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                          start_new_session=True)
     kids: list[str] = []
