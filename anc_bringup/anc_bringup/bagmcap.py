@@ -1,18 +1,12 @@
-"""The MCAP layer of the bag readers: the ``mcap`` package's record parsers and CRC checks,
-and the checks mcap does not make.
-
-mcap parses every record here (its record classes, ``StreamReader``, ``breakup_chunk``) and
-checks each chunk's CRC (``breakup_chunk(validate_crc=True)``). Ours, because mcap does not
-do them: the summary's CRC (``SeekingReader`` does not check it) and consistency; each
-chunk's header against the summary's chunk index and its messages' times within the
-chunk's; decompression bounded by the size the chunk states (mcap's zstd and lz4 calls are
-unbounded, so that a corrupt size could exhaust memory); reads bounded by the record they
-are in (mcap reads short without noticing, and allocates first what a corrupt length
-claims). The data section's CRC is ours too, one pass over its bytes: mcap's
-``StreamReader`` checks it, but parses every record on the way (2.6 s against 0.02 s for a
-bag of a million messages). ``reason`` says in a few words what an exception of mcap's, or
-``Corrupt`` of ours, found; the readers turn it into a ``BagError`` naming the file and
-the place.
+"""The MCAP layer under the bag readers: mcap parses every record (its record classes,
+``StreamReader``, ``breakup_chunk``, which checks each chunk's CRC); here are only the checks
+mcap does not make. The summary's CRC and consistency; each chunk's header against the
+chunk index and its messages' times against its own; decompression bounded by the stated
+size (mcap's is not); reads bounded by the record they are in; bytes that no CRC vouches for
+written again byte for byte. The data section's CRC is one pass over its bytes
+(``crc_up_to``): mcap's ``StreamReader`` parses every record on the way (2.6 s against
+0.02 s for a million messages). ``reason`` words what an exception of mcap's, or
+``Corrupt`` of ours, found.
 """
 
 from __future__ import annotations
@@ -28,13 +22,10 @@ from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
-    McapRecord,
     Message,
-    MetadataIndex,
     Schema,
     Statistics,
 )
@@ -43,14 +34,14 @@ from mcap.summary import Summary
 from mcap.writer import MCAP0_MAGIC as MAGIC
 
 
-def record_bytes(rec: McapRecord) -> bytes:
+def record_bytes(rec) -> bytes:
     """``rec`` as mcap writes it: opcode, length, fields."""
     b = RecordBuilder()
     rec.write(b)
     return b.end()
 
 
-FOOTER = len(record_bytes(Footer(0, 0, 0)))  # opcode, length, two offsets, the summary CRC
+FOOTER = len(record_bytes(Footer(0, 0, 0)))
 TAIL = FOOTER + len(MAGIC)
 DATA_END = len(record_bytes(DataEnd(0)))
 MAX_CHUNK = 1 << 31  # no chunk of ours comes near; a bigger claim is a corrupt field
@@ -58,12 +49,10 @@ COMPRESSIONS = ('', 'zstd', 'lz4')
 
 
 class Corrupt(Exception):
-    """Bytes that are not the record they should be, found by a check of ours; the reader
-    turns it into a BagError that names the file and the place."""
+    """Bytes that are not the record they should be, found by a check of ours."""
 
 
-# What reading damaged bytes raises: ours, mcap's (EndOfFile, CRCValidationError, ...), and
-# what its parsers let through (struct, UTF-8, a length no read can take).
+# What reading damaged bytes raises: ours, mcap's, and what its parsers let through.
 PARSE_ERRORS = (Corrupt, McapError, struct.error, ValueError, OverflowError)
 
 
@@ -79,8 +68,8 @@ def reason(exc: BaseException) -> str:
 
 
 class Window:
-    """``src`` (a file or an mmap) from ``start`` to ``end``, as the stream mcap's record
-    parsers read from: a field that would run past ``end`` is Corrupt before it is read."""
+    """``src`` (a file or an mmap) from ``start`` to ``end`` as the stream mcap's parsers
+    read: a field that would run past ``end`` is Corrupt before it is read."""
 
     __slots__ = ('src', 'pos', 'end')
 
@@ -104,17 +93,14 @@ def stream(src, start: int, end: int) -> ReadDataStream:
 
 
 def record_at(src, at: int, end: int) -> tuple[int, int, ReadDataStream]:
-    """(opcode, length, a stream at its fields) of the record at ``at``, which the caller
-    reads with mcap's record class."""
+    """(opcode, length, a stream at its fields) of the record at ``at``."""
     s = stream(src, at, end)
     return s.read1(), s.read8(), s
 
 
-def written_again(records: list[McapRecord], raw: bytes):
-    """Bytes that no CRC vouches for (a chunk's content or a summary written without one,
-    records outside chunks read without the data section's CRC) must be their records as
-    mcap writes them, byte for byte: mcap's parsers do not notice a record that ends before
-    its fields do, or one they do not know."""
+def written_again(records: list, raw: bytes):
+    """Bytes that no CRC vouches for must be their records as mcap writes them: its parsers
+    do not notice a record that ends before its fields do, or one they do not know."""
     pos = 0
     for r in records:
         b = record_bytes(r)
@@ -143,53 +129,44 @@ def crc_up_to(fh, end: int) -> int:
 
 # -- chunks -------------------------------------------------------------------------------
 def _decompress(comp: str, data: bytes, size: int) -> bytes:
-    """``data`` decompressed, ``size`` + 1 bytes at most: a corrupt frame cannot make it
-    allocate more."""
-    if comp == '':
-        return bytes(data)
+    """``data`` decompressed, ``size`` + 1 bytes at most (a corrupt frame cannot make it
+    allocate more)."""
     try:
         if comp == 'zstd':
             import zstandard
             reader = zstandard.ZstdDecompressor().stream_reader(data)
             parts, got = [], 0
-            while got <= size:
-                b = reader.read(size + 1 - got)
-                if not b:
-                    break
+            while got <= size and (b := reader.read(size + 1 - got)):
                 parts.append(b)
                 got += len(b)
             return b''.join(parts)
-        if comp == 'lz4':
-            import lz4.frame
-            return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+        import lz4.frame
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
     except Exception as exc:  # noqa: BLE001  (zstd and lz4 raise their own types)
         raise Corrupt(f'{comp} data does not decompress ({type(exc).__name__}: {exc})') \
             from None
-    raise Corrupt(f'unknown chunk compression {comp!r}')
 
 
-def chunk_records(chunk: Chunk, expect: ChunkIndex | None = None) -> list[McapRecord]:
-    """The Schema, Channel and Message records of ``chunk`` (file order) by mcap's
-    ``breakup_chunk``, which checks the chunk's CRC, after our checks: its fields against
-    the summary's chunk index (``expect``), its stated sizes, decompression bounded by them;
-    then its messages' log times within the chunk's."""
+def chunk_records(chunk, expect: ChunkIndex | None = None) -> list:
+    """The Schema, Channel and Message records of ``chunk`` by mcap's ``breakup_chunk``
+    (which checks its CRC), after ours: its fields against the chunk index ``expect``, its
+    sizes, bounded decompression; then its messages' log times within its own."""
     start, end = chunk.message_start_time, chunk.message_end_time
     comp, size = chunk.compression, chunk.uncompressed_size
     if expect is not None:
-        mine = (start, end, comp, len(chunk.data), size)
-        theirs = (expect.message_start_time, expect.message_end_time, expect.compression,
-                  expect.compressed_size, expect.uncompressed_size)
-        if mine != theirs:
-            names = ('start time', 'end time', 'compression', 'compressed size',
-                     'uncompressed size')
-            bad = [f'{k} {a!r} != {b!r}' for k, a, b in zip(names, mine, theirs, strict=True)
-                   if a != b]
+        names = ('start time', 'end time', 'compression', 'compressed size',
+                 'uncompressed size')
+        bad = [f'{k} {a!r} != {b!r}' for k, a, b in zip(
+            names, (start, end, comp, len(chunk.data), size),
+            (expect.message_start_time, expect.message_end_time, expect.compression,
+             expect.compressed_size, expect.uncompressed_size), strict=True) if a != b]
+        if bad:
             raise Corrupt(f'its header disagrees with the chunk index ({", ".join(bad)})')
     if comp not in COMPRESSIONS:
         raise Corrupt(f'unknown compression {comp!r}')
     if size > MAX_CHUNK:
         raise Corrupt(f'it claims {size} uncompressed bytes')
-    raw = _decompress(comp, chunk.data, size)
+    raw = _decompress(comp, chunk.data, size) if comp else bytes(chunk.data)
     if len(raw) != size:
         raise Corrupt(f'it decompresses to {len(raw)} bytes, its header says {size}')
     plain = dataclasses.replace(chunk, compression='', data=raw)
@@ -206,9 +183,8 @@ def chunk_records(chunk: Chunk, expect: ChunkIndex | None = None) -> list[McapRe
 
 # -- footer and summary -------------------------------------------------------------------
 def read_footer(fh, size: int, lo: int) -> tuple[Footer, bytes]:
-    """The footer at the end of the file and the summary section it points to (which starts
-    at ``lo`` or later), the summary's CRC checked (mcap does not check it): (footer, the
-    summary's bytes up to the end of the file)."""
+    """The footer and the summary section it points to (at ``lo`` or later), the summary's
+    CRC checked (mcap does not): (footer, the summary's bytes up to the end of the file)."""
     fh.seek(size - TAIL)
     tail = fh.read(TAIL)
     op, n, s = record_at(io.BytesIO(tail), 0, TAIL)
@@ -234,31 +210,25 @@ def read_footer(fh, size: int, lo: int) -> tuple[Footer, bytes]:
 
 def parse_summary(data: bytes, crc: bool = True) -> Summary:
     """The summary section ``data`` (up to the end of the file) by mcap's stream reader;
-    ``crc``: whether its CRC was checked (else its bytes are checked record by record)."""
-    s = Summary()
-    reader = StreamReader(Window(io.BytesIO(data), 0, len(data)), skip_magic=True,
-                          emit_chunks=True)
-    records = list(reader.records)
+    ``crc``: whether its CRC was checked (else it is written again record by record)."""
+    records = list(StreamReader(Window(io.BytesIO(data), 0, len(data)), skip_magic=True,
+                                emit_chunks=True).records)
     if not crc:
         written_again(records, data[:-len(MAGIC)])
+    s = Summary()
     for r in records:
-        if isinstance(r, Schema):
-            s.schemas[r.id] = r
-        elif isinstance(r, Channel):
-            s.channels[r.id] = r
+        if isinstance(r, Schema | Channel):
+            (s.schemas if isinstance(r, Schema) else s.channels)[r.id] = r
         elif isinstance(r, ChunkIndex):
             s.chunk_indexes.append(r)
         elif isinstance(r, Statistics):
             s.statistics = r
-        elif isinstance(r, MetadataIndex):
-            s.metadata_indexes.append(r)
     return s
 
 
 def check_summary(s: Summary, data_start: int, data_end: int):
-    """What a summary must be for the reader to trust it: statistics that agree with the
-    chunk indexes and the channels, channels whose schemas it holds, chunk indexes inside
-    the data section that do not overlap."""
+    """Statistics that agree with the chunk indexes and the channels, channels whose schemas
+    the summary holds, chunk indexes inside the data section that do not overlap."""
     st = s.statistics
     if st is None:
         raise Corrupt('no statistics record')
@@ -272,8 +242,7 @@ def check_summary(s: Summary, data_start: int, data_end: int):
         if ch.schema_id and ch.schema_id not in s.schemas:
             raise Corrupt(f'channel {ch.topic!r} names schema {ch.schema_id}, which is '
                           f'not in the summary')
-    unknown = set(st.channel_message_counts) - set(s.channels)
-    if unknown:
+    if unknown := set(st.channel_message_counts) - set(s.channels):
         raise Corrupt(f'statistics count messages of unknown channels {sorted(unknown)}')
     pos = data_start
     for i, ci in enumerate(sorted(s.chunk_indexes, key=lambda c: c.chunk_start_offset)):
@@ -283,8 +252,7 @@ def check_summary(s: Summary, data_start: int, data_end: int):
                           f'another chunk (offset {ci.chunk_start_offset}, length '
                           f'{ci.chunk_length})')
         pos = ci.chunk_start_offset + ci.chunk_length
-        unknown = set(ci.message_index_offsets) - set(s.channels)
-        if unknown:
+        if unknown := set(ci.message_index_offsets) - set(s.channels):
             raise Corrupt(f'chunk index {i} names unknown channels {sorted(unknown)}')
     if s.chunk_indexes and st.message_count and (
             st.message_start_time > min(c.message_start_time for c in s.chunk_indexes)

@@ -1,15 +1,10 @@
 """Reading rosbag2 bags (MCAP storage) with the ``mcap`` package, verifying what is read.
 
-``BagReader`` opens a bag directory (or a bare ``.mcap``) and refuses a damaged bag with
-one ``BagError`` that names the file, the place (chunk index and byte offset) and ``anc bag
-repair``: the MCAP structure (magic, header, footer, the summary's CRC and consistency),
-the data section's CRC at open (or, for a file written without one, every chunk), each
-chunk's CRC and its fields against the summary's chunk index as it is read, the message
-counts against the statistics, and ``metadata.yaml`` against the MCAP (counts per topic,
-types, version, storage). The records are parsed, and the chunk CRCs checked, by mcap
-(``bagmcap`` holds the checks mcap does not make). What rosbag2 itself tolerates (a missing
-``metadata.yaml``: the MCAP alone is readable; start and duration differing from the
-messages) is a ``BagWarning`` naming the field.
+``BagReader`` refuses a damaged bag with one ``BagError`` naming the file, the place (chunk
+and byte offset) and ``anc bag repair``: the MCAP structure, the summary's CRC, the data
+section's CRC (or every chunk), each chunk as it is read (``bagmcap``), the counts against
+the statistics, and ``metadata.yaml`` against the MCAP. What rosbag2 itself tolerates (no
+``metadata.yaml``, start and duration off) is a ``BagWarning`` naming the field.
 """
 
 from __future__ import annotations
@@ -20,11 +15,12 @@ import heapq
 import os
 import pathlib
 import warnings
+from collections import Counter
 from collections.abc import Iterable, Iterator
 
 import yaml
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Header, Message
+from mcap.records import Chunk, DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 
 from .bagmcap import (
@@ -49,12 +45,12 @@ VERSION = 9  # of rosbag2's metadata: the version written, and the newest read
 
 
 class BagError(ValueError):
-    """A missing, malformed, truncated, corrupt or unfinalized bag; the message says which
-    file, where, and what to do."""
+    """A missing, malformed, truncated, corrupt or unfinalized bag: which file, where, and
+    what to do."""
 
 
 class BagWarning(UserWarning):
-    """Something rosbag2 itself tolerates (e.g. no metadata.yaml); the message names it."""
+    """Something rosbag2 itself tolerates (e.g. no metadata.yaml)."""
 
 
 @dataclasses.dataclass
@@ -76,18 +72,13 @@ class BagMessage:
     data: bytes
 
 
-def channel_qos(ch: Channel) -> list:
-    """The offered QoS profiles in a channel's metadata (rosbag2's YAML); [] if there are
-    none or they do not parse."""
+def channel_qos(ch) -> list:
+    """The offered QoS profiles in a channel's metadata; [] if none or they do not parse."""
     try:
         qos = yaml.safe_load(ch.metadata.get('offered_qos_profiles', '') or '[]')
     except (yaml.YAMLError, RecursionError):
         return []
     return qos if isinstance(qos, list) else []
-
-
-def _hint(target) -> str:
-    return f'`anc bag repair {target}` recovers the intact chunks'
 
 
 def read_metadata(meta: pathlib.Path) -> tuple[dict, pathlib.Path]:
@@ -114,8 +105,7 @@ def read_metadata(meta: pathlib.Path) -> tuple[dict, pathlib.Path]:
 
 
 def _locate(path):
-    """(mcap file, bag directory or None, metadata.yaml or None, its information or None,
-    warnings) for a bag directory or a bare .mcap file."""
+    """(mcap file, bag directory, metadata.yaml, its information, warnings) of ``path``."""
     p = pathlib.Path(path)
     if p.is_file():
         return p, None, None, None, []
@@ -149,21 +139,15 @@ def _get(d, *keys):
 
 
 class BagReader:
-    """Reads a finalized bag (directory or bare .mcap), verifying what it reads.
-
-    ``verify``: ``'file'`` (default) checks at open the data section's CRC, or, in a file
-    written without one, every chunk, so that a damaged bag is refused before anything is
-    read from it; ``'deep'`` checks the data section CRC and every chunk, and the message
-    counts against the statistics (``anc bag info``, ``repair``); ``'read'`` checks each
-    chunk only when it is read. In every mode each chunk read is checked (CRC, every field
-    against the summary's chunk index), the summary is CRC-checked at open, and a
-    ``metadata.yaml`` is checked against the MCAP."""
+    """A finalized bag (directory or bare .mcap), verified as it is read. ``verify``:
+    ``'file'`` checks at open the data section's CRC (or, without one, every chunk);
+    ``'deep'`` both, and the counts against the statistics; ``'read'`` each chunk as it is
+    read, which every mode does, as it checks the summary and ``metadata.yaml`` at open."""
 
     def __init__(self, path, verify: str = 'file'):
         if verify not in ('read', 'file', 'deep'):
             raise ValueError(f'verify must be read, file or deep, got {verify!r}')
         self.warnings: list[str] = []
-        self.crcs = True  # False once a summary or chunk without a CRC is seen
         self.file, self.dir, self.meta_path, self.metadata, pending = _locate(path)
         self.target = self.dir or self.file
         self.integrity = 'not verified'
@@ -183,9 +167,9 @@ class BagReader:
         for w in pending:
             self._warn(w)
 
-    # -- structure ------------------------------------------------------------------------
     def _bad(self, what: str) -> BagError:
-        return BagError(f'{self.file}: {what}; {_hint(self.target)}')
+        return BagError(f'{self.file}: {what}; `anc bag repair {self.target}` recovers the '
+                        f'intact chunks')
 
     def _warn(self, msg: str):
         self.warnings.append(msg)
@@ -221,9 +205,7 @@ class BagReader:
         with self._reading(f'summary section (offset {start})'):
             s = parse_summary(summary, crc=bool(footer.summary_crc))
             check_summary(s, self.data_start, self.data_end)
-        self.summary_crc = bool(footer.summary_crc)
-        if not self.summary_crc:
-            self.crcs = False
+        self.summary_crc = self.crcs = bool(footer.summary_crc)  # crcs: False once one lacks
         self.summary = s
         self.chunk_indexes = sorted(s.chunk_indexes, key=lambda c: c.chunk_start_offset)
         self.topics: dict[str, Topic] = {}
@@ -240,14 +222,12 @@ class BagReader:
             else:  # a second channel of the topic (rosbag2 writes one): counts add up
                 t.count += int(stats.get(cid, 0))
         st = s.statistics
-        self.start, self.end = st.message_start_time, st.message_end_time
-        self.message_count = st.message_count
+        self.start, self.end, self.message_count = \
+            st.message_start_time, st.message_end_time, st.message_count
 
     @contextlib.contextmanager
     def _reading(self, where: str = ''):
-        """The one place where what mcap raises while reading (and our checks' Corrupt)
-        becomes a BagError: it names the file, ``where`` (e.g. the chunk, its index and
-        byte offset), what is wrong, and ``anc bag repair``."""
+        """What mcap (or Corrupt) raises, as a BagError naming the file and ``where``."""
         try:
             yield
         except BagError:
@@ -256,9 +236,9 @@ class BagReader:
             raise self._bad(f'{where}: {reason(exc)}' if where else reason(exc)) from None
 
     def _check_metadata(self) -> list[str]:
-        """Errors (raised, naming each field) and warnings (returned) of metadata.yaml
-        against the MCAP's summary."""
-        info, errors, warns = self.metadata, [], []
+        """metadata.yaml against the MCAP: errors raised, naming each field; warnings
+        returned."""
+        info, errors, n = self.metadata, [], self.message_count
         v = _as_int(info.get('version'))
         if v is None or not 1 <= v <= VERSION:
             errors.append(f'version is {info.get("version")!r}, this reader knows rosbag2 '
@@ -267,9 +247,8 @@ class BagReader:
             errors.append(f'compression_format {info.get("compression_format")!r}: rosbag2 '
                           f'file or message compression is not supported (chunk compression '
                           f'is)')
-        total = info.get('message_count')
-        if _as_int(total) != self.message_count:
-            errors.append(f'message_count is {total!r}, the MCAP has {self.message_count}')
+        if _as_int(info.get('message_count')) != n:
+            errors.append(f'message_count is {info.get("message_count")!r}, the MCAP has {n}')
         listed = info.get('topics_with_message_count')
         if not isinstance(listed, list):
             errors.append('topics_with_message_count is missing or not a list')
@@ -290,16 +269,13 @@ class BagReader:
             if t is None:
                 errors.append(f'{field}: the MCAP has no such topic')
                 continue
-            if tm.get('type') != t.type:
-                errors.append(f'{field}.topic_metadata.type is {tm.get("type")!r}, the MCAP '
-                              f'has {t.type!r}')
-            if tm.get('serialization_format') != self.encodings[name]:
-                errors.append(f'{field}.topic_metadata.serialization_format is '
-                              f'{tm.get("serialization_format")!r}, the MCAP has '
-                              f'{self.encodings[name]!r}')
-            if _as_int(_get(e, 'message_count')) != t.count:
-                errors.append(f'{field}.message_count is {_get(e, "message_count")!r}, the '
-                              f'MCAP has {t.count}')
+            for key, got, want in (
+                    ('topic_metadata.type', tm.get('type'), t.type),
+                    ('topic_metadata.serialization_format', tm.get('serialization_format'),
+                     self.encodings[name]),
+                    ('message_count', _get(e, 'message_count'), t.count)):
+                if (_as_int(got) if isinstance(want, int) else got) != want:
+                    errors.append(f'{field}.{key} is {got!r}, the MCAP has {want!r}')
         for name in sorted(set(self.topics) - seen):
             errors.append(f'topics_with_message_count lacks {name} '
                           f'({self.topics[name].count} messages in the MCAP)')
@@ -312,28 +288,21 @@ class BagReader:
                 if f0.get('path') != self.file.name:
                     errors.append(f'files[0].path is {f0.get("path")!r}, the bag\'s file is '
                                   f'{self.file.name}')
-                if _as_int(f0.get('message_count')) != self.message_count:
+                if _as_int(f0.get('message_count')) != n:
                     errors.append(f'files[0].message_count is {f0.get("message_count")!r}, '
-                                  f'the MCAP has {self.message_count}')
+                                  f'the MCAP has {n}')
         if errors:
             raise BagError(f'{self.meta_path} does not describe {self.file.name}: '
                            + '; '.join(errors[:8])
                            + (f'; and {len(errors) - 8} more' if len(errors) > 8 else '')
                            + f'; `anc bag repair {self.dir}` rewrites it from the MCAP')
         # Informational in rosbag2 (the player reads the messages' own times): warnings.
-        start = self.start if self.message_count else 0
-        dur = self.end - self.start if self.message_count else 0
-        got = _get(info, 'starting_time', 'nanoseconds_since_epoch')
-        if got != start:
-            warns.append(f'{self.meta_path}: starting_time.nanoseconds_since_epoch is {got!r}, '
-                         f'the first message is logged at {start}')
-        got = _get(info, 'duration', 'nanoseconds')
-        if got != dur:
-            warns.append(f'{self.meta_path}: duration.nanoseconds is {got!r}, the messages '
-                         f'span {dur}')
-        return warns
+        return [f'{self.meta_path}: {key} is {got!r}, {what} {want}' for key, want, what in (
+            ('starting_time.nanoseconds_since_epoch', self.start if n else 0,
+             'the first message is logged at'),
+            ('duration.nanoseconds', self.end - self.start if n else 0, 'the messages span'))
+            if (got := _get(info, *key.split('.'))) != want]
 
-    # -- verification ---------------------------------------------------------------------
     def verify(self, deep: bool = False) -> str:
         """Check the file (see the class); raises BagError naming the first damage."""
         n = len(self.chunk_indexes)
@@ -342,31 +311,21 @@ class BagReader:
                 self._chunk(i)  # names the damaged chunk, if it is one
             raise self._bad(f'data section CRC mismatch (offset {self.data_start}..'
                             f'{self.data_end}) outside its {n} chunks, which verify')
-        checked = []
-        if self.data_crc:
-            checked.append('data section CRC')
+        checked = ['data section CRC'] if self.data_crc else []
         if deep or not self.data_crc:
-            counts: dict[int, int] = {}
-            if n:
-                for i in range(n):
-                    for m in self._chunk(i):
-                        counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
-            else:
-                for m in self._linear(None):
-                    counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
-            self._check_counts(counts, None)
+            msgs = (m for i in range(n) for m in self._chunk(i)) if n else self._linear(None)
+            self._check_counts(Counter(m.channel_id for m in msgs), None)
             checked.append(f'{n} chunk CRCs')
         self.integrity = ('ok: ' + ', '.join(['summary CRC', *checked]) if self.crcs
                           else 'unverifiable: written without CRCs')
         return self.integrity
 
-    def _check_counts(self, counts: dict[int, int], cids):
+    def _check_counts(self, counts: Counter, cids):
         expected = self.summary.statistics.channel_message_counts
         for cid in (self.summary.channels if cids is None else cids):
-            if counts.get(cid, 0) != expected.get(cid, 0):
-                topic = self.summary.channels[cid].topic
-                raise self._bad(f'{counts.get(cid, 0)} messages of {topic} in the chunks, '
-                                f'the statistics count {expected.get(cid, 0)}')
+            if counts[cid] != expected.get(cid, 0):
+                raise self._bad(f'{counts[cid]} messages of {self.summary.channels[cid].topic} '
+                                f'in the chunks, the statistics count {expected.get(cid, 0)}')
 
     def _chunk(self, i: int) -> list[Message]:
         """The messages of chunk ``i`` (file order), checked."""
@@ -415,29 +374,25 @@ class BagReader:
                         raise Corrupt(f'a message of unknown channel {m.channel_id}')
                     if cids is None or m.channel_id in cids:
                         out.append(m)
-        out.sort(key=lambda m: m.log_time)
-        return out
+        return sorted(out, key=lambda m: m.log_time)
 
-    # -- messages -------------------------------------------------------------------------
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-        """The messages (of ``topics``), in log time order, each chunk checked as it is
-        read; raises BagError at the first damage."""
+        """The messages (of ``topics``) in log time order, each chunk checked as it is read;
+        BagError at the first damage."""
         chans, schemas = self.summary.channels, self.summary.schemas
         cids = None if topics is None else \
             {cid for cid, ch in chans.items() if ch.topic in set(topics)}
+        counts = Counter()
+        for m in self._in_order(cids):
+            counts[m.channel_id] += 1
+            sc = schemas.get(chans[m.channel_id].schema_id)
+            yield BagMessage(chans[m.channel_id].topic, sc.name if sc else '', m.log_time,
+                             m.publish_time, m.data)
+        self._check_counts(counts, cids)
 
-        def out(m: Message) -> BagMessage:
-            ch = chans[m.channel_id]
-            sc = schemas.get(ch.schema_id)
-            return BagMessage(ch.topic, sc.name if sc else '', m.log_time, m.publish_time,
-                              m.data)
-
-        counts: dict[int, int] = {}
+    def _in_order(self, cids) -> Iterator[Message]:
         if not self.chunk_indexes:
-            for m in self._linear(cids):
-                counts[m.channel_id] = counts.get(m.channel_id, 0) + 1
-                yield out(m)
-            self._check_counts(counts, cids)
+            yield from self._linear(cids)
             return
         # A heap as the mcap reader orders them: log time, then chunk offset, then place.
         heap = [(ci.message_start_time, ci.chunk_start_offset, -1, i)
@@ -447,14 +402,12 @@ class BagReader:
         heapq.heapify(heap)
         while heap:
             _, off, j, item = heapq.heappop(heap)
-            if j < 0:
-                for k, m in enumerate(self._chunk(item)):
-                    if cids is None or m.channel_id in cids:
-                        heapq.heappush(heap, (m.log_time, off, k, m))
-            else:
-                counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
-                yield out(item)
-        self._check_counts(counts, cids)
+            if j >= 0:
+                yield item
+                continue
+            for k, m in enumerate(self._chunk(item)):
+                if cids is None or m.channel_id in cids:
+                    heapq.heappush(heap, (m.log_time, off, k, m))
 
     def definitions(self) -> dict[str, str]:
         return {s.name: s.data.decode(errors='replace') for s in self.summary.schemas.values()}
@@ -470,11 +423,8 @@ class BagReader:
 
 
 def info_text(path, session=None) -> str:
-    """Topics, types, counts and duration, like ``ros2 bag info``, and the integrity check
-    (every chunk's CRC, the summary's and the data section's). Duration is the span of the
-    log times (the recording's wall clock); ``session(reader)`` may add lines after it (the
-    session time, from the messages' own stamps). Chunks counts the MCAP chunk records in
-    the file, as ``repair`` does."""
+    """``ros2 bag info``'s lines and the integrity check (``verify='deep'``); Duration is the
+    span of the log times, ``session(reader)`` may add lines after it."""
     with BagReader(path, verify='deep') as r:
         dur = (r.end - r.start) / 1e9 if r.message_count else 0.0
         lines = [f'Files:             {r.file.name}',

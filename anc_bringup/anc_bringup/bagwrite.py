@@ -1,13 +1,8 @@
-"""Writing rosbag2 bags with MCAP storage (the ``mcap`` package's ``Writer``).
-
-A bag is a directory ``NAME/`` holding ``metadata.yaml`` (rosbag2 format version 9) and
-``NAME_0.mcap``: profile ``ros2``, one schema per message type (``pkg/msg/Type``, encoding
-``ros2msg``, the complete definition text as rosbag2 concatenates it), message encoding
-``cdr``, channel metadata ``offered_qos_profiles`` (YAML) and ``topic_type_hash``, a
-``rosbag2`` metadata record with the serialized bag information, chunked with statistics
-and summary, optionally zstd-compressed chunks, a CRC on every chunk, on the summary and on
-the data section. ``BagWriter`` closes the chunks itself (by size, and by the span of the
-stamps in them), so that a killed recorder loses only its open chunk.
+"""Writing rosbag2 bags (MCAP storage, by the ``mcap`` package's ``Writer``): a directory
+``NAME/`` with ``metadata.yaml`` (rosbag2 version 9) and ``NAME_0.mcap`` (profile ``ros2``,
+``ros2msg`` schemas, ``cdr`` messages, rosbag2's channel metadata, CRCs everywhere).
+``BagWriter`` closes the chunks itself (by size and by the span of their stamps), so that
+a killed recorder loses only its open chunk.
 """
 
 from __future__ import annotations
@@ -60,13 +55,8 @@ def _msg_text(type_name: str) -> tuple[str, str]:
 
 
 def _dependencies(text: str, package: str) -> list[str]:
-    deps = set()
-    for m in _FIELD_TYPE.finditer(text):
-        t = m.group(1)
-        if t in _PRIMITIVES or _BOUNDED.match(t):
-            continue
-        deps.add(t if '/' in t else f'{package}/{t}')
-    return sorted(deps)
+    return sorted({t if '/' in t else f'{package}/{t}' for t in _FIELD_TYPE.findall(text)
+                   if t not in _PRIMITIVES and not _BOUNDED.match(t)})
 
 
 def message_definition(type_name: str) -> str:
@@ -100,15 +90,13 @@ def qos_dict(profile) -> dict:
             return {'sec': 0, 'nsec': 0}
         return {'sec': ns // 1_000_000_000, 'nsec': ns % 1_000_000_000}
 
-    def name(policy):
-        return policy.name.lower()
-
-    return {'history': name(profile.history), 'depth': int(profile.depth),
-            'reliability': name(profile.reliability), 'durability': name(profile.durability),
-            'deadline': dur(profile.deadline), 'lifespan': dur(profile.lifespan),
-            'liveliness': name(profile.liveliness),
-            'liveliness_lease_duration': dur(profile.liveliness_lease_duration),
-            'avoid_ros_namespace_conventions': bool(profile.avoid_ros_namespace_conventions)}
+    p = profile
+    return {'history': p.history.name.lower(), 'depth': int(p.depth),
+            'reliability': p.reliability.name.lower(), 'durability': p.durability.name.lower(),
+            'deadline': dur(p.deadline), 'lifespan': dur(p.lifespan),
+            'liveliness': p.liveliness.name.lower(),
+            'liveliness_lease_duration': dur(p.liveliness_lease_duration),
+            'avoid_ros_namespace_conventions': bool(p.avoid_ros_namespace_conventions)}
 
 
 def _yaml(obj) -> str:
@@ -127,33 +115,24 @@ def bag_info_dict(path: pathlib.Path, topics: Iterable[Topic], start: int, end: 
     duration = max(0, (end or start) - start)
     count = sum(t.count for t in topics)
     name = file_name or _mcap_name(path)
-    return {
-        'version': VERSION,
-        'storage_identifier': 'mcap',
-        'duration': {'nanoseconds': duration},
-        'starting_time': {'nanoseconds_since_epoch': start},
-        'message_count': count,
-        'topics_with_message_count': [
-            {'topic_metadata': {'name': t.name, 'type': t.type,
-                                'serialization_format': 'cdr',
-                                'offered_qos_profiles': _yaml(t.qos).strip(),
-                                'type_description_hash': t.type_hash},
-             'message_count': t.count} for t in topics],
-        'compression_format': '',
-        'compression_mode': '',
-        'relative_file_paths': [name],
-        'files': [{'path': name,
-                   'starting_time': {'nanoseconds_since_epoch': start},
-                   'duration': {'nanoseconds': duration}, 'message_count': count}],
-        'custom_data': {'writer': LIBRARY, 'chunk_compression': compression},
-        'ros_distro': DISTRO,
-    }
+    span = {'duration': {'nanoseconds': duration},
+            'starting_time': {'nanoseconds_since_epoch': start}}
+    return {'version': VERSION, 'storage_identifier': 'mcap', **span, 'message_count': count,
+            'topics_with_message_count': [
+                {'topic_metadata': {'name': t.name, 'type': t.type, 'serialization_format': 'cdr',
+                                    'offered_qos_profiles': _yaml(t.qos).strip(),
+                                    'type_description_hash': t.type_hash},
+                 'message_count': t.count} for t in topics],
+            'compression_format': '', 'compression_mode': '', 'relative_file_paths': [name],
+            'files': [{'path': name, 'starting_time': span['starting_time'],
+                       'duration': span['duration'], 'message_count': count}],
+            'custom_data': {'writer': LIBRARY, 'chunk_compression': compression},
+            'ros_distro': DISTRO}
 
 
 class _Syncer:
-    """fsync of a file off the writing thread: ``kick`` after a write, coalesced. What was
-    written is in the OS already (a SIGKILL of the process loses none of it); the fsync
-    makes it survive a crash of the machine too."""
+    """fsync off the writing thread, ``kick``s coalesced: what was written is in the OS
+    already (a SIGKILL loses none of it); the fsync makes it survive a machine crash."""
 
     def __init__(self, fd: int):
         self.fd = fd
@@ -183,21 +162,16 @@ class _Syncer:
         self.thread.join()
 
 
-# Bytes of a message record in a chunk besides its data (opcode, length, channel, sequence,
-# log and publish time).
+# opcode, length, channel, sequence, log and publish time
 _MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
 
 
 class BagWriter:
-    """Writes one rosbag2 bag. ``add_topic`` before the topic's first ``write``; ``close``
-    writes the summary, the ``rosbag2`` metadata record and ``metadata.yaml``.
-
-    Chunks: the open chunk is closed (compressed, written and flushed to the OS, and with
-    ``fsync`` fsynced by a helper thread) when it holds ``chunk_size`` bytes or, with
-    ``max_span_s``, before a message whose ``stamp`` (session time, ns) would make the
-    stamps in the open chunk span ``max_span_s`` or more. A killed writer loses only its
-    open chunk: less than ``max_span_s`` of stamps (at most ``max_span_s / frame + 1``
-    frames of each stamped topic)."""
+    """Writes one rosbag2 bag: ``add_topic`` before the topic's first ``write``; ``close``
+    writes the summary and ``metadata.yaml``. The open chunk is closed (written, flushed to
+    the OS, with ``fsync`` fsynced by a helper thread) when it holds ``chunk_size`` bytes,
+    or before a message whose ``stamp`` (ns) would make its stamps span ``max_span_s``: a
+    killed writer loses less than ``max_span_s`` of stamps."""
 
     def __init__(self, path, compression: str = 'zstd', chunk_size: int = 256 * 1024,
                  into_existing: bool = False, max_span_s: float | None = None,
@@ -227,13 +201,9 @@ class BagWriter:
         self.syncer = _Syncer(self.file.fileno()) if fsync else None
         self.schemas: dict[str, int] = {}
         self.topics: dict[str, Topic] = {}
-        self.start: int | None = None
-        self.end: int | None = None
-        self.chunks = 0  # chunks written
-        self._buffered = 0  # bytes in the open chunk
-        self._pending = 0  # messages in the open chunk
-        self._lo: int | None = None  # stamps in the open chunk
-        self._hi: int | None = None
+        self.start = self.end = None
+        self.chunks = self._buffered = self._pending = 0  # chunks written; bytes, messages open
+        self._lo = self._hi = None  # stamps in the open chunk
         self.closed = False
 
     def add_topic(self, name: str, type_name: str, qos: list[dict] | None = None,
@@ -279,12 +249,8 @@ class BagWriter:
         t.count += 1
         self._pending += 1
         self._buffered += _MESSAGE_OVERHEAD + len(data)
-        if self.start is None:
-            self.start = self.end = log_time
-        elif log_time > self.end:
-            self.end = log_time
-        elif log_time < self.start:
-            self.start = log_time
+        self.start = log_time if self.start is None else min(self.start, log_time)
+        self.end = log_time if self.end is None else max(self.end, log_time)
         if self._buffered >= self.chunk_size:
             self.close_chunk()
 
@@ -326,8 +292,8 @@ class BagWriter:
 
 
 def check_new_bag(path) -> pathlib.Path:
-    """``path`` as a bag directory still to be made: BagError if it exists (and is not an
-    empty directory) or its parent cannot be written; nothing is created."""
+    """``path`` as a bag directory still to be made (BagError if it exists and is not an
+    empty directory, or its parent cannot be written); nothing is created."""
     p = pathlib.Path(path)
     if p.exists() and (not p.is_dir() or any(p.iterdir())):
         raise BagError(f'{p} exists and is not an empty directory; choose a new bag name '
@@ -340,9 +306,8 @@ def check_new_bag(path) -> pathlib.Path:
 
 @contextlib.contextmanager
 def staged_bag(path):
-    """Write a new bag at ``path`` all or nothing: yields a BagWriter on a hidden directory
-    beside it, which is renamed to ``path`` when the block ends without an exception (the
-    writer closed) and removed otherwise, so that a failed command leaves no broken bag."""
+    """A new bag at ``path``, all or nothing: a BagWriter on a hidden directory beside it,
+    renamed to ``path`` when the block ends without an exception, else removed."""
     p = check_new_bag(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f'.{p.name}.partial-{os.getpid()}')
