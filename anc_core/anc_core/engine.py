@@ -108,7 +108,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     ``on_frame(b, nframes)``: called after each frame (a progress bar).
     Returns (RunResult, runtime) (the runtime holds the events and counters)."""
     from . import identify, runtime
-    from .session import BuildFailed, SessionConfig
+    from .session import SessionConfig
+    from .simloop import SimLoop
     from .simruntime import SimRuntime
 
     cfg = cfg or ControllerConfig()
@@ -145,55 +146,13 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
         session, build(algorithm, cfg) if model is not None else None,
         limit_for(model) if model is not None else identify.PROVISIONAL_LIMIT,
         guard or runtime.GuardConfig(), build=build, selfcal=selfcal)
-    target = (algorithm, cfg)
-    landing: dict[int, tuple] = {}  # frame -> (controller, warm, model): slow builds
-    nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran (warm starts)
+    loop = SimLoop(sim, _InProcess(rt, sim, build, limit_for, world, (algorithm, cfg),
+                                   swaps or {}, source, on_frame),
+                   {'startup_timeout_s': 0.5, 'drive_timeout_s': 0.0,
+                    'publish_disturbance': publish_disturbance}, _Quiet())
+    loop.settle_s, loop.hold_gc, loop.print_report = 0.0, False, False
     t0 = time.perf_counter()
-    for b in sim.frames():
-        if swaps and b in swaps:
-            alg, c, warm, *handover = swaps[b]
-            target = (alg, c)
-            rt.request_swap(build(alg, c), {'algorithm'}, warm, handover=bool(handover and
-                                                                         handover[0]))
-        if b in landing:
-            ctrl, warm, m, resume = landing.pop(b)
-            if m is world['model']:  # not overtaken by a newer model
-                rt.request_swap(ctrl, {'secondary_model'}, warm, m, resume)
-        xb, db = sim.start(b)
-        rt.reference(b, xb, source)
-        (_, ub), = rt.step(0.0)
-        sim.offer(b, ub, f'{source}/offline')
-        ub, _ = sim.lockstep_drive(b)  # a refused drive plays silence, as in the graph
-        eb = sim.finish(b, ub)
-        rt.error(b, eb, source)
-        if publish_disturbance:
-            rt.disturbance(b, db, source)
-        rt.step(0.0)
-        upd = rt.take_model_update()
-        if upd is not None:
-            world['model'] = upd.paths
-            rt.output_limit = limit_for(upd.paths)
-            if getattr(rt.ctrl, 'model_dir', None) and rt.ctrl.name == target[0]:
-                nets[target[0]] = rt.ctrl.model_dir
-            plan = identify.rebuild_plan(*target, upd, nets.get(target[0]))
-            for alg, c, warm, slow, resume in plan:
-                tb = time.perf_counter()
-                try:
-                    ctrl = build(alg, c)
-                except (controllers.ControllerError, ValueError) as exc:
-                    # the measured model does not admit it: the fallback drives
-                    rt.events.append(BuildFailed(b, alg, str(exc), identify.FALLBACK))
-                    if not slow:
-                        rt.request_swap(build(identify.FALLBACK, identify.fallback_for(c)),
-                                        {'secondary_model'}, False, upd.paths)
-                    continue
-                if slow:  # lands after its measured build time, as in the graph
-                    late = int(np.ceil((time.perf_counter() - tb) / session.period_s))
-                    landing[b + 1 + late] = (ctrl, warm, upd.paths, resume)
-                else:
-                    rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths, resume)
-        if on_frame is not None:
-            on_frame(b, sim.nframes)
+    loop.run_lockstep()
     wall = time.perf_counter() - t0
     r = sim.recorded()
     ctrl = rt.ctrl
@@ -203,6 +162,97 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                     frame_size=N, wall_s=wall,
                     macs_per_sample=ctrl.macs_per_sample() if ctrl else 0)
     return res, rt
+
+
+class _Quiet:
+    info = warn = error = staticmethod(lambda text: None)
+
+
+class _InProcess:
+    """The wire of :class:`~anc_core.simloop.SimLoop` in one process: a frame the loop
+    sends is handed to the controller's runtime at once, which offers its drive back before
+    the loop waits for it; what the controller node does between frames (swaps at given
+    frames, rebuilds on a measured model) happens here, in the loop's thread."""
+
+    def __init__(self, rt, sim, build, limit_for, world, target, swaps, source, on_frame):
+        self.rt, self.sim, self.build, self.limit_for = rt, sim, build, limit_for
+        self.world, self.target, self.swaps, self.src = world, target, swaps, source
+        self.on_frame = on_frame
+        self.landing: dict[int, tuple] = {}  # frame -> (controller, warm, model, resume)
+        self.nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran
+
+    def send(self, what: str, frame: np.ndarray, b: int):
+        rt = self.rt
+        if what == 'reference':
+            self.before(b)
+            rt.reference(b, frame, self.src)
+            for bb, u in rt.step(0.0):
+                self.sim.offer(bb, u, f'{self.src}/offline')
+        elif what == 'error':
+            rt.error(b, frame, self.src)
+            rt.step(0.0)
+            upd = rt.take_model_update()
+            if upd is not None:
+                self.rebuild(b, upd)
+            if self.on_frame is not None:
+                self.on_frame(b, self.sim.nframes)
+        else:
+            rt.disturbance(b, frame, self.src)
+
+    def before(self, b: int):
+        """Swaps requested before frame b; a slow build that lands now."""
+        rt = self.rt
+        if b in self.swaps:
+            alg, c, warm, *handover = self.swaps[b]
+            self.target = (alg, c)
+            rt.request_swap(self.build(alg, c), {'algorithm'}, warm,
+                            handover=bool(handover and handover[0]))
+        if b in self.landing:
+            ctrl, warm, m, resume = self.landing.pop(b)
+            if m is self.world['model']:  # not overtaken by a newer model
+                rt.request_swap(ctrl, {'secondary_model'}, warm, m, resume)
+
+    def rebuild(self, b: int, upd):
+        from . import identify
+        from .session import BuildFailed
+
+        rt, target = self.rt, self.target
+        self.world['model'] = upd.paths
+        rt.output_limit = self.limit_for(upd.paths)
+        if getattr(rt.ctrl, 'model_dir', None) and rt.ctrl.name == target[0]:
+            self.nets[target[0]] = rt.ctrl.model_dir
+        for alg, c, warm, slow, resume in identify.rebuild_plan(*target, upd,
+                                                                self.nets.get(target[0])):
+            tb = time.perf_counter()
+            try:
+                ctrl = self.build(alg, c)
+            except (controllers.ControllerError, ValueError) as exc:
+                # the measured model does not admit it: the fallback drives
+                rt.events.append(BuildFailed(b, alg, str(exc), identify.FALLBACK))
+                if not slow:
+                    rt.request_swap(self.build(identify.FALLBACK, identify.fallback_for(c)),
+                                    {'secondary_model'}, False, upd.paths)
+                continue
+            if slow:  # lands after its measured build time, as in the graph
+                late = int(np.ceil((time.perf_counter() - tb) / self.sim.session.period_s))
+                self.landing[b + 1 + late] = (ctrl, warm, upd.paths, resume)
+            else:
+                rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths, resume)
+
+    def clock(self, b: int):
+        pass
+
+    def spin(self, timeout_s: float):
+        time.sleep(timeout_s)  # nothing can arrive: a drive comes back with its reference
+
+    def peers_ready(self) -> bool:
+        return True
+
+    def controller_present(self) -> bool:
+        return True
+
+    def ended(self):
+        pass
 
 
 def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | None = None,

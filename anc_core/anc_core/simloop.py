@@ -56,6 +56,11 @@ class SimLoop:
         self.deferred = None  # (d, b): the disturbance frame still to publish
         self._d = None
         self.every, self.every2 = Every(1.0), Every(2.0)
+        # the node's settings; the offline engine (one process, no discovery, a controller
+        # that builds in the loop's thread) sets all three off
+        self.settle_s = 0.2  # once the peers are there, let every endpoint's discovery settle
+        self.hold_gc = True  # no cycle collection over the session
+        self.print_report = True  # the report's JSON line on stdout
 
     @property
     def counts(self) -> dict:
@@ -89,7 +94,7 @@ class SimLoop:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end and not self.done.is_set():
             if self.wire.peers_ready():
-                settle = time.monotonic() + 0.2  # let every endpoint's discovery settle
+                settle = time.monotonic() + self.settle_s
                 while time.monotonic() < settle:
                     self.wire.spin(0.02)
                 return True
@@ -105,15 +110,18 @@ class SimLoop:
                     self.exit_code = 3
                 return
             self.t_start = time.perf_counter()
-            gc.disable()  # as in realtime: no full collections over the recording
+            if self.hold_gc:
+                gc.disable()  # as in realtime: no full collections over the recording
             for b in self.rt.frames():
                 if self.done.is_set() or not self._lockstep_frame(b):
                     break
             self.flush_disturbance()
-            gc.enable()
+            if self.hold_gc:
+                gc.enable()
             self.report()
         finally:
-            gc.enable()
+            if self.hold_gc:
+                gc.enable()
             self.done.set()
 
     def _lockstep_frame(self, b: int) -> bool:
@@ -212,6 +220,7 @@ class SimLoop:
         out = {'nr_db': [round(float(v), 3) for v in nr], **c, 'wall_s': round(wall, 3),
                'missed_frames': self.rt.missed,
                'realtime_factor': round(timed / max(wall, 1e-9), 2)}
-        print(json.dumps(out), flush=True)
+        if self.print_report:
+            print(json.dumps(out), flush=True)
         self.wire.ended()
         return out
