@@ -1,14 +1,7 @@
-"""rosbag2 bags with MCAP storage: the names the rest of the package uses, from the modules
-that do the work.
-
-``bagwrite``: message definitions, QoS as rosbag2 writes it, ``BagWriter`` (chunks closed
-by size and by the span of their stamps, so that a killed recorder loses only its open
-chunk), ``staged_bag``, ``check_new_bag``, ``metadata.yaml``. ``bagread``: ``BagReader``,
-which verifies what it reads and refuses a damaged bag with one ``BagError`` naming the
-file, the place and ``anc bag repair``; ``info_text``. ``bagmcap``: the MCAP layer under
-both readers (mcap's record parsers and chunk CRC checks, and the checks mcap does not
-make). ``bagrepair``: ``repair``, which recovers the intact chunks of a damaged or
-interrupted recording.
+"""rosbag2 bags with MCAP storage, the names the package uses. ``bagwrite``: ``BagWriter``
+(chunks closed by size and by the span of their stamps), definitions, QoS, metadata.yaml;
+``bagread``: ``BagReader``, which refuses a damaged bag with one ``BagError``, and
+``info_text``; ``bagmcap``: the checks mcap does not make; ``bagrepair``: ``repair``.
 """
 
 from .bagread import VERSION, BagError, BagMessage, BagReader, BagWarning, Topic, info_text

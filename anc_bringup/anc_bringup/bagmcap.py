@@ -25,7 +25,10 @@ from mcap.records import (
     ChunkIndex,
     DataEnd,
     Footer,
+    Header,
     Message,
+    MessageIndex,
+    Metadata,
     Schema,
     Statistics,
 )
@@ -112,6 +115,27 @@ def written_again(records: list, raw: bytes):
         pos += len(b)
     if pos != len(raw):
         raise Corrupt(f'{len(raw) - pos} bytes after its last record')
+
+
+# The records a data section may hold outside chunks.
+DATA_RECORDS = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
+                 Opcode.MESSAGE: Message, Opcode.MESSAGE_INDEX: MessageIndex,
+                 Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment,
+                 Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer}
+
+
+def data_record(op: int, buf, pos: int, end: int, size: int):
+    """The record at ``pos`` outside chunks, parsed by mcap; written again, it must be its
+    bytes exactly (a damaged length or opcode is found here, and the scan resyncs)."""
+    cls = DATA_RECORDS.get(op)
+    if cls is None:
+        raise Corrupt(f'a record of opcode {op:#04x}, which has no place in a data section')
+    if cls is Footer and end != size - len(MAGIC):
+        raise Corrupt('a footer before the end of the file')
+    s = stream(buf, pos + 9, end)
+    rec = cls.read(s, end - pos - 9) if cls is Message else cls.read(s)
+    written_again([rec], buf[pos:end])
+    return rec
 
 
 def crc_up_to(fh, end: int) -> int:

@@ -23,23 +23,8 @@ from mcap.opcode import Opcode
 from mcap.records import Chunk, DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 
-from .bagmcap import (
-    DATA_END,
-    MAGIC,
-    PARSE_ERRORS,
-    TAIL,
-    Corrupt,
-    Window,
-    check_summary,
-    chunk_records,
-    crc_up_to,
-    parse_summary,
-    read_footer,
-    reason,
-    record_at,
-    stream,
-    written_again,
-)
+from . import bagmcap as mc
+from .bagmcap import crc_up_to
 
 VERSION = 9  # of rosbag2's metadata: the version written, and the newest read
 
@@ -178,33 +163,34 @@ class BagReader:
     def _open(self):
         fh = self._fh
         self.size = size = os.fstat(fh.fileno()).st_size
-        if fh.read(len(MAGIC)) != MAGIC:
+        m = len(mc.MAGIC)
+        if fh.read(m) != mc.MAGIC:
             raise self._bad('not an MCAP file (no MCAP magic at its start)')
-        op, n, _ = record_at(fh, len(MAGIC), size) if size >= len(MAGIC) + 9 else (None, 0, 0)
+        op, n, _ = mc.record_at(fh, m, size) if size >= m + 9 else (None, 0, 0)
         if op != Opcode.HEADER:
             raise self._bad('no MCAP header record after the magic')
-        self.data_start = len(MAGIC) + 9 + n
+        self.data_start = m + 9 + n
         if self.data_start > size:
             raise self._bad('the file ends inside its header record (truncated at start)')
         with self._reading('header record'):
-            header = Header.read(stream(fh, len(MAGIC) + 9, self.data_start))
+            header = Header.read(mc.stream(fh, m + 9, self.data_start))
         if header.profile != 'ros2':
             raise BagError(f'{self.file}: MCAP profile {header.profile!r}, expected ros2')
         self.library = header.library
-        if size < self.data_start + DATA_END + TAIL:
+        if size < self.data_start + mc.DATA_END + mc.TAIL:
             raise self._bad(f'{size} bytes: the file ends before any summary (the recording '
                             f'was interrupted, or the file is truncated)')
         with self._reading():
-            footer, summary = read_footer(fh, size, self.data_start + DATA_END)
+            footer, summary = mc.read_footer(fh, size, self.data_start + mc.DATA_END)
         start = footer.summary_start
-        self.data_end = start - DATA_END
-        op, n, de = record_at(fh, self.data_end, start)
-        if op != Opcode.DATA_END or n != DATA_END - 9:
+        self.data_end = start - mc.DATA_END
+        op, n, de = mc.record_at(fh, self.data_end, start)
+        if op != Opcode.DATA_END or n != mc.DATA_END - 9:
             raise self._bad(f'no data-end record before the summary (offset {self.data_end})')
         self.data_crc = DataEnd.read(de).data_section_crc
         with self._reading(f'summary section (offset {start})'):
-            s = parse_summary(summary, crc=bool(footer.summary_crc))
-            check_summary(s, self.data_start, self.data_end)
+            s = mc.parse_summary(summary, crc=bool(footer.summary_crc))
+            mc.check_summary(s, self.data_start, self.data_end)
         self.summary_crc = self.crcs = bool(footer.summary_crc)  # crcs: False once one lacks
         self.summary = s
         self.chunk_indexes = sorted(s.chunk_indexes, key=lambda c: c.chunk_start_offset)
@@ -232,8 +218,8 @@ class BagReader:
             yield
         except BagError:
             raise
-        except PARSE_ERRORS as exc:
-            raise self._bad(f'{where}: {reason(exc)}' if where else reason(exc)) from None
+        except mc.PARSE_ERRORS as exc:
+            raise self._bad(f'{where}: {mc.reason(exc)}' if where else mc.reason(exc)) from None
 
     def _check_metadata(self) -> list[str]:
         """metadata.yaml against the MCAP: errors raised, naming each field; warnings
@@ -333,20 +319,20 @@ class BagReader:
         off, length = ci.chunk_start_offset, ci.chunk_length
         with self._reading(f'chunk {i} of {len(self.chunk_indexes)} (offset {off}, {length} '
                            f'bytes) is corrupt'):
-            op, n, s = record_at(self._fh, off, off + length)
+            op, n, s = mc.record_at(self._fh, off, off + length)
             if op != Opcode.CHUNK:
-                raise Corrupt(f'no chunk record there (opcode {op:#04x})')
+                raise mc.Corrupt(f'no chunk record there (opcode {op:#04x})')
             if n != length - 9:
-                raise Corrupt('its record length differs from the chunk index')
+                raise mc.Corrupt('its record length differs from the chunk index')
             chunk = Chunk.read(s)
-            msgs = [r for r in chunk_records(chunk, ci) if isinstance(r, Message)]
+            msgs = [r for r in mc.chunk_records(chunk, ci) if isinstance(r, Message)]
             listed = ci.message_index_offsets
             for m in msgs:
                 if m.channel_id not in self.summary.channels:
-                    raise Corrupt(f'a message of channel {m.channel_id}, which the summary '
+                    raise mc.Corrupt(f'a message of channel {m.channel_id}, which the summary '
                                   f'does not have')
                 if listed and m.channel_id not in listed:
-                    raise Corrupt(f'a message of channel {m.channel_id}, which its index '
+                    raise mc.Corrupt(f'a message of channel {m.channel_id}, which its index '
                                   f'does not list')
         if not chunk.uncompressed_crc and self.crcs:
             self.crcs = False
@@ -357,7 +343,7 @@ class BagReader:
     def _linear(self, cids) -> list[Message]:
         """Messages of a file without chunk indexes, in the order of their log times."""
         out = []
-        w = Window(self._fh, self.data_start, self.data_end + DATA_END)
+        w = mc.Window(self._fh, self.data_start, self.data_end + mc.DATA_END)
         with self._reading('data section'):
             records = []
             for r in StreamReader(w, skip_magic=True, emit_chunks=True).records:
@@ -365,13 +351,13 @@ class BagReader:
                 if isinstance(r, DataEnd):
                     break
             self._fh.seek(self.data_start)
-            written_again(records, self._fh.read(w.end - self.data_start))
+            mc.written_again(records, self._fh.read(w.end - self.data_start))
             for r in records:
-                for m in chunk_records(r) if isinstance(r, Chunk) else [r]:
+                for m in mc.chunk_records(r) if isinstance(r, Chunk) else [r]:
                     if not isinstance(m, Message):
                         continue
                     if m.channel_id not in self.summary.channels:
-                        raise Corrupt(f'a message of unknown channel {m.channel_id}')
+                        raise mc.Corrupt(f'a message of unknown channel {m.channel_id}')
                     if cids is None or m.channel_id in cids:
                         out.append(m)
         return sorted(out, key=lambda m: m.log_time)

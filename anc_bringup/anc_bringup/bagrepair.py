@@ -1,12 +1,9 @@
 """``anc bag repair``: a bag made readable again, with what was recovered and dropped.
 
-``repair`` leaves a healthy bag untouched; it rewrites only ``metadata.yaml`` when that is
-all that is wrong; otherwise it recovers every intact chunk of a damaged or interrupted
-recording (no summary, truncated last record, corrupt chunks in the middle: it resyncs on
-the next intact chunk) into a new file and keeps the damaged one beside it as
-``*.damaged``, and reports what it recovered and what it dropped. The scan is ours (mcap
-reads a file front to back, or by its summary, and stops at the first damage); each record
-it finds is parsed by mcap, and each chunk checked as the reader checks it.
+A healthy bag is left untouched; a wrong or missing ``metadata.yaml`` alone is rewritten;
+otherwise every intact chunk is recovered into a new file and the damaged one kept as
+``*.damaged``. The scan is ours (mcap stops at the first damage): it resyncs on the next
+intact chunk; each record it finds is parsed by mcap and checked as the reader checks it.
 """
 
 from __future__ import annotations
@@ -18,49 +15,17 @@ import warnings
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import (
-    Attachment,
-    Channel,
-    Chunk,
-    DataEnd,
-    Footer,
-    Header,
-    Message,
-    MessageIndex,
-    Metadata,
-    Schema,
-)
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 from mcap.summary import Summary
 
-from .bagmcap import (
-    COMPRESSIONS,
-    MAGIC,
-    PARSE_ERRORS,
-    TAIL,
-    Corrupt,
-    Window,
-    chunk_records,
-    crc_up_to,
-    parse_summary,
-    read_footer,
-    reason,
-    record_at,
-    stream,
-    written_again,
-)
+from . import bagmcap as mc
+from .bagmcap import crc_up_to
 from .bagread import BagError, BagReader, BagWarning, channel_qos, read_metadata
 from .bagwrite import BagWriter, bag_info_dict, write_metadata
 
-# The records a data section may hold outside chunks.
-_DATA_RECORDS = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
-                 Opcode.MESSAGE: Message, Opcode.MESSAGE_INDEX: MessageIndex,
-                 Opcode.METADATA: Metadata, Opcode.ATTACHMENT: Attachment,
-                 Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer}
-
 
 def _bag_mcap(p: pathlib.Path) -> pathlib.Path:
-    """The storage file of bag directory ``p`` (the one its metadata names, else its only
-    .mcap)."""
+    """The file bag directory ``p``'s metadata names, else its only .mcap."""
     if (p / 'metadata.yaml').is_file():
         try:
             return read_metadata(p / 'metadata.yaml')[1]
@@ -73,26 +38,23 @@ def _bag_mcap(p: pathlib.Path) -> pathlib.Path:
 
 
 def _chunk(buf, start: int, end: int) -> tuple[str, list]:
-    """(compression, records) of the chunk whose fields fill ``buf[start:end]``, parsed by
-    mcap and checked as the reader checks a chunk (without an index to hold it against)."""
-    w = Window(buf, start, end)
+    """(compression, records) of the chunk whose fields fill ``buf[start:end]``, checked."""
+    w = mc.Window(buf, start, end)
     chunk = Chunk.read(ReadDataStream(w))
     if w.pos != end:
-        raise Corrupt(f'{end - w.pos} bytes more than its fields fill')
-    return chunk.compression, chunk_records(chunk)
+        raise mc.Corrupt(f'{end - w.pos} bytes more than its fields fill')
+    return chunk.compression, mc.chunk_records(chunk)
 
 
 def _chunk_at(buf, q: int, size: int) -> tuple[int, str, list] | None:
-    """(end, compression, records) of the chunk record at ``q`` by its own fields (not its
-    length prefix, which may be the damaged field) if its content verifies, CRC required;
-    else None. Most candidates of a resync are no chunk: a look at the fixed places of the
-    compression's name, the data's length and the CRC refuses them before anything is
-    read."""
+    """(end, compression, records) of the chunk record at ``q`` framed by its own fields
+    (its length prefix may be the damage) if it verifies with a CRC, else None. A look at
+    the compression's name, the data's length and the CRC refuses most candidates first."""
     if q + 9 + 40 > size:
         return None
     (clen,) = struct.unpack_from('<I', buf, q + 9 + 28)
     if clen > 4 or q + 41 + clen + 8 > size or \
-            bytes(buf[q + 41:q + 41 + clen]).decode(errors='replace') not in COMPRESSIONS:
+            bytes(buf[q + 41:q + 41 + clen]).decode(errors='replace') not in mc.COMPRESSIONS:
         return None
     (rlen,) = struct.unpack_from('<Q', buf, q + 41 + clen)
     end = q + 41 + clen + 8 + rlen
@@ -100,52 +62,32 @@ def _chunk_at(buf, q: int, size: int) -> tuple[int, str, list] | None:
         return None
     try:
         return end, *_chunk(buf, q + 9, end)
-    except PARSE_ERRORS:
+    except mc.PARSE_ERRORS:
         return None
 
 
 def _next_chunk(buf, start: int, stop: int, size: int) -> int | None:
-    """Offset of the first intact chunk that starts in ``start..stop`` (resync after
-    damage)."""
-    q = start
-    while True:
-        q = buf.find(b'\x06', q, stop)
-        if q < 0:
-            return None
-        if _chunk_at(buf, q, size):
-            return q
-        q += 1
+    """Offset of the first intact chunk that starts in ``start..stop`` (the resync)."""
+    q = buf.find(b'\x06', start, stop)
+    while q >= 0 and not _chunk_at(buf, q, size):
+        q = buf.find(b'\x06', q + 1, stop)
+    return None if q < 0 else q
 
 
 def _summary_of(buf, size: int) -> Summary | None:
     """The summary of a finalized file, if its footer is there and its CRC verifies."""
-    if size < len(MAGIC) + TAIL:
+    if size < len(mc.MAGIC) + mc.TAIL:
         return None
     try:
-        footer, summary = read_footer(buf, size, len(MAGIC))
-        return parse_summary(summary) if footer.summary_crc else None
-    except PARSE_ERRORS:
+        footer, summary = mc.read_footer(buf, size, len(mc.MAGIC))
+        return mc.parse_summary(summary) if footer.summary_crc else None
+    except mc.PARSE_ERRORS:
         return None
-
-
-def _data_record(op: int, buf, pos: int, end: int, size: int):
-    """The record at ``pos`` outside chunks, parsed by mcap and checked: written again, it
-    must be its bytes exactly (a damaged length or opcode is found here, and the scan
-    resyncs)."""
-    cls = _DATA_RECORDS.get(op)
-    if cls is None:
-        raise Corrupt(f'a record of opcode {op:#04x}, which has no place in a data section')
-    if cls is Footer and end != size - len(MAGIC):
-        raise Corrupt('a footer before the end of the file')
-    s = stream(buf, pos + 9, end)
-    rec = cls.read(s, end - pos - 9) if cls is Message else cls.read(s)
-    written_again([rec], buf[pos:end])
-    return rec
 
 
 def _salvage(f: pathlib.Path) -> dict:
-    """Scan an MCAP file record by record; keep every chunk that verifies (CRC), skip a
-    corrupt one, resync on the next intact chunk after unreadable bytes."""
+    """Scan an MCAP file record by record: keep every chunk that verifies, skip a corrupt
+    one, resync on the next intact chunk after unreadable bytes."""
     size = f.stat().st_size
     with open(f, 'rb') as fh:
         buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b''
@@ -159,11 +101,11 @@ def _salvage(f: pathlib.Path) -> dict:
         good, bad, problems = 0, [], []
         dropped, data_end, stopped = 0, None, 'end of file'
         compression = ''
-        if bytes(buf[:len(MAGIC)]) != MAGIC:
+        if bytes(buf[:len(mc.MAGIC)]) != mc.MAGIC:
             problems.append('no MCAP magic at the start')
-        pos = len(MAGIC)
+        pos = len(mc.MAGIC)
         while pos < size:
-            op, n, _ = record_at(buf, pos, size) if size - pos >= 9 else (buf[pos], size, None)
+            op, n, _ = mc.record_at(buf, pos, size) if size - pos >= 9 else (buf[pos], size, None)
             end = pos + 9 + n
             why = None
             if end > size and op == Opcode.CHUNK:
@@ -174,9 +116,9 @@ def _salvage(f: pathlib.Path) -> dict:
                        f'{9 + n} bytes)')
             elif op != Opcode.CHUNK:
                 try:
-                    rec = _data_record(op, buf, pos, end, size)
-                except PARSE_ERRORS as exc:
-                    why = f'unreadable record at offset {pos} ({reason(exc)})'
+                    rec = mc.data_record(op, buf, pos, end, size)
+                except mc.PARSE_ERRORS as exc:
+                    why = f'unreadable record at offset {pos} ({mc.reason(exc)})'
             if why is not None:
                 nxt = _next_chunk(buf, pos + 1, size, size)
                 if nxt is None:
@@ -191,7 +133,7 @@ def _salvage(f: pathlib.Path) -> dict:
             if op == Opcode.CHUNK:
                 try:
                     comp, records = _chunk(buf, pos + 9, end)
-                except PARSE_ERRORS as exc:
+                except mc.PARSE_ERRORS as exc:
                     got = _chunk_at(buf, pos, size)
                     if got is not None:  # intact but for its length prefix
                         problems.append(f'chunk at offset {pos}: its length field is '
@@ -200,7 +142,7 @@ def _salvage(f: pathlib.Path) -> dict:
                         end, comp, records = got
                     else:
                         records = None
-                        why = reason(exc)
+                        why = mc.reason(exc)
                 if records is None:
                     bad.append(pos)
                     problems.append(f'chunk at offset {pos} ({end - pos} bytes): {why}')
@@ -219,10 +161,8 @@ def _salvage(f: pathlib.Path) -> dict:
                 for r in records:
                     if isinstance(r, Message):
                         messages.append(r)
-                    elif isinstance(r, Schema):
-                        schemas[r.id] = r
                     else:
-                        channels[r.id] = r
+                        (schemas if isinstance(r, Schema) else channels)[r.id] = r
             elif isinstance(rec, DataEnd | Footer):
                 data_end = pos
                 stopped = f'the data-end record at offset {pos}: every data record was read'
@@ -238,21 +178,16 @@ def _salvage(f: pathlib.Path) -> dict:
             for r in loose:  # an unchunked file: its records outside chunks are its data
                 if isinstance(r, Message):
                     messages.append(r)
-                elif isinstance(r, Schema):
-                    schemas.setdefault(r.id, r)
                 else:
-                    channels.setdefault(r.id, r)
+                    (schemas if isinstance(r, Schema) else channels).setdefault(r.id, r)
             n_loose = 0
     finally:
         if isinstance(buf, mmap.mmap):
             buf.close()
-    return {'schemas': schemas, 'channels': channels, 'messages': messages,
-            'groups': groups, 'good': good,
-            'bad': bad, 'dropped': dropped, 'problems': problems, 'stopped': stopped,
-            'summary': summary is not None, 'loose_dropped': n_loose,
+    return {'schemas': schemas, 'channels': channels, 'messages': messages, 'groups': groups,
+            'good': good, 'bad': bad, 'dropped': dropped, 'problems': problems,
+            'stopped': stopped, 'summary': summary is not None, 'loose_dropped': n_loose,
             'compression': 'zstd' if compression in ('zstd', 'lz4') else 'none'}
-
-
 
 
 def _keep_aside(f: pathlib.Path) -> pathlib.Path:
@@ -264,20 +199,22 @@ def _keep_aside(f: pathlib.Path) -> pathlib.Path:
     return dst
 
 
+def _quiet(path, verify: str) -> BagReader:
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore', BagWarning)
+        return BagReader(path, verify=verify)
+
+
 def repair(path) -> dict:
-    """Make bag directory ``path`` readable: a healthy bag is left untouched; a bag whose
-    MCAP verifies but whose metadata.yaml is missing or wrong gets a new metadata.yaml;
-    otherwise every intact chunk is recovered into a new file (the damaged one is kept as
-    ``*.damaged``). Returns what was recovered and what was dropped."""
+    """Make bag directory ``path`` readable (see the module); returns what was recovered and
+    what was dropped."""
     p = pathlib.Path(path)
     if not p.is_dir():
         raise BagError(f'{p}: not a bag directory')
     f = _bag_mcap(p)
     base = {'bag': str(p), 'file': f.name}
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore', BagWarning)
-            r = BagReader(f, verify='deep')
+        r = _quiet(f, 'deep')
     except BagError as exc:
         damage = str(exc).split('; `anc bag repair')[0]
     else:
@@ -287,9 +224,7 @@ def repair(path) -> dict:
                 problem = 'no metadata.yaml'
             else:
                 try:
-                    with warnings.catch_warnings():
-                        warnings.simplefilter('ignore', BagWarning)
-                        BagReader(p, verify='read').close()
+                    _quiet(p, 'read').close()
                 except BagError as exc:
                     problem = str(exc)
             counts = {'recovered_messages': r.message_count,
@@ -343,11 +278,9 @@ def repair(path) -> dict:
                         m.sequence)
         w.close_chunk()
     w.close()
-    with warnings.catch_warnings():
-        warnings.simplefilter('ignore', BagWarning)
-        with BagReader(p, verify='deep') as check:
-            assert check.message_count == len(keep), (check.message_count, len(keep))
-            chunks = len(check.chunk_indexes)
+    with _quiet(p, 'deep') as check:
+        assert check.message_count == len(keep), (check.message_count, len(keep))
+        chunks = len(check.chunk_indexes)
     return {**base, 'healthy': False, 'damage': damage, 'changed': [f.name, 'metadata.yaml'],
             'recovered_messages': len(keep), 'recovered_chunks': chunks,
             'intact_chunks_found': s['good'],
