@@ -1,7 +1,6 @@
-"""The ``main`` of the nodes (controller, recorder, replay): init, run, report one JSON
-line on stdout, and shut down cleanly on Ctrl-C, SIGTERM (also when their parent, a
-launcher, dies) or a clear error (on stderr, exit code 2). The simulator has a main of its
-own: a signal ends its session at the next frame, with its report and save file."""
+"""The ``main`` of every node (simulator, controller, recorder, replay): init, run, report
+one JSON line on stdout, and shut down cleanly on Ctrl-C, SIGTERM (also when their parent,
+a launcher, dies) or a clear error (on stderr, exit code 2)."""
 
 from __future__ import annotations
 
@@ -11,31 +10,46 @@ from collections.abc import Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.signals import SignalHandlerOptions
 
-from .params import exit_with_parent
+from .params import exit_with_parent, stop_on_signals
 
 
-def run(name: str, make: Callable, body: Callable, report: Callable, close: Callable,
-        errors: tuple = (ValueError,), args=None) -> int:
+def run(name: str, make: Callable, body: Callable, report: Callable | None,
+        close: Callable, errors: tuple = (ValueError,), args=None,
+        graceful: Callable | None = None, interrupted: Callable | None = None) -> int:
+    """``make()`` the node, ``body(node)`` (its exit code, or None for 0), then ``close`` it
+    and print ``{name: report(node)}`` (no line with ``report`` None).
+
+    ``graceful(node)``: the node's ``threading.Event`` that a first SIGINT or SIGTERM sets
+    (the node ends its work at the next frame, with its report and files); a second one
+    interrupts it, and ``interrupted(node)`` keeps what it can. Without it, rclpy's own
+    handler interrupts at once."""
     exit_with_parent()  # a launcher that dies takes the node with it (SIGTERM: a clean end)
-    rclpy.init(args=args)
+    if graceful is None:
+        rclpy.init(args=args)
+    else:  # rclpy's handler would shut the context down under a publish in progress
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
         node = make()
-        body(node)
+        if graceful is not None:
+            stop_on_signals(graceful(node))
+        code = body(node) or 0
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        if node is not None and interrupted is not None:
+            interrupted(node)
     except errors as exc:
-        print(f'{name}: {exc}', file=sys.stderr)
+        print(f'{name}: error: {exc}', file=sys.stderr, flush=True)
         code = 2
     finally:
         if node is not None:
             close(node)
-            print(json.dumps({name: report(node)}), flush=True)
+            if report is not None:
+                print(json.dumps({name: report(node)}), flush=True)
             node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
     return code
 
 

@@ -23,16 +23,15 @@ import uuid
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from anc_bringup import codec, diag, graphparams, qos
-from anc_bringup.params import declare, exit_with_parent, stop_on_signals
+from anc_bringup import codec, diag, graphparams, nodemain, qos
+from anc_bringup.params import declare
 from anc_core import paths, runtime
 from anc_core.session import SessionConfig
 from anc_core.simloop import SimLoop
@@ -126,48 +125,37 @@ class SimNode(Node):
         self.pub_diag.publish(diag.array(st, c['frames'] * self.N, self.fs))
 
 
-def main(args=None):
-    exit_with_parent()
-    # SIGINT/SIGTERM end the session at the next frame, with its report and save file
-    # (rclpy's own handler would shut the context down under a publish in progress).
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node, code = None, 0
-    try:
-        node = SimNode()
-        loop = node.loop
-        stop_on_signals(loop.done)
+    def run_session(self) -> int:
+        """The session to its end (a signal: the next frame), in this thread. Lockstep spins
+        here only: the events executor is the fastest there; realtime publishes from its
+        clock thread while this one spins: the standard executor is thread-safe."""
         gc.freeze()  # start-up objects leave the collector's work (fewer pauses)
-        # lockstep spins in this thread only: the events executor is the fastest there.
-        # realtime publishes from its clock thread: the standard executor is thread-safe.
-        lockstep = node.cfg['mode'] == 'lockstep'
-        node.ex = EventsExecutor() if lockstep else SingleThreadedExecutor()
-        node.ex.add_node(node)
+        loop, lockstep = self.loop, self.cfg['mode'] == 'lockstep'
+        self.ex = EventsExecutor() if lockstep else SingleThreadedExecutor()
+        self.ex.add_node(self)
         if lockstep:
             loop.run_lockstep()
-        else:
-            if not loop.wait_for_controller(node.cfg['startup_timeout_s']) \
-                    and not loop.done.is_set():
-                node.get_logger().warn('no controller yet: starting the clock anyway')
-            worker = threading.Thread(target=loop.run_realtime, daemon=True)
-            worker.start()
-            while rclpy.ok() and not loop.done.is_set():
-                node.ex.spin_once(timeout_sec=0.05)
-            worker.join()
-        code = loop.exit_code
-    except (KeyboardInterrupt, ExternalShutdownException):
-        # a second signal: no report; the signals kept so far are still saved
-        if node is not None:
-            node.loop.done.set()
-            node.save()
-    except (ValueError, OSError) as exc:
-        print(f'anc_sim: error: {exc}', flush=True)
-        code = 2
-    finally:
-        if node is not None:
-            node.rt.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+            return loop.exit_code
+        if not loop.wait_for_controller(self.cfg['startup_timeout_s']) \
+                and not loop.done.is_set():
+            self.get_logger().warn('no controller yet: starting the clock anyway')
+        worker = threading.Thread(target=loop.run_realtime, daemon=True)
+        worker.start()
+        while rclpy.ok() and not loop.done.is_set():
+            self.ex.spin_once(timeout_sec=0.05)
+        worker.join()
+        return loop.exit_code
+
+    def interrupted(self):
+        """A second signal: no report; the signals kept so far are still saved."""
+        self.loop.done.set()
+        self.save()
+
+
+def main(args=None):
+    return nodemain.run('anc_sim', SimNode, SimNode.run_session, None,
+                        lambda n: n.rt.close(), errors=(ValueError, OSError), args=args,
+                        graceful=lambda n: n.loop.done, interrupted=SimNode.interrupted)
 
 
 if __name__ == '__main__':

@@ -234,9 +234,10 @@ def test_every_node_refuses_a_parameter_it_does_not_have(work, recorded, exe, ar
     (work / 'ctrl.yaml').write_text('anc_controller:\n  ros__parameters:\n    algoritm: '
                                     'off\n')
     p = run(exe, '--ros-args', *args, cwd=work, timeout=60)
-    text = p.stdout + p.stderr
-    assert p.returncode == 2, text[-2000:]
+    text = p.stderr  # every node's main: the error on stderr, named by the node, exit 2
+    assert p.returncode == 2, (p.stdout + text)[-2000:]
     assert f"'{bad}' (did you mean '{near}'?)" in text and 'its parameters are' in text
+    assert text.startswith(f'{exe}: error: ') and 'Traceback' not in text, text[-2000:]
     assert not (work / 'rec').exists()  # the recorder made no bag
 
 
