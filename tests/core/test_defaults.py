@@ -124,3 +124,19 @@ def test_decnet_trains_on_first_use_for_a_file_set(tmp_path, capsys):
     sig = plant.make_signals(ps, 'white', 30_000, seed=0)
     res = engine.run(ps, 'decnet_lms', sig, ControllerConfig(), controller=again)
     assert np.mean(metrics.nr_db(res.d, res.e)) > 10
+
+
+@pytest.mark.parametrize('alg', ['dc_fxlms', 'c_fxlms'])
+@pytest.mark.parametrize('D', [16, 32])
+def test_default_steps_hold_when_the_loop_adds_latency(room, alg, D):
+    """A frame of latency (D samples more on every secondary path, in the plant and in its
+    model): the default step shrinks with the delay, so car noise still converges, to
+    within 3 dB of the Wiener bound of that delayed plant, frame by frame as in the graph."""
+    S = np.concatenate([np.zeros(room.secondary.shape[:2] + (D,)), room.secondary], axis=2)
+    late = PathSet(room.primary, S, room.fs, dict(room.meta, name=f'room-late-{D}'))
+    sig = plant.make_signals(late, 'car', 30 * room.fs, seed=0)
+    res = engine.run(late, alg, sig, ControllerConfig(), frame_size=32)
+    nr = metrics.nr_db(res.d, res.e)
+    bound = metrics.nr_db(*(lambda r: (r.d, r.e))(engine.run(late, 'wiener', sig)))
+    assert np.all(np.isfinite(nr)) and np.all(nr > 0), nr
+    assert np.all(nr > bound - 3.0), (nr, bound)

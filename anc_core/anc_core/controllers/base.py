@@ -102,6 +102,23 @@ class ControllerContext:
 
 REGISTRY: dict[str, type[Controller]] = {}
 
+# The default steps hold on the built-in sets, whose secondary paths start within
+# DELAY_REF samples. A gradient that comes D samples late bounds the step of delayed LMS
+# by sin(pi / (2 (2 D + 1))) (Long, Ling and Proakis 1989): a model whose paths start later
+# (a device's latency, a frame of the loop) gets its default step scaled by the same ratio.
+DELAY_REF = 2
+
+
+def delay_scale(S: np.ndarray) -> float:
+    """The default step's factor for secondary paths S (K, K, Ls): 1 up to DELAY_REF
+    samples of bulk delay (the latest onset of a path), less beyond."""
+    from ..paths import onset
+
+    D = int(np.max(onset(np.asarray(S)))) if np.size(S) else 0
+    if D <= DELAY_REF:
+        return 1.0
+    return math.sin(math.pi / (2 * (2 * D + 1))) / math.sin(math.pi / (2 * (2 * DELAY_REF + 1)))
+
 
 class Controller:
     """Base class: owns frame validation and the drive/adapt bookkeeping."""
@@ -110,6 +127,9 @@ class Controller:
     order: ClassVar[float] = 5  # position in tables: off first, the oracle bound last
     needs_input_stats: ClassVar[bool] = False
     default_mu: ClassVar[float] = 0.0  # the default normalized step (0: not adaptive)
+    # the default step shrinks with the secondary model's bulk delay (see delay_scale); a
+    # decoupled controller's LMS sees a delay tau bounded by the primary paths' instead
+    delay_scaled: ClassVar[bool] = False
     default_leakage: ClassVar[float] = 0.0
 
     def __init_subclass__(cls, **kw):
@@ -133,7 +153,8 @@ class Controller:
         self.K, self.R = ctx.paths.K, ctx.paths.R
         # The default step is normalized; a given mu is absolute unless cfg.normalized.
         self.normalized = bool(cfg.normalized or cfg.mu is None)
-        self.mu = float(self.default_mu if cfg.mu is None else cfg.mu)
+        self.mu = float(cfg.mu if cfg.mu is not None else self.default_mu * (
+            delay_scale(ctx.S_hat) if self.delay_scaled else 1.0))
         # The default leakage is relative to the regressors' power: it needs the normalized
         # step (an absolute step gets none unless one is given).
         self.leakage = float(cfg.leakage if cfg.leakage is not None else

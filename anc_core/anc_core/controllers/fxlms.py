@@ -132,6 +132,7 @@ class DCFxLMS(LinearFx):
     name = 'dc_fxlms'
     order = 1
     decentralized = True
+    delay_scaled = True
     # Default normalized steps: at most half the step of the Fig. 5 tuning rule on `room`
     # with white noise, so that every adaptive controller also converges on car noise at
     # frames of 1 and 32 (the full step diverges there for c_fxlms). 0.16 is 1e-3 x room's
@@ -144,6 +145,7 @@ class CFxLMS(LinearFx):
 
     name = 'c_fxlms'
     order = 2
+    delay_scaled = True
     default_mu = 0.12  # see DCFxLMS; a third of the Fig. 5 step (half diverges on car, frame 32)
 
 
