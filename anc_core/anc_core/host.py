@@ -116,6 +116,9 @@ class ControllerHost:
         self.fatal = ''
         self.state = 'waiting for /anc/config'
         self.on_event: Callable = lambda ev: None  # events the host itself raises
+        # a built controller goes to the runtime through this (the audio loop queues it
+        # for its next cycle)
+        self.hand_over: Callable = lambda *a: self.rt.request_swap(*a)
 
     # -- parameters -------------------------------------------------------------------------
     def check(self, new: dict):
@@ -331,7 +334,7 @@ class ControllerHost:
             self.state = msg
             return
         gc.freeze()  # what building allocated (a model) leaves the collector's work
-        self.rt.request_swap(ctrl, changed, warm, model, resume)
+        self.hand_over(ctrl, changed, warm, model, resume)
         if getattr(ctrl, 'model_dir', None):
             self.nets[ctrl.name] = ctrl.model_dir
         self.state = 'running'

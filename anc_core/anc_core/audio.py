@@ -1,0 +1,313 @@
+"""The control loop on a sound card's stream, without JACK or ROS: rate conversion between
+the device rate and the control rate, the audio node's process cycle over a
+:class:`~anc_core.runtime.ControllerRuntime`, and the virtual cabin that plays the plant
+on the same stream.
+
+A cycle of P device samples: capture (R reference + K error mics) -> down to the control
+rate fs -> whole frames of N samples go through the runtime (reference b, its drive,
+error b) -> the drives up to the device rate -> a playback queue that the next cycles
+empty. Nothing in the cycle builds or trains: the runtime's measured models and the
+parameters' swaps are built in another thread (:class:`AudioLoop` ``builder``), and the
+controllers they make are handed over at a cycle boundary.
+
+Latency is counted in control samples: a frame's drive plays after its N samples have
+been captured, plus the converters' delay, plus the queue that keeps a cycle's playback
+whole, plus the audio chain's periods. :func:`loop_budget` states the parts that the loop
+itself adds; the identified secondary paths carry the whole of it (the controller
+measures its paths through the chain).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import queue
+import threading
+import time
+
+import numpy as np
+import scipy.signal
+
+from . import metrics, plant
+from .paths import PathSet
+
+QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + soxr 'QQ'
+
+
+class AudioError(ValueError):
+    pass
+
+
+class Bridge:
+    """Streaming conversion of C channels from ``rate_in`` to ``rate_out``: blocks (C, n)
+    in, blocks (C, m) out, m as the rates give (state kept across blocks).
+
+    ``quality`` 'low_latency' (default): soxr's quick cubic stream, which withholds no
+    samples, band-limited by an elliptic IIR low-pass (scipy.signal, stateful) at the higher
+    rate below the lower rate's Nyquist frequency: a few samples of group delay. 'LQ', 'MQ',
+    'HQ': soxr's linear-phase filters, clean but tens to hundreds of milliseconds late."""
+
+    def __init__(self, rate_in: int, rate_out: int, channels: int,
+                 quality: str = 'low_latency'):
+        import soxr
+
+        if quality not in QUALITIES:
+            raise AudioError(f'resampler quality must be one of {", ".join(QUALITIES)}, '
+                             f'got {quality!r}')
+        if rate_in <= 0 or rate_out <= 0 or channels < 1:
+            raise AudioError(f'rates {rate_in}, {rate_out} and channels {channels} must be '
+                             f'positive')
+        self.rate_in, self.rate_out, self.C = int(rate_in), int(rate_out), int(channels)
+        self.rs = soxr.ResampleStream(rate_in, rate_out, channels, dtype='float64',
+                                      quality='QQ' if quality == 'low_latency' else quality)
+        self.sos = self.zi = None
+        if quality == 'low_latency' and rate_in != rate_out:
+            hi, lo = max(rate_in, rate_out), min(rate_in, rate_out)
+            self.sos = scipy.signal.ellip(6, 0.1, 70, 0.45 * lo, fs=hi, output='sos')
+            self.zi = np.zeros((self.sos.shape[0], channels, 2))
+        self.down = rate_out < rate_in
+
+    def _band(self, x: np.ndarray) -> np.ndarray:
+        if self.sos is None or not x.shape[1]:
+            return x
+        y, self.zi = scipy.signal.sosfilt(self.sos, x, axis=1, zi=self.zi)
+        return y
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[0] != self.C:
+            raise AudioError(f'a block of shape {x.shape}; expected ({self.C}, n)')
+        if self.down:
+            x = self._band(x)
+        y = self.rs.resample_chunk(np.ascontiguousarray(x.T)).T
+        return y if self.down else self._band(y)
+
+
+def measure_delay(fs: int, device_rate: int, quality: str = 'low_latency',
+                  seconds: float = 2.0, block: int = 256, seed: int = 0) -> float:
+    """The round trip of the converters, up to the device rate and back, in control
+    samples, as a stream sees it: the samples they still withhold after the last block
+    (soxr's linear-phase filters withhold their delay) plus the lag of the
+    cross-correlation peak of white noise (band-limited to 0.4 fs) sent through both,
+    interpolated between samples."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * fs)
+    x = scipy.signal.sosfilt(scipy.signal.butter(8, 0.4 * fs, fs=fs, output='sos'),
+                             rng.standard_normal(n))[None]
+    up, down = Bridge(fs, device_rate, 1, quality), Bridge(device_rate, fs, 1, quality)
+    step = max(1, block * fs // device_rate)
+    y = np.concatenate([down(up(x[:, i:i + step])) for i in range(0, n, step)], axis=1)[0]
+    m = min(len(y), n)
+    withheld = n - len(y)
+    c = scipy.signal.correlate(y[:m], x[0, :m], mode='full', method='fft')[m - 1:]
+    k = int(np.argmax(c[:m // 2]))
+    frac = 0.0
+    if 0 < k < m // 2 - 1:  # parabolic interpolation of the peak
+        a, b, d = c[k - 1], c[k], c[k + 1]
+        den = a - 2 * b + d
+        frac = 0.5 * (a - d) / den if den else 0.0
+    return float(withheld + k + frac)
+
+
+def playback_prefill(P: int, frame_dev: float, margin: int) -> int:
+    """The device samples of silence to queue before the first drive, so that a cycle's
+    playback is whole from then on: frames of ``frame_dev`` device samples complete at
+    cycle ends on the capture's grid, and the queue must never run dry over one pattern of
+    cycles (``margin``: the converters' jitter, in device samples)."""
+    need, have = 0, 0.0
+    cycles = int(min(10_000, max(64, 4 * math.ceil(frame_dev / max(P, 1)) * 64)))
+    done = 0
+    for c in range(1, cycles + 1):
+        frames = int((c * P) // frame_dev)  # frames whose samples were all captured
+        have += (frames - done) * frame_dev
+        done = frames
+        if done:  # playing from the cycle that completed the first frame on
+            have -= P
+            need = max(need, -have)
+    return int(math.ceil(need)) + int(margin)
+
+
+def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: float,
+                prefill: int, periods: int = 2) -> dict:
+    """What the loop adds between a sample at the microphones and the drive computed from
+    it at the loudspeakers, in control samples: the frame (N), the converters' round trip,
+    the playback queue's prefill and the audio chain's ``periods`` (capture and playback
+    buffers of ``period`` device samples)."""
+    r = fs / device_rate
+    parts = {'frame': float(N), 'converters': round(float(converters), 2),
+             'queue': round(prefill * r, 2), 'periods': round(periods * period * r, 2)}
+    return {**parts, 'total': round(sum(parts.values()), 2)}
+
+
+class AudioLoop:
+    """The audio node's process cycle over a :class:`~anc_core.host.ControllerHost`
+    whose session has started: :meth:`cycle` turns a capture block (R + K, P) at the
+    device rate into a playback block (K, P).
+
+    Builds leave the cycle: the host hands a controller over through :meth:`hand_over`
+    (queued; the next cycle requests the swap), and the runtime's measured models go to the
+    ``builder`` thread (started by :meth:`start_builder`). Telemetry (frame, reference,
+    error, drive) goes into a bounded deque that another thread drains (appends and pops
+    of a deque are atomic: the cycle takes no lock)."""
+
+    def __init__(self, host, device_rate: int, period: int, quality: str = 'low_latency',
+                 telemetry: int = 256, source: str = 'jack'):
+        s = host.session
+        if s is None or host.rt is None:
+            raise AudioError('the controller host has no session yet')
+        self.host, self.rt = host, host.rt
+        self.fs, self.N, self.R, self.K = s.fs, s.N, s.R, s.K
+        self.rate, self.P = int(device_rate), int(period)
+        if self.P < 1 or self.rate < self.fs:
+            raise AudioError(f'device rate {device_rate} Hz, period {period}: the rate must '
+                             f'be at least the control rate ({self.fs} Hz), the period >= 1')
+        self.down = Bridge(self.rate, self.fs, self.R + self.K, quality)
+        self.up = Bridge(self.fs, self.rate, self.K, quality)
+        self.frame_dev = self.N * self.rate / self.fs
+        self.prefill = playback_prefill(self.P, self.frame_dev,
+                                        margin=2 * math.ceil(self.rate / self.fs))
+        self.inq = np.zeros((self.R + self.K, 0))  # control samples not yet in a frame
+        self.outq = np.zeros((self.K, 0))  # device samples to play
+        self.started = False  # the first drive is queued: playing
+        self.b = 0  # the next frame
+        self.src = source
+        self.swaps: queue.SimpleQueue = queue.SimpleQueue()
+        self.models: queue.SimpleQueue = queue.SimpleQueue()
+        self.telemetry: collections.deque = collections.deque(maxlen=telemetry)
+        self.counts = collections.Counter(cycles=0, frames=0, late_drives=0, xruns=0)
+        self.cycle_s = collections.deque(maxlen=1000)  # the cycle's own time
+        self.builder = None
+        self.stop = threading.Event()
+        host.hand_over = self.hand_over
+
+    # -- out of the cycle ---------------------------------------------------------------
+    def hand_over(self, ctrl, changed, warm, model=None, resume=False):
+        self.swaps.put((ctrl, changed, warm, model, resume))
+
+    def start_builder(self):
+        """The thread that builds on measured models and collects slow builds."""
+        def run():
+            while not self.stop.is_set():
+                try:
+                    upd = self.models.get(timeout=0.05)
+                except queue.Empty:
+                    upd = None
+                with self.host_lock:
+                    if upd is not None:
+                        self.host.on_model(upd)
+                    if self.host.building is not None:
+                        self.host.collect()
+        self.builder = threading.Thread(target=run, name='anc-audio-builder', daemon=True)
+        self.builder.start()
+
+    host_lock = threading.Lock()  # the host's own state: the builder and parameter changes
+
+    # -- the cycle ------------------------------------------------------------------------
+    def cycle(self, cap: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        rt = self.rt
+        while not self.swaps.empty():
+            rt.request_swap(*self.swaps.get_nowait())
+        cap = np.asarray(cap, dtype=np.float64)
+        if cap.shape != (self.R + self.K, self.P):
+            raise AudioError(f'a capture block of shape {cap.shape}; expected '
+                             f'({self.R + self.K}, {self.P})')
+        self.inq = np.concatenate([self.inq, self.down(cap)], axis=1)
+        N, now = self.N, time.monotonic()
+        while self.inq.shape[1] >= N:
+            f, self.inq = self.inq[:, :N], self.inq[:, N:]
+            x, e, b = f[:self.R], f[self.R:], self.b
+            self.b += 1
+            u = None
+            rt.reference(b, x, self.src)
+            for bb, ub in rt.step(now):
+                if bb == b:
+                    u = ub
+                self._play(ub)
+            rt.error(b, e, self.src)
+            rt.step(now)
+            upd = rt.take_model_update()
+            if upd is not None:
+                self.models.put(upd)
+            self.counts['frames'] += 1
+            self.telemetry.append((b, x, e, u))
+        out = np.zeros((self.K, self.P))
+        if self.started:
+            n = min(self.P, self.outq.shape[1])
+            out[:, :n] = self.outq[:, :n]
+            self.outq = self.outq[:, n:]
+            if n < self.P:
+                self.counts['late_drives'] += 1
+        self.counts['cycles'] += 1
+        self.cycle_s.append(time.perf_counter() - t0)
+        return out
+
+    def _play(self, u: np.ndarray):
+        if not self.started:
+            self.outq = np.zeros((self.K, self.prefill))
+            self.started = True
+        self.outq = np.concatenate([self.outq, self.up(u)], axis=1)
+
+    def budget(self, converters: float | None = None, periods: int = 2) -> dict:
+        if converters is None:
+            converters = measure_delay(self.fs, self.rate, block=self.P)
+        return loop_budget(self.fs, self.rate, self.N, self.P, converters, self.prefill,
+                           periods)
+
+
+class Cabin:
+    """The virtual cabin: a path set's plant behind a sound card's ports. :meth:`cycle`
+    takes the loudspeakers' block (K, P) at the device rate and returns the microphones'
+    (R reference + K error, P): the drives go down to the set's rate (the cabin's ADC),
+    through the secondary paths, onto the disturbance of the noise it plays, and the
+    reference and error signals come up to the device rate (its DAC). It knows the truth:
+    the disturbance and the error at every sample, so it reports NR itself, and applies a
+    ``secondary_change`` (plant.CHANGE_FORMS) at the sample it names."""
+
+    def __init__(self, ps: PathSet, device_rate: int, period: int, noise_kind: str = 'white',
+                 seed: int = 0, eta_db: float = -40.0, secondary_change: str = '',
+                 quality: str = 'low_latency', keep_s: float = 600.0):
+        self.ps, self.rate, self.P = ps, int(device_rate), int(period)
+        self.K, self.R, self.fs = ps.K, ps.R, ps.fs
+        self.change = plant.parse_secondary_change(secondary_change, ps)
+        self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
+        self.signals = plant.SignalStream(ps, noise_kind, seed, eta_db)
+        self.down = Bridge(self.rate, self.fs, self.K, quality)
+        self.up = Bridge(self.fs, self.rate, self.R + self.K, quality)
+        self.n = 0  # control samples played
+        self.outq = np.zeros((self.R + self.K, self.P))  # a period of silence first
+        self.keep = int(keep_s * self.fs)
+        self.d: list[np.ndarray] = []
+        self.e: list[np.ndarray] = []
+        self.changed = False
+
+    def cycle(self, speakers: np.ndarray) -> np.ndarray:
+        u = self.down(np.asarray(speakers, dtype=np.float64).reshape(self.K, self.P))
+        m = u.shape[1]
+        if m:
+            if self.change is not None and not self.changed and \
+                    self.n + m > self.change.n0:
+                self.plant.change_secondary(self.change.S)
+                self.changed = True
+            x, d, eta = self.signals.frame(self.n, m)
+            e = self.plant.error(u, d, eta)
+            self.n += m
+            if self.n <= self.keep:
+                self.d.append(d)
+                self.e.append(e)
+            self.outq = np.concatenate([self.outq, self.up(np.vstack([x, e]))], axis=1)
+        out = np.zeros((self.R + self.K, self.P))
+        n = min(self.P, self.outq.shape[1])
+        out[:, :n] = self.outq[:, :n]
+        self.outq = self.outq[:, n:]
+        return out
+
+    def recorded(self) -> tuple[np.ndarray, np.ndarray]:
+        """(d, e) at the control rate, (K, n) each, since the start."""
+        if not self.d:
+            return np.zeros((self.K, 0)), np.zeros((self.K, 0))
+        return np.concatenate(self.d, axis=1), np.concatenate(self.e, axis=1)
+
+    def nr_db(self, tail: float = 0.1) -> np.ndarray | None:
+        d, e = self.recorded()
+        return None if d.shape[1] < 10 else metrics.nr_db(d, e, tail)

@@ -1,0 +1,125 @@
+"""anc_core.audio: the converters, the playback queue, the audio node's cycle and the
+virtual cabin, closed in one process (the JACK clients run the same objects)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from anc_bringup import graphparams
+from anc_core import audio, host, paths
+from anc_core.session import SessionConfig
+
+
+def tone(f: float, fs: int, n: int) -> np.ndarray:
+    return np.sin(2 * np.pi * f * np.arange(n) / fs)[None]
+
+
+@pytest.mark.parametrize('quality', ['low_latency', 'LQ'])
+def test_a_tone_goes_up_to_the_device_rate_and_back_unchanged(quality):
+    fs, rate, n = 2000, 48000, 4000
+    up, down = audio.Bridge(fs, rate, 1, quality), audio.Bridge(rate, fs, 1, quality)
+    x = tone(300.0, fs, n)
+    y = np.concatenate([down(up(x[:, i:i + 10])) for i in range(0, n, 10)], axis=1)
+    hi = up(np.zeros((1, 0)))
+    assert hi.shape == (1, 0)
+    tail = y[0, -1000:]
+    gain_db = 20 * np.log10(np.sqrt(2) * np.std(tail))
+    assert abs(gain_db) < 0.5, gain_db  # the pass band: flat
+    lag = audio.measure_delay(fs, rate, quality) - (n - y.shape[1])  # less what is held
+    # the tone came back late by the measured round trip, to within a sample (a tone tells
+    # the lag modulo its period, 6.7 samples: the lags tried are those of one period)
+    m, k = y.shape[1], int(lag) - int(lag) % 7
+    err = {d: np.max(np.abs(tail - x[0, m - 1000 - d:m - d])) for d in range(k, k + 7)}
+    best = min(err, key=err.get)
+    assert abs(best - lag) <= 1.0 and err[best] < 0.3, (best, lag, err[best])
+
+
+def test_the_low_latency_converters_are_the_fast_ones():
+    fast = audio.measure_delay(2000, 48000, 'low_latency')
+    slow = audio.measure_delay(2000, 48000, 'LQ')
+    assert 0 <= fast < 6 and slow > 10 * fast, (fast, slow)  # control samples
+
+
+def test_a_converter_refuses_a_block_of_the_wrong_shape_and_bad_settings():
+    b = audio.Bridge(48000, 2000, 3)
+    with pytest.raises(audio.AudioError, match=r'\(2, 5\); expected \(3, n\)'):
+        b(np.zeros((2, 5)))
+    with pytest.raises(audio.AudioError, match='quality must be one of'):
+        audio.Bridge(48000, 2000, 1, 'best')
+    with pytest.raises(audio.AudioError, match='must be positive'):
+        audio.Bridge(0, 2000, 1)
+
+
+@pytest.mark.parametrize('P, frame_dev', [(256, 768), (1024, 768), (64, 768), (100, 441.0),
+                                          (512, 705.6)])
+def test_the_playback_prefill_is_the_least_queue_that_never_runs_dry(P, frame_dev):
+    """Simulated on the capture's grid: with the prefill no cycle plays short; with one
+    sample less some cycle does (unless none is needed)."""
+    need = audio.playback_prefill(P, frame_dev, margin=0)
+
+    def short_cycles(prefill):
+        have, done, short = float(prefill), 0, 0
+        for c in range(1, 5000):
+            frames = int((c * P) // frame_dev)
+            have += (frames - done) * frame_dev
+            done = frames
+            if done:
+                have -= P
+                short += have < -1e-9
+                have = max(have, 0.0) if have < -1e-9 else have
+        return short
+
+    assert short_cycles(need) == 0
+    if need:
+        assert short_cycles(need - 1) > 0
+
+
+def controller(ps, N, **kw):
+    p = {**{k: v[0] for k, v in graphparams.CONTROLLER.items()},
+         'secondary_model': 'identify', 'identify_seconds': 3.0, **kw}
+    h = host.ControllerHost(p)
+    h.start(SessionConfig.for_paths(ps, N, source='jack', mode='realtime'))
+    return h
+
+
+def closed_loop(ps, seconds, P=256, N=32, rate=48000, **kw):
+    """The cabin and the audio node's loop on one stream, a period apart (JACK's graph
+    breaks the feedback loop by a period)."""
+    cab = audio.Cabin(ps, rate, P, 'tonal', seed=1)
+    h = controller(ps, N, **kw)
+    loop = audio.AudioLoop(h, rate, P)
+    loop.start_builder()
+    spk = np.zeros((ps.K, P))
+    try:
+        for _ in range(int(seconds * rate / P)):
+            spk = loop.cycle(cab.cycle(spk))
+    finally:
+        loop.stop.set()
+        h.close()
+    return cab, h, loop
+
+
+def test_the_loop_identifies_its_paths_through_the_chain_and_reduces_a_tone(freefield):
+    """The controller measures its secondary paths through the converters, the frame and
+    the periods: their onset is the true one plus the loop's latency, as budgeted; c_fxlms
+    on that model then reduces the cabin's tonal noise (NR from the cabin's truth)."""
+    cab, h, loop = closed_loop(freefield, 12.0, algorithm='c_fxlms')
+    assert h.mode == 'identify' and h.ps is not None and h.rt.ctrl.name == 'c_fxlms'
+    extra = paths.onset(h.ps.secondary) - paths.onset(freefield.secondary)
+    budget = loop.budget(periods=1)  # the feedback period; the capture is the block itself
+    assert np.all(np.abs(extra - budget['total']) <= 3), (extra, budget)
+    assert loop.counts['late_drives'] == 0 and loop.counts['frames'] > 0
+    nr = cab.nr_db()
+    assert np.all(nr > 10), nr
+
+
+def test_the_cycle_refuses_a_capture_of_the_wrong_shape(freefield):
+    h = controller(freefield, 32, algorithm='off')
+    loop = audio.AudioLoop(h, 48000, 256)
+    with pytest.raises(audio.AudioError, match=r'capture block of shape \(3, 100\)'):
+        loop.cycle(np.zeros((3, 100)))
+    assert loop.cycle(np.zeros((3, 256))).shape == (2, 256)  # and it goes on
+    with pytest.raises(audio.AudioError, match='at least the control rate'):
+        audio.AudioLoop(h, 1000, 256)
+    h.close()
