@@ -3,12 +3,12 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(CURDIR)/$(VENV)/bin
 STAMP := $(VENV)/.installed
-PKGS := anc_core anc_bringup anc_sim_node anc_controller_node
+PKGS := anc_core anc_bringup anc_sim_node anc_controller_node anc_audio
 # The ros-jazzy-* wheels look up package shares under AMENT_PREFIX_PATH.
 export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PATH := $(BIN):$(PATH)
 
-.PHONY: demo compare test lint bench fuzz mutate fig4 fig5 fig6 colcon clean venv
+.PHONY: demo compare test lint bench fuzz mutate fig4 fig5 fig6 colcon clean venv jack
 
 venv: $(STAMP)
 
@@ -33,8 +33,16 @@ demo: $(STAMP)
 compare: $(STAMP)
 	$(BIN)/anc compare --paths room --noise white --seconds 60 --seed 0 --out results/compare
 
-test: $(STAMP) lint
+test: $(STAMP) lint jack
 	$(BIN)/python -m pytest -q tests
+
+# JACK (Debian's jackd2) for the audio tests: installed when missing where this runs as root,
+# else one line naming what to install.
+jack:
+	@command -v jackd >/dev/null || { [ "$$(id -u)" = 0 ] && apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq jackd2 >/dev/null; } || \
+		{ echo "make: jackd is missing: install Debian's jackd2 (apt-get install jackd2)"; \
+		exit 1; }
 
 # The fuzz campaign: every reader and decoder, 2000 generated cases per test (minutes).
 fuzz: $(STAMP)

@@ -32,6 +32,17 @@ def register(sub, add_controller_args, controller_config):
                     help='auxiliary noise at the mics relative to the error level (dB)')
     la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
     la.add_argument('--record', default=None, help='record the session to this bag dir')
+    la.add_argument('--io', choices=('graph', 'jack'), default='graph',
+                    help='graph: the simulator node over DDS; jack: the audio node on a JACK '
+                         'server, the virtual cabin as the plant')
+    la.add_argument('--jack-server', default='',
+                    help="--io jack: 'dummy' starts a server on the dummy backend; a name "
+                         "uses that running server; '' the default one")
+    la.add_argument('--period', type=int, default=256, help='--io jack, dummy server: '
+                    'JACK period (device samples)')
+    la.add_argument('--rate', type=int, default=48000, help='--io jack, dummy server: rate')
+    la.add_argument('--frame-size', type=int, default=None,
+                    help='--io jack: control samples per frame (default 32)')
     la.set_defaults(func=cmd_launch)
 
     pa = sub.add_parser('param', help='get or set a node parameter (like ros2 param)')
@@ -82,6 +93,16 @@ def register(sub, add_controller_args, controller_config):
 
 def cmd_launch(a) -> int:
     from . import launcher
+
+    if a.io != 'graph':  # an I/O of another package (anc_audio: jack), by entry point
+        from importlib.metadata import entry_points
+
+        eps = {ep.name: ep for ep in entry_points(group='anc.io')}
+        if a.io not in eps:
+            print(f'anc: error: --io {a.io} needs the anc_audio package installed',
+                  file=sys.stderr)
+            return 2
+        return eps[a.io].load()(a)
 
     sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise,
            'secondary_change': a.secondary_change}

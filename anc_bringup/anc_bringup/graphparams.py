@@ -22,6 +22,7 @@ S, I, D, B, SA = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGE
 
 SIM_NODE, CONTROLLER_NODE, RECORDER_NODE, REPLAY_NODE = ('anc_sim', 'anc_controller',
                                                          'anc_record', 'anc_replay')
+AUDIO_NODE = 'anc_audio'
 MODES = ('lockstep', 'realtime')
 
 
@@ -134,6 +135,32 @@ RECORDER = {
                            'subscriptions, so nothing of the controller is missed)', None),
 }
 
+def _audio() -> dict:
+    """The audio node: the controller's table (its model identified by default: there is
+    no path set to read) and the sound card's side."""
+    from anc_core import audio
+
+    c = dict(_controller())
+    c['secondary_model'] = ('identify',) + c['secondary_model'][1:]
+    return {**c,
+            'server': ('', S, "JACK server name; '' = the default server", None),
+            'client_name': ('anc_audio', S, 'JACK client name', None),
+            'K': (2, I, 'loudspeakers and error microphones', (1, 64)),
+            'R': (1, I, 'reference sensors', (1, 16)),
+            'fs': (2000, I, 'control rate (Hz); the device rate is what the server runs',
+                   (100, 48000)),
+            'frame_size': (32, I, 'control samples per frame (N)', (1, 4096)),
+            'resampler': ('low_latency', S, 'rate conversion: ' + ', '.join(audio.QUALITIES),
+                          None),
+            'capture_from': ([''], SA, "R + K source ports (references, then error mics) to "
+                                       "connect to ref_i and err_k; [''] = none", None),
+            'playback_to': ([''], SA, "K destination ports for spk_k; [''] = none", None),
+            'seconds': (0.0, D, 'session length; 0 = until stopped', (0.0, 1e9)),
+            'telemetry_frames': (512, I, 'frames the telemetry ring holds for the publisher '
+                                         '(older ones are dropped and counted)', (16, 1 << 20)),
+            }
+
+
 PACES = ('session', 'log')
 REPLAY = {
     'bag': ('', S, 'bag directory or .mcap file', None),
@@ -155,6 +182,8 @@ def _lazy(name: str):
         return _sim()
     if name == 'CONTROLLER':
         return _controller()
+    if name == 'AUDIO':
+        return _audio()
     return {SIM_NODE: _lazy('SIM'), CONTROLLER_NODE: _lazy('CONTROLLER'),
             RECORDER_NODE: RECORDER, REPLAY_NODE: REPLAY}
 
@@ -162,7 +191,7 @@ def _lazy(name: str):
 def __getattr__(name: str):
     """SIM, CONTROLLER and TABLES are built on first use: their descriptions name the path
     sets and algorithms of anc_core, which the recorder and replay need not load."""
-    if name in ('SIM', 'CONTROLLER', 'TABLES'):
+    if name in ('SIM', 'CONTROLLER', 'AUDIO', 'TABLES'):
         return _lazy(name)
     raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
 RESERVED = {CONTROLLER_NODE: CONTROLLER_SESSION}

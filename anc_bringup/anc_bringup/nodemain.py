@@ -9,6 +9,7 @@ import sys
 from collections.abc import Callable
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.signals import SignalHandlerOptions
 
@@ -26,10 +27,14 @@ def run(name: str, make: Callable, body: Callable, report: Callable | None,
     interrupts it, and ``interrupted(node)`` keeps what it can. Without it, rclpy's own
     handler interrupts at once."""
     exit_with_parent()  # a launcher that dies takes the node with it (SIGTERM: a clean end)
-    if graceful is None:
-        rclpy.init(args=args)
-    else:  # rclpy's handler would shut the context down under a publish in progress
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        if graceful is None:
+            rclpy.init(args=args)
+        else:  # rclpy's handler would shut the context down under a publish in progress
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as exc:  # a malformed -p or params file: rcl's own words
+        print(f'{name}: error: {exc}', file=sys.stderr, flush=True)
+        return 2
     node = None
     code = 0
     try:

@@ -1,0 +1,1 @@
+"""JACK audio I/O for the ANC loop: the audio node and the virtual cabin."""

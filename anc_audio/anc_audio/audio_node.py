@@ -1,0 +1,221 @@
+"""anc_audio: the ANC control loop on a sound card, as a JACK client and a ROS 2 node.
+
+The controller's runtime (:class:`anc_core.host.ControllerHost`, the same code as
+``anc_controller``) runs inside the JACK process cycle (:class:`anc_core.audio.AudioLoop`):
+capture ports ``ref_1`` .. ``ref_R`` and ``err_1`` .. ``err_K``, playback ports ``spk_1`` ..
+``spk_K``, the device rate converted to the control rate ``fs``. The loop's latency is the
+audio chain's: the frame, the converters, a period each way; never DDS.
+
+ROS carries what is not the loop: /anc/config (transient local; no path set to read: the
+controller identifies its paths), the frames as telemetry on /anc/reference, /anc/error
+and /anc/drive (out of the cycle through a bounded ring, published from the executor),
+/diagnostics (xruns, cycle time, CPU load, the latency budget, events). The controller's
+parameters swap it at a cycle boundary; a controller is built (or trained) out of the cycle.
+"""
+
+from __future__ import annotations
+
+import anc_bringup.loopenv  # noqa: F401  (first: the loop's BLAS and DDS settings)
+
+# isort: split
+
+import os
+import threading
+import uuid
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from anc_bringup import codec, diag, graphparams, nodemain, qos
+from anc_bringup.params import coerce, declare
+from anc_core import audio, paths
+from anc_core.controllers import ControllerError
+from anc_core.host import ControllerHost
+from anc_core.session import SessionConfig
+
+from . import jackio
+
+AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler',
+              'capture_from', 'playback_to', 'seconds', 'telemetry_frames')
+
+
+class AudioNode(Node):
+    def __init__(self):
+        super().__init__(graphparams.AUDIO_NODE)
+        spec = self.spec = graphparams.AUDIO
+        p = declare(self, spec)
+        if p['resampler'] not in audio.QUALITIES:
+            raise ValueError(f"resampler must be one of {', '.join(audio.QUALITIES)}, got "
+                             f"{p['resampler']!r}")
+        self.a = {n: p.pop(n) for n in AUDIO_ONLY}
+        self.host = ControllerHost(p, self.get_logger())
+        self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
+        a = self.a
+        self.session = SessionConfig(fs=a['fs'], K=a['K'], R=a['R'], N=a['frame_size'],
+                                     paths='', paths_name=f"jack:{a['client_name']}",
+                                     paths_sha256='0' * 64, mode='realtime', noise='',
+                                     seconds=a['seconds'], publish_disturbance=False,
+                                     source=self.token)
+        self.host.start(self.session)
+        self.client = jackio.client(a['client_name'], a['server'])
+        self.loop = audio.AudioLoop(self.host, self.client.samplerate, self.client.blocksize,
+                                    a['resampler'], a['telemetry_frames'], self.token)
+        self.loop.start_builder()
+        self.done = threading.Event()
+        self.errors: list[str] = []
+        self.dropped = 0
+        self.last_b = -1
+        self.frames_total = int(a['seconds'] * a['fs'] / a['frame_size']) or None
+        self.converters = audio.measure_delay(a['fs'], self.client.samplerate,
+                                              a['resampler'], block=self.client.blocksize)
+        self.pubs = {w: self.create_publisher(Image, t, qos.FRAMES) for w, t in
+                     (('reference', qos.REFERENCE), ('error', qos.ERROR),
+                      ('drive', qos.DRIVE))}
+        self.pub_cfg = self.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
+        self.pub_cfg.publish(String(data=self.session.to_json()))
+        self.add_on_set_parameters_callback(self.on_set)
+        self.add_post_set_parameters_callback(self.post_set)
+        self.create_timer(0.02, self.publish_telemetry)
+        self.create_timer(1.0, self.publish_status)
+        self._ports()
+
+    # -- JACK -----------------------------------------------------------------------------
+    def _ports(self):
+        c, a, loop = self.client, self.a, self.loop
+        self.cap = [c.inports.register(f'ref_{r + 1}') for r in range(a['R'])] + \
+            [c.inports.register(f'err_{k + 1}') for k in range(a['K'])]
+        self.play = [c.outports.register(f'spk_{k + 1}') for k in range(a['K'])]
+
+        @c.set_process_callback
+        def process(frames):
+            if self.done.is_set() or self.errors or frames != loop.P:
+                if frames != loop.P and not self.errors:
+                    self.errors.append(f'the server changed its period to {frames}')
+                for p in self.play:
+                    p.get_array()[:] = 0.0
+                return
+            try:
+                jackio.write(self.play, loop.cycle(jackio.read(self.cap, frames)))
+            except Exception as exc:  # noqa: BLE001  (the node ends with it, in silence)
+                self.errors.append(f'process cycle: {exc!r}')
+            if self.frames_total is not None and loop.b >= self.frames_total:
+                self.done.set()
+
+        @c.set_xrun_callback
+        def xrun(delay_usecs):
+            loop.counts['xruns'] += 1
+
+        c.activate()
+        src, dst = [s for s in a['capture_from'] if s], [s for s in a['playback_to'] if s]
+        if src and len(src) != len(self.cap):
+            raise ValueError(f"capture_from names {len(src)} ports; the node has "
+                             f"{len(self.cap)} (R {a['R']} references, then K {a['K']} mics)")
+        if dst and len(dst) != len(self.play):
+            raise ValueError(f"playback_to names {len(dst)} ports; the node has "
+                             f"{len(self.play)} speakers")
+        jackio.connect(c, [(s, p.name) for s, p in zip(src, self.cap, strict=False)]
+                       + [(p.name, d) for p, d in zip(self.play, dst, strict=False)])
+
+    # -- parameters -----------------------------------------------------------------------
+    def on_set(self, params) -> SetParametersResult:
+        new = dict(self.host.p)
+        try:
+            for prm in params:
+                if prm.name in AUDIO_ONLY:
+                    raise ValueError(f'{prm.name} is fixed while the audio node runs')
+                if prm.name in self.spec:
+                    new[prm.name] = coerce(prm.name, prm.value, self.spec[prm.name])
+            self.host.check(new)
+        except (ControllerError, ValueError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def post_set(self, params):
+        values = {prm.name: coerce(prm.name, self.get_parameter(prm.name).value,
+                                   self.spec[prm.name]) for prm in params
+                  if prm.name in self.spec and prm.name not in AUDIO_ONLY}
+        with self.loop.host_lock:  # builds out of the cycle; the swap lands at a cycle
+            self.host.apply(values)
+
+    # -- telemetry and status -------------------------------------------------------------
+    def publish_telemetry(self):
+        tel, s = self.loop.telemetry, self.session
+        while tel:
+            b, x, e, u = tel.popleft()
+            if b > self.last_b + 1:
+                self.dropped += b - self.last_b - 1
+            self.last_b = b
+            for what, f in (('reference', x), ('error', e), ('drive', u)):
+                if f is not None:
+                    self.pubs[what].publish(codec.to_msg(f, b * s.N, s.fs,
+                                                         f'{what}@{s.source}'))
+        for ev in self.host.rt.drain()[0]:
+            self.get_logger().info(str(ev))
+            self.pub_diag.publish(diag.array(diag.event_status(ev, str(ev), {})))
+
+    def summary(self) -> dict:
+        loop, c = self.loop, self.client
+        cyc = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
+        budget = loop.budget(self.converters, periods=2)
+        out = {**self.host.summary(), **dict(loop.counts), 'rate': loop.rate,
+               'period': loop.P, 'cycle_ms_mean': round(1e3 * float(cyc.mean()), 3),
+               'cycle_ms_max': round(1e3 * float(cyc.max()), 3),
+               'period_ms': round(1e3 * loop.P / loop.rate, 3),
+               'loop_latency_samples': budget['total'], 'latency_budget': budget,
+               'telemetry_dropped': self.dropped, 'errors': self.errors}
+        try:
+            out['cpu_load'] = round(float(c.cpu_load()), 2)
+        except Exception:  # noqa: BLE001  (a closed client)
+            pass
+        if self.host.ps is not None:
+            out['identified_onset'] = paths.onset(self.host.ps.secondary).tolist()
+        return out
+
+    def publish_status(self):
+        s = self.summary()
+        bad = s['xruns'] or s['late_drives'] or s['errors']
+        vals = {k: v for k, v in s.items() if not isinstance(v, (dict, list))}
+        self.pub_diag.publish(diag.array(diag.status(
+            graphparams.AUDIO_NODE, f"{self.host.state}; frame {self.loop.b}", vals,
+            diag.WARN if bad else diag.OK)))
+
+    # -- the process ----------------------------------------------------------------------
+    def spin(self) -> int:
+        ex = SingleThreadedExecutor()
+        ex.add_node(self)
+        while rclpy.ok() and not self.done.is_set() and not self.errors \
+                and not self.host.fatal:
+            ex.spin_once(timeout_sec=0.05)
+        self.publish_telemetry()
+        if self.errors or self.host.fatal:
+            raise ValueError('; '.join(self.errors) or self.host.fatal)
+        return 0
+
+    def finish(self):
+        self.loop.stop.set()
+        try:
+            self.client.deactivate()
+            self.client.close()
+        except Exception:  # noqa: BLE001  (already gone with its server)
+            pass
+        self.host.close()
+        if rclpy.ok():
+            self.publish_status()
+
+
+def main(args=None):
+    return nodemain.run('anc_audio', AudioNode, AudioNode.spin, AudioNode.summary,
+                        AudioNode.finish, (ControllerError, ValueError, OSError,
+                                           jackio.JackError), args,
+                        graceful=lambda n: n.done, interrupted=lambda n: n.done.set())
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,143 @@
+"""``anc launch --io jack``: the control loop on JACK, with the virtual cabin as the plant.
+
+Starts a JACK server on the dummy backend when asked (``--jack-server dummy``; a server of
+its own name, beside any other), the cabin (``anc_cabin``), then the audio node
+(``anc_audio``) connected to the cabin's ports; runs the session; stops the cabin for its
+report; prints NR per mic (the cabin's truth), xruns, late drives and the loop latency, and
+one JSON line ``{"nr_db": ..., "xruns": ..., "late_drives": ...,
+"loop_latency_samples": ...}``; stops what it started, by pid.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+
+from anc_core import paths
+
+from . import jackio
+
+
+def _exe(name: str) -> str:
+    here = os.path.join(os.path.dirname(sys.executable), name)
+    return here if os.path.exists(here) else (shutil.which(name) or name)
+
+
+def _json_line(text: str, key: str) -> dict | None:
+    for line in reversed(text.splitlines()):
+        if line.startswith('{') and key in line:
+            try:
+                return json.loads(line)[key]
+            except (ValueError, KeyError):
+                pass
+    return None
+
+
+def _stop(proc: subprocess.Popen | None, timeout: float = 15.0) -> int | None:
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def launch(a) -> int:
+    """``a``: the parsed ``anc launch`` arguments (paths, noise, seconds, algorithm,
+    secondary_change, identify_seconds, aux_db, jack_server, period, rate, frame_size,
+    ros_args)."""
+    ps = paths.resolve(a.paths or 'room')
+    seconds = 60.0 if a.seconds is None else float(a.seconds)
+    server_proc, cabin, node = None, None, None
+    server = ''
+    try:
+        if a.jack_server == 'dummy':
+            server = f'anc-{os.getpid()}'
+            server_proc = jackio.start_dummy(server, a.rate, a.period)
+        elif a.jack_server:
+            server = a.jack_server
+        if not jackio.running(server):
+            raise jackio.JackError(f'no JACK server {server or "(default)"!r} is running: '
+                                   f'start one, or pass --jack-server dummy')
+        cabin = subprocess.Popen(
+            [_exe('anc_cabin'), '--server', server, '--paths', a.paths or 'room',
+             '--noise', a.noise or 'white', '--seconds', '0',
+             '--secondary-change', a.secondary_change or ''],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdin=subprocess.DEVNULL)
+        ready = cabin.stdout.readline()
+        if 'anc_cabin_ready' not in ready:
+            cabin.wait(10)
+            raise jackio.JackError(f'the cabin did not start: {cabin.stderr.read()[-800:]}')
+        out_cabin: list[str] = []
+        reader = threading.Thread(target=lambda: out_cabin.append(cabin.stdout.read()),
+                                  daemon=True)
+        reader.start()
+        cap = [f'anc_cabin:ref_{r + 1}' for r in range(ps.R)] + \
+            [f'anc_cabin:mic_{k + 1}' for k in range(ps.K)]
+        play = [f'anc_cabin:spk_{k + 1}' for k in range(ps.K)]
+        prm = {'server': server, 'K': ps.K, 'R': ps.R, 'fs': ps.fs, 'seconds': seconds,
+               'algorithm': a.algorithm, 'identify_seconds': a.identify_seconds,
+               'aux_db': a.aux_db, 'frame_size': a.frame_size}
+        args = [_exe('anc_audio'), '--ros-args']
+        for k, v in prm.items():
+            if v is not None:
+                args += ['-p', f'{k}:={json.dumps(v) if isinstance(v, str) else v}']
+        args += ['-p', f'capture_from:={json.dumps(cap)}',
+                 '-p', f'playback_to:={json.dumps(play)}']
+        args += [x for x in (a.ros_args or []) if x != '--ros-args']
+        node = subprocess.Popen(args, stdout=subprocess.PIPE, text=True,
+                                stdin=subprocess.DEVNULL)
+        try:
+            out_node, _ = node.communicate()
+        except KeyboardInterrupt:
+            node.send_signal(signal.SIGTERM)
+            out_node, _ = node.communicate()
+        _stop(cabin)
+        reader.join(10)
+        rep_cabin = _json_line(''.join(out_cabin), 'anc_cabin') or {}
+        rep_node = _json_line(out_node, 'anc_audio') or {}
+        sys.stdout.write(''.join(line + '\n' for line in out_node.splitlines()
+                                 if line.startswith('{"anc_audio"')))
+        if node.returncode:
+            print(f'anc: error: the audio node ended with exit code {node.returncode}',
+                  file=sys.stderr)
+            return node.returncode
+        nr = rep_cabin.get('nr_db')
+        if nr:
+            print('NR per mic (the cabin): ' + ', '.join(f'mic {k + 1} {v:.2f} dB'
+                                                          for k, v in enumerate(nr)),
+                  file=sys.stderr)
+        print(f"xruns {rep_node.get('xruns')} (the cabin saw {rep_cabin.get('xruns')}), late "
+              f"drives {rep_node.get('late_drives')}, loop latency "
+              f"{rep_node.get('loop_latency_samples')} samples at {ps.fs} Hz "
+              f"({rep_node.get('latency_budget')})", file=sys.stderr)
+        print(json.dumps({'nr_db': nr, 'xruns': rep_node.get('xruns'),
+                          'cabin_xruns': rep_cabin.get('xruns'),
+                          'late_drives': rep_node.get('late_drives'),
+                          'loop_latency_samples': rep_node.get('loop_latency_samples'),
+                          'latency_budget': rep_node.get('latency_budget'),
+                          'identified_onset': rep_node.get('identified_onset'),
+                          'secondary_onset': rep_cabin.get('secondary_onset'),
+                          'nr_db_by_second': rep_cabin.get('nr_db_by_second'),
+                          'period': rep_node.get('period'), 'rate': rep_node.get('rate'),
+                          'algorithm': rep_node.get('algorithm'),
+                          'cycle_ms_mean': rep_node.get('cycle_ms_mean'),
+                          'cycle_ms_max': rep_node.get('cycle_ms_max')}), flush=True)
+        return 0
+    except (jackio.JackError, ValueError, OSError) as exc:
+        print(f'anc: error: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        _stop(node)
+        _stop(cabin)
+        jackio.stop(server_proc)

@@ -1,0 +1,22 @@
+from setuptools import setup
+
+package_name = 'anc_audio'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=[package_name],
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='DecNet-LMS ANC team',
+    maintainer_email='anc@example.org',
+    description='JACK audio node (the control loop in the process cycle) and virtual cabin.',
+    license='Apache-2.0',
+    entry_points={'console_scripts': ['anc_audio = anc_audio.audio_node:main',
+                                      'anc_cabin = anc_audio.cabin:main'],
+                  'anc.io': ['jack = anc_audio.launch:launch']},
+)
