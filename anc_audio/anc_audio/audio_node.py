@@ -163,7 +163,7 @@ class AudioNode(Node):
     def summary(self) -> dict:
         loop, c = self.loop, self.client
         cyc = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
-        budget = loop.budget(self.converters, periods=2)
+        budget = loop.budget(self.converters)  # JACK clients: the cabin's loop
         out = {**self.host.summary(), **dict(loop.counts), 'rate': loop.rate,
                'period': loop.P, 'cycle_ms_mean': round(1e3 * float(cyc.mean()), 3),
                'cycle_ms_max': round(1e3 * float(cyc.max()), 3),

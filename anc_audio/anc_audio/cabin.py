@@ -93,6 +93,7 @@ def run(a) -> dict:
               'seconds': round(d.shape[1] / ps.fs, 3), 'wall_s': round(time.perf_counter()
                                                                        - t0, 3),
               'rate': rate, 'period': P, 'xruns': counts['xruns'], 'paths': ps.name,
+              'short_cycles': cab.short, 'latency_samples': cab.latency(),
               'secondary_onset': paths.onset(ps.secondary).tolist(),
               'errors': errors}
     if d.shape[1]:

@@ -128,6 +128,7 @@ def launch(a) -> int:
                           'latency_budget': rep_node.get('latency_budget'),
                           'identified_onset': rep_node.get('identified_onset'),
                           'secondary_onset': rep_cabin.get('secondary_onset'),
+                          'cabin_latency': rep_cabin.get('latency_samples'),
                           'nr_db_by_second': rep_cabin.get('nr_db_by_second'),
                           'period': rep_node.get('period'), 'rate': rep_node.get('rate'),
                           'algorithm': rep_node.get('algorithm'),

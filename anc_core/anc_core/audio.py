@@ -128,14 +128,20 @@ def playback_prefill(P: int, frame_dev: float, margin: int) -> int:
 
 
 def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: float,
-                prefill: int, periods: int = 2) -> dict:
-    """What the loop adds between a sample at the microphones and the drive computed from
-    it at the loudspeakers, in control samples: the frame (N), the converters' round trip,
-    the playback queue's prefill and the audio chain's ``periods`` (capture and playback
-    buffers of ``period`` device samples)."""
-    r = fs / device_rate
-    parts = {'frame': float(N), 'converters': round(float(converters), 2),
-             'queue': round(prefill * r, 2), 'periods': round(periods * period * r, 2)}
+                prefill: int, device_periods: int = 0) -> dict:
+    """What the loop adds between a sample at the capture ports and the drive computed from
+    it at the playback ports, in control samples (the drive's sample j plays that much
+    after the reference's sample j was captured): the frame (N); the wait for the end of
+    the cycle whose block completes the frame (the converters' delay on the way in, half of
+    their round trip, included); the converters' round trip; the playback queue's
+    prefill; and ``device_periods`` periods of a sound card's own capture and playback
+    buffers (0 for a client such as the virtual cabin, which JACK runs in the same cycle)."""
+    r = device_rate / fs  # device samples per control sample
+    done = N * r + 0.5 * converters * r  # device samples until the frame is all in
+    wait = math.ceil(done / period - 1e-9) * period - done
+    parts = {'frame': float(N), 'cycle_wait': round(wait / r, 2),
+             'converters': round(float(converters), 2), 'queue': round(prefill / r, 2),
+             'device': round(device_periods * period / r, 2)}
     return {**parts, 'total': round(sum(parts.values()), 2)}
 
 
@@ -161,6 +167,7 @@ class AudioLoop:
         if self.P < 1 or self.rate < self.fs:
             raise AudioError(f'device rate {device_rate} Hz, period {period}: the rate must '
                              f'be at least the control rate ({self.fs} Hz), the period >= 1')
+        self.quality = quality
         self.down = Bridge(self.rate, self.fs, self.R + self.K, quality)
         self.up = Bridge(self.fs, self.rate, self.K, quality)
         self.frame_dev = self.N * self.rate / self.fs
@@ -248,11 +255,11 @@ class AudioLoop:
             self.started = True
         self.outq = np.concatenate([self.outq, self.up(u)], axis=1)
 
-    def budget(self, converters: float | None = None, periods: int = 2) -> dict:
+    def budget(self, converters: float | None = None, device_periods: int = 0) -> dict:
         if converters is None:
-            converters = measure_delay(self.fs, self.rate, block=self.P)
+            converters = measure_delay(self.fs, self.rate, self.quality, block=self.P)
         return loop_budget(self.fs, self.rate, self.N, self.P, converters, self.prefill,
-                           periods)
+                           device_periods)
 
 
 class Cabin:
@@ -272,10 +279,15 @@ class Cabin:
         self.change = plant.parse_secondary_change(secondary_change, ps)
         self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
         self.signals = plant.SignalStream(ps, noise_kind, seed, eta_db)
+        self.quality = quality
         self.down = Bridge(self.rate, self.fs, self.K, quality)
         self.up = Bridge(self.fs, self.rate, self.R + self.K, quality)
         self.n = 0  # control samples played
-        self.outq = np.zeros((self.R + self.K, self.P))  # a period of silence first
+        # silence first, as much as keeps each cycle's block whole: the converter gives a
+        # period's worth of samples give or take a control sample's
+        self.prefill = 3 * math.ceil(self.rate / self.fs)
+        self.outq = np.zeros((self.R + self.K, self.prefill))
+        self.short = 0  # cycles whose block came out short (padded with silence)
         self.keep = int(keep_s * self.fs)
         self.d: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
@@ -300,7 +312,14 @@ class Cabin:
         n = min(self.P, self.outq.shape[1])
         out[:, :n] = self.outq[:, :n]
         self.outq = self.outq[:, n:]
+        self.short += n < self.P
         return out
+
+    def latency(self) -> float:
+        """What the cabin adds to the loop (its converters and the silence queued first),
+        in samples at the set's rate: a real cabin's DAC and ADC."""
+        return round(measure_delay(self.fs, self.rate, self.quality, block=self.P)
+                     + self.prefill * self.fs / self.rate, 2)
 
     def recorded(self) -> tuple[np.ndarray, np.ndarray]:
         """(d, e) at the control rate, (K, n) each, since the start."""

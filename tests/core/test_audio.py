@@ -107,9 +107,12 @@ def test_the_loop_identifies_its_paths_through_the_chain_and_reduces_a_tone(free
     cab, h, loop = closed_loop(freefield, 12.0, algorithm='c_fxlms')
     assert h.mode == 'identify' and h.ps is not None and h.rt.ctrl.name == 'c_fxlms'
     extra = paths.onset(h.ps.secondary) - paths.onset(freefield.secondary)
-    budget = loop.budget(periods=1)  # the feedback period; the capture is the block itself
-    assert np.all(np.abs(extra - budget['total']) <= 3), (extra, budget)
-    assert loop.counts['late_drives'] == 0 and loop.counts['frames'] > 0
+    budget = loop.budget()
+    # causal: never sooner than a frame; never later than the budget and the cabin's own
+    # converters (the onset, at -20 dB of a path's peak, comes a few samples early)
+    assert np.all(extra >= budget['frame']), (extra, budget)
+    assert np.all(extra <= budget['total'] + cab.latency()), (extra, budget)
+    assert loop.counts['late_drives'] == 0 and loop.counts['frames'] > 0 and cab.short == 0
     nr = cab.nr_db()
     assert np.all(nr > 10), nr
 

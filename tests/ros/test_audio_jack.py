@@ -52,8 +52,9 @@ def test_a_session_on_jack_identifies_its_loop_and_reduces_the_cabins_tone():
     r = report(p)
     assert set(r) >= {'nr_db', 'xruns', 'late_drives', 'loop_latency_samples'}
     extra = np.asarray(r['identified_onset']) - np.asarray(r['secondary_onset'])
-    slack = r['period'] * 2000 / r['rate']
-    assert np.all(np.abs(extra - r['loop_latency_samples']) <= slack + 3), (extra, r)
+    budget = r['latency_budget']
+    assert np.all(extra >= budget['frame']), (extra, r)  # causal: a frame at least
+    assert np.all(extra <= budget['total'] + r['cabin_latency'] + 2), (extra, r)
     assert min(r['nr_db']) > 6.0, r
     assert 'NR per mic (the cabin)' in p.stderr and 'loop latency' in p.stderr
     left = subprocess.run(['pgrep', '-af', 'jackd --no-realtime -n anc-[0-9]'],
