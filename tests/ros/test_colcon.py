@@ -27,7 +27,7 @@ def colcon_build(tmp_path) -> subprocess.CompletedProcess:
 
 def test_colcon_build(tmp_path):
     out = colcon_build(tmp_path)
-    assert '4 packages finished' in out.stdout
+    assert '5 packages finished' in out.stdout
     for pkg in ('anc_core', 'anc_bringup', 'anc_sim_node', 'anc_controller_node'):
         share = tmp_path / 'install' / pkg / 'share' / pkg / 'package.xml'
         assert share.exists(), pkg
