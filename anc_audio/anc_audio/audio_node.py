@@ -62,18 +62,21 @@ class AudioNode(Node):
                                      paths_sha256='0' * 64, mode='realtime', noise='',
                                      seconds=a['seconds'], publish_disturbance=False,
                                      source=self.token)
+        self.client = c = jackio.client(a['client_name'], a['server'])
+        # the loop's latency is in the paths the controller identifies: room for it
+        first = audio.planned_budget(a['fs'], c.samplerate, c.blocksize, a['frame_size'],
+                                     a['resampler'])
+        self.converters = first['converters']
+        self.host.identify_taps = audio.identify_taps(first['total'], a['fs'])
         self.host.start(self.session)
-        self.client = jackio.client(a['client_name'], a['server'])
-        self.loop = audio.AudioLoop(self.host, self.client.samplerate, self.client.blocksize,
-                                    a['resampler'], a['telemetry_frames'], self.token)
+        self.loop = audio.AudioLoop(self.host, c.samplerate, c.blocksize, a['resampler'],
+                                    a['telemetry_frames'], self.token)
         self.loop.start_builder()
         self.done = threading.Event()
         self.errors: list[str] = []
         self.dropped = 0
         self.last_b = -1
         self.frames_total = int(a['seconds'] * a['fs'] / a['frame_size']) or None
-        self.converters = audio.measure_delay(a['fs'], self.client.samplerate,
-                                              a['resampler'], block=self.client.blocksize)
         self.pubs = {w: self.create_publisher(Image, t, qos.FRAMES) for w, t in
                      (('reference', qos.REFERENCE), ('error', qos.ERROR),
                       ('drive', qos.DRIVE))}

@@ -38,8 +38,9 @@ def register(sub, add_controller_args, controller_config):
     la.add_argument('--jack-server', default='',
                     help="--io jack: 'dummy' starts a server on the dummy backend; a name "
                          "uses that running server; '' the default one")
-    la.add_argument('--period', type=int, default=256, help='--io jack, dummy server: '
-                    'JACK period (device samples)')
+    la.add_argument('--period', type=int, default=1024, help='--io jack, dummy server: '
+                    'JACK period (device samples; at 256 and 512 the Python clients see '
+                    'xruns here)')
     la.add_argument('--rate', type=int, default=48000, help='--io jack, dummy server: rate')
     la.add_argument('--frame-size', type=int, default=None,
                     help='--io jack: control samples per frame (default 32)')

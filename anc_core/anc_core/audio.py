@@ -145,6 +145,22 @@ def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: floa
     return {**parts, 'total': round(sum(parts.values()), 2)}
 
 
+def planned_budget(fs: int, device_rate: int, period: int, N: int,
+                   quality: str = 'low_latency') -> dict:
+    """The :func:`loop_budget` of an :class:`AudioLoop` before it is made (its converters
+    measured, its queue computed), and ``converters`` to hand it."""
+    conv = measure_delay(fs, device_rate, quality, block=period)
+    prefill = playback_prefill(period, N * device_rate / fs,
+                               margin=2 * math.ceil(device_rate / fs))
+    return loop_budget(fs, device_rate, N, period, conv, prefill)
+
+
+def identify_taps(budget_total: float, fs: int) -> int:
+    """The identified secondary paths' length for a loop of that latency: the latency and
+    32 ms of acoustics after it."""
+    return int(math.ceil(budget_total + 0.032 * fs))
+
+
 class AudioLoop:
     """The audio node's process cycle over a :class:`~anc_core.host.ControllerHost`
     whose session has started: :meth:`cycle` turns a capture block (R + K, P) at the
@@ -288,6 +304,7 @@ class Cabin:
         self.prefill = 3 * math.ceil(self.rate / self.fs)
         self.outq = np.zeros((self.R + self.K, self.prefill))
         self.short = 0  # cycles whose block came out short (padded with silence)
+        self.driven: list = [None, None]  # the span of samples the loudspeakers played in
         self.keep = int(keep_s * self.fs)
         self.d: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
@@ -303,6 +320,10 @@ class Cabin:
                 self.changed = True
             x, d, eta = self.signals.frame(self.n, m)
             e = self.plant.error(u, d, eta)
+            if np.any(u):
+                if self.driven[0] is None:
+                    self.driven[0] = self.n
+                self.driven[1] = self.n + m
             self.n += m
             if self.n <= self.keep:
                 self.d.append(d)
@@ -328,5 +349,11 @@ class Cabin:
         return np.concatenate(self.d, axis=1), np.concatenate(self.e, axis=1)
 
     def nr_db(self, tail: float = 0.1) -> np.ndarray | None:
+        """NR per mic over the last ``tail`` of the span in which the loudspeakers played
+        (before the controller connects and after it stops, the error is the disturbance);
+        None before they played."""
         d, e = self.recorded()
-        return None if d.shape[1] < 10 else metrics.nr_db(d, e, tail)
+        a, b = self.driven
+        if a is None or b - a < 10:
+            return None
+        return metrics.nr_db(d[:, a:b], e[:, a:b], tail)

@@ -56,11 +56,12 @@ def controller_config(p: dict) -> ControllerConfig:
                             model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'])
 
 
-def identify_config(p: dict) -> identify.IdentifyConfig:
-    """Parameter values -> IdentifyConfig (raises ControllerError)."""
+def identify_config(p: dict, taps: int = 0) -> identify.IdentifyConfig:
+    """Parameter values -> IdentifyConfig (raises ControllerError); ``taps``: the length of
+    the identified secondary paths (0 = the default, 32 ms)."""
     try:
         return identify.IdentifyConfig(seconds=float(p['identify_seconds']),
-                                       aux_db=float(p['aux_db']))
+                                       aux_db=float(p['aux_db']), taps=int(taps))
     except identify.IdentifyError as exc:
         raise ControllerError(str(exc)) from None
 
@@ -119,6 +120,8 @@ class ControllerHost:
         # a built controller goes to the runtime through this (the audio loop queues it
         # for its next cycle)
         self.hand_over: Callable = lambda *a: self.rt.request_swap(*a)
+        # the identified paths' length (0: 32 ms); an audio loop makes room for its latency
+        self.identify_taps = 0
 
     # -- parameters -------------------------------------------------------------------------
     def check(self, new: dict):
@@ -169,7 +172,8 @@ class ControllerHost:
         self.session, self.ps, self.mode = cfg, ps, mode
         selfcal = None
         if mode == 'identify':
-            selfcal = identify.SelfCal(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
+            selfcal = identify.SelfCal(identify_config(self.p, self.identify_taps), cfg.fs,
+                                       cfg.K, cfg.R, cfg.N)
             self.warm_up(cfg)
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
                                             runtime.GuardConfig(guard_db=self.p['guard_db']),
@@ -218,7 +222,8 @@ class ControllerHost:
         building on it will need (the fallback's and a fast controller's compiled kernels,
         the estimator's BLAS): measured, the first hand-over otherwise cost a burst of 20
         realtime deadline misses."""
-        identify.warm_up(identify_config(self.p), cfg.fs, cfg.K, cfg.R, cfg.N)
+        identify.warm_up(identify_config(self.p, self.identify_taps), cfg.fs, cfg.K, cfg.R,
+                         cfg.N)
         dummy = identify.placeholder_model(cfg.fs, cfg.K, cfg.R)
         for alg in sorted({identify.FALLBACK, self.p['algorithm']}):
             try:

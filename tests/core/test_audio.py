@@ -75,10 +75,11 @@ def test_the_playback_prefill_is_the_least_queue_that_never_runs_dry(P, frame_de
         assert short_cycles(need - 1) > 0
 
 
-def controller(ps, N, **kw):
+def controller(ps, N, taps=0, **kw):
     p = {**{k: v[0] for k, v in graphparams.CONTROLLER.items()},
          'secondary_model': 'identify', 'identify_seconds': 3.0, **kw}
     h = host.ControllerHost(p)
+    h.identify_taps = taps
     h.start(SessionConfig.for_paths(ps, N, source='jack', mode='realtime'))
     return h
 
@@ -87,7 +88,8 @@ def closed_loop(ps, seconds, P=256, N=32, rate=48000, **kw):
     """The cabin and the audio node's loop on one stream, a period apart (JACK's graph
     breaks the feedback loop by a period)."""
     cab = audio.Cabin(ps, rate, P, 'tonal', seed=1)
-    h = controller(ps, N, **kw)
+    plan = audio.planned_budget(ps.fs, rate, P, N)
+    h = controller(ps, N, audio.identify_taps(plan['total'] + cab.latency(), ps.fs), **kw)
     loop = audio.AudioLoop(h, rate, P)
     loop.start_builder()
     spk = np.zeros((ps.K, P))
@@ -100,11 +102,14 @@ def closed_loop(ps, seconds, P=256, N=32, rate=48000, **kw):
     return cab, h, loop
 
 
-def test_the_loop_identifies_its_paths_through_the_chain_and_reduces_a_tone(freefield):
+@pytest.mark.parametrize('P', [256, 1024])
+def test_the_loop_identifies_its_paths_through_the_chain_and_reduces_a_tone(freefield, P):
     """The controller measures its secondary paths through the converters, the frame and
     the periods: their onset is the true one plus the loop's latency, as budgeted; c_fxlms
-    on that model then reduces the cabin's tonal noise (NR from the cabin's truth)."""
-    cab, h, loop = closed_loop(freefield, 12.0, algorithm='c_fxlms')
+    on that model then reduces the cabin's tonal noise (NR from the cabin's truth). At a
+    period of 1024 the latency (about 70 samples) is longer than the default identified
+    length (64 taps): the loop asks for room for it."""
+    cab, h, loop = closed_loop(freefield, 12.0, P=P, algorithm='c_fxlms')
     assert h.mode == 'identify' and h.ps is not None and h.rt.ctrl.name == 'c_fxlms'
     extra = paths.onset(h.ps.secondary) - paths.onset(freefield.secondary)
     budget = loop.budget()

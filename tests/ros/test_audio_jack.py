@@ -48,7 +48,7 @@ def test_a_session_on_jack_identifies_its_loop_and_reduces_the_cabins_tone():
     them reduces the tone the cabin plays (its NR, from its truth)."""
     p = run('anc', 'launch', '--io', 'jack', '--jack-server', 'dummy', '--paths', 'freefield',
             '--noise', 'tonal', '--algorithm', 'c_fxlms', '--seconds', 14,
-            '--identify-seconds', 3, '--period', 256)
+            '--identify-seconds', 3, '--period', 1024)
     r = report(p)
     assert set(r) >= {'nr_db', 'xruns', 'late_drives', 'loop_latency_samples'}
     extra = np.asarray(r['identified_onset']) - np.asarray(r['secondary_onset'])
@@ -76,9 +76,10 @@ def test_a_missing_port_or_server_is_named(server):
 
 
 def test_the_cabin_alone_plays_its_noise_and_reports_no_reduction(server):
-    """With nothing at its loudspeakers, the error is the disturbance: NR 0 dB."""
+    """With nothing at its loudspeakers, the error is the disturbance, and no NR is claimed
+    (the loudspeakers never played); each second's NR is 0 dB."""
     p = run('anc_cabin', '--server', server, '--paths', 'room', '--seconds', 2, timeout=60)
     assert p.returncode == 0, p.stderr[-2000:]
     r = json.loads(p.stdout.splitlines()[-1])['anc_cabin']
     assert r['seconds'] == pytest.approx(2.0, abs=0.02) and r['errors'] == []
-    assert np.allclose(r['nr_db'], 0.0, atol=0.01)
+    assert r['nr_db'] is None and np.allclose(r['nr_db_by_second'], 0.0, atol=0.01)
