@@ -76,14 +76,9 @@ def start_dummy(server: str, rate: int = 48000, period: int = 192,
 
 
 def stop(proc: subprocess.Popen | None, timeout_s: float = 5.0):
-    if proc is None or proc.poll() is not None:
-        return
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    from anc_bringup.launcher import stop as end
+
+    end(proc, timeout_s, signal.SIGTERM)
 
 
 def client(name: str, server: str = ''):

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 
+from anc_bringup.launcher import stop
 from anc_core import paths
 
 from . import jackio
@@ -38,17 +39,8 @@ def _json_line(text: str, key: str) -> dict | None:
     return None
 
 
-def _stop(proc: subprocess.Popen | None, timeout: float = 15.0) -> int | None:
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
+def _stop(proc, timeout: float = 15.0):
+    return stop(proc, timeout, signal.SIGTERM)
 
 
 def launch(a) -> int:

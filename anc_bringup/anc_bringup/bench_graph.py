@@ -41,7 +41,7 @@ def session(sim: dict, ctrl: dict, timeout: float = 600) -> dict:
         out, _ = s.communicate(timeout=timeout)
     finally:
         for p in (s, c):
-            launcher._stop(p, 10)
+            launcher.stop(p, 10)
         os.unlink(f.name)
     lines = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
     if not lines:
@@ -212,7 +212,7 @@ def training_swap(seconds: float = 60.0, at_s: float = 8.0) -> dict:
             out, _ = s.communicate(timeout=seconds * 3 + 120)
         finally:
             for p in (s, c):
-                launcher._stop(p, 30)
+                launcher.stop(p, 30)
         cout = c.stdout.read()
     rep = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
     summ = [json.loads(x)['anc_controller'] for x in cout.splitlines()

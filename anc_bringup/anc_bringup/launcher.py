@@ -136,15 +136,20 @@ def _env() -> dict:
     return env
 
 
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+def stop(proc: subprocess.Popen | None, timeout: float = 10.0,
+         sig: int = signal.SIGINT) -> int | None:
+    """End a process it started: ``sig``, then SIGKILL after ``timeout``; its exit code."""
+    if proc is None:
+        return None
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         try:
             proc.wait(timeout)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
     return proc.returncode
+
 
 
 def _frames_recorded(record: pathlib.Path) -> int | None:
@@ -226,14 +231,14 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         if stopped:
             # The simulator ends the session at its next frame with its report; for an
             # open-ended session (seconds 0) that is its normal end.
-            rc = _stop(procs[SIM]) if SIM in procs else 0
+            rc = stop(procs[SIM]) if SIM in procs else 0
             code = rc if until_stopped and rc not in (0, -signal.SIGINT) else \
                 0 if until_stopped else 128 + stopped[0]
         if REC in procs and code == 0:
             time.sleep(0.5)  # the last frames in flight reach the recorder
         for name in (SIM, CTRL, REC):
             if name in procs and not (name == REC and rec_died):
-                rc = _stop(procs[name])
+                rc = stop(procs[name])
                 if code == 0 and rc not in (0, -signal.SIGINT):
                     code = rc if rc > 0 else 1
         if code == 0 and rec_died:

@@ -38,7 +38,7 @@ def start(module: str, node: str, params: dict, cmd: list[str] | None = None,
 
 def stop(proc: subprocess.Popen, timeout: float = 15.0) -> str:
     """SIGINT, then SIGKILL; always reaps the process. Returns its output."""
-    launcher._stop(proc, timeout)
+    launcher.stop(proc, timeout)
     return proc.stdout.read() if proc.stdout else ''
 
 
