@@ -74,8 +74,6 @@ class AudioNode(Node):
         self.loop.start_builder()
         self.done = threading.Event()
         self.errors: list[str] = []
-        self.dropped = 0
-        self.last_b = -1
         self.frames_total = int(a['seconds'] * a['fs'] / a['frame_size']) or None
         self.pubs = {w: self.create_publisher(Image, t, qos.FRAMES) for w, t in
                      (('reference', qos.REFERENCE), ('error', qos.ERROR),
@@ -149,12 +147,9 @@ class AudioNode(Node):
 
     # -- telemetry and status -------------------------------------------------------------
     def publish_telemetry(self):
-        tel, s = self.loop.telemetry, self.session
-        while tel:
-            b, x, e, u = tel.popleft()
-            if b > self.last_b + 1:
-                self.dropped += b - self.last_b - 1
-            self.last_b = b
+        s = self.session
+        frames, _ = self.loop.drain()
+        for b, x, e, u in frames:
             for what, f in (('reference', x), ('error', e), ('drive', u)):
                 if f is not None:
                     self.pubs[what].publish(codec.to_msg(f, b * s.N, s.fs,
@@ -172,7 +167,7 @@ class AudioNode(Node):
                'cycle_ms_max': round(1e3 * float(cyc.max()), 3),
                'period_ms': round(1e3 * loop.P / loop.rate, 3),
                'loop_latency_samples': budget['total'], 'latency_budget': budget,
-               'telemetry_dropped': self.dropped, 'errors': self.errors}
+               'telemetry_dropped': loop.dropped, 'errors': self.errors}
         try:
             out['cpu_load'] = round(float(c.cpu_load()), 2)
         except Exception:  # noqa: BLE001  (a closed client)

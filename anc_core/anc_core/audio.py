@@ -200,6 +200,7 @@ class AudioLoop:
         self.counts = collections.Counter(cycles=0, frames=0, late_drives=0, xruns=0)
         self.cycle_s = collections.deque(maxlen=1000)  # the cycle's own time
         self.builder = None
+        self._drained, self.dropped = -1, 0  # the last frame drained; frames dropped
         self.stop = threading.Event()
         host.hand_over = self.hand_over
 
@@ -224,6 +225,20 @@ class AudioLoop:
         self.builder.start()
 
     host_lock = threading.Lock()  # the host's own state: the builder and parameter changes
+
+    def drain(self) -> tuple[list, int]:
+        """Telemetry for the publisher, out of the cycle: the frames (b, x, e, u) the ring
+        holds, oldest first, and how many frames it dropped since the last drain (a
+        consumer that stalls loses the oldest frames; the ring never grows)."""
+        out = []
+        while self.telemetry:
+            out.append(self.telemetry.popleft())
+        dropped = 0
+        for b, *_ in out:
+            dropped += b - self._drained - 1
+            self._drained = b
+        self.dropped += dropped
+        return out, dropped
 
     # -- the cycle ------------------------------------------------------------------------
     def cycle(self, cap: np.ndarray) -> np.ndarray:

@@ -131,3 +131,21 @@ def test_the_cycle_refuses_a_capture_of_the_wrong_shape(freefield):
     with pytest.raises(audio.AudioError, match='at least the control rate'):
         audio.AudioLoop(h, 1000, 256)
     h.close()
+
+
+def test_a_stalled_telemetry_consumer_loses_the_oldest_frames_counted_and_no_memory(freefield):
+    """The ring holds its size whatever the consumer does; the drain hands out the newest
+    frames in order and counts the ones it lost; a consumer that keeps up loses none."""
+    h = controller(freefield, 32, algorithm='off')
+    loop = audio.AudioLoop(h, 48000, 256, telemetry=16)
+    cap = np.zeros((3, 256))
+    for _ in range(300):  # 100 frames, nobody draining
+        loop.cycle(cap)
+    assert len(loop.telemetry) == 16
+    frames, dropped = loop.drain()
+    assert [f[0] for f in frames] == list(range(84, 100)) and dropped == 84
+    for _ in range(30):  # 10 frames, drained every cycle
+        loop.cycle(cap)
+        loop.drain()
+    assert loop.dropped == 84 and loop._drained == 109
+    h.close()
