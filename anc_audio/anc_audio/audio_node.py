@@ -20,6 +20,7 @@ import anc_bringup.loopenv  # noqa: F401  (first: the loop's BLAS and DDS settin
 # isort: split
 
 import os
+import sys
 import threading
 import uuid
 
@@ -45,9 +46,16 @@ AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler'
               'capture_from', 'playback_to', 'seconds', 'telemetry_frames')
 
 
+# The process cycle runs in JACK's thread and needs the GIL: the interpreter hands it over
+# every SWITCH_S instead of every 5 ms, so the executor's publishing (or a build) does not
+# hold the cycle past its period.
+SWITCH_S = 2e-4
+
+
 class AudioNode(Node):
     def __init__(self):
         super().__init__(graphparams.AUDIO_NODE)
+        sys.setswitchinterval(SWITCH_S)
         spec = self.spec = graphparams.AUDIO
         p = declare(self, spec)
         if p['resampler'] not in audio.QUALITIES:

@@ -121,6 +121,8 @@ def main(argv=None) -> int:
     ok_dec &= bench_block_edges(report)
     from . import bench_identify
     ok_dec &= bench_identify.run(report)
+    from . import bench_audio
+    ok_dec &= bench_audio.run(report)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
         if 'graph' in extra:
