@@ -18,13 +18,16 @@ from .session import SessionConfig
 PERIODS = (48, 96, 192, 1024)
 RATE, FS, N = 48000, 2000, 32
 TARGET_CONVERTERS = 4.0  # samples at fs, both directions together
+# the controller's parameters as the audio node passes them (-1 / '' / 0: the defaults)
+CONTROLLER = {'algorithm': 'c_fxlms', 'mu': -1.0, 'L': 160, 'normalized': False,
+              'leakage': -1.0, 'adapt_band': '', 'tau': -1, 'model_dir': '',
+              'output_limit': 0.0, 'reference_rms': 0.0, 'guard_db': 30.0, 'enabled': True,
+              'fade_frames': 8, 'secondary_model': 'identify', 'identify_seconds': 10.0,
+              'aux_db': -20.0}
 
 
 def _cycle_times(ps, P: int, seconds: float) -> np.ndarray:
-    from anc_bringup import graphparams  # the controller's parameter defaults
-
-    p = {**{k: v[0] for k, v in graphparams.CONTROLLER.items()},
-         'secondary_model': 'identify', 'identify_seconds': 3.0}
+    p = dict(CONTROLLER, secondary_model='identify', identify_seconds=3.0)
     cab = audio.Cabin(ps, RATE, P, 'white', seed=0)
     h = host.ControllerHost(p)
     h.identify_taps = audio.identify_taps(

@@ -149,3 +149,13 @@ def test_a_stalled_telemetry_consumer_loses_the_oldest_frames_counted_and_no_mem
         loop.drain()
     assert loop.dropped == 84 and loop._drained == 109
     h.close()
+
+
+def test_the_audio_bench_passes_the_controllers_whole_table():
+    from anc_core import bench_audio
+
+    table = graphparams.AUDIO
+    assert set(bench_audio.CONTROLLER) <= set(table)
+    assert {k: v for k, v in bench_audio.CONTROLLER.items() if k != 'identify_seconds'} == \
+        {k: table[k][0] for k in bench_audio.CONTROLLER if k != 'identify_seconds'}
+    assert set(graphparams.CONTROLLER) == set(bench_audio.CONTROLLER)
