@@ -84,10 +84,10 @@ def controller(ps, N, taps=0, **kw):
     return h
 
 
-def closed_loop(ps, seconds, P=256, N=32, rate=48000, **kw):
+def closed_loop(ps, seconds, P=256, N=32, rate=48000, change='', **kw):
     """The cabin and the audio node's loop on one stream, a period apart (JACK's graph
     breaks the feedback loop by a period)."""
-    cab = audio.Cabin(ps, rate, P, 'tonal', seed=1)
+    cab = audio.Cabin(ps, rate, P, 'tonal', seed=1, secondary_change=change)
     plan = audio.planned_budget(ps.fs, rate, P, N)
     h = controller(ps, N, audio.identify_taps(plan['total'] + cab.latency(), ps.fs), **kw)
     loop = audio.AudioLoop(h, rate, P)
@@ -159,3 +159,17 @@ def test_the_audio_bench_passes_the_controllers_whole_table():
     assert {k: v for k, v in bench_audio.CONTROLLER.items() if k != 'identify_seconds'} == \
         {k: table[k][0] for k in bench_audio.CONTROLLER if k != 'identify_seconds'}
     assert set(graphparams.CONTROLLER) == set(bench_audio.CONTROLLER)
+
+
+def test_the_cabin_applies_a_secondary_change_and_the_loop_follows_it(freefield):
+    """A seat moved at 8 s (the secondary paths 6 dB louder): the cabin switches its plant
+    there, the controller detects the change through the chain, re-identifies, and the
+    tone is reduced again by the end."""
+    cab, h, loop = closed_loop(freefield, 20.0, change='gain:6@8', algorithm='c_fxlms')
+    kinds = [ev.kind for ev in h.rt.events]
+    assert cab.changed and 'change_detected' in kinds, kinds
+    assert kinds.count('identified') >= 2, kinds  # start-up, then after the change
+    d, e = cab.recorded()
+    tail = slice(d.shape[1] - 2 * freefield.fs, d.shape[1])  # the last 2 s
+    nr = 10 * np.log10(np.mean(d[:, tail] ** 2, axis=1) / np.mean(e[:, tail] ** 2, axis=1))
+    assert np.all(nr > 10), nr
