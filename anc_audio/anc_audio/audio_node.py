@@ -19,6 +19,7 @@ import anc_bringup.loopenv  # noqa: F401  (first: the loop's BLAS and DDS settin
 
 # isort: split
 
+import gc
 import os
 import sys
 import threading
@@ -121,6 +122,7 @@ class AudioNode(Node):
         def xrun(delay_usecs):
             loop.counts['xruns'] += 1
 
+        gc.freeze()  # start-up objects leave the collector's work: shorter pauses in the cycle
         c.activate()
         src, dst = [s for s in a['capture_from'] if s], [s for s in a['playback_to'] if s]
         if src and len(src) != len(self.cap):
