@@ -87,6 +87,7 @@ def run(a) -> dict:
                                               'R': ps.R, 'paths': ps.name}}), flush=True)
         while not done.wait(0.1):
             pass
+    cab.close()
     nr = cab.nr_db()
     d, e = cab.recorded()
     report = {'nr_db': None if nr is None else [round(float(v), 3) for v in nr],

@@ -309,7 +309,8 @@ class Cabin:
         self.K, self.R, self.fs = ps.K, ps.R, ps.fs
         self.change = plant.parse_secondary_change(secondary_change, ps)
         self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
-        self.signals = plant.SignalStream(ps, noise_kind, seed, eta_db)
+        # the next block of noise drawn in a worker thread: no stall at a block edge
+        self.signals = plant.SignalStream(ps, noise_kind, seed, eta_db, prefetch=True)
         self.quality = quality
         self.down = Bridge(self.rate, self.fs, self.K, quality)
         self.up = Bridge(self.fs, self.rate, self.R + self.K, quality)
@@ -350,6 +351,10 @@ class Cabin:
         self.outq = self.outq[:, n:]
         self.short += n < self.P
         return out
+
+    def close(self):
+        """Stop drawing noise ahead."""
+        self.signals.close()
 
     def latency(self) -> float:
         """What the cabin adds to the loop (its converters and the silence queued first),

@@ -43,6 +43,7 @@ def _cycle_times(ps, P: int, seconds: float) -> np.ndarray:
     finally:
         loop.stop.set()
         h.close()
+        cab.close()
     return np.asarray(loop.cycle_s)
 
 

@@ -99,6 +99,7 @@ def closed_loop(ps, seconds, P=256, N=32, rate=48000, change='', **kw):
     finally:
         loop.stop.set()
         h.close()
+        cab.close()
     return cab, h, loop
 
 
