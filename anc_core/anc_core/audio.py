@@ -200,6 +200,7 @@ class AudioLoop:
         self.counts = collections.Counter(cycles=0, frames=0, late_drives=0, xruns=0)
         self.cycle_s = collections.deque(maxlen=1000)  # the cycle's own time
         self.builder = None
+        self.host_lock = threading.Lock()  # the host's state: the builder, parameter changes
         self._drained, self.dropped = -1, 0  # the last frame drained; frames dropped
         self.stop = threading.Event()
         host.hand_over = self.hand_over
@@ -223,8 +224,6 @@ class AudioLoop:
                         self.host.collect()
         self.builder = threading.Thread(target=run, name='anc-audio-builder', daemon=True)
         self.builder.start()
-
-    host_lock = threading.Lock()  # the host's own state: the builder and parameter changes
 
     def drain(self) -> tuple[list, int]:
         """Telemetry for the publisher, out of the cycle: the frames (b, x, e, u) the ring
@@ -377,3 +376,18 @@ class Cabin:
         if a is None or b - a < 10:
             return None
         return metrics.nr_db(d[:, a:b], e[:, a:b], tail)
+
+
+def run_closed(cab: Cabin, loop: AudioLoop, seconds: float):
+    """The cabin and the audio loop on one stream in this thread, a period apart (as JACK
+    breaks their feedback loop), for ``seconds``; then the loop's builder, its host and the
+    cabin are stopped."""
+    loop.start_builder()
+    spk = np.zeros((cab.K, cab.P))
+    try:
+        for _ in range(int(seconds * cab.rate / cab.P)):
+            spk = loop.cycle(cab.cycle(spk))
+    finally:
+        loop.stop.set()
+        loop.host.close()
+        cab.close()

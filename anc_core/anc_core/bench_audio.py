@@ -34,16 +34,8 @@ def _cycle_times(ps, P: int, seconds: float) -> np.ndarray:
         audio.planned_budget(FS, RATE, P, N)['total'] + cab.latency(), FS)
     h.start(SessionConfig.for_paths(ps, N, source='bench', mode='realtime'))
     loop = audio.AudioLoop(h, RATE, P)
-    loop.start_builder()
     loop.cycle_s = collections.deque(maxlen=10**6)  # every cycle
-    spk = np.zeros((ps.K, P))
-    try:
-        for _ in range(int(seconds * RATE / P)):
-            spk = loop.cycle(cab.cycle(spk))
-    finally:
-        loop.stop.set()
-        h.close()
-        cab.close()
+    audio.run_closed(cab, loop, seconds)
     return np.asarray(loop.cycle_s)
 
 

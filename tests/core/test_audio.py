@@ -91,15 +91,7 @@ def closed_loop(ps, seconds, P=256, N=32, rate=48000, change='', **kw):
     plan = audio.planned_budget(ps.fs, rate, P, N)
     h = controller(ps, N, audio.identify_taps(plan['total'] + cab.latency(), ps.fs), **kw)
     loop = audio.AudioLoop(h, rate, P)
-    loop.start_builder()
-    spk = np.zeros((ps.K, P))
-    try:
-        for _ in range(int(seconds * rate / P)):
-            spk = loop.cycle(cab.cycle(spk))
-    finally:
-        loop.stop.set()
-        h.close()
-        cab.close()
+    audio.run_closed(cab, loop, seconds)
     return cab, h, loop
 
 
