@@ -95,9 +95,14 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
         ok &= frac < 0.2
     rt = {}
     for alg in ('c_fxlms', 'decnet_lms'):
-        rt[alg] = session({'seconds': realtime_seconds, 'mode': 'realtime'},
+        # a decoupled controller needs tau >= the secondary delay: with a frame of latency
+        # (32 samples) on room it is refused, so it runs on the per-sample model (0 frames)
+        lat = 1 if alg == 'c_fxlms' else 0
+        rt[alg] = session({'seconds': realtime_seconds, 'mode': 'realtime',
+                           'io_latency_frames': lat},
                           {'algorithm': alg}, timeout=realtime_seconds * 3 + 120)
-        print(f'realtime mode {realtime_seconds:g} s, {alg}: deadline misses '
+        print(f'realtime mode {realtime_seconds:g} s, {alg}, io_latency_frames {lat}: '
+              f'deadline misses '
               f'{rt[alg]["deadline_misses"]} of {rt[alg]["frames"]} frames (clock slips '
               f'{rt[alg].get("clock_slips", 0)}), NR '
               f'{rt[alg]["nr_db"]} dB (target 0 misses: '
@@ -203,7 +208,8 @@ def training_swap(seconds: float = 60.0, at_s: float = 8.0) -> dict:
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True)
         s = subprocess.Popen([sys.executable, '-m', 'anc_sim_node.sim_node', '--ros-args',
-                              '-p', f'seconds:={float(seconds)}', '-p', 'mode:=realtime'],
+                              '-p', f'seconds:={float(seconds)}', '-p', 'mode:=realtime',
+                              '-p', 'io_latency_frames:=0'],
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True)
         try:

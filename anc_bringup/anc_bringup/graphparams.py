@@ -46,7 +46,9 @@ def _sim() -> dict:
         'secondary_change': ('', S, "'' or SPEC@SECONDS (a path set's secondary paths; "
                                     "NAME~SEED: a jittered seat), delay:N@SECONDS or "
                                     "gain:DB@SECONDS: the plant's secondary paths change", None),
-        'io_latency_frames': (0, I, 'realtime only: extra frames between drive and playback',
+        'io_latency_frames': (1, I, 'realtime only: frames from the one a drive is computed '
+                                    'from to the one it plays in (1: the earliest; 0: the '
+                                    'per-sample model, no latency); announced on /anc/config',
                               (0, 64)),
         'clock_slip': (True, B, 'realtime only: when the simulator itself wakes more than a frame '
                                 'late, its clock slips (counted) instead of playing the '

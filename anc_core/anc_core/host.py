@@ -172,6 +172,9 @@ class ControllerHost:
         self.session, self.ps, self.mode = cfg, ps, mode
         selfcal = None
         if mode == 'identify':
+            if not self.identify_taps and cfg.io_latency:  # room for the loop's latency
+                self.identify_taps = cfg.io_latency + identify.IdentifyConfig().secondary_taps(
+                    cfg.fs)
             selfcal = identify.SelfCal(identify_config(self.p, self.identify_taps), cfg.fs,
                                        cfg.K, cfg.R, cfg.N)
             self.warm_up(cfg)
@@ -191,8 +194,8 @@ class ControllerHost:
 
     def resolve_model(self, cfg: SessionConfig) -> tuple[str, paths.PathSet | None]:
         """The secondary-path model of the session: ('paths', the announced set),
-        ('file', a model file) or ('identify', None). Under identify the announced set is
-        never opened."""
+        ('file', a model file, used as it is) or ('identify', None). The announced set
+        is delayed by the session's ``io_latency``; under identify it is never opened."""
         sm = self.p['secondary_model']
         if sm == 'identify':
             return 'identify', None
@@ -215,7 +218,8 @@ class ControllerHost:
             self.log.warn(f'the announced path set is not usable here ({exc}): the '
                           f'controller identifies its secondary paths')
             return 'identify', None
-        return 'paths', ps
+        # the loop's own latency (a realtime graph's frame) is part of the path it controls
+        return 'paths', ps.delayed(cfg.io_latency)
 
     def warm_up(self, cfg: SessionConfig):
         """identify: the first model arrives mid-session. Load now, before any frame, what

@@ -147,6 +147,16 @@ class PathSet:
                      fs=np.int64(self.fs), meta=np.array(json.dumps(self.meta)))
         return path
 
+    def delayed(self, n: int) -> PathSet:
+        """This set with ``n`` samples of silence before every secondary path (a device's
+        or a graph's latency in the loop); the primary paths as they are."""
+        if n == 0:
+            return self
+        S = np.concatenate([np.zeros(self.secondary.shape[:2] + (int(n),)), self.secondary],
+                           axis=2)
+        return dataclasses.replace(self, secondary=S,
+                                   meta={**self.meta, 'name': f'{self.name}+{int(n)}'})
+
     def direct_delays(self) -> dict[str, np.ndarray]:
         """Direct-path delay (samples) of every path: the first tap above -20 dB of its peak."""
         return {'primary': onset(self.primary), 'secondary': onset(self.secondary)}

@@ -54,6 +54,9 @@ class SessionConfig:
     publish_disturbance: bool = True
     source: str = ''
     secondary_change: str = ''  # the plant's secondary paths change (plant.CHANGE_FORMS)
+    # samples by which a drive plays later than the per-sample model of the plant (a
+    # realtime graph: io_latency_frames x N); a model of the announced paths includes them
+    io_latency: int = 0
     version: int = VERSION
     extra: dict = dataclasses.field(default_factory=dict)  # keys of newer writers, kept
 
@@ -67,7 +70,7 @@ class SessionConfig:
                    paths_sha256=ps.digest(), **kw)
 
     def __post_init__(self):
-        for name in ('fs', 'K', 'R', 'N', 'seed', 'version'):
+        for name in ('fs', 'K', 'R', 'N', 'seed', 'io_latency', 'version'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise SessionError(f'session {name} must be an integer, got {v!r}')
@@ -77,6 +80,9 @@ class SessionConfig:
         for name in ('fs', 'K', 'R', 'N'):
             if getattr(self, name) < 1:
                 raise SessionError(f'session {name} must be >= 1, got {getattr(self, name)}')
+        if self.io_latency < 0:
+            raise SessionError(f'session io_latency must be >= 0 samples, got '
+                               f'{self.io_latency}')
         if self.mode not in MODES:
             raise SessionError(f'session mode must be one of {", ".join(MODES)}, got '
                                f'{self.mode!r}')

@@ -138,3 +138,50 @@ def test_a_stop_ends_the_session_at_the_next_frame_with_its_report(freefield, ca
     assert loop.exit_code == 0 and sim.counts['frames'] == 11
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])['frames'] == 11
     assert wire.sent[-1] == ('ended', -1)
+
+
+def test_realtime_plays_each_drive_a_frame_late_and_the_controller_models_that_frame(
+        freefield):
+    """Realtime at its default latency (one frame): the drive computed from frame b plays
+    in frame b + 1. The session announces those N samples (io_latency), and the
+    controller's model of the announced paths includes them, so the wall-clock session is
+    the offline engine's lockstep session on the plant whose secondary paths are N samples
+    later, with the exact model of that plant, sample for sample up to the first missed
+    deadline."""
+    import threading
+
+    from anc_bringup import graphparams
+    from anc_core import host
+
+    N, seconds = 32, 1.0
+    lat = graphparams.SIM['io_latency_frames'][0]
+    assert lat == 1
+    session = SessionConfig.for_paths(freefield, N, source='loop', seconds=seconds, seed=4,
+                                      mode='realtime', io_latency=lat * N)
+    sim = SimRuntime(session, freefield, keep_signals=True)
+    p = {k: v[0] for k, v in graphparams.CONTROLLER.items()}
+    h = host.ControllerHost({**p, 'secondary_model': 'paths'})
+    h.start(sim.session)
+    assert h.ps.Ls == freefield.Ls + N
+    np.testing.assert_array_equal(h.ps.secondary[..., N:], freefield.secondary)
+    while h.building is not None:  # the first controller lands before the clock starts
+        h.collect()
+    wire = Wire(sim, h.rt)
+    loop = SimLoop(sim, wire, {**CFG, 'io_latency_frames': lat}, Log())
+    loop.print_report = False
+    t = threading.Thread(target=loop.run_realtime)
+    t.start()
+    while not loop.done.is_set():
+        wire.spin(0)
+        loop.done.wait(0.0005)
+    t.join()
+    assert loop.exit_code == 0
+    got = sim.recorded()
+    late = freefield.delayed(N)
+    res, _ = engine.run_guarded(late, 'c_fxlms', None, seconds=seconds, seed=4)
+    n = (min(sim.missed) if sim.missed else sim.nframes) * N
+    assert n >= sim.nframes * N // 2, sim.missed
+    np.testing.assert_allclose(got['e'][:, :n], res.e[:, :n], rtol=1e-9, atol=1e-12)
+    # and not the per-sample plant: without the frame the errors differ
+    res0, _ = engine.run_guarded(freefield, 'c_fxlms', None, seconds=seconds, seed=4)
+    assert not np.allclose(got['e'][:, :n], res0.e[:, :n], atol=1e-6)
