@@ -20,9 +20,11 @@ import anc_bringup.loopenv  # noqa: F401  (first: the loop's BLAS and DDS settin
 # isort: split
 
 import gc
+import math
 import os
 import sys
 import threading
+import time
 import uuid
 
 import numpy as np
@@ -36,15 +38,17 @@ from std_msgs.msg import String
 
 from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import coerce, declare
-from anc_core import audio, paths
+from anc_core import audio, paths, runtime
 from anc_core.controllers import ControllerError
 from anc_core.host import ControllerHost
 from anc_core.session import SessionConfig
 
 from . import jackio
 
-AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler',
-              'capture_from', 'playback_to', 'seconds', 'telemetry_frames')
+AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler', 'mode',
+              'compute_ms', 'max_drive', 'capture_from', 'playback_to', 'seconds',
+              'telemetry_frames')
+MODES = ('local', 'split')
 
 
 # The process cycle runs in JACK's thread and needs the GIL: the interpreter hands it over
@@ -63,30 +67,48 @@ class AudioNode(Node):
             raise ValueError(f"resampler must be one of {', '.join(audio.QUALITIES)}, got "
                              f"{p['resampler']!r}")
         self.a = {n: p.pop(n) for n in AUDIO_ONLY}
-        self.host = ControllerHost(p, self.get_logger())
-        self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         a = self.a
+        if a['mode'] not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {a['mode']!r}")
+        self.split = a['mode'] == 'split'
+        self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
+        self.client = c = jackio.client(a['client_name'], a['server'])
+        compute_s = a['compute_ms'] / 1e3 if a['compute_ms'] >= 0 else -1.0
+        if self.split and compute_s == 0:
+            compute_s = -1.0  # the frames go out from beside the cycle, never from it
+        # the loop's latency is in the paths the controller identifies: room for it
+        first = audio.planned_budget(a['fs'], c.samplerate, c.blocksize, a['frame_size'],
+                                     a['resampler'], compute_s)
+        self.converters = first['converters']
+        latency = first['total'] + (audio.split_round_trip(
+            a['fs'], c.samplerate, c.blocksize, a['frame_size']) if self.split else 0)
         self.session = SessionConfig(fs=a['fs'], K=a['K'], R=a['R'], N=a['frame_size'],
                                      paths='', paths_name=f"jack:{a['client_name']}",
                                      paths_sha256='0' * 64, mode='realtime', noise='',
                                      seconds=a['seconds'], publish_disturbance=False,
-                                     source=self.token)
-        self.client = c = jackio.client(a['client_name'], a['server'])
-        # the loop's latency is in the paths the controller identifies: room for it
-        first = audio.planned_budget(a['fs'], c.samplerate, c.blocksize, a['frame_size'],
-                                     a['resampler'])
-        self.converters = first['converters']
-        self.host.identify_taps = audio.identify_taps(first['total'], a['fs'])
-        self.host.start(self.session)
-        self.loop = audio.AudioLoop(self.host, c.samplerate, c.blocksize, a['resampler'],
-                                    a['telemetry_frames'], self.token)
-        self.loop.start_builder()
+                                     source=self.token, io_latency=int(math.ceil(latency)))
+        self.pubs = {w: self.create_publisher(Image, t, qos.FRAMES) for w, t in
+                     (('reference', qos.REFERENCE), ('error', qos.ERROR))}
+        if self.split:  # the controller node computes the drives
+            self.host = None
+            self.loop = audio.SplitLoop(self.session, c.samplerate, c.blocksize,
+                                        self.send_frame, a['max_drive'] or 1000.0,
+                                        a['resampler'], compute_s)
+            self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
+        else:
+            self.pubs['drive'] = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
+            self.host = ControllerHost(p, self.get_logger())
+            self.host.identify_taps = audio.identify_taps(first['total'], a['fs'])
+            self.host.start(self.session)
+            self.loop = audio.AudioLoop(self.host, c.samplerate, c.blocksize,
+                                        a['resampler'], a['telemetry_frames'], self.token,
+                                        compute_s)
+            self.loop.start_builder()
+        self.loop.start_compute()
         self.done = threading.Event()
+        self.warned: dict[str, float] = {}
         self.errors: list[str] = []
         self.frames_total = int(a['seconds'] * a['fs'] / a['frame_size']) or None
-        self.pubs = {w: self.create_publisher(Image, t, qos.FRAMES) for w, t in
-                     (('reference', qos.REFERENCE), ('error', qos.ERROR),
-                      ('drive', qos.DRIVE))}
         self.pub_cfg = self.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
         self.pub_cfg.publish(String(data=self.session.to_json()))
@@ -136,6 +158,9 @@ class AudioNode(Node):
 
     # -- parameters -----------------------------------------------------------------------
     def on_set(self, params) -> SetParametersResult:
+        if self.host is None:
+            return SetParametersResult(successful=False, reason=(
+                'split mode: the controller is anc_controller; set its parameters there'))
         new = dict(self.host.p)
         try:
             for prm in params:
@@ -152,11 +177,39 @@ class AudioNode(Node):
         values = {prm.name: coerce(prm.name, self.get_parameter(prm.name).value,
                                    self.spec[prm.name]) for prm in params
                   if prm.name in self.spec and prm.name not in AUDIO_ONLY}
-        with self.loop.host_lock:  # builds out of the cycle; the swap lands at a cycle
+        if self.host is None:
+            return
+        with self.loop.host_lock:  # builds out of the cycle; the swap lands at a frame
             self.host.apply(values)
 
     # -- telemetry and status -------------------------------------------------------------
+    def send_frame(self, b: int, x, e):
+        """Split mode, on the compute thread: frame b goes out as it completes."""
+        s = self.session
+        for what, f in (('reference', x), ('error', e)):
+            self.pubs[what].publish(codec.to_msg(f, b * s.N, s.fs, f'{what}@{s.source}'))
+
+    def on_drive(self, msg: Image):
+        s = self.session
+        try:
+            b, u = codec.decode_frame(msg, s.K, s.N, s.fs, 'drive')
+        except codec.CodecError as exc:
+            self.loop.counts['rejected_drives'] += 1
+            self.warn_once('malformed', str(exc))
+            return
+        why = self.loop.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1])
+        if why:
+            self.warn_once('rejected', f'rejected drive for frame {b}: {why}')
+
+    def warn_once(self, key: str, text: str):
+        now = time.monotonic()
+        if now - self.warned.get(key, -1e9) >= 2.0:
+            self.warned[key] = now
+            self.get_logger().warn(text)
+
     def publish_telemetry(self):
+        if self.host is None:
+            return
         s = self.session
         frames, _ = self.loop.drain()
         for b, x, e, u in frames:
@@ -171,39 +224,46 @@ class AudioNode(Node):
     def summary(self) -> dict:
         loop, c = self.loop, self.client
         cyc = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
+        comp = np.asarray(loop.frame_s) if loop.frame_s else np.zeros(1)
         budget = loop.budget(self.converters)  # JACK clients: the cabin's loop
-        out = {**self.host.summary(), **dict(loop.counts), 'rate': loop.rate,
+        out = {**(self.host.summary() if self.host else {'mode': 'split'}),
+               **dict(loop.counts), 'rate': loop.rate,
                'period': loop.P, 'cycle_ms_mean': round(1e3 * float(cyc.mean()), 3),
                'cycle_ms_max': round(1e3 * float(cyc.max()), 3),
+               'compute_ms_mean': round(1e3 * float(comp.mean()), 3),
+               'compute_ms_max': round(1e3 * float(comp.max()), 3),
+               'compute_periods': loop.n_compute,
                'period_ms': round(1e3 * loop.P / loop.rate, 3),
                'loop_latency_samples': budget['total'], 'latency_budget': budget,
-               'telemetry_dropped': loop.dropped, 'errors': self.errors}
-        try:
-            out['cpu_load'] = round(float(c.cpu_load()), 2)
-        except Exception:  # noqa: BLE001  (a closed client)
-            pass
-        if self.host.ps is not None:
+               'telemetry_dropped': getattr(loop, 'dropped', 0), 'errors': self.errors}
+        if not self.loop.stop.is_set():  # (a closed client has none)
+            try:
+                out['cpu_load'] = round(float(c.cpu_load()), 2)
+            except Exception:  # noqa: BLE001  (the server went away)
+                pass
+        if self.host is not None and self.host.ps is not None:
             out['identified_onset'] = paths.onset(self.host.ps.secondary).tolist()
         return out
 
     def publish_status(self):
         s = self.summary()
-        bad = s['xruns'] or s['late_drives'] or s['errors']
+        bad = s['xruns'] or s['late_drives'] or s['errors'] or s.get('missed_drives')
         vals = {k: v for k, v in s.items() if not isinstance(v, (dict, list))}
+        state = self.host.state if self.host else 'split: drives from anc_controller'
         self.pub_diag.publish(diag.array(diag.status(
-            graphparams.AUDIO_NODE, f"{self.host.state}; frame {self.loop.b}", vals,
+            graphparams.AUDIO_NODE, f"{state}; frame {self.loop.b}", vals,
             diag.WARN if bad else diag.OK)))
 
     # -- the process ----------------------------------------------------------------------
     def spin(self) -> int:
         ex = SingleThreadedExecutor()
         ex.add_node(self)
-        while rclpy.ok() and not self.done.is_set() and not self.errors \
-                and not self.host.fatal:
+        fatal = (lambda: self.host.fatal) if self.host else (lambda: '')
+        while rclpy.ok() and not self.done.is_set() and not self.errors and not fatal():
             ex.spin_once(timeout_sec=0.05)
         self.publish_telemetry()
-        if self.errors or self.host.fatal:
-            raise ValueError('; '.join(self.errors) or self.host.fatal)
+        if self.errors or fatal():
+            raise ValueError('; '.join(self.errors) or fatal())
         return 0
 
     def finish(self):
@@ -213,7 +273,8 @@ class AudioNode(Node):
             self.client.close()
         except Exception:  # noqa: BLE001  (already gone with its server)
             pass
-        self.host.close()
+        if self.host is not None:
+            self.host.close()
         if rclpy.ok():
             self.publish_status()
 

@@ -39,6 +39,14 @@ def _json_line(text: str, key: str) -> dict | None:
     return None
 
 
+def _ros_params(prm: dict) -> list[str]:
+    out = []
+    for k, v in prm.items():
+        if v is not None:
+            out += ['-p', f'{k}:={json.dumps(v) if isinstance(v, str) else v}']
+    return out
+
+
 def _stop(proc, timeout: float = 15.0):
     return stop(proc, timeout, signal.SIGTERM)
 
@@ -49,7 +57,8 @@ def launch(a) -> int:
     ros_args)."""
     ps = paths.resolve(a.paths or 'room')
     seconds = 60.0 if a.seconds is None else float(a.seconds)
-    server_proc, cabin, node = None, None, None
+    server_proc, cabin, node, ctrl = None, None, None, None
+    split = bool(getattr(a, 'split', False))
     server = ''
     try:
         if a.jack_server == 'dummy':
@@ -78,12 +87,18 @@ def launch(a) -> int:
             [f'anc_cabin:mic_{k + 1}' for k in range(ps.K)]
         play = [f'anc_cabin:spk_{k + 1}' for k in range(ps.K)]
         prm = {'server': server, 'K': ps.K, 'R': ps.R, 'fs': ps.fs, 'seconds': seconds,
-               'algorithm': a.algorithm, 'identify_seconds': a.identify_seconds,
-               'aux_db': a.aux_db, 'frame_size': a.frame_size}
-        args = [_exe('anc_audio'), '--ros-args']
-        for k, v in prm.items():
-            if v is not None:
-                args += ['-p', f'{k}:={json.dumps(v) if isinstance(v, str) else v}']
+               'frame_size': a.frame_size}
+        cprm = {'algorithm': a.algorithm, 'identify_seconds': a.identify_seconds,
+                'aux_db': a.aux_db}
+        if split:  # the controller node computes the drives; it identifies its paths
+            prm['mode'] = 'split'
+            ctrl = subprocess.Popen(
+                [_exe('anc_controller'), '--ros-args',
+                 *_ros_params({**cprm, 'secondary_model': 'identify'})],
+                stdout=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+        else:
+            prm.update(cprm)
+        args = [_exe('anc_audio'), '--ros-args', *_ros_params(prm)]
         args += ['-p', f'capture_from:={json.dumps(cap)}',
                  '-p', f'playback_to:={json.dumps(play)}']
         args += [x for x in (a.ros_args or []) if x != '--ros-args']
@@ -94,6 +109,10 @@ def launch(a) -> int:
         except KeyboardInterrupt:
             node.send_signal(signal.SIGTERM)
             out_node, _ = node.communicate()
+        out_ctrl = ''
+        if ctrl is not None:
+            _stop(ctrl)
+            out_ctrl = ctrl.stdout.read()
         _stop(cabin)
         reader.join(10)
         rep_cabin = _json_line(''.join(out_cabin), 'anc_cabin') or {}
@@ -109,6 +128,12 @@ def launch(a) -> int:
             print('NR per mic (the cabin): ' + ', '.join(f'mic {k + 1} {v:.2f} dB'
                                                           for k, v in enumerate(nr)),
                   file=sys.stderr)
+        if split:
+            rep_ctrl = _json_line(out_ctrl or '', 'anc_controller') or {}
+            rep_node['algorithm'] = rep_ctrl.get('algorithm')
+            print(f"split: missed drives {rep_node.get('missed_drives')}, rejected "
+                  f"{rep_node.get('rejected_drives')}; the controller: "
+                  f"{rep_ctrl.get('algorithm')}", file=sys.stderr)
         print(f"xruns {rep_node.get('xruns')} (the cabin saw {rep_cabin.get('xruns')}), late "
               f"drives {rep_node.get('late_drives')}, loop latency "
               f"{rep_node.get('loop_latency_samples')} samples at {ps.fs} Hz "
@@ -125,12 +150,19 @@ def launch(a) -> int:
                           'period': rep_node.get('period'), 'rate': rep_node.get('rate'),
                           'algorithm': rep_node.get('algorithm'),
                           'cycle_ms_mean': rep_node.get('cycle_ms_mean'),
-                          'cycle_ms_max': rep_node.get('cycle_ms_max')}), flush=True)
+                          'cycle_ms_max': rep_node.get('cycle_ms_max'),
+                          'compute_ms_mean': rep_node.get('compute_ms_mean'),
+                          'compute_ms_max': rep_node.get('compute_ms_max'),
+                          'mode': 'split' if split else 'local',
+                          'missed_drives': rep_node.get('missed_drives'),
+                          'speakers_silent_after_s': rep_cabin.get(
+                              'speakers_silent_after_s')}), flush=True)
         return 0
     except (jackio.JackError, ValueError, OSError) as exc:
         print(f'anc: error: {exc}', file=sys.stderr)
         return 2
     finally:
         _stop(node)
+        _stop(ctrl)
         _stop(cabin)
         jackio.stop(server_proc)

@@ -44,6 +44,9 @@ def register(sub, add_controller_args, controller_config):
     la.add_argument('--rate', type=int, default=48000, help='--io jack, dummy server: rate')
     la.add_argument('--frame-size', type=int, default=None,
                     help='--io jack: control samples per frame (default 32)')
+    la.add_argument('--split', action='store_true',
+                    help='--io jack: the audio node only moves frames; the controller node '
+                         'computes the drives over DDS (a frame more latency)')
     la.set_defaults(func=cmd_launch)
 
     pa = sub.add_parser('param', help='get or set a node parameter (like ros2 param)')

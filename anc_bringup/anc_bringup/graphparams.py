@@ -154,6 +154,18 @@ def _audio() -> dict:
             'frame_size': (32, I, 'control samples per frame (N)', (1, 4096)),
             'resampler': ('low_latency', S, 'rate conversion: ' + ', '.join(audio.QUALITIES),
                           None),
+            'mode': ('local', S, 'local: the controller runs beside the JACK cycle, in this '
+                                 'process; split: the frames go out on /anc/reference and '
+                                 '/anc/error and the drives come back from anc_controller on '
+                                 '/anc/drive, a frame later', None),
+            'compute_ms': (0.0, D, 'time a frame\'s computation is given beside the JACK '
+                                   'cycle, rounded up to whole periods (each one more period '
+                                   f'of latency); -1 = {1e3 * audio.COMPUTE_S:g} ms; 0 = inside '
+                                   'the cycle (local mode; no added latency, the cycle must '
+                                   'hold the computation); split mode computes beside it '
+                                   '(0 = -1)', (-1.0, 1000.0)),
+            'max_drive': (0.0, D, 'split mode: a drive with a larger sample is refused; 0 = '
+                                  '1000 (JACK\'s full scale is 1)', (0.0, 1e12)),
             'capture_from': ([''], SA, "R + K source ports (references, then error mics) to "
                                        "connect to ref_i and err_k; [''] = none", None),
             'playback_to': ([''], SA, "K destination ports for spk_k; [''] = none", None),

@@ -32,6 +32,10 @@ from . import metrics, plant
 from .paths import PathSet
 
 QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + soxr 'QQ'
+# The time a frame's computation is given beside the process cycle when asked for (-1):
+# the split loop's default (its frames go out over DDS from the compute thread, never from
+# the process cycle)
+COMPUTE_S = 0.004
 
 
 class AudioError(ValueError):
@@ -128,31 +132,44 @@ def playback_prefill(P: int, frame_dev: float, margin: int) -> int:
 
 
 def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: float,
-                prefill: int, device_periods: int = 0) -> dict:
+                prefill: int, device_periods: int = 0, compute_periods: int = 0) -> dict:
     """What the loop adds between a sample at the capture ports and the drive computed from
     it at the playback ports, in control samples (the drive's sample j plays that much
     after the reference's sample j was captured): the frame (N); the wait for the end of
     the cycle whose block completes the frame (the converters' delay on the way in, half of
     their round trip, included); the converters' round trip; the playback queue's
-    prefill; and ``device_periods`` periods of a sound card's own capture and playback
-    buffers (0 for a client such as the virtual cabin, which JACK runs in the same cycle)."""
+    prefill; the ``compute_periods`` a frame's computation is given when it runs beside
+    the cycle (:class:`AudioLoop`); and ``device_periods`` periods of a sound card's own
+    capture and playback buffers (0 for a client such as the virtual cabin, which JACK runs
+    in the same cycle)."""
     r = device_rate / fs  # device samples per control sample
     done = N * r + 0.5 * converters * r  # device samples until the frame is all in
     wait = math.ceil(done / period - 1e-9) * period - done
     parts = {'frame': float(N), 'cycle_wait': round(wait / r, 2),
              'converters': round(float(converters), 2), 'queue': round(prefill / r, 2),
+             'compute': round(compute_periods * period / r, 2),
              'device': round(device_periods * period / r, 2)}
     return {**parts, 'total': round(sum(parts.values()), 2)}
 
 
+def compute_periods(device_rate: int, period: int, compute_s: float = -1.0) -> int:
+    """The periods a frame's computation is given beside the cycle: enough for
+    ``compute_s`` (-1: the default, COMPUTE_S; 0: none, the frame is computed in the cycle
+    itself)."""
+    if compute_s < 0:
+        compute_s = COMPUTE_S
+    return int(math.ceil(compute_s * device_rate / period - 1e-9)) if compute_s > 0 else 0
+
+
 def planned_budget(fs: int, device_rate: int, period: int, N: int,
-                   quality: str = 'low_latency') -> dict:
+                   quality: str = 'low_latency', compute_s: float = 0.0) -> dict:
     """The :func:`loop_budget` of an :class:`AudioLoop` before it is made (its converters
     measured, its queue computed), and ``converters`` to hand it."""
     conv = measure_delay(fs, device_rate, quality, block=period)
     prefill = playback_prefill(period, N * device_rate / fs,
                                margin=2 * math.ceil(device_rate / fs))
-    return loop_budget(fs, device_rate, N, period, conv, prefill)
+    return loop_budget(fs, device_rate, N, period, conv, prefill,
+                       compute_periods=compute_periods(device_rate, period, compute_s))
 
 
 def identify_taps(budget_total: float, fs: int) -> int:
@@ -161,23 +178,22 @@ def identify_taps(budget_total: float, fs: int) -> int:
     return int(math.ceil(budget_total + 0.032 * fs))
 
 
-class AudioLoop:
-    """The audio node's process cycle over a :class:`~anc_core.host.ControllerHost`
-    whose session has started: :meth:`cycle` turns a capture block (R + K, P) at the
-    device rate into a playback block (K, P).
+class _Stream:
+    """What both loops share: the converters, the frames cut from the capture, the compute
+    thread and the playback timeline.
 
-    Builds leave the cycle: the host hands a controller over through :meth:`hand_over`
-    (queued; the next cycle requests the swap), and the runtime's measured models go to the
-    ``builder`` thread (started by :meth:`start_builder`). Telemetry (frame, reference,
-    error, drive) goes into a bounded deque that another thread drains (appends and pops
-    of a deque are atomic: the cycle takes no lock)."""
+    ``compute_s`` (-1: COMPUTE_S; 0: in the cycle): where the frames are computed. In the
+    cycle, a frame's drive plays from the cycle that completed the frame on. Beside it
+    (``compute_periods`` n >= 1), the cycle only hands its capture block to the compute
+    thread (:meth:`start_compute`) and plays the drives it finds: the drive of a frame that
+    a cycle completed is due n cycles later, at a position on the playback timeline fixed
+    when the first drive was due, so the loop's latency is n periods more and never drifts;
+    a drive that comes later than its samples is played from where the timeline is (the
+    cycle counted in ``late_drives``)."""
 
-    def __init__(self, host, device_rate: int, period: int, quality: str = 'low_latency',
-                 telemetry: int = 256, source: str = 'jack'):
-        s = host.session
-        if s is None or host.rt is None:
-            raise AudioError('the controller host has no session yet')
-        self.host, self.rt = host, host.rt
+    def __init__(self, session, device_rate: int, period: int, quality: str,
+                 source: str, compute_s: float):
+        s = session
         self.fs, self.N, self.R, self.K = s.fs, s.N, s.R, s.K
         self.rate, self.P = int(device_rate), int(period)
         if self.P < 1 or self.rate < self.fs:
@@ -189,23 +205,159 @@ class AudioLoop:
         self.frame_dev = self.N * self.rate / self.fs
         self.prefill = playback_prefill(self.P, self.frame_dev,
                                         margin=2 * math.ceil(self.rate / self.fs))
+        self.n_compute = compute_periods(self.rate, self.P, compute_s)
         self.inq = np.zeros((self.R + self.K, 0))  # control samples not yet in a frame
-        self.outq = np.zeros((self.K, 0))  # device samples to play
-        self.started = False  # the first drive is queued: playing
         self.b = 0  # the next frame
         self.src = source
+        self.counts = collections.Counter(cycles=0, frames=0, late_drives=0, xruns=0)
+        self.cycle_s = collections.deque(maxlen=1000)  # the cycle's own time
+        self.frame_s = collections.deque(maxlen=1000)  # a capture block's computation
+        # the playback timeline: chunks (first sample's position, samples) from the
+        # drives; position 0 plays in cycle ``start`` (None: no drive due yet)
+        self.chunks: collections.deque = collections.deque()
+        self.queued = 0  # the timeline's length so far
+        self.start: int | None = None
+        self.captured: queue.SimpleQueue = queue.SimpleQueue()  # (cycle, block) to compute
+        self.computer = None
+        self.error: BaseException | None = None  # the compute thread's failure
+        self.stop = threading.Event()
+
+    def start_compute(self):
+        """The thread that computes the frames beside the cycle (``compute_periods`` >=
+        1); without it, :meth:`compute_pending` does their work in the caller's thread."""
+        if not self.n_compute:
+            return
+
+        def run():
+            while not self.stop.is_set():
+                try:
+                    c, cap = self.captured.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                try:
+                    self.compute(c, cap)
+                except Exception as exc:  # noqa: BLE001  (the next cycle raises it)
+                    self.error = exc
+                    return
+        self.computer = threading.Thread(target=run, name='anc-audio-compute', daemon=True)
+        self.computer.start()
+
+    def compute_pending(self):
+        """The capture blocks handed over and not yet computed, in this thread (a loop
+        without a compute thread: tests, offline runs)."""
+        while True:
+            try:
+                c, cap = self.captured.get_nowait()
+            except queue.Empty:
+                return
+            self.compute(c, cap)
+
+    def compute(self, c: int, cap: np.ndarray):
+        raise NotImplementedError
+
+    # -- the cycle ------------------------------------------------------------------------
+    def cycle(self, cap: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        if self.error is not None:
+            raise AudioError(f'the compute thread failed: {self.error!r}')
+        cap = np.asarray(cap, dtype=np.float64)
+        if cap.shape != (self.R + self.K, self.P):
+            raise AudioError(f'a capture block of shape {cap.shape}; expected '
+                             f'({self.R + self.K}, {self.P})')
+        c = self.counts['cycles']
+        if self.n_compute:
+            self.captured.put((c, cap))
+        else:
+            self.compute(c, cap)
+        out = self._playback(c)
+        self.counts['cycles'] += 1
+        self.cycle_s.append(time.perf_counter() - t0)
+        return out
+
+    def _playback(self, c: int) -> np.ndarray:
+        """Cycle c's block of the timeline: what the drives put there (silence where
+        none is)."""
+        out = np.zeros((self.K, self.P))
+        if self.start is None or c < self.start:
+            return out
+        a = (c - self.start) * self.P
+        z = a + self.P
+        have = a  # the timeline is whole up to here
+        chunks = self.chunks
+        while chunks:
+            s0, chunk = chunks[0]
+            s1 = s0 + chunk.shape[1]
+            if s1 <= a:  # all of it is past
+                chunks.popleft()
+                continue
+            if s0 >= z:
+                break
+            lo, hi = max(s0, a), min(s1, z)
+            out[:, lo - a:hi - a] = chunk[:, lo - s0:hi - s0]
+            if lo <= have:
+                have = max(have, hi)
+            if s1 <= z:
+                chunks.popleft()
+            else:
+                break
+        if have < z:
+            self.counts['late_drives'] += 1
+        return out
+
+    # -- on the compute side ------------------------------------------------------------
+    def _frames(self, cap: np.ndarray):
+        """The whole frames (b, x, e) that the capture block completes."""
+        self.inq = np.concatenate([self.inq, self.down(cap)], axis=1)
+        N = self.N
+        while self.inq.shape[1] >= N:
+            f, self.inq = self.inq[:, :N], self.inq[:, N:]
+            b = self.b
+            self.b += 1
+            self.counts['frames'] += 1
+            yield b, f[:self.R], f[self.R:]
+
+    def _play(self, c: int, u: np.ndarray):
+        if self.start is None:  # the first drive: silence first, due n cycles on
+            self.chunks.append((0, np.zeros((self.K, self.prefill))))
+            self.queued = self.prefill
+            self.start = c + self.n_compute
+        y = self.up(u)
+        self.chunks.append((self.queued, y))
+        self.queued += y.shape[1]
+
+    def budget(self, converters: float | None = None, device_periods: int = 0) -> dict:
+        if converters is None:
+            converters = measure_delay(self.fs, self.rate, self.quality, block=self.P)
+        return loop_budget(self.fs, self.rate, self.N, self.P, converters, self.prefill,
+                           device_periods, self.n_compute)
+
+
+class AudioLoop(_Stream):
+    """The audio node's process cycle over a :class:`~anc_core.host.ControllerHost`
+    whose session has started: :meth:`cycle` turns a capture block (R + K, P) at the
+    device rate into a playback block (K, P); where the frames are computed: see
+    :class:`_Stream`.
+
+    Builds leave the cycle: the host hands a controller over through :meth:`hand_over`
+    (queued; the next frame requests the swap), and the runtime's measured models go to the
+    ``builder`` thread (started by :meth:`start_builder`). Telemetry (frame, reference,
+    error, drive) goes into a bounded deque that another thread drains (appends and pops
+    of a deque are atomic: the cycle takes no lock)."""
+
+    def __init__(self, host, device_rate: int, period: int, quality: str = 'low_latency',
+                 telemetry: int = 256, source: str = 'jack', compute_s: float = 0.0):
+        if host.session is None or host.rt is None:
+            raise AudioError('the controller host has no session yet')
+        super().__init__(host.session, device_rate, period, quality, source, compute_s)
+        self.host, self.rt = host, host.rt
         self.swaps: queue.SimpleQueue = queue.SimpleQueue()
         self.models: queue.SimpleQueue = queue.SimpleQueue()
         self.telemetry: collections.deque = collections.deque(maxlen=telemetry)
-        self.counts = collections.Counter(cycles=0, frames=0, late_drives=0, xruns=0)
-        self.cycle_s = collections.deque(maxlen=1000)  # the cycle's own time
         self.builder = None
         self.host_lock = threading.Lock()  # the host's state: the builder, parameter changes
         self._drained, self.dropped = -1, 0  # the last frame drained; frames dropped
-        self.stop = threading.Event()
         host.hand_over = self.hand_over
 
-    # -- out of the cycle ---------------------------------------------------------------
     def hand_over(self, ctrl, changed, warm, model=None, resume=False):
         self.swaps.put((ctrl, changed, warm, model, resume))
 
@@ -239,57 +391,123 @@ class AudioLoop:
         self.dropped += dropped
         return out, dropped
 
-    # -- the cycle ------------------------------------------------------------------------
-    def cycle(self, cap: np.ndarray) -> np.ndarray:
+    def compute(self, c: int, cap: np.ndarray):
+        """Cycle c's capture block: its whole frames through the runtime, their drives
+        onto the playback timeline."""
         t0 = time.perf_counter()
-        rt = self.rt
-        while not self.swaps.empty():
-            rt.request_swap(*self.swaps.get_nowait())
-        cap = np.asarray(cap, dtype=np.float64)
-        if cap.shape != (self.R + self.K, self.P):
-            raise AudioError(f'a capture block of shape {cap.shape}; expected '
-                             f'({self.R + self.K}, {self.P})')
-        self.inq = np.concatenate([self.inq, self.down(cap)], axis=1)
-        N, now = self.N, time.monotonic()
-        while self.inq.shape[1] >= N:
-            f, self.inq = self.inq[:, :N], self.inq[:, N:]
-            x, e, b = f[:self.R], f[self.R:], self.b
-            self.b += 1
+        rt, now = self.rt, time.monotonic()
+        for b, x, e in self._frames(cap):
+            while not self.swaps.empty():
+                rt.request_swap(*self.swaps.get_nowait())
             u = None
             rt.reference(b, x, self.src)
             for bb, ub in rt.step(now):
                 if bb == b:
                     u = ub
-                self._play(ub)
+                self._play(c, ub)
             rt.error(b, e, self.src)
             rt.step(now)
             upd = rt.take_model_update()
             if upd is not None:
                 self.models.put(upd)
-            self.counts['frames'] += 1
             self.telemetry.append((b, x, e, u))
-        out = np.zeros((self.K, self.P))
-        if self.started:
-            n = min(self.P, self.outq.shape[1])
-            out[:, :n] = self.outq[:, :n]
-            self.outq = self.outq[:, n:]
-            if n < self.P:
-                self.counts['late_drives'] += 1
-        self.counts['cycles'] += 1
-        self.cycle_s.append(time.perf_counter() - t0)
-        return out
+        self.frame_s.append(time.perf_counter() - t0)
 
-    def _play(self, u: np.ndarray):
-        if not self.started:
-            self.outq = np.zeros((self.K, self.prefill))
-            self.started = True
-        self.outq = np.concatenate([self.outq, self.up(u)], axis=1)
+
+class SplitLoop(_Stream):
+    """The audio node's cycle when a controller elsewhere (the controller node, over DDS)
+    computes the drives: each frame goes out through ``send(b, x, e)`` as soon as a cycle
+    completes it, and its drive (offered by :meth:`offer` from the subscription) goes onto
+    the playback timeline ``round_trip_cycles`` cycles later: time for the round trip
+    (``round_trip_s``, rounded up to whole periods), and that much more latency than the
+    co-located loop's.
+
+    A drive that has not come by then plays as a fade: the last sample played ramps to
+    silence over that one frame (no step), and silence follows until drives come again
+    (``missed_drives``). Drives pass :class:`~anc_core.runtime.DriveGate` (this session's
+    token, one controller, finite, at most ``max_drive``); once none has been accepted for
+    ``release_s``, the gate lets the next controller in (a restarted controller takes over
+    without the audio node restarting)."""
+
+    def __init__(self, session, device_rate: int, period: int, send, max_drive: float,
+                 quality: str = 'low_latency', compute_s: float = -1.0,
+                 round_trip_s: float = -1.0, release_s: float = 1.0):
+        from .runtime import DriveGate
+
+        compute_s = compute_s if compute_s != 0 else -1.0  # never in the process cycle
+        super().__init__(session, device_rate, period, quality, session.source, compute_s)
+        if round_trip_s < 0:
+            round_trip_s = self.N / self.fs  # a frame
+        self.send = send
+        self.n_trip = max(compute_periods(self.rate, self.P, round_trip_s), 1)
+        self.gate = DriveGate(max_drive, session.source)
+        self.release = max(int(math.ceil(release_s * self.fs / self.N)), 1)
+        self.lock = threading.Lock()
+        self.drives: dict[int, np.ndarray] = {}
+        self.waiting: collections.deque = collections.deque()  # (frame, its cycle) sent
+        self.next_play = 0  # the next frame whose drive goes onto the timeline
+        self.last_accepted = -1  # the frame of the last drive played
+        self.last = np.zeros(self.K)  # the last drive sample played
+        self.counts.update(missed_drives=0, rejected_drives=0)
+
+    def offer(self, b: int, u: np.ndarray, token: str) -> str:
+        """A drive for frame b from the wire: '' when accepted, else why not (counted)."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.K, self.N):
+            why = f'a drive of shape {u.shape}; expected ({self.K}, {self.N})'
+        else:
+            why = self.gate.offer(b, u, token, self.b)
+        with self.lock:
+            if not why and b in self.drives:
+                why = f'a second drive for frame {b}'
+            if not why and b < self.next_play:
+                why = f'drive for frame {b} came after it had to play'
+            if why:
+                self.counts['rejected_drives'] += 1
+                return why
+            self.drives[b] = u
+        return ''
+
+    def compute(self, c: int, cap: np.ndarray):
+        t0 = time.perf_counter()
+        for b, x, e in self._frames(cap):
+            self.send(b, x, e)
+            self.waiting.append((b, c))
+        while self.waiting and self.waiting[0][1] + self.n_trip <= c:
+            j, _ = self.waiting.popleft()
+            with self.lock:
+                u = self.drives.pop(j, None)
+                for old in [k for k in self.drives if k < j]:
+                    self.drives.pop(old)
+                self.next_play = j + 1
+            if u is None:
+                if self.last_accepted >= 0:
+                    self.counts['missed_drives'] += 1
+                ramp = np.linspace(1.0, 0.0, self.N + 1)[1:]
+                u = self.last[:, None] * ramp[None, :]
+                if self.gate.controller is not None and j - self.last_accepted >= \
+                        self.release:
+                    self.gate.controller = None  # gone: the next one may take over
+            else:
+                self.last_accepted = j
+            self.last = u[:, -1].copy()
+            self._play(c, u)
+        self.frame_s.append(time.perf_counter() - t0)
 
     def budget(self, converters: float | None = None, device_periods: int = 0) -> dict:
-        if converters is None:
-            converters = measure_delay(self.fs, self.rate, self.quality, block=self.P)
-        return loop_budget(self.fs, self.rate, self.N, self.P, converters, self.prefill,
-                           device_periods)
+        out = super().budget(converters, device_periods)
+        out['round_trip'] = round(self.n_trip * self.P * self.fs / self.rate, 2)
+        out['total'] = round(out['total'] + out['round_trip'], 2)
+        return out
+
+
+def split_round_trip(fs: int, device_rate: int, period: int, N: int,
+                     round_trip_s: float = -1.0) -> float:
+    """The samples at fs that :class:`SplitLoop` adds for the drives' round trip."""
+    if round_trip_s < 0:
+        round_trip_s = N / fs
+    return max(compute_periods(device_rate, period, round_trip_s), 1) * period * fs / \
+        device_rate
 
 
 class Cabin:
@@ -380,13 +598,16 @@ class Cabin:
 
 def run_closed(cab: Cabin, loop: AudioLoop, seconds: float):
     """The cabin and the audio loop on one stream in this thread, a period apart (as JACK
-    breaks their feedback loop), for ``seconds``; then the loop's builder, its host and the
-    cabin are stopped."""
+    breaks their feedback loop), for ``seconds``, the loop's frames computed after each
+    cycle (in time for the next); then the loop's builder, its host and the cabin are
+    stopped."""
     loop.start_builder()
     spk = np.zeros((cab.K, cab.P))
     try:
         for _ in range(int(seconds * cab.rate / cab.P)):
-            spk = loop.cycle(cab.cycle(spk))
+            mics = cab.cycle(spk)
+            spk = loop.cycle(mics)
+            loop.compute_pending()  # a compute thread that is always in time
     finally:
         loop.stop.set()
         loop.host.close()

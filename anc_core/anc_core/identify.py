@@ -146,7 +146,14 @@ def lagged(hist: np.ndarray, new: np.ndarray, L: int) -> np.ndarray:
 
 class JointLS:
     """Exponentially weighted least squares of e on [u lags 0..Ls-1, x lags 0..Lp-1],
-    all microphones at once (they share the regressor). ``forget`` per sample."""
+    all microphones at once (they share the regressor). ``forget`` per sample.
+
+    The caller's thread makes a block's regressor rows and advances the histories; the
+    normal equations (G = A'A, C = A'e: M^2 multiply-adds per sample, milliseconds per
+    block at M of a few hundred) are accumulated on the solve thread, in the order the
+    blocks came, with the solves between them: a solve sees exactly the blocks before
+    it, as if all ran in one thread. Reading ``G``, ``C`` or ``ee`` waits for the blocks
+    in flight."""
 
     def __init__(self, K: int, R: int, Ls: int, Lp: int, forget: float = 1.0):
         self.K, self.R, self.Ls, self.Lp = K, R, Ls, Lp
@@ -154,14 +161,59 @@ class JointLS:
         self.forget = float(forget)
         self.hu = np.zeros((K, Ls - 1))
         self.hx = np.zeros((R, Lp - 1))
-        self.reset()
+        self._last: concurrent.futures.Future | None = None  # the latest task queued
+        self._G, self._C, self._ee = (np.zeros((self.M, self.M)), np.zeros((self.M, K)),
+                                      np.zeros(K))
+        self.weight = 0.0  # sum of the equations' weights
+
+    # -- on the solve thread, in order --------------------------------------------------
+    def _queue(self, fn, *args) -> concurrent.futures.Future:
+        self._last = _solver().submit(fn, *args)
+        return self._last
+
+    def _wait(self):
+        if self._last is not None:
+            self._last.result()  # one thread, first in first out: all before it are done
+
+    def _zero(self):
+        self._G[:] = 0.0
+        self._C[:] = 0.0
+        self._ee[:] = 0.0
+
+    def _add(self, A: np.ndarray, e: np.ndarray, lam: float):
+        self._G *= lam
+        self._C *= lam
+        self._ee *= lam
+        self._G += A.T @ A
+        self._C += A.T @ e.T
+        self._ee += np.einsum('kn,kn->k', e, e)
+
+    def _regularized(self) -> np.ndarray:
+        """G with a tiny ridge relative to each regressor's own power: the drives and the
+        reference may differ in level by any factor (a ridge relative to the mean power
+        would shrink the weaker block: S 40 dB louder than P came out too small)."""
+        return self._G + np.diag(1e-9 * np.diag(self._G) + 1e-300)
+
+    # -- the caller's side --------------------------------------------------------------
+    @property
+    def G(self) -> np.ndarray:
+        self._wait()
+        return self._G
+
+    @property
+    def C(self) -> np.ndarray:
+        self._wait()
+        return self._C
+
+    @property
+    def ee(self) -> np.ndarray:
+        self._wait()
+        return self._ee
 
     def reset(self):
         """Forget every equation (the histories of u and x stay)."""
-        self.G = np.zeros((self.M, self.M))
-        self.C = np.zeros((self.M, self.K))
-        self.ee = np.zeros(self.K)
-        self.weight = 0.0  # sum of the equations' weights
+        self.weight = 0.0
+        self._queue(self._zero)
 
     def rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Regressor rows of the block (x, u), without consuming it."""
@@ -177,39 +229,30 @@ class JointLS:
             self.hx = np.concatenate([self.hx, x], axis=1)[:, -(self.Lp - 1):]
         if e is not None:
             lam = self.forget ** A.shape[0]
-            self.G *= lam
-            self.C *= lam
-            self.ee *= lam
-            self.G += A.T @ A
-            self.C += A.T @ e.T
-            self.ee += np.einsum('kn,kn->k', e, e)
             self.weight = lam * self.weight + A.shape[0]
+            self._queue(self._add, A, np.array(e, dtype=np.float64), lam)
         return A
-
-    def _regularized(self) -> np.ndarray:
-        """G with a tiny ridge relative to each regressor's own power: the drives and the
-        reference may differ in level by any factor (a ridge relative to the mean power
-        would shrink the weaker block: S 40 dB louder than P came out too small)."""
-        return self.G + np.diag(1e-9 * np.diag(self.G) + 1e-300)
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(S_hat (K, K, Ls), P_hat (K, R, Lp), residual power per mic of the fit)."""
-        sol = _solve_normal(self._regularized(), self.C, self.ee, self.weight,
-                            self.K, self.Ls, self.Lp, with_var=False)
+        sol = self.solve_later(with_var=False).result()
         return sol.S, sol.P, sol.res
 
-    def solve_later(self) -> concurrent.futures.Future:
+    def solve_later(self, with_var: bool = True) -> concurrent.futures.Future:
         """The :class:`Solution` of the equations so far (with the S_hat taps' variance),
-        solved on a worker thread (the solve and the inverse take milliseconds, more
-        than a frame's budget on a busy machine); the estimate goes on meanwhile."""
-        return _solver().submit(_solve_normal, self._regularized(), self.C.copy(),
-                                self.ee.copy(), self.weight, self.K, self.Ls, self.Lp,
-                                True)
+        solved on the solve thread after the blocks before it (the solve and the inverse
+        take milliseconds, more than a frame's budget on a busy machine); the estimate
+        goes on meanwhile."""
+        weight = self.weight
+        return self._queue(lambda: _solve_normal(
+            self._regularized(), self._C.copy(), self._ee.copy(), weight, self.K, self.Ls,
+            self.Lp, with_var))
 
     def secondary_variance(self) -> np.ndarray | None:
         """diag((A'A)^-1) of the S_hat taps, (K, Ls) per speaker l and tap (one inverse:
         the residual power times it is each tap's variance); None if singular."""
-        return _secondary_variance(self._regularized(), self.K, self.Ls)
+        return self._queue(lambda: _secondary_variance(self._regularized(), self.K,
+                                                       self.Ls)).result()
 
     def fit_db(self, S: np.ndarray, res: np.ndarray, taps: int | None = None,
                var: np.ndarray | None = None) -> np.ndarray:

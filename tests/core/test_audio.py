@@ -134,11 +134,13 @@ def test_a_stalled_telemetry_consumer_loses_the_oldest_frames_counted_and_no_mem
     cap = np.zeros((3, 256))
     for _ in range(300):  # 100 frames, nobody draining
         loop.cycle(cap)
+        loop.compute_pending()
     assert len(loop.telemetry) == 16
     frames, dropped = loop.drain()
     assert [f[0] for f in frames] == list(range(84, 100)) and dropped == 84
     for _ in range(30):  # 10 frames, drained every cycle
         loop.cycle(cap)
+        loop.compute_pending()
         loop.drain()
     assert loop.dropped == 84 and loop._drained == 109
     h.close()
