@@ -77,11 +77,11 @@ class AudioNode(Node):
         if self.split and compute_s == 0:
             compute_s = -1.0  # the frames go out from beside the cycle, never from it
         # the loop's latency is in the paths the controller identifies: room for it
-        first = audio.planned_budget(a['fs'], c.samplerate, c.blocksize, a['frame_size'],
-                                     a['resampler'], compute_s)
+        first = self.first_budget = audio.planned_budget(
+            a['fs'], c.samplerate, c.blocksize, a['frame_size'], a['resampler'], compute_s,
+            self.split)
         self.converters = first['converters']
-        latency = first['total'] + (audio.split_round_trip(
-            a['fs'], c.samplerate, c.blocksize, a['frame_size']) if self.split else 0)
+        latency = first['total']
         self.session = SessionConfig(fs=a['fs'], K=a['K'], R=a['R'], N=a['frame_size'],
                                      paths='', paths_name=f"jack:{a['client_name']}",
                                      paths_sha256='0' * 64, mode='realtime', noise='',
@@ -225,7 +225,7 @@ class AudioNode(Node):
         loop, c = self.loop, self.client
         cyc = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
         comp = np.asarray(loop.frame_s) if loop.frame_s else np.zeros(1)
-        budget = loop.budget(self.converters)  # JACK clients: the cabin's loop
+        budget = self.first_budget  # the loop's, measured at start-up (JACK clients)
         out = {**(self.host.summary() if self.host else {'mode': 'split'}),
                **dict(loop.counts), 'rate': loop.rate,
                'period': loop.P, 'cycle_ms_mean': round(1e3 * float(cyc.mean()), 3),

@@ -132,24 +132,30 @@ def playback_prefill(P: int, frame_dev: float, margin: int) -> int:
 
 
 def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: float,
-                prefill: int, device_periods: int = 0, compute_periods: int = 0) -> dict:
+                prefill: int, device_periods: int = 0, compute_periods: int = 0,
+                trip_periods: int = 0, quality: str = 'low_latency') -> dict:
     """What the loop adds between a sample at the capture ports and the drive computed from
     it at the playback ports, in control samples (the drive's sample j plays that much
-    after the reference's sample j was captured): the frame (N); the wait for the end of
-    the cycle whose block completes the frame (the converters' delay on the way in, half of
-    their round trip, included); the converters' round trip; the playback queue's
-    prefill; the ``compute_periods`` a frame's computation is given when it runs beside
-    the cycle (:class:`AudioLoop`); and ``device_periods`` periods of a sound card's own
-    capture and playback buffers (0 for a client such as the virtual cabin, which JACK runs
-    in the same cycle)."""
+    after the reference's sample j was captured). ``total`` is measured: band-limited noise
+    through a loop of the same code and settings whose controller plays its reference back
+    (:func:`measure_loop`), plus ``device_periods`` periods of a sound card's own capture
+    and playback buffers (0 for a client such as the virtual cabin, which JACK runs a
+    period apart). Its parts: the frame (N); the converters' round trip; the
+    ``compute_periods`` a frame's computation is given beside the cycle; the
+    ``trip_periods`` a split loop's drives have to come back; and ``cycle``, the rest: the
+    wait from a frame's completion to the cycle that can play its drive, with the queue that keeps every cycle's playback whole (about 0
+    when the period is much shorter than a frame, up to a period and the queue when it is
+    longer). ``queue`` (``prefill``) is reported beside the parts, as part of ``cycle``."""
     r = device_rate / fs  # device samples per control sample
-    done = N * r + 0.5 * converters * r  # device samples until the frame is all in
-    wait = math.ceil(done / period - 1e-9) * period - done
-    parts = {'frame': float(N), 'cycle_wait': round(wait / r, 2),
-             'converters': round(float(converters), 2), 'queue': round(prefill / r, 2),
+    measured = measure_loop(fs, device_rate, period, N, quality, compute_periods,
+                            trip_periods)
+    parts = {'frame': float(N), 'converters': round(float(converters), 2),
              'compute': round(compute_periods * period / r, 2),
-             'device': round(device_periods * period / r, 2)}
-    return {**parts, 'total': round(sum(parts.values()), 2)}
+             'round_trip': round(trip_periods * period / r, 2)}
+    parts['cycle'] = round(measured - sum(parts.values()), 2)
+    parts['device'] = round(device_periods * period / r, 2)
+    parts['queue'] = round(prefill / r, 2)
+    return {**parts, 'total': round(measured + parts['device'], 2)}
 
 
 def compute_periods(device_rate: int, period: int, compute_s: float = -1.0) -> int:
@@ -162,14 +168,28 @@ def compute_periods(device_rate: int, period: int, compute_s: float = -1.0) -> i
 
 
 def planned_budget(fs: int, device_rate: int, period: int, N: int,
-                   quality: str = 'low_latency', compute_s: float = 0.0) -> dict:
-    """The :func:`loop_budget` of an :class:`AudioLoop` before it is made (its converters
-    measured, its queue computed), and ``converters`` to hand it."""
+                   quality: str = 'low_latency', compute_s: float = 0.0,
+                   split: bool = False) -> dict:
+    """The :func:`loop_budget` of an :class:`AudioLoop` (``split``: a
+    :class:`SplitLoop`) before it is made (its converters measured, its queue computed),
+    and ``converters`` to hand it."""
     conv = measure_delay(fs, device_rate, quality, block=period)
     prefill = playback_prefill(period, N * device_rate / fs,
                                margin=2 * math.ceil(device_rate / fs))
+    if split and compute_s == 0:
+        compute_s = -1.0
     return loop_budget(fs, device_rate, N, period, conv, prefill,
-                       compute_periods=compute_periods(device_rate, period, compute_s))
+                       compute_periods=compute_periods(device_rate, period, compute_s),
+                       trip_periods=trip_periods(fs, device_rate, period, N) if split else 0,
+                       quality=quality)
+
+
+def trip_periods(fs: int, device_rate: int, period: int, N: int,
+                 round_trip_s: float = -1.0) -> int:
+    """The periods a :class:`SplitLoop` gives its drives to come back (-1: a frame)."""
+    if round_trip_s < 0:
+        round_trip_s = N / fs
+    return max(compute_periods(device_rate, period, round_trip_s), 1)
 
 
 def identify_taps(budget_total: float, fs: int) -> int:
@@ -325,11 +345,13 @@ class _Stream:
         self.chunks.append((self.queued, y))
         self.queued += y.shape[1]
 
+    n_trip = 0  # cycles a drive has to come back (a split loop)
+
     def budget(self, converters: float | None = None, device_periods: int = 0) -> dict:
         if converters is None:
             converters = measure_delay(self.fs, self.rate, self.quality, block=self.P)
         return loop_budget(self.fs, self.rate, self.N, self.P, converters, self.prefill,
-                           device_periods, self.n_compute)
+                           device_periods, self.n_compute, self.n_trip, self.quality)
 
 
 class AudioLoop(_Stream):
@@ -436,10 +458,8 @@ class SplitLoop(_Stream):
 
         compute_s = compute_s if compute_s != 0 else -1.0  # never in the process cycle
         super().__init__(session, device_rate, period, quality, session.source, compute_s)
-        if round_trip_s < 0:
-            round_trip_s = self.N / self.fs  # a frame
         self.send = send
-        self.n_trip = max(compute_periods(self.rate, self.P, round_trip_s), 1)
+        self.n_trip = trip_periods(self.fs, self.rate, self.P, self.N, round_trip_s)
         self.gate = DriveGate(max_drive, session.source)
         self.release = max(int(math.ceil(release_s * self.fs / self.N)), 1)
         self.lock = threading.Lock()
@@ -494,20 +514,58 @@ class SplitLoop(_Stream):
             self._play(c, u)
         self.frame_s.append(time.perf_counter() - t0)
 
-    def budget(self, converters: float | None = None, device_periods: int = 0) -> dict:
-        out = super().budget(converters, device_periods)
-        out['round_trip'] = round(self.n_trip * self.P * self.fs / self.rate, 2)
-        out['total'] = round(out['total'] + out['round_trip'], 2)
-        return out
 
 
-def split_round_trip(fs: int, device_rate: int, period: int, N: int,
-                     round_trip_s: float = -1.0) -> float:
-    """The samples at fs that :class:`SplitLoop` adds for the drives' round trip."""
-    if round_trip_s < 0:
-        round_trip_s = N / fs
-    return max(compute_periods(device_rate, period, round_trip_s), 1) * period * fs / \
-        device_rate
+class _Echo(_Stream):
+    """A loop whose controller plays its reference back at once (``trip`` cycles later,
+    as a split loop would): what :func:`measure_loop` runs."""
+
+    def __init__(self, session, device_rate, period, quality, compute_periods: int,
+                 trip: int):
+        super().__init__(session, device_rate, period, quality, '', 0.0)
+        self.n_compute, self.n_trip = int(compute_periods), int(trip)
+        self.waiting: collections.deque = collections.deque()
+
+    def compute(self, c: int, cap: np.ndarray):
+        for _, x, _ in self._frames(cap):
+            self.waiting.append((x, c))
+        while self.waiting and self.waiting[0][1] + self.n_trip <= c:
+            x, _ = self.waiting.popleft()
+            self._play(c, np.repeat(x[:1], self.K, axis=0))
+
+
+def measure_loop(fs: int, device_rate: int, period: int, N: int,
+                 quality: str = 'low_latency', compute_periods: int = 0,
+                 trip_periods: int = 0, seconds: float = 3.0, seed: int = 0) -> float:
+    """The loop's latency in control samples, as :func:`measure_delay` measures the
+    converters: white noise band-limited to 0.35 fs at a reference port of a loop with
+    these settings whose controller plays it back; the lag of the cross-correlation peak
+    between the capture and the playback, plus the output period (a cycle's playback
+    leaves after its capture: JACK plays a client's output a period on)."""
+    from .session import SessionConfig
+
+    s = SessionConfig(fs=fs, K=1, R=1, N=N, paths='', paths_name='echo',
+                      paths_sha256='0' * 64, mode='realtime')
+    loop = _Echo(s, device_rate, period, quality, compute_periods, trip_periods)
+    n = int(seconds * device_rate) // period * period
+    rng = np.random.default_rng(seed)
+    x = scipy.signal.sosfilt(scipy.signal.butter(8, 0.35 * fs, fs=device_rate,
+                                                 output='sos'), rng.standard_normal(n))
+    cap = np.vstack([x, np.zeros(n)])
+    out = []
+    for i in range(0, n, period):
+        out.append(loop.cycle(cap[:, i:i + period]))
+        loop.compute_pending()  # in time for the next cycle
+    y = np.concatenate(out, axis=1)[0]
+    m = len(y)
+    c = scipy.signal.correlate(y, x[:m], mode='full', method='fft')[m - 1:]
+    k = int(np.argmax(c[:m // 2]))
+    frac = 0.0
+    if 0 < k < m // 2 - 1:
+        a, b, d = c[k - 1], c[k], c[k + 1]
+        den = a - 2 * b + d
+        frac = 0.5 * (a - d) / den if den else 0.0
+    return float((k + frac + period) * fs / device_rate)
 
 
 class Cabin:
