@@ -155,8 +155,7 @@ def launch(a) -> int:
                           'compute_ms_max': rep_node.get('compute_ms_max'),
                           'mode': 'split' if split else 'local',
                           'missed_drives': rep_node.get('missed_drives'),
-                          'speakers_silent_after_s': rep_cabin.get(
-                              'speakers_silent_after_s')}), flush=True)
+                          'rejected_drives': rep_node.get('rejected_drives')}), flush=True)
         return 0
     except (jackio.JackError, ValueError, OSError) as exc:
         print(f'anc: error: {exc}', file=sys.stderr)

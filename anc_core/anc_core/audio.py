@@ -36,6 +36,7 @@ QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + s
 # the split loop's default (its frames go out over DDS from the compute thread, never from
 # the process cycle)
 COMPUTE_S = 0.004
+SILENCE = 1e-5  # the cabin's loudspeakers are silent 100 dB below the loudest they played
 
 
 class AudioError(ValueError):
@@ -600,6 +601,9 @@ class Cabin:
         self.d: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
         self.changed = False
+        # each time the loudspeakers fell silent after playing: (wall clock, sample)
+        self.silences: collections.deque = collections.deque(maxlen=100)
+        self._playing, self.peak = False, 0.0
 
     def cycle(self, speakers: np.ndarray) -> np.ndarray:
         u = self.down(np.asarray(speakers, dtype=np.float64).reshape(self.K, self.P))
@@ -615,6 +619,13 @@ class Cabin:
                 if self.driven[0] is None:
                     self.driven[0] = self.n
                 self.driven[1] = self.n + m
+            peak = float(np.max(np.abs(u))) if m else 0.0
+            self.peak = max(self.peak, peak)
+            if peak > SILENCE * self.peak:
+                self._playing = True
+            elif self._playing:  # 100 dB below the loudest: the converters' decay
+                self._playing = False
+                self.silences.append((time.time(), self.n))
             self.n += m
             if self.n <= self.keep:
                 self.d.append(d)

@@ -25,9 +25,9 @@ def run(exe, *args, timeout=180, **kw):
 
 
 @pytest.fixture
-def server():
+def server(request):
     name = f'anc-test-{os.getpid()}'
-    proc = jackio.start_dummy(name, 48000, 256)
+    proc = jackio.start_dummy(name, 48000, getattr(request, 'param', 256))
     try:
         yield name
     finally:
@@ -93,3 +93,77 @@ def test_the_cabin_alone_plays_its_noise_and_reports_no_reduction(server):
     r = json.loads(p.stdout.splitlines()[-1])['anc_cabin']
     assert r['seconds'] == pytest.approx(2.0, abs=0.02) and r['errors'] == []
     assert r['nr_db'] is None and np.allclose(r['nr_db_by_second'], 0.0, atol=0.01)
+
+
+@pytest.mark.parametrize('server', [1024], indirect=True)  # a period with few xruns here
+def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_over(server):
+    """mode split: the audio node moves frames, anc_controller computes the drives over
+    DDS. SIGKILL of the controller: the cabin's loudspeakers fall silent within the loop's
+    stated latency and two frames of the kill (the drives already on their way, then a
+    one-frame fade); the audio node goes on, and a controller started afterwards
+    identifies the loop again and takes over (the speakers play again, the tone goes
+    down)."""
+    import signal
+    import time
+
+    from anc_bringup.launcher import stop
+
+    env = {**os.environ, 'PYTHONUNBUFFERED': '1'}
+
+    def start(exe, *args):
+        return subprocess.Popen([str(BIN / exe), *map(str, args)], env=env, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                stdin=subprocess.DEVNULL)
+
+    cab = start('anc_cabin', '--server', server, '--paths', 'freefield', '--noise', 'tonal',
+                '--seconds', 0)
+    assert 'anc_cabin_ready' in cab.stdout.readline()
+    ports = json.dumps(['anc_cabin:ref_1', 'anc_cabin:mic_1', 'anc_cabin:mic_2'])
+    node = start('anc_audio', '--ros-args', '-p', f'server:={server}', '-p', 'mode:=split',
+                 '-p', f'capture_from:={ports}',
+                 '-p', 'playback_to:=["anc_cabin:spk_1", "anc_cabin:spk_2"]')
+    ctl = [start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
+                 '-p', 'identify_seconds:=3.0')]
+    try:
+        time.sleep(14)
+        assert node.poll() is None and ctl[0].poll() is None
+        ctl[0].send_signal(signal.SIGKILL)
+        killed = time.time()
+        ctl[0].wait(10)
+        time.sleep(3)
+        assert node.poll() is None, node.stderr.read()[-2000:]
+        ctl.append(start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
+                         '-p', 'identify_seconds:=3.0'))
+        time.sleep(16)
+        assert node.poll() is None and ctl[1].poll() is None
+    finally:
+        for p in ctl:
+            stop(p, 15, signal.SIGINT)
+        stop(node, 15, signal.SIGINT)
+        stop(cab, 15, signal.SIGTERM)
+    out_node, err_node = node.communicate()
+    out_cab, _ = cab.communicate()
+    out_ctl, _ = ctl[1].communicate()
+    rn = json.loads([ln for ln in out_node.splitlines() if ln.startswith('{"anc_audio"')][-1]
+                    )['anc_audio']
+    rc = json.loads(out_cab.splitlines()[-1])['anc_cabin']
+    assert node.returncode == 0 and rn['errors'] == [], err_node[-2000:]
+    budget = rn['latency_budget']
+    assert rn['mode'] == 'split' and budget['round_trip'] >= 32
+    assert rn['missed_drives'] > 0  # the killed controller's frames
+    # silent after the kill, within the stated latency, two frames and two periods of it
+    after = [t - killed for t, _ in rc['silences'] if t > killed - 0.5]
+    fs, per = 2000, rn['period'] / rn['rate']
+    bound = (budget['total'] + 2 * 32) / fs + 2 * per + 0.05
+    assert after and -0.5 < after[0] <= bound, (after, bound, rc['silences'])
+    # the second controller drove (the gate let it in) and the tone went down again
+    rc2 = json.loads([ln for ln in out_ctl.splitlines()
+                      if ln.startswith('{"anc_controller"')][-1])['anc_controller']
+    assert rc2['frames'] > 0 and rc2['algorithm'] == 'c_fxlms'
+    last = rc['nr_db_by_second'][-4:]
+    if rn['xruns'] <= 5:
+        assert min(last) > 3.0, (rc['nr_db_by_second'], rn)
+    else:
+        assert max(last) > 0.5, (rc['nr_db_by_second'], rn)
+    print(json.dumps({'split': rn, 'cabin_nr_by_second': rc['nr_db_by_second'],
+                      'silent_after_kill_s': after[0], 'bound_s': bound}))
