@@ -43,14 +43,23 @@ class AudioError(ValueError):
     pass
 
 
+# The low-latency converters' band limit: an elliptic low-pass at the device rate, flat to
+# 0.1 dB up to BAND x the control rate and BAND_STOP_DB down from (1 - BAND) x it on, so
+# that nothing folds into [0, BAND fs] less than BAND_STOP_DB below the tone that causes it.
+BAND = 0.45
+BAND_STOP_DB = 60.0
+
+
 class Bridge:
     """Streaming conversion of C channels from ``rate_in`` to ``rate_out``: blocks (C, n)
     in, blocks (C, m) out, m as the rates give (state kept across blocks).
 
-    ``quality`` 'low_latency' (default): soxr's quick cubic stream, which withholds no
-    samples, band-limited by an elliptic IIR low-pass (scipy.signal, stateful) at the higher
-    rate below the lower rate's Nyquist frequency: a few samples of group delay. 'LQ', 'MQ',
-    'HQ': soxr's linear-phase filters, clean but tens to hundreds of milliseconds late."""
+    ``quality`` 'low_latency' (default): the band limit (an elliptic IIR low-pass at the
+    higher rate, scipy.signal, stateful; see BAND) and, when one rate is a whole multiple of
+    the other, nothing else: every q-th filtered sample on the way down, each sample
+    followed by q - 1 zeros (times q) before the filter on the way up. Other ratios go
+    through soxr's quick cubic stream, which withholds no samples. 'LQ', 'MQ', 'HQ':
+    soxr's linear-phase filters, clean but tens to hundreds of milliseconds late."""
 
     def __init__(self, rate_in: int, rate_out: int, channels: int,
                  quality: str = 'low_latency'):
@@ -63,14 +72,21 @@ class Bridge:
             raise AudioError(f'rates {rate_in}, {rate_out} and channels {channels} must be '
                              f'positive')
         self.rate_in, self.rate_out, self.C = int(rate_in), int(rate_out), int(channels)
-        self.rs = soxr.ResampleStream(rate_in, rate_out, channels, dtype='float64',
-                                      quality='QQ' if quality == 'low_latency' else quality)
+        hi, lo = max(self.rate_in, self.rate_out), min(self.rate_in, self.rate_out)
+        self.q = hi // lo if quality == 'low_latency' and hi % lo == 0 else 0
+        self.rs = None
+        if not self.q:
+            self.rs = soxr.ResampleStream(rate_in, rate_out, channels, dtype='float64',
+                                          quality='QQ' if quality == 'low_latency'
+                                          else quality)
         self.sos = self.zi = None
         if quality == 'low_latency' and rate_in != rate_out:
-            hi, lo = max(rate_in, rate_out), min(rate_in, rate_out)
-            self.sos = scipy.signal.ellip(6, 0.1, 70, 0.45 * lo, fs=hi, output='sos')
+            n, wn = scipy.signal.ellipord(BAND * lo, (1 - BAND) * lo, 0.1, BAND_STOP_DB,
+                                          fs=hi)
+            self.sos = scipy.signal.ellip(n, 0.1, BAND_STOP_DB, wn, fs=hi, output='sos')
             self.zi = np.zeros((self.sos.shape[0], channels, 2))
         self.down = rate_out < rate_in
+        self.phase = 0  # down, whole ratio: input samples until the next one kept
 
     def _band(self, x: np.ndarray) -> np.ndarray:
         if self.sos is None or not x.shape[1]:
@@ -82,6 +98,16 @@ class Bridge:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[0] != self.C:
             raise AudioError(f'a block of shape {x.shape}; expected ({self.C}, n)')
+        if self.q and self.q > 1:
+            if self.down:
+                y = self._band(x)[:, self.phase::self.q]
+                self.phase = (self.phase - x.shape[1]) % self.q
+                return y
+            up = np.zeros((self.C, x.shape[1] * self.q))
+            up[:, ::self.q] = self.q * x
+            return self._band(up)
+        if self.q == 1:
+            return x
         if self.down:
             x = self._band(x)
         y = self.rs.resample_chunk(np.ascontiguousarray(x.T)).T
@@ -112,6 +138,36 @@ def measure_delay(fs: int, device_rate: int, quality: str = 'low_latency',
         den = a - 2 * b + d
         frac = 0.5 * (a - d) / den if den else 0.0
     return float(withheld + k + frac)
+
+
+def aliasing_db(fs: int, device_rate: int, quality: str = 'low_latency',
+                band: float = BAND, seconds: float = 1.0) -> dict:
+    """What the converters let into the control band [0, ``band`` fs], in dB relative to
+    the tone that causes it, the worst over tones on a grid: ``down``, a tone at the
+    device rate from (1 - ``band``) fs up to the device's Nyquist frequency coming down
+    (aliases and leakage in the band); ``up``, a tone in the band going up (its images
+    above (1 - ``band``) fs at the device rate, which the plant's own low-pass may not
+    remove)."""
+    def power_db(y, lo, hi, rate):
+        f, pxx = scipy.signal.periodogram(y, rate, window='hann')
+        return 10 * np.log10(np.sum(pxx[(f >= lo) & (f <= hi)]) + 1e-30)
+
+    out = {'down': -np.inf, 'up': -np.inf}
+    n_dev, n_fs = int(seconds * device_rate), int(seconds * fs)
+    for f in np.geomspace((1 - band) * fs, 0.49 * device_rate, 24):
+        t = np.arange(n_dev) / device_rate
+        y = Bridge(device_rate, fs, 1, quality)(np.sin(2 * np.pi * f * t)[None])[0]
+        y = y[len(y) // 4:]  # past the filters' start
+        ref = power_db(np.sin(2 * np.pi * 0.2 * fs * np.arange(len(y)) / fs), 0, fs / 2, fs)
+        out['down'] = max(out['down'], power_db(y, 0, band * fs, fs) - ref)
+    for f in np.linspace(0.05 * fs, band * fs, 12):
+        t = np.arange(n_fs) / fs
+        y = Bridge(fs, device_rate, 1, quality)(np.sin(2 * np.pi * f * t)[None])[0]
+        y = y[len(y) // 4:]
+        tone = power_db(y, 0, band * fs, device_rate)
+        out['up'] = max(out['up'], power_db(y, (1 - band) * fs, device_rate / 2, device_rate)
+                        - tone)
+    return {k: round(float(v), 1) for k, v in out.items()}
 
 
 def playback_prefill(P: int, frame_dev: float, margin: int) -> int:

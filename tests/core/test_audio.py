@@ -41,6 +41,22 @@ def test_the_low_latency_converters_are_the_fast_ones():
     assert 0 <= fast < 6 and slow > 10 * fast, (fast, slow)  # control samples
 
 
+@pytest.mark.parametrize('rate', [48000, 96000, 44100])
+def test_the_low_latency_converters_keep_aliases_out_of_the_band_within_4_samples(rate):
+    """Both directions together add at most 4 control samples where the device rate is a
+    whole multiple of fs (the band limit alone), 6 through soxr's cubic stream otherwise;
+    no tone above (1 - BAND) fs comes down into [0, BAND fs] less than the band limit's
+    stop-band attenuation below it, and a tone in the band goes up with each of its
+    images at least that far down (all of them together: 10 log10 of their count more)."""
+    delay = audio.measure_delay(2000, rate, 'low_latency')
+    assert 0 < delay <= (4.0 if rate % 2000 == 0 else 6.0), delay
+    a = audio.aliasing_db(2000, rate)
+    stop = -audio.BAND_STOP_DB
+    assert a['down'] <= stop + 0.5, a
+    images = (rate // 2) / 2000  # about this many images below the device's Nyquist
+    assert a['up'] <= stop + 10 * np.log10(2 * images) + 0.5, a
+
+
 def test_a_converter_refuses_a_block_of_the_wrong_shape_and_bad_settings():
     b = audio.Bridge(48000, 2000, 3)
     with pytest.raises(audio.AudioError, match=r'\(2, 5\); expected \(3, n\)'):

@@ -116,7 +116,11 @@ def test_when_drives_stop_the_speakers_fade_to_silence_within_one_frame():
     frame_dev = N * RATE // FS
     tail = int(round(8 * RATE / FS))  # the converters' ringing: a few control samples
     assert np.max(np.abs(y[last + frame_dev + tail:])) < 1e-3
-    assert np.max(np.abs(np.diff(y[last:last + frame_dev + tail]))) < 0.5 * 4 / frame_dev
+    # no click: the fade steps no more than the steady drive does (the converters'
+    # ripple) plus the ramp's own slope
+    steady = np.max(np.abs(np.diff(y[last - 4 * frame_dev:last])))
+    fade = np.max(np.abs(np.diff(y[last:last + frame_dev + tail])))
+    assert fade <= steady + 0.5 / frame_dev, (fade, steady)
     assert loop.counts['missed_drives'] > 0 and loop.counts['late_drives'] == 0
 
 
@@ -137,8 +141,8 @@ def test_a_second_controller_is_refused_until_the_first_is_gone_then_it_takes_ov
     assert refused and all('another controller' in a for a in refused[:10])
     assert second.answers[-1] == ''  # accepted in the end
     # played: the first controller's drive (1.0), silence, then the second's (0.25;
-    # the converters' passband ripple is 0.1 dB each way)
-    assert np.any(np.abs(y - 1.0) < 0.03) and np.allclose(y[-P:], 0.25, rtol=0.03)
+    # the converters: 0.1 dB of passband ripple each way, their images 60 dB down)
+    assert np.any(np.abs(y - 1.0) < 0.05) and np.allclose(y[-P:], 0.25, rtol=0.05)
     gap = np.abs(y) < 1e-3
     assert gap.sum() >= 0.5 * RATE * 0.9  # silent while the gate waited for release_s
 
