@@ -74,8 +74,6 @@ class AudioNode(Node):
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.client = c = jackio.client(a['client_name'], a['server'])
         compute_s = a['compute_ms'] / 1e3 if a['compute_ms'] >= 0 else -1.0
-        if self.split and compute_s == 0:
-            compute_s = -1.0  # the frames go out from beside the cycle, never from it
         # the loop's latency is in the paths the controller identifies: room for it
         first = self.first_budget = audio.planned_budget(
             a['fs'], c.samplerate, c.blocksize, a['frame_size'], a['resampler'], compute_s,

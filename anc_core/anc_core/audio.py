@@ -32,9 +32,10 @@ from . import metrics, plant
 from .paths import PathSet
 
 QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + soxr 'QQ'
-# The time a frame's computation is given beside the process cycle when asked for (-1):
-# the split loop's default (its frames go out over DDS from the compute thread, never from
-# the process cycle)
+# The time a frame's computation is given beside the process cycle (by default when the
+# period is shorter than a frame, and always in the split loop, whose frames go out over
+# DDS). Measured on this 2-core VM at a 192-sample period, 30 s, room-far: 1345 xruns with
+# the frames computed in the cycle, 274 beside it.
 COMPUTE_S = 0.004
 SILENCE = 1e-5  # the cabin's loudspeakers are silent 100 dB below the loudest they played
 
@@ -215,17 +216,23 @@ def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: floa
     return {**parts, 'total': round(measured + parts['device'], 2)}
 
 
-def compute_periods(device_rate: int, period: int, compute_s: float = -1.0) -> int:
+def compute_periods(device_rate: int, period: int, compute_s: float = -1.0,
+                    frame_dev: float | None = None) -> int:
     """The periods a frame's computation is given beside the cycle: enough for
-    ``compute_s`` (-1: the default, COMPUTE_S; 0: none, the frame is computed in the cycle
-    itself)."""
+    ``compute_s`` (0: none, the frames are computed in the cycle itself; -1: COMPUTE_S
+    when the period is shorter than a frame of ``frame_dev`` device samples, where only
+    some cycles complete a frame and the one that does would carry its whole cost, and 0
+    otherwise, where every cycle computes a frame or more and a period beside it would be
+    a period more of latency)."""
     if compute_s < 0:
+        if frame_dev is not None and period >= frame_dev:
+            return 0
         compute_s = COMPUTE_S
     return int(math.ceil(compute_s * device_rate / period - 1e-9)) if compute_s > 0 else 0
 
 
 def planned_budget(fs: int, device_rate: int, period: int, N: int,
-                   quality: str = 'low_latency', compute_s: float = 0.0,
+                   quality: str = 'low_latency', compute_s: float = -1.0,
                    split: bool = False) -> dict:
     """The :func:`loop_budget` of an :class:`AudioLoop` (``split``: a
     :class:`SplitLoop`) before it is made (its converters measured, its queue computed),
@@ -233,10 +240,11 @@ def planned_budget(fs: int, device_rate: int, period: int, N: int,
     conv = measure_delay(fs, device_rate, quality, block=period)
     prefill = playback_prefill(period, N * device_rate / fs,
                                margin=2 * math.ceil(device_rate / fs))
-    if split and compute_s == 0:
-        compute_s = -1.0
+    if split and compute_s <= 0:
+        compute_s = COMPUTE_S  # the frames go out over DDS from beside the cycle
     return loop_budget(fs, device_rate, N, period, conv, prefill,
-                       compute_periods=compute_periods(device_rate, period, compute_s),
+                       compute_periods=compute_periods(device_rate, period, compute_s,
+                                                       N * device_rate / fs),
                        trip_periods=trip_periods(fs, device_rate, period, N) if split else 0,
                        quality=quality)
 
@@ -282,7 +290,7 @@ class _Stream:
         self.frame_dev = self.N * self.rate / self.fs
         self.prefill = playback_prefill(self.P, self.frame_dev,
                                         margin=2 * math.ceil(self.rate / self.fs))
-        self.n_compute = compute_periods(self.rate, self.P, compute_s)
+        self.n_compute = compute_periods(self.rate, self.P, compute_s, self.frame_dev)
         self.inq = np.zeros((self.R + self.K, 0))  # control samples not yet in a frame
         self.b = 0  # the next frame
         self.src = source
@@ -424,7 +432,7 @@ class AudioLoop(_Stream):
     of a deque are atomic: the cycle takes no lock)."""
 
     def __init__(self, host, device_rate: int, period: int, quality: str = 'low_latency',
-                 telemetry: int = 256, source: str = 'jack', compute_s: float = 0.0):
+                 telemetry: int = 256, source: str = 'jack', compute_s: float = -1.0):
         if host.session is None or host.rt is None:
             raise AudioError('the controller host has no session yet')
         super().__init__(host.session, device_rate, period, quality, source, compute_s)
@@ -513,7 +521,7 @@ class SplitLoop(_Stream):
                  round_trip_s: float = -1.0, release_s: float = 1.0):
         from .runtime import DriveGate
 
-        compute_s = compute_s if compute_s != 0 else -1.0  # never in the process cycle
+        compute_s = compute_s if compute_s > 0 else COMPUTE_S  # never in the cycle
         super().__init__(session, device_rate, period, quality, session.source, compute_s)
         self.send = send
         self.n_trip = trip_periods(self.fs, self.rate, self.P, self.N, round_trip_s)
