@@ -158,13 +158,12 @@ def _audio() -> dict:
                                  'process; split: the frames go out on /anc/reference and '
                                  '/anc/error and the drives come back from anc_controller on '
                                  '/anc/drive, a frame later', None),
-            'compute_ms': (-1.0, D, 'time a frame\'s computation is given beside the JACK '
-                                    'cycle, rounded up to whole periods (each one more period '
-                                    f'of latency); -1 = {1e3 * audio.COMPUTE_S:g} ms when the '
-                                    'period is shorter than a frame, else inside the cycle; '
-                                    '0 = inside the cycle (no added latency; the cycle must '
-                                    'hold the computation); split mode always computes '
-                                    f'beside it ({1e3 * audio.COMPUTE_S:g} ms if 0 or -1)',
+            'compute_ms': (0.0, D, 'time a frame\'s computation is given beside the JACK '
+                                   'cycle, rounded up to whole periods (each one more period '
+                                   'of latency); 0 = inside the cycle (no added latency; the '
+                                   f'cycle must hold the computation); -1 = '
+                                   f'{1e3 * audio.COMPUTE_S:g} ms; split mode always computes '
+                                   f'beside it ({1e3 * audio.COMPUTE_S:g} ms if 0 or -1)',
                            (-1.0, 1000.0)),
             'max_drive': (0.0, D, 'split mode: a drive with a larger sample is refused; 0 = '
                                   '1000 (JACK\'s full scale is 1)', (0.0, 1e12)),

@@ -32,10 +32,10 @@ from . import metrics, plant
 from .paths import PathSet
 
 QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + soxr 'QQ'
-# The time a frame's computation is given beside the process cycle (by default when the
-# period is shorter than a frame, and always in the split loop, whose frames go out over
-# DDS). Measured on this 2-core VM at a 192-sample period, 30 s, room-far: 1345 xruns with
-# the frames computed in the cycle, 274 beside it.
+# The time a frame's computation is given beside the process cycle when asked for, and in
+# the split loop, whose frames go out over DDS. Measured on this 2-core VM (30 s, dummy
+# backend), beside the cycle did not reduce the xruns: at 192 samples 274 and 1456 against
+# 1345 and 1483 in the cycle, at 96 7660 against 5835, at 48 19507 against 16465.
 COMPUTE_S = 0.004
 SILENCE = 1e-5  # the cabin's loudspeakers are silent 100 dB below the loudest they played
 
@@ -216,23 +216,16 @@ def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: floa
     return {**parts, 'total': round(measured + parts['device'], 2)}
 
 
-def compute_periods(device_rate: int, period: int, compute_s: float = -1.0,
-                    frame_dev: float | None = None) -> int:
+def compute_periods(device_rate: int, period: int, compute_s: float = -1.0) -> int:
     """The periods a frame's computation is given beside the cycle: enough for
-    ``compute_s`` (0: none, the frames are computed in the cycle itself; -1: COMPUTE_S
-    when the period is shorter than a frame of ``frame_dev`` device samples, where only
-    some cycles complete a frame and the one that does would carry its whole cost, and 0
-    otherwise, where every cycle computes a frame or more and a period beside it would be
-    a period more of latency)."""
+    ``compute_s`` (-1: COMPUTE_S; 0: none, the frames are computed in the cycle)."""
     if compute_s < 0:
-        if frame_dev is not None and period >= frame_dev:
-            return 0
         compute_s = COMPUTE_S
     return int(math.ceil(compute_s * device_rate / period - 1e-9)) if compute_s > 0 else 0
 
 
 def planned_budget(fs: int, device_rate: int, period: int, N: int,
-                   quality: str = 'low_latency', compute_s: float = -1.0,
+                   quality: str = 'low_latency', compute_s: float = 0.0,
                    split: bool = False) -> dict:
     """The :func:`loop_budget` of an :class:`AudioLoop` (``split``: a
     :class:`SplitLoop`) before it is made (its converters measured, its queue computed),
@@ -243,8 +236,7 @@ def planned_budget(fs: int, device_rate: int, period: int, N: int,
     if split and compute_s <= 0:
         compute_s = COMPUTE_S  # the frames go out over DDS from beside the cycle
     return loop_budget(fs, device_rate, N, period, conv, prefill,
-                       compute_periods=compute_periods(device_rate, period, compute_s,
-                                                       N * device_rate / fs),
+                       compute_periods=compute_periods(device_rate, period, compute_s),
                        trip_periods=trip_periods(fs, device_rate, period, N) if split else 0,
                        quality=quality)
 
@@ -290,7 +282,7 @@ class _Stream:
         self.frame_dev = self.N * self.rate / self.fs
         self.prefill = playback_prefill(self.P, self.frame_dev,
                                         margin=2 * math.ceil(self.rate / self.fs))
-        self.n_compute = compute_periods(self.rate, self.P, compute_s, self.frame_dev)
+        self.n_compute = compute_periods(self.rate, self.P, compute_s)
         self.inq = np.zeros((self.R + self.K, 0))  # control samples not yet in a frame
         self.b = 0  # the next frame
         self.src = source
@@ -432,7 +424,7 @@ class AudioLoop(_Stream):
     of a deque are atomic: the cycle takes no lock)."""
 
     def __init__(self, host, device_rate: int, period: int, quality: str = 'low_latency',
-                 telemetry: int = 256, source: str = 'jack', compute_s: float = -1.0):
+                 telemetry: int = 256, source: str = 'jack', compute_s: float = 0.0):
         if host.session is None or host.rt is None:
             raise AudioError('the controller host has no session yet')
         super().__init__(host.session, device_rate, period, quality, source, compute_s)
