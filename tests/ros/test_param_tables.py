@@ -61,6 +61,17 @@ def test_a_manual_table_lists_every_declared_parameter_with_its_default(doc, hea
         assert rows[name] == _shown(default), (name, rows[name], default)
 
 
+def test_the_audio_nodes_own_parameters_are_in_its_manual_with_their_defaults():
+    """docs/audio.md lists the audio node's parameters beyond the controller's table (which
+    the README lists), each with its declared default."""
+    own = {n: v for n, v in graphparams.AUDIO.items() if n not in graphparams.CONTROLLER}
+    rows = _rows('docs/audio.md', '**Parameters:**')
+    assert set(rows) == set(own), (sorted(set(own) - set(rows)), sorted(set(rows) - set(own)))
+    for name, (default, *_rest) in own.items():
+        if not isinstance(default, list):
+            assert rows[name] == _shown(default), (name, rows[name], default)
+
+
 def test_the_replay_parameters_the_manual_names_are_the_declared_ones():
     text = (ROOT / 'docs/recording.md').read_text()
     para = text[text.index('**anc_replay**'):text.index('Replaying a bag into')]
