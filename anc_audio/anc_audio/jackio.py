@@ -59,7 +59,7 @@ def start_dummy(server: str, rate: int = 48000, period: int = 192,
         raise JackError(f'period must be 16 .. 8192 samples and rate 8000 .. 192000 Hz, got '
                         f'{period} and {rate}')
     log = tempfile.TemporaryFile()
-    proc = subprocess.Popen([jackd(), *(['-R'] if os.environ.get('ANC_JACK_RT') else ['--no-realtime']), '-n', server, '-d', 'dummy',
+    proc = subprocess.Popen([jackd(), '--no-realtime', '-n', server, '-d', 'dummy',
                              '-r', str(int(rate)), '-p', str(int(period))],
                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     t_end = time.monotonic() + timeout_s

@@ -201,9 +201,10 @@ def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: floa
     period apart). Its parts: the frame (N); the converters' round trip; the
     ``compute_periods`` a frame's computation is given beside the cycle; the
     ``trip_periods`` a split loop's drives have to come back; and ``cycle``, the rest: the
-    wait from a frame's completion to the cycle that can play its drive, with the queue that keeps every cycle's playback whole (about 0
-    when the period is much shorter than a frame, up to a period and the queue when it is
-    longer). ``queue`` (``prefill``) is reported beside the parts, as part of ``cycle``."""
+    wait from a frame's completion to the cycle that can play its drive, with the queue
+    that keeps every cycle's playback whole (about 0 when the period is much shorter than
+    a frame, up to a period and the queue when it is longer). ``queue`` (``prefill``) is
+    reported beside the parts, as part of ``cycle``."""
     r = device_rate / fs  # device samples per control sample
     measured = measure_loop(fs, device_rate, period, N, quality, compute_periods,
                             trip_periods)
