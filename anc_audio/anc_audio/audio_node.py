@@ -46,7 +46,7 @@ from anc_core.session import SessionConfig
 from . import jackio
 
 AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler', 'mode',
-              'compute_ms', 'max_drive', 'capture_from', 'playback_to', 'seconds',
+              'compute_ms', 'round_trip_ms', 'max_drive', 'capture_from', 'playback_to', 'seconds',
               'telemetry_frames')
 MODES = ('local', 'split')
 
@@ -75,9 +75,10 @@ class AudioNode(Node):
         self.client = c = jackio.client(a['client_name'], a['server'])
         compute_s = a['compute_ms'] / 1e3 if a['compute_ms'] >= 0 else -1.0
         # the loop's latency is in the paths the controller identifies: room for it
+        trip_s = a['round_trip_ms'] / 1e3 if a['round_trip_ms'] >= 0 else -1.0
         first = self.first_budget = audio.planned_budget(
             a['fs'], c.samplerate, c.blocksize, a['frame_size'], a['resampler'], compute_s,
-            self.split)
+            self.split, trip_s)
         self.converters = first['converters']
         latency = first['total']
         self.session = SessionConfig(fs=a['fs'], K=a['K'], R=a['R'], N=a['frame_size'],
@@ -91,7 +92,7 @@ class AudioNode(Node):
             self.host = None
             self.loop = audio.SplitLoop(self.session, c.samplerate, c.blocksize,
                                         self.send_frame, a['max_drive'] or 1000.0,
-                                        a['resampler'], compute_s)
+                                        a['resampler'], compute_s, trip_s)
             self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
         else:
             self.pubs['drive'] = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
@@ -231,6 +232,7 @@ class AudioNode(Node):
                'compute_ms_mean': round(1e3 * float(comp.mean()), 3),
                'compute_ms_max': round(1e3 * float(comp.max()), 3),
                'compute_periods': loop.n_compute,
+               **self.round_trip(),
                'period_ms': round(1e3 * loop.P / loop.rate, 3),
                'loop_latency_samples': budget['total'], 'latency_budget': budget,
                'telemetry_dropped': getattr(loop, 'dropped', 0), 'errors': self.errors}
@@ -242,6 +244,18 @@ class AudioNode(Node):
         if self.host is not None and self.host.ps is not None:
             out['identified_onset'] = paths.onset(self.host.ps.secondary).tolist()
         return out
+
+    def round_trip(self) -> dict:
+        """Split mode: how long the drives took to come back (frame out to drive in)."""
+        rtt = getattr(self.loop, 'round_trip_s', None)
+        if not rtt:
+            return {}
+        r = np.asarray(rtt)
+        return {'round_trip_ms_p50': round(1e3 * float(np.median(r)), 2),
+                'round_trip_ms_p99': round(1e3 * float(np.percentile(r, 99)), 2),
+                'round_trip_ms_max': round(1e3 * float(r.max()), 2),
+                'round_trip_allowed_ms': round(1e3 * self.loop.n_trip * self.loop.P
+                                               / self.loop.rate, 2)}
 
     def publish_status(self):
         s = self.summary()

@@ -97,6 +97,7 @@ def run(a) -> dict:
               'short_cycles': cab.short, 'latency_samples': cab.latency(),
               'secondary_onset': paths.onset(ps.secondary).tolist(),
               'silences': [[round(t, 4), n] for t, n in cab.silences],
+              'driven': cab.driven,
               'errors': errors}
     if d.shape[1]:
         report['nr_db_by_second'] = [

@@ -165,6 +165,9 @@ def _audio() -> dict:
                                    f'{1e3 * audio.COMPUTE_S:g} ms; split mode always computes '
                                    f'beside it ({1e3 * audio.COMPUTE_S:g} ms if 0 or -1)',
                            (-1.0, 1000.0)),
+            'round_trip_ms': (-1.0, D, 'split mode: time a drive has to come back over DDS, '
+                                       'rounded up to whole periods (each one more period of '
+                                       'latency); -1 = a frame', (-1.0, 10000.0)),
             'max_drive': (0.0, D, 'split mode: a drive with a larger sample is refused; 0 = '
                                   '1000 (JACK\'s full scale is 1)', (0.0, 1e12)),
             'capture_from': ([''], SA, "R + K source ports (references, then error mics) to "

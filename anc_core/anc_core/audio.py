@@ -227,7 +227,7 @@ def compute_periods(device_rate: int, period: int, compute_s: float = -1.0) -> i
 
 def planned_budget(fs: int, device_rate: int, period: int, N: int,
                    quality: str = 'low_latency', compute_s: float = 0.0,
-                   split: bool = False) -> dict:
+                   split: bool = False, round_trip_s: float = -1.0) -> dict:
     """The :func:`loop_budget` of an :class:`AudioLoop` (``split``: a
     :class:`SplitLoop`) before it is made (its converters measured, its queue computed),
     and ``converters`` to hand it."""
@@ -238,7 +238,8 @@ def planned_budget(fs: int, device_rate: int, period: int, N: int,
         compute_s = COMPUTE_S  # the frames go out over DDS from beside the cycle
     return loop_budget(fs, device_rate, N, period, conv, prefill,
                        compute_periods=compute_periods(device_rate, period, compute_s),
-                       trip_periods=trip_periods(fs, device_rate, period, N) if split else 0,
+                       trip_periods=trip_periods(fs, device_rate, period, N, round_trip_s)
+                       if split else 0,
                        quality=quality)
 
 
@@ -526,7 +527,10 @@ class SplitLoop(_Stream):
         self.next_play = 0  # the next frame whose drive goes onto the timeline
         self.last_accepted = -1  # the frame of the last drive played
         self.last = np.zeros(self.K)  # the last drive sample played
-        self.counts.update(missed_drives=0, rejected_drives=0)
+        self.counts.update(missed_drives=0, rejected_drives=0, controllers=0)
+        self.seen: list[str] = []  # the controllers whose drives were let in, in order
+        self.sent_at: dict[int, float] = {}  # frame -> when it went out
+        self.round_trip_s: collections.deque = collections.deque(maxlen=1000)
 
     def offer(self, b: int, u: np.ndarray, token: str) -> str:
         """A drive for frame b from the wire: '' when accepted, else why not (counted)."""
@@ -535,7 +539,13 @@ class SplitLoop(_Stream):
             why = f'a drive of shape {u.shape}; expected ({self.K}, {self.N})'
         else:
             why = self.gate.offer(b, u, token, self.b)
+            if not why and self.gate.controller not in self.seen:
+                self.seen.append(self.gate.controller)  # one more has taken over
+                self.counts['controllers'] = len(self.seen)
         with self.lock:
+            sent = self.sent_at.pop(b, None)
+            if sent is not None:
+                self.round_trip_s.append(time.perf_counter() - sent)
             if not why and b in self.drives:
                 why = f'a second drive for frame {b}'
             if not why and b < self.next_play:
@@ -549,6 +559,11 @@ class SplitLoop(_Stream):
     def compute(self, c: int, cap: np.ndarray):
         t0 = time.perf_counter()
         for b, x, e in self._frames(cap):
+            with self.lock:
+                self.sent_at[b] = time.perf_counter()
+                if len(self.sent_at) > 4 * self.release:  # never answered: forget them
+                    for k in sorted(self.sent_at)[:len(self.sent_at) // 2]:
+                        self.sent_at.pop(k)
             self.send(b, x, e)
             self.waiting.append((b, c))
         while self.waiting and self.waiting[0][1] + self.n_trip <= c:

@@ -139,7 +139,7 @@ def test_a_second_controller_is_refused_until_the_first_is_gone_then_it_takes_ov
     y = run(loop, np.vstack([np.full(n, 1.0), np.zeros(n)]))[0]
     refused = [a for a in second.answers if a]
     assert refused and all('another controller' in a for a in refused[:10])
-    assert second.answers[-1] == ''  # accepted in the end
+    assert second.answers[-1] == '' and loop.counts['controllers'] == 2  # it took over
     # played: the first controller's drive (1.0), silence, then the second's (0.25;
     # the converters: 0.1 dB of passband ripple each way, their images 60 dB down)
     assert np.any(np.abs(y - 1.0) < 0.05) and np.allclose(y[-P:], 0.25, rtol=0.05)

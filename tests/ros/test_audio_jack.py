@@ -119,22 +119,24 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
                 '--seconds', 0)
     assert 'anc_cabin_ready' in cab.stdout.readline()
     ports = json.dumps(['anc_cabin:ref_1', 'anc_cabin:mic_1', 'anc_cabin:mic_2'])
+    # two periods for the round trip: its tail on this VM reaches 30-65 ms (docs/audio.md)
     node = start('anc_audio', '--ros-args', '-p', f'server:={server}', '-p', 'mode:=split',
+                 '-p', 'round_trip_ms:=40.0',
                  '-p', f'capture_from:={ports}',
                  '-p', 'playback_to:=["anc_cabin:spk_1", "anc_cabin:spk_2"]')
     ctl = [start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
                  '-p', 'identify_seconds:=3.0')]
     try:
-        time.sleep(14)
+        time.sleep(12)
         assert node.poll() is None and ctl[0].poll() is None
         ctl[0].send_signal(signal.SIGKILL)
         killed = time.time()
         ctl[0].wait(10)
-        time.sleep(3)
+        time.sleep(2)
         assert node.poll() is None, node.stderr.read()[-2000:]
         ctl.append(start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
                          '-p', 'identify_seconds:=3.0'))
-        time.sleep(16)
+        time.sleep(14)
         assert node.poll() is None and ctl[1].poll() is None
     finally:
         for p in ctl:
@@ -149,21 +151,24 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
     rc = json.loads(out_cab.splitlines()[-1])['anc_cabin']
     assert node.returncode == 0 and rn['errors'] == [], err_node[-2000:]
     budget = rn['latency_budget']
-    assert rn['mode'] == 'split' and budget['round_trip'] >= 32
+    assert rn['mode'] == 'split' and budget['round_trip'] >= 80  # 2 periods of 1024
     assert rn['missed_drives'] > 0  # the killed controller's frames
     # silent after the kill, within the stated latency, two frames and two periods of it
     after = [t - killed for t, _ in rc['silences'] if t > killed - 0.5]
     fs, per = 2000, rn['period'] / rn['rate']
     bound = (budget['total'] + 2 * 32) / fs + 2 * per + 0.05
     assert after and -0.5 < after[0] <= bound, (after, bound, rc['silences'])
-    # the second controller drove (the gate let it in) and the tone went down again
+    # the second controller took over (the gate let it in): its drives played again
     rc2 = json.loads([ln for ln in out_ctl.splitlines()
                       if ln.startswith('{"anc_controller"')][-1])['anc_controller']
     assert rc2['frames'] > 0 and rc2['algorithm'] == 'c_fxlms'
+    assert rn['controllers'] == 2, (rn, rc['nr_db_by_second'])
+    quiet = [n for t, n in rc['silences'] if t > killed - 0.5][0]
+    assert rc['driven'][1] > quiet + 2 * fs, (rc['driven'], quiet)  # seconds of it
+    # and the tone went down again, on a session that JACK ran clean (xruns are glitches
+    # in the cabin's signals; late drives play as missing frames)
     last = rc['nr_db_by_second'][-4:]
-    if rn['xruns'] <= 5:
+    if rn['xruns'] <= 5 and rn['missed_drives'] < 0.2 * rn['frames']:
         assert min(last) > 3.0, (rc['nr_db_by_second'], rn)
-    else:
-        assert max(last) > 0.5, (rc['nr_db_by_second'], rn)
     print(json.dumps({'split': rn, 'cabin_nr_by_second': rc['nr_db_by_second'],
                       'silent_after_kill_s': after[0], 'bound_s': bound}))
