@@ -574,7 +574,7 @@ class SplitLoop(_Stream):
                     self.drives.pop(old)
                 self.next_play = j + 1
             if u is None:
-                if self.last_accepted >= 0:
+                if self.seen:  # a controller has been driving: this drive is missing
                     self.counts['missed_drives'] += 1
                 ramp = np.linspace(1.0, 0.0, self.N + 1)[1:]
                 u = self.last[:, None] * ramp[None, :]

@@ -104,6 +104,7 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
     identifies the loop again and takes over (the speakers play again, the tone goes
     down)."""
     import signal
+    import threading
     import time
 
     from anc_bringup.launcher import stop
@@ -126,9 +127,20 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
                  '-p', 'playback_to:=["anc_cabin:spk_1", "anc_cabin:spk_2"]')
     ctl = [start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
                  '-p', 'identify_seconds:=3.0')]
+    log: list[str] = []
+    threading.Thread(target=lambda: log.extend(iter(ctl[0].stderr.readline, '')),
+                     daemon=True).start()
     try:
-        time.sleep(12)
-        assert node.poll() is None and ctl[0].poll() is None
+        # the first controller has identified the loop and drives on it (its swap onto
+        # the measured model is logged), then a few seconds of control
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and not any(
+                'swap at frame' in ln and 'changed secondary_model' in ln for ln in log):
+            assert ctl[0].poll() is None, ''.join(log)[-2000:]
+            time.sleep(0.2)
+        assert any('changed secondary_model' in ln for ln in log), ''.join(log)[-2000:]
+        time.sleep(4)
+        assert node.poll() is None and ctl[0].poll() is None, ''.join(log)[-3000:]
         ctl[0].send_signal(signal.SIGKILL)
         killed = time.time()
         ctl[0].wait(10)
