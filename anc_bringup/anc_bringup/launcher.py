@@ -238,7 +238,9 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             time.sleep(0.5)  # the last frames in flight reach the recorder
         for name in (SIM, CTRL, REC):
             if name in procs and not (name == REC and rec_died):
-                rc = stop(procs[name])
+                # after a failure, SIGTERM: a node still importing (its handlers not yet
+                # installed) ends quietly, where SIGINT would print a KeyboardInterrupt
+                rc = stop(procs[name], sig=signal.SIGTERM if code else signal.SIGINT)
                 if code == 0 and rc not in (0, -signal.SIGINT):
                     code = rc if rc > 0 else 1
         if code == 0 and rec_died:
