@@ -130,15 +130,21 @@ def measure_delay(fs: int, device_rate: int, quality: str = 'low_latency',
     step = max(1, block * fs // device_rate)
     y = np.concatenate([down(up(x[:, i:i + step])) for i in range(0, n, step)], axis=1)[0]
     m = min(len(y), n)
-    withheld = n - len(y)
-    c = scipy.signal.correlate(y[:m], x[0, :m], mode='full', method='fft')[m - 1:]
+    return float(n - len(y) + _peak_lag(x[0, :m], y[:m]))
+
+
+def _peak_lag(x: np.ndarray, y: np.ndarray) -> float:
+    """The lag of y behind x (equal lengths) at the cross-correlation peak, in samples,
+    interpolated between samples (a parabola through the peak)."""
+    m = len(y)
+    c = scipy.signal.correlate(y, x, mode='full', method='fft')[m - 1:]
     k = int(np.argmax(c[:m // 2]))
     frac = 0.0
-    if 0 < k < m // 2 - 1:  # parabolic interpolation of the peak
+    if 0 < k < m // 2 - 1:
         a, b, d = c[k - 1], c[k], c[k + 1]
         den = a - 2 * b + d
         frac = 0.5 * (a - d) / den if den else 0.0
-    return float(withheld + k + frac)
+    return k + frac
 
 
 def aliasing_db(fs: int, device_rate: int, quality: str = 'low_latency',
@@ -630,15 +636,7 @@ def measure_loop(fs: int, device_rate: int, period: int, N: int,
         out.append(loop.cycle(cap[:, i:i + period]))
         loop.compute_pending()  # in time for the next cycle
     y = np.concatenate(out, axis=1)[0]
-    m = len(y)
-    c = scipy.signal.correlate(y, x[:m], mode='full', method='fft')[m - 1:]
-    k = int(np.argmax(c[:m // 2]))
-    frac = 0.0
-    if 0 < k < m // 2 - 1:
-        a, b, d = c[k - 1], c[k], c[k + 1]
-        den = a - 2 * b + d
-        frac = 0.5 * (a - d) / den if den else 0.0
-    return float((k + frac + period) * fs / device_rate)
+    return float((_peak_lag(x[:len(y)], y) + period) * fs / device_rate)
 
 
 class Cabin:
