@@ -36,13 +36,16 @@ compare: $(STAMP)
 test: $(STAMP) lint jack
 	$(BIN)/python -m pytest -q tests
 
-# JACK (Debian's jackd2) for the audio tests: installed when missing where this runs as root,
-# else one line naming what to install.
+# JACK (Debian's jackd2, with libjack-jackd2-dev and gcc for the ring client that the audio
+# node and the cabin compile on first use) for the audio tests: installed when missing where
+# this runs as root, else one line naming what to install.
+JACK_OK := command -v jackd >/dev/null && command -v gcc >/dev/null && \
+	test -f /usr/include/jack/jack.h
 jack:
-	@command -v jackd >/dev/null || { [ "$$(id -u)" = 0 ] && apt-get update -qq && \
-		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq jackd2 >/dev/null; } || \
-		{ echo "make: jackd is missing: install Debian's jackd2 (apt-get install jackd2)"; \
-		exit 1; }
+	@$(JACK_OK) || { [ "$$(id -u)" = 0 ] && apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq jackd2 libjack-jackd2-dev \
+		gcc >/dev/null; } || { echo "make: JACK is missing: install Debian's jackd2, \
+		libjack-jackd2-dev and gcc (apt-get install jackd2 libjack-jackd2-dev gcc)"; exit 1; }
 
 # The fuzz campaign: every reader and decoder, 2000 generated cases per test (minutes).
 fuzz: $(STAMP)
@@ -61,6 +64,7 @@ lint: $(STAMP)
 # Reports every figure against its target and exits 0; CHECK=1 exits 1 on an unmet target.
 bench: $(STAMP)
 	$(BIN)/python -m anc_core.bench $(if $(CHECK),--check)
+	$(BIN)/python -m anc_audio.bench_jack $(if $(CHECK),--check)
 
 fig4: $(STAMP)
 	$(BIN)/anc experiment fig4 --out results/fig4

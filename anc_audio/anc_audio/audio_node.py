@@ -1,10 +1,13 @@
 """anc_audio: the ANC control loop on a sound card, as a JACK client and a ROS 2 node.
 
 The controller's runtime (:class:`anc_core.host.ControllerHost`, the same code as
-``anc_controller``) runs inside the JACK process cycle (:class:`anc_core.audio.AudioLoop`):
+``anc_controller``) runs beside the JACK process cycle (:class:`anc_core.audio.AudioLoop`
+on the thread of a :class:`~anc_audio.jackio.Ring`, whose cycle in C only copies blocks):
 capture ports ``ref_1`` .. ``ref_R`` and ``err_1`` .. ``err_K``, playback ports ``spk_1`` ..
-``spk_K``, the device rate converted to the control rate ``fs``. The loop's latency is the
-audio chain's: the frame, the converters, a period each way; never DDS.
+``spk_K``, the device rate converted to the control rate ``fs``. A block captured in cycle
+c is answered in cycle c + ``ahead`` (one period, or ``compute_ms`` rounded up to whole
+periods). The loop's latency is the audio chain's: the frame, the converters, the periods;
+never DDS.
 
 ROS carries what is not the loop: /anc/config (transient local; no path set to read: the
 controller identifies its paths), the frames as telemetry on /anc/reference, /anc/error
@@ -51,9 +54,9 @@ AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler'
 MODES = ('local', 'split')
 
 
-# The process cycle runs in JACK's thread and needs the GIL: the interpreter hands it over
-# every SWITCH_S instead of every 5 ms, so the executor's publishing (or a build) does not
-# hold the cycle past its period.
+# The ring's thread has a period to answer each block and needs the GIL: the interpreter
+# hands it over every SWITCH_S instead of every 5 ms, so the executor's publishing (or a
+# build) does not hold it past its deadline.
 SWITCH_S = 2e-4
 
 
@@ -72,13 +75,19 @@ class AudioNode(Node):
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {a['mode']!r}")
         self.split = a['mode'] == 'split'
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
-        self.client = c = jackio.client(a['client_name'], a['server'])
-        compute_s = a['compute_ms'] / 1e3 if a['compute_ms'] >= 0 else -1.0
+        self.final = None  # the ring's counts once it is closed
+        self.ring = c = jackio.Ring(
+            a['client_name'], a['server'],
+            [f'ref_{r + 1}' for r in range(a['R'])] + [f'err_{k + 1}' for k in range(a['K'])],
+            [f'spk_{k + 1}' for k in range(a['K'])])
+        # a block's answer plays `ahead` cycles after its capture; the time is its compute
+        self.ahead = max(1, audio.compute_periods(c.samplerate, c.blocksize,
+                                                  a['compute_ms'] / 1e3))
         # the loop's latency is in the paths the controller identifies: room for it
         trip_s = a['round_trip_ms'] / 1e3 if a['round_trip_ms'] >= 0 else -1.0
         first = self.first_budget = audio.planned_budget(
-            a['fs'], c.samplerate, c.blocksize, a['frame_size'], a['resampler'], compute_s,
-            self.split, trip_s)
+            a['fs'], c.samplerate, c.blocksize, a['frame_size'], a['resampler'],
+            self.ahead * c.blocksize / c.samplerate, self.split, trip_s)
         self.converters = first['converters']
         latency = first['total']
         self.session = SessionConfig(fs=a['fs'], K=a['K'], R=a['R'], N=a['frame_size'],
@@ -92,7 +101,7 @@ class AudioNode(Node):
             self.host = None
             self.loop = audio.SplitLoop(self.session, c.samplerate, c.blocksize,
                                         self.send_frame, a['max_drive'] or 1000.0,
-                                        a['resampler'], compute_s, trip_s)
+                                        a['resampler'], 0.0, trip_s)
             self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
         else:
             self.pubs['drive'] = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
@@ -100,10 +109,8 @@ class AudioNode(Node):
             self.host.identify_taps = audio.identify_taps(first['total'], a['fs'])
             self.host.start(self.session)
             self.loop = audio.AudioLoop(self.host, c.samplerate, c.blocksize,
-                                        a['resampler'], a['telemetry_frames'], self.token,
-                                        compute_s)
+                                        a['resampler'], a['telemetry_frames'], self.token)
             self.loop.start_builder()
-        self.loop.start_compute()
         self.done = threading.Event()
         self.warned: dict[str, float] = {}
         self.errors: list[str] = []
@@ -119,41 +126,51 @@ class AudioNode(Node):
 
     # -- JACK -----------------------------------------------------------------------------
     def _ports(self):
-        c, a, loop = self.client, self.a, self.loop
-        self.cap = [c.inports.register(f'ref_{r + 1}') for r in range(a['R'])] + \
-            [c.inports.register(f'err_{k + 1}') for k in range(a['K'])]
-        self.play = [c.outports.register(f'spk_{k + 1}') for k in range(a['K'])]
+        loop = self.loop
 
-        @c.set_process_callback
-        def process(frames):
-            if self.done.is_set() or self.errors or frames != loop.P:
-                if frames != loop.P and not self.errors:
-                    self.errors.append(f'the server changed its period to {frames}')
-                for p in self.play:
-                    p.get_array()[:] = 0.0
-                return
-            try:
-                jackio.write(self.play, loop.cycle(jackio.read(self.cap, frames)))
-            except Exception as exc:  # noqa: BLE001  (the node ends with it, in silence)
-                self.errors.append(f'process cycle: {exc!r}')
+        def cycle(cap):
+            out = loop.cycle(cap)
             if self.frames_total is not None and loop.b >= self.frames_total:
                 self.done.set()
+            return out
 
-        @c.set_xrun_callback
-        def xrun(delay_usecs):
-            loop.counts['xruns'] += 1
+        def failed(exc):  # the node ends with it, in silence
+            self.errors.append(f'process cycle: {exc!r}')
 
-        gc.freeze()  # start-up objects leave the collector's work: shorter pauses in the cycle
-        c.activate()
+        self.served = threading.Thread(
+            target=jackio.serve, args=(self.ring, cycle, self.done, self.ahead, failed),
+            name='anc-audio-ring', daemon=True)
+        gc.freeze()  # start-up objects leave the collector's work: shorter pauses
+        self.ring.activate()
+        self.served.start()
+        try:
+            self._connect()
+        except (ValueError, jackio.JackError):
+            self.finish()
+            raise
+
+    def _connect(self):
+        a = self.a
         src, dst = [s for s in a['capture_from'] if s], [s for s in a['playback_to'] if s]
-        if src and len(src) != len(self.cap):
+        cap, play = self.ring.port_names(False), self.ring.port_names(True)
+        if src and len(src) != len(cap):
             raise ValueError(f"capture_from names {len(src)} ports; the node has "
-                             f"{len(self.cap)} (R {a['R']} references, then K {a['K']} mics)")
-        if dst and len(dst) != len(self.play):
+                             f"{len(cap)} (R {a['R']} references, then K {a['K']} mics)")
+        if dst and len(dst) != len(play):
             raise ValueError(f"playback_to names {len(dst)} ports; the node has "
-                             f"{len(self.play)} speakers")
-        jackio.connect(c, [(s, p.name) for s, p in zip(src, self.cap, strict=False)]
-                       + [(p.name, d) for p, d in zip(self.play, dst, strict=False)])
+                             f"{len(play)} speakers")
+        self.ring.connect([(s, p) for s, p in zip(src, cap, strict=False)]
+                          + [(p, d) for p, d in zip(play, dst, strict=False)])
+
+    def ring_counts(self) -> dict:
+        """The C cycle's counts: xruns, cycles played silent for want of a block in time
+        (late drives), blocks dropped; a period change or a shutdown becomes an error."""
+        st = self.final or self.ring.stats()
+        if st['period_changes'] and not any('period' in e for e in self.errors):
+            self.errors.append('the server changed its period')
+        if st['shutdown'] and not any('shut' in e for e in self.errors):
+            self.errors.append('the JACK server shut the client down')
+        return st
 
     # -- parameters -----------------------------------------------------------------------
     def on_set(self, params) -> SetParametersResult:
@@ -221,26 +238,25 @@ class AudioNode(Node):
             self.pub_diag.publish(diag.array(diag.event_status(ev, str(ev), {})))
 
     def summary(self) -> dict:
-        loop, c = self.loop, self.client
-        cyc = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
-        comp = np.asarray(loop.frame_s) if loop.frame_s else np.zeros(1)
+        loop, st = self.loop, self.ring_counts()
+        comp = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
         budget = self.first_budget  # the loop's, measured at start-up (JACK clients)
+        counts = dict(loop.counts)
+        counts.update(xruns=st['xruns'], late_drives=counts['late_drives'] + st['late'],
+                      dropped_cycles=st['dropped'], cycles=st['cycles'])
         out = {**(self.host.summary() if self.host else {'mode': 'split'}),
-               **dict(loop.counts), 'rate': loop.rate,
-               'period': loop.P, 'cycle_ms_mean': round(1e3 * float(cyc.mean()), 3),
-               'cycle_ms_max': round(1e3 * float(cyc.max()), 3),
+               **counts, 'rate': loop.rate, 'period': loop.P,
+               'cycle_ms_mean': round(1e-6 * st['cycle_ns_sum'] / max(st['cycles'], 1), 4),
+               'cycle_ms_max': round(1e-6 * st['cycle_ns_max'], 4),
                'compute_ms_mean': round(1e3 * float(comp.mean()), 3),
                'compute_ms_max': round(1e3 * float(comp.max()), 3),
-               'compute_periods': loop.n_compute,
+               'compute_periods': self.ahead,
                **self.round_trip(),
                'period_ms': round(1e3 * loop.P / loop.rate, 3),
                'loop_latency_samples': budget['total'], 'latency_budget': budget,
                'telemetry_dropped': getattr(loop, 'dropped', 0), 'errors': self.errors}
-        if not self.loop.stop.is_set():  # (a closed client has none)
-            try:
-                out['cpu_load'] = round(float(c.cpu_load()), 2)
-            except Exception:  # noqa: BLE001  (the server went away)
-                pass
+        if self.final is None:  # (a closed client has none)
+            out['cpu_load'] = round(self.ring.cpu_load(), 2)
         if self.host is not None and self.host.ps is not None:
             out['identified_onset'] = paths.onset(self.host.ps.secondary).tolist()
         return out
@@ -280,11 +296,11 @@ class AudioNode(Node):
 
     def finish(self):
         self.loop.stop.set()
-        try:
-            self.client.deactivate()
-            self.client.close()
-        except Exception:  # noqa: BLE001  (already gone with its server)
-            pass
+        self.done.set()
+        self.served.join(5)
+        if self.final is None:
+            self.final = self.ring.stats()
+            self.ring.close()
         if self.host is not None:
             self.host.close()
         if rclpy.ok():

@@ -1,9 +1,11 @@
 """anc_cabin: a virtual cabin on JACK (a JACK client, not a ROS node), for tests and demos.
 
 Ports: playback in ``spk_1`` .. ``spk_K`` (the loudspeakers), capture out ``ref_1`` ..
-``ref_R`` and ``mic_1`` .. ``mic_K`` (the reference sensors and error microphones). In its
-process cycle, :class:`anc_core.audio.Cabin` plays a path set's plant at the device rate:
-the noise, the primary paths, the loudspeakers through the secondary paths. It knows the
+``ref_R`` and ``mic_1`` .. ``mic_K`` (the reference sensors and error microphones).
+:class:`anc_core.audio.Cabin` plays a path set's plant at the device rate: the noise, the
+primary paths, the loudspeakers through the secondary paths. It runs beside the process
+cycle (:class:`~anc_audio.jackio.Ring`): the microphones' block answering a cycle's
+loudspeakers plays a cycle later, a period that is part of the cabin's latency. It knows the
 truth, so it reports NR at the end, as one JSON line ``{"anc_cabin": {...}}``, and applies
 ``--secondary-change`` (a device latency, a seat moved) when asked.
 
@@ -26,6 +28,7 @@ from anc_core import audio, paths
 
 from . import jackio
 
+AHEAD = 1  # a microphone block plays the cycle after the loudspeakers' block it answers
 
 def parse(argv):
     ap = argparse.ArgumentParser(prog='anc_cabin', description=__doc__.split('\n\n')[0])
@@ -50,51 +53,57 @@ def run(a) -> dict:
     ps = paths.resolve(a.paths)
     if a.seconds < 0:
         raise ValueError(f'--seconds must be >= 0, got {a.seconds}')
-    c = jackio.client(a.name, a.server)
-    rate, P = c.samplerate, c.blocksize
+    K, R = ps.K, ps.R
+    ring = jackio.Ring(a.name, a.server, [f'spk_{k + 1}' for k in range(K)],
+                       [f'ref_{r + 1}' for r in range(R)] + [f'mic_{k + 1}' for k in range(K)])
+    rate, P = ring.samplerate, ring.blocksize
     cab = audio.Cabin(ps, rate, P, a.noise, a.seed, a.eta_db, a.secondary_change,
                       a.resampler)
-    spk = [c.inports.register(f'spk_{k + 1}') for k in range(ps.K)]
-    out = [c.outports.register(f'ref_{r + 1}') for r in range(ps.R)] + \
-        [c.outports.register(f'mic_{k + 1}') for k in range(ps.K)]
-    done, counts, errors = threading.Event(), {'cycles': 0, 'xruns': 0}, []
+    done, errors = threading.Event(), []
     total = int(a.seconds * rate / P) if a.seconds else None
+    cycles = [0]
 
-    @c.set_process_callback
-    def process(frames):
-        if done.is_set() or errors:
-            for p in out:
-                p.get_array()[:] = 0.0
-            return
-        try:
-            jackio.write(out, cab.cycle(jackio.read(spk, frames)))
-        except Exception as exc:  # noqa: BLE001  (reported; the cycle plays silence)
-            errors.append(repr(exc))
+    def cycle(spk):
+        out = cab.cycle(spk)  # the block of cycle cycles[0] (a gap is answered, in order)
+        cycles[0] += 1
+        if total is not None and cycles[0] >= total:
             done.set()
-        counts['cycles'] += 1
-        if total is not None and counts['cycles'] >= total:
-            done.set()
+        return out
 
-    @c.set_xrun_callback
-    def xrun(delay_usecs):
-        counts['xruns'] += 1
+    def failed(exc):
+        errors.append(repr(exc))
+        done.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     t0 = time.perf_counter()
-    with c:
-        print(json.dumps({'anc_cabin_ready': {'rate': rate, 'period': P, 'K': ps.K,
-                                              'R': ps.R, 'paths': ps.name}}), flush=True)
+    worker = threading.Thread(target=jackio.serve, args=(ring, cycle, done, AHEAD, failed),
+                              name='anc-cabin-ring', daemon=True)
+    try:
+        ring.activate()
+        t_start = time.time()  # cycle 0 runs within a period of this
+        cab.clock = lambda: t_start + cycles[0] * P / rate
+        worker.start()
+        print(json.dumps({'anc_cabin_ready': {'rate': rate, 'period': P, 'K': K, 'R': R,
+                                              'paths': ps.name}}), flush=True)
         while not done.wait(0.1):
-            pass
+            if not worker.is_alive():
+                break
+        done.set()
+        worker.join(5)
+        stats = ring.stats()
+    finally:
+        ring.close()
     cab.close()
     nr = cab.nr_db()
     d, e = cab.recorded()
     report = {'nr_db': None if nr is None else [round(float(v), 3) for v in nr],
               'seconds': round(d.shape[1] / ps.fs, 3), 'wall_s': round(time.perf_counter()
                                                                        - t0, 3),
-              'rate': rate, 'period': P, 'xruns': counts['xruns'], 'paths': ps.name,
-              'short_cycles': cab.short, 'latency_samples': cab.latency(),
+              'rate': rate, 'period': P, 'xruns': stats['xruns'], 'paths': ps.name,
+              'late_cycles': stats['late'], 'dropped_cycles': stats['dropped'],
+              'short_cycles': cab.short,
+              'latency_samples': round(cab.latency() + AHEAD * P * ps.fs / rate, 2),
               'secondary_onset': paths.onset(ps.secondary).tolist(),
               'silences': [[round(t, 4), n] for t, n in cab.silences],
               'driven': cab.driven,

@@ -141,6 +141,7 @@ def launch(a) -> int:
         print(json.dumps({'nr_db': nr, 'xruns': rep_node.get('xruns'),
                           'cabin_xruns': rep_cabin.get('xruns'),
                           'late_drives': rep_node.get('late_drives'),
+                          'cycles': rep_node.get('cycles'),
                           'loop_latency_samples': rep_node.get('loop_latency_samples'),
                           'latency_budget': rep_node.get('latency_budget'),
                           'identified_onset': rep_node.get('identified_onset'),

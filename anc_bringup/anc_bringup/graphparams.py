@@ -157,14 +157,11 @@ def _audio() -> dict:
             'mode': ('local', S, 'local: the controller runs beside the JACK cycle, in this '
                                  'process; split: the frames go out on /anc/reference and '
                                  '/anc/error and the drives come back from anc_controller on '
-                                 '/anc/drive, a frame later', None),
-            'compute_ms': (0.0, D, 'time a frame\'s computation is given beside the JACK '
-                                   'cycle, rounded up to whole periods (each one more period '
-                                   'of latency); 0 = inside the cycle (no added latency; the '
-                                   f'cycle must hold the computation); -1 = '
-                                   f'{1e3 * audio.COMPUTE_S:g} ms; split mode always computes '
-                                   f'beside it ({1e3 * audio.COMPUTE_S:g} ms if 0 or -1)',
-                           (-1.0, 1000.0)),
+                                 '/anc/drive, a round trip later', None),
+            'compute_ms': (0.0, D, 'time a block\'s computation is given beside the JACK '
+                                   'cycle (which only copies blocks), rounded up to whole '
+                                   'periods, at least one; each period is one more of '
+                                   'latency; 0 = one period', (0.0, 1000.0)),
             'round_trip_ms': (-1.0, D, 'split mode: time a drive has to come back over DDS, '
                                        'rounded up to whole periods (each one more period of '
                                        'latency); -1 = a frame', (-1.0, 10000.0)),

@@ -435,6 +435,9 @@ class AudioLoop(_Stream):
                  telemetry: int = 256, source: str = 'jack', compute_s: float = 0.0):
         if host.session is None or host.rt is None:
             raise AudioError('the controller host has no session yet')
+        if host.session.source != source:  # the runtime would refuse every frame
+            raise AudioError(f'the session is {host.session.source!r}; the loop\'s frames '
+                             f'would be from {source!r}')
         super().__init__(host.session, device_rate, period, quality, source, compute_s)
         self.host, self.rt = host, host.rt
         self.swaps: queue.SimpleQueue = queue.SimpleQueue()
@@ -514,14 +517,19 @@ class SplitLoop(_Stream):
     (``missed_drives``). Drives pass :class:`~anc_core.runtime.DriveGate` (this session's
     token, one controller, finite, at most ``max_drive``); once none has been accepted for
     ``release_s``, the gate lets the next controller in (a restarted controller takes over
-    without the audio node restarting)."""
+    without the audio node restarting).
+
+    ``compute_s`` as :class:`_Stream`'s, -1 (COMPUTE_S) by default: the frames go out over
+    DDS, which no realtime callback may wait for; 0 where :meth:`cycle` is called from a
+    thread of its own (the audio node's, beside a :class:`~anc_audio.jackio.Ring`)."""
 
     def __init__(self, session, device_rate: int, period: int, send, max_drive: float,
                  quality: str = 'low_latency', compute_s: float = -1.0,
                  round_trip_s: float = -1.0, release_s: float = 1.0):
         from .runtime import DriveGate
 
-        compute_s = compute_s if compute_s > 0 else COMPUTE_S  # never in the cycle
+        if compute_s < 0:
+            compute_s = COMPUTE_S
         super().__init__(session, device_rate, period, quality, session.source, compute_s)
         self.send = send
         self.n_trip = trip_periods(self.fs, self.rate, self.P, self.N, round_trip_s)
@@ -657,6 +665,7 @@ class Cabin:
         self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
         # the next block of noise drawn in a worker thread: no stall at a block edge
         self.signals = plant.SignalStream(ps, noise_kind, seed, eta_db, prefetch=True)
+        self.signals.frame(0, 1)  # the first block drawn now: its kernels load before a cycle
         self.quality = quality
         self.down = Bridge(self.rate, self.fs, self.K, quality)
         self.up = Bridge(self.fs, self.rate, self.R + self.K, quality)
@@ -671,8 +680,10 @@ class Cabin:
         self.d: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
         self.changed = False
-        # each time the loudspeakers fell silent after playing: (wall clock, sample)
+        # each time the loudspeakers fell silent after playing: (wall clock, sample); the
+        # clock is the block's own where the caller knows it (a block answered late)
         self.silences: collections.deque = collections.deque(maxlen=100)
+        self.clock = time.time
         self._playing, self.peak = False, 0.0
 
     def cycle(self, speakers: np.ndarray) -> np.ndarray:
@@ -695,7 +706,7 @@ class Cabin:
                 self._playing = True
             elif self._playing:  # 100 dB below the loudest: the converters' decay
                 self._playing = False
-                self.silences.append((time.time(), self.n))
+                self.silences.append((self.clock(), self.n))
             self.n += m
             if self.n <= self.keep:
                 self.d.append(d)
@@ -735,18 +746,22 @@ class Cabin:
         return metrics.nr_db(d[:, a:b], e[:, a:b], tail)
 
 
-def run_closed(cab: Cabin, loop: AudioLoop, seconds: float):
+def run_closed(cab: Cabin, loop: AudioLoop, seconds: float, ring_periods: int = 0):
     """The cabin and the audio loop on one stream in this thread, a period apart (as JACK
     breaks their feedback loop), for ``seconds``, the loop's frames computed after each
-    cycle (in time for the next); then the loop's builder, its host and the cabin are
-    stopped."""
+    cycle (in time for the next); each one's output ``ring_periods`` cycles later besides
+    (JACK clients whose cycle hands the blocks to a thread, as anc_audio's and anc_cabin's
+    do: 1). Then the loop's builder, its host and the cabin are stopped."""
     loop.start_builder()
     spk = np.zeros((cab.K, cab.P))
+    mics_q = collections.deque(np.zeros((ring_periods, cab.R + cab.K, cab.P)))
+    spk_q = collections.deque(np.zeros((ring_periods, cab.K, cab.P)))
     try:
         for _ in range(int(seconds * cab.rate / cab.P)):
-            mics = cab.cycle(spk)
-            spk = loop.cycle(mics)
+            mics_q.append(cab.cycle(spk))
+            spk_q.append(loop.cycle(mics_q.popleft()))
             loop.compute_pending()  # a compute thread that is always in time
+            spk = spk_q.popleft()
     finally:
         loop.stop.set()
         loop.host.close()

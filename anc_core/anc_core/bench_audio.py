@@ -34,7 +34,7 @@ def _cycle_times(ps, P: int, seconds: float) -> np.ndarray:
     h = host.ControllerHost(p)
     h.identify_taps = audio.identify_taps(
         audio.planned_budget(FS, RATE, P, N)['total'] + cab.latency(), FS)
-    h.start(SessionConfig.for_paths(ps, N, source='bench', mode='realtime'))
+    h.start(SessionConfig.for_paths(ps, N, source='jack', mode='realtime'))  # the loop's
     loop = audio.AudioLoop(h, RATE, P)
     loop.cycle_s = collections.deque(maxlen=10**6)  # every cycle
     audio.run_closed(cab, loop, seconds)

@@ -53,13 +53,15 @@ def test_a_session_on_jack_identifies_its_loop_and_reduces_the_cabins_tone():
     assert set(r) >= {'nr_db', 'xruns', 'late_drives', 'loop_latency_samples'}
     budget = r['latency_budget']
     assert budget['frame'] == 32 and r['loop_latency_samples'] == budget['total']
-    assert r['xruns'] >= 0 and r['late_drives'] == 0
+    # the Python side answers each block within a period; at 1024 samples (21 ms) it may
+    # miss a few (a build beside it): each one is a cycle of silence, counted
+    assert 0 <= r['late_drives'] <= 0.02 * r['cycles'], r
     extra = np.asarray(r['identified_onset']) - np.asarray(r['secondary_onset'])
     direct = np.diag(extra)  # the loudspeaker before each mic: the strong paths
     # An xrun is a glitch in the cabin's signals (this VM has some at any period; docs/
     # audio.md): the identification and the NR are held to physics on a session with few;
     # the same physics is checked without JACK, deterministically, in tests/core/test_audio.
-    if r['xruns'] <= 5:
+    if r['xruns'] + r['late_drives'] <= 5:
         assert np.all(direct >= budget['frame']), (extra, r)  # causal: a frame at least
         assert np.all(direct <= budget['total'] + r['cabin_latency'] + 2), (extra, r)
         # offline the tone goes down by 40 dB; each xrun costs some of it
@@ -109,7 +111,9 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
 
     from anc_bringup.launcher import stop
 
-    env = {**os.environ, 'PYTHONUNBUFFERED': '1'}
+    # a DDS domain of this test's own: no controller left by another test can take over
+    domain = (int(os.environ['ROS_DOMAIN_ID']) + 50) % 101 + 1
+    env = {**os.environ, 'PYTHONUNBUFFERED': '1', 'ROS_DOMAIN_ID': str(domain)}
 
     def start(exe, *args):
         return subprocess.Popen([str(BIN / exe), *map(str, args)], env=env, text=True,
@@ -169,7 +173,7 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
     after = [t - killed for t, _ in rc['silences'] if t > killed - 0.5]
     fs, per = 2000, rn['period'] / rn['rate']
     bound = (budget['total'] + 2 * 32) / fs + 2 * per + 0.05
-    assert after and -0.5 < after[0] <= bound, (after, bound, rc['silences'])
+    assert after and -0.5 < after[0] <= bound, (after, bound, rc['silences'], rn)
     # the second controller took over (the gate let it in): its drives played again
     rc2 = json.loads([ln for ln in out_ctl.splitlines()
                       if ln.startswith('{"anc_controller"')][-1])['anc_controller']
@@ -184,3 +188,81 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
         assert min(last) > 3.0, (rc['nr_db_by_second'], rn)
     print(json.dumps({'split': rn, 'cabin_nr_by_second': rc['nr_db_by_second'],
                       'silent_after_kill_s': after[0], 'bound_s': bound}))
+
+
+def test_the_ring_client_moves_blocks_in_order_on_a_fixed_timeline(server):
+    """jackio.Ring, the C process cycle under both JACK clients: blocks come in order with
+    their cycle numbers; a block written for cycle c plays in cycle c (an impulse looped
+    through a second client comes back at a whole number of periods, the same every
+    time); a block for a cycle that has run is refused, as is one more than a ring ahead;
+    a reader that stalls past the ring loses the blocks in between (counted), and
+    ``serve`` fills them with silence and goes on in time."""
+    import threading
+    import time
+
+    src = jackio.Ring('src', server, ['in_1'], ['out_1'], slots=16)
+    echo = jackio.Ring('echo', server, ['in_1'], ['out_1'], slots=16)
+    done = threading.Event()
+    echoed = threading.Thread(target=jackio.serve, args=(echo, lambda x: x, done),
+                              daemon=True)
+    try:
+        P = src.blocksize
+        src.activate()
+        echo.activate()
+        src.connect([('src:out_1', 'echo:in_1'), ('echo:out_1', 'src:in_1')])
+        with pytest.raises(jackio.JackError, match="no JACK port 'nowhere:in'"):
+            src.connect([('src:out_1', 'nowhere:in')])
+        with pytest.raises(ValueError, match='shape'):
+            src.write(0, np.zeros((2, P)))
+        echoed.start()
+        seen, sent = [], {}  # (cycle, block) read; cycle -> impulse position written
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end and (len(sent) < 6 or seen[-1][0] < max(sent) + 10):
+            got = src.read(1.0)
+            assert got is not None
+            c, blk = got
+            seen.append((c, blk[0]))
+            out = np.zeros((1, P))
+            if c % 40 == 10 and len(sent) < 6:  # an impulse every 40 cycles, at its own sample
+                out[0, c % P] = 1.0
+                if src.write(c + 1, out) == 0:
+                    sent[c + 1] = c % P
+            else:
+                src.write(c + 1, out)
+        assert src.write(seen[-1][0] - 3, np.zeros((1, P))) == 1  # it has run
+        assert src.write(seen[-1][0] + 40, np.zeros((1, P))) == 2  # past the ring
+        cycles = [c for c, _ in seen]
+        assert cycles == list(range(cycles[0], cycles[0] + len(cycles)))
+        y = np.concatenate([b for _, b in seen])
+        lags = []
+        for c, pos in sent.items():  # (the echo's answer to one may come late: silence)
+            at = (c - cycles[0]) * P + pos
+            hit = np.flatnonzero(np.abs(y[at:at + 8 * P]) > 0.5)
+            assert hit.size <= 1, (c, hit)
+            lags += hit.tolist()
+        assert len(lags) >= 4 and len(set(lags)) == 1 and lags[0] % P == 0, lags
+        # a stalled reader: the ring keeps 16 blocks; those after are dropped and counted
+        dropped = src.stats()['dropped']
+        time.sleep(40 * P / src.samplerate)
+        stop, n = threading.Event(), [0]
+
+        def cycle(x):
+            n[0] += 1
+            if n[0] >= 60:
+                stop.set()
+            return np.zeros((1, P))
+        counts = jackio.serve(src, cycle, stop)
+        assert src.stats()['dropped'] > dropped
+        # the gap is filled: every cycle from the stall on was answered, in order
+        assert counts['dropped'] > 0 and counts['blocks'] == 60, counts
+        done.set()
+        echoed.join(5)
+        st = echo.stats()
+        # the C cycle itself: a small part of a period
+        assert st['cycle_ns_sum'] / st['cycles'] < 0.25e9 * P / echo.samplerate, st
+    finally:
+        done.set()
+        if echoed.is_alive():
+            echoed.join(5)
+        src.close()
+        echo.close()
