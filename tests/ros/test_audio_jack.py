@@ -47,7 +47,7 @@ def test_a_session_on_jack_identifies_its_loop_and_reduces_the_cabins_tone():
     true ones by the loop's stated latency (a period's slack either way), and c_fxlms on
     them reduces the tone the cabin plays (its NR, from its truth)."""
     p = run('anc', 'launch', '--io', 'jack', '--jack-server', 'dummy', '--paths', 'freefield',
-            '--noise', 'tonal', '--algorithm', 'c_fxlms', '--seconds', 14,
+            '--noise', 'tonal', '--algorithm', 'c_fxlms', '--seconds', 11,
             '--identify-seconds', 3, '--period', 1024)
     r = report(p)
     assert set(r) >= {'nr_db', 'xruns', 'late_drives', 'loop_latency_samples'}
@@ -143,7 +143,7 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
             assert ctl[0].poll() is None, ''.join(log)[-2000:]
             time.sleep(0.2)
         assert any('changed secondary_model' in ln for ln in log), ''.join(log)[-2000:]
-        time.sleep(4)
+        time.sleep(3)
         assert node.poll() is None and ctl[0].poll() is None, ''.join(log)[-3000:]
         ctl[0].send_signal(signal.SIGKILL)
         killed = time.time()
@@ -152,7 +152,7 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
         assert node.poll() is None, node.stderr.read()[-2000:]
         ctl.append(start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
                          '-p', 'identify_seconds:=3.0'))
-        time.sleep(14)
+        time.sleep(11)
         assert node.poll() is None and ctl[1].poll() is None
     finally:
         for p in ctl:
