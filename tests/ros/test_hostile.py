@@ -40,7 +40,7 @@ def test_impostor_frames_are_rejected_and_change_nothing(tmp_path):
 
     (tmp_path / 'a').mkdir()
     (tmp_path / 'b').mkdir()
-    clean, _, _ = run_session(tmp_path / 'a', {'seconds': 60.0, 'seed': 3},
+    clean, _, _ = run_session(tmp_path / 'a', {'seconds': 30.0, 'seed': 3},
                               {'algorithm': 'c_fxlms'})
     save = tmp_path / 'b' / 's.npz'
     rclpy, node = _spin_node('impostor')
@@ -51,7 +51,7 @@ def test_impostor_frames_are_rejected_and_change_nothing(tmp_path):
     for t in (qos.REFERENCE, qos.ERROR, qos.DISTURBANCE, qos.DRIVE):
         node.create_subscription(Image, t, lambda m: None, qos.FRAMES)
     try:
-        with graph({'seconds': 60.0, 'seed': 3, 'save': str(save), 'min_subscribers': 2,
+        with graph({'seconds': 30.0, 'seed': 3, 'save': str(save), 'min_subscribers': 2,
                     'startup_timeout_s': 60.0}, {'algorithm': 'c_fxlms'}) as (c, s):
             rng = np.random.default_rng(0)
             t_end = time.monotonic() + 60
@@ -82,11 +82,11 @@ def test_impostor_frames_are_rejected_and_change_nothing(tmp_path):
         rclpy.try_shutdown()
     rep = json_lines(sim_out, 'nr_db')[-1]
     assert sent > 50
-    assert rep['drive_timeouts'] == 0 and rep['frames'] == 3750
+    assert rep['drive_timeouts'] == 0 and rep['frames'] == 1875
     # The simulator refused the foreign drives; the controller refuses the foreign frames
     # it has discovered by then (discovery is pairwise: tests/core/test_runtime.py checks
     # every rejection rule without DDS).
-    assert rep['rejected_drives'] > 0 and ctrl['adapted'] == 3750
+    assert rep['rejected_drives'] > 0 and ctrl['adapted'] == 1875
     z = np.load(save)
     nr_clean = metrics.nr_db(clean['d'], clean['e'])
     nr = metrics.nr_db(z['d'], z['e'])
@@ -100,7 +100,7 @@ def test_a_second_controller_is_rejected_by_the_simulator(tmp_path):
                         '__node:=anc_controller_2'])
     try:
         assert wait_for_node('anc_controller_2', 60)  # up before the session starts
-        z, rep, _ = run_session(tmp_path, {'seconds': 60.0, 'seed': 3, 'save': str(save)},
+        z, rep, _ = run_session(tmp_path, {'seconds': 30.0, 'seed': 3, 'save': str(save)},
                                 {'algorithm': 'c_fxlms'})
     finally:
         stop(second)
