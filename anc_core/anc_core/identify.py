@@ -64,7 +64,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .paths import PathSet
-from .session import ChangeDetected, Event, Identified
+from .session import ChangeDetected, Event, Identified, IdentifyFailed
 
 # The drive clip before any model exists (the aux noise is all that plays, and its level is
 # bounded by the schedule); the controller's clip follows from the first model.
@@ -410,6 +410,7 @@ class SelfCal:
         self.model: PathSet | None = None  # the model the controller runs on
         self.S_m = self.P_m = None
         self.quiet_frames = max(int(round(QUIET_S * fs / N)), 1)
+        self.quiet_until = self.quiet_frames  # the frame the quiet phase ends at
         self.solve_samples = max(int(round(cfg.solve_s * fs)), 1)
         self.gather: list = []  # frames waiting to make a block of MIN_BLOCK samples
         self.gathered = 0
@@ -506,7 +507,12 @@ class SelfCal:
                     return
         self.since_solve += n
         if self.phase == 'quiet':
-            if b + 1 >= self.quiet_frames and self.block:
+            if b + 1 >= self.quiet_until and self.block and not np.any(self.block):
+                # silent microphones: no level to aim at, and no data that fits the plant
+                # heard later: wait for one, from a fresh estimate
+                self.block = []
+                self.est.reset()
+            elif b + 1 >= self.quiet_until and self.block:
                 self.level = np.mean(self.block, axis=0)
                 self.block = []
                 self.sigma = self._sigma_for(None, self.level, self.cfg.aux_db + PROBE_DB)
@@ -640,8 +646,27 @@ class SelfCal:
         self.sigma = self._sigma_for(self.S_m, ref, self.cfg.aux_db)
         return True
 
+    def _no_path(self, b: int, sol: Solution) -> bool:
+        """Whether the estimate has no direct path s_kk at all (nothing the loudspeakers
+        played reached the microphones: the aux noise was silent): then nothing is handed
+        over, and the identification starts again from the quiet phase (an IdentifyFailed
+        event each time)."""
+        n = self.est.support(sol.S, sol.res, var=sol.var)
+        if np.any(sol.S[np.arange(self.K), np.arange(self.K), :n]):
+            return False
+        self.events.append(IdentifyFailed(
+            b, 'no secondary path: the loudspeakers reach no microphone (silent or '
+               'disconnected)', 'silent; identifying again'))
+        self.est.reset()
+        self.block, self.level, self.sigma = [], None, 0.0
+        self._enter('quiet', b)
+        self.quiet_until = b + self.quiet_frames
+        return True
+
     def _identified(self, b: int, sol: Solution):
         S, P = sol.S, sol.P
+        if self._no_path(b, sol):
+            return
         reason = 'start-up' if self.phase == 'start-up' else 'change'
         dist = float('nan') if self.S_m is None else relative_change_db(S, self.S_m)
         if reason == 'change' and dist <= self.cfg.rebuild_db:
@@ -669,6 +694,8 @@ class SelfCal:
         self.track_n = self.high_n = 0
 
     def _hand_over(self, b, sol: Solution, reason, dist):
+        if self._no_path(b, sol):
+            return
         S, P, res = sol.S, sol.P, sol.res
         seconds = self._elapsed_s(b) if reason != 'drift' else self.cfg.forget_s
         meta = {'identified_at_s': round((b + 1) * self.N / self.fs, 3),
@@ -684,7 +711,8 @@ class SelfCal:
 
     def _snr(self, S, res) -> float:
         aux = self.sigma ** 2 * np.sum(S ** 2, axis=(1, 2))
-        return round(float(10 * np.log10(np.min(aux / np.maximum(res, 1e-30)))), 1)
+        return round(float(10 * np.log10(max(np.min(aux / np.maximum(res, 1e-30)),
+                                             1e-30))), 1)
 
     def _event(self, b, sol: Solution, reason, dist, rebuild, taps=None):
         S, P, res, var = sol
@@ -761,8 +789,9 @@ def warm_up(cfg: IdentifyConfig, fs: int, K: int, R: int, N: int):
     sc = SelfCal(dataclasses.replace(cfg, seconds=0.5), fs, K, R, N)
     rng = np.random.default_rng(0)
     for b in range(int(math.ceil((QUIET_S + 0.5 + 2 * cfg.solve_s + SOLVE_LAG_S) * fs / N))):
-        sc.observe(b, rng.standard_normal((R, N)), sc.aux(b) + 0.1 * rng.standard_normal(
-            (K, N)), rng.standard_normal((K, N)))
+        u = sc.aux(b) + 0.1 * rng.standard_normal((K, N))
+        # a plant whose loudspeakers reach their microphones (a path to hand over)
+        sc.observe(b, rng.standard_normal((R, N)), u, u + rng.standard_normal((K, N)))
         if sc.take_update() is not None:
             return
 

@@ -271,8 +271,19 @@ class BuildFailed(Event):
     instead: str = ''
 
 
+@dataclasses.dataclass(frozen=True)
+class IdentifyFailed(Event):
+    """An identification found no path from a loudspeaker to its microphone (silent or
+    disconnected microphones or loudspeakers): nothing is handed over; ``action``."""
+
+    kind: ClassVar[str] = 'identify_failed'
+    reason: str = ''
+    action: str = ''
+
+
 EVENT_TYPES = {c.kind: c for c in (Swap, GuardTrip, BackOff, Hold, Gap, Rejected, Skipped,
-                                   Fade, Identified, ChangeDetected, BuildFailed)}
+                                   Fade, Identified, ChangeDetected, BuildFailed,
+                                   IdentifyFailed)}
 
 
 def event_from_dict(d: dict[str, str]) -> Event:

@@ -606,3 +606,50 @@ def test_jointls_forgets_per_sample_as_a_weighted_least_squares_does():
     P_ls = theta[K * Ls:].reshape(R, Lp, K).transpose(2, 0, 1)
     np.testing.assert_allclose(S_hat, S_ls, atol=1e-6)
     np.testing.assert_allclose(P_hat, P_ls, atol=1e-6)
+
+
+def test_silent_microphones_hold_the_identification_until_they_hear_the_plant(freefield):
+    """The error microphones are disconnected (all zeros) for the first 3 s: the
+    identification has no level to aim its aux noise at, so it waits in its quiet phase
+    (no model, no IdentifyFailed, no error) from a fresh estimate; once they hear the plant
+    it identifies the true paths."""
+    from anc_core.session import IdentifyFailed
+
+    ps = freefield
+    N = 32
+    n = int(9.0 * ps.fs) // N * N
+    sig = plant.make_signals(ps, 'white', n, seed=2)
+    pl = plant.Plant(ps)
+    sc = SelfCal(IdentifyConfig(seconds=1.5), ps.fs, ps.K, ps.R, N)
+    events, upd = [], None
+    for b in range(n // N):
+        sl = slice(b * N, (b + 1) * N)
+        v = sc.aux(b)
+        e = pl.error(v, sig.d[:, sl], sig.eta[:, sl])
+        if b * N < 3 * ps.fs:
+            e = np.zeros_like(e)
+            assert sc.phase == 'quiet' and not np.any(v)
+        sc.observe(b, sig.x[:, sl], v, e)
+        events += sc.drain()
+        upd = sc.take_update()
+        if upd is not None:
+            break
+    assert not [ev for ev in events if isinstance(ev, IdentifyFailed)]
+    assert upd is not None and upd.frame * N > 3 * ps.fs
+    mis = identify.misalignment_db(upd.paths.secondary, ps.secondary)
+    assert np.all(np.diag(mis) < -20) and np.all(mis < -10), mis  # (1.5 s of data)
+
+
+def test_an_estimate_with_no_direct_path_is_not_handed_over():
+    """A solution whose direct paths are all zero (the aux noise never reached the mics)
+    is no model: an IdentifyFailed event, the quiet phase again, no exception."""
+    from anc_core.session import IdentifyFailed
+
+    sc = SelfCal(IdentifyConfig(seconds=1.0), 2000, 2, 1, 32)
+    S = np.zeros((2, 2, sc.Ls))
+    S[0, 1, 3] = 0.5  # a cross path only
+    sol = identify.Solution(S, np.zeros((2, 1, sc.Lp)), np.ones(2), None)
+    sc.phase = 'start-up'
+    sc._identified(100, sol)
+    assert sc.take_update() is None and sc.phase == 'quiet'
+    assert [type(ev) for ev in sc.drain()] == [IdentifyFailed]
