@@ -32,10 +32,8 @@ from . import metrics, plant
 from .paths import PathSet
 
 QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + soxr 'QQ'
-# The time a frame's computation is given beside the process cycle when asked for, and in
-# the split loop, whose frames go out over DDS. Measured on this 2-core VM (30 s, dummy
-# backend), beside the cycle did not reduce the xruns: at 192 samples 274 and 1456 against
-# 1345 and 1483 in the cycle, at 96 7660 against 5835, at 48 19507 against 16465.
+# The time a frame's computation is given beside the cycle by default in a split loop,
+# whose frames go out over DDS.
 COMPUTE_S = 0.004
 SILENCE = 1e-5  # the cabin's loudspeakers are silent 100 dB below the loudest they played
 
@@ -264,17 +262,17 @@ def identify_taps(budget_total: float, fs: int) -> int:
 
 
 class _Stream:
-    """What both loops share: the converters, the frames cut from the capture, the compute
-    thread and the playback timeline.
+    """What both loops share: the converters, the frames cut from the capture and the
+    playback timeline.
 
     ``compute_s`` (-1: COMPUTE_S; 0: in the cycle): where the frames are computed. In the
     cycle, a frame's drive plays from the cycle that completed the frame on. Beside it
-    (``compute_periods`` n >= 1), the cycle only hands its capture block to the compute
-    thread (:meth:`start_compute`) and plays the drives it finds: the drive of a frame that
-    a cycle completed is due n cycles later, at a position on the playback timeline fixed
-    when the first drive was due, so the loop's latency is n periods more and never drifts;
-    a drive that comes later than its samples is played from where the timeline is (the
-    cycle counted in ``late_drives``)."""
+    (``compute_periods`` n >= 1), the cycle only queues its capture block (computed by
+    :meth:`compute_pending`, in time for the next cycle) and plays the drives it finds:
+    the drive of a frame that a cycle completed is due n cycles later, at a position on the
+    playback timeline fixed when the first drive was due, so the loop's latency is n
+    periods more and never drifts; a drive that comes later than its samples is played
+    from where the timeline is (the cycle counted in ``late_drives``)."""
 
     def __init__(self, session, device_rate: int, period: int, quality: str,
                  source: str, compute_s: float):
@@ -303,33 +301,10 @@ class _Stream:
         self.queued = 0  # the timeline's length so far
         self.start: int | None = None
         self.captured: queue.SimpleQueue = queue.SimpleQueue()  # (cycle, block) to compute
-        self.computer = None
-        self.error: BaseException | None = None  # the compute thread's failure
         self.stop = threading.Event()
 
-    def start_compute(self):
-        """The thread that computes the frames beside the cycle (``compute_periods`` >=
-        1); without it, :meth:`compute_pending` does their work in the caller's thread."""
-        if not self.n_compute:
-            return
-
-        def run():
-            while not self.stop.is_set():
-                try:
-                    c, cap = self.captured.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                try:
-                    self.compute(c, cap)
-                except Exception as exc:  # noqa: BLE001  (the next cycle raises it)
-                    self.error = exc
-                    return
-        self.computer = threading.Thread(target=run, name='anc-audio-compute', daemon=True)
-        self.computer.start()
-
     def compute_pending(self):
-        """The capture blocks handed over and not yet computed, in this thread (a loop
-        without a compute thread: tests, offline runs)."""
+        """The capture blocks queued and not yet computed, in this thread."""
         while True:
             try:
                 c, cap = self.captured.get_nowait()
@@ -343,8 +318,6 @@ class _Stream:
     # -- the cycle ------------------------------------------------------------------------
     def cycle(self, cap: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
-        if self.error is not None:
-            raise AudioError(f'the compute thread failed: {self.error!r}')
         cap = np.asarray(cap, dtype=np.float64)
         if cap.shape != (self.R + self.K, self.P):
             raise AudioError(f'a capture block of shape {cap.shape}; expected '
