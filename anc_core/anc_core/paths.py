@@ -11,7 +11,9 @@ RT60 0.35 s, simulated with pyroomacoustics), ``freefield`` (pure delays and 1/r
 the same geometry), ``room-moved`` (the room with the primary source moved), and
 ``room-far`` / ``room-far-moved`` (the room with the primary source in a far corner and
 the reference taken upstream of it, so that the primary direct sound arrives at least 16
-samples after the secondary ones).
+samples after the secondary ones); the car cabin ``cabin4`` (K = 4), ``cabin8`` (K = 8),
+``cabin8-r2`` (K = 8, R = 2: engine and road noise) and ``cabin4-moved`` /
+``cabin8-moved`` (see :mod:`anc_core.cabin`).
 """
 
 from __future__ import annotations
@@ -25,7 +27,10 @@ from typing import Any
 
 import numpy as np
 
-BUILTIN_NAMES = ('room', 'freefield', 'room-moved', 'room-far', 'room-far-moved')
+from .cabin import NAMES as CABIN_NAMES
+
+BUILTIN_NAMES = ('room', 'freefield', 'room-moved', 'room-far', 'room-far-moved',
+                 *CABIN_NAMES)
 SPEED_OF_SOUND = 343.0
 
 # The paper's setup (Sec. IV-A).
@@ -290,6 +295,9 @@ def builtin(name: str, seed: int | None = None) -> PathSet:
 
 
 def _build(name: str, seed: int | None) -> PathSet:
+    if name in CABIN_NAMES:
+        from . import cabin
+        return cabin.build(name, seed)
     mics, spk, src = np.array(MICS), np.array(SPEAKERS), np.array(_SOURCES[name])
     if seed is not None:
         rng = np.random.default_rng(seed)
@@ -463,37 +471,77 @@ def describe(ps: PathSet) -> str:
 
 
 def plot(ps: PathSet, out: str | pathlib.Path) -> pathlib.Path:
-    """Impulse responses and magnitude responses of every path, as a PNG."""
+    """Impulse and magnitude responses of every path, and (where the set records its
+    geometry) the layout seen from above and from the side, as a PNG."""
     from .plotting import pyplot
     plt = pyplot()
 
     out = pathlib.Path(out)
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    geo = all(k in ps.meta for k in ('mics', 'speakers', 'room_dim'))
+    fig, ax = plt.subplots(2, 3 if geo else 2, figsize=(16 if geo else 11, 7), squeeze=False)
     t_p = np.arange(ps.Lp)
     t_s = np.arange(ps.Ls)
     f = np.fft.rfftfreq(1024, 1 / ps.fs)
+    few = ps.K * ps.K <= 4  # a legend entry per path only where it stays readable
     for k in range(ps.K):
         for r in range(ps.R):
             h = ps.primary[k, r]
-            ax[0, 0].plot(t_p, h, label=f'p mic{k + 1}' + (f' ref{r + 1}' if ps.R > 1 else ''))
-            ax[1, 0].plot(f, 20 * np.log10(np.abs(np.fft.rfft(h, 1024)) + 1e-12))
+            ax[0, 0].plot(t_p, h, lw=0.8,
+                          label=f'p mic{k + 1}' + (f' ref{r + 1}' if ps.R > 1 else ''))
+            ax[1, 0].plot(f, 20 * np.log10(np.abs(np.fft.rfft(h, 1024)) + 1e-12), lw=0.8)
         for l in range(ps.K):
             h = ps.secondary[k, l]
-            ax[0, 1].plot(t_s, h, label=f's{k + 1}{l + 1}')
+            style = dict(lw=1.0 if k == l else 0.6, alpha=1.0 if k == l else 0.5)
+            ax[0, 1].plot(t_s, h, label=f's{k + 1}{l + 1}', **style)
             ax[1, 1].plot(f, 20 * np.log10(np.abs(np.fft.rfft(h, 1024)) + 1e-12),
-                          label=f's{k + 1}{l + 1}')
+                          label=f's{k + 1}{l + 1}', **style)
     ax[0, 0].set_title('primary impulse responses')
-    ax[0, 1].set_title('secondary impulse responses (s_kl: speaker l -> mic k)')
-    for a in ax[0]:
+    ax[0, 1].set_title('secondary impulse responses (s_kl: speaker l -> mic k)'
+                       + ('' if few else '; bold: s_kk'))
+    for a in ax[0, :2]:
         a.set_xlabel('sample')
-        a.legend(fontsize=8)
-    for a in ax[1]:
+        if few or a is ax[0, 0] and ps.K * ps.R <= 8:
+            a.legend(fontsize=8)
+    for a in ax[1, :2]:
         a.set_xlabel('frequency (Hz)')
         a.set_ylabel('magnitude (dB)')
         a.grid(alpha=0.3)
-    ax[1, 1].legend(fontsize=8)
-    fig.suptitle(f'path set {ps.name} (fs {ps.fs} Hz)')
+    if few:
+        ax[1, 1].legend(fontsize=8)
+    if geo:
+        plot_layout(ps, ax[0, 2], ax[1, 2])
+    fig.suptitle(f'path set {ps.name} (fs {ps.fs} Hz, K = {ps.K}, R = {ps.R})')
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_layout(ps: PathSet, top, side):
+    """The recorded geometry of ``ps``: microphones, loudspeakers and primary sources in
+    the room's outline, from above (x-y) and from the side (x-z)."""
+    from matplotlib.patches import Rectangle
+
+    dim = ps.meta['room_dim']
+    mics, spk = np.array(ps.meta['mics']), np.array(ps.meta['speakers'])
+    src = ps.meta.get('primary_sources')
+    if src is None:
+        src = [ps.meta['primary_source']] if 'primary_source' in ps.meta else []
+    src = np.array(src, dtype=float).reshape(-1, 3)
+    for a, (i, j), title in ((top, (0, 1), 'layout from above'),
+                             (side, (0, 2), 'layout from the side')):
+        a.add_patch(Rectangle((0, 0), dim[i], dim[j], fill=False, lw=1.5))
+        a.scatter(spk[:, i], spk[:, j], marker='s', c='tab:blue', label='loudspeaker')
+        a.scatter(mics[:, i], mics[:, j], marker='o', c='tab:red', label='error mic')
+        for k, m in enumerate(mics):
+            a.annotate(str(k + 1), (m[i], m[j]), fontsize=7, xytext=(3, 3),
+                       textcoords='offset points')
+        if len(src):
+            a.scatter(src[:, i], src[:, j], marker='*', s=140, c='k', label='primary source')
+        a.set_aspect('equal')
+        a.set_xlim(-0.1, dim[i] + 0.1)
+        a.set_ylim(-0.1, dim[j] + 0.1)
+        a.set_xlabel('x (m)')
+        a.set_ylabel('y (m)' if j == 1 else 'z (m)')
+        a.set_title(title)
+    top.legend(fontsize=8, loc='center')

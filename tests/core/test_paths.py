@@ -206,8 +206,10 @@ def test_the_path_set_figure_shows_each_kind_of_path_in_its_panel(room, tmp_path
     assert paths.plot(room, tmp_path / 'p.png').is_file()
     (fig,) = seen
     axes = fig.get_axes()
-    assert len(axes) == 4
-    (p_ir, s_ir), (p_mag, s_mag) = axes[:2], axes[2:]
+    assert len(axes) == 6  # the room records its geometry: a layout column on the right
+    (p_ir, s_ir, top), (p_mag, s_mag, side) = axes[:3], axes[3:]
+    assert top.get_title() == 'layout from above' and side.get_title() == 'layout from the side'
+    axes = [p_ir, s_ir, p_mag, s_mag]
     assert p_ir.get_title() == 'primary impulse responses'
     assert s_ir.get_title().startswith('secondary impulse responses')
     assert [len(a.get_lines()) for a in axes] == [room.K * room.R, room.K * room.K,
@@ -223,3 +225,67 @@ def test_a_channel_is_named_by_the_mic_number_the_reports_use(room):
         ch = room.channel(k)
         assert ch.name == f'{room.name}[ch{k + 1}]' and ch.K == 1
         assert np.array_equal(ch.secondary[0, 0], room.secondary[k, k])
+
+
+@pytest.mark.parametrize('name,K,R', [('cabin4', 4, 1), ('cabin8', 8, 1), ('cabin8-r2', 8, 2)])
+def test_cabin_sets_are_causal_with_tails_kept(name, K, R):
+    ps = paths.builtin(name)
+    assert (ps.K, ps.R, ps.fs) == (K, R, 2000)
+    d = ps.direct_delays()
+    # Every primary direct sound arrives after every secondary one, own or across seats.
+    assert d['primary'].min() > d['secondary'].max()
+    assert np.all(np.diagonal(d['secondary']) <= 1)  # the headrest speaker at its ear
+    assert np.all(paths.precursor_energy_db(ps) < -25)
+    # The truncation leaves out little: measured on the full responses at build time.
+    tail = ps.meta['tail_db']
+    assert tail['primary_max'] < -50 and tail['secondary_max'] < -15
+    assert tail['secondary_own_max'] < -30
+    # Mean own-path energy 1 (the common gain), crosstalk below it.
+    own = np.sum(ps.secondary[np.arange(K), np.arange(K)] ** 2, axis=-1)
+    assert np.mean(own) == pytest.approx(1.0)
+    cross = np.sum(ps.secondary ** 2, axis=-1)[~np.eye(K, dtype=bool)]
+    assert cross.max() < own.min()
+    # In the band of the loudspeakers a decentralized controller has a stability margin.
+    assert paths.stability_margin(ps)['in_band_normalized'] > 0
+    assert len(ps.meta['seats']) == K and len(ps.meta['mics']) == K
+
+
+def test_cabin_variants_change_only_what_they_say():
+    c8, r2, moved = (paths.builtin(n) for n in ('cabin8', 'cabin8-r2', 'cabin8-moved'))
+    # A second source (road) adds a reference; the engine's paths stay as they are.
+    np.testing.assert_allclose(r2.primary[:, 0], c8.primary[:, 0], atol=1e-12)
+    np.testing.assert_array_equal(r2.secondary, c8.secondary)
+    assert np.sum(r2.primary[:, 1] ** 2) > 0.1 * np.sum(r2.primary[:, 0] ** 2)
+    np.testing.assert_array_equal(moved.secondary, c8.secondary)
+    assert not np.allclose(moved.primary, c8.primary)
+    # Two speakers per seat: more crosstalk than one per seat (the nearest other path).
+    c4 = paths.builtin('cabin4')
+
+    def nearest_cross_db(ps):
+        e = np.sum(ps.secondary ** 2, axis=-1)
+        own = np.diagonal(e)[:, None]
+        return 10 * np.log10(np.max(np.where(np.eye(ps.K, dtype=bool), 0, e) / own))
+
+    assert nearest_cross_db(c8) > nearest_cross_db(c4) + 3
+    # Another seat (jitter): the same shapes, positions within 5 cm, other paths.
+    j = paths.resolve('cabin8~3')
+    assert j.secondary.shape == c8.secondary.shape
+    moved_by = np.abs(np.array(j.meta['mics']) - np.array(c8.meta['mics']))
+    assert 0 < moved_by.max() <= 0.05 + 1e-9
+    assert not np.allclose(j.secondary, c8.secondary)
+
+
+def test_paths_show_draws_the_cabin_layout(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+    seen = []
+    save = Figure.savefig
+    monkeypatch.setattr(Figure, 'savefig', lambda fig, *a, **k: (seen.append(fig),
+                                                                  save(fig, *a, **k)))
+    ps = paths.builtin('cabin8-r2')
+    assert paths.plot(ps, tmp_path / 'c.png').is_file()
+    top = [a for a in seen[0].get_axes() if a.get_title() == 'layout from above'][0]
+    # Loudspeakers, microphones and the two primary sources at their recorded x, y.
+    spk, mics, src = (c.get_offsets() for c in top.collections)
+    np.testing.assert_allclose(mics, np.array(ps.meta['mics'])[:, :2])
+    np.testing.assert_allclose(spk, np.array(ps.meta['speakers'])[:, :2])
+    assert len(src) == ps.R
