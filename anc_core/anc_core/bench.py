@@ -8,6 +8,7 @@ inverse FxLMS at frame sizes 1 and 32, DecNet training time, and DecNet-LMS's ar
 rate (MACs/sample x 2 x fs x realtime factor) against a large float32 matmul timed in the
 same run. Last, DecNet-LMS at frame 1 beside a plain numpy per-sample loop of its network
 alone (``reference.decnet_numpy``), alternated, over 4 s of white noise on the room.
+Then every controller's cost against K = 2, 4, 8 (:mod:`anc_core.bench_scale`).
 """
 
 from __future__ import annotations
@@ -123,6 +124,8 @@ def main(argv=None) -> int:
     ok_dec &= bench_identify.run(report)
     from . import bench_audio
     ok_dec &= bench_audio.run(report)
+    from . import bench_scale
+    ok_dec &= bench_scale.run(report, pathlib.Path(a.out).parent)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
         if 'graph' in extra:

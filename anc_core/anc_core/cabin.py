@@ -83,8 +83,9 @@ def jitter(lay: dict, seed: int) -> dict:
     return out
 
 
-def build(name: str, seed: int | None = None):
-    """The cabin path set ``name`` (pyroomacoustics), as a :class:`anc_core.paths.PathSet`."""
+def build(name: str, seed: int | None = None, fs: int = CABIN_FS):
+    """The cabin path set ``name`` (pyroomacoustics), as a :class:`anc_core.paths.PathSet`;
+    at another ``fs`` the paths and the reference's lead keep their lengths in time."""
     import pyroomacoustics as pra
     from scipy import signal
 
@@ -94,7 +95,8 @@ def build(name: str, seed: int | None = None):
     if seed is not None:
         lay = jitter(lay, seed)
     mics, spk, src = lay['mics'], lay['speakers'], lay['sources']
-    K, R, fs = len(mics), len(src), CABIN_FS
+    K, R, fs = len(mics), len(src), int(fs)
+    Lp, Ls, lead = (round(v * fs / CABIN_FS) for v in (CABIN_LP, CABIN_LS, REFERENCE_LEAD))
     e_abs, max_order = pra.inverse_sabine(CABIN_RT60, CABIN_DIM)
     saved = {k: pra.constants.get(k) for k in ('rir_hpf_enable', 'frac_delay_length')}
     pra.constants.set('rir_hpf_enable', False)
@@ -123,20 +125,18 @@ def build(name: str, seed: int | None = None):
         e = float(np.sum(h ** 2))
         return 10 * np.log10(max(float(np.sum(h[n:] ** 2)) / e, 1e-30)) if e > 0 else -300.0
 
-    prim = np.array([[cut(full[k][r], CABIN_LP, REFERENCE_LEAD) for r in range(R)]
-                     for k in range(K)])
-    sec = np.array([[cut(full[k][R + l], CABIN_LS) for l in range(K)] for k in range(K)])
+    prim = np.array([[cut(full[k][r], Lp, lead) for r in range(R)] for k in range(K)])
+    sec = np.array([[cut(full[k][R + l], Ls) for l in range(K)] for k in range(K)])
     gain = 1.0 / np.sqrt(np.mean(np.sum(sec[np.arange(K), np.arange(K)] ** 2, axis=-1)))
-    tails_p = [[tail_db(full[k][r], CABIN_LP - REFERENCE_LEAD) for r in range(R)]
-               for k in range(K)]
-    tails_s = [[tail_db(full[k][R + l], CABIN_LS) for l in range(K)] for k in range(K)]
+    tails_p = [[tail_db(full[k][r], Lp - lead) for r in range(R)] for k in range(K)]
+    tails_s = [[tail_db(full[k][R + l], Ls) for l in range(K)] for k in range(K)]
     meta = {'name': name, 'seed': seed,
             'source': f'pyroomacoustics {pra.__version__} image-source model (car cabin)',
             'kind': 'simulated', 'rt60_s': CABIN_RT60, 'max_order': int(max_order),
             'absorption': float(e_abs), 'fractional_delay_offset_removed': int(offset),
             'highpass': f'causal butterworth order 2 at {ROOM_HPF_HZ} Hz',
             'common_gain': float(gain), 'licence': 'CC0-1.0',
-            'reference_lead_samples': REFERENCE_LEAD,
+            'reference_lead_samples': lead,
             'references': ['engine', 'road'][:R],
             'seats': [SEAT_NAMES[s] for s in lay['seat']],
             'tail_db': {'primary_max': round(float(np.max(tails_p)), 1),

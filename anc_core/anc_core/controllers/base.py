@@ -84,7 +84,7 @@ class ControllerConfig:
 @dataclasses.dataclass(frozen=True)
 class ControllerContext:
     """What a controller may know of the plant: the secondary-path model and, for oracles,
-    the true paths and the reference autocorrelation ``rxx`` (R, R, lags >= 0).
+    the true paths and the reference correlations ``rxx`` (R, R, lags >= 0).
     ``reference_rms`` is the level of each reference signal where the session knows it
     (the offline engine measures it; the graph takes it from its configuration): it sets
     the input level of a network decoupler and the default output limit."""

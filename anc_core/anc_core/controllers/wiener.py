@@ -19,25 +19,46 @@ from .base import ControllerError
 
 
 def autocorr(x: np.ndarray, maxlag: int) -> np.ndarray:
-    """Biased autocorrelation rxx(m) = mean_n x(n) x(n - m), m = 0..maxlag, of (R, n) or (n,)."""
+    """Biased correlations rxx[a, b, m] = mean_n x_a(n) x_b(n - m), m = 0..maxlag, of the
+    references x (R, n) (or one reference (n,)): an (R, R, maxlag + 1) array."""
     x = np.atleast_2d(np.asarray(x, dtype=np.float64))
-    if x.shape[0] != 1:
-        raise ControllerError('the Wiener bound is implemented for one reference (R = 1)')
-    x = x[0]
-    n = x.size
+    R, n = x.shape
     nfft = 1 << int(np.ceil(np.log2(2 * n)))
     X = np.fft.rfft(x, nfft)
-    r = np.fft.irfft(np.abs(X) ** 2, nfft)[:maxlag + 1] / n
+    # irfft(X_a conj(X_b))[m] = sum_n x_a(n + m) x_b(n) = sum_n x_a(n) x_b(n - m)
+    r = np.fft.irfft(X[:, None, :] * np.conj(X[None, :, :]), nfft)[..., :maxlag + 1] / n
     return r
 
 
-def xcorr(ha: np.ndarray, hb: np.ndarray, rxx: np.ndarray, lags: np.ndarray) -> np.ndarray:
-    """g(tau) = E[a(n) b(n - tau)] for a = ha * x, b = hb * x, at the given lags."""
+def _as_correlations(rxx: np.ndarray, R: int) -> np.ndarray:
+    """(R, R, M + 1) correlations from an array of that shape or, for R = 1, (M + 1,)."""
+    rxx = np.asarray(rxx, dtype=np.float64)
+    if rxx.ndim == 1 and R == 1:
+        rxx = rxx[None, None, :]
+    if rxx.ndim != 3 or rxx.shape[:2] != (R, R):
+        raise ControllerError(f'the reference correlations must be (R, R, lags) with R = {R}, '
+                              f'got shape {rxx.shape}')
+    return rxx
+
+
+def two_sided(rxx: np.ndarray, a: int, b: int) -> np.ndarray:
+    """r_ab(m) = E[x_a(n) x_b(n - m)] at m = -M..M, from one-sided (R, R, M + 1)
+    correlations (r_ab(-m) = r_ba(m))."""
+    return np.concatenate([rxx[b, a, :0:-1], rxx[a, b]])
+
+
+def xcorr(ha: np.ndarray, hb: np.ndarray, rxx: np.ndarray, lags: np.ndarray,
+          r_full: np.ndarray | None = None) -> np.ndarray:
+    """g(tau) = E[a(n) b(n - tau)] for a = ha * x, b = hb * x, at the given lags, with
+    rxx the one-sided autocorrelation of x; or, given ``r_full`` (the two-sided
+    correlation r_ab(m), m = -M..M, see :func:`two_sided`), for a = ha * x_a and
+    b = hb * x_b of two references."""
     # c(delta) = sum_q ha[q + delta] hb[q], delta = -(Lb-1) .. La-1
     c = np.correlate(ha, hb, mode='full')
     delta0 = len(hb) - 1
-    M = len(rxx) - 1
-    r_full = np.concatenate([rxx[:0:-1], rxx])  # lags -M..M
+    if r_full is None:
+        r_full = np.concatenate([rxx[:0:-1], rxx])  # lags -M..M
+    M = (len(r_full) - 1) // 2
     g_full = np.convolve(c, r_full)  # index i <-> tau = i - delta0 - M
     idx = lags + delta0 + M
     out = np.zeros(len(lags))
@@ -48,7 +69,7 @@ def xcorr(ha: np.ndarray, hb: np.ndarray, rxx: np.ndarray, lags: np.ndarray) -> 
 
 @dataclasses.dataclass(frozen=True)
 class WienerSolution:
-    W: np.ndarray  # (K, 1, L)
+    W: np.ndarray  # (K, R, L)
     J_min: float  # sum_k E[e_k^2] at the optimum (no background noise)
     d_power: np.ndarray  # E[d_k^2], (K,)
     e_power: np.ndarray  # E[e_k^2] at the optimum, (K,)
@@ -59,37 +80,47 @@ class WienerSolution:
 
 
 def wiener_solution(paths: PathSet, rxx: np.ndarray, L: int) -> WienerSolution:
-    """Optimal length-L causal controller for reference autocorrelation ``rxx``."""
-    if paths.R != 1:
-        raise ControllerError('the Wiener bound is implemented for one reference (R = 1)')
-    K = paths.K
-    rxx = np.asarray(rxx, dtype=np.float64).ravel()
-    P = paths.primary[:, 0, :]
-    S = paths.secondary
+    """Optimal length-L causal controller for the reference correlations ``rxx``
+    ((R, R, lags), see :func:`autocorr`; for R = 1 also the autocorrelation (lags,)).
+
+    The weights of speaker l and reference r are block (l, r) of w; the filtered
+    reference of mic k for that block is x'_klr = s_kl * x_r, so that
+    R[(l, r), (m, q)] = sum_k E[x'_klr x'_kmq^T] (Toeplitz blocks of the correlations of
+    x_r and x_q through s_kl and s_km) and r[(l, r)] = sum_k sum_q E[d_kq x'_klr]."""
+    K, Rn = paths.K, paths.R
+    rxx = _as_correlations(rxx, Rn)
+    full = {(a, b): two_sided(rxx, a, b) for a in range(Rn) for b in range(Rn)}
+    P, S = paths.primary, paths.secondary
     lags = np.arange(-(L - 1), L)
-    Rm = np.zeros((K * L, K * L))
-    rv = np.zeros(K * L)
     i = np.arange(L)
     toe_idx = i[None, :] - i[:, None] + (L - 1)  # (i, j) -> lag j - i
-    d_pow = np.array([xcorr(P[k], P[k], rxx, np.array([0]))[0] for k in range(K)])
+    n = K * Rn * L
+
+    def blk(l, r):
+        return slice((l * Rn + r) * L, (l * Rn + r + 1) * L)
+
+    d_pow = np.array([sum(xcorr(P[k, q], P[k, q2], None, np.array([0]), full[q, q2])[0]
+                          for q in range(Rn) for q2 in range(Rn)) for k in range(K)])
+    rk = np.zeros((K, n))  # E[d_k z_k]
+    g = {}  # (k, l, r, m, q) -> E[x'_klr(n) x'_kmq(n - tau)], tau = -(L-1)..L-1
     for k in range(K):
         for l in range(K):
-            rv[l * L:(l + 1) * L] += xcorr(P[k], S[k, l], rxx, i)
-            for m in range(K):
-                g = xcorr(S[k, l], S[k, m], rxx, lags)
-                Rm[l * L:(l + 1) * L, m * L:(m + 1) * L] += g[toe_idx]
+            for r in range(Rn):
+                rk[k, blk(l, r)] = sum(xcorr(P[k, q], S[k, l], None, i, full[q, r])
+                                       for q in range(Rn))
+                for m in range(K):
+                    for q in range(Rn):
+                        g[k, l, r, m, q] = xcorr(S[k, l], S[k, m], None, lags, full[r, q])
+    Rm = np.zeros((n, n))
+    for (_, l, r, m, q), v in g.items():
+        Rm[blk(l, r), blk(m, q)] += v[toe_idx]
+    rv = rk.sum(axis=0)
     ridge = 1e-12 * np.trace(Rm) / len(Rm)
     w = -linalg.solve(Rm + ridge * np.eye(len(Rm)), rv, assume_a='pos')
     # Per-mic error power at the optimum: E[e_k^2] = E[d_k^2] + 2 w^T r_k + w^T R_k w.
-    e_pow = np.zeros(K)
-    for k in range(K):
-        rk = np.zeros(K * L)
-        Rk = np.zeros((K * L, K * L))
-        for l in range(K):
-            rk[l * L:(l + 1) * L] = xcorr(P[k], S[k, l], rxx, i)
-            for m in range(K):
-                Rk[l * L:(l + 1) * L, m * L:(m + 1) * L] = xcorr(S[k, l], S[k, m], rxx,
-                                                                  lags)[toe_idx]
-        e_pow[k] = d_pow[k] + 2 * w @ rk + w @ Rk @ w
-    return WienerSolution(W=w.reshape(K, 1, L), J_min=float(e_pow.sum()), d_power=d_pow,
+    quad = np.zeros(K)
+    for (k, l, r, m, q), v in g.items():
+        quad[k] += w[blk(l, r)] @ v[toe_idx] @ w[blk(m, q)]
+    e_pow = d_pow + 2 * rk @ w + quad
+    return WienerSolution(W=w.reshape(K, Rn, L), J_min=float(e_pow.sum()), d_power=d_pow,
                           e_power=np.maximum(e_pow, 0.0))

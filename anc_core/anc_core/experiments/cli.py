@@ -48,3 +48,34 @@ def cmd_fig6(a) -> int:
               f'within 3 dB after {m["recovery_to_3db_s"]} s')
     print(f'-> {a.out}')
     return 0
+
+
+def add_cabin(esub):
+    """Add ``experiment cabin`` to the ``experiment`` subparsers."""
+    c = esub.add_parser('cabin', help='every controller in the 4-seat car cabin, K = 4 and 8, '
+                                      'white and car noise, against the Wiener bound')
+    c.add_argument('--out', required=True)
+    c.add_argument('--quick', action='store_true', help='10-s sessions')
+    c.add_argument('--seconds', type=positive_float, default=None,
+                   help='session length (default 60, --quick 10)')
+    c.add_argument('--seed', type=int, default=0)
+    c.add_argument('--sets', default='cabin4,cabin8',
+                   help='comma-separated path sets (default: cabin4,cabin8)')
+    c.add_argument('--workers', type=int, default=None,
+                   help='local worker processes (default: every core)')
+    c.set_defaults(func=cmd_cabin)
+    return c
+
+
+def cmd_cabin(a) -> int:
+    from ..paths import resolve
+    from . import cabin
+
+    sets = [s.strip() for s in a.sets.split(',') if s.strip()]
+    for s in sets:
+        resolve(s)  # a clear error before any session
+    s = cabin.run(a.out, quick=a.quick, seconds=a.seconds, seed=a.seed, sets=sets,
+                  workers=a.workers)
+    print(cabin.table_md(s))
+    print(f'-> {a.out}')
+    return 0

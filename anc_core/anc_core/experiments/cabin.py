@@ -1,0 +1,196 @@
+"""``anc experiment cabin``: every controller in the four-seat car cabin at K = 4 and 8.
+
+For each set (``cabin4``, ``cabin8``) and noise (white, car), every controller runs at its
+defaults (L = 160, its default step, frame 32 as in the graph) on the same signals
+(60 s, background noise -40 dB; ``--quick`` 10 s). Per microphone and per seat: the NR
+over the last 10 %, the steady EMSE (mean of (e - eta)^2 over the last 10 %) and its
+distance to the Wiener bound's (the optimal causal FIR controller of the same length on
+the same signals), and the convergence time (the EMSE within 3 dB of its own steady
+state); per controller its multiply-adds per sample and its speed in that run.
+
+The paper's claim is judged per set and noise: decoupling (decnet_lms) beats
+decentralized control (dc_fxlms) under crosstalk, i.e. its mean steady EMSE is lower.
+Networks are trained (and cached) before the runs: DecNet on each set's own secondary
+paths, Deep MANC on car noise (its default).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+
+import numpy as np
+
+from .. import controllers, engine, metrics, paths, plant
+from ..controllers import ControllerConfig
+from ..jsonio import write_json
+
+SETS = ('cabin4', 'cabin8')
+NOISES = ('white', 'car')
+METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc')
+FRAME = 32
+TAIL = 0.1
+
+
+def _seat_mean_db(values_db, seats) -> dict[str, float]:
+    """Per seat: the power mean (in dB) of its microphones' values."""
+    out = {}
+    for s in dict.fromkeys(seats):
+        v = [values_db[k] for k in range(len(seats)) if seats[k] == s]
+        out[s] = round(float(metrics.db(np.mean(10 ** (np.asarray(v) / 10)))), 2)
+    return out
+
+
+def _steady_emse(res) -> np.ndarray:
+    n = res.e.shape[1]
+    a = int(round(n * (1 - TAIL)))
+    return np.mean((res.e[:, a:] - res.eta[:, a:]) ** 2, axis=1)
+
+
+def cell(set_name: str, noise: str, alg: str, seconds: float, seed: int) -> dict:
+    """One controller on one set and noise: its figures and its EMSE curve."""
+    ps = paths.resolve(set_name)
+    sig = plant.make_signals(ps, noise, int(seconds * ps.fs), seed)
+    t0 = time.perf_counter()
+    with np.errstate(all='ignore'):
+        res = engine.run(ps, alg, sig, ControllerConfig(), frame_size=FRAME)
+    wall = time.perf_counter() - t0
+    t, v = metrics.emse_linear(res.e, res.eta, ps.fs)
+    finite = bool(np.all(np.isfinite(res.e)))
+    conv = metrics.convergence_time(t, v) if finite else float('nan')
+    return {'set': set_name, 'noise': noise, 'algorithm': alg,
+            'nr_db': np.round(metrics.nr_db(res.d, res.e, TAIL), 2).tolist(),
+            'emse_steady': _steady_emse(res).tolist(), 'finite': finite,
+            'convergence_s': None if not np.isfinite(conv) else round(float(conv), 2),
+            'macs_per_sample': int(res.macs_per_sample),
+            'realtime_factor': round(float(res.realtime_factor), 1),
+            'wall_s': round(wall, 1), 'curve_t': t[::10].tolist(),
+            'curve_db': np.round(metrics.db(v[::10]), 2).tolist()}
+
+
+def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
+        sets=SETS, noises=NOISES, methods=METHODS, workers: int | None = None,
+        progress: bool = True) -> dict:
+    from ..sweep import parallel_map
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds = float(seconds or (10.0 if quick else 60.0))
+    methods = [m for m in methods if m in controllers.REGISTRY]
+    # The networks first, here (cached): the runs then only load them.
+    for name in sets:
+        ps = paths.resolve(name)
+        for m in methods:
+            cls = controllers.REGISTRY[m]
+            if hasattr(cls, 'prepare'):
+                cls.prepare(ControllerConfig(), ps)
+    cells = [(s, nz, a, seconds, seed) for s in sets for nz in noises
+             for a in ('off', 'wiener', *methods)]
+    got = parallel_map(cell, cells, workers, progress, 'cabin: sessions')
+    summary = summarize(got, seconds, seed)
+    write_json(out / 'cabin_summary.json', summary)
+    (out / 'cabin_table.md').write_text(table_md(summary))
+    plot(summary, got, out / 'cabin.png')
+    return summary
+
+
+def summarize(got: list[dict], seconds: float, seed: int) -> dict:
+    by = {(g['set'], g['noise'], g['algorithm']): g for g in got}
+    summary = {'seconds': seconds, 'seed': seed, 'frame': FRAME, 'cases': {}}
+    for (s, nz) in dict.fromkeys((g['set'], g['noise']) for g in got):
+        seats = paths.resolve(s).meta['seats']
+        w = np.asarray(by[s, nz, 'wiener']['emse_steady'])
+        case = {'seats': list(dict.fromkeys(seats)), 'methods': {}}
+        for (s2, nz2, alg), g in by.items():
+            if (s2, nz2) != (s, nz):
+                continue
+            emse = np.asarray(g['emse_steady'])
+            gap = metrics.db(emse) - metrics.db(w)
+            case['methods'][alg] = {
+                'nr_db': g['nr_db'], 'nr_seat_db': _seat_mean_db(g['nr_db'], seats),
+                'emse_steady_db': round(float(metrics.db(np.mean(emse))), 2),
+                'above_wiener_db': np.round(gap, 2).tolist(),
+                'above_wiener_seat_db': _seat_mean_db(gap, seats),
+                'diverged': not g['finite'], 'convergence_s': g['convergence_s'],
+                'macs_per_sample': g['macs_per_sample'],
+                'realtime_factor': g['realtime_factor']}
+        adaptive = [a for a in case['methods'] if a not in ('off', 'wiener', 'deep_manc')]
+        best = min(adaptive, key=lambda a: case['methods'][a]['emse_steady_db'])
+        worst_gap = max(case['methods'][best]['above_wiener_seat_db'].values())
+        m = case['methods']
+        claim = None
+        if 'decnet_lms' in m and 'dc_fxlms' in m:
+            diff = m['dc_fxlms']['emse_steady_db'] - m['decnet_lms']['emse_steady_db']
+            claim = {'decnet_minus_dc_emse_db': round(-diff, 2),
+                     'holds': bool(diff > 0 and not m['decnet_lms']['diverged'])}
+        case.update({'best_adaptive': best, 'best_worst_seat_above_wiener_db': worst_gap,
+                     'best_within_3db_of_wiener_every_seat': bool(worst_gap <= 3.0),
+                     'claim_decoupling_beats_decentralized': claim})
+        summary['cases'][f'{s}/{nz}'] = case
+    return summary
+
+
+def table_md(summary: dict) -> str:
+    lines = [f'Cabin sessions: {summary["seconds"]:g} s, frame {summary["frame"]}, seed '
+             f'{summary["seed"]}, every controller at its defaults. NR: last 10 %, power '
+             f'mean of each seat\'s mics; "vs Wiener": steady EMSE above the Wiener '
+             f'bound\'s, worst seat.', '']
+    for key, case in summary['cases'].items():
+        seats = case['seats']
+        lines += [f'**{key}**', '',
+                  '| controller | ' + ' | '.join(f'NR {s} (dB)' for s in seats)
+                  + ' | vs Wiener, worst seat (dB) | converges in (s) | MAC/sample | '
+                    'x real time |',
+                  '|---|' + '---|' * (len(seats) + 4)]
+        for alg, m in case['methods'].items():
+            nr = ' | '.join(f'{m["nr_seat_db"][s]:.1f}' for s in seats)
+            gap = max(m['above_wiener_seat_db'].values())
+            conv = '-' if m['convergence_s'] is None else f'{m["convergence_s"]:g}'
+            lines.append(f'| {alg}{" (diverged)" if m["diverged"] else ""} | {nr} | '
+                         f'{gap:+.1f} | {conv} | {m["macs_per_sample"]} | '
+                         f'{m["realtime_factor"]:g} |')
+        c = case['claim_decoupling_beats_decentralized']
+        verdict = '' if c is None else (
+            f' Decoupling beats decentralized control: **{"yes" if c["holds"] else "no"}** '
+            f'(decnet_lms steady EMSE {c["decnet_minus_dc_emse_db"]:+.1f} dB against '
+            f'dc_fxlms).')
+        lines += ['', f'Best adaptive: {case["best_adaptive"]}, '
+                      f'{case["best_worst_seat_above_wiener_db"]:+.1f} dB above the Wiener '
+                      f'bound at its worst seat.' + verdict, '']
+    return '\n'.join(lines)
+
+
+def plot(summary: dict, got: list[dict], png: pathlib.Path):
+    from ..plotting import pyplot
+    plt = pyplot()
+    cases = list(summary['cases'])
+    fig, ax = plt.subplots(2, len(cases), figsize=(4.6 * len(cases), 8), squeeze=False)
+    for c, key in enumerate(cases):
+        case = summary['cases'][key]
+        seats = case['seats']
+        algs = [a for a in case['methods'] if a != 'off']
+        wdt = 0.8 / len(algs)
+        for i, alg in enumerate(algs):
+            v = [case['methods'][alg]['nr_seat_db'][s] for s in seats]
+            ax[0, c].bar(np.arange(len(seats)) + (i - len(algs) / 2 + 0.5) * wdt, v, wdt,
+                         label=alg, hatch='//' if alg == 'wiener' else None,
+                         fill=alg != 'wiener')
+        ax[0, c].set_xticks(np.arange(len(seats)), [s.replace(' ', '\n') for s in seats],
+                            fontsize=8)
+        ax[0, c].set_ylabel('NR, last 10 % (dB)')
+        ax[0, c].set_title(key)
+        ax[0, c].grid(alpha=0.3, axis='y')
+        for g in got:
+            if f'{g["set"]}/{g["noise"]}' == key and g['algorithm'] != 'off':
+                ax[1, c].plot(g['curve_t'], g['curve_db'], lw=0.9, label=g['algorithm'],
+                              ls='--' if g['algorithm'] == 'wiener' else '-')
+        ax[1, c].set_xlabel('time (s)')
+        ax[1, c].set_ylabel('EMSE, mean over mics (dB)')
+        ax[1, c].grid(alpha=0.3)
+    ax[0, 0].legend(fontsize=7)
+    ax[1, 0].legend(fontsize=7)
+    fig.suptitle('Four-seat car cabin: every controller at its defaults')
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
