@@ -1,7 +1,7 @@
-"""Graph part of ``make bench``: lockstep realtime factor, per-frame controller compute time
-against the frame period, realtime-mode deadline misses (also while a swap's model trains),
-the start-up time of ``anc launch`` to the first drive, and each node's peak resident memory
-in a 600-s session."""
+"""Graph part of ``make bench``: lockstep realtime factor (K = 2 and K = 8), per-frame
+controller compute time against the frame period, realtime-mode deadline misses (also while
+a swap's model trains), the start-up time of ``anc launch`` to the first drive, and each
+node's peak resident memory in a 600-s session."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from anc_core import controllers, paths, plant
 from anc_core.controllers import ControllerConfig
 
 ALGS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms')
+TARGET_K8 = 10.0  # lockstep graph, c_fxlms on cabin8 (K = 8), x real time
 
 
 def session(sim: dict, ctrl: dict, timeout: float = 600) -> dict:
@@ -80,6 +81,14 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
         f'{a} {v:.1f}x real time' for a, v in lock.items())
         + f' (target >= 20x for c_fxlms: {"met" if lock["c_fxlms"] >= 20 else "NOT met"})')
     ok &= lock['c_fxlms'] >= 20
+    # The same graph at K = 8 (cabin8: frames of 8 channels, Lp 256, Ls 64).
+    r = [session({'seconds': 60.0, 'paths': 'cabin8'}, {'algorithm': 'c_fxlms'})
+         for _ in range(3)]
+    lock['c_fxlms@cabin8'] = k8 = statistics.median(x['realtime_factor'] for x in r)
+    print(f'lockstep graph at K = 8 (cabin8), c_fxlms, 60 s, frame 32 (median of 3): '
+          f'{k8:.1f}x real time (target >= {TARGET_K8:g}x: '
+          f'{"met" if k8 >= TARGET_K8 else "NOT met"})')
+    ok &= k8 >= TARGET_K8
     comp = {}
     for alg in ALGS:
         t = frame_times(alg)

@@ -221,3 +221,20 @@ def test_until_stopped_session_streams_and_saves_on_sigint(tmp_path):
     x = np.hstack(xs)[:, :n]
     np.testing.assert_array_equal(z['x'], x)
     np.testing.assert_array_equal(z['d'], plant.StreamingFIR(ps.primary)(x))
+
+
+def test_lockstep_graph_carries_eight_channels_and_two_references(tmp_path):
+    """cabin8-r2 through both nodes: frames of 8 error channels and 2 references, the
+    same numbers as the offline engine, and a reduction at every one of the 8 seats' ears."""
+    z, rep, ctrl = run_session(tmp_path, {'seconds': 6.0, 'seed': 3, 'paths': 'cabin8-r2'},
+                               {'algorithm': 'c_fxlms'})
+    assert rep['drive_timeouts'] == 0 and rep['frames'] == 375
+    assert z['x'].shape == (2, 12_000) and z['e'].shape == (8, 12_000)
+    assert z['u'].shape == (8, 12_000)
+    assert ctrl[-1]['anc_controller']['model'].startswith('cabin8-r2')
+    ps = paths.builtin('cabin8-r2')
+    sig = plant.make_signals(ps, 'white', z['x'].shape[1], 3, -40.0)
+    res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
+    rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))
+    assert rel < 1e-5, rel
+    assert len(rep['nr_db']) == 8 and min(rep['nr_db']) > 10
