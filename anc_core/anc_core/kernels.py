@@ -20,11 +20,17 @@ The ``*_at`` variants index the 3-D/2-D arrays directly instead of taking row vi
 frame size 1 the views' reference counting cost more than the arithmetic (measured: the
 plant 70 -> 56 ns per sample; c_fxlms 375 -> 328 ns per sample).
 
-The DecNet kernel (``_decnet_frame``, shared by ``decnet_forward`` and the fused
-``decnet_closed_loop``, so the two agree bit for bit) is float32: the hidden layer's inner
-loop runs over the K*H hidden units contiguous in memory (eight window rows per pass),
-tanh is a vectorizable rational approximation (``tanh32``), and only FMA contraction is
-allowed, no reassociation (measured on the room DecNet: 26 -> 4 us per sample).
+The DecNet kernels are float32 and sum every hidden unit over its window in one fixed
+order (the oldest sample first, one FMA per row, no reassociation), tanh is a vectorizable
+rational approximation (``tanh32``) and each output tile's dot product one compiled
+``_dotf``: the batched kernel (``decnet_batch``, whole frames, four samples at a time over
+tiles of _QT hidden units that stay in L1 cache) and the per-sample kernel
+(``decnet_forward``, shared with the fused ``decnet_closed_loop``: every _DB samples the
+history's part of the next _DB samples' hidden units at once, then per sample the rows of
+the samples since) give the same bits at any framing. Measured on the K = 8 cabin DecNet
+(D = 32, H = 512, 1.1 M multiply-adds per sample), one thread, back to back with the
+kernels they replaced: frame 32 (numpy BLAS, np.tanh and a dense output matrix before)
+0.5x -> 7x real time, frame 1 4.4x -> 4.4x.
 
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
@@ -382,52 +388,384 @@ def tanh32(x):
     return (p * x) / q
 
 
+# The DecNet kernels run over tiles of _QT hidden units (a multiple of 8): the D rows of
+# A over one tile (16 KiB at D = 32) stay in L1 cache while they serve several samples.
+# The per-sample kernel computes, every _DB samples, the history's part of the next _DB
+# samples' hidden units at once (``_decnet_ahead``, tiled), then per sample only the rows
+# of the samples since (K = 8 D = 32 H = 512: the 4 MiB of A are read once per _DB
+# samples instead of once per sample).
+_QT = 256
+_DB = 8
+
+
 @numba.njit(inline='always', **_JIT)
-def _dot8(w2, j, z, base, H):
-    """sum_h w2[j, base + h] z[base + h] for h < H in eight fixed partial sums (h mod 8),
-    with unsigned indices (no wraparound code: measured 0.5 us per sample faster)."""
+def _hidden(A, j, buf, start, r_lo, r_hi, z, zo, q0, qn):
+    """z[zo + q] += A[j, r, q0 + q] * buf[j, start + r] for q < qn and the rows
+    r = r_lo .. r_hi - 1 in that order (``start``: the buffer index of the window's oldest
+    sample, row 0; so the oldest sample first): one multiply-add per row and unit, fused
+    where the caller allows contraction, so where the rows are split between calls does
+    not change a bit. Eight rows per pass over z, in memory order (measured: rows walked
+    backwards ran 2.4x slower, the hardware prefetch lost), unsigned indices."""
     uj = np.uint64(j)
-    p0 = np.float32(0.0)
-    p1 = np.float32(0.0)
-    p2 = np.float32(0.0)
-    p3 = np.float32(0.0)
-    p4 = np.float32(0.0)
-    p5 = np.float32(0.0)
-    p6 = np.float32(0.0)
-    p7 = np.float32(0.0)
-    h = 0
-    while h + 8 <= H:
-        q = np.uint64(base + h)
-        p0 = p0 + w2[uj, q] * z[q]
-        p1 = p1 + w2[uj, q + _U1] * z[q + _U1]
-        p2 = p2 + w2[uj, q + _U2] * z[q + _U2]
-        p3 = p3 + w2[uj, q + _U3] * z[q + _U3]
-        p4 = p4 + w2[uj, q + _U4] * z[q + _U4]
-        p5 = p5 + w2[uj, q + _U5] * z[q + _U5]
-        p6 = p6 + w2[uj, q + _U6] * z[q + _U6]
-        p7 = p7 + w2[uj, q + _U7] * z[q + _U7]
-        h += 8
-    while h < H:
-        q = np.uint64(base + h)
-        p0 = p0 + w2[uj, q] * z[q]
-        h += 1
-    return ((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))
+    uq0 = np.uint64(q0)
+    uzo = np.uint64(zo)
+    r = r_lo
+    while r + 8 <= r_hi:
+        e = start + r
+        v0 = buf[j, e]
+        v1 = buf[j, e + 1]
+        v2 = buf[j, e + 2]
+        v3 = buf[j, e + 3]
+        v4 = buf[j, e + 4]
+        v5 = buf[j, e + 5]
+        v6 = buf[j, e + 6]
+        v7 = buf[j, e + 7]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            s = z[uzo + uq] + A[uj, ur, w] * v0
+            s = s + A[uj, ur + _U1, w] * v1
+            s = s + A[uj, ur + _U2, w] * v2
+            s = s + A[uj, ur + _U3, w] * v3
+            s = s + A[uj, ur + _U4, w] * v4
+            s = s + A[uj, ur + _U5, w] * v5
+            s = s + A[uj, ur + _U6, w] * v6
+            z[uzo + uq] = s + A[uj, ur + _U7, w] * v7
+        r += 8
+    if r + 4 <= r_hi:
+        e = start + r
+        v0 = buf[j, e]
+        v1 = buf[j, e + 1]
+        v2 = buf[j, e + 2]
+        v3 = buf[j, e + 3]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            s = z[uzo + uq] + A[uj, ur, w] * v0
+            s = s + A[uj, ur + _U1, w] * v1
+            s = s + A[uj, ur + _U2, w] * v2
+            z[uzo + uq] = s + A[uj, ur + _U3, w] * v3
+        r += 4
+    if r + 2 <= r_hi:
+        e = start + r
+        v0 = buf[j, e]
+        v1 = buf[j, e + 1]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            s = z[uzo + uq] + A[uj, ur, w] * v0
+            z[uzo + uq] = s + A[uj, ur + _U1, w] * v1
+        r += 2
+    if r < r_hi:
+        v = buf[j, start + r]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            z[uzo + uq] = z[uzo + uq] + A[uj, ur, uq0 + uq] * v
+        r += 1
 
 
-@numba.njit(fastmath={'contract'}, **_JIT)
-def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z):
-    """The DecNet kernel proper (see ``decnet_forward``); ``z`` (K*H,) float32 scratch.
+@numba.njit(inline='always', **_JIT)
+def _hidden4(A, j, buf, start, r_lo, r_hi, z, zo, zs, q0, qn):
+    """``_hidden`` for four consecutive samples at once (windows starting at
+    ``start + k``, units at ``z[zo + k*zs + q]``, k < 4): each row of A is loaded once for
+    the four (half the loads per multiply-add), every unit gets exactly ``_hidden``'s
+    sequence of operations."""
+    uj = np.uint64(j)
+    uq0 = np.uint64(q0)
+    u0 = np.uint64(zo)
+    u1 = np.uint64(zo + zs)
+    u2 = np.uint64(zo + 2 * zs)
+    u3 = np.uint64(zo + 3 * zs)
+    r = r_lo
+    while r + 8 <= r_hi:
+        e = start + r
+        b0 = buf[j, e]
+        b1 = buf[j, e + 1]
+        b2 = buf[j, e + 2]
+        b3 = buf[j, e + 3]
+        b4 = buf[j, e + 4]
+        b5 = buf[j, e + 5]
+        b6 = buf[j, e + 6]
+        b7 = buf[j, e + 7]
+        b8 = buf[j, e + 8]
+        b9 = buf[j, e + 9]
+        b10 = buf[j, e + 10]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            a = A[uj, ur, w]
+            s0 = z[u0 + uq] + a * b0
+            s1 = z[u1 + uq] + a * b1
+            s2 = z[u2 + uq] + a * b2
+            s3 = z[u3 + uq] + a * b3
+            a = A[uj, ur + _U1, w]
+            s0 = s0 + a * b1
+            s1 = s1 + a * b2
+            s2 = s2 + a * b3
+            s3 = s3 + a * b4
+            a = A[uj, ur + _U2, w]
+            s0 = s0 + a * b2
+            s1 = s1 + a * b3
+            s2 = s2 + a * b4
+            s3 = s3 + a * b5
+            a = A[uj, ur + _U3, w]
+            s0 = s0 + a * b3
+            s1 = s1 + a * b4
+            s2 = s2 + a * b5
+            s3 = s3 + a * b6
+            a = A[uj, ur + _U4, w]
+            s0 = s0 + a * b4
+            s1 = s1 + a * b5
+            s2 = s2 + a * b6
+            s3 = s3 + a * b7
+            a = A[uj, ur + _U5, w]
+            s0 = s0 + a * b5
+            s1 = s1 + a * b6
+            s2 = s2 + a * b7
+            s3 = s3 + a * b8
+            a = A[uj, ur + _U6, w]
+            s0 = s0 + a * b6
+            s1 = s1 + a * b7
+            s2 = s2 + a * b8
+            s3 = s3 + a * b9
+            a = A[uj, ur + _U7, w]
+            z[u0 + uq] = s0 + a * b7
+            z[u1 + uq] = s1 + a * b8
+            z[u2 + uq] = s2 + a * b9
+            z[u3 + uq] = s3 + a * b10
+        r += 8
+    if r + 4 <= r_hi:
+        e = start + r
+        b0 = buf[j, e]
+        b1 = buf[j, e + 1]
+        b2 = buf[j, e + 2]
+        b3 = buf[j, e + 3]
+        b4 = buf[j, e + 4]
+        b5 = buf[j, e + 5]
+        b6 = buf[j, e + 6]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            a = A[uj, ur, w]
+            s0 = z[u0 + uq] + a * b0
+            s1 = z[u1 + uq] + a * b1
+            s2 = z[u2 + uq] + a * b2
+            s3 = z[u3 + uq] + a * b3
+            a = A[uj, ur + _U1, w]
+            s0 = s0 + a * b1
+            s1 = s1 + a * b2
+            s2 = s2 + a * b3
+            s3 = s3 + a * b4
+            a = A[uj, ur + _U2, w]
+            s0 = s0 + a * b2
+            s1 = s1 + a * b3
+            s2 = s2 + a * b4
+            s3 = s3 + a * b5
+            a = A[uj, ur + _U3, w]
+            z[u0 + uq] = s0 + a * b3
+            z[u1 + uq] = s1 + a * b4
+            z[u2 + uq] = s2 + a * b5
+            z[u3 + uq] = s3 + a * b6
+        r += 4
+    while r < r_hi:
+        e = start + r
+        b0 = buf[j, e]
+        b1 = buf[j, e + 1]
+        b2 = buf[j, e + 2]
+        b3 = buf[j, e + 3]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            a = A[uj, ur, uq0 + uq]
+            z[u0 + uq] = z[u0 + uq] + a * b0
+            z[u1 + uq] = z[u1 + uq] + a * b1
+            z[u2 + uq] = z[u2 + uq] + a * b2
+            z[u3 + uq] = z[u3 + uq] + a * b3
+        r += 1
 
-    Compiled with FMA contraction only (no reassociation): every hidden unit is summed
-    over the window in the fixed order m = 0 .. D-1, the output over h in eight fixed
-    partial sums, so the result does not depend on how LLVM vectorizes or inlines it.
-    The window loop runs over eight rows of ``Ar`` at a time, the inner loop over the K*H
-    hidden units contiguous in memory (vectorized): z is loaded and stored once per eight
-    rows (measured on the room DecNet, K=2 D=32 H=512: the hidden layer 5.8 -> 2.7 us per
-    sample)."""
-    K, D, KH = Ar.shape
-    H = KH // K
-    HB = buf.shape[1]
+
+@numba.njit(inline='always', **_JIT)
+def _tile4(A, c, j, buf, start, D, z, zs, q0, qn):
+    """For D a multiple of 8: z[k*zs + q] = tanh32(c_j + the D rows of four samples'
+    windows starting at ``start + k``), the tile q0 .. q0+qn: ``_hidden4``'s operations,
+    the biases loaded in its first pass and tanh32 applied in its last (the same numbers
+    as copying c, ``_hidden4`` and ``_tanh_range``)."""
+    uj = np.uint64(j)
+    uq0 = np.uint64(q0)
+    u0 = np.uint64(0)
+    u1 = np.uint64(zs)
+    u2 = np.uint64(2 * zs)
+    u3 = np.uint64(3 * zs)
+    for k in range(4):
+        for q in range(qn):
+            z[k * zs + q] = c[j, q0 + q]
+    r = 0
+    r_hi = D - 8
+    while r + 8 <= r_hi:
+        e = start + r
+        b0 = buf[j, e]
+        b1 = buf[j, e + 1]
+        b2 = buf[j, e + 2]
+        b3 = buf[j, e + 3]
+        b4 = buf[j, e + 4]
+        b5 = buf[j, e + 5]
+        b6 = buf[j, e + 6]
+        b7 = buf[j, e + 7]
+        b8 = buf[j, e + 8]
+        b9 = buf[j, e + 9]
+        b10 = buf[j, e + 10]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            a = A[uj, ur, w]
+            s0 = z[u0 + uq] + a * b0
+            s1 = z[u1 + uq] + a * b1
+            s2 = z[u2 + uq] + a * b2
+            s3 = z[u3 + uq] + a * b3
+            a = A[uj, ur + _U1, w]
+            s0 = s0 + a * b1
+            s1 = s1 + a * b2
+            s2 = s2 + a * b3
+            s3 = s3 + a * b4
+            a = A[uj, ur + _U2, w]
+            s0 = s0 + a * b2
+            s1 = s1 + a * b3
+            s2 = s2 + a * b4
+            s3 = s3 + a * b5
+            a = A[uj, ur + _U3, w]
+            s0 = s0 + a * b3
+            s1 = s1 + a * b4
+            s2 = s2 + a * b5
+            s3 = s3 + a * b6
+            a = A[uj, ur + _U4, w]
+            s0 = s0 + a * b4
+            s1 = s1 + a * b5
+            s2 = s2 + a * b6
+            s3 = s3 + a * b7
+            a = A[uj, ur + _U5, w]
+            s0 = s0 + a * b5
+            s1 = s1 + a * b6
+            s2 = s2 + a * b7
+            s3 = s3 + a * b8
+            a = A[uj, ur + _U6, w]
+            s0 = s0 + a * b6
+            s1 = s1 + a * b7
+            s2 = s2 + a * b8
+            s3 = s3 + a * b9
+            a = A[uj, ur + _U7, w]
+            z[u0 + uq] = s0 + a * b7
+            z[u1 + uq] = s1 + a * b8
+            z[u2 + uq] = s2 + a * b9
+            z[u3 + uq] = s3 + a * b10
+        r += 8
+    e = start + r
+    b0 = buf[j, e]
+    b1 = buf[j, e + 1]
+    b2 = buf[j, e + 2]
+    b3 = buf[j, e + 3]
+    b4 = buf[j, e + 4]
+    b5 = buf[j, e + 5]
+    b6 = buf[j, e + 6]
+    b7 = buf[j, e + 7]
+    b8 = buf[j, e + 8]
+    b9 = buf[j, e + 9]
+    b10 = buf[j, e + 10]
+    ur = np.uint64(r)
+    for q in range(qn):
+        uq = np.uint64(q)
+        w = uq0 + uq
+        a = A[uj, ur, w]
+        s0 = z[u0 + uq] + a * b0
+        s1 = z[u1 + uq] + a * b1
+        s2 = z[u2 + uq] + a * b2
+        s3 = z[u3 + uq] + a * b3
+        a = A[uj, ur + _U1, w]
+        s0 = s0 + a * b1
+        s1 = s1 + a * b2
+        s2 = s2 + a * b3
+        s3 = s3 + a * b4
+        a = A[uj, ur + _U2, w]
+        s0 = s0 + a * b2
+        s1 = s1 + a * b3
+        s2 = s2 + a * b4
+        s3 = s3 + a * b5
+        a = A[uj, ur + _U3, w]
+        s0 = s0 + a * b3
+        s1 = s1 + a * b4
+        s2 = s2 + a * b5
+        s3 = s3 + a * b6
+        a = A[uj, ur + _U4, w]
+        s0 = s0 + a * b4
+        s1 = s1 + a * b5
+        s2 = s2 + a * b6
+        s3 = s3 + a * b7
+        a = A[uj, ur + _U5, w]
+        s0 = s0 + a * b5
+        s1 = s1 + a * b6
+        s2 = s2 + a * b7
+        s3 = s3 + a * b8
+        a = A[uj, ur + _U6, w]
+        s0 = s0 + a * b6
+        s1 = s1 + a * b7
+        s2 = s2 + a * b8
+        s3 = s3 + a * b9
+        a = A[uj, ur + _U7, w]
+        z[u0 + uq] = tanh32(s0 + a * b7)
+        z[u1 + uq] = tanh32(s1 + a * b8)
+        z[u2 + uq] = tanh32(s2 + a * b9)
+        z[u3 + uq] = tanh32(s3 + a * b10)
+
+
+@numba.njit(inline='always', **_JIT)
+def _tanh_range(z, zo, n):
+    """z[zo:zo + n] = tanh32(z[zo:zo + n]) in place."""
+    uzo = np.uint64(zo)
+    for q in range(n):
+        uq = uzo + np.uint64(q)
+        z[uq] = tanh32(z[uq])
+
+
+@numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)
+def _dotf(w2, j, wo, z, zo, n):
+    """sum_h w2[j, wo + h] z[zo + h] for h < n (float32), summed in the order LLVM
+    vectorizes it (reassociation is allowed in this function only; it is compiled once, so
+    every caller gets the same order for the same n: measured 11.8 -> 4.1 us per sample
+    for the K = 8 output layer, against eight scalar partial sums)."""
+    a = np.float32(0.0)
+    uj = np.uint64(j)
+    uw = np.uint64(wo)
+    uz = np.uint64(zo)
+    for h in range(n):
+        uh = np.uint64(h)
+        a += w2[uj, uw + uh] * z[uz + uh]
+    return a
+
+
+@numba.njit(inline='always', **_JIT)
+def _out_acc(w2, j, i, H, z, zo):
+    """Output i's share of input j: the tiles of _QT of i's H hidden units (at z[zo:]),
+    each a ``_dotf``, summed in order (float32)."""
+    acc = np.float32(0.0)
+    h0 = 0
+    while h0 < H:
+        qn = min(_QT, H - h0)
+        acc += _dotf(w2, j, i * H + h0, z, zo + h0, qn)
+        h0 += qn
+    return acc
+
+
+@numba.njit(inline='always', **_JIT)
+def _decnet_push(buf, pos, y, off, N, D, inv_scale):
+    """Append y[:, off:off+N] / scale (float32) to the history; returns the frame's first
+    index (the buffer keeps D - 1 past samples)."""
+    K, HB = buf.shape
     ix = pos[0]
     if ix + N > HB:
         for ch in range(K):
@@ -438,72 +776,146 @@ def _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
         for n in range(N):
             buf[ch, ix + n] = np.float32(y[ch, off + n] * inv_scale)
     pos[0] = ix + N
+    return ix
+
+
+@numba.njit(fastmath={'contract'}, **_JIT)
+def _decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, zt, pacc):
+    """The DecNet over a whole frame (see ``decnet_forward``): for every input j, output
+    i and tile of _QT of i's hidden units, every sample of the frame, four at a time
+    (``_hidden4``; the tile's rows of A stay in L1 cache over the frame), ``tanh32`` and
+    the tile's ``_dotf``: bit for bit the per-sample kernel's numbers. ``zt`` (4*_QT,),
+    ``pacc`` (N,) float32 scratch."""
+    K, D, KH = A.shape
+    H = KH // K
+    ix = _decnet_push(buf, pos, y, off, N, D, inv_scale)
+    for i in range(K):
+        for n in range(N):
+            u[i, off + n] = 0.0
+    for j in range(K):
+        for i in range(K):
+            for n in range(N):
+                pacc[n] = 0.0
+            h0 = 0
+            while h0 < H:
+                qn = min(_QT, H - h0)
+                q0 = i * H + h0
+                n = 0
+                while n < N:
+                    g = min(4, N - n)
+                    start = ix + n - (D - 1)
+                    if g == 4 and D % 8 == 0:
+                        _tile4(A, c, j, buf, start, D, zt, _QT, q0, qn)
+                    else:
+                        for k in range(g):
+                            for q in range(qn):
+                                zt[k * _QT + q] = c[j, q0 + q]
+                        if g == 4:
+                            _hidden4(A, j, buf, start, 0, D, zt, 0, _QT, q0, qn)
+                        else:
+                            for k in range(g):
+                                _hidden(A, j, buf, start + k, 0, D, zt, k * _QT, q0, qn)
+                        for k in range(g):
+                            _tanh_range(zt, k * _QT, qn)
+                    for k in range(g):
+                        pacc[n + k] += _dotf(w2, j, q0, zt, k * _QT, qn)
+                    n += g
+                h0 += qn
+            for n in range(N):
+                u[i, off + n] += pacc[n]
+    for i in range(K):
+        for n in range(N):
+            u[i, off + n] = scale * (b_out[i] + u[i, off + n])
+    pos[1] = 0  # the next per-sample call starts a new block
+
+
+@numba.njit(inline='always', **_JIT)
+def _decnet_ahead(A, c, buf, end, P, zt):
+    """P[t, j] = c_j + the rows of sample ``end + t`` that only the samples before ``end``
+    enter (r < D - 1 - t), for t < _DB: tiled over the hidden units, four samples at a
+    time for the rows they share, in the scratch ``zt`` (4*_QT,) float32 (its fixed
+    stride lets LLVM vectorize without overlap checks; measured: 4x faster than P's)."""
+    K, D, KH = A.shape
+    for j in range(K):
+        q0 = 0
+        while q0 < KH:
+            qn = min(_QT, KH - q0)
+            for t0 in range(0, _DB, 4):
+                for k in range(4):
+                    for q in range(qn):
+                        zt[k * _QT + q] = c[j, q0 + q]
+                start = end + t0 - (D - 1)
+                common = max(D - 4 - t0, 0)
+                _hidden4(A, j, buf, start, 0, common, zt, 0, _QT, q0, qn)
+                for k in range(4):
+                    _hidden(A, j, buf, start + k, common, max(D - 1 - t0 - k, 0), zt,
+                            k * _QT, q0, qn)
+                for k in range(4):
+                    zo = ((t0 + k) * K + j) * KH + q0
+                    for q in range(qn):
+                        P[zo + q] = zt[k * _QT + q]
+            q0 += qn
+
+
+@numba.njit(fastmath={'contract'}, **_JIT)
+def _decnet_frame(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale, zt):
+    """The per-sample DecNet kernel (see ``decnet_forward``). At phase ``pos[1]`` == 0 of
+    a block of _DB samples, ``_decnet_ahead`` fills ``P`` (_DB*K*K*H,) float32 with the
+    history's part of the block's hidden units; sample t of the block adds the rows
+    r = D-1-t .. D-1 (the same order, so the same bits as the batched kernel, whatever
+    the phase at which a block starts), then tanh32 and the output sums.
+
+    Compiled with FMA contraction only (no reassociation but in ``_dotf``), so the result
+    does not depend on how LLVM vectorizes or inlines it."""
+    K, D, KH = A.shape
+    H = KH // K
+    ix = _decnet_push(buf, pos, y, off, N, D, inv_scale)
     for n in range(N):
         end = ix + n
+        t = pos[1]
+        if t <= 0 or t >= _DB:
+            t = 0
+            _decnet_ahead(A, c, buf, end, P, zt)
         for i in range(K):
             u[i, off + n] = 0.0
         for j in range(K):
-            cj = c[j]
-            for q in range(KH):
-                z[q] = cj[q]
-            m = 0
-            while m + 8 <= D:
-                e = end - m
-                v0 = buf[j, e]
-                v1 = buf[j, e - 1]
-                v2 = buf[j, e - 2]
-                v3 = buf[j, e - 3]
-                v4 = buf[j, e - 4]
-                v5 = buf[j, e - 5]
-                v6 = buf[j, e - 6]
-                v7 = buf[j, e - 7]
-                a0 = Ar[j, m]
-                a1 = Ar[j, m + 1]
-                a2 = Ar[j, m + 2]
-                a3 = Ar[j, m + 3]
-                a4 = Ar[j, m + 4]
-                a5 = Ar[j, m + 5]
-                a6 = Ar[j, m + 6]
-                a7 = Ar[j, m + 7]
-                for q in range(KH):
-                    s = z[q] + a0[q] * v0
-                    s = s + a1[q] * v1
-                    s = s + a2[q] * v2
-                    s = s + a3[q] * v3
-                    s = s + a4[q] * v4
-                    s = s + a5[q] * v5
-                    s = s + a6[q] * v6
-                    z[q] = s + a7[q] * v7
-                m += 8
-            while m < D:
-                v = buf[j, end - m]
-                a = Ar[j, m]
-                for q in range(KH):
-                    z[q] = z[q] + a[q] * v
-                m += 1
-            for q in range(KH):
-                z[q] = tanh32(z[q])
+            zo = (t * K + j) * KH
+            _hidden(A, j, buf, end - (D - 1), max(D - 1 - t, 0), D, P, zo, 0, KH)
+            _tanh_range(P, zo, KH)
             for i in range(K):
-                u[i, off + n] += _dot8(w2, j, z, i * H, H)
+                u[i, off + n] += _out_acc(w2, j, i, H, P, zo + i * H)
         for i in range(K):
             u[i, off + n] = scale * (b_out[i] + u[i, off + n])
+        pos[1] = t + 1
 
 
 @numba.njit(**_JIT)
-def decnet_forward(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
+def decnet_forward(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale):
     """DecNet, sample by sample (float32): for every sample n of y[:, off:off+N]
-      z_j = c_j + sum_m Ar[j, m] y_j(n - m) / scale   (K*H hidden pre-activations / 2)
+      z_j = c_j + sum_r A[j, r] y_j(n - (D-1) + r) / scale   (K*H hidden pre-activations
+                                                 / 2, summed over r = 0 .. D-1 in order)
       u_i(n) = scale * (b_out_i + sum_j w2[j, i*H:(i+1)*H] . tanh(z_j[i*H:(i+1)*H]))
-    with the sigmoid's halvings folded into Ar, c, w2 and b_out by DecNetInference
-    (``Ar[j, m]`` multiplies y_j(n - m); ``w2[j, i*H + h]`` = W2[i, j, h] / 2).
-    ``buf`` (K, HB) float32 holds the scaled input history (D - 1 past samples)."""
-    z = np.empty(Ar.shape[2], dtype=np.float32)
-    _decnet_frame(Ar, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
+    with the sigmoid's halvings folded into A, c, w2 and b_out by DecNetInference
+    (``A[j, r]`` multiplies y_j(n - (D-1) + r), the oldest sample first;
+    ``w2[j, i*H + h]`` = W2[i, j, h] / 2). ``buf`` (K, HB) float32 holds the scaled input
+    history (D - 1 past samples), ``pos`` its write position and the block phase, ``P``
+    (_DB*K*K*H,) float32 the block's partial sums."""
+    zt = np.zeros(4 * _QT, dtype=np.float32)
+    _decnet_frame(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale, zt)
+
+
+@numba.njit(**_JIT)
+def decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
+    """DecNet over a frame at once: the numbers of ``decnet_forward``, bit for bit, with
+    each tile of A read once per frame."""
+    zt = np.zeros(4 * _QT, dtype=np.float32)
+    pacc = np.zeros(max(N, 1), dtype=np.float32)
+    _decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, zt, pacc)
 
 
 @numba.njit(**_JIT)
 def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                       Ar, c, w2, b_out, nbuf, npos, inv_scale, scale,
+                       A, c, w2, b_out, nbuf, npos, P, inv_scale, scale,
                        S, ub, upos, x, d, eta, frame, u_out, e_out):
     """Fused closed loop of DecNet-LMS (frames below the batched-inference size): the
     same ``_decnet_frame`` as ``decnet_forward``, so it equals the frame loop bit for
@@ -512,12 +924,13 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
     total = x.shape[1]
     y_w = np.empty((K, total))
     y = np.empty((K, total))
-    z = np.empty(Ar.shape[2], dtype=np.float32)
+    zt = np.zeros(4 * _QT, dtype=np.float32)
     b0 = 0
     while b0 < total:
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
-        _decnet_frame(Ar, c, w2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale, z)
+        _decnet_frame(A, c, w2, b_out, nbuf, npos, P, y_w, u_out, b0, N, inv_scale, scale,
+                      zt)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                          S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N

@@ -1,11 +1,10 @@
 """DecNet inference in numpy (no torch import): streaming, frame by frame.
 
-The weights come from a safetensors checkpoint (:mod:`.checkpoint`). A frame of N
-samples is one batched evaluation: for every input channel j, the N windows of y_wj times
-the stacked hidden weights of nn_1j .. nn_Kj is one (N, D) x (D, K*H) float32 matrix
-product, then the sigmoid, then one (N, K*H) x (K*H, K) product. The output at sample n
-depends only on y_w up to n (causal), so any framing gives the same samples up to float32
-rounding of the matrix products.
+The weights come from a safetensors checkpoint (:mod:`.checkpoint`). The compiled
+kernels of :mod:`anc_core.kernels` evaluate it: a frame of BATCH_MIN samples or more at
+once (``decnet_batch``), shorter frames sample by sample (``decnet_forward``). Both sum in
+the same order, so any framing gives the same numbers bit for bit; the output at sample n
+depends only on y_w up to n (causal).
 """
 
 from __future__ import annotations
@@ -14,10 +13,11 @@ import numpy as np
 
 from .. import kernels
 
-# Frames shorter than this run the compiled per-sample kernel (``kernels.decnet_forward``;
-# its tanh is a float32 rational approximation, 3e-7 absolute); longer ones are one batched
-# evaluation (BLAS). The two differ only by float32 rounding; a given frame size always
-# takes the same path, so the engine and the graph compute the same numbers.
+# Frames shorter than this run the compiled per-sample kernel (``kernels.decnet_forward``,
+# also the fused closed loop's), longer ones the batched kernel (``kernels.decnet_batch``):
+# the same numbers bit for bit (float32; tanh a rational approximation, 3e-7 absolute). A
+# given frame size always takes the same path, so the engine and the graph compute the
+# same numbers.
 BATCH_MIN = 8
 
 
@@ -44,20 +44,23 @@ class DecNetInference:
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f'DecNet tensor {name} contains NaN or Inf')
         # sigmoid(z) = 0.5 tanh(z / 2) + 0.5: the halvings are folded into the weights, so
-        # a frame costs one tanh per hidden unit (numpy's tanh is vectorized, expit is not).
-        # A[j] (D, K*H): column i*H + h holds W1[i, j, h, :] / 2; windows are y(n - m).
+        # a frame costs one tanh per hidden unit.
+        # A[j] (D, K*H): column i*H + h holds W1[i, j, h, :] / 2; row r multiplies
+        # y_j(n - (D - 1) + r) (the oldest sample first, the kernels' order).
         self.A = np.ascontiguousarray(
             0.5 * np.transpose(W1, (1, 3, 0, 2)).reshape(K, D, K * H)[:, ::-1])
         self.c = np.ascontiguousarray(0.5 * np.transpose(b1, (1, 0, 2)).reshape(K, K * H))
+        # B (K, K*H, K): the output weights as dense matrices, for the numpy reference
+        # (anc_core.reference.decnet_numpy) and the BLAS ceiling of anc_core.bench
         Bm = np.zeros((K, K * H, K), dtype=np.float32)
         for i in range(K):
             Bm[:, i * H:(i + 1) * H, i] = 0.5 * W2[i]  # (j, h) for output i
         self.B = Bm
         self.W2 = np.ascontiguousarray(0.5 * W2)
-        # The per-sample kernel's layouts: Ar[j, m] (K*H,) multiplies y_j(n - m) (A's rows
-        # in time order), w2[j, i*H + h] = W2[i, j, h] / 2 (the output weights of input j).
-        self.Ar = np.ascontiguousarray(self.A[:, ::-1])
+        # the kernels' output weights: w2[j, i*H + h] = W2[i, j, h] / 2 (those of input j)
         self.w2 = np.ascontiguousarray(np.transpose(self.W2, (1, 0, 2)).reshape(K, K * H))
+        # the per-sample kernel's partial sums of a block (kernels._decnet_frame)
+        self.P = np.zeros(kernels._DB * K * K * H, dtype=np.float32)
         self.b_out = (b2.sum(axis=1) + 0.5 * W2.sum(axis=(1, 2))).astype(np.float32)  # (K,)
         self.reset()
 
@@ -73,7 +76,9 @@ class DecNetInference:
     def reset(self, frame: int = 1024):
         keep = self.D - 1
         self.buf = np.zeros((self.K, kernels.buffer_size(keep, frame)), dtype=np.float32)
-        self.pos = np.array([keep, keep, keep], dtype=np.int64)
+        # pos: [write position, phase in the per-sample kernel's block (0: a new one),
+        # unused]
+        self.pos = np.array([keep, 0, keep], dtype=np.int64)
 
     def _ensure(self, n: int):
         if n > self.buf.shape[1] - (self.D - 1):
@@ -82,36 +87,25 @@ class DecNetInference:
             self.load_state(st)
 
     def kernel_args(self):
-        return (self.Ar, self.c, self.w2, self.b_out, self.buf, self.pos, 1.0 / self.scale,
-                self.scale)
+        return (self.A, self.c, self.w2, self.b_out, self.buf, self.pos, self.P,
+                1.0 / self.scale, self.scale)
 
     def macs_per_sample(self) -> int:
         K, D, H = self.K, self.D, self.H
         return K * K * (D * H + H + H)
 
     def __call__(self, y_w: np.ndarray) -> np.ndarray:
-        K, D = self.K, self.D
+        K = self.K
         y_w = np.ascontiguousarray(y_w, dtype=np.float64)
         N = y_w.shape[1]
         self._ensure(N)
         u = np.empty((K, N))
         if N < BATCH_MIN:
-            kernels.decnet_forward(*self.kernel_args()[:6], y_w, u, 0, N, 1.0 / self.scale,
+            kernels.decnet_forward(*self.kernel_args()[:7], y_w, u, 0, N, 1.0 / self.scale,
                                    self.scale)
-            return u
-        scaled = (y_w * (1.0 / self.scale)).astype(np.float32)
-        kernels.push(self.buf, self.pos, 0, scaled, 0, N, D - 1)
-        p = self.pos[0]
-        ext = self.buf[:, p - N - (D - 1):p]
-        # win[j, n, m'] = y_j(n - (D - 1) + m'): A's rows are stored reversed to match
-        win = np.lib.stride_tricks.sliding_window_view(ext, D, axis=1)  # (K, N, D)
-        z = np.matmul(win, self.A)  # (K, N, K*H): one batched product for every j
-        z += self.c[:, None, :]
-        np.tanh(z, out=z)
-        out = np.matmul(z, self.B).sum(axis=0)  # (N, K)
-        out += self.b_out
-        u[...] = out.T
-        u *= self.scale
+        else:
+            kernels.decnet_batch(*self.kernel_args()[:6], y_w, u, 0, N, 1.0 / self.scale,
+                                 self.scale)
         return u
 
     batch_min = BATCH_MIN
@@ -128,4 +122,4 @@ class DecNetInference:
 
     def load_state(self, st: dict[str, np.ndarray]):
         self.buf[:, :self.D - 1] = st['decnet_history']
-        self.pos[:] = self.D - 1
+        self.pos[:] = [self.D - 1, 0, self.D - 1]
