@@ -8,6 +8,11 @@ signals of order one whatever the plant's level.
 Parameter layout (shared with the numpy inference in :mod:`.infer`):
   W1 (K, K, H, D): W1[i, j, h, m] multiplies y_wj(n - m)
   b1 (K, K, H), W2 (K, K, H), b2 (K, K)
+
+The hidden layer is one autograd function (:class:`SubnetLayer`) that goes through the
+input channels j and blocks of samples, so that no (B, K, K, T, H) tensor is ever held:
+the backward pass recomputes each block's sigmoids from the input windows (D = 32 taps:
+a small GEMM) instead of keeping them.
 """
 
 from __future__ import annotations
@@ -16,6 +21,86 @@ import torch
 from torch import nn
 
 from .config import DecNetConfig  # noqa: F401  (the model's config, torch-free)
+
+# The hidden units of one block, rows * K * H floats (64 MB): one buffer, reused.
+BLOCK_FLOATS = 1 << 24
+
+
+def block_rows(K: int, H: int, block_floats: int | None = None) -> int:
+    """The samples per block of :class:`SubnetLayer` (at least one)."""
+    return max(1, (block_floats or BLOCK_FLOATS) // (K * H))
+
+
+class SubnetLayer(torch.autograd.Function):
+    """s[n, i] = sum_j sum_h W2[i, j, h] sigmoid(X[j, n] . W1[i, j, h] + b1[i, j, h]).
+
+    X (K, N, D): the input windows of each channel j (X[j, n, m] multiplies W1[:, j, :, m]);
+    returns s (N, K). Computed per input channel j and per block of ``rows`` samples, the
+    K * H hidden units of all i at once: z = [X_j, 1] [W1_j, b1_j]^T is one
+    (rows, D + 1) x (D + 1, K H) GEMM. Saves only the inputs and recomputes each block's
+    sigmoids h in the backward pass, where sigmoid'(z) = h (1 - h) and the gradients of
+    W1 and b1 are one GEMM per block again.
+    """
+
+    @staticmethod
+    def forward(ctx, X, W1, b1, W2, rows: int):
+        K, N, _ = X.shape
+        H = W1.shape[2]
+        X1, A1 = _augmented(X, W1, b1)
+        s = X.new_zeros(N, K)
+        buf = X.new_empty(min(rows, N), K * H)  # one block's hidden units, reused
+        for j in range(K):
+            w = W2[:, j]  # (K, H)
+            for a in range(0, N, rows):
+                e = min(a + rows, N)
+                h = torch.mm(X1[j, a:e], A1[j], out=buf[:e - a]).sigmoid_()
+                s[a:e] += h.view(e - a, K, H).mul_(w).sum(dim=2)
+        ctx.save_for_backward(X, W1, b1, W2)
+        ctx.rows = rows
+        return s
+
+    @staticmethod
+    def backward(ctx, g):
+        X, W1, b1, W2 = ctx.saved_tensors
+        rows = ctx.rows
+        K, N, D = X.shape
+        H = W1.shape[2]
+        g = g.contiguous()  # (N, K)
+        X1, A1 = _augmented(X, W1, b1)
+        need_x = ctx.needs_input_grad[0]
+        dX = torch.zeros_like(X) if need_x else None
+        # dL/dz[n, i, h] = g[n, i] W2[i, j, h] h'[n, i, h]: the factor W2 is applied once at
+        # the end. acc1[j] = [X_j, 1]^T (g h'): rows :D give dW1, row D gives db1;
+        # acc2[j] = g^T h, whose diagonal blocks are dW2.
+        acc1 = X.new_zeros(K, D + 1, K * H)
+        acc2 = X.new_zeros(K, K, K * H)
+        buf = X.new_empty(min(rows, N), K * H)
+        for j in range(K):
+            for a in range(0, N, rows):
+                e = min(a + rows, N)
+                h = torch.mm(X1[j, a:e], A1[j], out=buf[:e - a]).sigmoid_()  # recomputed
+                gb = g[a:e]  # (n, K)
+                acc2[j].addmm_(gb.t(), h)
+                dz = h.addcmul_(h, h, value=-1)  # sigmoid'(z) = h (1 - h), in place
+                dz.view(e - a, K, H).mul_(gb[:, :, None])
+                acc1[j].addmm_(X1[j, a:e].t(), dz)
+                if need_x:
+                    dz.view(e - a, K, H).mul_(W2[:, j])
+                    dX[j, a:e] += torch.mm(dz, A1[j, :D].t())
+        W2t = W2.transpose(0, 1)[:, None]  # (K_j, 1, K_i, H)
+        acc1 = acc1.view(K, D + 1, K, H).mul_(W2t).permute(2, 0, 3, 1)  # (K_i, K_j, H, D+1)
+        diag = torch.arange(K)
+        dW2 = acc2.view(K, K, K, H)[:, diag, diag].transpose(0, 1)
+        return dX, acc1[..., :D].contiguous(), acc1[..., D].contiguous(), dW2.contiguous(), None
+
+
+def _augmented(X, W1, b1):
+    """[X_j, 1] (K, N, D + 1) and [W1[:, j], b1[:, j]]^T (K, D + 1, K H) for every input
+    channel j: the hidden layer's bias inside its GEMM."""
+    K, N, D = X.shape
+    X1 = torch.cat([X, X.new_ones(K, N, 1)], dim=2)
+    A1 = torch.cat([W1, b1[..., None]], dim=3).permute(1, 3, 0, 2).reshape(K, D + 1, -1)
+    return X1, A1
 
 
 class DecNet(nn.Module):
@@ -31,12 +116,13 @@ class DecNet(nn.Module):
 
     def forward(self, y_w: torch.Tensor) -> torch.Tensor:
         """y_w (B, K, T) -> u (B, K, T), causal, zero history before the first sample."""
-        D = self.cfg.D
+        K, D, H = self.cfg.K, self.cfg.D, self.cfg.H
+        B, _, T = y_w.shape
         y = y_w / self.cfg.scale
         win = nn.functional.pad(y, (D - 1, 0)).unfold(-1, D, 1).flip(-1)  # (B, K, T, D)
-        z = torch.einsum('bjtm,ijhm->bijth', win, self.W1) + self.b1[None, :, :, None, :]
-        h = torch.sigmoid(z)  # (B, K, K, T, H)
-        u = torch.einsum('bijth,ijh->bit', h, self.W2) + self.b2.sum(dim=1)[None, :, None]
+        X = win.transpose(0, 1).reshape(K, B * T, D)
+        s = SubnetLayer.apply(X, self.W1, self.b1, self.W2, block_rows(K, H))  # (B T, K)
+        u = s.view(B, T, K).transpose(1, 2) + self.b2.sum(dim=1)[None, :, None]
         return u * self.cfg.scale  # (B, K, T)
 
 
