@@ -21,16 +21,12 @@ frame size 1 the views' reference counting cost more than the arithmetic (measur
 plant 70 -> 56 ns per sample; c_fxlms 375 -> 328 ns per sample).
 
 The DecNet kernels are float32 and sum every hidden unit over its window in one fixed
-order (the oldest sample first, one FMA per row, no reassociation), tanh is a vectorizable
-rational approximation (``tanh32``) and each output tile's dot product one compiled
-``_dotf``: the batched kernel (``decnet_batch``, whole frames, four samples at a time over
-tiles of _QT hidden units that stay in L1 cache) and the per-sample kernel
-(``decnet_forward``, shared with the fused ``decnet_closed_loop``: every _DB samples the
-history's part of the next _DB samples' hidden units at once, then per sample the rows of
-the samples since) give the same bits at any framing. Measured on the K = 8 cabin DecNet
-(D = 32, H = 512, 1.1 M multiply-adds per sample), one thread, back to back with the
-kernels they replaced: frame 32 (numpy BLAS, np.tanh and a dense output matrix before)
-0.5x -> 7x real time, frame 1 4.4x -> 4.4x.
+order (the oldest sample first, one FMA per row, no reassociation, the rows of A in memory
+order: walked backwards they ran 2.4x slower), tanh is a vectorizable rational
+approximation (``tanh32``) and each output tile's dot product one compiled ``_dotf``: the
+batched kernel (``decnet_batch``, whole frames, four samples per pass over tiles of _QT
+hidden units that stay in cache) and the per-sample kernel (``decnet_forward``, shared
+with the fused ``decnet_closed_loop``) give the same bits at any framing.
 
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
@@ -388,14 +384,10 @@ def tanh32(x):
     return (p * x) / q
 
 
-# The DecNet kernels run over tiles of _QT hidden units (a multiple of 8): the D rows of
-# A over one tile (16 KiB at D = 32) stay in L1 cache while they serve several samples.
-# The per-sample kernel computes, every _DB samples, the history's part of the next _DB
-# samples' hidden units at once (``_decnet_ahead``, tiled), then per sample only the rows
-# of the samples since (K = 8 D = 32 H = 512: the 4 MiB of A are read once per _DB
-# samples instead of once per sample).
+# The batched DecNet kernel runs over tiles of _QT hidden units (a multiple of 8): the D
+# rows of A over one tile (32 KiB at D = 32) stay in L1/L2 cache while they serve the
+# frame's samples (measured at K = 8, frame 32: 71 us per sample at 256, 87 at 64).
 _QT = 256
-_DB = 8
 
 
 @numba.njit(inline='always', **_JIT)
@@ -826,71 +818,40 @@ def _decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, zt,
     for i in range(K):
         for n in range(N):
             u[i, off + n] = scale * (b_out[i] + u[i, off + n])
-    pos[1] = 0  # the next per-sample call starts a new block
-
-
-@numba.njit(inline='always', **_JIT)
-def _decnet_ahead(A, c, buf, end, P, zt):
-    """P[t, j] = c_j + the rows of sample ``end + t`` that only the samples before ``end``
-    enter (r < D - 1 - t), for t < _DB: tiled over the hidden units, four samples at a
-    time for the rows they share, in the scratch ``zt`` (4*_QT,) float32 (its fixed
-    stride lets LLVM vectorize without overlap checks; measured: 4x faster than P's)."""
-    K, D, KH = A.shape
-    for j in range(K):
-        q0 = 0
-        while q0 < KH:
-            qn = min(_QT, KH - q0)
-            for t0 in range(0, _DB, 4):
-                for k in range(4):
-                    for q in range(qn):
-                        zt[k * _QT + q] = c[j, q0 + q]
-                start = end + t0 - (D - 1)
-                common = max(D - 4 - t0, 0)
-                _hidden4(A, j, buf, start, 0, common, zt, 0, _QT, q0, qn)
-                for k in range(4):
-                    _hidden(A, j, buf, start + k, common, max(D - 1 - t0 - k, 0), zt,
-                            k * _QT, q0, qn)
-                for k in range(4):
-                    zo = ((t0 + k) * K + j) * KH + q0
-                    for q in range(qn):
-                        P[zo + q] = zt[k * _QT + q]
-            q0 += qn
 
 
 @numba.njit(fastmath={'contract'}, **_JIT)
-def _decnet_frame(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale, zt):
-    """The per-sample DecNet kernel (see ``decnet_forward``). At phase ``pos[1]`` == 0 of
-    a block of _DB samples, ``_decnet_ahead`` fills ``P`` (_DB*K*K*H,) float32 with the
-    history's part of the block's hidden units; sample t of the block adds the rows
-    r = D-1-t .. D-1 (the same order, so the same bits as the batched kernel, whatever
-    the phase at which a block starts), then tanh32 and the output sums.
+def _decnet_frame(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z):
+    """The per-sample DecNet kernel (see ``decnet_forward``); ``z`` (K*H,) float32
+    scratch. For every sample and input j: z = c_j, the D rows of A[j] in memory order
+    (``_hidden``, eight rows per pass over the K*H units contiguous in memory), tanh32,
+    the output tiles' ``_dotf``: the batched kernel's operations in the same order, so the
+    same bits.
 
     Compiled with FMA contraction only (no reassociation but in ``_dotf``), so the result
-    does not depend on how LLVM vectorizes or inlines it."""
+    does not depend on how LLVM vectorizes or inlines it. (A variant that computed the
+    history's part of the next 8 samples at once, reading A once per 8 samples, measured
+    slower at K = 8: 117 against 96 us per sample.)"""
     K, D, KH = A.shape
     H = KH // K
     ix = _decnet_push(buf, pos, y, off, N, D, inv_scale)
     for n in range(N):
         end = ix + n
-        t = pos[1]
-        if t <= 0 or t >= _DB:
-            t = 0
-            _decnet_ahead(A, c, buf, end, P, zt)
         for i in range(K):
             u[i, off + n] = 0.0
         for j in range(K):
-            zo = (t * K + j) * KH
-            _hidden(A, j, buf, end - (D - 1), max(D - 1 - t, 0), D, P, zo, 0, KH)
-            _tanh_range(P, zo, KH)
+            for q in range(KH):
+                z[q] = c[j, q]
+            _hidden(A, j, buf, end - (D - 1), 0, D, z, 0, 0, KH)
+            _tanh_range(z, 0, KH)
             for i in range(K):
-                u[i, off + n] += _out_acc(w2, j, i, H, P, zo + i * H)
+                u[i, off + n] += _out_acc(w2, j, i, H, z, i * H)
         for i in range(K):
             u[i, off + n] = scale * (b_out[i] + u[i, off + n])
-        pos[1] = t + 1
 
 
 @numba.njit(**_JIT)
-def decnet_forward(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale):
+def decnet_forward(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
     """DecNet, sample by sample (float32): for every sample n of y[:, off:off+N]
       z_j = c_j + sum_r A[j, r] y_j(n - (D-1) + r) / scale   (K*H hidden pre-activations
                                                  / 2, summed over r = 0 .. D-1 in order)
@@ -898,10 +859,9 @@ def decnet_forward(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale)
     with the sigmoid's halvings folded into A, c, w2 and b_out by DecNetInference
     (``A[j, r]`` multiplies y_j(n - (D-1) + r), the oldest sample first;
     ``w2[j, i*H + h]`` = W2[i, j, h] / 2). ``buf`` (K, HB) float32 holds the scaled input
-    history (D - 1 past samples), ``pos`` its write position and the block phase, ``P``
-    (_DB*K*K*H,) float32 the block's partial sums."""
-    zt = np.zeros(4 * _QT, dtype=np.float32)
-    _decnet_frame(A, c, w2, b_out, buf, pos, P, y, u, off, N, inv_scale, scale, zt)
+    history (D - 1 past samples), ``pos[0]`` its write position."""
+    z = np.empty(A.shape[2], dtype=np.float32)
+    _decnet_frame(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z)
 
 
 @numba.njit(**_JIT)
@@ -915,7 +875,7 @@ def decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
 
 @numba.njit(**_JIT)
 def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                       A, c, w2, b_out, nbuf, npos, P, inv_scale, scale,
+                       A, c, w2, b_out, nbuf, npos, inv_scale, scale,
                        S, ub, upos, x, d, eta, frame, u_out, e_out):
     """Fused closed loop of DecNet-LMS (frames below the batched-inference size): the
     same ``_decnet_frame`` as ``decnet_forward``, so it equals the frame loop bit for
@@ -924,13 +884,12 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
     total = x.shape[1]
     y_w = np.empty((K, total))
     y = np.empty((K, total))
-    zt = np.zeros(4 * _QT, dtype=np.float32)
+    z = np.empty(A.shape[2], dtype=np.float32)
     b0 = 0
     while b0 < total:
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
-        _decnet_frame(A, c, w2, b_out, nbuf, npos, P, y_w, u_out, b0, N, inv_scale, scale,
-                      zt)
+        _decnet_frame(A, c, w2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale, z)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                          S, ub, upos, u_out, y, d, eta, e_out, b0, N)
         b0 += N

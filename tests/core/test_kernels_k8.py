@@ -65,8 +65,8 @@ def test_kernels_equal_numpy_network(K, D, H):
 
 @pytest.mark.parametrize('K,D,H', SHAPES)
 def test_every_framing_gives_the_same_bits(K, D, H):
-    # the per-sample kernel (frames below BATCH_MIN, blocks of kernels._DB samples) and
-    # the batched one (whole frames, four samples at a time) sum in the same order
+    # the per-sample kernel (frames below BATCH_MIN) and the batched one (whole frames,
+    # four samples at a time over tiles of hidden units) sum in the same order
     net = random_net(K, D, H, seed=2)
     y = net.scale * np.random.default_rng(3).standard_normal((K, 1200))
     whole = frames(net, y, 1200)
@@ -84,11 +84,11 @@ def test_every_framing_gives_the_same_bits(K, D, H):
     np.testing.assert_array_equal(np.hstack(parts), whole[:, :i])
 
 
-def test_state_restored_at_any_block_phase():
+def test_state_restored_mid_stream():
     net = random_net(seed=5)
     y = net.scale * np.random.default_rng(6).standard_normal((8, 300))
     whole = frames(net, y, 300)
-    for cut in (1, kernels._DB + 3, 2 * kernels._DB - 1):
+    for cut in (1, 11, 150):
         net.reset()
         first = np.hstack([net(y[:, i:i + 1]) for i in range(cut)])
         other = random_net(seed=5)

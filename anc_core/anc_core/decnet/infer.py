@@ -59,8 +59,6 @@ class DecNetInference:
         self.W2 = np.ascontiguousarray(0.5 * W2)
         # the kernels' output weights: w2[j, i*H + h] = W2[i, j, h] / 2 (those of input j)
         self.w2 = np.ascontiguousarray(np.transpose(self.W2, (1, 0, 2)).reshape(K, K * H))
-        # the per-sample kernel's partial sums of a block (kernels._decnet_frame)
-        self.P = np.zeros(kernels._DB * K * K * H, dtype=np.float32)
         self.b_out = (b2.sum(axis=1) + 0.5 * W2.sum(axis=(1, 2))).astype(np.float32)  # (K,)
         self.reset()
 
@@ -76,9 +74,7 @@ class DecNetInference:
     def reset(self, frame: int = 1024):
         keep = self.D - 1
         self.buf = np.zeros((self.K, kernels.buffer_size(keep, frame)), dtype=np.float32)
-        # pos: [write position, phase in the per-sample kernel's block (0: a new one),
-        # unused]
-        self.pos = np.array([keep, 0, keep], dtype=np.int64)
+        self.pos = np.array([keep, keep, keep], dtype=np.int64)
 
     def _ensure(self, n: int):
         if n > self.buf.shape[1] - (self.D - 1):
@@ -87,8 +83,8 @@ class DecNetInference:
             self.load_state(st)
 
     def kernel_args(self):
-        return (self.A, self.c, self.w2, self.b_out, self.buf, self.pos, self.P,
-                1.0 / self.scale, self.scale)
+        return (self.A, self.c, self.w2, self.b_out, self.buf, self.pos, 1.0 / self.scale,
+                self.scale)
 
     def macs_per_sample(self) -> int:
         K, D, H = self.K, self.D, self.H
@@ -101,7 +97,7 @@ class DecNetInference:
         self._ensure(N)
         u = np.empty((K, N))
         if N < BATCH_MIN:
-            kernels.decnet_forward(*self.kernel_args()[:7], y_w, u, 0, N, 1.0 / self.scale,
+            kernels.decnet_forward(*self.kernel_args()[:6], y_w, u, 0, N, 1.0 / self.scale,
                                    self.scale)
         else:
             kernels.decnet_batch(*self.kernel_args()[:6], y_w, u, 0, N, 1.0 / self.scale,
@@ -122,4 +118,4 @@ class DecNetInference:
 
     def load_state(self, st: dict[str, np.ndarray]):
         self.buf[:, :self.D - 1] = st['decnet_history']
-        self.pos[:] = [self.D - 1, 0, self.D - 1]
+        self.pos[:] = self.D - 1
