@@ -122,6 +122,22 @@ def delay_scale(S: np.ndarray) -> float:
     return math.sin(math.pi / (2 * (2 * D + 1))) / math.sin(math.pi / (2 * (2 * DELAY_REF + 1)))
 
 
+# The default steps were set at K = 2. With one coherent reference the K speakers' updates
+# add up in the joint weight space: the normalized step of each speaker (normalized by its
+# own regressors) then acts about K / 2 times as strongly on the whole loop. Measured on the
+# car cabin, car noise, frame 32: at K = 4 the K = 2 default diverges and half of it
+# converges; at K = 8 a third converges and a half diverges (c_fxlms), while the cabin's
+# front two seats alone converge at the K = 2 default. The default step of an FxLMS
+# controller is therefore scaled by CHANNELS_REF / K beyond K = CHANNELS_REF.
+CHANNELS_REF = 2
+
+
+def channel_scale(K: int) -> float:
+    """The default step's factor for K loudspeakers: 1 up to CHANNELS_REF, then
+    CHANNELS_REF / K."""
+    return min(1.0, CHANNELS_REF / max(int(K), 1))
+
+
 class Controller:
     """Base class: owns frame validation and the drive/adapt bookkeeping."""
 
@@ -129,8 +145,9 @@ class Controller:
     order: ClassVar[float] = 5  # position in tables: off first, the oracle bound last
     needs_input_stats: ClassVar[bool] = False
     default_mu: ClassVar[float] = 0.0  # the default normalized step (0: not adaptive)
-    # the default step shrinks with the secondary model's bulk delay (see delay_scale); a
-    # decoupled controller's LMS sees a delay tau bounded by the primary paths' instead
+    # the default step shrinks with the secondary model's bulk delay (see delay_scale) and
+    # with the number of channels (channel_scale); a decoupled controller's LMS sees a delay
+    # tau bounded by the primary paths' and K independent channels instead
     delay_scaled: ClassVar[bool] = False
     default_leakage: ClassVar[float] = 0.0
 
@@ -156,7 +173,7 @@ class Controller:
         # The default step is normalized; a given mu is absolute unless cfg.normalized.
         self.normalized = bool(cfg.normalized or cfg.mu is None)
         self.mu = float(cfg.mu if cfg.mu is not None else self.default_mu * (
-            delay_scale(ctx.S_hat) if self.delay_scaled else 1.0))
+            delay_scale(ctx.S_hat) * channel_scale(self.K) if self.delay_scaled else 1.0))
         # The default leakage is relative to the regressors' power: it needs the normalized
         # step (an absolute step gets none unless one is given).
         self.leakage = float(cfg.leakage if cfg.leakage is not None else
