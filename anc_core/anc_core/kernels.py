@@ -587,19 +587,131 @@ def _tile4(A, c, j, buf, start, D, z, zs, q0, qn):
     """For D a multiple of 8: z[k*zs + q] = tanh32(c_j + the D rows of four samples'
     windows starting at ``start + k``), the tile q0 .. q0+qn: ``_hidden4``'s operations,
     the biases loaded in its first pass and tanh32 applied in its last (the same numbers
-    as copying c, ``_hidden4`` and ``_tanh_range``)."""
+    as copying c, ``_hidden4`` and ``_tanh_range``; measured: the copy of c had cost 13 us
+    per sample at K = 8)."""
     uj = np.uint64(j)
     uq0 = np.uint64(q0)
     u0 = np.uint64(0)
     u1 = np.uint64(zs)
     u2 = np.uint64(2 * zs)
     u3 = np.uint64(3 * zs)
-    for k in range(4):
-        for q in range(qn):
-            z[k * zs + q] = c[j, q0 + q]
     r = 0
-    r_hi = D - 8
-    while r + 8 <= r_hi:
+    if D == 8:
+        e = start + r
+        b0 = buf[j, e]
+        b1 = buf[j, e + 1]
+        b2 = buf[j, e + 2]
+        b3 = buf[j, e + 3]
+        b4 = buf[j, e + 4]
+        b5 = buf[j, e + 5]
+        b6 = buf[j, e + 6]
+        b7 = buf[j, e + 7]
+        b8 = buf[j, e + 8]
+        b9 = buf[j, e + 9]
+        b10 = buf[j, e + 10]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            a = A[uj, ur, w]
+            s0 = c[uj, w] + a * b0
+            s1 = c[uj, w] + a * b1
+            s2 = c[uj, w] + a * b2
+            s3 = c[uj, w] + a * b3
+            a = A[uj, ur + _U1, w]
+            s0 = s0 + a * b1
+            s1 = s1 + a * b2
+            s2 = s2 + a * b3
+            s3 = s3 + a * b4
+            a = A[uj, ur + _U2, w]
+            s0 = s0 + a * b2
+            s1 = s1 + a * b3
+            s2 = s2 + a * b4
+            s3 = s3 + a * b5
+            a = A[uj, ur + _U3, w]
+            s0 = s0 + a * b3
+            s1 = s1 + a * b4
+            s2 = s2 + a * b5
+            s3 = s3 + a * b6
+            a = A[uj, ur + _U4, w]
+            s0 = s0 + a * b4
+            s1 = s1 + a * b5
+            s2 = s2 + a * b6
+            s3 = s3 + a * b7
+            a = A[uj, ur + _U5, w]
+            s0 = s0 + a * b5
+            s1 = s1 + a * b6
+            s2 = s2 + a * b7
+            s3 = s3 + a * b8
+            a = A[uj, ur + _U6, w]
+            s0 = s0 + a * b6
+            s1 = s1 + a * b7
+            s2 = s2 + a * b8
+            s3 = s3 + a * b9
+            a = A[uj, ur + _U7, w]
+            z[u0 + uq] = tanh32(s0 + a * b7)
+            z[u1 + uq] = tanh32(s1 + a * b8)
+            z[u2 + uq] = tanh32(s2 + a * b9)
+            z[u3 + uq] = tanh32(s3 + a * b10)
+        return
+    e = start + r
+    b0 = buf[j, e]
+    b1 = buf[j, e + 1]
+    b2 = buf[j, e + 2]
+    b3 = buf[j, e + 3]
+    b4 = buf[j, e + 4]
+    b5 = buf[j, e + 5]
+    b6 = buf[j, e + 6]
+    b7 = buf[j, e + 7]
+    b8 = buf[j, e + 8]
+    b9 = buf[j, e + 9]
+    b10 = buf[j, e + 10]
+    ur = np.uint64(r)
+    for q in range(qn):
+        uq = np.uint64(q)
+        w = uq0 + uq
+        a = A[uj, ur, w]
+        s0 = c[uj, w] + a * b0
+        s1 = c[uj, w] + a * b1
+        s2 = c[uj, w] + a * b2
+        s3 = c[uj, w] + a * b3
+        a = A[uj, ur + _U1, w]
+        s0 = s0 + a * b1
+        s1 = s1 + a * b2
+        s2 = s2 + a * b3
+        s3 = s3 + a * b4
+        a = A[uj, ur + _U2, w]
+        s0 = s0 + a * b2
+        s1 = s1 + a * b3
+        s2 = s2 + a * b4
+        s3 = s3 + a * b5
+        a = A[uj, ur + _U3, w]
+        s0 = s0 + a * b3
+        s1 = s1 + a * b4
+        s2 = s2 + a * b5
+        s3 = s3 + a * b6
+        a = A[uj, ur + _U4, w]
+        s0 = s0 + a * b4
+        s1 = s1 + a * b5
+        s2 = s2 + a * b6
+        s3 = s3 + a * b7
+        a = A[uj, ur + _U5, w]
+        s0 = s0 + a * b5
+        s1 = s1 + a * b6
+        s2 = s2 + a * b7
+        s3 = s3 + a * b8
+        a = A[uj, ur + _U6, w]
+        s0 = s0 + a * b6
+        s1 = s1 + a * b7
+        s2 = s2 + a * b8
+        s3 = s3 + a * b9
+        a = A[uj, ur + _U7, w]
+        z[u0 + uq] = s0 + a * b7
+        z[u1 + uq] = s1 + a * b8
+        z[u2 + uq] = s2 + a * b9
+        z[u3 + uq] = s3 + a * b10
+    r = 8
+    while r + 8 < D:
         e = start + r
         b0 = buf[j, e]
         b1 = buf[j, e + 1]
@@ -716,6 +828,117 @@ def _tile4(A, c, j, buf, start, D, z, zs, q0, qn):
 
 
 @numba.njit(inline='always', **_JIT)
+def _tile1(A, c, j, buf, start, D, z, zo, q0, qn):
+    """``_tile4`` for one sample (D a multiple of 8): z[zo + q] = tanh32(c_j + the D rows
+    of the window starting at ``start``) for the units q0 .. q0+qn, ``_hidden``'s
+    operations with c loaded in the first pass and tanh32 applied in the last."""
+    uj = np.uint64(j)
+    uq0 = np.uint64(q0)
+    uzo = np.uint64(zo)
+    r = 0
+    if D == 8:
+        e = start + r
+        v0 = buf[j, e]
+        v1 = buf[j, e + 1]
+        v2 = buf[j, e + 2]
+        v3 = buf[j, e + 3]
+        v4 = buf[j, e + 4]
+        v5 = buf[j, e + 5]
+        v6 = buf[j, e + 6]
+        v7 = buf[j, e + 7]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            s = c[uj, w] + A[uj, ur, w] * v0
+            s = s + A[uj, ur + _U1, w] * v1
+            s = s + A[uj, ur + _U2, w] * v2
+            s = s + A[uj, ur + _U3, w] * v3
+            s = s + A[uj, ur + _U4, w] * v4
+            s = s + A[uj, ur + _U5, w] * v5
+            s = s + A[uj, ur + _U6, w] * v6
+            z[uzo + uq] = tanh32(s + A[uj, ur + _U7, w] * v7)
+        return
+    e = start + r
+    v0 = buf[j, e]
+    v1 = buf[j, e + 1]
+    v2 = buf[j, e + 2]
+    v3 = buf[j, e + 3]
+    v4 = buf[j, e + 4]
+    v5 = buf[j, e + 5]
+    v6 = buf[j, e + 6]
+    v7 = buf[j, e + 7]
+    ur = np.uint64(r)
+    for q in range(qn):
+        uq = np.uint64(q)
+        w = uq0 + uq
+        s = c[uj, w] + A[uj, ur, w] * v0
+        s = s + A[uj, ur + _U1, w] * v1
+        s = s + A[uj, ur + _U2, w] * v2
+        s = s + A[uj, ur + _U3, w] * v3
+        s = s + A[uj, ur + _U4, w] * v4
+        s = s + A[uj, ur + _U5, w] * v5
+        s = s + A[uj, ur + _U6, w] * v6
+        z[uzo + uq] = s + A[uj, ur + _U7, w] * v7
+    r = 8
+    while r + 8 < D:
+        e = start + r
+        v0 = buf[j, e]
+        v1 = buf[j, e + 1]
+        v2 = buf[j, e + 2]
+        v3 = buf[j, e + 3]
+        v4 = buf[j, e + 4]
+        v5 = buf[j, e + 5]
+        v6 = buf[j, e + 6]
+        v7 = buf[j, e + 7]
+        ur = np.uint64(r)
+        for q in range(qn):
+            uq = np.uint64(q)
+            w = uq0 + uq
+            s = z[uzo + uq] + A[uj, ur, w] * v0
+            s = s + A[uj, ur + _U1, w] * v1
+            s = s + A[uj, ur + _U2, w] * v2
+            s = s + A[uj, ur + _U3, w] * v3
+            s = s + A[uj, ur + _U4, w] * v4
+            s = s + A[uj, ur + _U5, w] * v5
+            s = s + A[uj, ur + _U6, w] * v6
+            z[uzo + uq] = s + A[uj, ur + _U7, w] * v7
+        r += 8
+    e = start + r
+    v0 = buf[j, e]
+    v1 = buf[j, e + 1]
+    v2 = buf[j, e + 2]
+    v3 = buf[j, e + 3]
+    v4 = buf[j, e + 4]
+    v5 = buf[j, e + 5]
+    v6 = buf[j, e + 6]
+    v7 = buf[j, e + 7]
+    ur = np.uint64(r)
+    for q in range(qn):
+        uq = np.uint64(q)
+        w = uq0 + uq
+        s = z[uzo + uq] + A[uj, ur, w] * v0
+        s = s + A[uj, ur + _U1, w] * v1
+        s = s + A[uj, ur + _U2, w] * v2
+        s = s + A[uj, ur + _U3, w] * v3
+        s = s + A[uj, ur + _U4, w] * v4
+        s = s + A[uj, ur + _U5, w] * v5
+        s = s + A[uj, ur + _U6, w] * v6
+        z[uzo + uq] = tanh32(s + A[uj, ur + _U7, w] * v7)
+
+
+@numba.njit(inline='always', **_JIT)
+def _copy32(c, j, co, z, zo, n):
+    """z[zo:zo + n] = c[j, co:co + n] (unsigned indices: vectorized)."""
+    uj = np.uint64(j)
+    uc = np.uint64(co)
+    uz = np.uint64(zo)
+    for q in range(n):
+        uq = np.uint64(q)
+        z[uz + uq] = c[uj, uc + uq]
+
+
+@numba.njit(inline='always', **_JIT)
 def _tanh_range(z, zo, n):
     """z[zo:zo + n] = tanh32(z[zo:zo + n]) in place."""
     uzo = np.uint64(zo)
@@ -800,8 +1023,7 @@ def _decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, zt,
                         _tile4(A, c, j, buf, start, D, zt, _QT, q0, qn)
                     else:
                         for k in range(g):
-                            for q in range(qn):
-                                zt[k * _QT + q] = c[j, q0 + q]
+                            _copy32(c, j, q0, zt, k * _QT, qn)
                         if g == 4:
                             _hidden4(A, j, buf, start, 0, D, zt, 0, _QT, q0, qn)
                         else:
@@ -840,10 +1062,12 @@ def _decnet_frame(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, z):
         for i in range(K):
             u[i, off + n] = 0.0
         for j in range(K):
-            for q in range(KH):
-                z[q] = c[j, q]
-            _hidden(A, j, buf, end - (D - 1), 0, D, z, 0, 0, KH)
-            _tanh_range(z, 0, KH)
+            if D % 8 == 0:
+                _tile1(A, c, j, buf, end - (D - 1), D, z, 0, 0, KH)
+            else:
+                _copy32(c, j, 0, z, 0, KH)
+                _hidden(A, j, buf, end - (D - 1), 0, D, z, 0, 0, KH)
+                _tanh_range(z, 0, KH)
             for i in range(K):
                 u[i, off + n] += _out_acc(w2, j, i, H, z, i * H)
         for i in range(K):

@@ -49,8 +49,9 @@ def close(a, b, rel=2e-6):
 
 
 # the production shape's D with a small H; an odd D and H (tiles and row groups with
-# remainders, D not a multiple of 8); H above the kernels' tile of hidden units
-SHAPES = [(8, 32, 16), (8, 13, 37), (4, 32, 2 * kernels._QT + 24)]
+# remainders, D not a multiple of 8); D = 8 (one pass over the rows); H above the kernels'
+# tile of hidden units
+SHAPES = [(8, 32, 16), (8, 13, 37), (8, 8, 24), (4, 32, 2 * kernels._QT + 24)]
 
 
 @pytest.mark.parametrize('K,D,H', SHAPES)
