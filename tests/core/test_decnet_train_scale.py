@@ -27,38 +27,68 @@ def dense_forward(net: DecNet, y_w: torch.Tensor) -> torch.Tensor:
     return (u + net.b2.sum(dim=1)[None, :, None]) * net.cfg.scale
 
 
-@pytest.mark.parametrize('rows', [1, 3, 7, 50])
-def test_subnet_layer_gradients_pass_gradcheck(rows):
-    g = torch.Generator().manual_seed(rows)
-    K, N, D, H = 3, 7, 4, 5
-    args = [torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
+def _tiny(seed, K=3, N=7, D=4, H=5):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
             for shape in ((K, N, D), (K, K, H, D), (K, K, H), (K, K, H))]
-    assert torch.autograd.gradcheck(lambda *a: SubnetLayer.apply(*a, rows), args)
 
 
+# rows per block, hidden units kept for the backward pass (floats; K H = 15 per row)
+@pytest.mark.parametrize('rows,keep', [(1, 0), (3, 0), (3, 50), (7, 0), (7, 10 ** 6),
+                                       (50, 10 ** 6)])
+def test_subnet_layer_gradients_pass_gradcheck(rows, keep):
+    pool = M.BlockPool(10 ** 6)
+    for seed in (rows, rows + 1):  # the second pass reuses the first one's blocks
+        assert torch.autograd.gradcheck(
+            lambda *a: SubnetLayer.apply(*a, rows, keep, pool), _tiny(seed))
+
+
+def test_kept_hidden_units_are_bounded_and_a_second_backward_recomputes():
+    X, W1, b1, W2 = _tiny(0)
+    s = SubnetLayer.apply(X, W1, b1, W2, 3, 50)  # blocks of 3 rows (45 floats): one kept
+    assert sum(h.numel() for h in s.grad_fn.kept.values()) == 45
+    g = torch.randn_like(s)
+    first = torch.autograd.grad(s, (X, W1, b1, W2), g, retain_graph=True)
+    assert not s.grad_fn.kept  # handed back
+    second = torch.autograd.grad(s, (X, W1, b1, W2), g)
+    for a, b in zip(first, second, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+    net = DecNet(DecNetConfig(K=2, D=4, H=8))
+    with torch.no_grad():
+        net(torch.randn(1, 2, 50))
+    assert net.pool.held == 50 * 2 * 8  # only the working block: nothing kept
+    net.release_memory()
+    assert net.pool.held == 0 and not net.pool.free
+
+
+# hidden units kept: none, two of the 9 blocks, all of them
+@pytest.mark.parametrize('keep', [0, 2, 9])
 @pytest.mark.parametrize('dtype,rtol', [(torch.float64, 1e-10), (torch.float32, 2e-5)])
-def test_blocked_forward_and_gradients_equal_the_dense_einsum(monkeypatch, dtype, rtol):
+def test_blocked_forward_and_gradients_equal_the_dense_einsum(monkeypatch, dtype, rtol,
+                                                              keep):
     torch.manual_seed(0)
     K, H = 3, 64
+    # blocks of 120 samples: 3 per channel (the last one short), one across two sequences
+    monkeypatch.setattr(M, 'BLOCK_FLOATS', 120 * K * H)
+    monkeypatch.setattr(M, 'KEEP_FLOATS', keep * 120 * K * H)
     net = DecNet(DecNetConfig(K=K, D=32, H=H, scale=0.2)).to(dtype)
     with torch.no_grad():
         net.b2.normal_()
-    y = (0.2 * torch.randn(4, K, 200, dtype=dtype)).requires_grad_()
-    target = torch.randn(4, K, 200, dtype=dtype)
+    y = (0.2 * torch.randn(2, K, 150, dtype=dtype)).requires_grad_()
+    target = torch.randn(2, K, 150, dtype=dtype)
     grads = []
-    for f in (dense_forward, DecNet.forward):
-        # blocks of 100 samples: 8 per channel, the last one across two sequences
-        monkeypatch.setattr(M, 'BLOCK_FLOATS', 100 * K * H)
+    for f in (dense_forward, DecNet.forward, DecNet.forward):  # twice: the pool reused
         net.zero_grad()
         y.grad = None
         u = f(net, y)
         ((u - target) ** 2).mean().backward()
         grads.append([u.detach(), y.grad, *(p.grad for p in net.parameters())])
     names = ['u', 'dy', *(n for n, _ in net.named_parameters())]
-    for name, a, b in zip(names, *grads, strict=True):
-        scale = float(a.abs().max())
-        assert scale > 0, name
-        torch.testing.assert_close(b, a, rtol=0, atol=rtol * scale, msg=name)
+    for blocked in grads[1:]:
+        for name, a, b in zip(names, grads[0], blocked, strict=True):
+            scale = float(a.abs().max())
+            assert scale > 0, name
+            torch.testing.assert_close(b, a, rtol=0, atol=rtol * scale, msg=name)
 
 
 def test_forward_is_causal_with_zero_history():
@@ -105,6 +135,7 @@ _STEP = textwrap.dedent('''
     import json
     import torch
     from anc_core.decnet import train
+    from anc_core.decnet import model as M
     from anc_core.decnet.model import DecNet, DecNetConfig
 
     def hwm():  # the process's peak resident memory so far (MB)
@@ -113,6 +144,7 @@ _STEP = textwrap.dedent('''
                 return int(line.split()[1]) / 1024
 
     K, B, T = 4, 16, 1024
+    M.BLOCK_FLOATS, M.KEEP_FLOATS = 1 << 22, 1 << 24  # 16 MB blocks, 64 MB kept
     torch.manual_seed(0)
     net = DecNet(DecNetConfig(K=K, D=32, H=512, tau=8, scale=1.0))
     S = 0.1 * torch.randn(K, K, 64)
@@ -130,8 +162,8 @@ _STEP = textwrap.dedent('''
 @pytest.mark.skipif(not sys.platform.startswith('linux'), reason='reads /proc/self/status')
 def test_one_training_step_holds_no_dense_hidden_tensor():
     # At K = 4, B = 16, T = 1024 the former forward's z (B, K, K, T, H) alone was 512 MB,
-    # and autograd kept z, sigmoid(z) and their gradients; the blocked layer holds blocks
-    # of BLOCK_FLOATS whatever B and T.
+    # and autograd kept z, sigmoid(z) and their gradients; the blocked layer holds
+    # KEEP_FLOATS of sigmoids and a block or two of BLOCK_FLOATS whatever B and T.
     z_mb = 16 * 4 * 4 * 1024 * 512 * 4 / 2 ** 20
     out = subprocess.run([sys.executable, '-c', _STEP], capture_output=True, text=True,
                          timeout=120, check=True)

@@ -57,9 +57,12 @@ def random_inputs(rng: np.random.Generator, B: int, K: int, T: int, fs: int, sca
     return x.astype(np.float32)
 
 
-def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int) -> torch.Tensor:
+def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int,
+          u: torch.Tensor | None = None) -> torch.Tensor:
+    """The loss of Eq. (15) on one secondary-path set; ``u``: ``model(y_w)`` when it is
+    already computed (one forward pass serves every set of a robust training)."""
     tau = model.cfg.tau
-    y = secondary_conv(model(y_w), S)
+    y = secondary_conv(model(y_w) if u is None else u, S)
     target = torch.nn.functional.pad(y_w, (tau, 0))[..., :y_w.shape[-1]]
     err = (y - target)[..., warm:]
     tp = (target[..., warm:] ** 2).mean(dim=(1, 2)).clamp_min(1e-20)
@@ -131,7 +134,8 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
                                          tc.T, cfg.fs, cfg.scale, tc.level_db))
 
     def loss_over_sets(batch):
-        return sum(_loss(model, S, batch, warm) for S in Ss) / len(Ss)
+        u = model(batch)
+        return sum(_loss(model, S, batch, warm, u) for S in Ss) / len(Ss)
 
     if warm_from is not None:
         init = _warm_start(model, warm_from, lambda: float(loss_over_sets(val)), init)
@@ -144,6 +148,7 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
                  epochs=tc.epochs, steps_per_epoch=tc.steps_per_epoch, patience=tc.patience,
                  desc='DecNet training' + (f' over {len(sets)} sets' if also else ''),
                  progress=progress)
+    model.release_memory()  # the hidden units kept between steps
     info = {**fitted, 'init': init, 'train_config': dataclasses.asdict(tc)}
     return model, info
 
