@@ -26,7 +26,11 @@ order: walked backwards they ran 2.4x slower), tanh is a vectorizable rational
 approximation (``tanh32``) and each output tile's dot product one compiled ``_dotf``: the
 batched kernel (``decnet_batch``, whole frames, four samples per pass over tiles of _QT
 hidden units that stay in cache) and the per-sample kernel (``decnet_forward``, shared
-with the fused ``decnet_closed_loop``) give the same bits at any framing.
+with the fused ``decnet_closed_loop``) give the same bits at any framing. Measured on the
+K = 8 cabin DecNet (D = 32, H = 512, 1.1 M multiply-adds per sample), one thread, against
+the BLAS frame path and the earlier per-sample kernel in alternate runs: decnet_lms
+2.9x -> 8.2x real time at frame 32, 4.8x -> 5.2x at frame 1 (the kernels alone: 52 and
+95 us per sample, about 43 % and 24 % of the core's AVX2 FMA peak at 3 GHz).
 
 Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 ``W[l, r, i]`` multiplies ``x_r(n - i)`` in the drive of speaker l.
@@ -998,9 +1002,9 @@ def _decnet_push(buf, pos, y, off, N, D, inv_scale):
 def _decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale, zt, pacc):
     """The DecNet over a whole frame (see ``decnet_forward``): for every input j, output
     i and tile of _QT of i's hidden units, every sample of the frame, four at a time
-    (``_hidden4``; the tile's rows of A stay in L1 cache over the frame), ``tanh32`` and
-    the tile's ``_dotf``: bit for bit the per-sample kernel's numbers. ``zt`` (4*_QT,),
-    ``pacc`` (N,) float32 scratch."""
+    (``_tile4``, or ``_hidden4`` where D is not a multiple of 8; the tile's rows of A stay
+    in cache over the frame), ``tanh32`` and the tile's ``_dotf``: bit for bit the
+    per-sample kernel's numbers. ``zt`` (4*_QT,), ``pacc`` (N,) float32 scratch."""
     K, D, KH = A.shape
     H = KH // K
     ix = _decnet_push(buf, pos, y, off, N, D, inv_scale)
