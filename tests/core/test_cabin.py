@@ -103,3 +103,27 @@ def test_every_controller_runs_eight_channels_and_two_references(alg, r2, tiny_d
         assert np.all(nr > 5), nr
         if alg != 'wiener':
             assert np.all(nr >= first - 1.0), (first, nr)  # still converging, not diverging
+
+
+def test_cabin_experiment_writes_its_table_and_figure_and_judges_the_claim(tmp_path):
+    from anc_core.experiments import cabin
+
+    s = cabin.run(tmp_path, seconds=4.0, sets=('cabin4',), noises=('white',),
+                  methods=('dc_fxlms', 'c_fxlms', 'decnet_lms'), workers=1, progress=False)
+    for f in ('cabin_summary.json', 'cabin_table.md', 'cabin.png'):
+        assert (tmp_path / f).is_file()
+    case = s['cases']['cabin4/white']
+    assert case['seats'] == ['front left', 'front right', 'rear left', 'rear right']
+    m = case['methods']
+    assert set(m) == {'off', 'wiener', 'dc_fxlms', 'c_fxlms', 'decnet_lms'}
+    # The bound is a bound: no controller's steady EMSE is below it (by more than the
+    # spread of a 0.4-s window), and uncontrolled is far above it.
+    for alg, v in m.items():
+        assert min(v['above_wiener_db']) > -1.0, (alg, v['above_wiener_db'])
+    assert min(m['off']['above_wiener_db']) > 30
+    assert all(abs(v) < 0.2 for v in m['off']['nr_seat_db'].values())
+    assert min(m['c_fxlms']['nr_seat_db'].values()) > 10
+    claim = case['claim_decoupling_beats_decentralized']
+    assert claim['holds'] == (m['decnet_lms']['emse_steady_db'] < m['dc_fxlms']['emse_steady_db'])
+    assert case['best_adaptive'] in ('dc_fxlms', 'c_fxlms', 'decnet_lms')
+    assert '| c_fxlms |' in (tmp_path / 'cabin_table.md').read_text()

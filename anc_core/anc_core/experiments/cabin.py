@@ -30,6 +30,8 @@ NOISES = ('white', 'car')
 METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc')
 FRAME = 32
 TAIL = 0.1
+COLORS = {'wiener': 'k', 'dc_fxlms': 'tab:blue', 'c_fxlms': 'tab:orange',
+          'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red', 'deep_manc': 'tab:purple'}
 
 
 def _seat_mean_db(values_db, seats) -> dict[str, float]:
@@ -106,12 +108,15 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
                 continue
             emse = np.asarray(g['emse_steady'])
             gap = metrics.db(emse) - metrics.db(w)
+            # Diverged: not finite, or louder than without control at some mic at the end.
+            diverged = not g['finite'] or min(g['nr_db']) < 0
             case['methods'][alg] = {
                 'nr_db': g['nr_db'], 'nr_seat_db': _seat_mean_db(g['nr_db'], seats),
                 'emse_steady_db': round(float(metrics.db(np.mean(emse))), 2),
                 'above_wiener_db': np.round(gap, 2).tolist(),
                 'above_wiener_seat_db': _seat_mean_db(gap, seats),
-                'diverged': not g['finite'], 'convergence_s': g['convergence_s'],
+                'diverged': diverged,
+                'convergence_s': None if diverged else g['convergence_s'],
                 'macs_per_sample': g['macs_per_sample'],
                 'realtime_factor': g['realtime_factor']}
         adaptive = [a for a in case['methods'] if a not in ('off', 'wiener', 'deep_manc')]
@@ -174,7 +179,7 @@ def plot(summary: dict, got: list[dict], png: pathlib.Path):
             v = [case['methods'][alg]['nr_seat_db'][s] for s in seats]
             ax[0, c].bar(np.arange(len(seats)) + (i - len(algs) / 2 + 0.5) * wdt, v, wdt,
                          label=alg, hatch='//' if alg == 'wiener' else None,
-                         fill=alg != 'wiener')
+                         fill=alg != 'wiener', color=COLORS.get(alg), edgecolor='k', lw=0.5)
         ax[0, c].set_xticks(np.arange(len(seats)), [s.replace(' ', '\n') for s in seats],
                             fontsize=8)
         ax[0, c].set_ylabel('NR, last 10 % (dB)')
@@ -183,7 +188,8 @@ def plot(summary: dict, got: list[dict], png: pathlib.Path):
         for g in got:
             if f'{g["set"]}/{g["noise"]}' == key and g['algorithm'] != 'off':
                 ax[1, c].plot(g['curve_t'], g['curve_db'], lw=0.9, label=g['algorithm'],
-                              ls='--' if g['algorithm'] == 'wiener' else '-')
+                              ls='--' if g['algorithm'] == 'wiener' else '-',
+                              color=COLORS.get(g['algorithm'], 'k'))
         ax[1, c].set_xlabel('time (s)')
         ax[1, c].set_ylabel('EMSE, mean over mics (dB)')
         ax[1, c].grid(alpha=0.3)
