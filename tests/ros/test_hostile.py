@@ -100,10 +100,18 @@ def test_a_second_controller_is_rejected_by_the_simulator(tmp_path):
                         '__node:=anc_controller_2'])
     try:
         assert wait_for_node('anc_controller_2', 60)  # up before the session starts
-        z, rep, _ = run_session(tmp_path, {'seconds': 30.0, 'seed': 3, 'save': str(save)},
-                                {'algorithm': 'c_fxlms'})
+        # An open-ended session stopped after thousands of frames: at 20x real time a
+        # fixed 30-s one can end before DDS discovery brings the second controller in.
+        with graph({'seconds': 3000.0, 'seed': 3, 'save': str(save)},
+                   {'algorithm': 'c_fxlms'}) as (c, s):
+            assert wait_for_frames(50, timeout=180), 'the session did not start'
+            assert wait_for_frames(4000, timeout=180)
+            sim_out = stop(s)
+            stop(c)
     finally:
         stop(second)
+    rep = json_lines(sim_out, 'nr_db')[-1]
+    z = np.load(save)
     assert rep['rejected_drives'] > 100  # every frame of one of the two
     assert rep['drive_timeouts'] == 0
     assert np.all(metrics.nr_db(z['d'], z['e']) > 15)
