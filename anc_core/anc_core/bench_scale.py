@@ -102,9 +102,10 @@ def run(report: dict, out_dir: str | pathlib.Path = 'results', seconds: float = 
                 for alg in algorithms:
                     cfg = ControllerConfig(L=L, model_dir=dm if alg == 'deep_manc' else None)
                     for frame in frames:
-                        # Short signals for the slow ones: each timing about a second.
+                        # A first estimate, then a signal of about 1 s of wall time each
+                        # (rtf seconds), within seconds / 4 .. 8 x seconds.
                         r = measure(ps, alg, cfg, frame, seconds / 4)
-                        secs = float(np.clip(r['rtf'] * 1.0, seconds / 4, 8 * seconds))
+                        secs = float(np.clip(r['rtf'], seconds / 4, 8 * seconds))
                         if secs > seconds / 4:
                             r = measure(ps, alg, cfg, frame, secs)
                         rows.append({'algorithm': alg, 'K': K, 'fs': fs, 'frame': frame,

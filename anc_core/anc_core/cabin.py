@@ -86,10 +86,7 @@ def jitter(lay: dict, seed: int) -> dict:
 def build(name: str, seed: int | None = None, fs: int = CABIN_FS):
     """The cabin path set ``name`` (pyroomacoustics), as a :class:`anc_core.paths.PathSet`;
     at another ``fs`` the paths and the reference's lead keep their lengths in time."""
-    import pyroomacoustics as pra
-    from scipy import signal
-
-    from .paths import ROOM_HPF_HZ, PathSet
+    from .paths import ROOM_HPF_HZ, PathSet, image_source_rirs
 
     lay = layout(name)
     if seed is not None:
@@ -97,25 +94,7 @@ def build(name: str, seed: int | None = None, fs: int = CABIN_FS):
     mics, spk, src = lay['mics'], lay['speakers'], lay['sources']
     K, R, fs = len(mics), len(src), int(fs)
     Lp, Ls, lead = (round(v * fs / CABIN_FS) for v in (CABIN_LP, CABIN_LS, REFERENCE_LEAD))
-    e_abs, max_order = pra.inverse_sabine(CABIN_RT60, CABIN_DIM)
-    saved = {k: pra.constants.get(k) for k in ('rir_hpf_enable', 'frac_delay_length')}
-    pra.constants.set('rir_hpf_enable', False)
-    try:
-        room = pra.ShoeBox(CABIN_DIM, fs=fs, materials=pra.Material(e_abs),
-                           max_order=max_order, air_absorption=False)
-        for s in (*src, *spk):
-            room.add_source(s)
-        room.add_microphone_array(np.asarray(mics).T)
-        room.compute_rir()
-        offset = pra.constants.get('frac_delay_length') // 2
-    finally:
-        for k, v in saved.items():
-            pra.constants.set(k, v)
-    # As in paths._room: the fractional-delay offset removed, a causal high-pass instead of
-    # pyroomacoustics' zero-phase one.
-    sos = signal.butter(2, ROOM_HPF_HZ, btype='highpass', fs=fs, output='sos')
-    full = [[signal.sosfilt(sos, np.asarray(room.rir[k][s], dtype=np.float64)[offset:])
-             for s in range(R + K)] for k in range(K)]
+    full, info = image_source_rirs(CABIN_DIM, CABIN_RT60, fs, [*src, *spk], mics)
 
     def cut(h, n, lead=0):
         h = np.pad(h, (lead, 0))[:n]
@@ -131,9 +110,9 @@ def build(name: str, seed: int | None = None, fs: int = CABIN_FS):
     tails_p = [[tail_db(full[k][r], Lp - lead) for r in range(R)] for k in range(K)]
     tails_s = [[tail_db(full[k][R + l], Ls) for l in range(K)] for k in range(K)]
     meta = {'name': name, 'seed': seed,
-            'source': f'pyroomacoustics {pra.__version__} image-source model (car cabin)',
-            'kind': 'simulated', 'rt60_s': CABIN_RT60, 'max_order': int(max_order),
-            'absorption': float(e_abs), 'fractional_delay_offset_removed': int(offset),
+            'source': f'pyroomacoustics {info["version"]} image-source model (car cabin)',
+            'kind': 'simulated', 'rt60_s': CABIN_RT60, 'max_order': info['max_order'],
+            'absorption': info['absorption'], 'fractional_delay_offset_removed': info['offset'],
             'highpass': f'causal butterworth order 2 at {ROOM_HPF_HZ} Hz',
             'common_gain': float(gain), 'licence': 'CC0-1.0',
             'reference_lead_samples': lead,

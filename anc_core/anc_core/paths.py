@@ -342,54 +342,64 @@ def _freefield(mics, spk, src) -> PathSet:
     return PathSet(prim, sec, fs, meta)
 
 
-def _room(mics, spk, src, lead: int = 0) -> PathSet:
-    """Image-source room of the paper, with pyroomacoustics' pitfalls handled.
+def image_source_rirs(dim, rt60: float, fs: int, sources, mics) -> tuple[list, dict]:
+    """Image-source responses of a shoebox ``dim`` (Sabine ``rt60``) at ``fs``, with
+    pyroomacoustics' pitfalls handled: ``rirs[k][s]`` (float64, full length) from source s
+    to microphone k, and the model's ``info`` (absorption, max_order, offset, version).
 
     pyroomacoustics (0.10) delays every RIR by frac_delay_length // 2 = 40 samples (the
     centre of its fractional-delay filters): that offset is removed. It also high-passes
     RIRs with a zero-phase filter by default, which smears energy before the direct sound
-    and makes the primary path non-causal: that filter is switched off, and a causal
-    2nd-order Butterworth high-pass at ROOM_HPF_HZ (a loudspeaker/microphone roll-off)
-    removes the image model's DC build-up instead. All paths are then scaled by one common
-    gain so that the mean energy of the s_kk is 1 (the optimal controller is unchanged).
-    ``lead`` delays the primary paths by that many samples (a reference taken upstream).
-    """
+    and makes a primary path non-causal: that filter is switched off (and the library's
+    settings restored), and a causal 2nd-order Butterworth high-pass at ROOM_HPF_HZ (a
+    loudspeaker/microphone roll-off) removes the image model's DC build-up instead."""
     import pyroomacoustics as pra
+    from scipy import signal
 
-    fs, K = ROOM_FS, len(mics)
-    e_abs, max_order = pra.inverse_sabine(ROOM_RT60, ROOM_DIM)
+    e_abs, max_order = pra.inverse_sabine(rt60, dim)
     saved = {k: pra.constants.get(k) for k in ('rir_hpf_enable', 'frac_delay_length')}
     pra.constants.set('rir_hpf_enable', False)
     try:
-        room = pra.ShoeBox(ROOM_DIM, fs=fs, materials=pra.Material(e_abs),
-                           max_order=max_order, air_absorption=False)
-        room.add_source(src)
-        for s in spk:
+        room = pra.ShoeBox(dim, fs=fs, materials=pra.Material(e_abs), max_order=max_order,
+                           air_absorption=False)
+        for s in sources:
             room.add_source(s)
-        room.add_microphone_array(np.array(mics).T)
+        room.add_microphone_array(np.asarray(mics).T)
         room.compute_rir()
         offset = pra.constants.get('frac_delay_length') // 2
     finally:
         for k, v in saved.items():
             pra.constants.set(k, v)
-
-    from scipy import signal
-
     sos = signal.butter(2, ROOM_HPF_HZ, btype='highpass', fs=fs, output='sos')
+    rirs = [[signal.sosfilt(sos, np.asarray(room.rir[k][s], dtype=np.float64)[offset:])
+             for s in range(len(sources))] for k in range(len(mics))]
+    info = {'absorption': float(e_abs), 'max_order': int(max_order), 'offset': int(offset),
+            'version': pra.__version__}
+    return rirs, info
+
+
+def _room(mics, spk, src, lead: int = 0) -> PathSet:
+    """Image-source room of the paper (responses from :func:`image_source_rirs`), cut to
+    ROOM_LP / ROOM_LS. All paths are then scaled by one common gain so that the mean
+    energy of the s_kk is 1 (the optimal controller is unchanged).
+    ``lead`` delays the primary paths by that many samples (a reference taken upstream).
+    """
+    fs, K = ROOM_FS, len(mics)
+    rirs, info = image_source_rirs(ROOM_DIM, ROOM_RT60, fs, [src, *spk], mics)
 
     def cut(h, n):
-        h = signal.sosfilt(sos, np.asarray(h, dtype=np.float64)[offset:])[:n]
+        h = h[:n]
         return np.pad(h, (0, n - len(h)))
 
-    prim = np.stack([np.pad(cut(room.rir[k][0], ROOM_LP - lead), (lead, 0))[None, :]
+    prim = np.stack([np.pad(cut(rirs[k][0], ROOM_LP - lead), (lead, 0))[None, :]
                      for k in range(K)])
-    sec = np.stack([np.stack([cut(room.rir[k][1 + l], ROOM_LS) for l in range(K)])
+    sec = np.stack([np.stack([cut(rirs[k][1 + l], ROOM_LS) for l in range(K)])
                     for k in range(K)])
     gain = 1.0 / np.sqrt(np.mean(np.sum(sec[np.arange(K), np.arange(K)] ** 2, axis=-1)))
     prim, sec = prim * gain, sec * gain
-    meta = {'source': f'pyroomacoustics {pra.__version__} image-source model',
-            'kind': 'simulated', 'rt60_s': ROOM_RT60, 'max_order': int(max_order),
-            'absorption': float(e_abs), 'fractional_delay_offset_removed': int(offset),
+    meta = {'source': f'pyroomacoustics {info["version"]} image-source model',
+            'kind': 'simulated', 'rt60_s': ROOM_RT60, 'max_order': info['max_order'],
+            'absorption': info['absorption'], 'fractional_delay_offset_removed': info['offset'],
             'highpass': f'causal butterworth order 2 at {ROOM_HPF_HZ} Hz',
             'common_gain': float(gain), 'licence': 'CC0-1.0', **_geometry_meta(mics, spk, src)}
     if lead:

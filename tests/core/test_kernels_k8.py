@@ -8,16 +8,13 @@ import pytest
 
 from anc_core import engine, kernels, paths, plant, reference
 from anc_core.controllers import ControllerConfig
-from anc_core.decnet.infer import BATCH_MIN, DecNetInference
+from anc_core.decnet.infer import BATCH_MIN
+
+from . import test_decnet_frame1 as frame1
 
 
-def random_net(K=8, D=32, H=16, scale=0.7, seed=0):
-    rng = np.random.default_rng(seed)
-    tensors = {'W1': rng.standard_normal((K, K, H, D)) / np.sqrt(D) * 3,
-               'b1': rng.standard_normal((K, K, H)),
-               'W2': rng.standard_normal((K, K, H)) / np.sqrt(H),
-               'b2': 0.1 * rng.standard_normal((K, K))}
-    return DecNetInference(tensors, {'K': K, 'D': D, 'H': H, 'tau': 4, 'scale': scale})
+def random_net(K=8, D=32, H=16, seed=0):
+    return frame1.random_net(K, D, H, seed=seed)
 
 
 def numpy_net(net, y):

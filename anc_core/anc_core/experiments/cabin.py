@@ -83,9 +83,7 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
     for name in sets:
         ps = paths.resolve(name)
         for m in methods:
-            cls = controllers.REGISTRY[m]
-            if hasattr(cls, 'prepare'):
-                cls.prepare(ControllerConfig(), ps)
+            controllers.REGISTRY[m].prepare(ControllerConfig(), ps)
     cells = [(s, nz, a, seconds, seed) for s in sets for nz in noises
              for a in ('off', 'wiener', *methods)]
     got = parallel_map(cell, cells, workers, progress, 'cabin: sessions')
