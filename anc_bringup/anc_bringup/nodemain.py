@@ -45,6 +45,13 @@ def run(name: str, make: Callable, body: Callable, report: Callable | None,
     except (KeyboardInterrupt, ExternalShutdownException):
         if node is not None and interrupted is not None:
             interrupted(node)
+    except RCLError:
+        if rclpy.ok():
+            raise
+        # A signal shut the context down while the node was being built (a launcher
+        # stopping it at start-up): rcl refuses the rest, which is an interrupt too.
+        if node is not None and interrupted is not None:
+            interrupted(node)
     except errors as exc:
         print(f'{name}: error: {exc}', file=sys.stderr, flush=True)
         code = 2
