@@ -12,6 +12,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+        ('share/' + package_name + '/layouts', glob('layouts/*.json')),
     ],
     install_requires=['setuptools'],
     zip_safe=False,
@@ -21,7 +22,8 @@ setup(
                 'bags.',
     license='Apache-2.0',
     entry_points={'console_scripts': ['anc_record = anc_bringup.recorder:main',
-                                      'anc_replay = anc_bringup.replay:main'],
+                                      'anc_replay = anc_bringup.replay:main',
+                                      'anc_view = anc_bringup.view:main'],
                   # the ROS subcommands of `anc` and the graph/bag parts of `make bench`
                   'anc.commands': ['ros = anc_bringup.cli:register'],
                   'anc.bench': ['graph = anc_bringup.bench_graph:run',

@@ -1,4 +1,5 @@
-"""Graph part of ``make bench``: lockstep realtime factor (K = 2 and K = 8), per-frame
+"""Graph part of ``make bench``: lockstep realtime factor (K = 2 and K = 8, and with the
+live view beside the graph against without it, side by side), per-frame
 controller compute time against the frame period, realtime-mode deadline misses (also while
 a swap's model trains), the start-up time of ``anc launch`` to the first drive, and each
 node's peak resident memory in a 600-s session."""
@@ -24,16 +25,22 @@ ALGS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms')
 TARGET_K8 = 10.0  # lockstep graph, c_fxlms on cabin8 (K = 8), x real time
 
 
-def session(sim: dict, ctrl: dict, timeout: float = 600) -> dict:
+def session(sim: dict, ctrl: dict, timeout: float = 600, view: bool = False) -> dict:
+    """The simulator's report of a lockstep or realtime session of the two nodes; ``view``:
+    with ``anc_view`` beside them (port 0), which the simulator waits for."""
     f = tempfile.NamedTemporaryFile('w', suffix='.yaml', delete=False)
     with f:
-        yaml.safe_dump({'anc_sim': {'ros__parameters': sim},
-                        'anc_controller': {'ros__parameters': ctrl}}, f)
+        yaml.safe_dump({'anc_sim': {'ros__parameters': {
+                            **sim, **({'monitors': 1} if view else {})}},
+                        'anc_controller': {'ros__parameters': ctrl},
+                        'anc_view': {'ros__parameters': {'port': 0}}}, f)
     env = dict(os.environ, PYTHONUNBUFFERED='1')
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     args = ['--ros-args', '--params-file', f.name]
+    v = subprocess.Popen([sys.executable, '-m', 'anc_bringup.view', *args], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) if view else None
     c = subprocess.Popen([sys.executable, '-m', 'anc_controller_node.controller_node', *args],
                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     s = subprocess.Popen([sys.executable, '-m', 'anc_sim_node.sim_node', *args], env=env,
@@ -41,13 +48,35 @@ def session(sim: dict, ctrl: dict, timeout: float = 600) -> dict:
     try:
         out, _ = s.communicate(timeout=timeout)
     finally:
-        for p in (s, c):
+        for p in (s, c, v):
             launcher.stop(p, 10)
         os.unlink(f.name)
     lines = [json.loads(x) for x in out.splitlines() if x.startswith('{"nr_db"')]
     if not lines:
         raise RuntimeError('the simulator reported nothing')
     return lines[-1]
+
+
+VIEW_TARGET = 0.10  # lockstep speed with the live view on: at most 10 % below it off
+
+
+def view_overhead(seconds: float = 30.0, pairs: int = 5) -> dict:
+    """Lockstep c_fxlms on room with and without ``anc_view`` beside the graph, in
+    alternating pairs (so that a drift of the machine's speed hits both alike): the median
+    realtime factor of each and their ratio."""
+    off, on = [], []
+    for _ in range(pairs):
+        off.append(session({'seconds': seconds}, {'algorithm': 'c_fxlms'})['realtime_factor'])
+        on.append(session({'seconds': seconds}, {'algorithm': 'c_fxlms'},
+                          view=True)['realtime_factor'])
+    m_off, m_on = statistics.median(off), statistics.median(on)
+    loss = 1 - m_on / m_off
+    print(f'lockstep graph with the live view, c_fxlms, {seconds:g} s, frame 32 (median of '
+          f'{pairs} alternating pairs): off {m_off:.1f}x, on {m_on:.1f}x real time, '
+          f'{100 * loss:.1f} % slower with the view (target <= {100 * VIEW_TARGET:.0f} %: '
+          f'{"met" if loss <= VIEW_TARGET else "NOT met"})')
+    return {'off_rtf': off, 'on_rtf': on, 'median_off': m_off, 'median_on': m_on,
+            'slowdown': loss}
 
 
 def frame_times(alg: str, seconds: float = 10.0, N: int = 32) -> np.ndarray:
@@ -89,6 +118,8 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
           f'{k8:.1f}x real time (target >= {TARGET_K8:g}x: '
           f'{"met" if k8 >= TARGET_K8 else "NOT met"})')
     ok &= k8 >= TARGET_K8
+    report['view'] = vo = view_overhead()
+    ok &= vo['slowdown'] <= VIEW_TARGET
     comp = {}
     for alg in ALGS:
         t = frame_times(alg)

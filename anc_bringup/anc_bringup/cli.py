@@ -32,6 +32,11 @@ def register(sub, add_controller_args, controller_config):
                     help='auxiliary noise at the mics relative to the error level (dB)')
     la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
     la.add_argument('--record', default=None, help='record the session to this bag dir')
+    la.add_argument('--view', action='store_true',
+                    help='also start the Foxglove live view (anc_view); with --record its '
+                         'derived values (running NR, spectra, drive levels) go into the bag')
+    la.add_argument('--view-port', type=int, default=None,
+                    help='--view: its WebSocket port (default 8765; 0: any free one)')
     la.add_argument('--io', choices=('graph', 'jack'), default='graph',
                     help='graph: the simulator node over DDS; jack: the audio node on a JACK '
                          'server, the virtual cabin as the plant')
@@ -48,6 +53,20 @@ def register(sub, add_controller_args, controller_config):
                     help='--io jack: the audio node only moves frames; the controller node '
                          'computes the drives over DDS (a frame more latency)')
     la.set_defaults(func=cmd_launch)
+
+    vw = sub.add_parser('view', help='the Foxglove live view of a running graph or replay '
+                        '(node anc_view; Ctrl-C stops it)')
+    vw.add_argument('--host', default=None, help='address to bind (default 127.0.0.1)')
+    vw.add_argument('--port', type=int, default=None, help='WebSocket port (default 8765)')
+    vw.add_argument('--rate-hz', type=float, default=None,
+                    help='NR, drive, status and events: messages per second at most (10)')
+    vw.add_argument('--spectrum-hz', type=float, default=None,
+                    help='spectra: messages per second at most (2)')
+    vw.add_argument('--republish', action='store_true',
+                    help='also publish the derived values as ROS topics (for a recorder)')
+    vw.add_argument('--layout', action='store_true',
+                    help='print the paths of the shipped Foxglove layouts and exit')
+    vw.set_defaults(func=cmd_view)
 
     pa = sub.add_parser('param', help='get or set a node parameter (like ros2 param)')
     psub = pa.add_subparsers(dest='param_cmd', required=True)
@@ -112,7 +131,26 @@ def cmd_launch(a) -> int:
            'secondary_change': a.secondary_change}
     ctrl = {'algorithm': a.algorithm, 'secondary_model': a.secondary_model,
             'identify_seconds': a.identify_seconds, 'aux_db': a.aux_db}
-    return launcher.launch(sim, ctrl, a.params_file, a.ros_args, a.record)
+    view = {'port': a.view_port} if a.view else None
+    if a.view_port is not None and not a.view:
+        print('anc: error: --view-port needs --view', file=sys.stderr)
+        return 2
+    return launcher.launch(sim, ctrl, a.params_file, a.ros_args, a.record, view=view)
+
+
+def cmd_view(a) -> int:
+    from . import layouts, view
+
+    if a.layout:
+        for name, path in layouts.shipped().items():
+            print(f'{name}: {path}')
+        return 0
+    params = {'host': a.host, 'port': a.port, 'rate_hz': a.rate_hz,
+              'spectrum_hz': a.spectrum_hz, 'republish': a.republish or None}
+    args = ['--ros-args', *[x for k, v in params.items() if v is not None
+                            for x in ('-p', f'{k}:={str(v).lower() if v is True else v}')],
+            *(a.ros_args or [])]
+    return view.main(args=[sys.argv[0], *args])
 
 
 def cmd_param(a) -> int:

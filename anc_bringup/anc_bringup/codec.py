@@ -77,6 +77,53 @@ def decode_frame(msg: Image, channels: int, samples: int, fs: int,
         raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
     return idx // samples, a
 
+def decode_cdr(data: bytes, channels: int, samples: int, fs: int,
+               what: str = 'frame') -> tuple[int, np.ndarray]:
+    """``decode_frame`` of a serialized Image (a raw subscription's bytes, CDR
+    little-endian), without building the message: the same checks, CodecError naming what
+    is wrong (also a truncated or foreign payload)."""
+    import struct
+
+    try:
+        if len(data) < 8 or data[1] != 1:
+            raise CodecError(f'{what}: not a little-endian CDR message')
+        body = memoryview(data)[4:]
+
+        def string(o):
+            (n,) = struct.unpack_from('<I', body, o)
+            if o + 4 + n > len(body):
+                raise CodecError(f'{what}: truncated message')
+            return bytes(body[o + 4:o + 4 + n]).rstrip(b'\0').decode(), o + 4 + n
+
+        sec, nsec = struct.unpack_from('<iI', body, 0)
+        _frame_id, o = string(8)
+        o = (o + 3) & ~3
+        h, w = struct.unpack_from('<II', body, o)
+        enc, o = string(o + 8)
+        big = body[o]
+        o = (o + 1 + 3) & ~3
+        step, n = struct.unpack_from('<II', body, o)
+    except (struct.error, IndexError, UnicodeDecodeError):
+        raise CodecError(f'{what}: truncated or not a sensor_msgs/Image') from None
+    if enc != ENCODING:
+        raise CodecError(f'{what}: encoding {enc!r}, expected {ENCODING!r}')
+    if big:
+        raise CodecError(f'{what}: big-endian data, expected little-endian')
+    if (h, w) != (channels, samples):
+        raise CodecError(f'{what}: {h} x {w} frame, expected {channels} x {samples}')
+    if step != 4 * w or n != 4 * h * w or o + 8 + n > len(body):
+        raise CodecError(f'{what}: step {step} and {n} data bytes, expected {4 * w} and '
+                         f'{4 * h * w}')
+    a = np.frombuffer(body, dtype='<f4', count=h * w, offset=o + 8).reshape(h, w)
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise CodecError(f'{what}: contains NaN or Inf')
+    idx = int(round((sec + nsec * 1e-9) * fs))
+    if idx % samples:
+        raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
+    return idx // samples, a
+
+
 def float_array(values) -> array.array:
     """Fast payload for Float32MultiArray.data (the per-element checks are slow)."""
     return array.array('f', np.ascontiguousarray(values, dtype=np.float32).tobytes())

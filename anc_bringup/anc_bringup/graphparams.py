@@ -1,5 +1,6 @@
 """The parameter tables of the graph's nodes: ``anc_sim``, ``anc_controller``,
-``anc_record`` and ``anc_replay``, each ``name: (default, type, description, range)``.
+``anc_record``, ``anc_replay`` and ``anc_view``, each
+``name: (default, type, description, range)``.
 
 One table per node, in one place: the node declares it (``params.declare``, which refuses
 a name that is not in it), and ``anc launch`` checks a params file and ``-p`` against it
@@ -22,6 +23,7 @@ S, I, D, B, SA = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGE
 
 SIM_NODE, CONTROLLER_NODE, RECORDER_NODE, REPLAY_NODE = ('anc_sim', 'anc_controller',
                                                          'anc_record', 'anc_replay')
+VIEW_NODE = 'anc_view'
 AUDIO_NODE = 'anc_audio'
 MODES = ('lockstep', 'realtime')
 
@@ -59,6 +61,9 @@ def _sim() -> dict:
                                         'drive)', (0.1, 3600.0)),
         'min_subscribers': (1, I, 'lockstep: subscribers each frame topic must have before the '
                                   'session starts (2 with a recorder)', (1, 16)),
+        'monitors': (0, I, 'lockstep: subscribers beyond those on /anc/error, /anc/disturbance '
+                           'and /anc/drive (not /anc/reference) before the session starts (1 '
+                           'with a live view)', (0, 16)),
         'save': ('', S, 'write x, d, e, u, eta (.npz) here at the end; \'\' = no', None),
         'publish_disturbance': (True, B, 'publish /anc/disturbance (d without control; a real '
                                          'stack has none)', None),
@@ -176,6 +181,21 @@ def _audio() -> dict:
             }
 
 
+VIEW = {
+    'host': ('127.0.0.1', S, "address the Foxglove WebSocket server binds ('0.0.0.0': every "
+                             "interface)", None),
+    'port': (8765, I, 'its TCP port (0: any free one, logged and in the report)', (0, 65535)),
+    'rate_hz': (10.0, D, 'NR, drive levels, status and events: messages per second at most',
+                (0.1, 100.0)),
+    'spectrum_hz': (2.0, D, 'spectra: messages per second at most (Welch over 2 s)',
+                    (0.1, 20.0)),
+    'republish': (False, B, 'also publish the derived values as ROS topics (/anc/view/nr_1s, '
+                            'nr_total, emse, drive_rms, drive_peak: Float32MultiArray; '
+                            '/anc/view/spectrum), so that a recorder writes them into its bag',
+                  None),
+    'seconds': (0.0, D, 'stop after this long (s); 0 = until stopped', (0.0, 1e9)),
+}
+
 PACES = ('session', 'log')
 REPLAY = {
     'bag': ('', S, 'bag directory or .mcap file', None),
@@ -200,7 +220,7 @@ def _lazy(name: str):
     if name == 'AUDIO':
         return _audio()
     return {SIM_NODE: _lazy('SIM'), CONTROLLER_NODE: _lazy('CONTROLLER'),
-            RECORDER_NODE: RECORDER, REPLAY_NODE: REPLAY}
+            RECORDER_NODE: RECORDER, REPLAY_NODE: REPLAY, VIEW_NODE: VIEW}
 
 
 def __getattr__(name: str):

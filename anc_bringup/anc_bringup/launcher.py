@@ -39,6 +39,7 @@ from .params import LAUNCHER_PID, ParameterNameError, check_names, coerce, did_y
 SIM = graphparams.SIM_NODE
 CTRL = graphparams.CONTROLLER_NODE
 REC = graphparams.RECORDER_NODE
+VIEW = graphparams.VIEW_NODE
 EXIT_RECORDING_LOST = 5  # the session completed, its recorder died during it
 WILDCARDS = ('/**', '**')
 
@@ -166,17 +167,33 @@ def _frames_recorded(record: pathlib.Path) -> int | None:
 
 def launch(sim: dict, ctrl: dict, params_file: str | None = None,
            ros_args: list[str] | None = None, record: str | None = None,
-           quiet: bool = False, record_params: dict | None = None) -> int:
+           quiet: bool = False, record_params: dict | None = None,
+           view: dict | None = None) -> int:
     """Start the graph; with ``record`` also ``anc_record`` into that bag directory (it
-    starts first, and the simulator waits for its subscriptions, so no frame is lost)."""
-    nodes = (SIM, CTRL, REC) if record else (SIM, CTRL)
+    starts first, and the simulator waits for its subscriptions, so no frame is lost); with
+    ``view`` (its parameters) also ``anc_view``, before the others and stopped after them
+    (the simulator waits for it too; with ``record`` it republishes its derived values and
+    the recorder writes them)."""
+    nodes = (SIM, CTRL) + ((REC,) if record else ()) + ((VIEW,) if view is not None else ())
     doc = build_params(params_file, sim, ctrl)
     extra = route_ros_args(doc, list(ros_args or []), nodes)
+    if view is not None:
+        from .qos import VIEW_DERIVED
+
+        vp = doc.setdefault(VIEW, {}).setdefault('ros__parameters', {})
+        vp.update({k: v for k, v in view.items() if v is not None})
+        if record:
+            vp['republish'] = True
+            doc.setdefault(REC, {}).setdefault('ros__parameters', {}).setdefault(
+                'topics', [*graphparams.RECORDER['topics'][0], *VIEW_DERIVED])
     if record:
         doc.setdefault(REC, {}).setdefault('ros__parameters', {}).update(
             {'output': str(record), 'wait_for': ['/anc/drive', '/anc/metrics'],
              **(record_params or {})})
+    if record:  # the simulator waits for their subscriptions
         doc[SIM]['ros__parameters']['min_subscribers'] = 2
+    if view is not None:
+        doc[SIM]['ros__parameters']['monitors'] = 1
     check(doc, nodes)
     rec = made = None
     if record:
@@ -202,6 +219,8 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         order = [(CTRL, 'anc_controller_node.controller_node'), (SIM, 'anc_sim_node.sim_node')]
         if record:
             order.insert(0, (REC, 'anc_bringup.recorder'))
+        if view is not None:
+            order.insert(0, (VIEW, 'anc_bringup.view'))
         for name, module in order:
             procs[name] = subprocess.Popen(
                 [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
@@ -211,6 +230,11 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
                 break
             if procs[SIM].poll() is not None:
                 code = procs[SIM].returncode
+                break
+            if VIEW in procs and procs[VIEW].poll() is not None and procs[VIEW].returncode:
+                print(f'anc launch: {VIEW} exited with {procs[VIEW].returncode}; stopping',
+                      file=sys.stderr)
+                code = procs[VIEW].returncode
                 break
             if REC in procs and not rec_died and procs[REC].poll() is not None:
                 # The session goes on without it; what reached the disk is recoverable.
@@ -236,7 +260,7 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
                 0 if until_stopped else 128 + stopped[0]
         if REC in procs and code == 0:
             time.sleep(0.5)  # the last frames in flight reach the recorder
-        for name in (SIM, CTRL, REC):
+        for name in (SIM, CTRL, REC, VIEW):
             if name in procs and not (name == REC and rec_died):
                 # after a failure, SIGTERM: a node still importing (its handlers not yet
                 # installed) ends quietly, where SIGINT would print a KeyboardInterrupt

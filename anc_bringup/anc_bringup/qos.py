@@ -10,10 +10,19 @@ CONFIG = '/anc/config'
 METRICS = '/anc/metrics'
 DIAGNOSTICS = '/diagnostics'
 CLOCK = '/clock'
+# anc_view's derived values as ROS topics (its ``republish``: for a recorder's bag), all
+# std_msgs/Float32MultiArray
+VIEW_DERIVED = ('/anc/view/nr_1s', '/anc/view/nr_total', '/anc/view/emse',
+                '/anc/view/drive_rms', '/anc/view/drive_peak', '/anc/view/spectrum')
 
 # Frames: reliable, deep enough that a lockstep session loses nothing.
 FRAMES = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                     depth=100, durability=DurabilityPolicy.VOLATILE)
+# A monitor's frames (anc_view): best effort, so that the publishers keep no
+# acknowledgement state for it and a monitor that falls behind loses frames, never the loop.
+MONITOR = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
+                     history=HistoryPolicy.KEEP_LAST, depth=100,
+                     durability=DurabilityPolicy.VOLATILE)
 # Config: latched for late joiners.
 CONFIG_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST, depth=1,

@@ -36,7 +36,9 @@ TYPES = {qos.REFERENCE: 'sensor_msgs/msg/Image', qos.ERROR: 'sensor_msgs/msg/Ima
          qos.DRIVE: 'sensor_msgs/msg/Image', qos.DISTURBANCE: 'sensor_msgs/msg/Image',
          qos.CONFIG: 'std_msgs/msg/String', qos.METRICS: 'std_msgs/msg/Float32MultiArray',
          qos.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
-         qos.CLOCK: 'rosgraph_msgs/msg/Clock'}
+         qos.CLOCK: 'rosgraph_msgs/msg/Clock',
+         # anc_view's derived values (republish)
+         **{t: 'std_msgs/msg/Float32MultiArray' for t in qos.VIEW_DERIVED}}
 DEFAULT_TOPICS = graphparams.RECORDER['topics'][0]
 FRAME_TOPICS = {qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE}
 # Topics whose messages carry the session time first (std_msgs/Header, or /clock's Time).

@@ -98,13 +98,14 @@ class SimNode(Node):
         self.ex.spin_once(timeout_sec=timeout_s)
 
     def peers_ready(self) -> bool:
-        m = self.cfg['min_subscribers']
-        # The simulator's own drive subscription counts: a recorder makes it 2.
+        m, v = self.cfg['min_subscribers'], self.cfg['monitors']
+        # The simulator's own drive subscription counts: a recorder makes it 2. A monitor
+        # (anc_view) subscribes to all but the reference.
         return (self.count_subscribers(qos.REFERENCE) >= m
                 and self.count_publishers(qos.DRIVE) > 0
-                and self.count_subscribers(qos.ERROR) >= m
-                and self.count_subscribers(qos.DISTURBANCE) >= m - 1
-                and self.count_subscribers(qos.DRIVE) >= m)
+                and self.count_subscribers(qos.ERROR) >= m + v
+                and self.count_subscribers(qos.DISTURBANCE) >= m - 1 + v
+                and self.count_subscribers(qos.DRIVE) >= m + v)
 
     def controller_present(self) -> bool:
         return self.count_publishers(qos.DRIVE) > 0
