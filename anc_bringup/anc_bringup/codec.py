@@ -77,11 +77,12 @@ def decode_frame(msg: Image, channels: int, samples: int, fs: int,
         raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
     return idx // samples, a
 
-def decode_cdr(data: bytes, channels: int, samples: int, fs: int,
-               what: str = 'frame') -> tuple[int, np.ndarray]:
+def decode_cdr(data: bytes, channels: int, samples: int, fs: int, what: str = 'frame',
+               frames: bool = False) -> tuple[int, np.ndarray]:
     """``decode_frame`` of a serialized Image (a raw subscription's bytes, CDR
     little-endian), without building the message: the same checks, CodecError naming what
-    is wrong (also a truncated or foreign payload)."""
+    is wrong (also a truncated or foreign payload). ``frames``: a block of whole frames of
+    ``samples`` (its width any positive multiple of it)."""
     import struct
 
     try:
@@ -109,8 +110,9 @@ def decode_cdr(data: bytes, channels: int, samples: int, fs: int,
         raise CodecError(f'{what}: encoding {enc!r}, expected {ENCODING!r}')
     if big:
         raise CodecError(f'{what}: big-endian data, expected little-endian')
-    if (h, w) != (channels, samples):
-        raise CodecError(f'{what}: {h} x {w} frame, expected {channels} x {samples}')
+    if h != channels or (w % samples if frames else w != samples) or w < 1:
+        raise CodecError(f'{what}: {h} x {w} frame, expected {channels} x '
+                         + (f'a multiple of {samples}' if frames else f'{samples}'))
     if step != 4 * w or n != 4 * h * w or o + 8 + n > len(body):
         raise CodecError(f'{what}: step {step} and {n} data bytes, expected {4 * w} and '
                          f'{4 * h * w}')

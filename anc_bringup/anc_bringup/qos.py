@@ -10,6 +10,8 @@ CONFIG = '/anc/config'
 METRICS = '/anc/metrics'
 DIAGNOSTICS = '/diagnostics'
 CLOCK = '/clock'
+# The simulator's monitor stream (blocks of e, d, u as played) for a live view
+MONITOR_STREAM = '/anc/monitor'
 # anc_view's derived values as ROS topics (its ``republish``: for a recorder's bag), all
 # std_msgs/Float32MultiArray
 VIEW_DERIVED = ('/anc/view/nr_1s', '/anc/view/nr_total', '/anc/view/emse',

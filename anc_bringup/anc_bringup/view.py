@@ -1,11 +1,14 @@
 """``anc_view``: a session, live in Foxglove (the Foxglove SDK's WebSocket server).
 
-Subscribes /anc/config, /anc/error, /anc/disturbance and /anc/drive (best effort, raw: the
-frames are decoded from their bytes, never built as messages) and /diagnostics, never
-/anc/reference: in lockstep the reference's delivery is on the loop's critical path (the
-simulator publishes synchronously), and one more subscriber there made the graph 23 %
-slower (c_fxlms on room, 8 alternating pairs of 20-s sessions; 0 % without it). A lockstep
-simulator waits for the view with its ``monitors`` parameter. Serves
+Subscribes /anc/config, /diagnostics and the simulator's /anc/monitor (blocks of e, d and u
+as played, ``monitor_frames`` frames each: one delivery per block); only where no simulator
+streams it (a real stack's audio node, a replayed bag) /anc/error, /anc/disturbance and
+/anc/drive. All best effort and raw (decoded from their bytes, never built as messages).
+The lockstep loop's publishers deliver synchronously, so a subscriber per frame topic is a
+delivery per frame on the loop's path: it made the graph 27 % slower (c_fxlms on room,
+5 alternating pairs of 30-s sessions), where the monitor stream keeps it within the
+target (``make bench``). A lockstep simulator waits for the view with its ``monitors``
+parameter. Serves
 :data:`anc_core.liveview.CHANNELS` as JSON channels with JSON schemas
 (``anc_core.liveview.SCHEMAS``) on ``ws://host:port``, subprotocol
 ``foxglove.sdk.v1``, for Foxglove's "Open connection" (with the layout
@@ -96,10 +99,10 @@ class ViewNode(Node):
         self.rejected = 0
         self.every = diag.Every(5.0)
         self.create_subscription(String, qos.CONFIG, self.on_config, qos.CONFIG_QOS)
-        for what, topic in (('error', qos.ERROR), ('disturbance', qos.DISTURBANCE),
-                            ('drive', qos.DRIVE)):
-            self.create_subscription(Image, topic, self.on_frame(what), qos.MONITOR,
-                                     raw=True)
+        self.create_subscription(Image, qos.MONITOR_STREAM, self.on_monitor, qos.MONITOR,
+                                 raw=True)
+        self.frame_subs = []  # the frame topics, when no simulator streams /anc/monitor
+        self.create_timer(1.0, self.choose_source)
         self.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, self.on_diagnostics,
                                  qos.STATUS)
         self.pubs = {}
@@ -123,10 +126,44 @@ class ViewNode(Node):
             return
         if self.view.configure(cfg):
             self.sessions += 1
+            self.choose_source()
             self.get_logger().info(f'session {cfg.source or "?"}: {cfg.paths_name}, fs '
                                    f'{cfg.fs}, K {cfg.K}, N {cfg.N}')
             for t in CHANNELS:
                 self.log(t, force=True)
+
+    def choose_source(self):
+        """The simulator's /anc/monitor blocks when it has a publisher, else the frame
+        topics (a real stack's audio node, a replayed bag): subscribed only then."""
+        streamed = self.count_publishers(qos.MONITOR_STREAM) > 0
+        if streamed and self.frame_subs:
+            for sub in self.frame_subs:
+                self.destroy_subscription(sub)
+            self.frame_subs = []
+            self.get_logger().info('the simulator streams /anc/monitor: frames from there')
+        elif not streamed and not self.frame_subs and self.view.cfg is not None:
+            self.frame_subs = [
+                self.create_subscription(Image, topic, self.on_frame(what), qos.MONITOR,
+                                         raw=True)
+                for what, topic in (('error', qos.ERROR), ('disturbance', qos.DISTURBANCE),
+                                    ('drive', qos.DRIVE))]
+            self.get_logger().info('no /anc/monitor: subscribed to the frame topics')
+
+    def on_monitor(self, data: bytes):
+        s = self.view.cfg
+        if s is None:
+            return
+        rows = 3 * s.K if s.publish_disturbance else 2 * s.K
+        try:
+            b, a = codec.decode_cdr(data, rows, s.N, s.fs, 'monitor', frames=True)
+        except codec.CodecError as exc:
+            self.rejected += 1
+            if self.every('monitor', time.monotonic()) is not None:
+                self.get_logger().warn(f'dropped a monitor block: {exc} ({self.rejected} so '
+                                       f'far)')
+            return
+        K = s.K
+        self.view.block(b, a[:K], a[K:2 * K] if s.publish_disturbance else None, a[-K:])
 
     def on_frame(self, what: str):
         feed = getattr(self.view, what)
@@ -199,7 +236,11 @@ class ViewNode(Node):
             ex.spin_once(timeout_sec=0.1)
 
     def report(self) -> dict:
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_SELF)
         return {'port': self.port, 'sessions': self.sessions,
+                'cpu_s': round(ru.ru_utime + ru.ru_stime, 3),
                 'frames': self.view.frames_paired if self.view.cfg else 0,
                 'rejected_frames': self.rejected, 'logged': self.logged,
                 'nr_1s_db': self.view.nr()['nr_1s_db']}
@@ -208,7 +249,13 @@ class ViewNode(Node):
         self.server.stop()
 
 
+NICE = 10  # the view yields the cores to the loop's nodes
+
+
 def main(args=None):
+    import os
+
+    os.nice(NICE)  # before rclpy: every thread of the process (DDS, the server) inherits it
     return nodemain.run('anc_view', ViewNode, ViewNode.spin, ViewNode.report,
                         ViewNode.finish, (ValueError,), args)
 

@@ -251,6 +251,12 @@ class _InProcess:
     def controller_present(self) -> bool:
         return True
 
+    def monitored(self) -> bool:
+        return False
+
+    def monitor(self, block: np.ndarray, b: int):
+        pass
+
     def ended(self):
         pass
 

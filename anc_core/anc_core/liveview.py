@@ -3,7 +3,9 @@
 ``LiveView`` is what the ``anc_view`` node feeds (the node only decodes frames and serves
 the messages): a session's ``/anc/config`` (:meth:`LiveView.configure`; a new session's
 source resets it), its error, disturbance and drive frames by frame index, the nodes'
-status key-values and the controller's structured events. It answers with JSON-ready
+status key-values and the controller's structured events. Frames of each kind come in
+order; one at or before the newest of its kind is dropped (a frame seen twice, from the
+monitor stream and a frame topic at a switch, counts once). It answers with JSON-ready
 dicts, one per channel of :data:`CHANNELS`, each with its JSON schema in
 :data:`SCHEMAS`; a value that is not finite is ``None`` (JSON has no NaN).
 
@@ -19,10 +21,11 @@ dicts, one per channel of :data:`CHANNELS`, each with its JSON schema in
   from 0 to fs / 2 (fewer samples than a segment: no spectrum yet).
 - Drive RMS and peak per loudspeaker over the last second, against the controller's
   output limit (from its status), in dB re the limit.
-- The status: the controller's algorithm, step, counters and state; the simulator's
-  deadline misses and drive timeouts; the audio node's xruns; counts of the events by
-  kind (swaps, guard trips, back-offs, holds, identifications, rebuilds on a measured
-  model).
+- The status: the controller's algorithm, step, counters and state (``anc_controller``'s,
+  or the audio node's when it runs the controller itself); the simulator's deadline
+  misses and drive timeouts, or the audio node's late drives and xruns; counts of the
+  events by kind (swaps, guard trips, back-offs, holds, identifications, rebuilds on a
+  measured model).
 - The last :data:`EVENTS_KEPT` events, newest last, with their session time.
 
 Memory is bounded: two seconds of samples per mic and a second of per-frame powers.
@@ -127,26 +130,75 @@ class LiveView:
     def disturbance(self, b: int, d: np.ndarray):
         self._signal('disturbance', b, d)
 
-    def _signal(self, what: str, b: int, a: np.ndarray):
+    def block(self, b: int, e: np.ndarray, d: np.ndarray | None = None,
+              u: np.ndarray | None = None):
+        """Whole frames b, b + 1, ... of e and (the same frames of) d and u at once, (K,
+        frames x N) each: the simulator's monitor stream. The same numbers as feeding them
+        frame by frame, at one numpy pass per block."""
         if self.cfg is None:
             return
+        K, N = self.cfg.K, self.cfg.N
+        for what, a in (('error', e), ('disturbance', d), ('drive', u)):
+            if a is None:
+                continue
+            M = a.shape[1] // N
+            skip = min(max(self.last_frame[what] - b + 1, 0), M)  # fed already
+            if skip == M:
+                continue
+            a = a[:, skip * N:M * N]
+            f = a.reshape(K, M - skip, N)
+            p = np.einsum('kmn,kmn->mk', f, f)  # (frames, K)
+            self.last_frame[what] = b + M - 1
+            if what == 'drive':
+                self._ring('drv', p, np.abs(f).max(axis=2).T)
+                self.changed.add('/anc/view/drive')
+                continue
+            self._push(what, a)
+            self._pair(what, b + skip, p)
+
+    def _signal(self, what: str, b: int, a: np.ndarray):
+        if self.cfg is None or b <= self.last_frame[what]:
+            return  # (frames come in order: an older one was fed already)
         self._push(what, a)
-        self.last_frame[what] = max(self.last_frame[what], b)
+        self.last_frame[what] = b
+        self._pair(what, b, np.einsum('kn,kn->k', a, a)[None])
+
+    def _pair(self, what: str, b: int, p: np.ndarray):
+        """Frames b, b + 1, ... of ``what`` with their powers ``p`` (frames, K): each one
+        whose mate (its error or disturbance) is in counts; the others wait for it."""
         other = 'disturbance' if what == 'error' else 'error'
-        mate = self.pending[other].pop(b, None)
-        if mate is None:
-            p = self.pending[what]
-            p[b] = np.einsum('kn,kn->k', a, a)
-            while len(p) > PENDING:
-                p.pop(min(p))
+        mates, mine = self.pending[other], self.pending[what]
+        if what == 'error' and not self.cfg.publish_disturbance:
             self.changed.add('/anc/view/nr')
-            return
-        mine = np.einsum('kn,kn->k', a, a)
-        pd, pe = (mine, mate) if what == 'disturbance' else (mate, mine)
-        self.ring[self.frames_paired % self.window] = pd, pe
-        self.frames_paired += 1
-        self.total += (pd, pe)
-        self.changed.update(('/anc/view/nr', '/anc/view/spectrum'))
+            return  # no disturbance will come: nothing to pair
+        pd, pe = [], []
+        for i in range(len(p)):
+            mate = mates.pop(b + i, None)
+            if mate is None:
+                mine[b + i] = p[i]
+                continue
+            pd.append(p[i] if what == 'disturbance' else mate)
+            pe.append(mate if what == 'disturbance' else p[i])
+        while len(mine) > PENDING:
+            mine.pop(min(mine))
+        self.changed.add('/anc/view/nr')
+        if pd:
+            pd, pe = np.array(pd), np.array(pe)
+            self._ring('ring', pd, pe)
+            self.total += (pd.sum(axis=0), pe.sum(axis=0))
+            self.changed.add('/anc/view/spectrum')
+
+    def _ring(self, name: str, a: np.ndarray, b: np.ndarray):
+        """Rows of (a, b) per frame into the ring ``name`` (the paired powers, or the drive's
+        power and peak), the oldest overwritten."""
+        count = 'frames_paired' if name == 'ring' else 'drv_n'
+        ring, n = getattr(self, name), getattr(self, count)
+        m = len(a)
+        keep = min(m, self.window)
+        idx = (n + np.arange(m - keep, m)) % self.window
+        ring[idx, 0] = a[m - keep:]
+        ring[idx, 1] = b[m - keep:]
+        setattr(self, count, n + m)
 
     def _push(self, what: str, a: np.ndarray):
         buf, n = self.buf[what], a.shape[1]
@@ -158,11 +210,10 @@ class LiveView:
         self.buf_n[what] = min(self.buf_n[what] + n, self.spec_len)
 
     def drive(self, b: int, u: np.ndarray):
-        if self.cfg is None:
+        if self.cfg is None or b <= self.last_frame['drive']:
             return
-        self.drv[self.drv_n % self.window] = np.einsum('kn,kn->k', u, u), np.abs(u).max(axis=1)
-        self.drv_n += 1
-        self.last_frame['drive'] = max(self.last_frame['drive'], b)
+        self._ring('drv', np.einsum('kn,kn->k', u, u)[None], np.abs(u).max(axis=1)[None])
+        self.last_frame['drive'] = b
         self.changed.add('/anc/view/drive')
 
     def status(self, name: str, values: dict[str, str]):
@@ -174,8 +225,8 @@ class LiveView:
         kept.clear()
         kept.update(values)
         self.changed.add('/anc/view/status')
-        if name == 'anc_controller':
-            self.changed.add('/anc/view/drive')  # its output limit
+        if name in ('anc_controller', 'anc_audio'):
+            self.changed.add('/anc/view/drive')  # the output limit
 
     def event(self, values: dict[str, str], text: str = ''):
         """A structured event of the controller (``anc_controller/event`` key-values)."""
@@ -253,7 +304,7 @@ class LiveView:
         return out
 
     def drive_levels(self) -> dict:
-        limit = _number_or_none(self.controller.get('output_limit'))
+        limit = _number_or_none(self._controller().get('output_limit'))
         out = {'t_s': self.t_s(), 'window_s': NR_WINDOW_S, 'output_limit': limit,
                'rms': [], 'peak': [], 'rms_db_re_limit': [], 'peak_db_re_limit': [],
                'speakers': []}
@@ -283,8 +334,13 @@ class LiveView:
                                                 if k != 'rebuild'),
                 'events': list(self.events_list)}
 
+    def _controller(self) -> dict:
+        """The controller's status: anc_controller's, or the audio node's when it runs the
+        controller in its own process (local mode)."""
+        return self.controller or (self.audio if 'algorithm' in self.audio else {})
+
     def status_msg(self) -> dict:
-        c, s, a = self.controller, self.sim, self.audio
+        c, s, a = self._controller(), self.sim, self.audio
 
         def count(d, key):
             v = _number_or_none(d.get(key))
@@ -307,8 +363,9 @@ class LiveView:
                 'build_failed': self.events_seen['build_failed'],
                 'changes_detected': self.events_seen['change_detected'],
                 'sim_frames': count(s, 'frames') if s else count(a, 'frames'),
+                # the audio node: cycles whose drive was not there in time
                 'deadline_misses': count(s, 'deadline_misses') if s
-                else count(a, 'missed_drives'),
+                else count(a, 'late_drives'),
                 'drive_timeouts': count(s, 'drive_timeouts'),
                 'xruns': count(a, 'xruns'),
                 'events': dict(self.events_seen)}

@@ -1,8 +1,9 @@
 """The simulator's session loops, lockstep and realtime, over a :class:`SimRuntime` and a
 wire: what the simulator node runs, without ROS.
 
-The wire (the node) publishes frames and the clock, spins its executor, and counts the
-peers on the frame topics; the loop decides when a frame is published, how long a drive
+The wire (the node) publishes frames, the clock and the monitor stream (blocks of e, d and
+u as played, for a live view, only while it has a subscriber), spins its executor, and
+counts the peers on the frame topics; the loop decides when a frame is published, how long a drive
 is waited for, what plays when it is missing, and when the session ends.
 
 lockstep: reference b, wait for drive b (timeout reported), error b, then b + 1; the
@@ -38,6 +39,10 @@ class Wire(Protocol):
 
     def controller_present(self) -> bool: ...  # a publisher on /anc/drive
 
+    def monitored(self) -> bool: ...  # /anc/monitor has a subscriber (a live view)
+
+    def monitor(self, block: np.ndarray, b: int): ...  # a monitor block from frame b on
+
     def ended(self): ...  # after the report: the last diagnostics, the save file
 
 
@@ -55,6 +60,11 @@ class SimLoop:
         self.timed_from = 0  # frames before this one are not in wall_s
         self.deferred = None  # (d, b): the disturbance frame still to publish
         self._d = None
+        # the monitor stream: e, d (when published) and u as played, of monitor_frames
+        # frames per block, while /anc/monitor has a subscriber
+        self.monitor_frames = int(cfg.get('monitor_frames', 0))
+        self.mon: list[np.ndarray] = []
+        self.mon_first = 0
         self.every, self.every2 = Every(1.0), Every(2.0)
         # the node's settings; the offline engine (one process, no discovery, a controller
         # that builds in the loop's thread) sets all three off
@@ -77,11 +87,27 @@ class SimLoop:
         x, self._d = self.rt.start(b)
         self.wire.send('reference', x, b)
         self.flush_disturbance()
+        self.flush_monitor()
         self.wire.clock(b)
 
     def finish_frame(self, b: int, u: np.ndarray):
-        self.wire.send('error', self.rt.finish(b, u), b)
+        e = self.rt.finish(b, u)
+        self.wire.send('error', e, b)
         self.deferred = (self._d, b)
+        if self.monitor_frames and (self.mon or self.wire.monitored()):
+            if not self.mon:
+                self.mon_first = b
+            rows = (e, self._d, u) if self.cfg['publish_disturbance'] else (e, u)
+            self.mon.append(np.vstack(rows))
+
+    def flush_monitor(self, last: bool = False):
+        """Publish the monitor block once it holds ``monitor_frames`` frames (``last``: the
+        frames it holds), off the loop's critical path as the disturbance is: after the
+        next reference. One message per block, where a subscriber per frame topic would
+        cost the lockstep loop a delivery per frame."""
+        if self.mon and (last or len(self.mon) >= self.monitor_frames):
+            self.wire.monitor(np.hstack(self.mon), self.mon_first)
+            self.mon = []
 
     def flush_disturbance(self):
         if self.deferred is not None:
@@ -116,6 +142,7 @@ class SimLoop:
                 if self.done.is_set() or not self._lockstep_frame(b):
                     break
             self.flush_disturbance()
+            self.flush_monitor(last=True)
             if self.hold_gc:
                 gc.enable()
             self.report()
@@ -192,6 +219,7 @@ class SimLoop:
                 if self.rt.nframes is None or b < self.rt.nframes:
                     self.start_frame(b)
             self.flush_disturbance()
+            self.flush_monitor(last=True)
             gc.enable()
             self.report()
         except Exception as exc:  # noqa: BLE001  (the session ends with a clear exit)

@@ -2,7 +2,9 @@
 
 Publishes /anc/reference (R x N), /anc/error and /anc/disturbance (K x N) as 32FC1
 Image frames stamped with their first sample's time, /anc/config (transient local JSON)
-and /clock; subscribes /anc/drive (K x N).
+and /clock, and, while it has a subscriber (a live view), /anc/monitor: blocks of
+``monitor_frames`` frames of e, d (when published) and u as played, (3K or 2K) x (frames x
+N); subscribes /anc/drive (K x N).
 
 A thin adapter over :class:`anc_core.simloop.SimLoop` (the lockstep and realtime
 sessions: when a frame is published, how long a drive is waited for, what plays when it
@@ -63,6 +65,7 @@ class SimNode(Node):
         self.pub_cfg = self.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
         self.pub_clock = self.create_publisher(Clock, qos.CLOCK, qos.STATUS)
         self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
+        self.pub_monitor = self.create_publisher(Image, qos.MONITOR_STREAM, qos.FRAMES)
         self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
         self.loop = SimLoop(self.rt, self, g, self.get_logger())
         self.saved = False
@@ -91,6 +94,13 @@ class SimNode(Node):
         self.pubs[what].publish(codec.to_msg(frame, b * self.N, self.fs,
                                              f'{what}@{self.session.source}'))
 
+    def monitored(self) -> bool:
+        return self.pub_monitor.get_subscription_count() > 0
+
+    def monitor(self, block, b: int):
+        self.pub_monitor.publish(codec.to_msg(block, b * self.N, self.fs,
+                                              f'monitor@{self.session.source}'))
+
     def clock(self, b: int):
         self.pub_clock.publish(Clock(clock=codec.stamp_of(b * self.N, self.fs)))
 
@@ -98,14 +108,14 @@ class SimNode(Node):
         self.ex.spin_once(timeout_sec=timeout_s)
 
     def peers_ready(self) -> bool:
-        m, v = self.cfg['min_subscribers'], self.cfg['monitors']
-        # The simulator's own drive subscription counts: a recorder makes it 2. A monitor
-        # (anc_view) subscribes to all but the reference.
+        m = self.cfg['min_subscribers']
+        # The simulator's own drive subscription counts: a recorder makes it 2.
         return (self.count_subscribers(qos.REFERENCE) >= m
                 and self.count_publishers(qos.DRIVE) > 0
-                and self.count_subscribers(qos.ERROR) >= m + v
-                and self.count_subscribers(qos.DISTURBANCE) >= m - 1 + v
-                and self.count_subscribers(qos.DRIVE) >= m + v)
+                and self.count_subscribers(qos.ERROR) >= m
+                and self.count_subscribers(qos.DISTURBANCE) >= m - 1
+                and self.count_subscribers(qos.DRIVE) >= m
+                and self.count_subscribers(qos.MONITOR_STREAM) >= self.cfg['monitors'])
 
     def controller_present(self) -> bool:
         return self.count_publishers(qos.DRIVE) > 0

@@ -206,3 +206,51 @@ def test_every_message_is_json_without_nan_and_valid_for_its_schema():
         jsonschema.validate(m, SCHEMAS[ch][1])
     assert v.nr()['nr_1s_db'][1] is None
     assert len({name for name, _ in SCHEMAS.values()}) == len(CHANNELS) == len(SCHEMAS)
+
+
+def test_an_audio_node_that_runs_the_controller_gives_its_status_and_limit():
+    v = LiveView()
+    v.configure(cfg(N=32))
+    v.status('anc_audio', {'algorithm': 'dc_fxlms', 'mu': '0.05', 'output_limit': '2.0',
+                           'xruns': '4', 'late_drives': '2', 'frames': '100'})
+    v.drive(0, np.ones((2, 32)))
+    st = v.status_msg()
+    assert (st['algorithm'], st['xruns'], st['deadline_misses'], st['sim_frames']) == \
+        ('dc_fxlms', 4, 2, 100)
+    assert v.drive_levels()['peak_db_re_limit'] == pytest.approx([-6.0206] * 2, abs=1e-3)
+
+
+def test_a_frame_fed_twice_counts_once():
+    v = LiveView()
+    v.configure(cfg(N=32))
+    d = np.random.default_rng(6).standard_normal((2, 10 * 32))
+    feed(v, d, 0.1 * d, 32)
+    once = v.nr()
+    feed(v, d[:, :5 * 32], 0.5 * d[:, :5 * 32], 32, start=5)  # frames 5..9 again
+    assert v.nr() == once and v.frames_paired == 10
+
+
+@pytest.mark.parametrize('M', [1, 7, 16, 80])
+def test_blocks_of_frames_give_the_numbers_of_frame_by_frame_feeding(M):
+    """The monitor stream's blocks (any length, also longer than the NR window, and one
+    that overlaps frames fed before) give the numbers that feeding frame by frame gives."""
+    rng = np.random.default_rng(7)
+    N, n = 32, 160
+    d = rng.standard_normal((2, n * N))
+    e = 0.3 * d + 0.01 * rng.standard_normal(d.shape)
+    u = rng.standard_normal(d.shape)
+    a, b = LiveView(), LiveView()
+    a.configure(cfg(N=N))
+    b.configure(cfg(N=N))
+    for k in range(n):
+        sl = slice(k * N, (k + 1) * N)
+        a.disturbance(k, d[:, sl])
+        a.error(k, e[:, sl])
+        a.drive(k, u[:, sl])
+    for k0 in range(0, n, M):
+        sl = slice(k0 * N, min(k0 + M, n) * N)
+        b.block(k0, e[:, sl], d[:, sl], u[:, sl])
+    b.block(n - 3, e[:, -3 * N:], d[:, -3 * N:], u[:, -3 * N:])  # seen already
+    for m in ('nr', 'spectrum', 'drive_levels'):
+        x, y = getattr(a, m)(), getattr(b, m)()
+        assert json.dumps(x) == json.dumps(y), m

@@ -63,6 +63,16 @@ class Wire:
     def controller_present(self):
         return self.ctrl is not None
 
+    watched = False  # a subscriber on /anc/monitor
+    blocks: list = []
+
+    def monitored(self):
+        return self.watched
+
+    def monitor(self, block, b):
+        self.sent.append(('monitor', b))
+        self.blocks = [*self.blocks, (b, np.array(block))]
+
     def ended(self):
         self.sent.append(('ended', -1))
 
@@ -185,3 +195,31 @@ def test_realtime_plays_each_drive_a_frame_late_and_the_controller_models_that_f
     # and not the per-sample plant: without the frame the errors differ
     res0, _ = engine.run_guarded(freefield, 'c_fxlms', None, seconds=seconds, seed=4)
     assert not np.allclose(got['e'][:, :n], res0.e[:, :n], atol=1e-6)
+
+
+@pytest.mark.parametrize('disturbance', [True, False])
+def test_the_monitor_stream_carries_every_frame_once_as_played_off_the_critical_path(
+        freefield, disturbance):
+    """With a subscriber on /anc/monitor, blocks of monitor_frames frames carry e, d (when
+    published) and u as the plant played them, every frame once, the last block partial;
+    each block goes out after a reference, never between an error and the next reference;
+    without a subscriber nothing is sent."""
+    sim, rt = _pair(freefield, seconds=1.0)
+    wire = Wire(sim, rt)
+    wire.watched = True
+    loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 8,
+                               'publish_disturbance': disturbance}, Log())
+    loop.run_lockstep()
+    got, n, K, N = sim.recorded(), sim.nframes, sim.K, sim.N
+    firsts = [b for b, _ in wire.blocks]
+    assert firsts == list(range(0, n, 8))
+    block = np.hstack([a for _, a in wire.blocks])
+    rows = [got['e'], got['d'], got['u']] if disturbance else [got['e'], got['u']]
+    np.testing.assert_array_equal(block, np.vstack(rows))
+    assert wire.blocks[-1][1].shape[1] == (n - firsts[-1]) * N
+    for i, ev in enumerate(wire.sent[:-2]):
+        if ev[0] == 'monitor':
+            assert wire.sent[i - 1][0] in ('reference', 'disturbance'), wire.sent[i - 2:i + 1]
+    quiet = Wire(*_pair(freefield, seconds=1.0))
+    SimLoop(quiet.sim, quiet, {**CFG, 'monitor_frames': 8}, Log()).run_lockstep()
+    assert not quiet.blocks and ('monitor', 0) not in quiet.sent

@@ -1,5 +1,5 @@
 """Fuzzing of every reader and decoder but the bags (tests/fuzz/test_fuzz_bag.py): the frame
-codec, SessionConfig JSON, path-set .npz, checkpoints, WAV, CLI arguments.
+codec (messages and raw CDR bytes), SessionConfig JSON, path-set .npz, checkpoints, WAV, CLI arguments.
 
 The property for each: a clear error of the reader's own type, or a correct result; never
 another exception, a hang (each example under a deadline), or NaN in an output.
@@ -121,6 +121,62 @@ def test_codec_round_trip_of_valid_frames_and_single_damage(K, N, first, fs, see
     with pytest.raises(codec.CodecError, match='^error: ') as exc:
         codec.from_msg(msg, K, N, 'error')
     assert want in str(exc.value), (damage, str(exc.value))  # it says what is wrong
+
+
+@FUZZ
+@given(K=st.integers(1, 4), N=st.integers(1, 40), b=st.integers(0, 10 ** 6),
+       frame_id=st.text(max_size=40), damage=st.sampled_from(
+           [None, 'encoding', 'height', 'width', 'step', 'bigendian', 'short', 'nan',
+            'stamp']), seed=st.integers(0, 2 ** 32 - 1))
+def test_the_raw_decoder_agrees_with_the_message_decoder(K, N, b, frame_id, damage, seed):
+    """decode_cdr (anc_view's raw subscriptions) of a serialized Image gives what
+    decode_frame gives of the message: the same frame index and values, or a CodecError
+    for the same damage."""
+    from rclpy.serialization import serialize_message
+
+    from anc_bringup import codec
+    msg = codec.to_msg(np.random.default_rng(seed).standard_normal((K, N)), b * N, 2000,
+                       frame_id)
+    if damage == 'encoding':
+        msg.encoding = '64FC1'
+    elif damage in ('height', 'width', 'step'):
+        setattr(msg, damage, getattr(msg, damage) + 1)
+    elif damage == 'bigendian':
+        msg.is_bigendian = 1
+    elif damage == 'short':
+        msg.data = bytes(msg.data)[:-4]
+    elif damage == 'nan':
+        raw = bytearray(msg.data)
+        raw[-4:] = np.float32(np.inf).tobytes()
+        msg.data = bytes(raw)
+    elif damage == 'stamp':
+        msg.header.stamp.nanosec += 100_000  # between two frame boundaries at 2 kHz
+    data = serialize_message(msg)
+    try:
+        want = codec.decode_frame(msg, K, N, 2000, 'error')
+    except codec.CodecError:
+        with pytest.raises(codec.CodecError, match='^error: '):
+            codec.decode_cdr(data, K, N, 2000, 'error')
+        return
+    got = codec.decode_cdr(data, K, N, 2000, 'error')
+    assert got[0] == want[0]
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+@FUZZ
+@given(data=flips(b'\x00\x01\x00\x00' + bytes(range(200))))
+def test_the_raw_decoder_refuses_any_damaged_bytes_with_a_codec_error(data):
+    from rclpy.serialization import serialize_message
+
+    from anc_bringup import codec
+    good = serialize_message(codec.to_msg(np.ones((2, 8)), 64, 2000, 'error@x'))
+    for raw in (data, good[:len(data) % len(good)], good[:20] + data[:40] + good[60:]):
+        try:
+            b, a = codec.decode_cdr(raw, 2, 8, 2000, 'error')
+        except codec.CodecError as exc:
+            assert str(exc).startswith('error: ')
+            continue
+        assert a.shape == (2, 8) and np.all(np.isfinite(a)) and b >= 0
 
 
 def test_codec_stamps_are_the_first_sample_time_in_canonical_form():

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import pathlib
 import socket
 import struct
 import subprocess
@@ -212,3 +213,27 @@ def test_the_shipped_layouts_are_the_built_ones_and_name_only_served_channels():
     assert r.returncode == 0
     assert {line.split(': ', 1)[1] for line in r.stdout.splitlines()} == \
         {str(p) for p in files.values()}
+
+
+def test_the_view_of_a_replayed_bag_shows_the_bags_own_nr():
+    from anc_bringup import session
+    from anc_core import metrics
+
+    sample = pathlib.Path(__file__).resolve().parents[2] / 'bags' / 'sample'
+    s = session.load(sample)
+    want = metrics.nr_db(s.d, s.e, tail=0.1)  # the bag's last second (10-s session)
+    port = free_port()
+    view = graph.start(VIEW, 'anc_view', {'port': port})
+    try:
+        c = Client(port)
+        assert graph.wait_for_node('anc_view', 30)
+        time.sleep(1.0)  # its subscriptions matched before the first frame is played
+        rp = subprocess.run([sys.executable, '-m', 'anc_core.cli', 'replay', str(sample),
+                             '--rate', '2'], env=graph.env(), capture_output=True, text=True,
+                            timeout=120)
+        assert rp.returncode == 0, rp.stderr[-2000:]
+        nr = c.get('/anc/view/nr', lambda m: m['t_s'] == 10.0)
+        assert np.allclose(nr['nr_1s_db'], want, atol=0.5), (nr['nr_1s_db'], want)
+        c.close()
+    finally:
+        graph.stop(view)
