@@ -210,7 +210,7 @@ def test_the_monitor_stream_carries_every_frame_once_as_played_off_the_critical_
     loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 8,
                                'publish_disturbance': disturbance}, Log())
     loop.run_lockstep()
-    got, n, K, N = sim.recorded(), sim.nframes, sim.K, sim.N
+    got, n, N = sim.recorded(), sim.nframes, sim.N
     firsts = [b for b, _ in wire.blocks]
     assert firsts == list(range(0, n, 8))
     block = np.hstack([a for _, a in wire.blocks])

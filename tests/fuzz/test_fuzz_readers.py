@@ -1,5 +1,6 @@
 """Fuzzing of every reader and decoder but the bags (tests/fuzz/test_fuzz_bag.py): the frame
-codec (messages and raw CDR bytes), SessionConfig JSON, path-set .npz, checkpoints, WAV, CLI arguments.
+codec (messages and raw CDR bytes), SessionConfig JSON, path-set .npz, checkpoints, WAV,
+CLI arguments.
 
 The property for each: a clear error of the reader's own type, or a correct result; never
 another exception, a hang (each example under a deadline), or NaN in an output.
