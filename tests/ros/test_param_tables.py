@@ -72,6 +72,13 @@ def test_the_audio_nodes_own_parameters_are_in_its_manual_with_their_defaults():
             assert rows[name] == _shown(default), (name, rows[name], default)
 
 
+def test_the_views_parameters_are_in_its_manual_with_their_defaults():
+    rows = _rows('docs/view.md', '**Parameters**')
+    assert set(rows) == set(graphparams.VIEW)
+    for name, (default, *_rest) in graphparams.VIEW.items():
+        assert rows[name] == _shown(default), (name, rows[name], default)
+
+
 def test_the_replay_parameters_the_manual_names_are_the_declared_ones():
     text = (ROOT / 'docs/recording.md').read_text()
     para = text[text.index('**anc_replay**'):text.index('Replaying a bag into')]
