@@ -8,7 +8,8 @@ fades, clip, guard): this file declares parameters, decodes, encodes and publish
 Subscribes /anc/config, /anc/reference, /anc/error and /anc/disturbance (when the session
 has it: NR metrics and the guard's pre-control level only); publishes /anc/drive,
 /anc/metrics (per-mic error power dB, then NR dB, NaN without the disturbance) and
-/diagnostics (a status at 1 Hz, and an ``anc_controller/event`` status per event).
+/diagnostics (a status at 1 Hz and after each swap, and an ``anc_controller/event`` status
+per event).
 """
 
 from __future__ import annotations
@@ -151,6 +152,8 @@ class ControllerNode(Node):
         else:
             self.get_logger().warn(text)
         self.pub_diag.publish(self.stamped(diag.event_status(ev, text, extra), ev.frame))
+        if ev.kind == 'swap':  # what drives now (its step, its clip), not a second later
+            self.publish_status()
 
     def stamped(self, st, frame: int) -> DiagnosticArray:
         s = self.host.session
