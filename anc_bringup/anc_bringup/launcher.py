@@ -174,22 +174,25 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
     ``view`` (its parameters) also ``anc_view``, before the others and stopped after them
     (the simulator waits for it too; with ``record`` it republishes its derived values and
     the recorder writes them)."""
+    from . import qos
+
     nodes = (SIM, CTRL) + ((REC,) if record else ()) + ((VIEW,) if view is not None else ())
     doc = build_params(params_file, sim, ctrl)
     extra = route_ros_args(doc, list(ros_args or []), nodes)
     if view is not None:
-        from .qos import VIEW_DERIVED
-
         vp = doc.setdefault(VIEW, {}).setdefault('ros__parameters', {})
         vp.update({k: v for k, v in view.items() if v is not None})
         if record:
             vp['republish'] = True
             doc.setdefault(REC, {}).setdefault('ros__parameters', {}).setdefault(
-                'topics', [*graphparams.RECORDER['topics'][0], *VIEW_DERIVED])
+                'topics', [*graphparams.RECORDER['topics'][0], *qos.VIEW_DERIVED])
     if record:
+        # with the view, the recorder also waits for its derived topics' publishers (the
+        # simulator waits for the recorder's frame subscriptions, made only after those)
+        first = ['/anc/drive', '/anc/metrics'] + ([qos.VIEW_DERIVED[0]] if view is not None
+                                                  else [])
         doc.setdefault(REC, {}).setdefault('ros__parameters', {}).update(
-            {'output': str(record), 'wait_for': ['/anc/drive', '/anc/metrics'],
-             **(record_params or {})})
+            {'output': str(record), 'wait_for': first, **(record_params or {})})
     if record:  # the simulator waits for their subscriptions
         doc[SIM]['ros__parameters']['min_subscribers'] = 2
     if view is not None:
@@ -260,7 +263,7 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
                 0 if until_stopped else 128 + stopped[0]
         if REC in procs and code == 0:
             time.sleep(0.5)  # the last frames in flight reach the recorder
-        for name in (SIM, CTRL, REC, VIEW):
+        for name in (SIM, CTRL, VIEW, REC):  # the recorder last: it gets what they sent
             if name in procs and not (name == REC and rec_died):
                 # after a failure, SIGTERM: a node still importing (its handlers not yet
                 # installed) ends quietly, where SIGINT would print a KeyboardInterrupt

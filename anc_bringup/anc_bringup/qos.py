@@ -25,6 +25,11 @@ FRAMES = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolic
 MONITOR = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                      history=HistoryPolicy.KEEP_LAST, depth=100,
                      durability=DurabilityPolicy.VOLATILE)
+# The view's derived values: latched with a history, so that a recorder matched a moment
+# after they began (discovery is not instant on a loaded machine) still gets them all.
+DERIVED = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                     history=HistoryPolicy.KEEP_LAST, depth=1000,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Config: latched for late joiners.
 CONFIG_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST, depth=1,

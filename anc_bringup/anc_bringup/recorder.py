@@ -103,6 +103,8 @@ class Recorder(Node):
     def qos_for(self, topic: str) -> QoSProfile:
         if topic == qos.CONFIG:
             return qos.CONFIG_QOS
+        if topic in qos.VIEW_DERIVED:
+            return qos.DERIVED
         return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                           history=HistoryPolicy.KEEP_LAST, depth=self.depth,
                           durability=DurabilityPolicy.VOLATILE)

@@ -3,16 +3,14 @@
 Subscribes /anc/config, /diagnostics and the simulator's /anc/monitor (blocks of e, d and u
 as played, ``monitor_frames`` frames each: one delivery per block); only where no simulator
 streams it (a real stack's audio node, a replayed bag) /anc/error, /anc/disturbance and
-/anc/drive. All best effort and raw (decoded from their bytes, never built as messages).
+/anc/drive (best effort). All raw: decoded from their bytes, never built as messages.
 The lockstep loop's publishers deliver synchronously, so a subscriber per frame topic is a
 delivery per frame on the loop's path: it made the graph 27 % slower (c_fxlms on room,
 5 alternating pairs of 30-s sessions), where the monitor stream keeps it within the
 target (``make bench``). A lockstep simulator waits for the view with its ``monitors``
-parameter. Serves
-:data:`anc_core.liveview.CHANNELS` as JSON channels with JSON schemas
-(``anc_core.liveview.SCHEMAS``) on ``ws://host:port``, subprotocol
-``foxglove.sdk.v1``, for Foxglove's "Open connection" (with the layout
-``share/anc_bringup/layouts/anc.json``).
+parameter. Serves :data:`anc_core.liveview.CHANNELS` as JSON channels with JSON schemas
+(``anc_core.liveview.SCHEMAS``) on ``ws://host:port``, subprotocol ``foxglove.sdk.v1``, for
+Foxglove's "Open connection" (with the layout ``share/anc_bringup/layouts/anc.json``).
 
 The numbers are :class:`anc_core.liveview.LiveView`'s; this file decodes, forwards and
 logs. Rates are limited: NR, drive levels, status and events at most ``rate_hz``, spectra
@@ -22,18 +20,20 @@ gets its last values. A new session (another source on /anc/config) starts the n
 afresh; the view outlives every session and stops on SIGINT or SIGTERM (or after
 ``seconds``).
 
-``republish``: the derived values also go out as ROS topics (:data:`REPUBLISHED`), which a
-recorder writes into its bag: ``/anc/view/nr_1s``, ``nr_total``, ``emse`` (dB per mic),
-``drive_rms``, ``drive_peak`` (dB re the output limit per loudspeaker), all
-``std_msgs/Float32MultiArray`` of K values (NaN where unknown), and ``/anc/view/spectrum``,
-a Float32MultiArray of (1 + 2K) rows of :data:`anc_core.liveview.NPERSEG` // 2 + 1 bins:
-the frequencies (Hz), then per mic the error's and the disturbance's PSD (dB).
+``republish``: the derived values also go out as ROS topics (:data:`REPUBLISHED`), at
+``rate_hz`` and ``spectrum_hz`` of session time, which a recorder writes into its bag:
+``/anc/view/nr_1s``, ``nr_total``, ``emse`` (dB per mic), ``drive_rms``, ``drive_peak`` (dB
+re the output limit per loudspeaker), all ``std_msgs/Float32MultiArray`` of K values (NaN
+where unknown), and ``/anc/view/spectrum``, a Float32MultiArray of (1 + 2K) rows of
+:data:`anc_core.liveview.NPERSEG` // 2 + 1 bins: the frequencies (Hz), then per mic the
+error's and the disturbance's PSD (dB).
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 
 import numpy as np
@@ -99,7 +99,9 @@ class ViewNode(Node):
         self.rejected = 0
         self.every = diag.Every(5.0)
         self.create_subscription(String, qos.CONFIG, self.on_config, qos.CONFIG_QOS)
-        self.create_subscription(Image, qos.MONITOR_STREAM, self.on_monitor, qos.MONITOR,
+        # reliable: one block per 16 frames, retransmitted by DDS when lost, not in the
+        # simulator's publish call
+        self.create_subscription(Image, qos.MONITOR_STREAM, self.on_monitor, qos.FRAMES,
                                  raw=True)
         self.frame_subs = []  # the frame topics, when no simulator streams /anc/monitor
         self.create_timer(1.0, self.choose_source)
@@ -107,13 +109,14 @@ class ViewNode(Node):
                                  qos.STATUS)
         self.pubs = {}
         if g['republish']:
-            self.pubs = {t: self.create_publisher(Float32MultiArray, t, qos.STATUS)
+            self.pubs = {t: self.create_publisher(Float32MultiArray, t, qos.DERIVED)
                          for t in REPUBLISHED_TOPICS}
         self.create_timer(1.0 / g['rate_hz'], self.tick)
         self.create_timer(1.0 / g['spectrum_hz'], self.tick_spectrum)
         self.create_timer(RELOG_S, lambda: self.log('/anc/view/config', force=True))
         self.started = time.monotonic()
-        self.done = False
+        self.stop = threading.Event()  # SIGINT or SIGTERM: the view ends between callbacks
+        self.next_at = [0.0, 0.0]  # session time of the next republished values, spectrum
         self.get_logger().info(f'Foxglove live view on ws://{g["host"]}:{self.port} '
                                f'(Foxglove: Open connection, Foxglove WebSocket)')
 
@@ -126,6 +129,7 @@ class ViewNode(Node):
             return
         if self.view.configure(cfg):
             self.sessions += 1
+            self.next_at = [0.0, 0.0]
             self.choose_source()
             self.get_logger().info(f'session {cfg.source or "?"}: {cfg.paths_name}, fs '
                                    f'{cfg.fs}, K {cfg.K}, N {cfg.N}')
@@ -164,6 +168,7 @@ class ViewNode(Node):
             return
         K = s.K
         self.view.block(b, a[:K], a[K:2 * K] if s.publish_disturbance else None, a[-K:])
+        self.republish_due()
 
     def on_frame(self, what: str):
         feed = getattr(self.view, what)
@@ -180,6 +185,7 @@ class ViewNode(Node):
                     self.get_logger().warn(f'dropped a frame: {exc} ({self.rejected} so far)')
                 return
             feed(b, a)
+            self.republish_due()
         return cb
 
     def on_diagnostics(self, msg: DiagnosticArray):
@@ -205,25 +211,35 @@ class ViewNode(Node):
 
     def tick(self):
         for topic in FAST:
-            m = self.log(topic)
-            if m is not None and self.pubs:
-                self.republish(topic, m)
+            self.log(topic)
         if self.cfg['seconds'] and time.monotonic() - self.started >= self.cfg['seconds']:
-            self.done = True
+            self.stop.set()
 
     def tick_spectrum(self):
-        m = self.log('/anc/view/spectrum')
-        if m is not None and self.pubs and m['freq_hz']:
-            rows = [_floats(m['freq_hz'])]
-            for mic in m['mics']:
-                rows.append(_floats(mic['error_db']))
-                rows.append(_floats(mic['disturbance_db'] or [None] * len(m['freq_hz'])))
-            self.pubs[SPECTRUM_TOPIC].publish(multiarray(np.array(rows), ('row', 'bin')))
+        self.log('/anc/view/spectrum')
 
-    def republish(self, topic: str, m: dict):
-        for t, field in REPUBLISHED.items():
-            if field in m and m[field]:
-                self.pubs[t].publish(multiarray(_floats(m[field]), ('channel',)))
+    def republish_due(self):
+        """``republish``: the derived values at ``rate_hz`` and ``spectrum_hz`` of *session*
+        time (a lockstep session runs faster than the wall clock: its bag gets as many per
+        simulated second as a realtime one), after the frames that reach that time."""
+        t = self.view.t_s()
+        if not self.pubs or t is None:
+            return
+        if t >= self.next_at[0]:
+            self.next_at[0] = t + 1.0 / self.cfg['rate_hz']
+            m = {**self.view.nr(), **self.view.drive_levels()}
+            for topic, field in REPUBLISHED.items():
+                if m[field]:
+                    self.pubs[topic].publish(multiarray(_floats(m[field]), ('channel',)))
+        if t >= self.next_at[1]:
+            m = self.view.spectrum()
+            if m['freq_hz']:
+                self.next_at[1] = t + 1.0 / self.cfg['spectrum_hz']
+                rows = [_floats(m['freq_hz'])]
+                for mic in m['mics']:
+                    rows.append(_floats(mic['error_db']))
+                    rows.append(_floats(mic['disturbance_db'] or [None] * len(rows[0])))
+                self.pubs[SPECTRUM_TOPIC].publish(multiarray(np.array(rows), ('row', 'bin')))
 
     # -- the process ----------------------------------------------------------------------
     def spin(self):
@@ -232,7 +248,7 @@ class ViewNode(Node):
 
         ex = EventsExecutor()
         ex.add_node(self)
-        while rclpy.ok() and not self.done:
+        while rclpy.ok() and not self.stop.is_set():
             ex.spin_once(timeout_sec=0.1)
 
     def report(self) -> dict:
@@ -257,7 +273,7 @@ def main(args=None):
 
     os.nice(NICE)  # before rclpy: every thread of the process (DDS, the server) inherits it
     return nodemain.run('anc_view', ViewNode, ViewNode.spin, ViewNode.report,
-                        ViewNode.finish, (ValueError,), args)
+                        ViewNode.finish, (ValueError,), args, graceful=lambda n: n.stop)
 
 
 if __name__ == '__main__':

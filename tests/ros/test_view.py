@@ -108,9 +108,15 @@ def test_a_view_started_before_the_graph_serves_the_simulators_nr_and_outlives_i
             assert (ch['schemaName'], json.loads(ch['schema'])) == SCHEMAS[topic]
         # no graph yet: the view waits, saying so
         assert c.get('/anc/view/status')['state'] == 'waiting for /anc/config'
-        with graph.graph({'seconds': 10.0, 'monitors': 1},
-                         {'algorithm': 'c_fxlms'}) as (ctrl, sim):
+        # the controller first, until the view has its status (the two are matched, so
+        # that its events of the session's first frame reach the view); then the
+        # simulator, which waits for the view's /anc/monitor subscription
+        ctrl = graph.start(graph.CTRL, 'anc_controller', {'algorithm': 'c_fxlms'})
+        try:
+            c.get('/anc/view/status', lambda m: m['algorithm'] == 'c_fxlms', timeout=60)
+            sim = graph.start(graph.SIM, 'anc_sim', {'seconds': 10.0, 'monitors': 1})
             out, _ = sim.communicate(timeout=180)
+        finally:
             graph.stop(ctrl)
         rep = graph.json_lines(out, 'nr_db')[-1]
         assert rep['frames'] == 625
