@@ -5,7 +5,8 @@ RELIABLE, KEEP_LAST ``queue_depth``; /anc/config TRANSIENT_LOCAL (so a late star
 it). Each topic's channel is created at its first message, with the offered QoS profiles
 and type hash of its publishers as the graph reports them. Counts what it wrote per topic,
 checks the stamps of the frame topics for gaps (a lost frame), and on SIGINT/SIGTERM
-finalizes the bag and prints one JSON report line.
+writes what is still queued for it (until nothing came for 0.3 s, at most 5 s; a second
+signal stops it at once), finalizes the bag and prints one JSON report line.
 
 Loss on SIGKILL is bounded by ``max_loss_s`` seconds of *session* time: the open chunk is
 closed (compressed, written, flushed to the OS, and fsynced by a helper thread) before a
@@ -24,6 +25,7 @@ from __future__ import annotations
 import json
 import struct
 import sys
+import threading
 import time
 
 from rclpy.node import Node
@@ -95,6 +97,8 @@ class Recorder(Node):
         self.frame_ns: int | None = None
         self.gaps: dict[str, list] = {}
         self.dropped = 0
+        self.received = 0
+        self.stop = threading.Event()  # SIGINT / SIGTERM: drain, then finalize
         self.subscribe_known()
         self.create_timer(0.2, self.subscribe_known)
         self.create_timer(float(g['flush_period_s']), self.writer.flush)
@@ -136,6 +140,7 @@ class Recorder(Node):
 
     def on_message(self, topic: str, type_name: str, data: bytes):
         now = time.time_ns()
+        self.received += 1
         if topic not in self.writer.topics:
             profiles, h = self.endpoint_info(topic)
             self.writer.add_topic(topic, type_name, profiles, h)
@@ -182,10 +187,33 @@ class Recorder(Node):
     def finish(self):
         self.writer.close()
 
+    def spin(self):
+        """Record until SIGINT or SIGTERM; then take what is still queued (until nothing
+        came for ``DRAIN_IDLE_S``, at most ``DRAIN_MAX_S``) before the bag is finalized: a
+        recorder that lags the session's last frames still writes them."""
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+
+        ex = EventsExecutor()
+        ex.add_node(self)
+        while rclpy.ok() and not self.stop.is_set():
+            ex.spin_once(timeout_sec=0.1)
+        t_end = time.monotonic() + DRAIN_MAX_S
+        while rclpy.ok() and time.monotonic() < t_end:
+            before = self.received
+            ex.spin_once(timeout_sec=DRAIN_IDLE_S)
+            if self.received == before:
+                break
+
+
+DRAIN_IDLE_S = 0.3
+DRAIN_MAX_S = 5.0
+
 
 def main(args=None):
-    return nodemain.run('anc_record', Recorder, nodemain.spin, Recorder.report,
-                        Recorder.finish, (ValueError, bag.BagError), args)
+    return nodemain.run('anc_record', Recorder, Recorder.spin, Recorder.report,
+                        Recorder.finish, (ValueError, bag.BagError), args,
+                        graceful=lambda n: n.stop)
 
 
 if __name__ == '__main__':
