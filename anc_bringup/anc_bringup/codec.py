@@ -5,6 +5,7 @@ the frame's first sample on the simulation clock (sample index = round(stamp * f
 from __future__ import annotations
 
 import array
+import struct
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -60,10 +61,20 @@ def from_msg(msg: Image, channels: int | None = None, samples: int | None = None
         raise CodecError(f'{what}: {h} channels, expected {channels}')
     if samples is not None and w != samples:
         raise CodecError(f'{what}: {w} samples, expected {samples}')
-    a = np.frombuffer(msg.data, dtype='<f4').reshape(h, w).astype(np.float64)
+    return _finite(np.frombuffer(msg.data, dtype='<f4').reshape(h, w), what)
+
+
+def _finite(a: np.ndarray, what: str) -> np.ndarray:
+    a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
         raise CodecError(f'{what}: contains NaN or Inf')
     return a
+
+
+def _frame_index(idx: int, samples: int, what: str) -> int:
+    if idx % samples:
+        raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
+    return idx // samples
 
 
 
@@ -72,10 +83,7 @@ def decode_frame(msg: Image, channels: int, samples: int, fs: int,
     """A frame off the wire: (frame index, float64 (channels, samples)), or CodecError
     naming what is wrong (``from_msg``'s checks, and a stamp off the frame boundaries)."""
     a = from_msg(msg, channels, samples, what)
-    idx = sample_index(msg.header.stamp, fs)
-    if idx % samples:
-        raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
-    return idx // samples, a
+    return _frame_index(sample_index(msg.header.stamp, fs), samples, what), a
 
 def decode_cdr(data: bytes, channels: int, samples: int, fs: int, what: str = 'frame',
                frames: bool = False) -> tuple[int, np.ndarray]:
@@ -83,8 +91,6 @@ def decode_cdr(data: bytes, channels: int, samples: int, fs: int, what: str = 'f
     little-endian), without building the message: the same checks, CodecError naming what
     is wrong (also a truncated or foreign payload). ``frames``: a block of whole frames of
     ``samples`` (its width any positive multiple of it)."""
-    import struct
-
     try:
         if len(data) < 8 or data[1] != 1:
             raise CodecError(f'{what}: not a little-endian CDR message')
@@ -116,14 +122,9 @@ def decode_cdr(data: bytes, channels: int, samples: int, fs: int, what: str = 'f
     if step != 4 * w or n != 4 * h * w or o + 8 + n > len(body):
         raise CodecError(f'{what}: step {step} and {n} data bytes, expected {4 * w} and '
                          f'{4 * h * w}')
-    a = np.frombuffer(body, dtype='<f4', count=h * w, offset=o + 8).reshape(h, w)
-    a = a.astype(np.float64)
-    if not np.all(np.isfinite(a)):
-        raise CodecError(f'{what}: contains NaN or Inf')
-    idx = int(round((sec + nsec * 1e-9) * fs))
-    if idx % samples:
-        raise CodecError(f'{what}: stamp at sample {idx} is not on a frame boundary')
-    return idx // samples, a
+    a = _finite(np.frombuffer(body, dtype='<f4', count=h * w, offset=o + 8).reshape(h, w),
+                what)
+    return _frame_index(int(round((sec + nsec * 1e-9) * fs)), samples, what), a
 
 
 def float_array(values) -> array.array:

@@ -65,11 +65,13 @@ def run(name: str, make: Callable, body: Callable, report: Callable | None,
     return code
 
 
-def spin(node):
-    """Spin ``node`` with the events executor until shutdown."""
+def spin(node, stop=None):
+    """Spin ``node`` with the events executor until shutdown (or ``stop``, a
+    ``threading.Event``, is set); returns the executor."""
     from rclpy.experimental import EventsExecutor
 
     ex = EventsExecutor()
     ex.add_node(node)
-    while rclpy.ok():
+    while rclpy.ok() and not (stop is not None and stop.is_set()):
         ex.spin_once(timeout_sec=0.1)
+    return ex

@@ -192,12 +192,8 @@ class Recorder(Node):
         came for ``DRAIN_IDLE_S``, at most ``DRAIN_MAX_S``) before the bag is finalized: a
         recorder that lags the session's last frames still writes them."""
         import rclpy
-        from rclpy.experimental import EventsExecutor
 
-        ex = EventsExecutor()
-        ex.add_node(self)
-        while rclpy.ok() and not self.stop.is_set():
-            ex.spin_once(timeout_sec=0.1)
+        ex = nodemain.spin(self, self.stop)
         t_end = time.monotonic() + DRAIN_MAX_S
         while rclpy.ok() and time.monotonic() < t_end:
             before = self.received

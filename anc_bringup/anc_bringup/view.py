@@ -32,6 +32,8 @@ error's and the disturbance's PSD (dB).
 from __future__ import annotations
 
 import json
+import os
+import resource
 import sys
 import threading
 import time
@@ -157,18 +159,27 @@ class ViewNode(Node):
         s = self.view.cfg
         if s is None:
             return
-        rows = 3 * s.K if s.publish_disturbance else 2 * s.K
-        try:
-            b, a = codec.decode_cdr(data, rows, s.N, s.fs, 'monitor', frames=True)
-        except codec.CodecError as exc:
-            self.rejected += 1
-            if self.every('monitor', time.monotonic()) is not None:
-                self.get_logger().warn(f'dropped a monitor block: {exc} ({self.rejected} so '
-                                       f'far)')
+        got = self.decode(data, 'monitor', 3 * s.K if s.publish_disturbance else 2 * s.K,
+                          frames=True)
+        if got is None:
             return
+        b, a = got
         K = s.K
         self.view.block(b, a[:K], a[K:2 * K] if s.publish_disturbance else None, a[-K:])
         self.republish_due()
+
+    def decode(self, data: bytes, what: str, rows: int, frames: bool = False):
+        """(frame index, array) of a raw frame or monitor block, or None: dropped, counted,
+        and said at most every 5 s."""
+        s = self.view.cfg
+        try:
+            return codec.decode_cdr(data, rows, s.N, s.fs, what, frames=frames)
+        except codec.CodecError as exc:
+            self.rejected += 1
+            if self.every(what, time.monotonic()) is not None:
+                self.get_logger().warn(f'dropped a {what} frame: {exc} ({self.rejected} so '
+                                       f'far)')
+            return None
 
     def on_frame(self, what: str):
         feed = getattr(self.view, what)
@@ -177,15 +188,10 @@ class ViewNode(Node):
             s = self.view.cfg
             if s is None:
                 return
-            try:
-                b, a = codec.decode_cdr(data, s.K, s.N, s.fs, what)
-            except codec.CodecError as exc:
-                self.rejected += 1
-                if self.every(what, time.monotonic()) is not None:
-                    self.get_logger().warn(f'dropped a frame: {exc} ({self.rejected} so far)')
-                return
-            feed(b, a)
-            self.republish_due()
+            got = self.decode(data, what, s.K)
+            if got is not None:
+                feed(*got)
+                self.republish_due()
         return cb
 
     def on_diagnostics(self, msg: DiagnosticArray):
@@ -243,17 +249,9 @@ class ViewNode(Node):
 
     # -- the process ----------------------------------------------------------------------
     def spin(self):
-        import rclpy
-        from rclpy.experimental import EventsExecutor
-
-        ex = EventsExecutor()
-        ex.add_node(self)
-        while rclpy.ok() and not self.stop.is_set():
-            ex.spin_once(timeout_sec=0.1)
+        nodemain.spin(self, self.stop)
 
     def report(self) -> dict:
-        import resource
-
         ru = resource.getrusage(resource.RUSAGE_SELF)
         return {'port': self.port, 'sessions': self.sessions,
                 'cpu_s': round(ru.ru_utime + ru.ru_stime, 3),
@@ -269,8 +267,6 @@ NICE = 10  # the view yields the cores to the loop's nodes
 
 
 def main(args=None):
-    import os
-
     os.nice(NICE)  # before rclpy: every thread of the process (DDS, the server) inherits it
     return nodemain.run('anc_view', ViewNode, ViewNode.spin, ViewNode.report,
                         ViewNode.finish, (ValueError,), args, graceful=lambda n: n.stop)

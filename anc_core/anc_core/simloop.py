@@ -94,7 +94,10 @@ class SimLoop:
         e = self.rt.finish(b, u)
         self.wire.send('error', e, b)
         self.deferred = (self._d, b)
-        if self.monitor_frames and (self.mon or self.wire.monitored()):
+        # whether anyone watches is asked at a block's first frame only (a graph query:
+        # not on every frame of a session without a view)
+        if self.monitor_frames and (self.mon or (b % self.monitor_frames == 0
+                                                 and self.wire.monitored())):
             if not self.mon:
                 self.mon_first = b
             rows = (e, self._d, u) if self.cfg['publish_disturbance'] else (e, u)
