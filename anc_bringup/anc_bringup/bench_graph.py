@@ -60,23 +60,28 @@ def session(sim: dict, ctrl: dict, timeout: float = 600, view: bool = False) -> 
 VIEW_TARGET = 0.10  # lockstep speed with the live view on: at most 10 % below it off
 
 
-def view_overhead(seconds: float = 30.0, pairs: int = 5) -> dict:
-    """Lockstep c_fxlms on room with and without ``anc_view`` beside the graph, in
-    alternating pairs (so that a drift of the machine's speed hits both alike): the median
-    realtime factor of each and their ratio."""
+def view_overhead(seconds: float = 60.0, pairs: int = 8) -> dict:
+    """Lockstep c_fxlms on room with and without ``anc_view`` beside the graph, in pairs
+    whose order alternates (off-on, on-off, ...: a drift of the machine's speed, or a
+    cost that the first or second session of a pair pays, hits both alike): the median of
+    the pairs' slowdowns, with their quartiles. A single session's speed spreads by about
+    +-20 % on the 2-core machine, so one pair says little; the median of 8 pairs of 60-s
+    sessions (each about 3 s of wall time) is what the target is judged on."""
     off, on = [], []
-    for _ in range(pairs):
-        off.append(session({'seconds': seconds}, {'algorithm': 'c_fxlms'})['realtime_factor'])
-        on.append(session({'seconds': seconds}, {'algorithm': 'c_fxlms'},
-                          view=True)['realtime_factor'])
-    m_off, m_on = statistics.median(off), statistics.median(on)
-    loss = 1 - m_on / m_off
-    print(f'lockstep graph with the live view, c_fxlms, {seconds:g} s, frame 32 (median of '
-          f'{pairs} alternating pairs): off {m_off:.1f}x, on {m_on:.1f}x real time, '
-          f'{100 * loss:.1f} % slower with the view (target <= {100 * VIEW_TARGET:.0f} %: '
-          f'{"met" if loss <= VIEW_TARGET else "NOT met"})')
-    return {'off_rtf': off, 'on_rtf': on, 'median_off': m_off, 'median_on': m_on,
-            'slowdown': loss}
+    for i in range(pairs):
+        for view in ((False, True) if i % 2 == 0 else (True, False)):
+            r = session({'seconds': seconds}, {'algorithm': 'c_fxlms'}, view=view)
+            (on if view else off).append(r['realtime_factor'])
+    loss = [1 - a / b for a, b in zip(on, off, strict=True)]
+    q1, med, q3 = np.percentile(loss, [25, 50, 75])
+    print(f'lockstep graph with the live view, c_fxlms, {seconds:g} s, frame 32 ({pairs} '
+          f'pairs, order alternating): off {statistics.median(off):.1f}x, on '
+          f'{statistics.median(on):.1f}x real time (medians); slowdown with the view '
+          f'{100 * med:.1f} % (median of the pairs; quartiles {100 * q1:.1f} .. '
+          f'{100 * q3:.1f} %; target <= {100 * VIEW_TARGET:.0f} %: '
+          f'{"met" if med <= VIEW_TARGET else "NOT met"})')
+    return {'off_rtf': off, 'on_rtf': on, 'slowdowns': loss, 'slowdown': float(med),
+            'quartiles': [float(q1), float(q3)]}
 
 
 def frame_times(alg: str, seconds: float = 10.0, N: int = 32) -> np.ndarray:

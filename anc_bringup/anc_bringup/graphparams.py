@@ -61,9 +61,11 @@ def _sim() -> dict:
                                         'drive)', (0.1, 3600.0)),
         'min_subscribers': (1, I, 'lockstep: subscribers each frame topic must have before the '
                                   'session starts (2 with a recorder)', (1, 16)),
-        'monitor_frames': (16, I, 'frames per /anc/monitor block (e, d and u as played, for a '
-                                 'live view), published only while it has a subscriber; 0 = '
-                                 'never', (0, 4096)),
+        'monitor_frames': (256, I, 'most frames per /anc/monitor block (e, d and u as played, '
+                                  'for a live view), published only while it has a '
+                                  'subscriber; 0 = never', (0, 4096)),
+        'monitor_hz': (20.0, D, 'most /anc/monitor blocks per second of wall time (a view\'s '
+                                'load does not grow with the loop\'s speed)', (0.5, 1000.0)),
         'monitors': (0, I, 'lockstep: subscribers /anc/monitor must have before the session '
                            'starts (anc launch --view sets 1)', (0, 16)),
         'save': ('', S, 'write x, d, e, u, eta (.npz) here at the end; \'\' = no', None),

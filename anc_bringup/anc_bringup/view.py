@@ -1,7 +1,7 @@
 """``anc_view``: a session, live in Foxglove (the Foxglove SDK's WebSocket server).
 
 Subscribes /anc/config, /diagnostics and the simulator's /anc/monitor (blocks of e, d and u
-as played, ``monitor_frames`` frames each: one delivery per block); only where no simulator
+as played, about 20 a second however fast the loop runs); only where no simulator
 streams it (a real stack's audio node, a replayed bag) /anc/error, /anc/disturbance and
 /anc/drive (best effort). All raw: decoded from their bytes, never built as messages.
 The lockstep loop's publishers deliver synchronously, so a subscriber per frame topic is a
@@ -32,6 +32,7 @@ error's and the disturbance's PSD (dB).
 from __future__ import annotations
 
 import json
+import math
 import os
 import resource
 import sys
@@ -101,7 +102,7 @@ class ViewNode(Node):
         self.rejected = 0
         self.every = diag.Every(5.0)
         self.create_subscription(String, qos.CONFIG, self.on_config, qos.CONFIG_QOS)
-        # reliable: one block per 16 frames, retransmitted by DDS when lost, not in the
+        # reliable: about 20 blocks a second, retransmitted by DDS when lost, not in the
         # simulator's publish call
         self.create_subscription(Image, qos.MONITOR_STREAM, self.on_monitor, qos.FRAMES,
                                  raw=True)
@@ -164,9 +165,17 @@ class ViewNode(Node):
         if got is None:
             return
         b, a = got
-        K = s.K
-        self.view.block(b, a[:K], a[K:2 * K] if s.publish_disturbance else None, a[-K:])
-        self.republish_due()
+        K, N = s.K, s.N
+        M = a.shape[1] // N
+        i = 0
+        while i < M:  # republish: cut at the times due, so a long block gives them all
+            j = M if not self.pubs else \
+                min(M, max(i + 1, math.ceil(min(self.next_at) * s.fs / N - 1e-9) - b))
+            c = a[:, i * N:j * N]
+            self.view.block(b + i, c[:K], c[K:2 * K] if s.publish_disturbance else None,
+                            c[-K:])
+            self.republish_due()
+            i = j
 
     def decode(self, data: bytes, what: str, rows: int, frames: bool = False):
         """(frame index, array) of a raw frame or monitor block, or None: dropped, counted,

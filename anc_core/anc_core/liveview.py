@@ -179,7 +179,7 @@ class LiveView:
                 continue
             pd.append(p[i] if what == 'disturbance' else mate)
             pe.append(mate if what == 'disturbance' else p[i])
-        while len(mine) > PENDING:
+        while len(mine) > max(PENDING, len(p)):  # (a block's own frames all wait)
             mine.pop(min(mine))
         self.changed.add('/anc/view/nr')
         if pd:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import threading
 import time
 from typing import Protocol
@@ -60,11 +61,17 @@ class SimLoop:
         self.timed_from = 0  # frames before this one are not in wall_s
         self.deferred = None  # (d, b): the disturbance frame still to publish
         self._d = None
-        # the monitor stream: e, d (when published) and u as played, of monitor_frames
-        # frames per block, while /anc/monitor has a subscriber
+        # the monitor stream: e, d (when published) and u as played, while /anc/monitor
+        # has a subscriber: a block at most every 1 / monitor_hz of wall time (so a view's
+        # load does not grow with the loop's speed) and of at most monitor_frames frames
         self.monitor_frames = int(cfg.get('monitor_frames', 0))
+        self.monitor_period = 1.0 / float(cfg.get('monitor_hz', 20.0))
         self.mon: list[np.ndarray] = []
         self.mon_first = 0
+        self.mon_t0 = 0.0  # wall time of the block's first frame
+        self.watched = False  # /anc/monitor's subscriber, as last asked
+        self.asked = -math.inf  # when it was last asked while unwatched
+        self.now = time.monotonic  # the monitor's clock (a test's own)
         self.every, self.every2 = Every(1.0), Every(2.0)
         # the node's settings; the offline engine (one process, no discovery, a controller
         # that builds in the loop's thread) sets all three off
@@ -94,23 +101,33 @@ class SimLoop:
         e = self.rt.finish(b, u)
         self.wire.send('error', e, b)
         self.deferred = (self._d, b)
-        # whether anyone watches is asked at a block's first frame only (a graph query:
-        # not on every frame of a session without a view)
-        if self.monitor_frames and (self.mon or (b % self.monitor_frames == 0
-                                                 and self.wire.monitored())):
+        if self.monitor_frames and (self.mon or self._watched()):
             if not self.mon:
-                self.mon_first = b
+                self.mon_first, self.mon_t0 = b, self.now()
             rows = (e, self._d, u) if self.cfg['publish_disturbance'] else (e, u)
             self.mon.append(np.vstack(rows))
 
+    def _watched(self) -> bool:
+        """Whether /anc/monitor has a subscriber: a graph query, so asked once per block
+        while it has one (at the flush) and at most once per monitor period while it has
+        none, not on every frame of a session without a view."""
+        if not self.watched:
+            t = self.now()
+            if t - self.asked >= self.monitor_period:
+                self.asked = t
+                self.watched = self.wire.monitored()
+        return self.watched
+
     def flush_monitor(self, last: bool = False):
-        """Publish the monitor block once it holds ``monitor_frames`` frames (``last``: the
-        frames it holds), off the loop's critical path as the disturbance is: after the
-        next reference. One message per block, where a subscriber per frame topic would
-        cost the lockstep loop a delivery per frame."""
-        if self.mon and (last or len(self.mon) >= self.monitor_frames):
+        """Publish the monitor block once it spans a monitor period of wall time or holds
+        ``monitor_frames`` frames (``last``: the frames it holds), off the loop's critical
+        path as the disturbance is: after the next reference. One message per block, where
+        a subscriber per frame topic would cost the lockstep loop a delivery per frame."""
+        if self.mon and (last or len(self.mon) >= self.monitor_frames
+                         or self.now() - self.mon_t0 >= self.monitor_period):
             self.wire.monitor(np.hstack(self.mon), self.mon_first)
             self.mon = []
+            self.watched = self.wire.monitored()
 
     def flush_disturbance(self):
         if self.deferred is not None:

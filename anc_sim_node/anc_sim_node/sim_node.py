@@ -2,9 +2,9 @@
 
 Publishes /anc/reference (R x N), /anc/error and /anc/disturbance (K x N) as 32FC1
 Image frames stamped with their first sample's time, /anc/config (transient local JSON)
-and /clock, and, while it has a subscriber (a live view), /anc/monitor: blocks of
-``monitor_frames`` frames of e, d (when published) and u as played, (3K or 2K) x (frames x
-N); subscribes /anc/drive (K x N).
+and /clock, and, while it has a subscriber (a live view), /anc/monitor: a block per
+1 / ``monitor_hz`` of wall time (at most ``monitor_frames`` frames) of e, d (when
+published) and u as played, (3K or 2K) x (frames x N); subscribes /anc/drive (K x N).
 
 A thin adapter over :class:`anc_core.simloop.SimLoop` (the lockstep and realtime
 sessions: when a frame is published, how long a drive is waited for, what plays when it

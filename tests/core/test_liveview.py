@@ -230,12 +230,13 @@ def test_a_frame_fed_twice_counts_once():
     assert v.nr() == once and v.frames_paired == 10
 
 
-@pytest.mark.parametrize('M', [1, 7, 16, 80])
+@pytest.mark.parametrize('M', [1, 7, 16, 80, 400])
 def test_blocks_of_frames_give_the_numbers_of_frame_by_frame_feeding(M):
-    """The monitor stream's blocks (any length, also longer than the NR window, and one
-    that overlaps frames fed before) give the numbers that feeding frame by frame gives."""
+    """The monitor stream's blocks (any length, also longer than the NR window, the
+    spectrum's window and the frames kept waiting for a mate, and one that overlaps frames
+    fed before) give the numbers that feeding frame by frame gives."""
     rng = np.random.default_rng(7)
-    N, n = 32, 160
+    N, n = 32, 600
     d = rng.standard_normal((2, n * N))
     e = 0.3 * d + 0.01 * rng.standard_normal(d.shape)
     u = rng.standard_normal(d.shape)

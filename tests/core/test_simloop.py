@@ -200,15 +200,17 @@ def test_realtime_plays_each_drive_a_frame_late_and_the_controller_models_that_f
 @pytest.mark.parametrize('disturbance', [True, False])
 def test_the_monitor_stream_carries_every_frame_once_as_played_off_the_critical_path(
         freefield, disturbance):
-    """With a subscriber on /anc/monitor, blocks of monitor_frames frames carry e, d (when
-    published) and u as the plant played them, every frame once, the last block partial;
-    each block goes out after a reference, never between an error and the next reference;
-    without a subscriber nothing is sent."""
+    """With a subscriber on /anc/monitor, blocks of at most monitor_frames frames carry e,
+    d (when published) and u as the plant played them, every frame once, the last block
+    partial; each block goes out after a reference, never between an error and the next
+    reference; without a subscriber nothing is sent. (The wall clock stands still here:
+    only full blocks go out before the last.)"""
     sim, rt = _pair(freefield, seconds=1.0)
     wire = Wire(sim, rt)
     wire.watched = True
     loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 8,
                                'publish_disturbance': disturbance}, Log())
+    loop.now = lambda: 0.0
     loop.run_lockstep()
     got, n, N = sim.recorded(), sim.nframes, sim.N
     firsts = [b for b, _ in wire.blocks]
@@ -223,3 +225,41 @@ def test_the_monitor_stream_carries_every_frame_once_as_played_off_the_critical_
     quiet = Wire(*_pair(freefield, seconds=1.0))
     SimLoop(quiet.sim, quiet, {**CFG, 'monitor_frames': 8}, Log()).run_lockstep()
     assert not quiet.blocks and ('monitor', 0) not in quiet.sent
+
+
+def test_monitor_blocks_go_out_at_most_at_monitor_hz_of_wall_time_whatever_the_loop_speed(
+        freefield):
+    """A block goes out once it spans 1 / monitor_hz of wall time, so a view gets as many
+    blocks per second from a fast lockstep loop as from a slow one; the frames are still
+    all there, once each. A view that subscribes mid-session is asked for at most once
+    per period, and gets the frames from then on."""
+    for frames_per_period in (4, 8):  # (exact in binary)
+        sim, rt = _pair(freefield, seconds=1.0)
+        wire = Wire(sim, rt)
+        wire.watched = True
+        loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 4096, 'monitor_hz': 1.0}, Log())
+        # the wall clock of a loop that plays frames_per_period frames per second
+        loop.now = lambda w=wire, f=frames_per_period: sum(
+            e[0] == 'reference' for e in w.sent) / f
+        loop.run_lockstep()
+        sizes = [a.shape[1] // sim.N for _, a in wire.blocks]
+        assert sum(sizes) == sim.nframes
+        assert set(sizes[:-1]) == {frames_per_period}, sizes
+    # watched from frame 20 on: asked at most once per period until then
+    sim, rt = _pair(freefield, seconds=1.0)
+    wire = Wire(sim, rt)
+    asked = []
+
+    def monitored():
+        asked.append(len(wire.sent))
+        return len([e for e in wire.sent if e[0] == 'error']) >= 20
+    wire.monitored = monitored
+    loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 4096, 'monitor_hz': 1.0}, Log())
+    loop.now = lambda: sum(e[0] == 'reference' for e in wire.sent) / 4  # 4 frames/s
+    loop.run_lockstep()
+    first = wire.blocks[0][0]
+    assert 20 <= first <= 24
+    assert len(asked) <= 20 / 4 + 1 + len(wire.blocks)
+    block = np.hstack([a for _, a in wire.blocks])
+    got = sim.recorded()
+    np.testing.assert_array_equal(block[:2], got['e'][:, first * sim.N:])
