@@ -5,6 +5,8 @@ input): for each input channel j, minimise sum_k ||sum_l s_kl * g_lj - delta_kj 
 ``freq_inverse``: the classical crosstalk-cancellation design of inverse FxLMS [21]:
 regularized frequency-domain inversion H(f) = S^H (S S^H + beta I)^-1 e^{-j 2 pi f Delta},
 then the causal part of length Lh (a half-Hann fade-out on the last quarter).
+``auto_beta``: the regularization that decouples a given S best (the least worst-case
+crosstalk of S * H), from :data:`BETAS`.
 """
 
 from __future__ import annotations
@@ -63,3 +65,38 @@ def freq_inverse(S: np.ndarray, Lh: int, delay: int, beta: float = 1e-3,
     if fade:
         h[..., Lh - fade:] *= np.hanning(2 * fade)[fade:]
     return h
+
+
+# The regularizations auto_beta chooses from (relative to mean |S|^2), half decades. Not
+# below 1e-3: a lighter one amplifies the model's errors where S is nearly singular (and
+# the controller's model may be a measured one).
+BETAS = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
+
+
+def crosstalk_db(S: np.ndarray, H: np.ndarray, nfft: int = 256) -> float:
+    """The worst crosstalk of the decoupled plant S * H (K, K, F): max over k != l and
+    over the rfft bins 0 .. fs / 2 of |(S * H)_kl| in dB (the direct paths are ~1: S * H ~
+    z^-delay I). -inf for K = 1."""
+    K = S.shape[0]
+    if K == 1:
+        return -np.inf
+    n = max(nfft, 1 << int(np.ceil(np.log2(S.shape[2] + H.shape[2]))))
+    G = np.einsum('klf,ljf->kjf', np.fft.rfft(S, n, axis=-1), np.fft.rfft(H, n, axis=-1))
+    off = ~np.eye(K, dtype=bool)
+    return float(20 * np.log10(max(np.abs(G[off]).max(), 1e-12)))
+
+
+def auto_beta(S: np.ndarray, Lh: int, delay: int, betas=BETAS) -> tuple[float, np.ndarray,
+                                                                        dict]:
+    """(beta, H, the worst crosstalk in dB per beta): the beta of ``betas`` whose inverse
+    leaves the least worst-case crosstalk, the lightest on a tie. On the cabins the
+    lightest one inverts the nearly singular low-frequency S too hard: at 1e-3 cabin8's
+    worst crosstalk is -7.2 dB and the inverse FxLMS diverges on car noise, at 1e-1 it is
+    -14.1 dB."""
+    best, got = None, {}
+    for beta in betas:
+        H = freq_inverse(S, Lh, delay, beta=beta)
+        got[beta] = c = crosstalk_db(S, H)
+        if best is None or c < best[2] - 1e-9:
+            best = (beta, H, c)
+    return best[0], best[1], got

@@ -127,3 +127,33 @@ def test_cabin_experiment_writes_its_table_and_figure_and_judges_the_claim(tmp_p
     assert claim['holds'] == (m['decnet_lms']['emse_steady_db'] < m['dc_fxlms']['emse_steady_db'])
     assert case['best_adaptive'] in ('dc_fxlms', 'c_fxlms', 'decnet_lms')
     assert '| c_fxlms |' in (tmp_path / 'cabin_table.md').read_text()
+
+
+def test_the_inverse_regularization_is_the_one_that_decouples_best_and_the_cabin_converges():
+    """The inverse FxLMS's default regularization is the one of inverse.BETAS whose inverse
+    decouples the model best. Its crosstalk (from the FIR taps) is what the decoupled
+    plant measured with white inputs shows (decoupling.decoupled_plant); on `cabin8` it
+    is not the lightest one, and there the default converges on car noise at every mic,
+    where the lightest diverges."""
+    from anc_core import decoupling, inverse, metrics
+    from anc_core.controllers.decoupled import FIRDecoupler
+
+    ps = paths.resolve('cabin8')
+    tau = max(int(ps.direct_delays()['primary'].min()) - 1, 0)
+    beta, H, got = inverse.auto_beta(ps.secondary, 64, tau)
+    assert got[beta] == min(got.values()) and beta > min(inverse.BETAS)
+    for b in (min(inverse.BETAS), beta):
+        h = inverse.freq_inverse(ps.secondary, 64, tau, beta=b)
+        rep = decoupling.decoupled_plant(FIRDecoupler(h, tau), ps)
+        assert abs(rep['crosstalk_db'].max() - got[b]) < 1.5, (b, rep['crosstalk_db'].max())
+    ctrl = controllers.make('inverse_fxlms', ControllerConfig(), ps)
+    assert ctrl.inverse_beta == beta
+    sig = plant.make_signals(ps, 'car', int(30 * ps.fs), 0)
+    nr = {}
+    for b in (None, min(inverse.BETAS)):
+        with np.errstate(all='ignore'):
+            res = engine.run(ps, 'inverse_fxlms', sig, ControllerConfig(inverse_beta=b),
+                             frame_size=32)
+        nr[b] = metrics.nr_db(res.d, res.e, 0.1)
+    assert np.all(nr[None] > 15), nr[None]
+    assert not np.all(np.nan_to_num(nr[min(inverse.BETAS)], nan=-99) > 15)

@@ -50,7 +50,9 @@ class ControllerConfig:
     model_dir: str | None = None  # DecNet checkpoint; None = cached default (trained once)
     allow_model_mismatch: bool = False  # accept a checkpoint of another path set
     inverse_length: int = 64  # taps of each inverse filter (inverse_fxlms)
-    inverse_beta: float = 1e-3  # regularization of the inversion, relative to mean |S|^2
+    # regularization of the inversion, relative to mean |S|^2; None = the one of
+    # inverse.BETAS that decouples the model best (inverse.auto_beta)
+    inverse_beta: float | None = None
     adapt_band: str = ''  # '', 'auto', 'off' or 'LO-HI' Hz (decoupled controllers)
     # decnet_lms on a model it has no network for: its training starts from this
     # checkpoint (the network in use before the paths changed) where that helps
@@ -77,7 +79,8 @@ class ControllerConfig:
         if int(self.inverse_length) != self.inverse_length or self.inverse_length <= 0:
             raise ControllerError(f'inverse_length must be a positive integer, got '
                                   f'{self.inverse_length!r}')
-        if not math.isfinite(self.inverse_beta) or self.inverse_beta <= 0:
+        if self.inverse_beta is not None and (
+                not math.isfinite(self.inverse_beta) or self.inverse_beta <= 0):
             raise ControllerError(f'inverse_beta must be > 0, got {self.inverse_beta!r}')
 
 

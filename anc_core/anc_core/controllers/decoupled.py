@@ -209,8 +209,12 @@ class InverseFxLMS(DecoupledLMS):
         delay = _default_tau(ctx) if cfg.tau is None else int(cfg.tau)
         from .. import inverse  # scipy.linalg: imported when an inverse is designed
 
-        h = inverse.freq_inverse(ctx.paths.secondary, int(cfg.inverse_length), delay,
-                                 beta=cfg.inverse_beta)
+        S, Lh = ctx.paths.secondary, int(cfg.inverse_length)
+        if cfg.inverse_beta is None:
+            self.inverse_beta, h, _ = inverse.auto_beta(S, Lh, delay)
+        else:
+            self.inverse_beta = float(cfg.inverse_beta)
+            h = inverse.freq_inverse(S, Lh, delay, beta=self.inverse_beta)
         return FIRDecoupler(h, delay)
 
 
