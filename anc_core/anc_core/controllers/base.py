@@ -45,6 +45,9 @@ class ControllerConfig:
     normalized: bool = False
     leakage: float | None = None
     eps: float = 1e-3
+    # dc_fxlms, c_fxlms: the order of the reference's whitening (learned from its first
+    # second, see fxlms.LinearFx); None = the default (8), 0 = none
+    whiten: int | None = None
     # Decoupled controllers (decnet_lms, inverse_fxlms):
     tau: int | None = None  # modelling delay; None = from the model / the path set
     model_dir: str | None = None  # DecNet checkpoint; None = cached default (trained once)
@@ -76,6 +79,10 @@ class ControllerConfig:
         if self.tau is not None and (isinstance(self.tau, bool) or int(self.tau) != self.tau
                                      or self.tau < 0):
             raise ControllerError(f'tau must be an integer >= 0, got {self.tau!r}')
+        if self.whiten is not None and (isinstance(self.whiten, bool) or int(self.whiten)
+                                        != self.whiten or not 0 <= self.whiten <= 64):
+            raise ControllerError(f'whiten must be an integer in 0 .. 64 (None = the '
+                                  f'default), got {self.whiten!r}')
         if int(self.inverse_length) != self.inverse_length or self.inverse_length <= 0:
             raise ControllerError(f'inverse_length must be a positive integer, got '
                                   f'{self.inverse_length!r}')

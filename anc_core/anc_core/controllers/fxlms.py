@@ -4,14 +4,57 @@ All share one compiled state: control filters W (K, R, L), the reference history
 filtered-reference history, updated by :func:`anc_core.kernels.fx_drive` and
 :func:`anc_core.kernels.fx_adapt`. They differ only in which filtered references enter
 the update (all s_kl, or s_kk only) and whether the weights adapt at all.
+
+Reference whitening (dc_fxlms, c_fxlms; ``whiten``, order 8 by default): LMS converges
+slowly where the reference has little power; on car noise (0.1 % of its power above
+500 Hz) FxLMS at K = 8 was still 4.0-4.4 dB above the Wiener bound after 600 s, the
+excess almost all (86 %) above 500 Hz. So the controller watches the reference's first
+:data:`WHITEN_S` second (adapting on it as it is), fits the prediction-error filter A of
+that order to it (its autocorrelation, the zero lag raised by :data:`WHITEN_FLOOR`: at
+most 20 dB of gain where the reference is weak) and, where that predicts the reference
+by :data:`WHITEN_MIN_DB` or more, adapts from then on on A * x: u = W' * (A * x), the
+weights taken over as W' = W * A^-1 (cut to L) and the histories refilled from the
+reference seen, so the drive goes on without a step. A white reference (a gain below
+3 dB) is left as it is, bit for bit. Measured on ``cabin8`` with car noise, c_fxlms at
+its default step: within 3 dB of the bound at every seat after 100-120 s, 1.7 dB at
+220-240 s (4.0-7.3 dB without).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy import linalg, signal
 
 from .. import kernels
+from ..plant import StreamingFIR
 from .base import Controller, ControllerError
+
+WHITEN_ORDER = 8  # the default order of the reference's whitening
+WHITEN_S = 1.0  # seconds of reference watched before the whitening is decided
+WHITEN_FLOOR = 1e-2  # the zero lag's raise: the whitened spectrum's floor, 20 dB down
+WHITEN_MIN_DB = 3.0  # the prediction gain below which the reference counts as white
+
+
+def whitening_filter(x: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """(A (R, order + 1) with A[:, 0] = 1, the prediction gains in dB (R,)): per reference
+    channel the forward prediction-error filter of ``order`` fitted to x (R, n) by the
+    autocorrelation method, the zero lag raised by WHITEN_FLOOR; the gain is the ratio of
+    x's power to A * x's. A silent channel gets A = 1 and a gain of 0."""
+    R, n = x.shape
+    A = np.zeros((R, order + 1))
+    A[:, 0] = 1.0
+    gains = np.zeros(R)
+    for r in range(R):
+        c = np.array([x[r, :n - k] @ x[r, k:] for k in range(order + 1)]) / max(n, 1)
+        if not c[0] > 0 or order == 0:
+            continue
+        c_reg = c.copy()
+        c_reg[0] *= 1.0 + WHITEN_FLOOR
+        A[r, 1:] = -linalg.solve_toeplitz(c_reg[:order], c_reg[1:])
+        lag = np.abs(np.subtract.outer(np.arange(order + 1), np.arange(order + 1)))
+        err = float(A[r] @ c[lag] @ A[r])
+        gains[r] = 10 * np.log10(c[0] / err) if err > 0 else 0.0
+    return A, gains
 
 
 class LinearFx(Controller):
@@ -19,9 +62,17 @@ class LinearFx(Controller):
 
     adaptive = True
     decentralized = False
+    whitens = False  # the reference's whitening applies (dc_fxlms, c_fxlms)
 
     def reset(self, frame: int = 1024):
         super().reset()
+        order = self.cfg.whiten if self.cfg.whiten is not None else WHITEN_ORDER
+        self.whiten_order = int(order) if self.whitens and self.adaptive else 0
+        self.whiten_after = int(round(WHITEN_S * self.ctx.paths.fs))
+        self.wh_first: list[np.ndarray] = []  # the reference until the whitening's decided
+        self.wh_seen = 0
+        self.wh_decided = self.whiten_order == 0
+        self.wh_fir = None  # A as a streaming FIR (R, R, order + 1) once it whitens
         L = self.cfg.L
         S_hat = np.ascontiguousarray(self.ctx.S_hat, dtype=np.float64)
         if S_hat.shape[:2] != (self.K, self.K):
@@ -46,8 +97,53 @@ class LinearFx(Controller):
             self.reset(frame=n)
             self.load_state(st)
 
+    # -- the reference's whitening ---------------------------------------------------------
+    def _watch(self, x: np.ndarray) -> np.ndarray:
+        """The reference as the LMS sees it: x until the whitening is decided (watched),
+        then A * x where it whitens. Decided at the first frame that starts once
+        WHITEN_S of reference has been seen (the same frame in the fused loop)."""
+        if not self.wh_decided and self.wh_seen >= self.whiten_after:
+            self._decide()
+        if self.wh_fir is not None:
+            return self.wh_fir(x)
+        if not self.wh_decided:
+            self.wh_first.append(np.array(x, dtype=np.float64))
+            self.wh_seen += x.shape[1]
+        return x
+
+    def _decide(self):
+        raw = np.concatenate(self.wh_first, axis=1)
+        self.wh_first, self.wh_decided = [], True
+        A, gains = whitening_filter(raw, self.whiten_order)
+        self.whiten_gain_db = gains
+        if np.max(gains) < WHITEN_MIN_DB:
+            return
+        K, R, L, P = self.K, self.R, self.cfg.L, self.whiten_order
+        h = np.zeros((R, R, P + 1))
+        h[np.arange(R), np.arange(R)] = A
+        self.wh_fir = StreamingFIR(h)
+        self.wh_fir.load_state({'history': raw[:, -(P + 1):]})
+        xw = np.stack([signal.lfilter(A[r], [1.0], raw[r]) for r in range(R)])
+        # the weights that play the same drive on A * x, and the histories it would have
+        for l in range(K):
+            for r in range(R):
+                self.W[l, r] = signal.lfilter([1.0], A[r], self.W[l, r])
+        self.xb[:, :self.keep_x] = xw[:, -self.keep_x:]
+        for k in range(K):
+            for l in range(K):
+                for r in range(R):
+                    row = (k * K + l) * R + r
+                    self.fb[row, :L] = signal.lfilter(self.S_hat[k, l], [1.0], xw[r])[-L:]
+        self.pos[:] = [self.keep_x, L, self.keep_x]
+        if self.normalized:  # the regressors' window powers and their level, as refilled
+            self.power[:K] = np.sum(self.fb[:, :L].reshape(K, K, R, L) ** 2, axis=3)
+            used = np.eye(K) if self.decentralized else np.ones((K, K))
+            self.power[K, :, 0] = np.einsum('klr,kl->l', self.power[:K], used)
+
     def _drive(self, x):
         self._ensure(x.shape[1])
+        if not self.wh_decided or self.wh_fir is not None:
+            x = np.ascontiguousarray(self._watch(x))
         u = np.empty((self.K, x.shape[1]))
         kernels.fx_drive(self.W, self.xb, self.pos, x, u, 0, x.shape[1])
         return u
@@ -66,11 +162,21 @@ class LinearFx(Controller):
                 self.decentralized, self.power)
 
     def state(self):
-        L = self.cfg.L
+        L, R = self.cfg.L, self.R
+        wh = self.wh_fir
         return {'W': self.W.copy(),
                 'x_history': self.xb[:, self.pos[0] - self.keep_x:self.pos[0]].copy(),
                 'xf_history': self.fb[:, self.pos[1] - L:self.pos[1]].copy(),
-                'xf_power': self.power.copy()}
+                'xf_power': self.power.copy(),
+                # the whitening: decided (1) or still watching (0), the reference watched,
+                # A (empty: none) and its input history
+                'whiten_decided': np.array([float(self.wh_decided)]),
+                'whiten_watched': (np.concatenate(self.wh_first, axis=1) if self.wh_first
+                                   else np.zeros((R, 0))),
+                'whiten_filter': (np.zeros((R, 0)) if wh is None else
+                                  wh.h[np.arange(R), np.arange(R)].copy()),
+                'whiten_history': (np.zeros((R, 0)) if wh is None else
+                                   wh.state()['history'])}
 
     def load_state(self, st):
         L = self.cfg.L
@@ -81,6 +187,23 @@ class LinearFx(Controller):
         self.fb[:, :L] = st['xf_history']
         self.power[...] = st['xf_power']
         self.pos[:] = [self.keep_x, L, self.keep_x]
+        if 'whiten_decided' not in st:  # a state without a whitening: none
+            self.wh_first, self.wh_seen, self.wh_decided, self.wh_fir = [], 0, True, None
+            return
+        A = st['whiten_filter']
+        if A.shape[1] and A.shape[1] != self.whiten_order + 1:
+            raise ControllerError(f'state has a whitening of order {A.shape[1] - 1}, this '
+                                  f'controller whitens at order {self.whiten_order}')
+        self.wh_decided = bool(st['whiten_decided'][0]) or self.whiten_order == 0
+        watched = st['whiten_watched']
+        self.wh_first = [watched.copy()] if watched.shape[1] and not self.wh_decided else []
+        self.wh_seen = watched.shape[1] if not self.wh_decided else 0
+        self.wh_fir = None
+        if A.shape[1]:
+            h = np.zeros((self.R, self.R, A.shape[1]))
+            h[np.arange(self.R), np.arange(self.R)] = A
+            self.wh_fir = StreamingFIR(h)
+            self.wh_fir.load_state({'history': st['whiten_history']})
 
     def macs_per_sample(self) -> int:
         K, R, L, Ls = self.K, self.R, self.cfg.L, self.S_hat.shape[2]
@@ -100,8 +223,38 @@ class LinearFx(Controller):
                 self.adaptive)
 
     def closed_loop(self, plant_s, x, d, eta, frame, u, e):
-        """Run drive -> plant_s (a StreamingFIR of S) -> e -> adapt over whole signals."""
+        """Run drive -> plant_s (a StreamingFIR of S) -> e -> adapt over whole signals; the
+        whitening decided at the frame where :meth:`_drive` decides it."""
         self._ensure(frame)
+        n = x.shape[1]
+        if self.wh_decided and self.wh_fir is None:
+            self._closed_loop(plant_s, x, d, eta, frame, u, e)
+            return
+        a = 0
+        if not self.wh_decided:  # watched as it is up to the frame that decides
+            left = max(self.whiten_after - self.wh_seen, 0)
+            a = min(-(-left // frame) * frame, n)
+            if a:
+                self._closed_loop_part(plant_s, x, d, eta, frame, u, e, 0, a)
+                self.wh_first.append(np.array(x[:, :a], dtype=np.float64))
+                self.wh_seen += a
+            if a == n:
+                return
+            self._decide()
+        if self.wh_fir is not None:
+            x = np.concatenate([x[:, :a], self.wh_fir(x[:, a:])], axis=1)
+        self._closed_loop_part(plant_s, x, d, eta, frame, u, e, a, n)
+
+    def _closed_loop_part(self, plant_s, x, d, eta, frame, u, e, a, b):
+        if a == 0 and b == x.shape[1]:
+            self._closed_loop(plant_s, x, d, eta, frame, u, e)
+            return
+        c = np.ascontiguousarray
+        up, ep = np.empty((u.shape[0], b - a)), np.empty((e.shape[0], b - a))
+        self._closed_loop(plant_s, c(x[:, a:b]), c(d[:, a:b]), c(eta[:, a:b]), frame, up, ep)
+        u[:, a:b], e[:, a:b] = up, ep
+
+    def _closed_loop(self, plant_s, x, d, eta, frame, u, e):
         if (frame == 1 and self.K == 2 and self.R == 1 and not self.normalized
                 and self.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
             kernels.fx2_sample_loop(self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu,
@@ -132,6 +285,7 @@ class DCFxLMS(LinearFx):
     name = 'dc_fxlms'
     order = 1
     decentralized = True
+    whitens = True
     delay_scaled = True
     # Default normalized steps: at most half the step of the Fig. 5 tuning rule on `room`
     # with white noise, so that every adaptive controller also converges on car noise at
@@ -146,6 +300,7 @@ class CFxLMS(LinearFx):
     name = 'c_fxlms'
     order = 2
     delay_scaled = True
+    whitens = True
     default_mu = 0.12  # see DCFxLMS; a third of the Fig. 5 step (half diverges on car, frame 32)
 
 
