@@ -104,6 +104,8 @@ def _controller() -> dict:
         'adapt_band': ('', S, "decoupled controllers: '' = default, auto, off or LO-HI (Hz)",
                        None),
         'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
+        'whiten': (-1, I, 'dc_fxlms, c_fxlms: order of the reference whitening learned from '
+                          'its first second; -1 = default (8), 0 = none', (-1, 64)),
         'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "
                              "use)", None),
         'output_limit': (0.0, D, 'drive clip; 0 = 50 x the RMS drive the path set needs',

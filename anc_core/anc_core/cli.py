@@ -53,6 +53,9 @@ def _add_controller_args(p: argparse.ArgumentParser):
     p.add_argument('--normalized', action='store_true', help='normalized step (NFxLMS)')
     p.add_argument('--leakage', type=finite_float, default=None,
                    help='leakage in [0, 1) (default: the algorithm\'s own)')
+    p.add_argument('--whiten', type=int_in(0, 64), default=None,
+                   help='dc_fxlms / c_fxlms: order of the reference whitening learned from '
+                        'its first second (default 8; 0 = none)')
     p.add_argument('--adapt-band', default='',
                    help="decnet_lms / inverse_fxlms: auto, off or LO-HI in Hz (default: "
                         "auto for decnet_lms, off for inverse_fxlms)")
@@ -213,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _config(a) -> ControllerConfig:
     return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage,
-                            tau=a.tau, model_dir=a.model_dir, adapt_band=a.adapt_band,
+                            whiten=a.whiten, tau=a.tau, model_dir=a.model_dir, adapt_band=a.adapt_band,
                             allow_model_mismatch=a.allow_model_mismatch)
 
 

@@ -23,7 +23,7 @@ from .session import BuildFailed, SessionConfig, SessionError
 
 SESSION = {'secondary_model', 'identify_seconds', 'aux_db'}  # fixed once a session runs
 REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
-           'reference_rms', 'adapt_band'}
+           'reference_rms', 'adapt_band', 'whiten'}
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
 
 
@@ -53,6 +53,7 @@ def controller_config(p: dict) -> ControllerConfig:
                             normalized=bool(p['normalized']),
                             leakage=None if p['leakage'] < 0 else float(p['leakage']),
                             tau=None if p['tau'] < 0 else int(p['tau']),
+                            whiten=None if p['whiten'] < 0 else int(p['whiten']),
                             model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'])
 
 

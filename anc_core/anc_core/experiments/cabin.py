@@ -2,8 +2,10 @@
 
 For each set (``cabin4``, ``cabin8``) and noise (white, car), every controller runs at its
 defaults (L = 160, its default step, frame 32 as in the graph) on the same signals
-(60 s, background noise -40 dB; ``--quick`` 10 s). Per microphone and per seat: the NR
-over the last 10 %, the steady EMSE (mean of (e - eta)^2 over the last 10 %) and its
+(240 s, background noise -40 dB; ``--quick`` 10 s: at K = 8 the FxLMS controllers'
+default steps take 1-2 minutes to come within 3 dB of the bound, so the last 10 % of a
+60-s run is not their steady state). Per microphone and per seat: the NR over the last
+10 %, the steady EMSE (mean of (e - eta)^2 over the last 10 %) and its
 distance to the Wiener bound's (the optimal causal FIR controller of the same length on
 the same signals), and the convergence time (the EMSE within 3 dB of its own steady
 state); per controller its multiply-adds per sample and its speed in that run.
@@ -77,7 +79,7 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    seconds = float(seconds or (10.0 if quick else 60.0))
+    seconds = float(seconds or (10.0 if quick else 240.0))
     methods = [m for m in methods if m in controllers.REGISTRY]
     # The networks first, here (cached): the runs then only load them.
     for name in sets:

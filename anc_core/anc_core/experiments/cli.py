@@ -57,7 +57,7 @@ def add_cabin(esub):
     c.add_argument('--out', required=True)
     c.add_argument('--quick', action='store_true', help='10-s sessions')
     c.add_argument('--seconds', type=positive_float, default=None,
-                   help='session length (default 60, --quick 10)')
+                   help='session length (default 240, --quick 10)')
     c.add_argument('--seed', type=int, default=0)
     c.add_argument('--sets', default='cabin4,cabin8',
                    help='comma-separated path sets (default: cabin4,cabin8)')
