@@ -216,7 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _config(a) -> ControllerConfig:
     return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage,
-                            whiten=a.whiten, tau=a.tau, model_dir=a.model_dir, adapt_band=a.adapt_band,
+                            whiten=a.whiten, tau=a.tau, model_dir=a.model_dir,
+                            adapt_band=a.adapt_band,
                             allow_model_mismatch=a.allow_model_mismatch)
 
 
