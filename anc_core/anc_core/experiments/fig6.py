@@ -12,7 +12,11 @@ for dc_fxlms Fig. 5 picked twice its default, which diverges within seconds on c
 (its tones spread the eigenvalues of the filtered-reference correlation), so its default
 (the next step of the same grid) is used. ``fig5_summary`` takes the steps of a
 ``fig5_summary.json`` instead. Deep MANC is trained offline on car noise for the set and
-does not adapt. The ``wiener`` bound is recomputed for each path: the optimal 160-tap
+does not adapt. dc_fxlms and c_fxlms are the paper's FxLMS here, on the reference as it
+is (``whiten`` 0): their default whitening of a colored reference (see
+:mod:`anc_core.controllers.fxlms`) ends 0.4-0.6 dB above the bound on ``room`` (plain:
+0.8-1.1) but tracks the change more slowly (back within 3 dB of its end in 2.3-5.3 s,
+plain 2.0-2.1 s). The ``wiener`` bound is recomputed for each path: the optimal 160-tap
 controller for the set before the switch and for the switched-to set after it (each from
 the session's reference autocorrelation).
 """
@@ -91,7 +95,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
     curves, info = {}, {}
     for alg in progress_bar(['off'] + algs, desc='fig6: methods', disable=not progress):
         mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
-        cfg = ControllerConfig(L=L, mu=mu, normalized=True,
+        cfg = ControllerConfig(L=L, mu=mu, normalized=True, whiten=0,
                                model_dir=model_dir if alg == 'deep_manc' else None)
         with np.errstate(all='ignore'):
             res = engine.run(ps, alg, sig, cfg)
@@ -115,7 +119,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
                'emse_step_s': STEP_S, 'steady_window_s': tail_s,
                'step_sizes': (f'from {fig5_summary}' if fig5_summary else
                               'each controller\'s default (see the module docstring)'),
-               'step': 'normalized', 'paths_sha256': ps.digest(),
+               'step': 'normalized', 'fxlms_whiten': 0, 'paths_sha256': ps.digest(),
                'methods': {}}
     for alg, v in curves.items():
         summary['methods'][alg] = {**info[alg],
