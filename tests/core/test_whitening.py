@@ -136,3 +136,19 @@ def test_the_cabin_on_car_noise_comes_within_3_db_of_the_wiener_bound():
         return max(gap)
     assert worst_seat_gap(emse('c_fxlms', ControllerConfig())) < 3.0
     assert worst_seat_gap(emse('c_fxlms', ControllerConfig(whiten=0))) > 3.0
+
+
+def test_drive_weights_are_what_plays_from_the_reference_itself(room, car_room):
+    """Once whitening, the drive is W' * (A * x): drive_weights() (W' * A) applied to the
+    raw reference gives the same drive (what a hand-over to a decoupled controller maps)."""
+    N, at = 32, 3200
+    ctrl = controllers.make('c_fxlms', ControllerConfig(), room)
+    p = plant.Plant(room)
+    _frames(ctrl, p, car_room, 0, at, N)
+    Wd = ctrl.drive_weights()
+    assert ctrl.wh_fir is not None and Wd.shape == (room.K, 1, 160 + 8)
+    u = ctrl.drive(car_room.x[:, at:at + N])
+    n = Wd.shape[2]
+    x = car_room.x[0, at - n + 1:at + N]
+    want = np.stack([np.convolve(x, Wd[k, 0], mode='valid') for k in range(room.K)])
+    np.testing.assert_allclose(u, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())

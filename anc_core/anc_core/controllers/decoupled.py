@@ -163,7 +163,8 @@ class DecoupledLMS(LinearFx):
         controller adds y_wk delayed by tau (S * G ~ z^-tau I), so w_k = c_k's filter
         advanced by tau and cut to L. The band filter commutes with it: in the adaptation
         band y_w then plays old's contribution, and a hand-over is not a cold start."""
-        W = getattr(old, 'W', None)
+        # the filters from the reference itself (W' * A where old whitens it)
+        W = old.drive_weights() if hasattr(old, 'drive_weights') else getattr(old, 'W', None)
         S = getattr(old, 'S_hat', None)
         if isinstance(old, DecoupledLMS) or W is None or S is None or \
                 W.shape[:2] != (self.K, self.R) or S.shape[:2] != (self.K, self.K) or \

@@ -140,6 +140,15 @@ class LinearFx(Controller):
             used = np.eye(K) if self.decentralized else np.ones((K, K))
             self.power[K, :, 0] = np.einsum('klr,kl->l', self.power[:K], used)
 
+    def drive_weights(self) -> np.ndarray:
+        """The filters from the reference as it comes to the drive, (K, R, L) or, once
+        the reference is whitened, (K, R, L + order): W' * A."""
+        if self.wh_fir is None:
+            return self.W.copy()
+        A = self.wh_fir.h[np.arange(self.R), np.arange(self.R)]
+        return np.stack([np.stack([np.convolve(self.W[l, r], A[r]) for r in range(self.R)])
+                         for l in range(self.K)])
+
     def _drive(self, x):
         self._ensure(x.shape[1])
         if not self.wh_decided or self.wh_fir is not None:
