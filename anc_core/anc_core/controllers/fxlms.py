@@ -35,6 +35,22 @@ WHITEN_FLOOR = 1e-2  # the zero lag's raise: the whitened spectrum's floor, 20 d
 WHITEN_MIN_DB = 3.0  # the prediction gain below which the reference counts as white
 
 
+_WARM = []
+
+
+def _warm_whitening():
+    """Load the whitening's kernels once per process, when a controller that whitens is
+    built (off the loop), not in the frame that decides it: the first call of the
+    streaming FIR took 0.2-0.8 s there."""
+    if not _WARM:
+        h = np.zeros((1, 1, 2))
+        h[0, 0, 0] = 1.0
+        StreamingFIR(h)(np.zeros((1, 1)))
+        whitening_filter(np.ones((1, 8)), 2)
+        signal.lfilter([1.0], [1.0, 0.5], np.ones(4))
+        _WARM.append(True)
+
+
 def whitening_filter(x: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
     """(A (R, order + 1) with A[:, 0] = 1, the prediction gains in dB (R,)): per reference
     channel the forward prediction-error filter of ``order`` fitted to x (R, n) by the
@@ -68,6 +84,8 @@ class LinearFx(Controller):
         super().reset()
         order = self.cfg.whiten if self.cfg.whiten is not None else WHITEN_ORDER
         self.whiten_order = int(order) if self.whitens and self.adaptive else 0
+        if self.whiten_order:
+            _warm_whitening()
         self.whiten_after = int(round(WHITEN_S * self.ctx.paths.fs))
         self.wh_first: list[np.ndarray] = []  # the reference until the whitening's decided
         self.wh_seen = 0
@@ -123,7 +141,9 @@ class LinearFx(Controller):
         h[np.arange(R), np.arange(R)] = A
         self.wh_fir = StreamingFIR(h)
         self.wh_fir.load_state({'history': raw[:, -(P + 1):]})
-        xw = np.stack([signal.lfilter(A[r], [1.0], raw[r]) for r in range(R)])
+        # (FIRs: over the last samples only, the outputs used are the same to the bit)
+        tail = raw[:, -(max(self.keep_x, L + self.S_hat.shape[2]) + P):]
+        xw = np.stack([signal.lfilter(A[r], [1.0], tail[r]) for r in range(R)])[:, P:]
         # the weights that play the same drive on A * x, and the histories it would have
         for l in range(K):
             for r in range(R):
