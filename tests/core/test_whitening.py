@@ -152,3 +152,20 @@ def test_drive_weights_are_what_plays_from_the_reference_itself(room, car_room):
     x = car_room.x[0, at - n + 1:at + N]
     want = np.stack([np.convolve(x, Wd[k, 0], mode='valid') for k in range(room.K)])
     np.testing.assert_allclose(u, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+
+
+def test_a_reference_silent_at_first_is_watched_until_it_sounds(room, car_room):
+    """Two seconds of silence, then car noise: the whitening is decided on the noise (a
+    silent second says nothing of the spectrum), the same in the fused engine and frame
+    by frame."""
+    n0 = 2 * room.fs
+    x = np.concatenate([np.zeros((1, n0)), car_room.x[:, :4000]], axis=1)
+    d = np.concatenate([np.zeros((room.K, n0)), car_room.d[:, :4000]], axis=1)
+    eta = np.concatenate([car_room.eta[:, :n0], car_room.eta[:, :4000]], axis=1)
+    sig = plant.Signals(x, d, eta)
+    ctrl = controllers.make('c_fxlms', ControllerConfig(), room)
+    _frames(ctrl, plant.Plant(room), sig, 0, x.shape[1] - 32, 32)
+    assert ctrl.wh_fir is not None
+    fused = engine.run(room, 'c_fxlms', sig, ControllerConfig(), frame_size=32, fused=True)
+    loop = engine.run(room, 'c_fxlms', sig, ControllerConfig(), frame_size=32, fused=False)
+    np.testing.assert_array_equal(fused.e, loop.e)

@@ -15,9 +15,10 @@ most 20 dB of gain where the reference is weak) and, where that predicts the ref
 by :data:`WHITEN_MIN_DB` or more, adapts from then on on A * x: u = W' * (A * x), the
 weights taken over as W' = W * A^-1 (cut to L) and the histories refilled from the
 reference seen, so the drive goes on without a step. A white reference (a gain below
-3 dB) is left as it is, bit for bit. Measured on ``cabin8`` with car noise, c_fxlms at
-its default step: within 3 dB of the bound at every seat after 100-120 s, 1.7 dB at
-220-240 s (4.0-7.3 dB without).
+3 dB) is left as it is, bit for bit; a silent one is watched again. Measured on
+``cabin8`` with car noise, c_fxlms at its default step (worst seat, 20-s windows): within
+3 dB of the bound from 120-140 s on, 1.8 dB at 220-240 s (without: 7.3 dB there, 4.0-4.4 dB
+after 600 s).
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ class LinearFx(Controller):
 
     def _decide(self):
         raw = np.concatenate(self.wh_first, axis=1)
+        if not np.any(raw):  # a silent reference says nothing of its spectrum: watch on
+            self.wh_first, self.wh_seen = [], 0
+            return
         self.wh_first, self.wh_decided = [], True
         A, gains = whitening_filter(raw, self.whiten_order)
         self.whiten_gain_db = gains
@@ -260,16 +264,17 @@ class LinearFx(Controller):
             self._closed_loop(plant_s, x, d, eta, frame, u, e)
             return
         a = 0
-        if not self.wh_decided:  # watched as it is up to the frame that decides
+        while not self.wh_decided:  # watched as it is up to the frame that decides
             left = max(self.whiten_after - self.wh_seen, 0)
-            a = min(-(-left // frame) * frame, n)
-            if a:
-                self._closed_loop_part(plant_s, x, d, eta, frame, u, e, 0, a)
-                self.wh_first.append(np.array(x[:, :a], dtype=np.float64))
-                self.wh_seen += a
+            b = min(a + -(-left // frame) * frame, n)
+            if b > a:
+                self._closed_loop_part(plant_s, x, d, eta, frame, u, e, a, b)
+                self.wh_first.append(np.array(x[:, a:b], dtype=np.float64))
+                self.wh_seen += b - a
+            a = b
             if a == n:
                 return
-            self._decide()
+            self._decide()  # (a silent reference: watched again from here)
         if self.wh_fir is not None:
             x = np.concatenate([x[:, :a], self.wh_fir(x[:, a:])], axis=1)
         self._closed_loop_part(plant_s, x, d, eta, frame, u, e, a, n)
