@@ -91,8 +91,8 @@ def auto_beta(S: np.ndarray, Lh: int, delay: int, betas=BETAS) -> tuple[float, n
     """(beta, H, the worst crosstalk in dB per beta): the beta of ``betas`` whose inverse
     leaves the least worst-case crosstalk, the lightest on a tie. On the cabins the
     lightest one inverts the nearly singular low-frequency S too hard: at 1e-3 cabin8's
-    worst crosstalk is -7.2 dB and the inverse FxLMS diverges on car noise, at 1e-1 it is
-    -14.1 dB."""
+    worst crosstalk is -6.7 dB and the inverse FxLMS diverges on car noise, at 1e-1 it is
+    -13.8 dB."""
     best, got = None, {}
     for beta in betas:
         H = freq_inverse(S, Lh, delay, beta=beta)

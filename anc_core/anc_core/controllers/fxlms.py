@@ -52,6 +52,17 @@ def _warm_whitening():
         _WARM.append(True)
 
 
+def _whitener(A: np.ndarray, history: np.ndarray) -> StreamingFIR:
+    """A (R, order + 1) per reference channel as one streaming FIR (R, R, order + 1),
+    with its input history (R, order + 1)."""
+    R = A.shape[0]
+    h = np.zeros((R, R, A.shape[1]))
+    h[np.arange(R), np.arange(R)] = A
+    fir = StreamingFIR(h)
+    fir.load_state({'history': history})
+    return fir
+
+
 def whitening_filter(x: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
     """(A (R, order + 1) with A[:, 0] = 1, the prediction gains in dB (R,)): per reference
     channel the forward prediction-error filter of ``order`` fitted to x (R, n) by the
@@ -141,10 +152,7 @@ class LinearFx(Controller):
         if np.max(gains) < WHITEN_MIN_DB:
             return
         K, R, L, P = self.K, self.R, self.cfg.L, self.whiten_order
-        h = np.zeros((R, R, P + 1))
-        h[np.arange(R), np.arange(R)] = A
-        self.wh_fir = StreamingFIR(h)
-        self.wh_fir.load_state({'history': raw[:, -(P + 1):]})
+        self.wh_fir = _whitener(A, raw[:, -(P + 1):])
         # (FIRs: over the last samples only, the outputs used are the same to the bit)
         tail = raw[:, -(max(self.keep_x, L + self.S_hat.shape[2]) + P):]
         xw = np.stack([signal.lfilter(A[r], [1.0], tail[r]) for r in range(R)])[:, P:]
@@ -164,12 +172,18 @@ class LinearFx(Controller):
             used = np.eye(K) if self.decentralized else np.ones((K, K))
             self.power[K, :, 0] = np.einsum('klr,kl->l', self.power[:K], used)
 
+    def _whitening_taps(self) -> np.ndarray:
+        """A (R, order + 1), or (R, 0) while the reference is not whitened."""
+        if self.wh_fir is None:
+            return np.zeros((self.R, 0))
+        return self.wh_fir.h[np.arange(self.R), np.arange(self.R)].copy()
+
     def drive_weights(self) -> np.ndarray:
         """The filters from the reference as it comes to the drive, (K, R, L) or, once
         the reference is whitened, (K, R, L + order): W' * A."""
         if self.wh_fir is None:
             return self.W.copy()
-        A = self.wh_fir.h[np.arange(self.R), np.arange(self.R)]
+        A = self._whitening_taps()
         return np.stack([np.stack([np.convolve(self.W[l, r], A[r]) for r in range(self.R)])
                          for l in range(self.K)])
 
@@ -206,8 +220,7 @@ class LinearFx(Controller):
                 'whiten_decided': np.array([float(self.wh_decided)]),
                 'whiten_watched': (np.concatenate(self.wh_first, axis=1) if self.wh_first
                                    else np.zeros((R, 0))),
-                'whiten_filter': (np.zeros((R, 0)) if wh is None else
-                                  wh.h[np.arange(R), np.arange(R)].copy()),
+                'whiten_filter': self._whitening_taps(),
                 'whiten_history': (np.zeros((R, 0)) if wh is None else
                                    wh.state()['history'])}
 
@@ -231,12 +244,7 @@ class LinearFx(Controller):
         watched = st['whiten_watched']
         self.wh_first = [watched.copy()] if watched.shape[1] and not self.wh_decided else []
         self.wh_seen = watched.shape[1] if not self.wh_decided else 0
-        self.wh_fir = None
-        if A.shape[1]:
-            h = np.zeros((self.R, self.R, A.shape[1]))
-            h[np.arange(self.R), np.arange(self.R)] = A
-            self.wh_fir = StreamingFIR(h)
-            self.wh_fir.load_state({'history': st['whiten_history']})
+        self.wh_fir = _whitener(A, st['whiten_history']) if A.shape[1] else None
 
     def macs_per_sample(self) -> int:
         K, R, L, Ls = self.K, self.R, self.cfg.L, self.S_hat.shape[2]
@@ -260,9 +268,6 @@ class LinearFx(Controller):
         whitening decided at the frame where :meth:`_drive` decides it."""
         self._ensure(frame)
         n = x.shape[1]
-        if self.wh_decided and self.wh_fir is None:
-            self._closed_loop(plant_s, x, d, eta, frame, u, e)
-            return
         a = 0
         while not self.wh_decided:  # watched as it is up to the frame that decides
             left = max(self.whiten_after - self.wh_seen, 0)
