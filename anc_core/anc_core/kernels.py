@@ -53,34 +53,7 @@ _U6 = np.uint64(6)
 _U7 = np.uint64(7)
 
 
-@numba.njit(inline='always', **_JIT)
-def dot_rev_at(h, o, i, buf, c, end, n):
-    """sum_j h[o, i, j] * buf[c, end - j] for j < n, with four fixed partial sums (a
-    deterministic order). Indices are unsigned so that numba emits no negative-index
-    wraparound (2x faster)."""
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    a3 = 0.0
-    uo = np.uint64(o)
-    ui = np.uint64(i)
-    uc = np.uint64(c)
-    j = 0
-    while j + 4 <= n:
-        e = np.uint64(end - j)
-        jj = np.uint64(j)
-        a0 += h[uo, ui, jj] * buf[uc, e]
-        a1 += h[uo, ui, jj + _U1] * buf[uc, e - _U1]
-        a2 += h[uo, ui, jj + _U2] * buf[uc, e - _U2]
-        a3 += h[uo, ui, jj + _U3] * buf[uc, e - _U3]
-        j += 4
-    while j < n:
-        a0 += h[uo, ui, np.uint64(j)] * buf[uc, np.uint64(end - j)]
-        j += 1
-    return (a0 + a1) + (a2 + a3)
-
-
-@numba.njit(fastmath={'reassoc'}, **_JIT)
+@numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)
 def dot_fast_at(h, o, i, buf, c, end, n):
     """sum_j h[o, i, j] * buf[c, end - j] for j < n, summed in the order LLVM vectorizes it.
 
@@ -99,24 +72,70 @@ def dot_fast_at(h, o, i, buf, c, end, n):
     return a
 
 
+@numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)
+def dot_fast_fwd_at(hr, o, i, buf, c, start, n):
+    """sum_j hr[o, i, j] * buf[c, start + j] for j < n, both read forward, summed in the
+    order LLVM vectorizes it (reassociation allowed in this function only, as in
+    ``dot_fast_at``). With ``hr`` the taps reversed in time and ``start`` the window's
+    oldest sample, this is the FIR output at start + n - 1."""
+    a = 0.0
+    us = np.uint64(start)
+    uo = np.uint64(o)
+    ui = np.uint64(i)
+    uc = np.uint64(c)
+    for j in range(n):
+        uj = np.uint64(j)
+        a += hr[uo, ui, uj] * buf[uc, us + uj]
+    return a
+
+
 @numba.njit(inline='always', **_JIT)
-def axpy_at(W, l, r, g, f, row, end, n):
-    """W[l, r, i] -= g * f[row, end - i] for i < n (no views)."""
-    e = np.uint64(end)
+def axpy_fwd(W, l, r, g, f, row, start, n):
+    """W[l, r, i] -= g * f[row, start + i] for i < n."""
+    us = np.uint64(start)
     ul, ur, uw = np.uint64(l), np.uint64(r), np.uint64(row)
     for i in range(n):
         ui = np.uint64(i)
-        W[ul, ur, ui] -= g * f[uw, e - ui]
+        W[ul, ur, ui] -= g * f[uw, us + ui]
 
 
 @numba.njit(inline='always', **_JIT)
-def axpy2_at(W, l, r, g0, f, row0, g1, row1, end, n):
-    """W[l, r, i] -= g0 * f[row0, end - i] + g1 * f[row1, end - i] for i < n (no views)."""
-    e = np.uint64(end)
+def axpy2_fwd(W, l, r, g0, f, row0, g1, row1, start, n):
+    """W[l, r, i] -= g0 * f[row0, start + i] + g1 * f[row1, start + i] for i < n."""
+    us = np.uint64(start)
     ul, ur, u0, u1 = np.uint64(l), np.uint64(r), np.uint64(row0), np.uint64(row1)
     for i in range(n):
         ui = np.uint64(i)
-        W[ul, ur, ui] -= g0 * f[u0, e - ui] + g1 * f[u1, e - ui]
+        W[ul, ur, ui] -= g0 * f[u0, us + ui] + g1 * f[u1, us + ui]
+
+
+@numba.njit(inline='always', **_JIT)
+def axpy4_fwd(W, l, r, g0, g1, g2, g3, f, row0, row1, row2, row3, start, n):
+    """W[l, r, i] -= (g0 f[row0, start + i] + g1 f[row1, ..]) + (g2 f[row2, ..] +
+    g3 f[row3, ..]) for i < n: four filtered references per pass over W."""
+    us = np.uint64(start)
+    ul, ur = np.uint64(l), np.uint64(r)
+    u0, u1, u2, u3 = np.uint64(row0), np.uint64(row1), np.uint64(row2), np.uint64(row3)
+    for i in range(n):
+        ui = np.uint64(i)
+        e = us + ui
+        W[ul, ur, ui] -= (g0 * f[u0, e] + g1 * f[u1, e]) + (g2 * f[u2, e] + g3 * f[u3, e])
+
+
+@numba.njit(inline='always', **_JIT)
+def push_rev(buf, pos, slot, keep, N):
+    """Make room for N samples in front of the newest of ``buf`` (C, HB), a history written
+    backwards (newest at the lowest index, ``pos[slot]``): when fewer than N indices are
+    left the last ``keep`` samples move to the end. Returns the newest sample's index."""
+    C, HB = buf.shape
+    jf = pos[slot]
+    if jf - N < 0:
+        for c in range(C):
+            for j in range(keep - 1, -1, -1):  # backwards: the ranges may overlap
+                buf[c, HB - keep + j] = buf[c, jf + j]
+        jf = HB - keep
+        pos[slot] = jf
+    return jf
 
 
 @numba.njit(inline='always', **_JIT)
@@ -137,36 +156,42 @@ def push(buf, pos, slot, frame, off, N, keep):
 
 
 @numba.njit(inline='always', **_JIT)
-def _fir(h, buf, pos, x, y, off, N, keep, fast):
-    """y[o, n] = sum_i h[o, i] . x_i(n ..) over the frame; ``fast``: the LMS filters'
-    vectorized dot (``dot_fast_at``), else the strict one (``dot_rev_at``)."""
-    O, I, Lh = h.shape
-    ix = push(buf, pos, 0, x, off, N, keep)
+def fir_stream(hr, buf, pos, x, y, off, N):
+    """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
+    y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j), given ``hr`` = h reversed in time
+    (:attr:`anc_core.plant.StreamingFIR.hr`), so taps and window are both read forward
+    with ``dot_fast_fwd_at``. ``buf`` keeps Lh past samples."""
+    O, I, Lh = hr.shape
+    ix = push(buf, pos, 0, x, off, N, Lh)
     for n in range(N):
-        end = ix + n
+        start = ix + n - Lh + 1
         for o in range(O):
             acc = 0.0
             for i in range(I):
-                if fast:
-                    acc += dot_fast_at(h, o, i, buf, i, end, Lh)
-                else:
-                    acc += dot_rev_at(h, o, i, buf, i, end, Lh)
+                acc += dot_fast_fwd_at(hr, o, i, buf, i, start, Lh)
             y[o, off + n] = acc
-
-
-@numba.njit(inline='always', **_JIT)
-def fir_stream(h, buf, pos, x, y, off, N):
-    """Streaming MIMO FIR over x[:, off:off+N] into y[:, off:off+N]:
-    y[o, n] = sum_i sum_j h[o, i, j] x_i(n - j). ``buf`` keeps Lh past samples."""
-    _fir(h, buf, pos, x, y, off, N, h.shape[2], False)
 
 
 @numba.njit(inline='always', **_JIT)
 def fx_drive(W, xb, pos, x, u, off, N):
     """u[l, n] = sum_r W[l, r] . x_r(n .. n-L+1) with W frozen over the frame
-    (frame = x[:, off:off+N], output into u[:, off:off+N]); ``xb`` keeps pos[2] samples
-    (max(L, Ls): the filtered references of fx_adapt read the same history)."""
-    _fir(W, xb, pos, x, u, off, N, pos[2], True)
+    (frame = x[:, off:off+N], output into u[:, off:off+N]). ``xb`` (R, HB) is the
+    reference's history written backwards: ``xb[r, pos[0] + i]`` is x_r(newest - i), so W
+    and the window are both read forward; it keeps pos[2] samples (max(L, Ls): the
+    filtered references of fx_adapt read the same history)."""
+    K, R, L = W.shape
+    jx = push_rev(xb, pos, 0, pos[2], N)
+    for c in range(R):
+        for n in range(N):
+            xb[c, jx - 1 - n] = x[c, off + n]
+    for n in range(N):
+        start = jx - 1 - n
+        for o in range(K):
+            acc = 0.0
+            for i in range(R):
+                acc += dot_fast_fwd_at(W, o, i, xb, i, start, L)
+            u[o, off + n] = acc
+    pos[0] = jx - N
 
 
 @numba.njit(inline='always', **_JIT)
@@ -186,30 +211,27 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
     hold the running window powers, ``power[K, l, 0]`` the average avg_l. The
     regularization ``eps`` is relative to that average, so the normalized step does not
     depend on the gains of the paths or the level of the reference; a regressor that is
-    exactly zero gives no update. ``fb`` (K*K*R, HB) is the filtered-reference history, row
-    (k*K + l)*R + r.
+    exactly zero gives no update. ``fb``
+    (K*K*R, HB) is the filtered-reference history, row (k*K + l)*R + r, written
+    backwards: ``fb[row, pos[1] + i]`` is xf(n - i), so the update reads W and the
+    history forward (the sum over k four references per pass, in the order k = 0, 1, ..).
     """
     K, R, L = W.shape
     Ls = S_hat.shape[2]
-    ixx = pos[0] - N
-    HB = fb.shape[1]
-    jf = pos[1]
-    if jf + N > HB:
-        for c in range(fb.shape[0]):
-            for j in range(L):
-                fb[c, j] = fb[c, jf - L + j]
-        jf = L
+    ixn = pos[0] + N - 1  # the newest reference sample at the frame's first sample
+    jf = push_rev(fb, pos, 1, L, N)
     for n in range(N):
-        xe = ixx + n
+        xs = ixn - n
+        jf -= 1
         for k in range(K):
             for l in range(K):
                 if dc and k != l:
                     continue
                 for r in range(R):
                     row = (k * K + l) * R + r
-                    v = dot_fast_at(S_hat, k, l, xb, r, xe, Ls)
+                    v = dot_fast_fwd_at(S_hat, k, l, xb, r, xs, Ls)
                     if normalized:
-                        old = fb[row, jf - L]
+                        old = fb[row, jf + L]
                         power[k, l, r] += v * v - old * old
                     fb[row, jf] = v
         for l in range(K):
@@ -238,14 +260,21 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
                     for i in range(L):
                         W[l, r, i] *= scale
                 if dc:
-                    axpy_at(W, l, r, m * e[l, off + n], fb, (l * K + l) * R + r, jf, L)
-                elif K == 2:
-                    axpy2_at(W, l, r, m * e[0, off + n], fb, l * R + r,
-                             m * e[1, off + n], (2 + l) * R + r, jf, L)
-                else:
-                    for k in range(K):
-                        axpy_at(W, l, r, m * e[k, off + n], fb, (k * K + l) * R + r, jf, L)
-        jf += 1
+                    axpy_fwd(W, l, r, m * e[l, off + n], fb, (l * K + l) * R + r, jf, L)
+                    continue
+                k = 0
+                while k + 4 <= K:
+                    axpy4_fwd(W, l, r, m * e[k, off + n], m * e[k + 1, off + n],
+                              m * e[k + 2, off + n], m * e[k + 3, off + n], fb,
+                              (k * K + l) * R + r, ((k + 1) * K + l) * R + r,
+                              ((k + 2) * K + l) * R + r, ((k + 3) * K + l) * R + r, jf, L)
+                    k += 4
+                if k + 2 <= K:
+                    axpy2_fwd(W, l, r, m * e[k, off + n], fb, (k * K + l) * R + r,
+                              m * e[k + 1, off + n], ((k + 1) * K + l) * R + r, jf, L)
+                    k += 2
+                if k < K:
+                    axpy_fwd(W, l, r, m * e[k, off + n], fb, (k * K + l) * R + r, jf, L)
     pos[1] = jf
 
 
@@ -292,7 +321,7 @@ def _shift(buf, ix, keep):
 
 
 @numba.njit(**_JIT)
-def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, S, ub, upos, x, d, eta, u_out,
+def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, Sr, ub, upos, x, d, eta, u_out,
                     e_out):
     """``fx_closed_loop`` at frame size 1 for K = 2, R = 1, plain step, no leakage, with
     the loops over speakers, mics and references unrolled: the same operations in the same
@@ -301,28 +330,27 @@ def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, S, ub, upos, x, d, eta
     total = x.shape[1]
     L = W.shape[2]
     Ls = S_hat.shape[2]
-    Lp = S.shape[2]
-    HBx, HBf, HBu = xb.shape[1], fb.shape[1], ub.shape[1]
+    Lp = Sr.shape[2]
+    HBu = ub.shape[1]
     keep_x = pos[2]
-    ix, jf, iu = pos[0], pos[1], upos[0]
+    iu = upos[0]
     for n in range(total):
-        if ix + 1 > HBx:
-            ix = _shift(xb, ix, keep_x)
+        ix = push_rev(xb, pos, 0, keep_x, 1) - 1
         xb[0, ix] = x[0, n]
-        end = ix
-        ix += 1
-        u0 = 0.0 + dot_fast_at(W, 0, 0, xb, 0, end, L)
-        u1 = 0.0 + dot_fast_at(W, 1, 0, xb, 0, end, L)
+        pos[0] = ix
+        u0 = 0.0 + dot_fast_fwd_at(W, 0, 0, xb, 0, ix, L)
+        u1 = 0.0 + dot_fast_fwd_at(W, 1, 0, xb, 0, ix, L)
         u_out[0, n] = u0
         u_out[1, n] = u1
         if iu + 1 > HBu:
             iu = _shift(ub, iu, Lp)
         ub[0, iu] = u0
         ub[1, iu] = u1
-        y0 = 0.0 + dot_rev_at(S, 0, 0, ub, 0, iu, Lp)
-        y0 += dot_rev_at(S, 0, 1, ub, 1, iu, Lp)
-        y1 = 0.0 + dot_rev_at(S, 1, 0, ub, 0, iu, Lp)
-        y1 += dot_rev_at(S, 1, 1, ub, 1, iu, Lp)
+        us = iu - Lp + 1
+        y0 = 0.0 + dot_fast_fwd_at(Sr, 0, 0, ub, 0, us, Lp)
+        y0 += dot_fast_fwd_at(Sr, 0, 1, ub, 1, us, Lp)
+        y1 = 0.0 + dot_fast_fwd_at(Sr, 1, 0, ub, 0, us, Lp)
+        y1 += dot_fast_fwd_at(Sr, 1, 1, ub, 1, us, Lp)
         iu += 1
         e0 = (d[0, n] + y0) + eta[0, n]
         e1 = (d[1, n] + y1) + eta[1, n]
@@ -330,22 +358,22 @@ def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, S, ub, upos, x, d, eta
         e_out[1, n] = e1
         if not adapt:
             continue
-        if jf + 1 > HBf:
-            jf = _shift(fb, jf, L)
+        jf = push_rev(fb, pos, 1, L, 1) - 1
+        xs = ix
         if dc:
-            fb[0, jf] = dot_fast_at(S_hat, 0, 0, xb, 0, end, Ls)
-            fb[3, jf] = dot_fast_at(S_hat, 1, 1, xb, 0, end, Ls)
-            axpy_at(W, 0, 0, mu * e0, fb, 0, jf, L)
-            axpy_at(W, 1, 0, mu * e1, fb, 3, jf, L)
+            fb[0, jf] = dot_fast_fwd_at(S_hat, 0, 0, xb, 0, xs, Ls)
+            fb[3, jf] = dot_fast_fwd_at(S_hat, 1, 1, xb, 0, xs, Ls)
+            axpy_fwd(W, 0, 0, mu * e0, fb, 0, jf, L)
+            axpy_fwd(W, 1, 0, mu * e1, fb, 3, jf, L)
         else:
-            fb[0, jf] = dot_fast_at(S_hat, 0, 0, xb, 0, end, Ls)
-            fb[1, jf] = dot_fast_at(S_hat, 0, 1, xb, 0, end, Ls)
-            fb[2, jf] = dot_fast_at(S_hat, 1, 0, xb, 0, end, Ls)
-            fb[3, jf] = dot_fast_at(S_hat, 1, 1, xb, 0, end, Ls)
-            axpy2_at(W, 0, 0, mu * e0, fb, 0, mu * e1, 2, jf, L)
-            axpy2_at(W, 1, 0, mu * e0, fb, 1, mu * e1, 3, jf, L)
-        jf += 1
-    pos[0], pos[1], upos[0] = ix, jf, iu
+            fb[0, jf] = dot_fast_fwd_at(S_hat, 0, 0, xb, 0, xs, Ls)
+            fb[1, jf] = dot_fast_fwd_at(S_hat, 0, 1, xb, 0, xs, Ls)
+            fb[2, jf] = dot_fast_fwd_at(S_hat, 1, 0, xb, 0, xs, Ls)
+            fb[3, jf] = dot_fast_fwd_at(S_hat, 1, 1, xb, 0, xs, Ls)
+            axpy2_fwd(W, 0, 0, mu * e0, fb, 0, mu * e1, 2, jf, L)
+            axpy2_fwd(W, 1, 0, mu * e0, fb, 1, mu * e1, 3, jf, L)
+        pos[1] = jf
+    upos[0] = iu
 
 
 def buffer_size(keep: int, frame: int) -> int:

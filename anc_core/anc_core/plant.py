@@ -38,8 +38,19 @@ class StreamingFIR:
     """MIMO FIR y[o] = sum_i h[o, i] * x[i] with explicit input history."""
 
     def __init__(self, h: np.ndarray):
-        self.h = np.ascontiguousarray(h, dtype=np.float64)  # (O, I, Lh)
+        self.h = h
         self.reset()
+
+    @property
+    def h(self) -> np.ndarray:
+        """The taps (O, I, Lh)."""
+        return self._h
+
+    @h.setter
+    def h(self, h: np.ndarray):
+        self._h = np.ascontiguousarray(h, dtype=np.float64)
+        self.hr = np.ascontiguousarray(self._h[:, :, ::-1])  # reversed in time: the kernels'
+
 
     def reset(self, frame: int = 1024):
         O, I, Lh = self.h.shape
@@ -57,7 +68,7 @@ class StreamingFIR:
         x = np.ascontiguousarray(x, dtype=np.float64)
         self._capacity(x.shape[1])
         y = np.empty((self.h.shape[0], x.shape[1]))
-        kernels.fir_stream(self.h, self.buf, self.pos, x, y, 0, x.shape[1])
+        kernels.fir_stream(self.hr, self.buf, self.pos, x, y, 0, x.shape[1])
         return y
 
     def state(self) -> dict[str, np.ndarray]:

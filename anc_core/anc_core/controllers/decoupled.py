@@ -54,9 +54,9 @@ class FIRDecoupler:
 
     def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e):
         self.fir._capacity(frame)
-        kernels.fir_decoupled_closed_loop(*lms_args, self.h, self.fir.buf, self.fir.pos,
-                                          plant_s.h, plant_s.buf, plant_s.pos, x, d, eta,
-                                          frame, u, e)
+        kernels.fir_decoupled_closed_loop(*lms_args, self.fir.hr, self.fir.buf,
+                                          self.fir.pos, plant_s.hr, plant_s.buf, plant_s.pos,
+                                          x, d, eta, frame, u, e)
 
     def state(self):
         return {'decoupler_history': self.fir.state()['history']}

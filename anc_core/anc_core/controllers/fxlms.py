@@ -111,9 +111,12 @@ class LinearFx(Controller):
         self.S_hat = S_hat
         self.keep_x = max(L, S_hat.shape[2])
         self.W = np.zeros((self.K, self.R, L))
+        # the reference's and the filtered references' histories, both written backwards
+        # (see kernels.fx_drive and kernels.fx_adapt)
         self.xb = np.zeros((self.R, kernels.buffer_size(self.keep_x, frame)))
         self.fb = np.zeros((self.K * self.K * self.R, kernels.buffer_size(L, frame)))
-        self.pos = np.array([self.keep_x, L, self.keep_x], dtype=np.int64)
+        self.pos = np.array([self.xb.shape[1] - self.keep_x, self.fb.shape[1] - L, self.keep_x],
+                            dtype=np.int64)
         self.power = np.zeros((self.K + 1, self.K, self.R))  # see kernels.fx_adapt
         self._initial_weights()
 
@@ -160,17 +163,21 @@ class LinearFx(Controller):
         for l in range(K):
             for r in range(R):
                 self.W[l, r] = signal.lfilter([1.0], A[r], self.W[l, r])
-        self.xb[:, :self.keep_x] = xw[:, -self.keep_x:]
-        for k in range(K):
-            for l in range(K):
-                for r in range(R):
-                    row = (k * K + l) * R + r
-                    self.fb[row, :L] = signal.lfilter(self.S_hat[k, l], [1.0], xw[r])[-L:]
-        self.pos[:] = [self.keep_x, L, self.keep_x]
+        xf = np.stack([signal.lfilter(self.S_hat[k, l], [1.0], xw[r])[-L:]
+                       for k in range(K) for l in range(K) for r in range(R)])
+        self._refill(xw[:, -self.keep_x:], xf)
         if self.normalized:  # the regressors' window powers and their level, as refilled
-            self.power[:K] = np.sum(self.fb[:, :L].reshape(K, K, R, L) ** 2, axis=3)
+            self.power[:K] = np.sum(xf.reshape(K, K, R, L) ** 2, axis=3)
             used = np.eye(K) if self.decentralized else np.ones((K, K))
             self.power[K, :, 0] = np.einsum('klr,kl->l', self.power[:K], used)
+
+    def _refill(self, x_history: np.ndarray, xf_history: np.ndarray):
+        """Histories as given in time order (the oldest sample first): the reference's
+        (R, keep_x) and the filtered references' (K * K * R, L)."""
+        L = self.cfg.L
+        self.xb[:, -self.keep_x:] = x_history[:, ::-1]
+        self.fb[:, -L:] = xf_history[:, ::-1]
+        self.pos[:] = [self.xb.shape[1] - self.keep_x, self.fb.shape[1] - L, self.keep_x]
 
     def _whitening_taps(self) -> np.ndarray:
         """A (R, order + 1), or (R, 0) while the reference is not whitened."""
@@ -212,8 +219,8 @@ class LinearFx(Controller):
         L, R = self.cfg.L, self.R
         wh = self.wh_fir
         return {'W': self.W.copy(),
-                'x_history': self.xb[:, self.pos[0] - self.keep_x:self.pos[0]].copy(),
-                'xf_history': self.fb[:, self.pos[1] - L:self.pos[1]].copy(),
+                'x_history': self.xb[:, self.pos[0]:self.pos[0] + self.keep_x][:, ::-1].copy(),
+                'xf_history': self.fb[:, self.pos[1]:self.pos[1] + L][:, ::-1].copy(),
                 'xf_power': self.power.copy(),
                 # the whitening: decided (1) or still watching (0), the reference watched,
                 # A (empty: none) and its input history
@@ -225,14 +232,11 @@ class LinearFx(Controller):
                                    wh.state()['history'])}
 
     def load_state(self, st):
-        L = self.cfg.L
         if st['W'].shape != self.W.shape:
             raise ControllerError(f'state W has shape {st["W"].shape}, expected {self.W.shape}')
         self.W[...] = st['W']
-        self.xb[:, :self.keep_x] = st['x_history']
-        self.fb[:, :L] = st['xf_history']
+        self._refill(st['x_history'], st['xf_history'])
         self.power[...] = st['xf_power']
-        self.pos[:] = [self.keep_x, L, self.keep_x]
         if 'whiten_decided' not in st:  # a state without a whitening: none
             self.wh_first, self.wh_seen, self.wh_decided, self.wh_fir = [], 0, True, None
             return
@@ -297,10 +301,10 @@ class LinearFx(Controller):
         if (frame == 1 and self.K == 2 and self.R == 1 and not self.normalized
                 and self.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
             kernels.fx2_sample_loop(self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu,
-                                    self.decentralized, self.adaptive, plant_s.h, plant_s.buf,
+                                    self.decentralized, self.adaptive, plant_s.hr, plant_s.buf,
                                     plant_s.pos, x, d, eta, u, e)
             return
-        kernels.fx_closed_loop(*self._lms_args(), plant_s.h, plant_s.buf, plant_s.pos, x, d,
+        kernels.fx_closed_loop(*self._lms_args(), plant_s.hr, plant_s.buf, plant_s.pos, x, d,
                                eta, frame, u, e)
 
 

@@ -109,7 +109,7 @@ class DecNetInference:
     def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e):
         """The fused compiled DecNet-LMS loop (frames below BATCH_MIN)."""
         self._ensure(frame)
-        kernels.decnet_closed_loop(*lms_args, *self.kernel_args(), plant_s.h, plant_s.buf,
+        kernels.decnet_closed_loop(*lms_args, *self.kernel_args(), plant_s.hr, plant_s.buf,
                                    plant_s.pos, x, d, eta, frame, u, e)
 
     def state(self) -> dict[str, np.ndarray]:
