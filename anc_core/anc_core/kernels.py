@@ -1,24 +1,29 @@
 """Compiled (numba) streaming kernels shared by the plant, the controllers and the engine.
 
-Every kernel works on explicit state: a history buffer ``buf`` (C, HB) holding past input
-samples in time order and a write position ``pos[i]``. A frame is appended, outputs are
-computed from contiguous windows, and when the buffer is full the last ``keep`` samples
-are moved to the front. The arithmetic for one output sample is always the same sequence
-of floating-point operations (``dot_rev_at`` / ``dot_fast_at`` below), whatever the
-framing, so frame-by-frame processing equals whole-signal processing bit for bit, and the
-fused closed loop of :mod:`anc_core.engine` equals the frame-wise ``drive``/``adapt`` calls
-bit for bit.
+Every kernel works on explicit state: a history buffer ``buf`` (C, HB) and a position
+``pos[i]``. The plant's and the decoupler's FIR inputs are kept in time order (a frame is
+appended; when the buffer is full the last ``keep`` samples move to the front); the LMS
+histories (the reference, the filtered references) are written backwards, the newest
+sample at the lowest index (when the front is reached the newest ``keep`` samples move
+to the end), so that the LMS weights and their windows are both read forward. The
+arithmetic for one output sample is always the same sequence of floating-point
+operations, whatever the framing, so frame-by-frame processing equals whole-signal
+processing bit for bit, and the fused closed loop of :mod:`anc_core.engine` equals the
+frame-wise ``drive``/``adapt`` calls bit for bit.
 
 The frame kernels are inlined into the fused loops (``inline='always'``): at frame size 1
 the calls with their many array arguments had cost as much as the arithmetic (measured:
 c_fxlms 597x -> 1147x real time in back-to-back runs).
 
-The LMS filters (drive and filtered references) use ``dot_fast_at``, the one function
-compiled with reassociation, so LLVM vectorizes it (measured: c_fxlms 1154x -> 1381x real time at
-frame 1, back to back). The plant and the FIR decoupler keep the strict ``dot_rev_at``.
-The ``*_at`` variants index the 3-D/2-D arrays directly instead of taking row views: at
-frame size 1 the views' reference counting cost more than the arithmetic (measured: the
-plant 70 -> 56 ns per sample; c_fxlms 375 -> 328 ns per sample).
+Every FIR dot product (the drive, the filtered references, the plant, the FIR decoupler)
+is ``dot_fast_fwd_at``, the one function compiled with reassociation and contraction
+(FMA), so LLVM vectorizes it; the FIR taps are stored reversed in time
+(:attr:`anc_core.plant.StreamingFIR.hr`) so that taps and window run the same way. The
+update takes four filtered references per pass over the weights (``axpy4_fwd``). The
+``*_at`` and ``*_fwd`` helpers index the 3-D/2-D arrays directly instead of taking row
+views, whose reference counting cost more than the arithmetic at frame size 1. Measured
+on ``cabin8`` (K = 8, L 160, frame 1, one thread, side by side with the kernels that read
+the histories backwards and kept the plant strict): c_fxlms 137x -> 180-205x real time.
 
 The DecNet kernels are float32 and sum every hidden unit over its window in one fixed
 order (the oldest sample first, one FMA per row, no reassociation, the rows of A in memory
@@ -51,25 +56,6 @@ _U4 = np.uint64(4)
 _U5 = np.uint64(5)
 _U6 = np.uint64(6)
 _U7 = np.uint64(7)
-
-
-@numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)
-def dot_fast_at(h, o, i, buf, c, end, n):
-    """sum_j h[o, i, j] * buf[c, end - j] for j < n, summed in the order LLVM vectorizes it.
-
-    Reassociation is allowed only inside this function (LLVM keeps fast-math flags per
-    instruction, so the callers stay strict). The LMS filters use it: their results stay
-    deterministic and framing-independent, but differ from ``dot_rev_at`` in the last bits.
-    """
-    a = 0.0
-    e = np.uint64(end)
-    uo = np.uint64(o)
-    ui = np.uint64(i)
-    uc = np.uint64(c)
-    for j in range(n):
-        uj = np.uint64(j)
-        a += h[uo, ui, uj] * buf[uc, e - uj]
-    return a
 
 
 @numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)

@@ -51,7 +51,6 @@ class StreamingFIR:
         self._h = np.ascontiguousarray(h, dtype=np.float64)
         self.hr = np.ascontiguousarray(self._h[:, :, ::-1])  # reversed in time: the kernels'
 
-
     def reset(self, frame: int = 1024):
         O, I, Lh = self.h.shape
         self.buf = np.zeros((I, kernels.buffer_size(Lh, frame)))
