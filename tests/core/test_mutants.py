@@ -21,8 +21,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 MUTANTS = {
     'c_fxlms cross-microphone term sign': (
         'anc_core/anc_core/kernels.py',
-        'm * e[1, off + n], (2 + l) * R + r, jf, L)',
-        '-m * e[1, off + n], (2 + l) * R + r, jf, L)',
+        'm * e[k + 1, off + n], ((k + 1) * K + l) * R + r, jf, L)',
+        '-m * e[k + 1, off + n], ((k + 1) * K + l) * R + r, jf, L)',
         ['tests/core/test_controllers.py::test_matches_textbook_numpy_loop'
          '[0.0-32-c_fxlms]']),
     'leakage grows the weights': (

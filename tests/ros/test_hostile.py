@@ -100,12 +100,15 @@ def test_a_second_controller_is_rejected_by_the_simulator(tmp_path):
                         '__node:=anc_controller_2'])
     try:
         assert wait_for_node('anc_controller_2', 60)  # up before the session starts
-        # An open-ended session stopped after thousands of frames: at 20x real time a
-        # fixed 30-s one can end before DDS discovery brings the second controller in.
+        # An open-ended session stopped after thousands of frames and at least 10 s: at
+        # 20-60x real time a fixed 30-s one, or 4000 frames alone, can end before DDS
+        # discovery brings the second controller in.
         with graph({'seconds': 3000.0, 'seed': 3, 'save': str(save)},
                    {'algorithm': 'c_fxlms'}) as (c, s):
             assert wait_for_frames(50, timeout=180), 'the session did not start'
+            t0 = time.monotonic()
             assert wait_for_frames(4000, timeout=180)
+            time.sleep(max(0.0, 10.0 - (time.monotonic() - t0)))
             sim_out = stop(s)
             stop(c)
     finally:
