@@ -22,8 +22,9 @@ is ``dot_fast_fwd_at``, the one function compiled with reassociation and contrac
 update takes four filtered references per pass over the weights (``axpy4_fwd``). The
 ``*_at`` and ``*_fwd`` helpers index the 3-D/2-D arrays directly instead of taking row
 views, whose reference counting cost more than the arithmetic at frame size 1. Measured
-on ``cabin8`` (K = 8, L 160, frame 1, one thread, side by side with the kernels that read
-the histories backwards and kept the plant strict): c_fxlms 137x -> 180-205x real time.
+on ``cabin8`` (K = 8, L 160, frame 1, one thread, alternated with the kernels that kept
+the histories in time order and the plant strict): c_fxlms 126-145x -> 147-205x real time,
+inverse_fxlms 123-136x -> 241-250x (docs/cabin.md says where the rest goes).
 
 The DecNet kernels are float32 and sum every hidden unit over its window in one fixed
 order (the oldest sample first, one FMA per row, no reassociation, the rows of A in memory
