@@ -23,8 +23,9 @@ update takes four filtered references per pass over the weights (``axpy4_fwd``).
 ``*_at`` and ``*_fwd`` helpers index the 3-D/2-D arrays directly instead of taking row
 views, whose reference counting cost more than the arithmetic at frame size 1. Measured
 on ``cabin8`` (K = 8, L 160, frame 1, one thread, alternated with the kernels that kept
-the histories in time order and the plant strict): c_fxlms 126-145x -> 147-205x real time,
-inverse_fxlms 123-136x -> 241-250x (docs/cabin.md says where the rest goes).
+the histories in time order and the plant strict; ``python -m anc_core.bench_cfxlms``):
+c_fxlms 99-145x -> 128-205x real time, inverse_fxlms 97-136x -> 185-250x (docs/cabin.md
+says where the rest goes).
 
 The DecNet kernels are float32 and sum every hidden unit over its window in one fixed
 order (the oldest sample first, one FMA per row, no reassociation, the rows of A in memory
@@ -62,9 +63,10 @@ _U7 = np.uint64(7)
 @numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)
 def dot_fast_fwd_at(hr, o, i, buf, c, start, n):
     """sum_j hr[o, i, j] * buf[c, start + j] for j < n, both read forward, summed in the
-    order LLVM vectorizes it (reassociation allowed in this function only, as in
-    ``dot_fast_at``). With ``hr`` the taps reversed in time and ``start`` the window's
-    oldest sample, this is the FIR output at start + n - 1."""
+    order LLVM vectorizes it. Reassociation and contraction are allowed only inside this
+    function (LLVM keeps fast-math flags per instruction, so the callers stay strict); the
+    result is deterministic and framing-independent. With ``hr`` the taps reversed in time
+    and ``start`` the window's oldest sample, this is the FIR output at start + n - 1."""
     a = 0.0
     us = np.uint64(start)
     uo = np.uint64(o)
@@ -198,10 +200,10 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
     hold the running window powers, ``power[K, l, 0]`` the average avg_l. The
     regularization ``eps`` is relative to that average, so the normalized step does not
     depend on the gains of the paths or the level of the reference; a regressor that is
-    exactly zero gives no update. ``fb``
-    (K*K*R, HB) is the filtered-reference history, row (k*K + l)*R + r, written
-    backwards: ``fb[row, pos[1] + i]`` is xf(n - i), so the update reads W and the
-    history forward (the sum over k four references per pass, in the order k = 0, 1, ..).
+    exactly zero gives no update. ``fb`` (K*K*R, HB) is the filtered-reference history,
+    row (k*K + l)*R + r, written backwards: ``fb[row, pos[1] + i]`` is xf(n - i), so the
+    update reads W and the history forward (the sum over k four references per pass, in
+    the order k = 0, 1, ..).
     """
     K, R, L = W.shape
     Ls = S_hat.shape[2]
@@ -346,17 +348,16 @@ def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, Sr, ub, upos, x, d, et
         if not adapt:
             continue
         jf = push_rev(fb, pos, 1, L, 1) - 1
-        xs = ix
         if dc:
-            fb[0, jf] = dot_fast_fwd_at(S_hat, 0, 0, xb, 0, xs, Ls)
-            fb[3, jf] = dot_fast_fwd_at(S_hat, 1, 1, xb, 0, xs, Ls)
+            fb[0, jf] = dot_fast_fwd_at(S_hat, 0, 0, xb, 0, ix, Ls)
+            fb[3, jf] = dot_fast_fwd_at(S_hat, 1, 1, xb, 0, ix, Ls)
             axpy_fwd(W, 0, 0, mu * e0, fb, 0, jf, L)
             axpy_fwd(W, 1, 0, mu * e1, fb, 3, jf, L)
         else:
-            fb[0, jf] = dot_fast_fwd_at(S_hat, 0, 0, xb, 0, xs, Ls)
-            fb[1, jf] = dot_fast_fwd_at(S_hat, 0, 1, xb, 0, xs, Ls)
-            fb[2, jf] = dot_fast_fwd_at(S_hat, 1, 0, xb, 0, xs, Ls)
-            fb[3, jf] = dot_fast_fwd_at(S_hat, 1, 1, xb, 0, xs, Ls)
+            fb[0, jf] = dot_fast_fwd_at(S_hat, 0, 0, xb, 0, ix, Ls)
+            fb[1, jf] = dot_fast_fwd_at(S_hat, 0, 1, xb, 0, ix, Ls)
+            fb[2, jf] = dot_fast_fwd_at(S_hat, 1, 0, xb, 0, ix, Ls)
+            fb[3, jf] = dot_fast_fwd_at(S_hat, 1, 1, xb, 0, ix, Ls)
             axpy2_fwd(W, 0, 0, mu * e0, fb, 0, mu * e1, 2, jf, L)
             axpy2_fwd(W, 1, 0, mu * e0, fb, 1, mu * e1, 3, jf, L)
         pos[1] = jf
