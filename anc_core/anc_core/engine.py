@@ -21,7 +21,7 @@ import numpy as np
 from . import controllers
 from .controllers import ControllerConfig, ControllerContext
 from .paths import PathSet
-from .plant import Plant, Signals, StreamingFIR
+from .plant import Plant, Signals, SpeakerPaths
 
 
 @dataclasses.dataclass
@@ -39,6 +39,7 @@ class RunResult:
     wall_s: float
     macs_per_sample: int
     leakage: float = 0.0
+    loudspeaker: object = None  # the plant's resolved curve (anc_core.loudspeaker)
 
     @property
     def seconds(self) -> float:
@@ -50,9 +51,9 @@ class RunResult:
 
 
 def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
-                    x: np.ndarray | None = None) -> controllers.Controller:
+                    x: np.ndarray | None = None, loudspeaker=None) -> controllers.Controller:
     """Build ``algorithm`` for ``paths``; oracles get the autocorrelation of ``x``, every
-    controller the RMS level of ``x``."""
+    controller the RMS level of ``x``; ``loudspeaker``: the curve it knows (None: none)."""
     rxx = None
     rms = None if x is None else np.sqrt(np.mean(np.asarray(x, dtype=np.float64) ** 2,
                                                  axis=1))
@@ -62,7 +63,21 @@ def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
             raise controllers.ControllerError(f'{algorithm} needs the reference signal')
         rxx = controllers.autocorr(x, cfg.L + paths.Lp + paths.Ls)
     return controllers.make(algorithm, cfg, ControllerContext(paths, rxx=rxx,
-                                                               reference_rms=rms))
+                                                               reference_rms=rms,
+                                                               loudspeaker=loudspeaker))
+
+
+def resolve_loudspeaker(spec, paths: PathSet, x: np.ndarray | None = None):
+    """The plant's curve: ``spec`` (a text or ``Loudspeaker``; None = linear) placed at
+    u_ref, the set's required drive at the RMS level of ``x`` (a unit level without x)."""
+    from . import loudspeaker
+
+    ls = loudspeaker.parse(spec)
+    if ls.linear or ls.absolute is not None or ls.u_ref is not None:
+        return ls
+    rms = None if x is None else np.sqrt(np.mean(np.asarray(x, dtype=np.float64) ** 2,
+                                                 axis=1))
+    return ls.resolved(loudspeaker.reference_drive(paths, rms))
 
 
 def resolve_model(spec, plant_paths: PathSet) -> PathSet | str:
@@ -92,7 +107,7 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                 publish_disturbance: bool = True, secondary_model=None,
                 secondary_change: str = '', identify_cfg=None, noise: str = 'white',
                 seconds: float = 0.0, seed: int = 0, eta_db: float = -40.0,
-                on_frame=None):
+                on_frame=None, loudspeaker: str = ''):
     """The lockstep session of the graph, offline: the two runtimes of the nodes,
     ``ControllerRuntime`` and ``SimRuntime`` (on the given signals, or with ``sig`` None
     on the signals the simulator draws from noise, seconds, seed, eta_db), frame by frame.
@@ -106,6 +121,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     measured wall time, as it would in the graph (a fallback drives meanwhile).
     ``secondary_change``: the plant's secondary paths change (``plant.CHANGE_FORMS``).
     ``on_frame(b, nframes)``: called after each frame (a progress bar).
+    ``loudspeaker``: the plant's curve (``anc_core.loudspeaker`` spec); the controller
+    knows it only with the known-plant model (``secondary_model`` 'paths').
     Returns (RunResult, runtime) (the runtime holds the events and counters)."""
     from . import identify, runtime
     from .session import SessionConfig
@@ -118,12 +135,15 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     sim = SimRuntime(SessionConfig.for_paths(paths, N, publish_disturbance=publish_disturbance,
                                              source=source, secondary_change=secondary_change,
                                              noise=noise, seconds=float(seconds),
-                                             seed=int(seed), eta_db=float(eta_db)),
+                                             seed=int(seed), eta_db=float(eta_db),
+                                             loudspeaker=str(loudspeaker or '')),
                      paths, keep_signals=True, signals=sig)
     session = sim.session
     rms = np.asarray(session.reference_rms)
     x = None if sig is None else np.ascontiguousarray(sig.x, dtype=np.float64)
     model = resolve_model(secondary_model, paths)
+    # the curve the controller knows: the plant's with the known-plant model, else none
+    known = sim.loudspeaker if model is paths and not sim.loudspeaker.linear else None
     selfcal = None
     if model == 'identify':
         selfcal = identify.SelfCal(identify_cfg or identify.IdentifyConfig(), paths.fs,
@@ -136,8 +156,9 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
             raise controllers.ControllerError('no secondary-path model yet')
         if x is None:
             return controllers.make(alg, c, ControllerContext(world['model'],
-                                                              reference_rms=rms))
-        return make_controller(alg, world['model'], c, x)
+                                                              reference_rms=rms,
+                                                              loudspeaker=known))
+        return make_controller(alg, world['model'], c, x, known)
 
     def limit_for(ps):
         return output_limit or controllers.default_output_limit(ps, rms)
@@ -160,7 +181,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                     algorithm=ctrl.name if ctrl else algorithm,
                     mu=ctrl.mu if ctrl else 0.0, normalized=ctrl.normalized if ctrl else True,
                     frame_size=N, wall_s=wall,
-                    macs_per_sample=ctrl.macs_per_sample() if ctrl else 0)
+                    macs_per_sample=ctrl.macs_per_sample() if ctrl else 0,
+                    loudspeaker=sim.loudspeaker)
     return res, rt
 
 
@@ -264,8 +286,14 @@ class _InProcess:
 def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | None = None,
         frame_size: int = 1, fused: bool = True,
         controller: controllers.Controller | None = None,
-        secondary_switch: tuple[np.ndarray, int] | None = None) -> RunResult:
+        secondary_switch: tuple[np.ndarray, int] | None = None,
+        loudspeaker=None, known_loudspeaker: bool = True) -> RunResult:
     """Run one closed-loop session over the open-loop signals ``sig``.
+
+    ``loudspeaker``: the plant's loudspeaker curve (an ``anc_core.loudspeaker`` spec or
+    ``Loudspeaker``; None = linear), its level resolved against the set's required drive at
+    the reference's measured level unless it is absolute; the controller knows it where
+    ``known_loudspeaker`` (the known-plant assumption), else it is told nothing of it.
 
     ``secondary_switch = (S2, n0)``: from sample n0 on the plant's secondary paths are S2
     (the same shape; the loudspeakers' past drives stay in the paths' history), while the
@@ -280,7 +308,9 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
     if x.shape[0] != paths.R or d.shape != (paths.K, x.shape[1]) or eta.shape != d.shape:
         raise ValueError(f'signals do not fit the path set: x {x.shape}, d {d.shape}, '
                          f'eta {eta.shape} for K = {paths.K}, R = {paths.R}')
-    ctrl = controller or make_controller(algorithm, paths, cfg, x)
+    ls = resolve_loudspeaker(loudspeaker, paths, x)
+    ctrl = controller or make_controller(algorithm, paths, cfg, x,
+                                         ls if known_loudspeaker and not ls.linear else None)
     n = x.shape[1]
     u = np.zeros((paths.K, n))
     e = np.zeros((paths.K, n))
@@ -297,7 +327,7 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
         cuts = [0, n0, n]
     t0 = time.perf_counter()
     if fused and hasattr(ctrl, 'closed_loop') and ctrl.can_fuse(frame_size):
-        sec = StreamingFIR(paths.secondary)
+        sec = SpeakerPaths(paths.secondary, ls)
         sec.reset(frame_size)
         for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
             if i:
@@ -307,7 +337,7 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
             ctrl.closed_loop(sec, x[:, sl], d[:, sl], eta[:, sl], frame_size, uu, ee)
             u[:, sl], e[:, sl] = uu, ee
     else:
-        plant = Plant(paths)
+        plant = Plant(paths, loudspeaker=ls)
         for b0 in range(0, n, frame_size):
             if len(cuts) == 3 and b0 == cuts[1]:
                 plant.secondary.h = S2
@@ -317,5 +347,6 @@ def run(paths: PathSet, algorithm: str, sig: Signals, cfg: ControllerConfig | No
             ctrl.adapt(e[:, sl])
     wall = time.perf_counter() - t0
     return RunResult(x=x, d=d, e=e, u=u, eta=eta, fs=paths.fs, algorithm=algorithm,
-                     mu=ctrl.mu, normalized=ctrl.normalized, frame_size=frame_size, wall_s=wall,
+                     loudspeaker=ls, mu=ctrl.mu, normalized=ctrl.normalized,
+                     frame_size=frame_size, wall_s=wall,
                      macs_per_sample=ctrl.macs_per_sample(), leakage=ctrl.leakage)

@@ -45,6 +45,8 @@ Conventions: ``h[o, i, j]`` is the tap j of the FIR from input i to output o;
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -269,10 +271,16 @@ def fx_adapt(W, xb, fb, pos, S_hat, e, off, N, mu, leak, eps, normalized, dc, po
 
 @numba.njit(inline='always', **_JIT)
 def _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                     S, ub, upos, u_out, y, d, eta, e_out, b0, N):
-    """The plant's secondary paths, e = (d + y) + eta, then the LMS updates of the frame."""
+                     S, ub, upos, sk, spar, v, u_out, y, d, eta, e_out, b0, N):
+    """The plant's loudspeakers (``speaker_frame`` of kind ``sk`` into ``v``; kind 0 plays
+    u as it is), its secondary paths, e = (d + y) + eta, then the LMS updates of the
+    frame."""
     K = S.shape[0]
-    fir_stream(S, ub, upos, u_out, y, b0, N)
+    if sk == 0:
+        fir_stream(S, ub, upos, u_out, y, b0, N)
+    else:
+        speaker_frame(sk, spar, u_out, v, b0, N)
+        fir_stream(S, ub, upos, v, y, b0, N)
     for k in range(K):
         for n in range(N):
             e_out[k, b0 + n] = (d[k, b0 + n] + y[k, b0 + n]) + eta[k, b0 + n]
@@ -282,8 +290,10 @@ def _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power
 
 @numba.njit(**_JIT)
 def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                   S, ub, upos, x, d, eta, frame, u_out, e_out):
-    """The whole closed loop, frame by frame: drive, plant secondary path, error, adapt.
+                   S, ub, upos, sk, spar, ik, ipar, x, d, eta, frame, u_out, e_out):
+    """The whole closed loop, frame by frame: drive, plant (loudspeakers of kind ``sk``,
+    secondary paths), error, adapt. ``ik`` != 0: the drive passes the inverse of the curve
+    ``(ik, ipar)`` before it plays (the ``oracle_inverse`` bound).
 
     Exactly the operations of ``Controller.drive``/``adapt`` and ``Plant.error`` in a
     Python frame loop, fused so that frame size 1 runs at compiled speed.
@@ -292,11 +302,14 @@ def fx_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, 
     total = x.shape[1]
     b0 = 0
     y = np.empty((K, total))
+    v = np.empty((K, total if sk != 0 else 0))
     while b0 < total:
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, u_out, b0, N)
+        if ik != 0:
+            speaker_inverse_frame(ik, ipar, u_out, u_out, b0, N)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                         S, ub, upos, u_out, y, d, eta, e_out, b0, N)
+                         S, ub, upos, sk, spar, v, u_out, y, d, eta, e_out, b0, N)
         b0 += N
 
 
@@ -367,6 +380,91 @@ def fx2_sample_loop(W, xb, fb, pos, S_hat, mu, dc, adapt, Sr, ub, upos, x, d, et
 def buffer_size(keep: int, frame: int) -> int:
     """History-buffer length for ``keep`` past samples plus frames of up to ``frame``."""
     return int(keep) + max(int(frame), 1024)
+
+
+# -- the loudspeakers' curve (anc_core.loudspeaker) -----------------------------------------
+_SQRT2 = np.sqrt(2.0)
+_SQRT_HALF_PI = np.sqrt(np.pi / 2.0)
+
+
+@numba.njit(inline='always', **_JIT)
+def speaker_value(kind, par, u):
+    """c f(u / c) for one drive sample: kind 1 sef (a = eta), 2 tanh (A, B), 3 clip (V);
+    ``par`` = [c, a, b, 1 / c]; kind 0 returns u."""
+    if kind == 1:
+        a = par[1]
+        return par[0] * (a * _SQRT_HALF_PI) * math.erf(u * par[3] / (_SQRT2 * a))
+    if kind == 2:
+        return par[0] * par[1] * math.tanh(par[2] * (u * par[3]))
+    if kind == 3:
+        return par[0] * min(max(u * par[3], -par[1]), par[1])
+    return u
+
+
+@numba.njit(**_JIT)
+def speaker_frame(kind, par, u, v, off, N):
+    """v[:, off:off+N] = c f(u[:, off:off+N] / c) (the plant's loudspeakers)."""
+    for k in range(u.shape[0]):
+        for n in range(off, off + N):
+            v[k, n] = speaker_value(kind, par, u[k, n])
+
+
+@numba.njit(inline='always', **_JIT)
+def _erfinv(y):
+    """erf^-1(y) for |y| < 1: Giles' single-precision approximation, then Newton steps on
+    math.erf to double precision."""
+    w = -math.log((1.0 - y) * (1.0 + y))
+    if w < 5.0:
+        w -= 2.5
+        p = 2.81022636e-08
+        p = 3.43273939e-07 + p * w
+        p = -3.5233877e-06 + p * w
+        p = -4.39150654e-06 + p * w
+        p = 0.00021858087 + p * w
+        p = -0.00125372503 + p * w
+        p = -0.00417768164 + p * w
+        p = 0.246640727 + p * w
+        p = 1.50140941 + p * w
+    else:
+        w = math.sqrt(w) - 3.0
+        p = -0.000200214257
+        p = 0.000100950558 + p * w
+        p = 0.00134934322 + p * w
+        p = -0.00367342844 + p * w
+        p = 0.00573950773 + p * w
+        p = -0.0076224613 + p * w
+        p = 0.00943887047 + p * w
+        p = 1.00167406 + p * w
+        p = 2.83297682 + p * w
+    x = p * y
+    for _ in range(3):
+        x -= (math.erf(x) - y) / (1.1283791670955126 * math.exp(-x * x))
+    return x
+
+
+@numba.njit(inline='always', **_JIT)
+def speaker_inverse_value(kind, par, v, edge):
+    """u with c f(u / c) = v, v first clipped to ``edge`` x the curve's range."""
+    if kind == 0:
+        return v
+    c, a = par[0], par[1]
+    if kind == 1:
+        top = c * a * _SQRT_HALF_PI
+        r = min(max(v / top, -edge), edge)
+        return c * (_SQRT2 * a) * _erfinv(r)
+    if kind == 2:
+        r = min(max(v / (c * a), -edge), edge)
+        return c * math.atanh(r) / par[2]
+    return min(max(v, -c * a), c * a)
+
+
+@numba.njit(**_JIT)
+def speaker_inverse_frame(kind, par, v, u, off, N):
+    """u[:, off:off+N] = the curve's inverse of v[:, off:off+N] (see
+    ``speaker_inverse_value``; edge 1 - 1e-6)."""
+    for k in range(v.shape[0]):
+        for n in range(off, off + N):
+            u[k, n] = speaker_inverse_value(kind, par, v[k, n], 1.0 - 1e-6)
 
 
 # tanh(x) for float32 as the rational function x p(x^2) / q(x^2) on x clamped to +-CLAMP
@@ -1120,7 +1218,7 @@ def decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
 @numba.njit(**_JIT)
 def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                        A, c, w2, b_out, nbuf, npos, inv_scale, scale,
-                       S, ub, upos, x, d, eta, frame, u_out, e_out):
+                       S, ub, upos, sk, spar, x, d, eta, frame, u_out, e_out):
     """Fused closed loop of DecNet-LMS (frames below the batched-inference size): the
     same ``_decnet_frame`` as ``decnet_forward``, so it equals the frame loop bit for
     bit."""
@@ -1128,6 +1226,7 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
     total = x.shape[1]
     y_w = np.empty((K, total))
     y = np.empty((K, total))
+    v = np.empty((K, total if sk != 0 else 0))
     z = np.empty(A.shape[2], dtype=np.float32)
     b0 = 0
     while b0 < total:
@@ -1135,26 +1234,27 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
         fx_drive(W, xb, pos, x, y_w, b0, N)
         _decnet_frame(A, c, w2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale, z)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                         S, ub, upos, u_out, y, d, eta, e_out, b0, N)
+                         S, ub, upos, sk, spar, v, u_out, y, d, eta, e_out, b0, N)
         b0 += N
 
 
 @numba.njit(**_JIT)
 def fir_decoupled_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power,
-                              adapt, G, gbuf, gpos, S, ub, upos, x, d, eta, frame, u_out,
-                              e_out):
+                              adapt, G, gbuf, gpos, S, ub, upos, sk, spar, x, d, eta, frame,
+                              u_out, e_out):
     """Fused closed loop of LMS + a linear FIR decoupler (inverse FxLMS)."""
     K = S.shape[0]
     total = x.shape[1]
     y_w = np.empty((K, total))
     y = np.empty((K, total))
+    v = np.empty((K, total if sk != 0 else 0))
     b0 = 0
     while b0 < total:
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
         fir_stream(G, gbuf, gpos, y_w, u_out, b0, N)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
-                         S, ub, upos, u_out, y, d, eta, e_out, b0, N)
+                         S, ub, upos, sk, spar, v, u_out, y, d, eta, e_out, b0, N)
         b0 += N
 
 

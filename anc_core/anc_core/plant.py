@@ -34,8 +34,16 @@ def check_frame(a, rows: int, what: str, n: int | None = None) -> np.ndarray:
     return arr
 
 
+_LINEAR = (0, np.ones(4))
+
+
 class StreamingFIR:
-    """MIMO FIR y[o] = sum_i h[o, i] * x[i] with explicit input history."""
+    """MIMO FIR y[o] = sum_i h[o, i] * x[i] with explicit input history.
+
+    ``speaker``: the loudspeakers' curve in front of it, as the fused loops take it
+    (``Loudspeaker.kernel_args``); a plain FIR has none (kind 0); see :class:`SpeakerPaths`."""
+
+    speaker = _LINEAR
 
     def __init__(self, h: np.ndarray):
         self.h = h
@@ -79,20 +87,43 @@ class StreamingFIR:
         self.buf[:, :self.h.shape[2]] = st['history']
 
 
+class SpeakerPaths(StreamingFIR):
+    """The secondary paths with the loudspeakers' curve in front: y = S * (c f(u / c)).
+    A linear loudspeaker (or None) gives the plain FIR's numbers bit for bit."""
+
+    def __init__(self, h: np.ndarray, loudspeaker=None):
+        super().__init__(h)
+        from .loudspeaker import LINEAR
+
+        self.loudspeaker = loudspeaker or LINEAR
+        self.speaker = self.loudspeaker.kernel_args()
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        if self.speaker[0] == 0:
+            return super().__call__(u)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        v = np.empty_like(u)
+        kernels.speaker_frame(self.speaker[0], self.speaker[1], u, v, 0, u.shape[1])
+        return super().__call__(v)
+
+
 class Plant:
     """Primary paths P (K, R, Lp) and secondary paths S (K, K, Ls) as streaming filters.
 
     ``secondary_taps``: hold S zero-padded to this length, so that
     :meth:`change_secondary` can later switch to secondary paths up to that long (a
     device's latency makes them longer); the loudspeakers' past drives stay in the
-    paths' history across a change."""
+    paths' history across a change. ``loudspeaker``: a resolved
+    :class:`anc_core.loudspeaker.Loudspeaker` in front of every secondary path (None:
+    linear): e = d + S * (c f(u / c)) + eta."""
 
-    def __init__(self, paths: PathSet, secondary_taps: int = 0):
+    def __init__(self, paths: PathSet, secondary_taps: int = 0, loudspeaker=None):
         self.paths = paths
         self.K, self.R = paths.K, paths.R
         self.primary = StreamingFIR(paths.primary)
         self.taps = max(int(secondary_taps), paths.Ls)
-        self.secondary = StreamingFIR(_pad_taps(paths.secondary, self.taps))
+        self.secondary = SpeakerPaths(_pad_taps(paths.secondary, self.taps), loudspeaker)
+        self.loudspeaker = self.secondary.loudspeaker
 
     def change_secondary(self, S: np.ndarray):
         """From the next sample on, the secondary paths are ``S`` (K, K, <= taps)."""
@@ -111,7 +142,7 @@ class Plant:
         return self.primary(check_frame(x, self.R, 'reference'))
 
     def error(self, u: np.ndarray, d: np.ndarray, eta: np.ndarray | None = None) -> np.ndarray:
-        """e = d + S * u + eta for the next frame of the drives, (K, N) -> (K, N)."""
+        """e = d + S * f(u) + eta for the next frame of the drives, (K, N) -> (K, N)."""
         u = check_frame(u, self.K, 'drive')
         y = self.secondary(u)
         if eta is None:

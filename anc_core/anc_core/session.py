@@ -32,7 +32,8 @@ class SessionError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class SessionConfig:
     """fs, channel counts, frame size, the path set (spec, name, SHA-256), the scenario
-    (a primary-path switch) and the secondary-path change of the plant, timing mode,
+    (a primary-path switch), the secondary-path change and the loudspeakers of the plant,
+    timing mode,
     noise, seed, length, background level, the reference level, whether
     ``/anc/disturbance`` is published, and the session's source token (the suffix of every
     frame's ``frame_id``, so that frames of another session or publisher are told apart)."""
@@ -57,6 +58,11 @@ class SessionConfig:
     # samples by which a drive plays later than the per-sample model of the plant (a
     # realtime graph: io_latency_frames x N); a model of the announced paths includes them
     io_latency: int = 0
+    # the plant's loudspeakers (an anc_core.loudspeaker spec; '' = linear) and the reference
+    # drive level u_ref their curve sits at (0 = not stated: the set's required drive at
+    # reference_rms)
+    loudspeaker: str = ''
+    loudspeaker_u_ref: float = 0.0
     version: int = VERSION
     extra: dict = dataclasses.field(default_factory=dict)  # keys of newer writers, kept
 
@@ -87,7 +93,7 @@ class SessionConfig:
             raise SessionError(f'session mode must be one of {", ".join(MODES)}, got '
                                f'{self.mode!r}')
         for name in ('paths', 'paths_name', 'paths_sha256', 'scenario', 'noise', 'source',
-                     'secondary_change'):
+                     'secondary_change', 'loudspeaker'):
             if not isinstance(getattr(self, name), str):
                 raise SessionError(f'session {name} must be a string, got '
                                    f'{getattr(self, name)!r}')
@@ -112,6 +118,18 @@ class SessionConfig:
         object.__setattr__(self, 'eta_db', float(self.eta_db))
         if not isinstance(self.publish_disturbance, bool):
             raise SessionError('session publish_disturbance must be true or false')
+        from .loudspeaker import LoudspeakerError, parse
+
+        try:
+            parse(self.loudspeaker)
+        except LoudspeakerError as exc:
+            raise SessionError(f'session {exc}') from None
+        v = self.loudspeaker_u_ref
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                math.isfinite(v) and v >= 0):
+            raise SessionError(f'session loudspeaker_u_ref must be a finite number >= 0, '
+                               f'got {v!r}')
+        object.__setattr__(self, 'loudspeaker_u_ref', float(v))
 
     @property
     def period_s(self) -> float:

@@ -10,8 +10,9 @@
   bounded table;
 - ``take(b) -> u or None``: the drive of frame b when it has to play (older ones dropped
   and counted late);
-- ``finish(b, u) -> e_b``: e = d + S * u + eta through the plant (whose secondary paths
-  change at the frame of ``session.secondary_change``, when there is one);
+- ``finish(b, u) -> e_b``: e = d + S * f(u) + eta through the plant (its loudspeakers'
+  curve f from ``session.loudspeaker``, its secondary paths changing at the frame of
+  ``session.secondary_change``, when there is one);
 - ``FrameClock``: the wall-clock ticks of a realtime session, which slip when the simulator
   itself oversleeps a tick.
 
@@ -30,7 +31,7 @@ import threading
 
 import numpy as np
 
-from . import controllers, plant
+from . import controllers, loudspeaker, plant
 from .paths import PathSet
 from .runtime import DriveGate
 from .session import SessionConfig
@@ -112,12 +113,18 @@ class SimRuntime:
             int(round(self.nframes * self.N * 0.9))
         self.stream.frame(0, self.N)  # draws the first block
         rms = np.sqrt(np.mean(self.stream.x ** 2, axis=1))
-        self.session = SessionConfig.from_dict(
-            {**session.to_dict(), 'reference_rms': [float(v) for v in rms]})
+        given = {**session.to_dict(), 'reference_rms': [float(v) for v in rms]}
+        # the loudspeakers' curve sits at the drive level this session needs (u_ref, stated
+        # in the config so that the controller and a bag know it)
+        ls = loudspeaker.for_session(SessionConfig.from_dict(given), ps)
+        if ls.u_ref is not None:
+            given['loudspeaker_u_ref'] = ls.u_ref
+        self.session = SessionConfig.from_dict(given)
+        self.loudspeaker = ls
         # the plant's secondary paths change at a frame boundary (the first frame that
         # starts at or after the change's sample)
         self.change = plant.parse_secondary_change(session.secondary_change, ps)
-        self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
+        self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0, ls)
         self.changed = False
         self.plant.error(np.zeros((self.K, self.N)), np.zeros((self.K, self.N)))  # warm-up
         self.plant.reset()

@@ -104,6 +104,17 @@ class ControllerContext:
     rxx: np.ndarray | None = None
 
     reference_rms: np.ndarray | None = None  # (R,) level of the reference; None = unknown
+    # the loudspeakers' curve as the controller knows it (a resolved
+    # anc_core.loudspeaker.Loudspeaker): the plant's own with the known-plant assumption
+    # (secondary model 'paths'), None where it is not known (identify, a model file)
+    loudspeaker: object = None
+
+    @property
+    def curve(self):
+        """The known loudspeaker curve, or the linear one when none is known."""
+        from ..loudspeaker import LINEAR
+
+        return self.loudspeaker if self.loudspeaker is not None else LINEAR
 
     @property
     def S_hat(self) -> np.ndarray:

@@ -56,7 +56,7 @@ class FIRDecoupler:
         self.fir._capacity(frame)
         kernels.fir_decoupled_closed_loop(*lms_args, self.fir.hr, self.fir.buf,
                                           self.fir.pos, plant_s.hr, plant_s.buf, plant_s.pos,
-                                          x, d, eta, frame, u, e)
+                                          *plant_s.speaker, x, d, eta, frame, u, e)
 
     def state(self):
         return {'decoupler_history': self.fir.state()['history']}

@@ -91,6 +91,9 @@ class LinearFx(Controller):
     adaptive = True
     decentralized = False
     whitens = False  # the reference's whitening applies (dc_fxlms, c_fxlms)
+    # the curve whose inverse the drive passes before it plays (kernels.speaker_inverse_frame;
+    # kind 0: none): the oracle_inverse bound
+    pre_inverse = (0, np.ones(4))
 
     def reset(self, frame: int = 1024):
         super().reset()
@@ -299,13 +302,14 @@ class LinearFx(Controller):
 
     def _closed_loop(self, plant_s, x, d, eta, frame, u, e):
         if (frame == 1 and self.K == 2 and self.R == 1 and not self.normalized
-                and self.leakage == 0 and plant_s.h.shape[:2] == (2, 2)):
+                and self.leakage == 0 and plant_s.h.shape[:2] == (2, 2)
+                and plant_s.speaker[0] == 0 and self.pre_inverse[0] == 0):
             kernels.fx2_sample_loop(self.W, self.xb, self.fb, self.pos, self.S_hat, self.mu,
                                     self.decentralized, self.adaptive, plant_s.hr, plant_s.buf,
                                     plant_s.pos, x, d, eta, u, e)
             return
-        kernels.fx_closed_loop(*self._lms_args(), plant_s.hr, plant_s.buf, plant_s.pos, x, d,
-                               eta, frame, u, e)
+        kernels.fx_closed_loop(*self._lms_args(), plant_s.hr, plant_s.buf, plant_s.pos,
+                               *plant_s.speaker, *self.pre_inverse, x, d, eta, frame, u, e)
 
 
 class Off(LinearFx):
@@ -364,3 +368,27 @@ class Wiener(LinearFx):
                 raise ControllerError('wiener needs the reference autocorrelation (ctx.rxx)')
             self.solution = wiener_solution(self.ctx.paths, self.ctx.rxx, self.cfg.L)
         self.W[...] = self.solution.W
+
+
+class OracleInverse(CFxLMS):
+    """Bound: c_fxlms whose drive passes the exact inverse of the loudspeakers' curve
+    (clipped to the curve's range) before it plays, the curve known exactly: where the drive
+    fits the loudspeaker's range the plant is linear again for the LMS; beyond it nothing
+    plays more. The gap between c_fxlms and this bound is what a memoryless nonlinear
+    controller can win. Needs the curve (the known-plant assumption)."""
+
+    name = 'oracle_inverse'
+    order = 8
+
+    def reset(self, frame: int = 1024):
+        curve = self.ctx.loudspeaker
+        if curve is None:
+            raise ControllerError('oracle_inverse needs the loudspeakers\' curve known (a '
+                                  'nonlinear loudspeaker with the secondary model paths)')
+        self.pre_inverse = curve.kernel_args()
+        super().reset(frame)
+
+    def _drive(self, x):
+        u = super()._drive(x)
+        kernels.speaker_inverse_frame(*self.pre_inverse, u, u, 0, u.shape[1])
+        return u

@@ -110,7 +110,7 @@ class DecNetInference:
         """The fused compiled DecNet-LMS loop (frames below BATCH_MIN)."""
         self._ensure(frame)
         kernels.decnet_closed_loop(*lms_args, *self.kernel_args(), plant_s.hr, plant_s.buf,
-                                   plant_s.pos, x, d, eta, frame, u, e)
+                                   plant_s.pos, *plant_s.speaker, x, d, eta, frame, u, e)
 
     def state(self) -> dict[str, np.ndarray]:
         p = self.pos[0]
