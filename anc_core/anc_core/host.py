@@ -15,7 +15,7 @@ import concurrent.futures
 import gc
 from collections.abc import Callable
 
-from . import controllers, identify, paths, procs, runtime
+from . import controllers, identify, loudspeaker, paths, procs, runtime
 from .argtypes import did_you_mean
 from .cache import holds_model
 from .controllers import ControllerConfig, ControllerContext, ControllerError
@@ -111,6 +111,7 @@ class ControllerHost:
         self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
         self.building = None  # (future, changed names, warm, what, model, resume)
         self.mode = ''  # paths | file | identify, once the session is known
+        self.curve = None  # the loudspeakers' curve the controllers know (known_curve)
         self.nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran
         self.session: SessionConfig | None = None
         self.ps: paths.PathSet | None = None
@@ -171,6 +172,7 @@ class ControllerHost:
             return False
         mode, ps = self.resolve_model(cfg)
         self.session, self.ps, self.mode = cfg, ps, mode
+        self.curve = self.known_curve(cfg, mode)
         selfcal = None
         if mode == 'identify':
             if not self.identify_taps and cfg.io_latency:  # room for the loop's latency
@@ -222,6 +224,15 @@ class ControllerHost:
         # the loop's own latency (a realtime graph's frame) is part of the path it controls
         return 'paths', ps.delayed(cfg.io_latency)
 
+    @staticmethod
+    def known_curve(cfg: SessionConfig, mode: str):
+        """The loudspeakers' curve the controllers know: the session's own (at the u_ref it
+        states) with the known-plant model ('paths'); None otherwise (a measured or stale
+        model knows nothing of it) or where it is linear."""
+        ls = loudspeaker.for_session(cfg, paths.resolve(cfg.paths, fs=cfg.fs)) if (
+            mode == 'paths' and not loudspeaker.parse(cfg.loudspeaker).linear) else None
+        return ls
+
     def warm_up(self, cfg: SessionConfig):
         """identify: the first model arrives mid-session. Load now, before any frame, what
         building on it will need (the fallback's and a fast controller's compiled kernels,
@@ -264,8 +275,10 @@ class ControllerHost:
         ps = ps or self.ps
         if ps is None:
             raise ControllerError('no secondary-path model yet (identifying)')
+        curve = self.curve if self.mode == 'paths' else None
         ctrl = controllers.make(algorithm, cfg,
-                                ControllerContext(ps, reference_rms=self.reference_rms()))
+                                ControllerContext(ps, reference_rms=self.reference_rms(),
+                                                  loudspeaker=curve))
         ctrl.warm(self.session.N)  # its compiled kernels now, not in a frame of the session
         return ctrl
 

@@ -150,6 +150,14 @@ class Loudspeaker:
             suffix = f'@{_num(self.level)}x'
         return f'{self.form}:{p}{suffix}'
 
+    def absolute_spec(self) -> str:
+        """The resolved curve as a spec with its scale written out (``@abs:C``, C to full
+        precision): ``parse(absolute_spec())`` plays the same curve with no u_ref to know,
+        so it can travel where only text goes (a cache key, another process)."""
+        if self.linear:
+            return 'linear'
+        return f'{self.form}:{",".join(_num(v) for v in self.params)}@abs:{self.scale!r}'
+
     def summary(self) -> dict:
         """form, parameters, level and scale, for summary.json and /anc/config."""
         out = {'spec': self.spec(), 'form': self.form, 'params': list(self.params),
@@ -234,7 +242,11 @@ LINEAR = Loudspeaker()
 
 
 def _num(v: float) -> str:
-    return 'inf' if math.isinf(v) else f'{v:g}'
+    """v as short as it reads back exactly."""
+    if math.isinf(v):
+        return 'inf'
+    short = f'{v:g}'
+    return short if float(short) == v else repr(v)
 
 
 def _number(text: str, what: str, spec: str) -> float:
