@@ -40,6 +40,9 @@ def parse(argv):
     ap.add_argument('--eta-db', type=float, default=-40.0)
     ap.add_argument('--seconds', type=float, default=60.0, help='0: until stopped')
     ap.add_argument('--secondary-change', default='', help=paths_change_help())
+    ap.add_argument('--loudspeaker', default='',
+                    help="the loudspeakers' curve: sef:ETA2, tanh:A,B or clip:V at the set's "
+                         "reference drive (@Nx, @abs); default linear")
     ap.add_argument('--resampler', default='low_latency', choices=audio.QUALITIES)
     return ap.parse_args(argv)
 
@@ -58,7 +61,7 @@ def run(a) -> dict:
                        [f'ref_{r + 1}' for r in range(R)] + [f'mic_{k + 1}' for k in range(K)])
     rate, P = ring.samplerate, ring.blocksize
     cab = audio.Cabin(ps, rate, P, a.noise, a.seed, a.eta_db, a.secondary_change,
-                      a.resampler)
+                      a.resampler, loudspeaker=a.loudspeaker)
     done, errors = threading.Event(), []
     total = int(a.seconds * rate / P) if a.seconds else None
     cycles = [0]
@@ -107,6 +110,8 @@ def run(a) -> dict:
               'secondary_onset': paths.onset(ps.secondary).tolist(),
               'silences': [[round(t, 4), n] for t, n in cab.silences],
               'driven': cab.driven,
+              'loudspeaker': {**cab.loudspeaker.summary(),
+                              **cab.loudspeaker.drive_ratio(cab.played())},
               'errors': errors}
     if d.shape[1]:
         report['nr_db_by_second'] = [

@@ -72,7 +72,8 @@ def launch(a) -> int:
         cabin = subprocess.Popen(
             [_exe('anc_cabin'), '--server', server, '--paths', a.paths or 'room',
              '--noise', a.noise or 'white', '--seconds', '0',
-             '--secondary-change', a.secondary_change or ''],
+             '--secondary-change', a.secondary_change or '',
+             '--loudspeaker', getattr(a, 'loudspeaker', None) or ''],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             stdin=subprocess.DEVNULL)
         ready = cabin.stdout.readline()

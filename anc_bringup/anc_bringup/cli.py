@@ -26,6 +26,9 @@ def register(sub, add_controller_args, controller_config):
                          "when the controller can read the set, identify otherwise)")
     la.add_argument('--secondary-change', default=None,
                     help="the plant's secondary paths change: SPEC@S, delay:N@S or gain:DB@S")
+    la.add_argument('--loudspeaker', default=None,
+                    help="the plant's loudspeakers: sef:ETA2, tanh:A,B or clip:V (at the "
+                         "session's reference drive; @Nx, @abs; default linear)")
     la.add_argument('--identify-seconds', type=positive_float, default=None,
                     help='start-up identification, at most (s; default 10)')
     la.add_argument('--aux-db', type=float, default=None,
@@ -128,7 +131,7 @@ def cmd_launch(a) -> int:
         return eps[a.io].load()(a)
 
     sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise,
-           'secondary_change': a.secondary_change}
+           'secondary_change': a.secondary_change, 'loudspeaker': a.loudspeaker}
     ctrl = {'algorithm': a.algorithm, 'secondary_model': a.secondary_model,
             'identify_seconds': a.identify_seconds, 'aux_db': a.aux_db}
     view = {'port': a.view_port} if a.view else None

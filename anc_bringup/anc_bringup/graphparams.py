@@ -48,6 +48,9 @@ def _sim() -> dict:
         'secondary_change': ('', S, "'' or SPEC@SECONDS (a path set's secondary paths; "
                                     "NAME~SEED: a jittered seat), delay:N@SECONDS or "
                                     "gain:DB@SECONDS: the plant's secondary paths change", None),
+        'loudspeaker': ('', S, "the plant's loudspeakers: '' (linear), sef:ETA2, tanh:A,B or "
+                               "clip:V, at the session's reference drive u_ref (@Nx: N x "
+                               "u_ref; @abs: as written); announced on /anc/config", None),
         'io_latency_frames': (1, I, 'realtime only: frames from the one a drive is computed '
                                     'from to the one it plays in (1: the earliest; 0: the '
                                     'per-sample model, no latency); announced on /anc/config',

@@ -627,18 +627,28 @@ class Cabin:
     through the secondary paths, onto the disturbance of the noise it plays, and the
     reference and error signals come up to the device rate (its DAC). It knows the truth:
     the disturbance and the error at every sample, so it reports NR itself, and applies a
-    ``secondary_change`` (plant.CHANGE_FORMS) at the sample it names."""
+    ``secondary_change`` (plant.CHANGE_FORMS) at the sample it names. ``loudspeaker``: its
+    loudspeakers' curve (:mod:`anc_core.loudspeaker`), placed at the set's required drive
+    for the level of the noise it plays; a controller behind the ports is told nothing of
+    it, as on a real stack."""
 
     def __init__(self, ps: PathSet, device_rate: int, period: int, noise_kind: str = 'white',
                  seed: int = 0, eta_db: float = -40.0, secondary_change: str = '',
-                 quality: str = 'low_latency', keep_s: float = 600.0):
+                 quality: str = 'low_latency', keep_s: float = 600.0, loudspeaker: str = ''):
+        from . import loudspeaker as ls_mod
+
         self.ps, self.rate, self.P = ps, int(device_rate), int(period)
         self.K, self.R, self.fs = ps.K, ps.R, ps.fs
         self.change = plant.parse_secondary_change(secondary_change, ps)
-        self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0)
         # the next block of noise drawn in a worker thread: no stall at a block edge
         self.signals = plant.SignalStream(ps, noise_kind, seed, eta_db, prefetch=True)
         self.signals.frame(0, 1)  # the first block drawn now: its kernels load before a cycle
+        self.loudspeaker = ls_mod.parse(loudspeaker)
+        if not self.loudspeaker.linear and self.loudspeaker.absolute is None:
+            rms = np.sqrt(np.mean(self.signals.x ** 2, axis=1))
+            self.loudspeaker = self.loudspeaker.resolved(ls_mod.reference_drive(ps, rms))
+        self.plant = plant.Plant(ps, self.change.S.shape[2] if self.change else 0,
+                                 self.loudspeaker)
         self.quality = quality
         self.down = Bridge(self.rate, self.fs, self.K, quality)
         self.up = Bridge(self.fs, self.rate, self.R + self.K, quality)
@@ -652,6 +662,7 @@ class Cabin:
         self.keep = int(keep_s * self.fs)
         self.d: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
+        self.u: list[np.ndarray] = []
         self.changed = False
         # each time the loudspeakers fell silent after playing: (wall clock, sample); the
         # clock is the block's own where the caller knows it (a block answered late)
@@ -684,6 +695,7 @@ class Cabin:
             if self.n <= self.keep:
                 self.d.append(d)
                 self.e.append(e)
+                self.u.append(u)
             self.outq = np.concatenate([self.outq, self.up(np.vstack([x, e]))], axis=1)
         out = np.zeros((self.R + self.K, self.P))
         n = min(self.P, self.outq.shape[1])
@@ -695,6 +707,10 @@ class Cabin:
     def close(self):
         """Stop drawing noise ahead."""
         self.signals.close()
+
+    def played(self) -> np.ndarray:
+        """The drives of the kept samples (K, n), as the loudspeakers got them."""
+        return np.hstack(self.u) if self.u else np.zeros((self.K, 0))
 
     def latency(self) -> float:
         """What the cabin adds to the loop (its converters and the silence queued first),

@@ -38,6 +38,7 @@ import sys
 import numpy as np
 
 from . import controllers, engine, importer_cli, metrics, noise, paths, plant
+from . import loudspeaker as loudspeaker_mod
 from .argtypes import MAX_SECONDS, SEED, finite_float, float_in, int_in, positive_int
 from .controllers import ControllerConfig, ControllerError
 from .deep_manc import cli as deep_manc_cli
@@ -70,6 +71,25 @@ def _add_controller_args(p: argparse.ArgumentParser):
                    help='DecNet checkpoint directory (default: cached, trained on first use)')
     p.add_argument('--allow-model-mismatch', action='store_true',
                    help='accept a DecNet trained for another path set')
+
+
+def loudspeaker_spec(text: str) -> str:
+    """argparse type of --loudspeaker: the spec, checked (anc_core.loudspeaker)."""
+    from .loudspeaker import LoudspeakerError, parse
+
+    try:
+        parse(text)
+    except LoudspeakerError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _add_loudspeaker_arg(p: argparse.ArgumentParser):
+    p.add_argument('--loudspeaker', type=loudspeaker_spec, default='',
+                   help="the plant's loudspeakers: sef:ETA2, tanh:A,B or clip:V, placed at "
+                        "the set's reference drive u_ref (@Nx: drive at N x u_ref; @abs: f "
+                        "as written; @abs:U: scale U); default linear. The controller knows "
+                        "the curve with --secondary-model paths")
 
 
 def _add_model_args(p: argparse.ArgumentParser):
@@ -116,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
                         '-inf for none')
     _add_controller_args(r)
     _add_model_args(r)
+    _add_loudspeaker_arg(r)
     r.add_argument('--out', required=True)
 
     idp = sub.add_parser('identify', help='measure the secondary paths of a simulated plant '
@@ -138,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument('--eta-db', type=float_in(-200, 0), default=-40.0)
     c.add_argument('--algorithms', default=None, help='comma-separated (default: all)')
     _add_controller_args(c)
+    _add_loudspeaker_arg(c)
     c.add_argument('--out', default=None)
 
     t = sub.add_parser('train', help='train a network offline')
@@ -236,6 +258,9 @@ def summarize(res: engine.RunResult, extra: dict | None = None) -> dict:
                                                   metrics.db(emse)]},
            'realtime_factor': round(res.realtime_factor, 1),
            'macs_per_sample': res.macs_per_sample}
+    ls = res.loudspeaker
+    if ls is not None:  # the plant's curve and where the drives sat against it
+        out['loudspeaker'] = {**ls.summary(), **ls.drive_ratio(res.u)}
     out.update(divergence(res))
     if res.seconds >= 180:  # long runs: does the steady state hold? (EMSE, 1-s windows)
         tw, ew = metrics.emse_linear(res.e, res.eta, res.fs, 1.0)
@@ -303,12 +328,14 @@ def cmd_run(a) -> int:
                 ps, a.algorithm, sig, cfg, frame_size=a.frame_size,
                 secondary_model=a.secondary_model, secondary_change=a.secondary_change,
                 identify_cfg=identify.IdentifyConfig(seconds=a.identify_seconds,
-                                                     aux_db=a.aux_db))
+                                                     aux_db=a.aux_db),
+                loudspeaker=a.loudspeaker)
             guard = {k: int(v) for k, v in rt.stats.items()}
             res.leakage = rt.ctrl.leakage if rt.ctrl else 0.0
             events = [ev.as_dict() for ev in rt.events if ev.kind in EVENTS_KEPT]
         else:  # per sample: the fused compiled loop (no guard; divergence is detected)
-            res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size)
+            res = engine.run(ps, a.algorithm, sig, cfg, frame_size=a.frame_size,
+                             loudspeaker=a.loudspeaker)
     summary = summarize(res, {'paths': {'name': ps.name, 'sha256': ps.digest()},
                               'noise': a.noise, 'seed': a.seed, 'eta_db': a.eta_db,
                               'L': cfg.L, 'leakage': res.leakage,
@@ -331,10 +358,13 @@ def cmd_run(a) -> int:
         if ev['event'] in ('identified', 'change_detected'):
             print('  ' + ', '.join(f'{k} {v}' for k, v in ev.items()))
     win = summary.get('emse_windows_db')
+    ls = summary['loudspeaker']
     print(f'{a.algorithm}: NR per mic {summary["nr_db"]} dB (last 10 %), steady EMSE '
           f'{summary["steady_state_emse_db"]} dB'
           + (f', EMSE 60-120 s {win["60-120 s"]} dB, last 60 s {win["last 60 s"]} dB'
              if win else '')
+          + ('' if ls['linear'] else f', loudspeaker {ls["spec"]} at u_ref '
+             f'{ls.get("u_ref", 0):.4g}: RMS(u)/knee {ls["rms_over_knee"]:.3f}')
           + f', {summary["realtime_factor"]}x real time -> {out}')
     if guard and guard.get('guard_trips'):
         print(f'anc: the guard tripped {guard["guard_trips"]} times and backed the step off '
@@ -415,10 +445,10 @@ def cmd_identify(a) -> int:
 
 
 def compare(ps: paths.PathSet, sig: plant.Signals, algorithms: list[str],
-            cfg: ControllerConfig, frame_size: int = 1) -> list[dict]:
+            cfg: ControllerConfig, frame_size: int = 1, loudspeaker: str = '') -> list[dict]:
     rows = []
     for alg in algorithms:
-        res = engine.run(ps, alg, sig, cfg, frame_size=frame_size)
+        res = engine.run(ps, alg, sig, cfg, frame_size=frame_size, loudspeaker=loudspeaker)
         rows.append(summarize(res))
     return rows
 
@@ -447,7 +477,9 @@ def cmd_compare(a) -> int:
     n = int(round(a.seconds * ps.fs))
     sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
     a.frame_size = a.frame_size or 1
-    rows = compare(ps, sig, algs, _config(a), a.frame_size)
+    if not a.algorithms and loudspeaker_mod.parse(a.loudspeaker).linear:
+        algs = [g for g in algs if g != 'oracle_inverse']  # it needs a curve to invert
+    rows = compare(ps, sig, algs, _config(a), a.frame_size, a.loudspeaker)
     print(f'paths {ps.name} ({ps.digest()[:12]}), noise {a.noise}, {a.seconds:g} s, '
           f'seed {a.seed}, eta {a.eta_db:g} dB, L {a.L}, frame {a.frame_size}; '
           f'NR over the last 10 %')

@@ -10,6 +10,11 @@ converges there at a rate proportional to that real part; where it is negative t
 pushes the weights the wrong way (slowly: a drift that shows after tens of seconds), and
 where it is near zero the weights are not held.
 
+Through a nonlinear loudspeaker (``curve``: the plant plays f(u), then S), G is the best
+linear approximation of S * f * decoupler at the measurement's level (the decoupler's
+nominal one, the session's): the part of the plant that the LMS sees there; what f adds
+beyond it is residual (:func:`anc_core.decnet.report.decoupling_report` counts it).
+
 :func:`adaptation_band` takes the band where ``min Re eig M(w)`` is at least
 min(``threshold``, half the best margin), from the first such frequency scanning up from DC
 to the last scanning down from Nyquist (an edge only where the margin beyond it falls below
@@ -37,8 +42,10 @@ BAND_RULE = 2
 
 
 def decoupled_plant(decoupler, ps: PathSet, n: int = 16384, seed: int = 12345,
-                    level: float | None = None, nperseg: int = 256) -> dict:
+                    level: float | None = None, nperseg: int = 256, curve=None) -> dict:
     """G(w) = (S * decoupler)(w) measured with white inputs; see the module docstring.
+    ``curve``: the loudspeakers' curve (a resolved Loudspeaker in the decoupler's units;
+    None or linear: none) between the decoupler and S.
 
     Returns f (Hz), G (K, K, F) complex, M = e^{j w tau} G, margin (F,) = min Re eig M,
     the direct magnitude (dB) and phase error (degrees) of every G_kk against z^-tau, and
@@ -58,6 +65,8 @@ def decoupled_plant(decoupler, ps: PathSet, n: int = 16384, seed: int = 12345,
         u = np.concatenate([decoupler(y_w[:, a:a + BLOCK]) for a in range(0, n, BLOCK)],
                            axis=1)
         decoupler.reset()
+        if curve is not None and not curve.linear:
+            u = curve.apply(u)
         y = StreamingFIR(ps.secondary)(u)
         f, pxx = signal.welch(y_w[j], fs=fs, nperseg=nperseg)
         if G is None:

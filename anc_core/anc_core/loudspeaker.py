@@ -178,8 +178,9 @@ class Loudspeaker:
         """Where drives u (K, n) sat against the curve: RMS(u) / knee (the literature's
         RMS(u) / (eta u_ref) for sef) and the peak |u| over the loudspeaker's peak."""
         u = np.asarray(u, dtype=np.float64)
-        rms = float(np.sqrt(np.mean(u ** 2))) if u.size else 0.0
-        top = float(np.max(np.abs(u))) if u.size else 0.0
+        with np.errstate(over='ignore', invalid='ignore'):  # a diverged run's drives
+            rms = float(np.sqrt(np.mean(u ** 2))) if u.size else 0.0
+            top = float(np.max(np.abs(u))) if u.size else 0.0
         if self.linear:
             return {'drive_rms': rms, 'rms_over_knee': 0.0, 'peak_over_max': 0.0}
         return {'drive_rms': rms, 'rms_over_knee': rms / self.knee,
@@ -294,7 +295,8 @@ def parse(text) -> Loudspeaker:
     try:
         return Loudspeaker(form, params, level, absolute, text=spec)
     except LoudspeakerError as exc:
-        raise LoudspeakerError(f'loudspeaker {spec!r}: {exc}') from None
+        why = str(exc).removeprefix('loudspeaker ')
+        raise LoudspeakerError(f'loudspeaker {spec!r}: {why}') from None
 
 
 def for_session(session, ps) -> Loudspeaker:

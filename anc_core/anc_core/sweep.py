@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from . import controllers, engine, metrics, noise, paths, plant
+from . import controllers, engine, loudspeaker, metrics, noise, paths, plant
 from .controllers import ControllerConfig
 
 AXES = {  # name: (type, check, default)
@@ -60,10 +60,13 @@ AXES = {  # name: (type, check, default)
     # graph's runtime (engine.run_guarded) at their frame size
     'secondary_model': (str, None, 'paths'),
     'secondary_change': (str, None, ''),
+    # the plant's loudspeakers (anc_core.loudspeaker spec; '' = linear): known to the
+    # controller with the secondary model 'paths'
+    'loudspeaker': (str, None, ''),
 }
 # axes added after sweeps existed: at their default they stay out of the cell id, so that
 # a sweep directory written before them resumes without recomputing its cells
-LATER_AXES = ('secondary_model', 'secondary_change')
+LATER_AXES = ('secondary_model', 'secondary_change', 'loudspeaker')
 RECORD = ('emse_curve',)
 CURVE_POINTS = 200  # decimated EMSE curve per row (record: [emse_curve])
 
@@ -137,6 +140,11 @@ class Spec:
                 except paths.PathSetError as exc:
                     raise SweepError(f'{where}: secondary_model {m!r}: paths, identify or a '
                                      f'path set ({exc})') from None
+        for ls in spec.values('loudspeaker'):
+            try:
+                loudspeaker.parse(ls)
+            except loudspeaker.LoudspeakerError as exc:
+                raise SweepError(f'{where}: {exc}') from None
         for ch in spec.values('secondary_change'):
             for p in spec.values('paths'):
                 try:
@@ -220,10 +228,12 @@ def run_cell(cell: dict, record: tuple = ()) -> dict:
                 res, _ = engine.run_guarded(ps, cell['algorithm'], sig, _cfg(cell),
                                             frame_size=cell['frame_size'],
                                             secondary_model=cell['secondary_model'],
-                                            secondary_change=cell['secondary_change'])
+                                            secondary_change=cell['secondary_change'],
+                                            loudspeaker=cell['loudspeaker'])
             else:
                 res = engine.run(ps, cell['algorithm'], sig, _cfg(cell),
-                                 frame_size=cell['frame_size'])
+                                 frame_size=cell['frame_size'],
+                                 loudspeaker=cell['loudspeaker'])
         t, emse = metrics.emse_linear(res.e, res.eta, ps.fs)
         nr = metrics.nr_db(res.d, res.e)
         finite = bool(np.all(np.isfinite(res.e)))
@@ -239,6 +249,9 @@ def run_cell(cell: dict, record: tuple = ()) -> dict:
             'mu_used': float(res.mu), 'leakage_used': float(res.leakage),
             'realtime_factor': float(res.realtime_factor),
             'macs_per_sample': int(res.macs_per_sample), 'error': None})
+        if not res.loudspeaker.linear:  # where the drives sat against the curve
+            row['loudspeaker_u_ref'] = res.loudspeaker.u_ref
+            row.update(res.loudspeaker.drive_ratio(res.u))
         if 'emse_curve' in record:
             step = max(len(emse) // CURVE_POINTS, 1)
             k = len(emse) // step * step

@@ -52,7 +52,7 @@ class SimNode(Node):
             ps, g['frame_size'], paths=g['paths'], scenario=g['scenario'], mode=g['mode'],
             noise=g['noise'], seed=g['seed'], seconds=g['seconds'], eta_db=g['eta_db'],
             publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12],
-            secondary_change=g['secondary_change'],
+            secondary_change=g['secondary_change'], loudspeaker=g['loudspeaker'],
             io_latency=g['io_latency_frames'] * g['frame_size'] if g['mode'] == 'realtime'
             else 0),
             ps, max_drive=g['max_drive'], keep_signals=bool(g['save']),

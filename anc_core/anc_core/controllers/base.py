@@ -60,6 +60,10 @@ class ControllerConfig:
     # decnet_lms on a model it has no network for: its training starts from this
     # checkpoint (the network in use before the paths changed) where that helps
     warm_from: str | None = None
+    # Nonlinear baselines (controllers.nonlinear): flann_fxlms's trigonometric expansion
+    # order P and vfxlms's quadratic memory M; None = their defaults (2 and 10)
+    flann_order: int | None = None
+    volterra_memory: int | None = None
 
     def __post_init__(self):
         if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:
@@ -89,6 +93,12 @@ class ControllerConfig:
         if self.inverse_beta is not None and (
                 not math.isfinite(self.inverse_beta) or self.inverse_beta <= 0):
             raise ControllerError(f'inverse_beta must be > 0, got {self.inverse_beta!r}')
+        for name, top in (('flann_order', 8), ('volterra_memory', 64)):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
+                                  or not 1 <= v <= top):
+                raise ControllerError(f'{name} must be an integer in 1 .. {top} (None = the '
+                                      f'default), got {v!r}')
 
 
 @dataclasses.dataclass(frozen=True)

@@ -113,18 +113,24 @@ class LinearFx(Controller):
                                   f'got {S_hat.shape}')
         self.S_hat = S_hat
         self.keep_x = max(L, S_hat.shape[2])
-        self.W = np.zeros((self.K, self.R, L))
+        R = self.lms_references()
+        self.W = np.zeros((self.K, R, L))
         # the reference's and the filtered references' histories, both written backwards
         # (see kernels.fx_drive and kernels.fx_adapt)
-        self.xb = np.zeros((self.R, kernels.buffer_size(self.keep_x, frame)))
-        self.fb = np.zeros((self.K * self.K * self.R, kernels.buffer_size(L, frame)))
+        self.xb = np.zeros((R, kernels.buffer_size(self.keep_x, frame)))
+        self.fb = np.zeros((self.K * self.K * R, kernels.buffer_size(L, frame)))
         self.pos = np.array([self.xb.shape[1] - self.keep_x, self.fb.shape[1] - L, self.keep_x],
                             dtype=np.int64)
-        self.power = np.zeros((self.K + 1, self.K, self.R))  # see kernels.fx_adapt
+        self.power = np.zeros((self.K + 1, self.K, R))  # see kernels.fx_adapt
         self._initial_weights()
 
     def _initial_weights(self):
         pass
+
+    def lms_references(self) -> int:
+        """How many reference channels the LMS filters: R (a functional-link controller
+        filters an expansion of the reference, more channels; it does not whiten them)."""
+        return self.R
 
     def _ensure(self, n: int):
         """Grow the history buffers (keeping their contents) for frames of ``n`` samples."""

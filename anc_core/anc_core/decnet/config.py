@@ -121,11 +121,50 @@ def default_config(ps: PathSet, **overrides) -> DecNetConfig:
     return cfg
 
 
+# Training through a nonlinear loudspeaker: the input levels, dB about the network's
+# nominal level ``scale`` (a unit reference's disturbance level, where the drive is the
+# u_ref of the curve to first order; on ``room`` white inputs there drive at 1.2 dB above
+# it). Around the session's level, not over the linear training's -20..+10 dB: the inverse
+# of a saturation differs with the level, and a network trained 20 dB below the knee has
+# nothing to learn there.
+CURVE_LEVEL_DB = (-10.0, 6.0)
+CURVE_DIGITS = 6  # significant digits of the curve's scale at a unit reference (its key)
+
+
+def unit_curve(loudspeaker, reference_level: float = 1.0):
+    """The loudspeaker curve as a network trained for a unit reference sees it: c / r (c the
+    curve's scale, r = ``reference_level`` the level the network is set to, see
+    :func:`anc_core.controllers.reference_level`) to :data:`CURVE_DIGITS` digits, as an
+    absolute curve; None for a linear or unknown one. The networks scale with the
+    reference (their input and output levels follow it), and so does this curve: sessions
+    at any reference level with the default u_ref-relative curve get the same one."""
+    if loudspeaker is None:
+        return None
+    from .. import loudspeaker as speakers
+
+    ls = speakers.parse(loudspeaker)
+    if ls.linear:
+        return None
+    c = float(f'{ls.scale / float(reference_level):.{CURVE_DIGITS}g}')
+    return dataclasses.replace(ls, level=1.0, absolute=c, u_ref=None, text='')
+
+
+def curve_key(curve) -> dict | None:
+    """What a model trained through ``curve`` (a :func:`unit_curve`) adds to its key."""
+    if curve is None or curve.linear:
+        return None
+    return {'loudspeaker': curve.absolute_spec(), 'level_db': list(CURVE_LEVEL_DB)}
+
+
 def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig,
-              warm_from: str | None = None) -> str:
+              warm_from: str | None = None, curve=None) -> str:
+    """``curve``: the loudspeaker curve trained through (:func:`unit_curve`); None or
+    linear: the linear training, whose key is what it always was."""
     parts = [dataclasses.asdict(cfg), dataclasses.asdict(tc)]
     if warm_from is not None:  # a warm start: the starting weights are part of the model
         parts.append(_weights_id(warm_from))
+    if curve_key(curve) is not None:
+        parts.append(curve_key(curve))
     return model_key('decnet', ps, parts)
 
 
@@ -141,11 +180,12 @@ def _weights_id(model_dir: str) -> str:
 def cached_model_dir(ps: PathSet, cfg: DecNetConfig | None = None,
                      tc: TrainConfig | None = None,
                      root: pathlib.Path | None = None,
-                     warm_from: str | None = None) -> pathlib.Path | None:
-    """The first-use cache's model directory for (ps, cfg, tc) if it holds a model
-    (``tc`` None: the first-use training's, :func:`train_config`)."""
+                     warm_from: str | None = None, curve=None) -> pathlib.Path | None:
+    """The first-use cache's model directory for (ps, cfg, tc) (trained through ``curve``,
+    a :func:`unit_curve`, when given) if it holds a model (``tc`` None: the first-use
+    training's, :func:`train_config`)."""
     cfg = cfg or default_config(ps)
     tc = tc or train_config(warm_from)
     d = (pathlib.Path(root) if root is not None else cache_dir()) / cache_key(ps, cfg, tc,
-                                                                              warm_from)
+                                                                              warm_from, curve)
     return d if holds_model(d, 'decnet') else None

@@ -3,6 +3,8 @@
 For each input channel j alone (white, at the decoupler's nominal level), the microphone
 signals S * G(y_w) are compared with the target y_wj(n - tau) at mic j (direct residual)
 and with silence at the other mics (crosstalk). Values in dB relative to the input power.
+Through a nonlinear loudspeaker (``curve``) the mics hear S * f(G(y_w)): the residual then
+holds the distortion too, at the level measured.
 """
 
 from __future__ import annotations
@@ -14,8 +16,10 @@ from ..plant import StreamingFIR
 
 
 def decoupling_report(decoupler, ps: PathSet, n: int = 8192, seed: int = 12345,
-                      level: float | None = None) -> dict:
-    """``decoupler``: streaming callable (K, N) -> (K, N) with ``tau``, ``reset()``."""
+                      level: float | None = None, curve=None) -> dict:
+    """``decoupler``: streaming callable (K, N) -> (K, N) with ``tau``, ``reset()``;
+    ``curve``: the loudspeakers' curve (a resolved Loudspeaker in the decoupler's units;
+    None or linear: none) between it and S."""
     K, tau = ps.K, int(decoupler.tau)
     level = float(level if level is not None else getattr(decoupler, 'scale', 1.0))
     rng = np.random.default_rng(seed)
@@ -27,6 +31,8 @@ def decoupling_report(decoupler, ps: PathSet, n: int = 8192, seed: int = 12345,
         decoupler.reset()
         u = decoupler(y_w)
         decoupler.reset()
+        if curve is not None and not curve.linear:
+            u = curve.apply(u)
         y = StreamingFIR(ps.secondary)(u)
         target = np.zeros_like(y_w)
         target[j, tau:] = y_w[j, :-tau] if tau else y_w[j]
@@ -36,5 +42,17 @@ def decoupling_report(decoupler, ps: PathSet, n: int = 8192, seed: int = 12345,
             res[k, j] = 10 * np.log10(max(np.mean(err ** 2), 1e-30) / p_in)
     direct = [round(float(res[k, k]), 2) for k in range(K)]
     cross = [round(float(res[k, j]), 2) for k in range(K) for j in range(K) if k != j]
-    return {'direct_residual_db': direct, 'crosstalk_db': cross,
-            'matrix_db': np.round(res, 2).tolist(), 'tau': tau, 'level': level}
+    out = {'direct_residual_db': direct, 'crosstalk_db': cross,
+           'matrix_db': np.round(res, 2).tolist(), 'tau': tau, 'level': level}
+    if curve is not None and not curve.linear:
+        # all inputs at once, as in a session: f acts on the sum of every input's drive
+        y_w = level * rng.standard_normal((K, n + warm))
+        decoupler.reset()
+        y = StreamingFIR(ps.secondary)(curve.apply(decoupler(y_w)))
+        decoupler.reset()
+        err = (y[:, tau:] - y_w[:, :y_w.shape[1] - tau])[:, warm:]
+        p_in = np.mean(y_w[:, warm:] ** 2, axis=1)
+        out['joint_residual_db'] = [round(float(v), 2) for v in 10 * np.log10(
+            np.maximum(np.mean(err ** 2, axis=1), 1e-30) / p_in)]
+        out['curve'] = curve.spec()
+    return out

@@ -7,6 +7,12 @@ graph); the loss is the mean squared difference between the microphone signals a
 inputs delayed by tau, normalized per sequence by the target power (so every level
 counts). Adam, learning rate halved on plateaus, early stop when the validation loss has
 not improved by 0.05 dB for ``patience`` epochs; the best weights are kept.
+
+Through a nonlinear loudspeaker (``curve``, the session's curve at a unit reference:
+:func:`.config.unit_curve`) the microphones hear S * f(DecNet(y_w)), f the curve in torch
+(:mod:`.speaker`), and the inputs lie within :data:`.config.CURVE_LEVEL_DB` of the
+network's level (the session's, where the drive is the curve's u_ref to first order), so
+that the sigmoid layer learns the inverse of the saturation at the levels it will play.
 """
 
 from __future__ import annotations
@@ -22,7 +28,9 @@ from .. import checkpoint
 from ..cache import cache_dir
 from ..fitting import fit, tensors_of
 from ..paths import PathSet
+from . import speaker
 from .config import (  # noqa: F401  (re-exported: the torch-free part)
+    CURVE_LEVEL_DB,
     TrainConfig,
     cache_key,
     cached_model_dir,
@@ -30,6 +38,7 @@ from .config import (  # noqa: F401  (re-exported: the torch-free part)
     default_config,
     default_tau,
     primary_delay,
+    unit_curve,
 )
 from .infer import DecNetInference
 from .model import DecNet, DecNetConfig, secondary_conv
@@ -58,11 +67,13 @@ def random_inputs(rng: np.random.Generator, B: int, K: int, T: int, fs: int, sca
 
 
 def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int,
-          u: torch.Tensor | None = None) -> torch.Tensor:
+          u: torch.Tensor | None = None, curve=None) -> torch.Tensor:
     """The loss of Eq. (15) on one secondary-path set; ``u``: ``model(y_w)`` when it is
-    already computed (one forward pass serves every set of a robust training)."""
+    already computed (one forward pass serves every set of a robust training); ``curve``:
+    the loudspeakers play f(u) (None: u)."""
     tau = model.cfg.tau
-    y = secondary_conv(model(y_w) if u is None else u, S)
+    u = model(y_w) if u is None else u
+    y = secondary_conv(u if curve is None else speaker.curve(u, curve), S)
     target = torch.nn.functional.pad(y_w, (tau, 0))[..., :y_w.shape[-1]]
     err = (y - target)[..., warm:]
     tp = (target[..., warm:] ** 2).mean(dim=(1, 2)).clamp_min(1e-20)
@@ -108,7 +119,8 @@ def check_sets(ps: PathSet, also) -> list[PathSet]:
 
 def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # noqa: B008
           progress: bool = True, init: str = 'linear',
-          also: tuple = (), warm_from: str | None = None) -> tuple[DecNet, dict]:
+          also: tuple = (), warm_from: str | None = None,
+          curve=None) -> tuple[DecNet, dict]:
     """Train DecNet on ``ps``; ``init`` 'linear' (see :func:`linearized_init`) or 'random'.
 
     ``also``: more secondary-path sets (robust training, e.g. head positions): every step's
@@ -116,7 +128,12 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
     ``warm_from``: a checkpoint directory of the same config (the network in use before
     the paths changed): training starts from its weights when they decouple ``ps`` better
     than the linear initialization does (both measured on the validation batch), else
-    from the linear one; ``info['init']`` says which."""
+    from the linear one; ``info['init']`` says which.
+    ``curve``: train through this loudspeaker curve (a :func:`.config.unit_curve`; None or
+    linear: the linear training, bit for bit as without it), at the levels of
+    :data:`.config.CURVE_LEVEL_DB`."""
+    curve = None if curve is None or curve.linear else curve
+    level_db = tc.level_db if curve is None else CURVE_LEVEL_DB
     sets = check_sets(ps, also)
     for o in sets:
         check_tau(o, cfg.tau)
@@ -131,18 +148,18 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
     Ss = [torch.tensor(o.secondary, dtype=torch.float32) for o in sets]
     warm = cfg.D + ps.Ls + cfg.tau
     val = torch.from_numpy(random_inputs(np.random.default_rng(tc.seed + 10_000), 32, cfg.K,
-                                         tc.T, cfg.fs, cfg.scale, tc.level_db))
+                                         tc.T, cfg.fs, cfg.scale, level_db))
 
     def loss_over_sets(batch):
         u = model(batch)
-        return sum(_loss(model, S, batch, warm, u) for S in Ss) / len(Ss)
+        return sum(_loss(model, S, batch, warm, u, curve) for S in Ss) / len(Ss)
 
     if warm_from is not None:
         init = _warm_start(model, warm_from, lambda: float(loss_over_sets(val)), init)
 
     def step_loss():
         return loss_over_sets(torch.from_numpy(random_inputs(
-            rng, tc.batch, cfg.K, tc.T, cfg.fs, cfg.scale, tc.level_db)))
+            rng, tc.batch, cfg.K, tc.T, cfg.fs, cfg.scale, level_db)))
 
     fitted = fit(model, step_loss, lambda: loss_over_sets(val), lr=tc.lr,
                  epochs=tc.epochs, steps_per_epoch=tc.steps_per_epoch, patience=tc.patience,
@@ -150,6 +167,9 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
                  progress=progress)
     model.release_memory()  # the hidden units kept between steps
     info = {**fitted, 'init': init, 'train_config': dataclasses.asdict(tc)}
+    if curve is not None:
+        info['loudspeaker'] = {'absolute_spec': curve.absolute_spec(), **curve.summary(),
+                               'level_db': list(level_db)}
     return model, info
 
 
@@ -170,41 +190,63 @@ def _warm_start(model: DecNet, model_dir: str, val_loss, init: str) -> str:
     return init
 
 
+def trained_curve(meta: dict):
+    """The loudspeaker curve a checkpoint's network was trained through (its
+    ``loudspeaker`` record, a :func:`.config.unit_curve`); None: the linear plant."""
+    from .. import loudspeaker as speakers
+
+    rec = meta.get('loudspeaker')
+    return speakers.parse(rec['absolute_spec']) if rec else None
+
+
 def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathlib.Path:
+    """The checkpoint, with the decoupling measured on the plant trained for: through the
+    loudspeaker curve of ``info['loudspeaker']`` (a training through one) at the network's
+    level (the session's), then also without it and at the ends of the training levels."""
     from .. import decoupling
     from .report import decoupling_report
 
+    curve = trained_curve(info)
     net = DecNetInference(tensors_of(model), dataclasses.asdict(model.cfg))
-    plant = decoupling.decoupled_plant(net, ps)
+    plant = decoupling.decoupled_plant(net, ps, curve=curve)
     summ = decoupling.summary(plant)
     meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
             'paths_sha256': ps.digest(), 'fs': ps.fs, **info,
-            'decoupling_db': decoupling_report(net, ps),
+            'decoupling_db': decoupling_report(net, ps, curve=curve),
             'decoupled_plant': {**summ, **decoupling.curves(plant)}}
+    if curve is not None:
+        meta['decoupling_db_without_curve'] = decoupling_report(net, ps)
+        meta['decoupling_db_by_level'] = {
+            f'{db:+g} dB': decoupling_report(net, ps, level=net.scale * 10 ** (db / 20),
+                                             curve=curve)
+            for db in CURVE_LEVEL_DB}
     if also:  # robust training: every set's hash (each loads without an override)
         meta['trained_on'] = [{'name': o.name, 'sha256': o.digest(),
-                               'decoupling_db': decoupling_report(net, o)}
+                               'decoupling_db': decoupling_report(net, o, curve=curve)}
                               for o in (ps, *also)]
     out = checkpoint.save(out, tensors_of(model), meta)
+    through = '' if curve is None else f' through {curve.spec()}'
     decoupling.plot(plant, out / 'decoupling.png', summ['band_hz'],
-                    f'S * DecNet on {ps.name!r} against z^-{model.cfg.tau}')
+                    f'S * DecNet on {ps.name!r}{through} against z^-{model.cfg.tau}')
     return out
 
 
 def ensure(ps: PathSet, cfg: DecNetConfig | None = None,
            tc: TrainConfig = TrainConfig(),  # noqa: B008  (frozen)
            root: pathlib.Path | None = None, progress: bool = True,
-           warm_from: str | None = None) -> pathlib.Path:
-    """The cached model for (ps, cfg, tc) (and the warm start, when given); trained
-    deterministically on first use."""
+           warm_from: str | None = None, curve=None) -> pathlib.Path:
+    """The cached model for (ps, cfg, tc) (and the warm start, and the loudspeaker curve
+    trained through, a :func:`.config.unit_curve`, when given); trained deterministically
+    on first use."""
     cfg = cfg or default_config(ps)
     root = pathlib.Path(root) if root is not None else cache_dir()
 
     def build(tmp):
-        model, info = train(ps, cfg, tc, progress=progress, warm_from=warm_from)
+        model, info = train(ps, cfg, tc, progress=progress, warm_from=warm_from, curve=curve)
         save(model, info, ps, tmp)
 
-    key = cache_key(ps, cfg, tc, warm_from)
+    key = cache_key(ps, cfg, tc, warm_from, curve)
+    through = '' if curve is None or curve.linear else f' through {curve.spec()}'
     return checkpoint.cached(root / key, 'decnet', build,
-                             f'anc: training DecNet for path set {ps.name!r}'
+                             f'anc: training DecNet for path set {ps.name!r}{through}'
                              if progress else '')
