@@ -15,6 +15,7 @@
     anc experiment robust --out DIR [--quick] [--paths SET]
     anc experiment selfcal --out DIR [--quick]
     anc experiment cabin --out DIR [--quick] [--sets cabin4,cabin8]
+    anc experiment nonlinear --out DIR [--quick] [--part sets|literature|all]
     anc sweep SPEC.yaml --out DIR [--workers N | --scheduler tcp://HOST:PORT] [--resume]
     anc sweep report DIR
     anc launch [--algorithm NAME] [--seconds S] [--record BAG]   # the ROS 2 graph; S 0: until
@@ -212,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
                          'decnet_lms)')
     experiments_cli.add_fig6(esub)
     experiments_cli.add_cabin(esub)
+    experiments_cli.add_nonlinear(esub)
     sw = sub.add_parser('sweep', help='a study: the product of axes in SPEC.yaml, on local '
                                       'workers or a Dask cluster; `anc sweep report DIR`')
     sw.add_argument('spec', help="SPEC.yaml, or 'report'")

@@ -7,7 +7,7 @@
     >>> ctrl.adapt(e_frame)          # (K, N)
 """
 
-from . import decoupled, deep_manc, fxlms  # noqa: F401  (register every controller)
+from . import decoupled, deep_manc, fxlms, nonlinear  # noqa: F401  (register every controller)
 from .base import (
                    REGISTRY,
                    Controller,

@@ -79,3 +79,85 @@ def cmd_cabin(a) -> int:
     print(cabin.table_md(s))
     print(f'-> {a.out}')
     return 0
+
+
+def add_nonlinear(esub):
+    """Add ``experiment nonlinear`` to the ``experiment`` subparsers."""
+    from . import nonlinear as nl
+
+    c = esub.add_parser('nonlinear', help='every controller against saturating loudspeakers '
+                                          '(SEF over eta^2 and drive level), with the oracle '
+                                          'inverse and the linear Wiener bound')
+    c.add_argument('--out', required=True)
+    c.add_argument('--part', choices=('sets', 'literature', 'all'), default='all',
+                   help='sets: the sets\' sweeps; literature: the single-channel trend '
+                        '(default: both)')
+    c.add_argument('--quick', action='store_true',
+                   help='10-s sessions on room only, eta^2 inf, 5, 3, 1, no level sweep')
+    c.add_argument('--seconds', type=positive_float, default=None,
+                   help='session length (default 30, --quick 10)')
+    c.add_argument('--seed', type=int, default=0)
+    c.add_argument('--sets', default=','.join(nl.SETS), help='comma-separated path sets')
+    c.add_argument('--noises', default=','.join(nl.NOISES))
+    c.add_argument('--eta2', default=None,
+                   help='comma-separated eta^2 values (default inf,10,5,3,2,1,0.5,0.1)')
+    c.add_argument('--levels', default=None,
+                   help='comma-separated drive levels / u_ref of the sweep at eta^2 0.5 '
+                        '(default 0.1,0.2,0.5,1,2; "" for none)')
+    c.add_argument('--methods', default=','.join(nl.METHODS))
+    c.add_argument('--workers', type=int, default=None,
+                   help='local worker processes (default: every core)')
+    c.set_defaults(func=cmd_nonlinear)
+    return c
+
+
+def _floats(text: str, what: str) -> tuple:
+    import math
+
+    out = []
+    for t in (v.strip() for v in text.split(',')):
+        if not t:
+            continue
+        try:
+            v = float(t)
+        except ValueError:
+            raise ValueError(f'--{what}: {t!r} is not a number') from None
+        if math.isnan(v) or v <= 0:
+            raise ValueError(f'--{what}: values must be > 0 (inf allowed for eta^2), got {t}')
+        out.append(v)
+    return tuple(out)
+
+
+def cmd_nonlinear(a) -> int:
+    from .. import controllers
+    from ..paths import resolve
+    from . import nonlinear as nl
+
+    sets = [s.strip() for s in a.sets.split(',') if s.strip()]
+    noises = [s.strip() for s in a.noises.split(',') if s.strip()]
+    methods = [m.strip() for m in a.methods.split(',') if m.strip()]
+    for s in sets:
+        resolve(s)  # a clear error before any session
+    for m in methods:
+        if m.partition(':')[0] not in controllers.REGISTRY:
+            raise ValueError(f'--methods: unknown {m!r}; valid: '
+                             f'{", ".join(controllers.available())} (and decnet_lms:linear)')
+    eta2s = _floats(a.eta2, 'eta2') if a.eta2 else ((float('inf'), 5.0, 3.0, 1.0) if a.quick
+                                                  else nl.ETA2)
+    levels = _floats(a.levels, 'levels') if a.levels is not None else (
+        () if a.quick else nl.LEVELS)
+    if a.quick and a.sets == ','.join(nl.SETS):
+        sets = ['room']
+    if a.part in ('sets', 'all'):
+        s = nl.run(a.out, quick=a.quick, seconds=a.seconds, seed=a.seed, sets=sets,
+                   noises=noises, eta2s=eta2s, levels=levels, methods=methods,
+                   workers=a.workers)
+        print(nl.table_md(s))
+    if a.part in ('literature', 'all'):
+        lit = nl.literature(a.out, seconds=a.seconds or (10.0 if a.quick else 30.0),
+                            seed=a.seed, noises=noises)
+        print('Single channel (room, mic 1), FxLMS and THF-FxLMS, NMSE over the last 10 %:')
+        print((__import__('pathlib').Path(a.out) / 'literature_table.md').read_text())
+        del lit
+    print(f'-> {a.out}')
+    return 0
