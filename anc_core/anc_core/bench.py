@@ -8,7 +8,9 @@ inverse FxLMS at frame sizes 1 and 32, DecNet training time, and DecNet-LMS's ar
 rate (MACs/sample x 2 x fs x realtime factor) against a large float32 matmul timed in the
 same run. Last, DecNet-LMS at frame 1 beside a plain numpy per-sample loop of its network
 alone (``reference.decnet_numpy``), alternated, over 4 s of white noise on the room.
-Then every controller's cost against K = 2, 4, 8 (:mod:`anc_core.bench_scale`).
+The nonlinear loudspeaker's cost to the plant and the nonlinear baselines against their
+numpy loops (:mod:`anc_core.bench_nonlinear`). Then every controller's cost against
+K = 2, 4, 8 (:mod:`anc_core.bench_scale`).
 """
 
 from __future__ import annotations
@@ -124,6 +126,8 @@ def main(argv=None) -> int:
     ok_dec &= bench_identify.run(report)
     from . import bench_audio
     ok_dec &= bench_audio.run(report)
+    from . import bench_nonlinear
+    ok_dec &= bench_nonlinear.run(report)
     from . import bench_scale
     ok_dec &= bench_scale.run(report, pathlib.Path(a.out).parent)
     ok_graph = True
