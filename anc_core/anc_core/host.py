@@ -286,8 +286,13 @@ class ControllerHost:
                        ps: paths.PathSet) -> controllers.Controller:
         """The worker's job: train the model in a process of its own (torch and the
         training loop never share this interpreter with the frames), then load it."""
-        procs.prepare_in_subprocess(algorithm, cfg, ps)
+        procs.prepare_in_subprocess(algorithm, cfg, ps, *self.training_context(ps))
         return self.make_from(algorithm, cfg, ps)
+
+    def training_context(self, ps: paths.PathSet | None = None) -> tuple:
+        """(loudspeaker, reference_rms) as ``make_from`` puts them in the controller's
+        context: what a network trains through."""
+        return (self.curve if self.mode == 'paths' else None), self.reference_rms()
 
     def build(self, changed: set, warm: bool):
         if self.ps is None:  # identifying: the controller is built on the model it finds
@@ -300,7 +305,8 @@ class ControllerHost:
         what = f'{algorithm} ({", ".join(sorted(changed))})'
         fut = concurrent.futures.Future()
         try:
-            slow = controllers.REGISTRY[algorithm].needs_training(cfg, ps)
+            slow = controllers.REGISTRY[algorithm].needs_training(cfg, ps,
+                                                                  *self.training_context(ps))
         except (ControllerError, ValueError):
             slow = False
         if slow:

@@ -1218,10 +1218,11 @@ def decnet_batch(A, c, w2, b_out, buf, pos, y, u, off, N, inv_scale, scale):
 @numba.njit(**_JIT)
 def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                        A, c, w2, b_out, nbuf, npos, inv_scale, scale,
-                       S, ub, upos, sk, spar, x, d, eta, frame, u_out, e_out):
+                       S, ub, upos, sk, spar, ik, ipar, x, d, eta, frame, u_out, e_out):
     """Fused closed loop of DecNet-LMS (frames below the batched-inference size): the
     same ``_decnet_frame`` as ``decnet_forward``, so it equals the frame loop bit for
-    bit."""
+    bit. ``ik`` != 0: the network's output passes the inverse of the curve ``(ik, ipar)``
+    before it plays (``speaker_inverse_frame``, as the frame loop has it)."""
     K = S.shape[0]
     total = x.shape[1]
     y_w = np.empty((K, total))
@@ -1233,6 +1234,8 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
         _decnet_frame(A, c, w2, b_out, nbuf, npos, y_w, u_out, b0, N, inv_scale, scale, z)
+        if ik != 0:
+            speaker_inverse_frame(ik, ipar, u_out, u_out, b0, N)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                          S, ub, upos, sk, spar, v, u_out, y, d, eta, e_out, b0, N)
         b0 += N
@@ -1240,9 +1243,10 @@ def decnet_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, pow
 
 @numba.njit(**_JIT)
 def fir_decoupled_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power,
-                              adapt, G, gbuf, gpos, S, ub, upos, sk, spar, x, d, eta, frame,
-                              u_out, e_out):
-    """Fused closed loop of LMS + a linear FIR decoupler (inverse FxLMS)."""
+                              adapt, G, gbuf, gpos, S, ub, upos, sk, spar, ik, ipar, x, d, eta,
+                              frame, u_out, e_out):
+    """Fused closed loop of LMS + a linear FIR decoupler (inverse FxLMS); ``ik`` != 0: its
+    output passes the inverse of the curve ``(ik, ipar)`` before it plays."""
     K = S.shape[0]
     total = x.shape[1]
     y_w = np.empty((K, total))
@@ -1253,6 +1257,8 @@ def fir_decoupled_closed_loop(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, 
         N = min(frame, total - b0)
         fx_drive(W, xb, pos, x, y_w, b0, N)
         fir_stream(G, gbuf, gpos, y_w, u_out, b0, N)
+        if ik != 0:
+            speaker_inverse_frame(ik, ipar, u_out, u_out, b0, N)
         _plant_and_adapt(W, xb, fb, pos, S_hat, mu, leak, eps, normalized, dc, power, adapt,
                          S, ub, upos, sk, spar, v, u_out, y, d, eta, e_out, b0, N)
         b0 += N

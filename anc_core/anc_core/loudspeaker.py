@@ -134,6 +134,15 @@ class Loudspeaker:
             return c * self.eta * math.sqrt(math.pi / 2)
         return c * self.params[0]
 
+    def range_clip(self) -> Loudspeaker:
+        """The curve after its exact inverse, f(f^-1(u)), as one curve: the identity up to
+        the loudspeaker's largest output ``peak``, clipped there (a clip curve of the same
+        scale; a clip or a linear curve is its own)."""
+        if self.linear or self.form == 'clip':
+            return self
+        return dataclasses.replace(self, form='clip', params=(self.peak / self.scale,),
+                                   level=1.0, absolute=self.scale, u_ref=None, text='')
+
     def resolved(self, u_ref: float) -> Loudspeaker:
         """The same curve placed against the session's reference drive level ``u_ref``."""
         return dataclasses.replace(self, u_ref=float(u_ref))
@@ -317,3 +326,30 @@ def reference_drive(ps, reference_rms=None) -> float:
     from .controllers.base import required_drive_rms
 
     return float(required_drive_rms(ps, reference_rms))
+
+
+UNIT_STEP_DB = 0.25  # the grid of a network's curve scale (see unit_curve)
+
+
+def unit_curve(ls, reference_level: float = 1.0):
+    """The loudspeaker curve ``ls`` (a spec or a resolved :class:`Loudspeaker`, in the
+    session's units) as a network trained for a unit reference sees it: an absolute curve
+    of scale c / r (c the curve's scale, r = ``reference_level``, the level the network is
+    set to, :func:`anc_core.controllers.reference_level`), the scale on a grid of
+    UNIT_STEP_DB (so that reference levels measured on different stretches of one noise,
+    a fraction of a percent apart, find the same trained network; the network is trained
+    over a range of levels 16 dB wide around it); None for a linear or unknown curve. The
+    networks scale with the reference (their input and output levels follow it), and so
+    does the default u_ref-relative curve: sessions at any reference level get the same
+    one."""
+    if ls is None:
+        return None
+    ls = parse(ls)
+    if ls.linear:
+        return None
+    if ls.absolute is None and ls.u_ref is None:
+        raise LoudspeakerError(f'loudspeaker {ls.spec()!r}: resolve it at a u_ref first')
+    db = 20.0 * math.log10(ls.scale / float(reference_level))
+    c = 10.0 ** (round(db / UNIT_STEP_DB) * UNIT_STEP_DB / 20.0)
+    return dataclasses.replace(ls, level=1.0, absolute=float(f'{c:.9g}'), u_ref=None,
+                               text='')

@@ -35,7 +35,8 @@ def exit_with_parent(sig: int = signal.SIGTERM):
         os.kill(os.getpid(), sig)
 
 
-def _train(conn, algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
+def _train(conn, algorithm: str, cfg: ControllerConfig, ps: PathSet, loudspeaker=None,
+           reference_rms=None) -> None:
     """The training process: one thread at a lower priority (the session goes on meanwhile,
     and its frames come first); sends back None, or the exception it raised."""
     # SIGTERM (stop_training, or the parent's death) exits through Python, so that what
@@ -51,7 +52,7 @@ def _train(conn, algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
         import torch
 
         torch.set_num_threads(1)
-        REGISTRY[algorithm].prepare(cfg, ps)
+        REGISTRY[algorithm].prepare(cfg, ps, loudspeaker, reference_rms)
         conn.send(None)
     except Exception as exc:  # noqa: BLE001  (every failure goes back; SystemExit exits)
         try:
@@ -66,8 +67,10 @@ _LIVE: set = set()  # training processes in flight
 _LOCK = threading.Lock()
 
 
-def prepare_in_subprocess(algorithm: str, cfg: ControllerConfig, ps: PathSet) -> None:
-    """Train and cache the model that ``algorithm`` needs on ``ps``, in a spawned process
+def prepare_in_subprocess(algorithm: str, cfg: ControllerConfig, ps: PathSet,
+                          loudspeaker=None, reference_rms=None) -> None:
+    """Train and cache the model that ``algorithm`` needs on ``ps`` (through the known
+    ``loudspeaker`` curve at ``reference_rms``, see ``Controller.prepare``), in a spawned process
     (one torch thread) that dies with the caller; returns when the model is in the cache.
     An error of the training is raised here as it was raised there; a training stopped by
     :func:`stop_training` (or killed) raises ControllerError."""
@@ -75,7 +78,8 @@ def prepare_in_subprocess(algorithm: str, cfg: ControllerConfig, ps: PathSet) ->
         raise ControllerError(f'unknown algorithm {algorithm!r}')
     ctx = multiprocessing.get_context('spawn')
     parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_train, args=(child, algorithm, cfg, ps), daemon=True,
+    proc = ctx.Process(target=_train, args=(child, algorithm, cfg, ps, loudspeaker,
+                                            reference_rms), daemon=True,
                        name=f'anc-train-{algorithm}')
     with _LOCK:
         proc.start()

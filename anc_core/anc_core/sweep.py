@@ -263,13 +263,24 @@ def run_cell(cell: dict, record: tuple = ()) -> dict:
     return row
 
 
+def known_curve(cell: dict, ps) -> loudspeaker.Loudspeaker | None:
+    """The loudspeaker curve a cell's controller knows (its networks train through it):
+    the cell's, at a unit reference, with the known-plant model; else None."""
+    ls = loudspeaker.parse(cell.get('loudspeaker', ''))
+    if ls.linear or cell.get('secondary_model', 'paths') != 'paths':
+        return None
+    return engine.resolve_loudspeaker(ls, ps)
+
+
 def prepare(ps_name: str, algorithm: str, cell: dict) -> str:
-    """Train (once, into the shared model cache) what ``algorithm`` needs on ``ps_name``."""
+    """Train (once, into the shared model cache) what ``algorithm`` needs on ``ps_name``
+    (through the cell's loudspeaker curve where its controller knows it)."""
     ps = paths.resolve(ps_name)
     cls = controllers.REGISTRY[algorithm]
     cfg = _cfg(cell)
-    if cls.needs_training(cfg, ps):
-        cls.prepare(cfg, ps)
+    curve = known_curve(cell, ps)
+    if cls.needs_training(cfg, ps, curve):
+        cls.prepare(cfg, ps, curve)
         return f'{algorithm} on {ps.name}: prepared'
     return f'{algorithm} on {ps.name}: ready'
 
@@ -421,9 +432,10 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
             if c['secondary_model'] == 'identify':
                 continue  # its model is measured in the cell (and trained there)
             model = c['paths'] if c['secondary_model'] == 'paths' else c['secondary_model']
-            k = (model, c['algorithm'], c['noise'], c['tau'])
+            k = (model, c['algorithm'], c['noise'], c['tau'], c.get('loudspeaker', ''))
+            ps_model = paths.resolve(model)
             if k not in need and controllers.REGISTRY[c['algorithm']].needs_training(
-                    _cfg(c), paths.resolve(model)):
+                    _cfg(c), ps_model, known_curve(c, ps_model)):
                 need[k] = dict(c, paths=model)
         if need:  # trained before the cells that use them, not once per worker
             prep = [client.submit(prepare, c['paths'], c['algorithm'], c, pure=False)

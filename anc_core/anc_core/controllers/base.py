@@ -64,6 +64,11 @@ class ControllerConfig:
     # order P and vfxlms's quadratic memory M; None = their defaults (2 and 10)
     flann_order: int | None = None
     volterra_memory: int | None = None
+    # Decoupled controllers with a known nonlinear loudspeaker: the decoupler's output
+    # passes the curve's exact inverse before it plays (the decoupler then inverts S and
+    # the loudspeaker's range; DecNet trains through that range); False: the decoupler
+    # alone, DecNet trained through the curve itself
+    speaker_inverse: bool = True
 
     def __post_init__(self):
         if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:
@@ -93,6 +98,9 @@ class ControllerConfig:
         if self.inverse_beta is not None and (
                 not math.isfinite(self.inverse_beta) or self.inverse_beta <= 0):
             raise ControllerError(f'inverse_beta must be > 0, got {self.inverse_beta!r}')
+        if not isinstance(self.speaker_inverse, (bool, np.bool_)):
+            raise ControllerError(f'speaker_inverse must be true or false, got '
+                                  f'{self.speaker_inverse!r}')
         for name, top in (('flann_order', 8), ('volterra_memory', 64)):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))
@@ -188,12 +196,17 @@ class Controller:
             REGISTRY[cls.name] = cls
 
     @classmethod
-    def needs_training(cls, cfg: ControllerConfig, ps: PathSet) -> bool:
-        """Whether building this controller would first train a model (slow)."""
+    def needs_training(cls, cfg: ControllerConfig, ps: PathSet, loudspeaker=None,
+                       reference_rms=None) -> bool:
+        """Whether building this controller would first train a model (slow).
+        ``loudspeaker`` and ``reference_rms``: what the context will hold
+        (``ControllerContext.loudspeaker``, ``.reference_rms``): a network trains through
+        the known curve at the session's level."""
         return False
 
     @classmethod
-    def prepare(cls, cfg: ControllerConfig, ps: PathSet) -> None:
+    def prepare(cls, cfg: ControllerConfig, ps: PathSet, loudspeaker=None,
+                reference_rms=None) -> None:
         """Train and cache the model that building needs (slow; see ``needs_training``),
         so that building afterwards only loads it. Nothing to do by default."""
 

@@ -28,6 +28,18 @@ from ..plant import StreamingFIR
 from .base import ControllerError, reference_level
 from .fxlms import LinearFx
 
+NO_INVERSE = (0, np.ones(4))  # kernels.speaker_inverse_frame's kind 0: no inverse
+
+
+def played_curve(cfg, loudspeaker):
+    """What the decoupler's output meets before S where the loudspeakers' curve is known:
+    with ``speaker_inverse`` (the default) the curve's exact inverse then the curve, the
+    loudspeaker's range (``Loudspeaker.range_clip``: the identity up to its largest
+    output); without it the curve itself; None where it is linear or unknown."""
+    if loudspeaker is None or loudspeaker.linear:
+        return None
+    return loudspeaker.range_clip() if cfg.speaker_inverse else loudspeaker
+
 
 def _delay_matrix(K: int, tau: int) -> np.ndarray:
     S = np.zeros((K, K, tau + 1))
@@ -52,11 +64,11 @@ class FIRDecoupler:
     def macs_per_sample(self) -> int:
         return int(np.prod(self.h.shape))
 
-    def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e):
+    def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e, inverse=NO_INVERSE):
         self.fir._capacity(frame)
         kernels.fir_decoupled_closed_loop(*lms_args, self.fir.hr, self.fir.buf,
                                           self.fir.pos, plant_s.hr, plant_s.buf, plant_s.pos,
-                                          *plant_s.speaker, x, d, eta, frame, u, e)
+                                          *plant_s.speaker, *inverse, x, d, eta, frame, u, e)
 
     def state(self):
         return {'decoupler_history': self.fir.state()['history']}
@@ -70,6 +82,12 @@ class DecoupledLMS(LinearFx):
     default_band = 'off'
 
     def __init__(self, cfg, ctx):
+        # A known nonlinear loudspeaker (and speaker_inverse): the decoupler's output passes
+        # the curve's exact inverse before it plays, so the plant the decoupler inverts is
+        # S and the loudspeaker's range (see played_curve)
+        curve = ctx.loudspeaker if cfg.speaker_inverse else None
+        self.out_inverse = (curve.kernel_args() if curve is not None and not curve.linear
+                            else NO_INVERSE)
         self.decoupler = self._make_decoupler(cfg, ctx)
         self.tau = int(self.decoupler.tau)
         self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
@@ -103,15 +121,17 @@ class DecoupledLMS(LinearFx):
         if mode == 'off':
             return (0.0, ps.fs / 2)
         if mode == 'auto':
-            # The band stored at training for this very set (the same measurement) by
-            # this rule, else measured now (about 0.3 s for DecNet).
+            # The band stored at training for this very set (the same measurement, through
+            # the curve it was trained through) by this rule, else measured now (about
+            # 0.3 s for DecNet), through the loudspeakers' curve where it is known.
             meta = getattr(self.decoupler, 'meta', None) or {}
             plant = meta.get('decoupled_plant') or {}
             stored = plant.get('band_hz')
             if stored and meta.get('paths_sha256') == ps.digest() and \
                     plant.get('band_rule') == decoupling.BAND_RULE:
                 return float(stored[0]), float(stored[1])
-            rep = decoupling.decoupled_plant(self.decoupler, ps)
+            rep = decoupling.decoupled_plant(self.decoupler, ps,
+                                             curve=played_curve(cfg, ctx.loudspeaker))
             try:
                 band = decoupling.adaptation_band(rep['f'], rep['margin'], ps.fs)
             except ValueError as exc:
@@ -135,7 +155,10 @@ class DecoupledLMS(LinearFx):
 
     def _drive(self, x):
         y_w = super()._drive(self.band_filter(x))
-        return self.decoupler(y_w)
+        u = self.decoupler(y_w)
+        if self.out_inverse[0] != 0:
+            kernels.speaker_inverse_frame(*self.out_inverse, u, u, 0, u.shape[1])
+        return u
 
     def can_fuse(self, frame: int) -> bool:
         return frame < getattr(self.decoupler, 'batch_min', np.inf)
@@ -143,7 +166,8 @@ class DecoupledLMS(LinearFx):
     def closed_loop(self, plant_s, x, d, eta, frame, u, e):
         self._ensure(frame)
         x = np.ascontiguousarray(self.band_filter(x))  # causal and fixed: all at once
-        self.decoupler.closed_loop(self._lms_args(), plant_s, x, d, eta, frame, u, e)
+        self.decoupler.closed_loop(self._lms_args(), plant_s, x, d, eta, frame, u, e,
+                                   self.out_inverse)
 
     def load_weights(self, st) -> bool:
         """Take the LMS weights of an earlier controller of this kind (their meaning, the
@@ -234,24 +258,35 @@ class DecNetLMS(DecoupledLMS):
         from ..decnet import config
         return config.default_config(ps, **({} if cfg.tau is None else {'tau': int(cfg.tau)}))
 
+    @staticmethod
+    def _curve(cfg, loudspeaker, reference_rms):
+        """The curve the network trains through (:func:`played_curve`) at a unit reference
+        (None: linear, or unknown to the controller)."""
+        from .. import loudspeaker as speakers
+        return speakers.unit_curve(played_curve(cfg, loudspeaker),
+                                   reference_level(reference_rms))
+
     @classmethod
-    def needs_training(cls, cfg, ps) -> bool:
+    def needs_training(cls, cfg, ps, loudspeaker=None, reference_rms=None) -> bool:
         if cfg.model_dir is not None:
             return False
         from ..decnet import config
         try:
             return config.cached_model_dir(ps, cls._decnet_config(cfg, ps),
                                            config.train_config(cfg.warm_from),
-                                           warm_from=cfg.warm_from) is None
+                                           warm_from=cfg.warm_from,
+                                           curve=cls._curve(cfg, loudspeaker,
+                                                            reference_rms)) is None
         except ValueError:
             return False  # a bad tau: the build reports it
 
     @classmethod
-    def prepare(cls, cfg, ps) -> None:
-        if cls.needs_training(cfg, ps):
+    def prepare(cls, cfg, ps, loudspeaker=None, reference_rms=None) -> None:
+        if cls.needs_training(cfg, ps, loudspeaker, reference_rms):
             from ..decnet import config, train
             train.ensure(ps, cls._decnet_config(cfg, ps), config.train_config(cfg.warm_from),
-                         warm_from=cfg.warm_from)
+                         warm_from=cfg.warm_from,
+                         curve=cls._curve(cfg, loudspeaker, reference_rms))
 
     def _make_decoupler(self, cfg, ctx):
         from ..decnet import checkpoint
@@ -261,10 +296,12 @@ class DecNetLMS(DecoupledLMS):
             from ..decnet import config
             dcfg = self._decnet_config(cfg, ps)
             tc = config.train_config(cfg.warm_from)
-            model_dir = config.cached_model_dir(ps, dcfg, tc, warm_from=cfg.warm_from)
+            curve = self._curve(cfg, ctx.loudspeaker, ctx.reference_rms)
+            model_dir = config.cached_model_dir(ps, dcfg, tc, warm_from=cfg.warm_from,
+                                                curve=curve)
             if model_dir is None:  # train on first use (this is where torch comes in)
                 from ..decnet import train
-                model_dir = train.ensure(ps, dcfg, tc, warm_from=cfg.warm_from)
+                model_dir = train.ensure(ps, dcfg, tc, warm_from=cfg.warm_from, curve=curve)
         else:
             model_dir = cfg.model_dir
         try:

@@ -21,21 +21,28 @@ class DeepMANCController(Controller):
     order = 3.5  # between inverse_fxlms (3) and decnet_lms (4), the paper's order
     default_mu = 0.0  # not adaptive (Fig. 5's tuning skips it)
 
+    @staticmethod
+    def _curve(loudspeaker, reference_rms):
+        """The curve the network trains through (a unit reference's; None: linear or
+        unknown to the controller)."""
+        from .. import loudspeaker as speakers
+        return speakers.unit_curve(loudspeaker, reference_level(reference_rms))
+
     @classmethod
-    def needs_training(cls, cfg, ps) -> bool:
+    def needs_training(cls, cfg, ps, loudspeaker=None, reference_rms=None) -> bool:
         if cfg.model_dir is not None:
             return False
         from ..cache import cache_dir, holds_model
         from ..deep_manc import train
         return not holds_model(cache_dir() / train.cache_key(
-            ps, train.default_config(ps), train.TrainConfig(), train.DEFAULT_NOISE),
-            'deep_manc')
+            ps, train.default_config(ps), train.TrainConfig(), train.DEFAULT_NOISE,
+            cls._curve(loudspeaker, reference_rms)), 'deep_manc')
 
     @classmethod
-    def prepare(cls, cfg, ps) -> None:
-        if cls.needs_training(cfg, ps):
+    def prepare(cls, cfg, ps, loudspeaker=None, reference_rms=None) -> None:
+        if cls.needs_training(cfg, ps, loudspeaker, reference_rms):
             from ..deep_manc import train
-            train.ensure(ps)
+            train.ensure(ps, curve=cls._curve(loudspeaker, reference_rms))
 
     def __init__(self, cfg, ctx):
         from .. import checkpoint
@@ -43,7 +50,8 @@ class DeepMANCController(Controller):
 
         ps = ctx.paths
         if cfg.model_dir is None:
-            model_dir = train.ensure(ps)
+            model_dir = train.ensure(ps, curve=self._curve(ctx.loudspeaker,
+                                                           ctx.reference_rms))
         else:
             model_dir = cfg.model_dir
         try:

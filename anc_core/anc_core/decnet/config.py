@@ -128,25 +128,14 @@ def default_config(ps: PathSet, **overrides) -> DecNetConfig:
 # of a saturation differs with the level, and a network trained 20 dB below the knee has
 # nothing to learn there.
 CURVE_LEVEL_DB = (-10.0, 6.0)
-CURVE_DIGITS = 6  # significant digits of the curve's scale at a unit reference (its key)
 
 
-def unit_curve(loudspeaker, reference_level: float = 1.0):
-    """The loudspeaker curve as a network trained for a unit reference sees it: c / r (c the
-    curve's scale, r = ``reference_level`` the level the network is set to, see
-    :func:`anc_core.controllers.reference_level`) to :data:`CURVE_DIGITS` digits, as an
-    absolute curve; None for a linear or unknown one. The networks scale with the
-    reference (their input and output levels follow it), and so does this curve: sessions
-    at any reference level with the default u_ref-relative curve get the same one."""
-    if loudspeaker is None:
-        return None
-    from .. import loudspeaker as speakers
+def unit_curve(ls, reference_level: float = 1.0):
+    """The curve as a network trained for a unit reference sees it: see
+    :func:`anc_core.loudspeaker.unit_curve`."""
+    from .. import loudspeaker
 
-    ls = speakers.parse(loudspeaker)
-    if ls.linear:
-        return None
-    c = float(f'{ls.scale / float(reference_level):.{CURVE_DIGITS}g}')
-    return dataclasses.replace(ls, level=1.0, absolute=c, u_ref=None, text='')
+    return loudspeaker.unit_curve(ls, reference_level)
 
 
 def curve_key(curve) -> dict | None:

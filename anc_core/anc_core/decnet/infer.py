@@ -106,11 +106,13 @@ class DecNetInference:
 
     batch_min = BATCH_MIN
 
-    def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e):
-        """The fused compiled DecNet-LMS loop (frames below BATCH_MIN)."""
+    def closed_loop(self, lms_args, plant_s, x, d, eta, frame, u, e, inverse=None):
+        """The fused compiled DecNet-LMS loop (frames below BATCH_MIN); ``inverse``: the
+        curve whose inverse the output passes before it plays (kind 0: none)."""
         self._ensure(frame)
         kernels.decnet_closed_loop(*lms_args, *self.kernel_args(), plant_s.hr, plant_s.buf,
-                                   plant_s.pos, *plant_s.speaker, x, d, eta, frame, u, e)
+                                   plant_s.pos, *plant_s.speaker,
+                                   *(inverse or (0, np.ones(4))), x, d, eta, frame, u, e)
 
     def state(self) -> dict[str, np.ndarray]:
         p = self.pos[0]

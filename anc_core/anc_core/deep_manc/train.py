@@ -9,6 +9,11 @@ reduction), on random crops that start from the network's zero state; the first 
 samples of each crop only warm the convolutions and the LSTM up. Adam, learning rate halved
 on plateaus, early stop when the validation loss has not improved by 0.05 dB for
 ``patience`` epochs; the best weights are kept. No adaptation at run time.
+
+Through a nonlinear loudspeaker (``curve``, the session's curve at a unit reference:
+:func:`anc_core.loudspeaker.unit_curve`) the error is e = d + S * f(DeepMANC(x)), f the
+curve in torch (:mod:`anc_core.decnet.speaker`): the network learns to drive the
+saturating loudspeakers (at the unit reference level it is trained at and set to).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import torch
 
 from .. import checkpoint, noise
 from ..cache import cache_dir, model_key
+from ..decnet import speaker
 from ..fitting import fit, tensors_of
 from ..paths import PathSet
 from ..plant import StreamingFIR
@@ -85,19 +91,24 @@ def crops(x: np.ndarray, d: np.ndarray, starts: np.ndarray, length: int):
 
 
 def loss_fn(model: DeepMANC, S: torch.Tensor, x: torch.Tensor, d: torch.Tensor,
-            ctx: int) -> torch.Tensor:
-    """Summed error power over summed disturbance power, per crop, averaged."""
+            ctx: int, curve=None) -> torch.Tensor:
+    """Summed error power over summed disturbance power, per crop, averaged; the
+    loudspeakers play ``curve`` (None: u)."""
     u, _ = model(x)  # (B, K, T)
-    e = (d + secondary_conv(u, S))[..., ctx:]  # (B, K, T - ctx)
+    e = (d + secondary_conv(speaker.curve(u, curve), S))[..., ctx:]  # (B, K, T - ctx)
     dp = (d[..., ctx:] ** 2).sum(dim=(1, 2)).clamp_min(1e-20)
     return ((e ** 2).sum(dim=(1, 2)) / dp).mean()
 
 
-def error_signal(model: DeepMANC, ps: PathSet, x: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """e = d + S * u of the whole signal from the zero state (numpy, float64)."""
+def error_signal(model: DeepMANC, ps: PathSet, x: np.ndarray, d: np.ndarray,
+                 curve=None) -> np.ndarray:
+    """e = d + S * f(u) of the whole signal from the zero state (numpy, float64)."""
     with torch.no_grad():
         u, _ = model(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))[None])
-    return d + StreamingFIR(ps.secondary)(u[0].double().numpy())
+    u = u[0].double().numpy()
+    if curve is not None and not curve.linear:
+        u = curve.apply(u)
+    return d + StreamingFIR(ps.secondary)(u)
 
 
 def nr_db(d: np.ndarray, e: np.ndarray, skip: int = 0) -> list[float]:
@@ -107,8 +118,12 @@ def nr_db(d: np.ndarray, e: np.ndarray, skip: int = 0) -> list[float]:
 
 
 def train(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig = TrainConfig(),
-          noise_kind: str = DEFAULT_NOISE, progress: bool = True) -> tuple[DeepMANC, dict]:
-    """Train Deep MANC on ``ps`` for reference noise ``noise_kind``."""
+          noise_kind: str = DEFAULT_NOISE, progress: bool = True,
+          curve=None) -> tuple[DeepMANC, dict]:
+    """Train Deep MANC on ``ps`` for reference noise ``noise_kind``, through the
+    loudspeaker ``curve`` (a unit reference's; None or linear: the linear plant, bit for
+    bit as without it)."""
+    curve = None if curve is None or curve.linear else curve
     torch.manual_seed(tc.seed)
     rng = np.random.default_rng(tc.seed)
     model = DeepMANC(cfg)
@@ -124,24 +139,26 @@ def train(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig = TrainConfig(),
     val = crops(x_va, d_va, vstarts, length)
     def step_loss():
         starts = rng.integers(0, x_tr.shape[1] - length, tc.batch)
-        return loss_fn(model, S, *crops(x_tr, d_tr, starts, length), tc.ctx)
+        return loss_fn(model, S, *crops(x_tr, d_tr, starts, length), tc.ctx, curve)
 
-    fitted = fit(model, step_loss, lambda: loss_fn(model, S, *val, tc.ctx), lr=tc.lr,
+    fitted = fit(model, step_loss, lambda: loss_fn(model, S, *val, tc.ctx, curve), lr=tc.lr,
                  epochs=tc.epochs, steps_per_epoch=tc.steps_per_epoch, patience=tc.patience,
                  desc='Deep MANC training', progress=progress, clip=1.0)
     model.eval()
-    curve, best, v0 = fitted['curve'], fitted['best_val_db'], fitted['init_val_db']
+    history, best, v0 = fitted['curve'], fitted['best_val_db'], fitted['init_val_db']
     train_s = fitted['train_seconds']
-    e_va = error_signal(model, ps, x_va, d_va)
-    info = {'curve': curve, 'best_val_db': round(float(best), 3),
-            'init_val_db': round(float(v0), 3), 'epochs_run': len(curve) - 1,
-            'stopped_early': len(curve) - 1 < tc.epochs, 'train_seconds': round(train_s, 1),
+    e_va = error_signal(model, ps, x_va, d_va, curve)
+    info = {'curve': history, 'best_val_db': round(float(best), 3),
+            'init_val_db': round(float(v0), 3), 'epochs_run': len(history) - 1,
+            'stopped_early': len(history) - 1 < tc.epochs, 'train_seconds': round(train_s, 1),
             'noise': noise_kind, 'train_config': dataclasses.asdict(tc),
             # NR of the whole validation signal, streamed from the zero state (after 0.5 s)
             'val_nr_db': nr_db(d_va, e_va, skip=ps.fs // 2),
             'parameters': n_parameters(model),
             'macs_per_sample': cfg.macs_per_sample(), 'latency_samples': 0,
             'receptive_field': cfg.receptive_field}
+    if curve is not None:
+        info['loudspeaker'] = {'absolute_spec': curve.absolute_spec(), **curve.summary()}
     return model, info
 
 
@@ -155,22 +172,29 @@ def save(model: DeepMANC, info: dict, ps: PathSet, out) -> pathlib.Path:
     return checkpoint.save(out, tensors_of(model), meta, name=NAME)
 
 
-def cache_key(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig, noise_kind: str) -> str:
-    return model_key(NAME, ps, [dataclasses.asdict(cfg), dataclasses.asdict(tc), noise_kind],
-                     tag=noise_kind)
+def cache_key(ps: PathSet, cfg: DeepMANCConfig, tc: TrainConfig, noise_kind: str,
+              curve=None) -> str:
+    """``curve``: the loudspeaker curve trained through; None or linear: the linear
+    training's key, as it always was."""
+    parts = [dataclasses.asdict(cfg), dataclasses.asdict(tc), noise_kind]
+    if curve is not None and not curve.linear:
+        parts.append({'loudspeaker': curve.absolute_spec()})
+    return model_key(NAME, ps, parts, tag=noise_kind)
 
 
 def ensure(ps: PathSet, cfg: DeepMANCConfig | None = None, tc: TrainConfig = TrainConfig(),
            noise_kind: str = DEFAULT_NOISE, root: pathlib.Path | None = None,
-           progress: bool = True) -> pathlib.Path:
-    """The cached model for (ps, cfg, tc, noise); trained deterministically on first use."""
+           progress: bool = True, curve=None) -> pathlib.Path:
+    """The cached model for (ps, cfg, tc, noise, the loudspeaker curve trained through);
+    trained deterministically on first use."""
     cfg = cfg or default_config(ps)
     root = pathlib.Path(root) if root is not None else cache_dir()
 
     def build(tmp):
-        model, info = train(ps, cfg, tc, noise_kind, progress=progress)
+        model, info = train(ps, cfg, tc, noise_kind, progress=progress, curve=curve)
         save(model, info, ps, tmp)
 
-    return checkpoint.cached(root / cache_key(ps, cfg, tc, noise_kind), NAME, build,
+    through = '' if curve is None or curve.linear else f' through {curve.spec()}'
+    return checkpoint.cached(root / cache_key(ps, cfg, tc, noise_kind, curve), NAME, build,
                              f'anc: training Deep MANC for path set {ps.name!r} on '
-                             f'{noise_kind} noise' if progress else '')
+                             f'{noise_kind} noise{through}' if progress else '')

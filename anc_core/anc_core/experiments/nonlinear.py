@@ -45,7 +45,8 @@ ETA2 = (math.inf, 10.0, 5.0, 3.0, 2.0, 1.0, 0.5, 0.1)
 LEVELS = (0.1, 0.2, 0.5, 1.0, 2.0)
 LEVEL_ETA2 = 0.5
 METHODS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'thf_fxlms', 'flann_fxlms',
-           'vfxlms', 'deep_manc', 'decnet_lms', 'decnet_lms:linear', 'oracle_inverse')
+           'vfxlms', 'deep_manc', 'decnet_lms', 'decnet_lms:through', 'decnet_lms:linear',
+           'oracle_inverse')
 BASELINES = ('thf_fxlms', 'flann_fxlms', 'vfxlms')
 CLAIM_ETA2 = (5.0, 3.0)
 CLAIM_SETS = ('room', 'room-far')
@@ -54,7 +55,8 @@ TAIL = 0.1
 COLORS = {'wiener': 'k', 'dc_fxlms': 'tab:blue', 'c_fxlms': 'tab:orange',
           'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red', 'deep_manc': 'tab:purple',
           'thf_fxlms': 'tab:brown', 'flann_fxlms': 'tab:pink', 'vfxlms': 'tab:olive',
-          'oracle_inverse': 'tab:gray', 'decnet_lms:linear': 'salmon', 'off': 'tab:cyan'}
+          'oracle_inverse': 'tab:gray', 'decnet_lms:linear': 'salmon',
+          'decnet_lms:through': 'darkred', 'off': 'tab:cyan'}
 
 
 def curve_spec(set_name: str, eta2: float, level: float = 1.0) -> str:
@@ -72,6 +74,36 @@ def _algorithm(method: str) -> tuple[str, bool]:
     return alg, how != 'linear'
 
 
+def _config(method: str) -> ControllerConfig:
+    """``:through``: no exact inverse after the decoupler (DecNet trained through the
+    curve itself)."""
+    return ControllerConfig(speaker_inverse=method.partition(':')[2] != 'through')
+
+
+def decoupling_at_session(ps, method: str, sig, spec: str) -> dict:
+    """The decoupler's error through what its output meets (the curve, or the range after
+    the exact inverse) at the session's level: all inputs at once, the direct paths and the
+    crosstalk one at a time, dB against the input (:func:`anc_core.decnet.report.
+    decoupling_report`)."""
+    from ..controllers.decoupled import played_curve
+    from ..decnet.report import decoupling_report
+
+    alg, known = _algorithm(method)
+    cfg = _config(method)
+    curve = engine.resolve_loudspeaker(spec, ps, sig.x)
+    ctrl = engine.make_controller(alg, ps, cfg, sig.x,
+                                  loudspeaker=curve if known and not curve.linear else None)
+    # what the plant does after the decoupler (the curve, or the range after the inverse
+    # where the controller applies it): the mics hear S * that
+    played = played_curve(cfg, curve) if known else curve
+    if played is None or played.linear:
+        rep = decoupling_report(ctrl.decoupler, ps)
+        rep['joint_residual_db'] = rep['direct_residual_db']
+    else:
+        rep = decoupling_report(ctrl.decoupler, ps, curve=played)
+    return {k: rep[k] for k in ('direct_residual_db', 'crosstalk_db', 'joint_residual_db')}
+
+
 def cell(set_name: str, noise: str, method: str, eta2: float, level: float, seconds: float,
          seed: int) -> dict:
     """One controller on one set, noise and curve: its figures and its EMSE curve."""
@@ -86,8 +118,10 @@ def cell(set_name: str, noise: str, method: str, eta2: float, level: float, seco
            'loudspeaker': spec}
     try:
         with np.errstate(all='ignore'):
-            res = engine.run(ps, alg, sig, ControllerConfig(), frame_size=FRAME,
+            res = engine.run(ps, alg, sig, _config(method), frame_size=FRAME,
                              loudspeaker=spec, known_loudspeaker=known)
+            dec = (decoupling_at_session(ps, method, sig, spec) if alg == 'decnet_lms'
+                   else None)
     except (controllers.ControllerError, ValueError) as exc:
         return {**row, 'error': f'{type(exc).__name__}: {exc}'}
     t, v = metrics.emse_linear(res.e, res.eta, ps.fs)
@@ -109,6 +143,7 @@ def cell(set_name: str, noise: str, method: str, eta2: float, level: float, seco
             'drive_rms': ratio.get('drive_rms'),
             'macs_per_sample': int(res.macs_per_sample),
             'realtime_factor': round(float(res.realtime_factor), 1),
+            'decoupling_db': dec,
             'wall_s': round(time.perf_counter() - t0, 2),
             'curve_t': t[::10].tolist(), 'curve_db': np.round(metrics.db(v[::10]), 2).tolist()}
 
@@ -132,26 +167,25 @@ def grid(sets, noises, eta2s, levels, methods) -> list[tuple]:
     return cells
 
 
-def prepare(cells, progress: bool = True):
-    """Train (and cache) every network the sessions load, each through its own curve, here
-    and once: the sessions then only load them."""
+def prepare(cells, seconds: float, seed: int, progress: bool = True):
+    """Train (and cache) every network the sessions load, each through its own curve at
+    the level of its session's reference, here and once: the sessions then only load
+    them."""
     from ..progress import progress_bar
 
-    need = sorted({(s, m, e2, lv) for s, _, m, e2, lv in cells
+    need = sorted({(s, nz, m, e2, lv) for s, nz, m, e2, lv in cells
                    if _algorithm(m)[0] in ('decnet_lms', 'deep_manc')})
-    for s, m, e2, lv in progress_bar(need, desc='nonlinear: networks', disable=not progress):
+    levels = {}
+    for s, nz, m, e2, lv in progress_bar(need, desc='nonlinear: networks',
+                                         disable=not progress):
         alg, known = _algorithm(m)
         ps = paths.resolve(s)
-        spec = curve_spec(s, e2, lv) if known else ''
-        cls = controllers.REGISTRY[alg]
-        curve = loudspeaker.parse(spec)
-        try:
-            if curve.linear:
-                cls.prepare(ControllerConfig(), ps)
-            else:
-                cls.prepare(ControllerConfig(), ps, curve)
-        except TypeError:  # a controller that trains without the curve
-            cls.prepare(ControllerConfig(), ps)
+        if (s, nz) not in levels:
+            x = plant.make_signals(ps, nz, int(seconds * ps.fs), seed).x
+            levels[s, nz] = np.sqrt(np.mean(x ** 2, axis=1))
+        curve = loudspeaker.parse(curve_spec(s, e2, lv) if known else '')
+        controllers.REGISTRY[alg].prepare(_config(m), ps, None if curve.linear else curve,
+                                          levels[s, nz])
 
 
 def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0, sets=SETS,
@@ -165,7 +199,7 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0, s
     methods = [m for m in methods if _algorithm(m)[0] in controllers.REGISTRY]
     cells = grid(sets, noises, eta2s, levels, methods)
     t0 = time.perf_counter()
-    prepare(cells, progress)
+    prepare(cells, seconds, seed, progress)
     t_train = time.perf_counter() - t0
     got = parallel_map(cell, [(*c, seconds, seed) for c in cells], workers, progress,
                        'nonlinear: sessions')
@@ -200,6 +234,8 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
         entry = {k: g[k] for k in ('nr_db', 'emse_steady_db', 'rms_over_knee',
                                    'peak_over_max', 'louder_than_off', 'macs_per_sample',
                                    'realtime_factor')}
+        if g.get('decoupling_db'):
+            entry['decoupling_db'] = g['decoupling_db']
         if g['level'] == 1.0:
             case['eta2'].setdefault(_key(g['eta2']), {})[g['method']] = entry
         if g['eta2'] == LEVEL_ETA2:
@@ -221,7 +257,13 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
                 'decnet_minus_best_baseline_db': None if best is None else
                 round(dn - base[best], 2),
                 'holds': bool(o - c > 0.05 and (dn - c) >= 0.75 * (o - c)
-                              and (best is None or dn >= base[best]))}
+                              and (best is None or dn >= base[best])),
+                'decnet_decoupling_db': row['decnet_lms'].get('decoupling_db')}
+            for var in ('decnet_lms:through', 'decnet_lms:linear'):
+                if var in row and o - c > 0.05:
+                    claims[_key(e2)][var + '_recovers'] = round(
+                        (row[var]['nr_db'] - c) / (o - c), 3)
+                    claims[_key(e2)][var + '_decoupling_db'] = row[var].get('decoupling_db')
         case['claim'] = claims
         case['louder_than_off'] = sorted({f'{m} at eta^2 {e2}' for e2, row in
                                           case['eta2'].items() for m, v in row.items()
@@ -277,7 +319,18 @@ def table_md(summary: dict) -> str:
                          + ('' if best is None else
                             f', {c["decnet_minus_best_baseline_db"]:+.2f} dB against the best '
                             f'nonlinear baseline ({best})')
-                         + f'. Claim holds: **{"yes" if c["holds"] else "no"}**.')
+                         + f'. Claim holds: **{"yes" if c["holds"] else "no"}**.'
+                         + ''.join(f' {v}: {100 * c[v + "_recovers"]:.0f} %.'
+                                   for v in ('decnet_lms:through', 'decnet_lms:linear')
+                                   if c.get(v + '_recovers') is not None))
+            for v in ('decnet_lms', 'decnet_lms:through', 'decnet_lms:linear'):
+                dec = c.get('decnet_decoupling_db' if v == 'decnet_lms' else
+                            v + '_decoupling_db')
+                if dec:
+                    lines.append(f'  {v} decoupler at the session\'s level: joint residual '
+                                 f'{np.mean(dec["joint_residual_db"]):.1f} dB, direct '
+                                 f'{np.mean(dec["direct_residual_db"]):.1f} dB, crosstalk '
+                                 f'{np.mean(dec["crosstalk_db"]):.1f} dB.')
         if case['louder_than_off']:
             lines.append('\nLouder than no control (!): ' + ', '.join(case['louder_than_off']))
         lines.append('')
