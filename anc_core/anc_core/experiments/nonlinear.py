@@ -48,6 +48,12 @@ METHODS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'thf_fxlms', 'flann_fx
            'vfxlms', 'deep_manc', 'decnet_lms', 'decnet_lms:through', 'decnet_lms:linear',
            'oracle_inverse')
 BASELINES = ('thf_fxlms', 'flann_fxlms', 'vfxlms')
+# Deep MANC trains for minutes per curve (docs/cabin.md: 18 min on the cabin), so it runs
+# where the claim and the trend are read, on the two-seat sets, not over the level sweep
+DEEP_MANC_SETS = ('room', 'room-far')
+DEEP_MANC_ETA2 = (math.inf, 5.0, 3.0, 1.0)
+# session length per set (s): the cabin's FxLMS pair needs 56-97 s to converge at K = 4
+SET_SECONDS = {'cabin4': 120.0}
 CLAIM_ETA2 = (5.0, 3.0)
 CLAIM_SETS = ('room', 'room-far')
 FRAME = 32
@@ -157,17 +163,28 @@ def grid(sets, noises, eta2s, levels, methods) -> list[tuple]:
         for nz in noises:
             cells.append((s, nz, 'wiener', math.inf, 1.0))
             for m in methods:
+                if m == 'deep_manc' and s not in DEEP_MANC_SETS:
+                    continue
                 for e2 in eta2s:
-                    if m == 'oracle_inverse' and math.isinf(e2):
+                    if (m == 'oracle_inverse' and math.isinf(e2)) or (
+                            m == 'deep_manc' and e2 not in DEEP_MANC_ETA2):
                         continue
                     cells.append((s, nz, m, e2, 1.0))
                 for lv in levels:
+                    if m == 'deep_manc':
+                        continue
                     if not (lv == 1.0 and LEVEL_ETA2 in eta2s):
                         cells.append((s, nz, m, LEVEL_ETA2, lv))
     return cells
 
 
-def prepare(cells, seconds: float, seed: int, progress: bool = True):
+def set_seconds(set_name: str, seconds: float, quick: bool) -> float:
+    """A set's session length: ``seconds``, or on a set of SET_SECONDS its own (unless
+    quick)."""
+    return seconds if quick else max(seconds, SET_SECONDS.get(set_name, 0.0))
+
+
+def prepare(cells, seconds, seed: int, progress: bool = True):
     """Train (and cache) every network the sessions load, each through its own curve at
     the level of its session's reference, here and once: the sessions then only load
     them."""
@@ -181,7 +198,7 @@ def prepare(cells, seconds: float, seed: int, progress: bool = True):
         alg, known = _algorithm(m)
         ps = paths.resolve(s)
         if (s, nz) not in levels:
-            x = plant.make_signals(ps, nz, int(seconds * ps.fs), seed).x
+            x = plant.make_signals(ps, nz, int(seconds[s] * ps.fs), seed).x
             levels[s, nz] = np.sqrt(np.mean(x ** 2, axis=1))
         curve = loudspeaker.parse(curve_spec(s, e2, lv) if known else '')
         controllers.REGISTRY[alg].prepare(_config(m), ps, None if curve.linear else curve,
@@ -199,11 +216,13 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0, s
     methods = [m for m in methods if _algorithm(m)[0] in controllers.REGISTRY]
     cells = grid(sets, noises, eta2s, levels, methods)
     t0 = time.perf_counter()
-    prepare(cells, seconds, seed, progress)
+    per_set = {s: set_seconds(s, seconds, quick) for s in sets}
+    prepare(cells, per_set, seed, progress)
     t_train = time.perf_counter() - t0
-    got = parallel_map(cell, [(*c, seconds, seed) for c in cells], workers, progress,
+    got = parallel_map(cell, [(*c, per_set[c[0]], seed) for c in cells], workers, progress,
                        'nonlinear: sessions')
     summary = summarize(got, seconds, seed)
+    summary['seconds_by_set'] = per_set
     summary['wall_s'] = {'training': round(t_train, 1),
                          'sessions': round(time.perf_counter() - t0 - t_train, 1)}
     write_json(out / 'nonlinear_summary.json', summary)
@@ -398,7 +417,7 @@ def plot(summary: dict, got: list[dict], out: pathlib.Path):
 
 # -- the literature's single-channel trend -------------------------------------------------
 LIT_ETA2 = (math.inf, 10.0, 1.0, 0.5, 0.1)
-LIT_LEVELS = (0.1, 0.25, 0.5, 1.0)
+LIT_LEVELS = (0.05, 0.1, 0.15, 0.25, 0.5, 1.0)
 
 
 def one_channel(set_name: str = 'room') -> paths.PathSet:
@@ -418,9 +437,10 @@ def literature(out, seconds: float = 30.0, seed: int = 0, noises=NOISES,
     out.mkdir(parents=True, exist_ok=True)
     ps = one_channel()
     u_ref = loudspeaker.reference_drive(ps)
-    algs = [a for a in ('c_fxlms', 'thf_fxlms') if a in controllers.REGISTRY]
+    algs = [a for a in ('c_fxlms', 'thf_fxlms', 'oracle_inverse') if a in controllers.REGISTRY]
     rows = []
-    jobs = [(nz, lv, e2, a) for nz in noises for lv in levels for e2 in eta2s for a in algs]
+    jobs = [(nz, lv, e2, a) for nz in noises for lv in levels for e2 in eta2s for a in algs
+            if not (a == 'oracle_inverse' and math.isinf(e2))]
     sigs = {nz: plant.make_signals(ps, nz, int(seconds * ps.fs), seed) for nz in noises}
     for nz, lv, e2, a in progress_bar(jobs, desc='nonlinear: K = 1', disable=not progress):
         spec = '' if math.isinf(e2) else loudspeaker.parse(f'sef:{e2!r}').resolved(
@@ -436,8 +456,9 @@ def literature(out, seconds: float = 30.0, seed: int = 0, noises=NOISES,
     for nz in noises:
         for lv in levels:
             t = {'noise': nz, 'level': lv}
-            for a in algs:
-                t[f'{a}_loss_db'] = round(by[nz, lv, '0.1', a] - by[nz, lv, 'inf', a], 2)
+            for a in algs:  # from linear c_fxlms (the oracle's linear limit) to eta^2 0.1
+                lin = by[nz, lv, 'inf', 'c_fxlms' if a == 'oracle_inverse' else a]
+                t[f'{a}_loss_db'] = round(by[nz, lv, '0.1', a] - lin, 2)
             if 'thf_fxlms' in algs:
                 t['thf_minus_linear_fxlms_db'] = round(by[nz, lv, '0.1', 'thf_fxlms']
                                                        - by[nz, lv, 'inf', 'c_fxlms'], 2)
@@ -448,11 +469,14 @@ def literature(out, seconds: float = 30.0, seed: int = 0, noises=NOISES,
                'trend': trend}
     write_json(out / 'literature_summary.json', summary)
     lines = ['| noise | drive level / u_ref | FxLMS: NMSE loss, linear -> eta^2 0.1 (dB) | '
-             'THF-FxLMS at eta^2 0.1 minus linear FxLMS (dB) | trend holds |',
-             '|---|---|---|---|---|']
+             'THF-FxLMS at eta^2 0.1 minus linear FxLMS (dB) | oracle inverse at eta^2 0.1 '
+             'minus linear FxLMS (dB) | trend holds |',
+             '|---|---|---|---|---|---|']
     for t in trend:
         lines.append(f'| {t["noise"]} | {t["level"]:g} | {t["c_fxlms_loss_db"]:+.2f} | '
-                     + (f'{t["thf_minus_linear_fxlms_db"]:+.2f} | '
-                        f'{"yes" if t["holds"] else "no"} |' if 'holds' in t else '- | - |'))
+                     + (f'{t["thf_minus_linear_fxlms_db"]:+.2f} | ' if 'holds' in t else '- | ')
+                     + (f'{t["oracle_inverse_loss_db"]:+.2f} | ' if 'oracle_inverse_loss_db'
+                        in t else '- | ')
+                     + (f'{"yes" if t["holds"] else "no"} |' if 'holds' in t else '- |'))
     (out / 'literature_table.md').write_text('\n'.join(lines) + '\n')
     return summary
