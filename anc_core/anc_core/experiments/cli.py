@@ -95,7 +95,7 @@ def add_nonlinear(esub):
     c.add_argument('--quick', action='store_true',
                    help='10-s sessions on room only, eta^2 inf, 5, 3, 1, no level sweep')
     c.add_argument('--seconds', type=positive_float, default=None,
-                   help='session length (default 30, --quick 10)')
+                   help='session length (default 30, cabin4 120; --quick 10)')
     c.add_argument('--seed', type=int, default=0)
     c.add_argument('--sets', default=','.join(nl.SETS), help='comma-separated path sets')
     c.add_argument('--noises', default=','.join(nl.NOISES))
@@ -139,9 +139,11 @@ def cmd_nonlinear(a) -> int:
     for s in sets:
         resolve(s)  # a clear error before any session
     for m in methods:
-        if m.partition(':')[0] not in controllers.REGISTRY:
+        alg, sep, how = m.partition(':')
+        if alg not in controllers.REGISTRY or (sep and (alg, how) not in nl.VARIANTS):
             raise ValueError(f'--methods: unknown {m!r}; valid: '
-                             f'{", ".join(controllers.available())} (and decnet_lms:linear)')
+                             f'{", ".join(controllers.available())} and the variants '
+                             f'{", ".join(a + ":" + h for a, h in nl.VARIANTS)}')
     eta2s = _floats(a.eta2, 'eta2') if a.eta2 else ((float('inf'), 5.0, 3.0, 1.0) if a.quick
                                                   else nl.ETA2)
     levels = _floats(a.levels, 'levels') if a.levels is not None else (

@@ -48,6 +48,9 @@ METHODS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'thf_fxlms', 'flann_fx
            'vfxlms', 'deep_manc', 'decnet_lms', 'decnet_lms:through', 'decnet_lms:linear',
            'oracle_inverse')
 BASELINES = ('thf_fxlms', 'flann_fxlms', 'vfxlms')
+# method variants: the curve unknown to the controller (DecNet trained for the linear
+# paths), and DecNet without the exact inverse after it (trained through the curve itself)
+VARIANTS = (('decnet_lms', 'linear'), ('decnet_lms', 'through'))
 # Deep MANC trains for minutes per curve (docs/cabin.md: 18 min on the cabin), so it runs
 # where the claim and the trend are read, on the two-seat sets, not over the level sweep
 DEEP_MANC_SETS = ('room', 'room-far')
