@@ -20,10 +20,18 @@ def _conv_matrix(h: np.ndarray, D: int) -> np.ndarray:
     return linalg.toeplitz(np.r_[h, np.zeros(D - 1)], np.r_[h[0], np.zeros(D - 1)])
 
 
-def ls_inverse(S, D: int, tau: int) -> np.ndarray:
+TARGETS = ('delay', 'crosstalk')
+
+
+def ls_inverse(S, D: int, tau: int, target: str = 'delay') -> np.ndarray:
     """G (K, K, D), G[l, j] = FIR from input j to speaker l, minimising the white-input
-    error of S * G against z^-tau I. ``S`` (K, K, Ls), or a list of such sets: then the
+    error of S * G against ``target``: 'delay', z^-tau I (the paper's decoupler: S inverted
+    to a pure delay), or 'crosstalk', z^-tau diag(s_kk) (only the crosstalk removed, every
+    channel keeps its own direct path). ``S`` (K, K, Ls), or a list of such sets: then the
     one G that minimises the sum of their errors."""
+    if target not in TARGETS:
+        raise ValueError(f'decoupler target must be one of {", ".join(TARGETS)}, got '
+                         f'{target!r}')
     sets = [np.asarray(S)] if np.ndim(S) == 3 else [np.asarray(s) for s in S]
     K = sets[0].shape[0]
     blocks, rows = [], []
@@ -37,7 +45,16 @@ def ls_inverse(S, D: int, tau: int) -> np.ndarray:
     A = np.vstack(blocks)
     G = np.zeros((K, K, D))
     for j in range(K):
-        b = np.concatenate([np.eye(1, K * n, j * n + tau)[0] for n in rows])
+        if target == 'delay':
+            b = np.concatenate([np.eye(1, K * n, j * n + tau)[0] for n in rows])
+        else:
+            parts = []
+            for Si, n in zip(sets, rows, strict=True):
+                v = np.zeros(K * n)
+                seg = Si[j, j][:max(n - tau, 0)]
+                v[j * n + tau:j * n + tau + seg.size] = seg
+                parts.append(v)
+            b = np.concatenate(parts)
         g = np.linalg.lstsq(A, b, rcond=None)[0]
         G[:, j, :] = g.reshape(K, D)
     return G

@@ -23,6 +23,10 @@ class ControllerError(ValueError):
     """Unknown algorithm, bad configuration, or a contract violation."""
 
 
+DECOUPLER_TARGETS = ('delay', 'crosstalk', 'auto')
+DECOUPLED_UPDATES = ('delay', 'decoupled', 'diagonal')
+
+
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
     """Tunables shared by every controller (the same fields feed ROS parameters and the CLI).
@@ -69,6 +73,14 @@ class ControllerConfig:
     # the loudspeaker's range; DecNet trains through that range); False: the decoupler
     # alone, DecNet trained through the curve itself
     speaker_inverse: bool = True
+    # Decoupled controllers: what S * decoupler is designed to equal ('' = the default,
+    # 'delay' z^-tau I as the paper has it, 'crosstalk' z^-tau diag(s_kk), 'auto' the one
+    # whose structure bound is highest on the model, see anc_core.structure), and the LMS
+    # update ('' = the default: 'delay' for the delay target, else 'decoupled'; 'delay'
+    # Eq. (18) on x(n - tau), 'decoupled' filtered through the measured decoupled plant G,
+    # every G_mk, 'diagonal' through G_kk only)
+    decnet_target: str = ''
+    decnet_update: str = ''
 
     def __post_init__(self):
         if isinstance(self.L, bool) or not isinstance(self.L, (int, np.integer)) or self.L <= 0:
@@ -98,6 +110,15 @@ class ControllerConfig:
         if self.inverse_beta is not None and (
                 not math.isfinite(self.inverse_beta) or self.inverse_beta <= 0):
             raise ControllerError(f'inverse_beta must be > 0, got {self.inverse_beta!r}')
+        for name, valid in (('decnet_target', DECOUPLER_TARGETS),
+                            ('decnet_update', DECOUPLED_UPDATES)):
+            if getattr(self, name) not in ('', *valid):
+                raise ControllerError(f'{name} must be one of {", ".join(valid)} (or \'\' '
+                                      f'for the default), got {getattr(self, name)!r}')
+        if self.decnet_target == 'crosstalk' and self.decnet_update == 'delay':
+            raise ControllerError('decnet_update delay (Eq. (18)) needs S * decoupler = '
+                                  'z^-tau I: a crosstalk-only decoupler (decnet_target '
+                                  'crosstalk) needs decnet_update decoupled or diagonal')
         if not isinstance(self.speaker_inverse, (bool, np.bool_)):
             raise ControllerError(f'speaker_inverse must be true or false, got '
                                   f'{self.speaker_inverse!r}')

@@ -88,27 +88,65 @@ class DecoupledLMS(LinearFx):
         curve = ctx.loudspeaker if cfg.speaker_inverse else None
         self.out_inverse = (curve.kernel_args() if curve is not None and not curve.linear
                             else NO_INVERSE)
-        self.decoupler = self._make_decoupler(cfg, ctx)
+        self.target, target_tau = self.resolve_target(cfg, ctx.paths)
+        self.decoupler = self._make_decoupler(cfg, ctx, self.target, target_tau)
         self.tau = int(self.decoupler.tau)
-        self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
+        self.target = getattr(self.decoupler, 'target', self.target)
+        self.update = cfg.decnet_update or ('delay' if self.target == 'delay' else 'decoupled')
+        if self.update == 'delay' and self.target != 'delay':
+            raise ControllerError(f'{self.name}: decnet_update delay (Eq. (18)) needs a '
+                                  f'decoupler to a delay; this one removes the crosstalk '
+                                  f'only (target {self.target}): use decoupled or diagonal')
         dl = ctx.paths.direct_delays()
         pd = int(dl['primary'].min())
         if self.tau >= pd:
             raise ControllerError(f'tau ({self.tau}) must be less than the primary '
                                   f'direct-path delay ({pd} samples) of {ctx.paths.name!r}')
         sd = int(np.max(np.diagonal(dl['secondary'])))
-        if sd > self.tau:
+        if self.target == 'delay' and sd > self.tau:
             raise ControllerError(
                 f'{self.name} cannot decouple {ctx.paths.name!r} causally: its secondary '
                 f'paths s_kk take up to {sd} samples, more than tau ({self.tau}), which the '
                 f'primary delay ({pd} samples) bounds; a controller that learns the delay '
                 f'(c_fxlms, dc_fxlms) still can')
-        # The LMS sees the decoupled plant as a pure delay of tau: its "filtered reference"
-        # is x(n - tau), so the compiled decentralized update is exactly Eq. (18).
-        super().__init__(cfg, dataclasses.replace(
-            ctx, secondary_model=_delay_matrix(ctx.paths.K, self.tau)))
+        if self.update == 'delay':
+            # The LMS sees the decoupled plant as a pure delay of tau: its "filtered
+            # reference" is x(n - tau), so the compiled decentralized update is exactly
+            # Eq. (18).
+            model = _delay_matrix(ctx.paths.K, self.tau)
+        else:
+            # Through the measured decoupled plant G = S * H (H the decoupler's linear
+            # response): FxLMS on G, every G_mk ('decoupled', as c_fxlms on S) or G_kk only
+            # ('diagonal'); the default step and leakage of the FxLMS pair, no band limit
+            from .. import structure
+            from .fxlms import CFxLMS, DCFxLMS
+            self.G = structure.decoupled_fir(
+                ctx.paths.secondary, structure.decoupler_fir(self.decoupler, ctx.paths.K))
+            model = self.G
+            self.decentralized = self.update == 'diagonal'
+            base = DCFxLMS if self.decentralized else CFxLMS
+            self.default_mu, self.delay_scaled = base.default_mu, True
+            self.default_leakage, self.default_band = 0.0, 'off'
+        self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
+        super().__init__(cfg, dataclasses.replace(ctx, secondary_model=model))
 
-    def _make_decoupler(self, cfg, ctx):
+    @classmethod
+    def resolve_target(cls, cfg, ps) -> tuple[str, int | None]:
+        """The decoupler's target and its delay (None: the decoupler's own default) on the
+        model ``ps``: ``decnet_target``, 'auto' the one of highest structure bound
+        (:func:`anc_core.structure.choose_target`; with a given tau, that tau)."""
+        target = cfg.decnet_target or cls.default_target
+        if target == 'auto':
+            from .. import structure
+            c = structure.choose_target(ps, cfg.L, delay_tau=cfg.tau)
+            return c['target'], (c['tau'] if cfg.tau is None else int(cfg.tau))
+        if target == 'crosstalk' and cfg.tau is None:
+            return target, 0
+        return target, None if cfg.tau is None else int(cfg.tau)
+
+    default_target = 'delay'
+
+    def _make_decoupler(self, cfg, ctx, target, tau):
         raise NotImplementedError
 
     def _band(self, cfg, ctx) -> tuple[float, float]:
@@ -190,7 +228,8 @@ class DecoupledLMS(LinearFx):
         # the filters from the reference itself (W' * A where old whitens it)
         W = old.drive_weights() if hasattr(old, 'drive_weights') else getattr(old, 'W', None)
         S = getattr(old, 'S_hat', None)
-        if isinstance(old, DecoupledLMS) or W is None or S is None or \
+        if self.update != 'delay' or isinstance(old, DecoupledLMS) or W is None or \
+                S is None or \
                 W.shape[:2] != (self.K, self.R) or S.shape[:2] != (self.K, self.K) or \
                 not np.any(W) or not np.all(np.isfinite(W)):
             return False
@@ -216,6 +255,8 @@ class DecoupledLMS(LinearFx):
 
     def macs_per_sample(self) -> int:
         K, R, L = self.K, self.R, self.cfg.L  # drive and update; x(n - tau) is a copy
+        if self.update != 'delay':  # the FxLMS on G, and the decoupler
+            return super().macs_per_sample() + self.decoupler.macs_per_sample()
         return 2 * K * R * L + self.decoupler.macs_per_sample()
 
 
@@ -230,11 +271,14 @@ class InverseFxLMS(DecoupledLMS):
     order = 3
     default_mu = 0.02  # normalized, half the Fig. 5 rule's step on `room` (see DCFxLMS)
 
-    def _make_decoupler(self, cfg, ctx):
-        delay = _default_tau(ctx) if cfg.tau is None else int(cfg.tau)
+    def _make_decoupler(self, cfg, ctx, target, tau):
+        delay = _default_tau(ctx) if tau is None else int(tau)
         from .. import inverse  # scipy.linalg: imported when an inverse is designed
 
         S, Lh = ctx.paths.secondary, int(cfg.inverse_length)
+        if target == 'crosstalk':  # least squares against z^-delay diag(s_kk)
+            self.inverse_beta = None
+            return FIRDecoupler(inverse.ls_inverse(S, Lh, delay, 'crosstalk'), delay)
         if cfg.inverse_beta is None:
             self.inverse_beta, h, _ = inverse.auto_beta(S, Lh, delay)
         else:
@@ -252,11 +296,12 @@ class DecNetLMS(DecoupledLMS):
     default_band = 'auto'
     default_leakage = 1e-4  # relative: about (1 - mu 1e-4) per sample
 
-    @staticmethod
-    def _decnet_config(cfg, ps):
+    @classmethod
+    def _decnet_config(cls, cfg, ps):
         """The DecNet config of the first-use cache for this controller config."""
         from ..decnet import config
-        return config.default_config(ps, **({} if cfg.tau is None else {'tau': int(cfg.tau)}))
+        target, tau = cls.resolve_target(cfg, ps)
+        return config.default_config(ps, target=target, tau=tau)
 
     @staticmethod
     def _curve(cfg, loudspeaker, reference_rms):
@@ -288,7 +333,7 @@ class DecNetLMS(DecoupledLMS):
                          warm_from=cfg.warm_from,
                          curve=cls._curve(cfg, loudspeaker, reference_rms))
 
-    def _make_decoupler(self, cfg, ctx):
+    def _make_decoupler(self, cfg, ctx, target, tau):
         from ..decnet import checkpoint
 
         ps = ctx.paths
@@ -311,6 +356,9 @@ class DecNetLMS(DecoupledLMS):
         if cfg.tau is not None and int(cfg.tau) != net.tau:
             raise ControllerError(f'tau {cfg.tau} differs from the DecNet\'s ({net.tau}) in '
                                   f'{model_dir}')
+        if cfg.decnet_target in ('delay', 'crosstalk') and cfg.decnet_target != net.target:
+            raise ControllerError(f'decnet_target {cfg.decnet_target} differs from the '
+                                  f'DecNet\'s ({net.target}) in {model_dir}')
         if net.K != ps.K:
             raise ControllerError(f'DecNet has K = {net.K}, path set has K = {ps.K}')
         self.model_dir = str(model_dir)

@@ -13,6 +13,18 @@ import numpy as np
 from ..cache import cache_dir, holds_model, model_key
 from ..paths import PathSet
 
+TARGETS = ('delay', 'crosstalk')
+
+
+def config_dict(cfg) -> dict:
+    """A DecNet config as its checkpoints and cache keys hold it: the paper's target
+    ('delay') is left out, so that the models trained before targets existed keep their
+    keys and their warm starts."""
+    d = dataclasses.asdict(cfg)
+    if d.get('target') == 'delay':
+        del d['target']
+    return d
+
 
 @dataclasses.dataclass(frozen=True)
 class DecNetConfig:
@@ -22,8 +34,14 @@ class DecNetConfig:
     tau: int = 8
     fs: int = 2000
     scale: float = 1.0
+    # what S * DecNet is trained to equal: 'delay', z^-tau I (the paper's), or 'crosstalk',
+    # z^-tau diag(s_kk) (only the crosstalk removed; see anc_core.structure)
+    target: str = 'delay'
 
     def __post_init__(self):
+        if self.target not in TARGETS:
+            raise ValueError(f'DecNet target must be one of {", ".join(TARGETS)}, got '
+                             f'{self.target!r}')
         for name in ('K', 'D', 'H', 'fs'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
@@ -96,14 +114,16 @@ def default_tau(ps: PathSet) -> int:
     return max(primary_delay(ps) - 1, 0)
 
 
-def check_tau(ps: PathSet, tau: int):
+def check_tau(ps: PathSet, tau: int, target: str = 'delay'):
+    """tau below the primary delay; with the delay target, at least the direct secondary
+    paths' delay (a causal inverse to z^-tau needs it; the crosstalk target keeps s_kk)."""
     pd = primary_delay(ps)
     if tau >= pd:
         raise ValueError(f'tau ({tau}) must be less than the primary direct-path delay '
                          f'({pd} samples) of path set {ps.name!r}, or the controller is '
                          f'not causal')
     sd = int(np.max(np.diagonal(ps.direct_delays()['secondary'])))
-    if sd > tau:
+    if target == 'delay' and sd > tau:
         raise ValueError(f'DecNet cannot decouple {ps.name!r} to a delay of tau ({tau}): its '
                          f'secondary paths s_kk take up to {sd} samples (tau is bounded by '
                          f'the primary delay, {pd} samples)')
@@ -117,7 +137,7 @@ def default_config(ps: PathSet, **overrides) -> DecNetConfig:
     if cfg.K != ps.K or cfg.fs != ps.fs:
         raise ValueError(f'DecNet K/fs ({cfg.K}, {cfg.fs}) do not match the path set '
                          f'({ps.K}, {ps.fs})')
-    check_tau(ps, cfg.tau)
+    check_tau(ps, cfg.tau, cfg.target)
     return cfg
 
 
@@ -149,7 +169,7 @@ def cache_key(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig,
               warm_from: str | None = None, curve=None) -> str:
     """``curve``: the loudspeaker curve trained through (:func:`unit_curve`); None or
     linear: the linear training, whose key is what it always was."""
-    parts = [dataclasses.asdict(cfg), dataclasses.asdict(tc)]
+    parts = [config_dict(cfg), dataclasses.asdict(tc)]
     if warm_from is not None:  # a warm start: the starting weights are part of the model
         parts.append(_weights_id(warm_from))
     if curve_key(curve) is not None:

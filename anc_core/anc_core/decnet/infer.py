@@ -29,6 +29,7 @@ class DecNetInference:
         K, D, H = int(config['K']), int(config['D']), int(config['H'])
         self.K, self.D, self.H = K, D, H
         self.tau = int(config['tau'])
+        self.target = str(config.get('target', 'delay'))  # what S * DecNet was trained to be
         self.scale = float(config['scale'])
         if not np.isfinite(self.scale) or self.scale <= 0:
             raise ValueError(f'DecNet scale must be a finite number > 0, got {self.scale!r}')

@@ -35,6 +35,7 @@ from .config import (  # noqa: F401  (re-exported: the torch-free part)
     cache_key,
     cached_model_dir,
     check_tau,
+    config_dict,
     default_config,
     default_tau,
     primary_delay,
@@ -74,6 +75,8 @@ def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int,
     tau = model.cfg.tau
     u = model(y_w) if u is None else u
     y = secondary_conv(u if curve is None else speaker.curve(u, curve), S)
+    if model.cfg.target == 'crosstalk':  # z^-tau diag(s_kk) * y_w: each its own direct path
+        y_w = secondary_conv(y_w, S * torch.eye(S.shape[0], dtype=S.dtype)[:, :, None])
     target = torch.nn.functional.pad(y_w, (tau, 0))[..., :y_w.shape[-1]]
     err = (y - target)[..., warm:]
     tp = (target[..., warm:] ** 2).mean(dim=(1, 2)).clamp_min(1e-20)
@@ -92,7 +95,7 @@ def linearized_init(model: DecNet, S: np.ndarray, eps: float = 0.05, seed: int =
 
     cfg = model.cfg
     K, D, H = cfg.K, cfg.D, cfg.H
-    G = ls_inverse(S, D, cfg.tau)  # (K, K, D): G[i, j, m] multiplies y_wj(n - m)
+    G = ls_inverse(S, D, cfg.tau, cfg.target)  # (K, K, D): G[i, j, m] multiplies y_wj(n - m)
     rng = np.random.default_rng(seed)
     V = rng.standard_normal((K, K, H, D))
     V /= np.linalg.norm(V, axis=-1, keepdims=True)
@@ -136,7 +139,7 @@ def train(ps: PathSet, cfg: DecNetConfig, tc: TrainConfig = TrainConfig(),  # no
     level_db = tc.level_db if curve is None else CURVE_LEVEL_DB
     sets = check_sets(ps, also)
     for o in sets:
-        check_tau(o, cfg.tau)
+        check_tau(o, cfg.tau, cfg.target)
     torch.manual_seed(tc.seed)
     rng = np.random.default_rng(tc.seed)
     model = DecNet(cfg)
@@ -177,7 +180,7 @@ def _warm_start(model: DecNet, model_dir: str, val_loss, init: str) -> str:
     """Load the weights of ``model_dir`` into ``model`` if they give a lower validation
     loss than its current (initialized) weights; returns the init used."""
     tensors, meta = checkpoint.load_raw(model_dir)
-    if meta.get('config') != dataclasses.asdict(model.cfg):
+    if meta.get('config') != config_dict(model.cfg):
         return init  # another architecture or tau: nothing to start from
     with torch.no_grad():
         before = {k: t.detach().clone() for k, t in model.state_dict().items()}
@@ -207,10 +210,10 @@ def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathl
     from .report import decoupling_report
 
     curve = trained_curve(info)
-    net = DecNetInference(tensors_of(model), dataclasses.asdict(model.cfg))
+    net = DecNetInference(tensors_of(model), config_dict(model.cfg))
     plant = decoupling.decoupled_plant(net, ps, curve=curve)
     summ = decoupling.summary(plant)
-    meta = {'config': dataclasses.asdict(model.cfg), 'paths_name': ps.name,
+    meta = {'config': config_dict(model.cfg), 'paths_name': ps.name,
             'paths_sha256': ps.digest(), 'fs': ps.fs, **info,
             'decoupling_db': decoupling_report(net, ps, curve=curve),
             'decoupled_plant': {**summ, **decoupling.curves(plant)}}

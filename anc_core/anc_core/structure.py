@@ -1,0 +1,151 @@
+"""The bound of a decoupled structure: what K filters of L taps feeding a decoupler can reach.
+
+A decoupled controller (``decnet_lms``, ``inverse_fxlms``) drives u = H(y_w) with
+y_w = W x, so the plant its filters W see is the decoupled plant G = S * H, not S. The
+*structure bound* is the Wiener solution of that plant: the optimal causal filters of L
+taps from the reference to y_w, on the session's reference statistics, as
+:func:`anc_core.controllers.wiener_solution` computes it for S. Any update of this
+structure (Eq. (18), or one filtered through G) ends at or above it; the Wiener bound of S
+is the bound of every linear controller of L taps. Where the decoupler leaves a residual
+(a causal inverse of S to a pure delay cannot be exact), the structure bound sits above the
+Wiener one, and no LMS can close that gap.
+
+H is the decoupler's linear response: exact for a FIR decoupler, the least-squares FIR of
+its response to white inputs at its nominal level for DecNet (which stays within 0.1 dB of
+its linear start on linear paths, docs/models.md). :func:`decoupled_fir` is G = S * H as an
+FIR (K, K, Ls + D - 1): the secondary model an update through G adapts on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .paths import PathSet
+
+
+def decoupler_fir(decoupler, K: int, D: int | None = None, n: int = 8192,
+                  seed: int = 4321) -> np.ndarray:
+    """H (K, K, D): H[l, j, m] the response of speaker drive l to input j, m samples back.
+
+    A decoupler with an FIR ``h`` (K, K, D) is exact; otherwise (DecNet) the least-squares
+    FIR of its streamed output for independent white inputs at its nominal level
+    (``scale``), over D taps (its window, ``D``, by default)."""
+    h = getattr(decoupler, 'h', None)
+    if h is not None:
+        return np.asarray(h, dtype=np.float64)
+    D = int(D or getattr(decoupler, 'D', 32))
+    level = float(getattr(decoupler, 'scale', 1.0))
+    rng = np.random.default_rng(seed)
+    y = level * rng.standard_normal((K, n + D))
+    decoupler.reset()
+    u = np.concatenate([decoupler(y[:, a:a + 1024]) for a in range(0, y.shape[1], 1024)],
+                       axis=1)
+    decoupler.reset()
+    # regressors: y_j(t - m) for every j and m < D, t from D on (past the warm-up)
+    t = np.arange(D, n + D)
+    X = np.stack([y[j, t - m] for j in range(K) for m in range(D)], axis=1)  # (n, K D)
+    coef, *_ = np.linalg.lstsq(X, u[:, t].T, rcond=None)  # (K D, K)
+    return coef.T.reshape(K, K, D)
+
+
+def decoupled_fir(S: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """G = S * H (K, K, Ls + D - 1): G[k, j] = sum_l s_kl * h_lj."""
+    K, _, Ls = S.shape
+    D = H.shape[2]
+    G = np.zeros((K, K, Ls + D - 1))
+    for k in range(K):
+        for j in range(K):
+            for l in range(K):
+                G[k, j] += np.convolve(S[k, l], H[l, j])
+    return G
+
+
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """The steady state of one structure: per-mic error power and NR (dB, ``d_power`` over
+    ``e_power``), and the total."""
+
+    nr_db: np.ndarray
+    nr_db_total: float
+    e_power: np.ndarray
+    d_power: np.ndarray
+
+
+def _bound(ps: PathSet, secondary: np.ndarray, rxx: np.ndarray, L: int) -> Bound:
+    from .controllers.wiener import wiener_solution
+
+    model = dataclasses.replace(ps, secondary=np.ascontiguousarray(secondary))
+    sol = wiener_solution(model, rxx, L)
+    e = np.maximum(sol.e_power, 1e-30 * np.max(sol.d_power))
+    return Bound(nr_db=10 * np.log10(sol.d_power / e),
+                 nr_db_total=float(10 * np.log10(np.sum(sol.d_power) / np.sum(e))),
+                 e_power=e, d_power=sol.d_power)
+
+
+def wiener_bound(ps: PathSet, rxx: np.ndarray, L: int) -> Bound:
+    """The Wiener bound of the paths themselves (filters driving S)."""
+    return _bound(ps, ps.secondary, rxx, L)
+
+
+def structure_bound(ps: PathSet, G: np.ndarray, rxx: np.ndarray, L: int) -> Bound:
+    """The bound of K filters of L taps feeding a decoupler whose decoupled plant is the
+    FIR ``G`` (K, K, Lg) (:func:`decoupled_fir`)."""
+    if G.shape[:2] != (ps.K, ps.K):
+        raise ValueError(f'decoupled plant must be (K, K, Lg) with K = {ps.K}, got '
+                         f'{G.shape}')
+    return _bound(ps, G, rxx, L)
+
+
+def bounds(ps: PathSet, decoupler, x: np.ndarray, L: int = 160) -> dict:
+    """The Wiener bound and the decoupler's structure bound on the reference ``x`` (R, n):
+    per-mic NR (dB) and totals, as JSON-ready numbers."""
+    from .controllers import autocorr
+
+    rxx = autocorr(np.asarray(x, dtype=np.float64), L + ps.Lp + ps.Ls)
+    H = decoupler_fir(decoupler, ps.K)
+    w, s = wiener_bound(ps, rxx, L), structure_bound(ps, decoupled_fir(ps.secondary, H),
+                                                     rxx, L)
+    return {'wiener_db': np.round(w.nr_db, 2).tolist(), 'wiener_db_total':
+            round(w.nr_db_total, 2), 'structure_db': np.round(s.nr_db, 2).tolist(),
+            'structure_db_total': round(s.nr_db_total, 2), 'L': int(L),
+            'decoupler_taps': int(H.shape[2])}
+
+
+CROSSTALK_TAUS = (0, 1, 2, 3)  # the delays a crosstalk-only decoupler is tried at
+_CHOICES: dict = {}
+
+
+def choose_target(ps: PathSet, L: int = 160, D: int = 32,
+                  delay_tau: int | None = None) -> dict:
+    """The decoupler target and delay whose structure bound is highest on ``ps`` (its
+    secondary paths being the controller's model), measured with the least-squares linear
+    decoupler of D taps (what DecNet starts from and stays near) on a white reference:
+    the paper's delay target at ``delay_tau`` (default: the primary delay minus one) and
+    the crosstalk-only target at CROSSTALK_TAUS (below the primary delay). Returns
+    {'target', 'tau', 'structure_db', 'candidates': [(target, tau, dB), ...],
+    'wiener_db'}; memoized per set, L and D."""
+    from .inverse import ls_inverse
+
+    pd = int(ps.direct_delays()['primary'].min())
+    dtau = max(pd - 1, 0) if delay_tau is None else int(delay_tau)
+    key = (ps.digest(), int(L), int(D), dtau)
+    if key in _CHOICES:
+        return _CHOICES[key]
+    rxx = np.zeros((ps.R, ps.R, L + ps.Lp + ps.Ls + D))
+    rxx[np.arange(ps.R), np.arange(ps.R), 0] = 1.0  # white, unit power
+    cands = []
+    for target, tau in [('delay', dtau)] + [('crosstalk', t) for t in CROSSTALK_TAUS
+                                           if t < pd]:
+        try:
+            H = ls_inverse(ps.secondary, D, tau, target)
+        except ValueError:
+            continue
+        b = structure_bound(ps, decoupled_fir(ps.secondary, H), rxx, L)
+        cands.append((target, tau, round(b.nr_db_total, 2)))
+    best = max(cands, key=lambda c: c[2])
+    out = {'target': best[0], 'tau': best[1], 'structure_db': best[2], 'candidates': cands,
+           'wiener_db': round(wiener_bound(ps, rxx, L).nr_db_total, 2)}
+    _CHOICES[key] = out
+    return out

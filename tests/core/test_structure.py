@@ -1,0 +1,109 @@
+"""The structure bound of a decoupled controller, the crosstalk-only decoupler and the
+updates through the measured decoupled plant G."""
+
+import numpy as np
+import pytest
+
+from anc_core import engine, paths, plant, structure
+from anc_core.controllers import ControllerConfig, ControllerError, autocorr
+from anc_core.inverse import ls_inverse
+
+
+@pytest.fixture(scope='module')
+def sig_room(room):
+    return plant.make_signals(room, 'white', 2000 * 8, seed=5)
+
+
+def test_identity_decoupler_gives_the_wiener_bound(room, sig_room):
+    rxx = autocorr(sig_room.x, 64 + room.Lp + room.Ls)
+    eye = np.zeros((room.K, room.K, 1))
+    eye[np.arange(room.K), np.arange(room.K), 0] = 1.0
+    G = structure.decoupled_fir(room.secondary, eye)
+    np.testing.assert_allclose(G, room.secondary)
+    a = structure.wiener_bound(room, rxx, 64)
+    b = structure.structure_bound(room, G, rxx, 64)
+    np.testing.assert_allclose(a.nr_db, b.nr_db, atol=1e-9)
+
+
+def test_structure_bound_matches_a_least_squares_solve_on_the_signals():
+    # a small set: K = 2, short paths; the optimal filters of L taps through G fitted to the
+    # simulated signals by least squares give the bound's error power
+    ps = paths.builtin('freefield')
+    rng = np.random.default_rng(3)
+    S = ps.secondary + 0.3 * rng.standard_normal(ps.secondary.shape) * np.max(
+        np.abs(ps.secondary))
+    ps = paths.PathSet(ps.primary, S, ps.fs, dict(ps.meta, name='perturbed'))
+    L, n = 16, 40000
+    x = rng.standard_normal((1, n))
+    d = plant.StreamingFIR(ps.primary)(x)
+    H = ls_inverse(S, 8, 2)
+    G = structure.decoupled_fir(S, H)
+    bound = structure.structure_bound(ps, G, autocorr(x, L + ps.Lp + G.shape[2]), L)
+    # regressors: G_kj * x delayed 0 .. L-1, for every filter j
+    K = ps.K
+    cols = []
+    for j in range(K):
+        gx = [np.convolve(x[0], G[k, j])[:n] for k in range(K)]
+        for m in range(L):
+            cols.append(np.stack([np.r_[np.zeros(m), g[:n - m]] for g in gx]))
+    A = np.stack(cols, axis=-1)  # (K, n, K L)
+    w = np.linalg.lstsq(A.reshape(K * n, -1), -d.reshape(-1), rcond=None)[0]
+    e = d + A @ w
+    got = 10 * np.log10(np.sum(d ** 2) / np.sum(e ** 2))
+    assert got == pytest.approx(bound.nr_db_total, abs=0.3)
+
+
+def test_crosstalk_decoupler_keeps_each_direct_path(room):
+    H = ls_inverse(room.secondary, 32, 0, 'crosstalk')
+    G = structure.decoupled_fir(room.secondary, H)
+    Ls = room.Ls
+    for k in range(room.K):
+        direct = G[k, k, :Ls] - room.secondary[k, k]
+        assert np.sum(direct ** 2) < 0.05 * np.sum(room.secondary[k, k] ** 2)
+        for j in range(room.K):
+            if j != k:
+                assert np.sum(G[k, j] ** 2) < 0.05 * np.sum(room.secondary[k, j] ** 2)
+    with pytest.raises(ValueError, match='target'):
+        ls_inverse(room.secondary, 32, 0, 'nope')
+
+
+def test_the_delay_target_caps_the_cabin_and_the_crosstalk_one_does_not():
+    c = structure.choose_target(paths.builtin('cabin4'))
+    by = {(t, tau): v for t, tau, v in c['candidates']}
+    assert by['delay', c['candidates'][0][1]] < c['wiener_db'] - 10
+    assert c['target'] == 'crosstalk' and c['structure_db'] > c['wiener_db'] - 3.5
+
+
+def _tail_nr(res):
+    n = res.e.shape[1]
+    t = slice(n - n // 10, None)
+    return float(10 * np.log10(np.sum(res.d[:, t] ** 2) / np.sum(res.e[:, t] ** 2)))
+
+
+@pytest.mark.parametrize('alg', ['decnet_lms', 'inverse_fxlms'])
+def test_update_through_g_reaches_the_structure_bound(room, alg):
+    sig = plant.make_signals(room, 'white', 2000 * 40, seed=8)
+    cfg = ControllerConfig(decnet_target='crosstalk', decnet_update='decoupled')
+    res = engine.run(room, alg, sig, cfg, frame_size=32)
+    ctrl = engine.make_controller(alg, room, cfg, sig.x)
+    b = structure.bounds(room, ctrl.decoupler, sig.x, 160)
+    assert _tail_nr(res) > b['structure_db_total'] - 1.5, (alg, _tail_nr(res), b)
+    # the paper's form on the same decoupler target is refused with the reason
+    with pytest.raises(ControllerError, match='decoupled or diagonal'):
+        ControllerConfig(decnet_target='crosstalk', decnet_update='delay')
+
+
+@pytest.mark.parametrize('update', ['decoupled', 'diagonal'])
+@pytest.mark.parametrize('frame', [1, 32])
+def test_g_forms_fused_equal_frame_loop(room, sig_room, update, frame):
+    cfg = ControllerConfig(decnet_target='crosstalk', decnet_update=update)
+    runs = [engine.run(room, 'decnet_lms', sig_room, cfg, frame_size=frame, fused=f)
+            for f in (True, False)]
+    np.testing.assert_array_equal(runs[0].e, runs[1].e)
+
+
+def test_bad_target_and_update_refused():
+    with pytest.raises(ControllerError, match='decnet_target'):
+        ControllerConfig(decnet_target='inverse')
+    with pytest.raises(ControllerError, match='decnet_update'):
+        ControllerConfig(decnet_update='fast')
