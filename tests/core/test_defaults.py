@@ -5,7 +5,7 @@ models are trained on first use for any set (not only the built-ins)."""
 import numpy as np
 import pytest
 
-from anc_core import checkpoint, controllers, engine, metrics, paths, plant
+from anc_core import checkpoint, controllers, engine, metrics, paths, plant, structure
 from anc_core.controllers import ControllerConfig
 from anc_core.decnet import train
 from anc_core.paths import PathSet
@@ -117,7 +117,8 @@ def test_decnet_trains_on_first_use_for_a_file_set(tmp_path, capsys):
     meta = checkpoint.load_raw(ctrl.model_dir)[1]
     assert meta['paths_sha256'] == ps.digest()
     assert ps.digest()[:12] in ctrl.model_dir
-    assert ctrl.tau == train.default_tau(ps)
+    choice = structure.choose_target(ps)  # the decoupler of the highest structure bound
+    assert (ctrl.target, ctrl.tau) == (choice['target'], choice['tau'])
     again = controllers.make('decnet_lms', ControllerConfig(), paths.resolve(str(f)))
     assert again.model_dir == ctrl.model_dir
     assert 'training' not in capsys.readouterr().out  # cached by the set's SHA-256

@@ -5,6 +5,7 @@ import pytest
 
 from anc_core import controllers, engine, identify, metrics, paths, plant
 from anc_core.controllers import ControllerConfig, ControllerError
+from anc_core.controllers.decoupled import PAPER_FORM
 from anc_core.experiments.selfcal import latency_set, longest_louder_s, recovery_s
 from anc_core.identify import IdentifyConfig, IdentifyError, JointLS, SelfCal
 from anc_core.paths import PathSet
@@ -139,10 +140,10 @@ def test_the_plant_plays_the_changed_paths_with_the_drives_history(room):
 
 # -- the self-calibrating controller ---------------------------------------------------------
 
-def _session(ps, alg, model, change='', seconds=20.0, **kw):
+def _session(ps, alg, model, change='', seconds=20.0, cfg=None, **kw):
     kw.setdefault('identify_cfg', IdentifyConfig(seconds=3.0))  # short: tests of the schedule
     with np.errstate(all='ignore'):
-        return engine.run_guarded(ps, alg, None, frame_size=32, secondary_model=model,
+        return engine.run_guarded(ps, alg, None, cfg, frame_size=32, secondary_model=model,
                                   secondary_change=change, seconds=seconds, seed=0, **kw)
 
 
@@ -328,14 +329,22 @@ def test_a_decoupler_that_cannot_be_causal_is_refused_and_c_fxlms_drives():
     no decoupler to tau < primary delay exists. With the exact model the build says why;
     with a measured one the fallback (c_fxlms, which learns the delay) drives instead."""
     plant_ps = latency_set(paths.builtin('room'), 5.0)
+    paper = ControllerConfig(**PAPER_FORM)
     for alg in ('decnet_lms', 'inverse_fxlms'):
         with pytest.raises((ControllerError, ValueError), match='cannot decouple'):
-            _session(plant_ps, alg, 'paths', seconds=1.0)
-        res, rt = _session(plant_ps, alg, 'identify', seconds=15.0)
+            _session(plant_ps, alg, 'paths', seconds=1.0, cfg=paper)
+        res, rt = _session(plant_ps, alg, 'identify', seconds=15.0, cfg=paper)
         failed = [e for e in rt.events if e.kind == 'build_failed']
         assert failed and failed[0].algorithm == alg and 'cannot decouple' in failed[0].reason
         assert rt.ctrl.name == identify.FALLBACK
         assert np.all(metrics.nr_db(res.d, res.e) > 5)  # c_fxlms on that plant: about 9 dB
+    # decnet_lms's default decoupler removes the crosstalk only (the direct paths' delay
+    # stays in G): it builds on that plant and controls it as c_fxlms does
+    res, _ = _session(plant_ps, 'decnet_lms', 'paths', seconds=15.0)
+    ref, _ = _session(plant_ps, 'c_fxlms', 'paths', seconds=15.0)
+    tail = slice(res.d.shape[1] // 2, None)
+    assert np.all(metrics.nr_db(res.d[:, tail], res.e[:, tail])
+                  > metrics.nr_db(ref.d[:, tail], ref.e[:, tail]) - 2.0)
 
 
 # -- measures and the schedule's timing --------------------------------------------------------

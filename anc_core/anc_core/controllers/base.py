@@ -209,6 +209,9 @@ class Controller:
     # with the number of channels (channel_scale); a decoupled controller's LMS sees a delay
     # tau bounded by the primary paths' and K independent channels instead
     delay_scaled: ClassVar[bool] = False
+    # with delay_scaled, also the channel count's factor (not where the model is decoupled:
+    # the speakers' updates then do not add up)
+    channel_scaled: ClassVar[bool] = True
     default_leakage: ClassVar[float] = 0.0
 
     def __init_subclass__(cls, **kw):
@@ -238,7 +241,8 @@ class Controller:
         # The default step is normalized; a given mu is absolute unless cfg.normalized.
         self.normalized = bool(cfg.normalized or cfg.mu is None)
         self.mu = float(cfg.mu if cfg.mu is not None else self.default_mu * (
-            delay_scale(ctx.S_hat) * channel_scale(self.K) if self.delay_scaled else 1.0))
+            delay_scale(ctx.S_hat) * (channel_scale(self.K) if self.channel_scaled else 1.0)
+            if self.delay_scaled else 1.0))
         # The default leakage is relative to the regressors' power: it needs the normalized
         # step (an absolute step gets none unless one is given).
         self.leakage = float(cfg.leakage if cfg.leakage is not None else

@@ -29,6 +29,8 @@ from .base import ControllerError, reference_level
 from .fxlms import LinearFx
 
 NO_INVERSE = (0, np.ones(4))  # kernels.speaker_inverse_frame's kind 0: no inverse
+# the paper's decoupled structure: S * H = z^-tau I and Eq. (18) (Figs. 5-6 keep it)
+PAPER_FORM = {'decnet_target': 'delay', 'decnet_update': 'delay'}
 
 
 def played_curve(cfg, loudspeaker):
@@ -125,7 +127,8 @@ class DecoupledLMS(LinearFx):
             model = self.G
             self.decentralized = self.update == 'diagonal'
             base = DCFxLMS if self.decentralized else CFxLMS
-            self.default_mu, self.delay_scaled = base.default_mu, True
+            self.default_mu, self.delay_scaled = base.default_mu * self.g_step, True
+            self.channel_scaled = False  # G is (nearly) diagonal: the channels do not add up
             self.default_leakage, self.default_band = 0.0, 'off'
         self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
         super().__init__(cfg, dataclasses.replace(ctx, secondary_model=model))
@@ -145,6 +148,7 @@ class DecoupledLMS(LinearFx):
         return target, None if cfg.tau is None else int(cfg.tau)
 
     default_target = 'delay'
+    g_step = 1.0  # the G forms' default step over the FxLMS pair's (see __init__)
 
     def _make_decoupler(self, cfg, ctx, target, tau):
         raise NotImplementedError
@@ -202,8 +206,10 @@ class DecoupledLMS(LinearFx):
         return frame < getattr(self.decoupler, 'batch_min', np.inf)
 
     def closed_loop(self, plant_s, x, d, eta, frame, u, e):
-        self._ensure(frame)
         x = np.ascontiguousarray(self.band_filter(x))  # causal and fixed: all at once
+        super().closed_loop(plant_s, x, d, eta, frame, u, e)  # (the whitening, if any)
+
+    def _closed_loop(self, plant_s, x, d, eta, frame, u, e):
         self.decoupler.closed_loop(self._lms_args(), plant_s, x, d, eta, frame, u, e,
                                    self.out_inverse)
 
@@ -292,6 +298,9 @@ class DecNetLMS(DecoupledLMS):
 
     name = 'decnet_lms'
     order = 4
+    # the decoupler whose structure bound is highest on the model (anc_core.structure):
+    # the crosstalk-only one on every built-in set, then updated through G
+    default_target = 'auto'
     default_mu = 0.16  # normalized, half the Fig. 5 rule's step on `room` and `room-far`
     default_band = 'auto'
     default_leakage = 1e-4  # relative: about (1 - mu 1e-4) per sample

@@ -22,6 +22,7 @@ import numpy as np
 
 from .. import controllers, engine, metrics, paths, plant
 from ..controllers import ControllerConfig
+from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_curves, write_json
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc']
@@ -78,7 +79,7 @@ def tuned_steps(ps, algs: list[str], n: int, noise_kind: str = 'white', L: int =
     cache per path set (SHA-256), noise, run length, L, default steps and leakages."""
     from ..cache import cache_dir
 
-    base = ControllerConfig(L=L)
+    base = ControllerConfig(L=L, **PAPER_FORM)
     adaptive = [a for a in algs if controllers.REGISTRY[a].default_mu > 0]
     key = json.dumps({'version': TUNING_VERSION, 'paths': ps.digest(), 'noise': noise_kind,
                       'n': n, 'L': L,
@@ -122,8 +123,9 @@ def _mc_run(ps, seed, n, algs, mus, extra_cfg):
     sig = plant.make_signals(ps, 'white', n, seed=seed)
     got = {}
     for alg in algs:
-        t, v, res = _emse(ps, alg, sig, ControllerConfig(L=160, mu=mus[alg], normalized=True,
-                                                         **extra_cfg.get(alg, {})))
+        cfg = ControllerConfig(L=160, mu=mus[alg], normalized=True,
+                               **{**PAPER_FORM, **extra_cfg.get(alg, {})})
+        t, v, res = _emse(ps, alg, sig, cfg)
         got[alg] = (v, res.macs_per_sample)
     return t, got
 
@@ -139,7 +141,7 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
     seconds = seconds or (6.0 if quick else 60.0)
     ps = paths.resolve(paths_name)
     n = int(seconds * ps.fs)
-    base = ControllerConfig(L=160)
+    base = ControllerConfig(L=160, **PAPER_FORM)
 
     off_sig = plant.make_signals(ps, 'white', n, TUNE_SEED)
     _, off_v, _ = _emse(ps, 'off', off_sig, base)
@@ -195,7 +197,7 @@ def _decoupling(ps, algs) -> dict:
     rep = {}
     for alg in ('inverse_fxlms', 'decnet_lms'):
         if alg in algs:
-            ctrl = controllers.make(alg, ControllerConfig(L=160), ps)
+            ctrl = controllers.make(alg, ControllerConfig(L=160, **PAPER_FORM), ps)
             rep[alg] = decoupling_report(ctrl.decoupler, ps, level=_level(ps))
     return rep
 

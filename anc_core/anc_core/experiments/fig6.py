@@ -30,6 +30,7 @@ import numpy as np
 
 from .. import controllers, engine, metrics, paths, plant
 from ..controllers import ControllerConfig
+from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_curves, write_json
 from ..progress import progress_bar
 
@@ -95,7 +96,7 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
     curves, info = {}, {}
     for alg in progress_bar(['off'] + algs, desc='fig6: methods', disable=not progress):
         mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
-        cfg = ControllerConfig(L=L, mu=mu, normalized=True, whiten=0,
+        cfg = ControllerConfig(L=L, mu=mu, normalized=True, whiten=0, **PAPER_FORM,
                                model_dir=model_dir if alg == 'deep_manc' else None)
         with np.errstate(all='ignore'):
             res = engine.run(ps, alg, sig, cfg)

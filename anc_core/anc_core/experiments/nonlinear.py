@@ -37,6 +37,7 @@ import numpy as np
 
 from .. import controllers, engine, loudspeaker, metrics, paths, plant
 from ..controllers import ControllerConfig
+from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_json
 
 SETS = ('room', 'room-far', 'cabin4')
@@ -85,8 +86,10 @@ def _algorithm(method: str) -> tuple[str, bool]:
 
 def _config(method: str) -> ControllerConfig:
     """``:through``: no exact inverse after the decoupler (DecNet trained through the
-    curve itself)."""
-    return ControllerConfig(speaker_inverse=method.partition(':')[2] != 'through')
+    curve itself). The decoupled controllers in the paper's form (a decoupler to a delay,
+    Eq. (18)), as this experiment measures the paper's method."""
+    return ControllerConfig(speaker_inverse=method.partition(':')[2] != 'through',
+                            **PAPER_FORM)
 
 
 def decoupling_at_session(ps, method: str, sig, spec: str) -> dict:
