@@ -107,6 +107,12 @@ def _controller() -> dict:
         'adapt_band': ('', S, "decoupled controllers: '' = default, auto, off or LO-HI (Hz)",
                        None),
         'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
+        'decnet_target': ('', S, "decoupled controllers' S * decoupler: '' = default "
+                                 "(decnet_lms auto, inverse_fxlms delay), delay, crosstalk, "
+                                 "auto", None),
+        'decnet_update': ('', S, "decoupled controllers' LMS: '' = default (delay with the "
+                                 "delay target, else decoupled), delay, decoupled, diagonal",
+                          None),
         'whiten': (-1, I, 'dc_fxlms, c_fxlms: order of the reference whitening learned from '
                           'its first second; -1 = default (8), 0 = none', (-1, 64)),
         'model_dir': ('', S, "checkpoint directory; '' = the cached default (trained on first "

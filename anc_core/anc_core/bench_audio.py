@@ -23,6 +23,7 @@ TARGET_ALIAS_DB = -60.0  # a tone's alias in the control band, relative to the t
 # the controller's parameters as the audio node passes them (-1 / '' / 0: the defaults)
 CONTROLLER = {'algorithm': 'c_fxlms', 'mu': -1.0, 'L': 160, 'normalized': False,
               'leakage': -1.0, 'adapt_band': '', 'tau': -1, 'whiten': -1, 'model_dir': '',
+              'decnet_target': '', 'decnet_update': '',
               'output_limit': 0.0, 'reference_rms': 0.0, 'guard_db': 30.0, 'enabled': True,
               'fade_frames': 8, 'secondary_model': 'identify', 'identify_seconds': 10.0,
               'aux_db': -20.0}

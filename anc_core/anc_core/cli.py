@@ -65,6 +65,14 @@ def _add_controller_args(p: argparse.ArgumentParser):
                    help='samples per drive/adapt frame (default 1 = per-sample; 32, the '
                         "graph's, for anc run with a secondary model other than paths or a "
                         'secondary change)')
+    p.add_argument('--decnet-target', default='', choices=('', 'delay', 'crosstalk', 'auto'),
+                   help="decnet_lms / inverse_fxlms: what S * decoupler is designed to be, "
+                        "delay (z^-tau I, the paper's), crosstalk (z^-tau diag(s_kk)) or auto "
+                        "(the highest structure bound on the model; decnet_lms's default)")
+    p.add_argument('--decnet-update', default='', choices=('', 'delay', 'decoupled', 'diagonal'),
+                   help='decnet_lms / inverse_fxlms: the LMS update, delay (Eq. (18)), '
+                        'decoupled (FxLMS through the measured decoupled plant G) or diagonal '
+                        '(through G_kk); default: delay with the delay target, else decoupled')
     p.add_argument('--tau', type=int_in(0, 4096), default=None,
                    help='modelling delay of decnet_lms / inverse_fxlms (default: from the '
                         'model or the path set)')
@@ -241,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _config(a) -> ControllerConfig:
     return ControllerConfig(L=a.L, mu=a.mu, normalized=a.normalized, leakage=a.leakage,
                             whiten=a.whiten, tau=a.tau, model_dir=a.model_dir,
-                            adapt_band=a.adapt_band,
+                            adapt_band=a.adapt_band, decnet_target=a.decnet_target,
+                            decnet_update=a.decnet_update,
                             allow_model_mismatch=a.allow_model_mismatch)
 
 

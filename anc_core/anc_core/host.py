@@ -23,7 +23,7 @@ from .session import BuildFailed, SessionConfig, SessionError
 
 SESSION = {'secondary_model', 'identify_seconds', 'aux_db'}  # fixed once a session runs
 REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
-           'reference_rms', 'adapt_band', 'whiten'}
+           'reference_rms', 'adapt_band', 'whiten', 'decnet_target', 'decnet_update'}
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
 
 
@@ -54,7 +54,9 @@ def controller_config(p: dict) -> ControllerConfig:
                             leakage=None if p['leakage'] < 0 else float(p['leakage']),
                             tau=None if p['tau'] < 0 else int(p['tau']),
                             whiten=None if p['whiten'] < 0 else int(p['whiten']),
-                            model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'])
+                            model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'],
+                            decnet_target=p.get('decnet_target', ''),
+                            decnet_update=p.get('decnet_update', ''))
 
 
 def identify_config(p: dict, taps: int = 0) -> identify.IdentifyConfig:

@@ -63,10 +63,14 @@ AXES = {  # name: (type, check, default)
     # the plant's loudspeakers (anc_core.loudspeaker spec; '' = linear): known to the
     # controller with the secondary model 'paths'
     'loudspeaker': (str, None, ''),
+    # decoupled controllers: the decoupler's target and the LMS update ('' = defaults)
+    'decnet_target': (str, lambda v: v in ('', 'delay', 'crosstalk', 'auto'), ''),
+    'decnet_update': (str, lambda v: v in ('', 'delay', 'decoupled', 'diagonal'), ''),
 }
 # axes added after sweeps existed: at their default they stay out of the cell id, so that
 # a sweep directory written before them resumes without recomputing its cells
-LATER_AXES = ('secondary_model', 'secondary_change', 'loudspeaker')
+LATER_AXES = ('secondary_model', 'secondary_change', 'loudspeaker', 'decnet_target',
+              'decnet_update')
 RECORD = ('emse_curve',)
 CURVE_POINTS = 200  # decimated EMSE curve per row (record: [emse_curve])
 
@@ -211,7 +215,9 @@ def cell_id(cell: dict, digest: str) -> str:
 def _cfg(cell: dict) -> ControllerConfig:
     return ControllerConfig(L=cell['L'], mu=cell['mu'], normalized=cell['normalized'],
                             leakage=cell['leakage'], tau=cell['tau'],
-                            adapt_band=cell['adapt_band'])
+                            adapt_band=cell['adapt_band'],
+                            decnet_target=cell.get('decnet_target', ''),
+                            decnet_update=cell.get('decnet_update', ''))
 
 
 def run_cell(cell: dict, record: tuple = ()) -> dict:
