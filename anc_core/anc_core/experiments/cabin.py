@@ -29,11 +29,22 @@ from ..jsonio import write_json
 
 SETS = ('cabin4', 'cabin8')
 NOISES = ('white', 'car')
-METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc')
+METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'decnet_lms:paper',
+           'deep_manc')
+
+
+def _method(method: str) -> tuple[str, ControllerConfig]:
+    """(registered algorithm, its config): ``:paper`` the paper's decoupled form (a
+    decoupler to a delay, Eq. (18)); else the defaults."""
+    from ..controllers.decoupled import PAPER_FORM
+
+    alg, _, how = method.partition(':')
+    return alg, ControllerConfig(**PAPER_FORM) if how == 'paper' else ControllerConfig()
 FRAME = 32
 TAIL = 0.1
 COLORS = {'wiener': 'k', 'dc_fxlms': 'tab:blue', 'c_fxlms': 'tab:orange',
-          'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red', 'deep_manc': 'tab:purple'}
+          'decnet_lms:paper': 'salmon', 'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red',
+          'deep_manc': 'tab:purple'}
 
 
 def _seat_mean_db(values_db, seats) -> dict[str, float]:
@@ -51,18 +62,26 @@ def _steady_emse(res) -> np.ndarray:
     return np.mean((res.e[:, a:] - res.eta[:, a:]) ** 2, axis=1)
 
 
-def cell(set_name: str, noise: str, alg: str, seconds: float, seed: int) -> dict:
-    """One controller on one set and noise: its figures and its EMSE curve."""
+def cell(set_name: str, noise: str, method: str, seconds: float, seed: int) -> dict:
+    """One controller on one set and noise: its figures and its EMSE curve (and for a
+    decoupled one, its structure bound on the session's reference)."""
     ps = paths.resolve(set_name)
     sig = plant.make_signals(ps, noise, int(seconds * ps.fs), seed)
+    alg, cfg = _method(method)
     t0 = time.perf_counter()
     with np.errstate(all='ignore'):
-        res = engine.run(ps, alg, sig, ControllerConfig(), frame_size=FRAME)
+        res = engine.run(ps, alg, sig, cfg, frame_size=FRAME)
     wall = time.perf_counter() - t0
+    form = None
+    if alg in ('decnet_lms', 'inverse_fxlms'):
+        from .. import structure
+        ctrl = engine.make_controller(alg, ps, cfg, sig.x)
+        form = {'target': ctrl.target, 'tau': ctrl.tau, 'update': ctrl.update,
+                **structure.bounds(ps, ctrl.decoupler, sig.x, cfg.L)}
     t, v = metrics.emse_linear(res.e, res.eta, ps.fs)
     finite = bool(np.all(np.isfinite(res.e)))
     conv = metrics.convergence_time(t, v) if finite else float('nan')
-    return {'set': set_name, 'noise': noise, 'algorithm': alg,
+    return {'set': set_name, 'noise': noise, 'algorithm': method, 'form': form,
             'nr_db': np.round(metrics.nr_db(res.d, res.e, TAIL), 2).tolist(),
             'emse_steady': _steady_emse(res).tolist(), 'finite': finite,
             'convergence_s': None if not np.isfinite(conv) else round(float(conv), 2),
@@ -80,12 +99,13 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seconds = float(seconds or (10.0 if quick else 240.0))
-    methods = [m for m in methods if m in controllers.REGISTRY]
+    methods = [m for m in methods if m.partition(':')[0] in controllers.REGISTRY]
     # The networks first, here (cached): the runs then only load them.
     for name in sets:
         ps = paths.resolve(name)
         for m in methods:
-            controllers.REGISTRY[m].prepare(ControllerConfig(), ps)
+            alg, cfg = _method(m)
+            controllers.REGISTRY[alg].prepare(cfg, ps)
     cells = [(s, nz, a, seconds, seed) for s in sets for nz in noises
              for a in ('off', 'wiener', *methods)]
     got = parallel_map(cell, cells, workers, progress, 'cabin: sessions')
@@ -118,7 +138,7 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
                 'diverged': diverged,
                 'convergence_s': None if diverged else g['convergence_s'],
                 'macs_per_sample': g['macs_per_sample'],
-                'realtime_factor': g['realtime_factor']}
+                'realtime_factor': g['realtime_factor'], 'form': g.get('form')}
         adaptive = [a for a in case['methods'] if a not in ('off', 'wiener', 'deep_manc')]
         best = min(adaptive, key=lambda a: case['methods'][a]['emse_steady_db'])
         worst_gap = max(case['methods'][best]['above_wiener_seat_db'].values())
@@ -159,6 +179,13 @@ def table_md(summary: dict) -> str:
             f' Decoupling beats decentralized control: **{"yes" if c["holds"] else "no"}** '
             f'(decnet_lms steady EMSE {c["decnet_minus_dc_emse_db"]:+.1f} dB against '
             f'dc_fxlms).')
+        for alg, m in case['methods'].items():
+            f = m.get('form')
+            if f:
+                lines.append(f'- {alg}: decoupler to {f["target"]} (tau {f["tau"]}), update '
+                             f'{f["update"]}: structure bound {f["structure_db_total"]:.1f} '
+                             f'dB, Wiener bound {f["wiener_db_total"]:.1f} dB (L {f["L"]}, '
+                             f'this reference)')
         lines += ['', f'Best adaptive: {case["best_adaptive"]}, '
                       f'{case["best_worst_seat_above_wiener_db"]:+.1f} dB above the Wiener '
                       f'bound at its worst seat.' + verdict, '']
