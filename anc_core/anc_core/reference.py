@@ -241,3 +241,44 @@ def vfxlms_numpy(P, S, S_hat, x, eta, L: int, mu: float, M: int = 10, s: float =
         Wl = Wl - m[:, None] * np.einsum('k,kli->li', e[:, i], xfh)
         H = H - m[:, None, None] * np.einsum('k,klmi->lmi', e[:, i], qfh)
     return e, u
+
+
+def decoupled_fxlms_numpy(P, S, H, G, x, eta, L: int, mu: float, decentralized: bool = False,
+                          frame: int = 1):
+    """Closed-loop decoupled FxLMS through the decoupled plant G, one reference, absolute
+    step: returns (e, u), each (K, n).
+
+    y_w(n) = W x(n) (K filters of L taps), u = H * y_w (the decoupler, an FIR (K, K, D)),
+    e = P * x + S * u + eta; the update filters the reference through G (K, K, Lg):
+    w_j <- w_j - mu sum_k e_k(n) xg_kj(n), xg_kj = G[k, j] * x (k = j only when
+    ``decentralized``). ``frame`` as in :func:`cfxlms_numpy`."""
+    K, Ls, D, Lg = S.shape[0], S.shape[2], H.shape[2], G.shape[2]
+    Lp = P.shape[-1]
+    P = P.reshape(K, Lp)
+    n = x.shape[-1]
+    x = x.reshape(-1)
+    W = np.zeros((K, L))
+    W_drive = W.copy()
+    xh = np.zeros(max(L, Lp, Lg))
+    yh = np.zeros((K, D))  # y_w(n), y_w(n-1), ...
+    uh = np.zeros((K, Ls))
+    xgh = np.zeros((K, K, L))
+    mask = np.eye(K) if decentralized else np.ones((K, K))
+    e = np.zeros((K, n))
+    u = np.zeros((K, n))
+    for i in range(n):
+        if i % frame == 0:
+            W_drive = W.copy()
+        xh[1:] = xh[:-1]
+        xh[0] = x[i]
+        yh[:, 1:] = yh[:, :-1]
+        yh[:, 0] = W_drive @ xh[:L]
+        ui = np.einsum('ljm,jm->l', H, yh)
+        uh[:, 1:] = uh[:, :-1]
+        uh[:, 0] = ui
+        e[:, i] = P @ xh[:Lp] + np.einsum('klj,lj->k', S, uh) + eta[:, i]
+        u[:, i] = ui
+        xgh[..., 1:] = xgh[..., :-1]
+        xgh[..., 0] = G @ xh[:Lg]
+        W = W - mu * np.einsum('k,kj,kji->ji', e[:, i], mask, xgh)
+    return e, u

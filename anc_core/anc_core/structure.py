@@ -50,8 +50,14 @@ def decoupler_fir(decoupler, K: int, D: int | None = None, n: int = 8192,
     return coef.T.reshape(K, K, D)
 
 
+DUST = 1e-9  # taps of G below this fraction of its largest are rounding: set to zero
+
+
 def decoupled_fir(S: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """G = S * H (K, K, Ls + D - 1): G[k, j] = sum_l s_kl * h_lj."""
+    """G = S * H (K, K, Ls + D - 1): G[k, j] = sum_l s_kl * h_lj. Taps below DUST of the
+    largest are the rounding of a designed inverse, and are zeroed: a normalized update
+    through G would otherwise divide by the power of a filtered reference of 1e-17 before
+    the true onset (steps of 1e30, a divergence the delay form does not have)."""
     K, _, Ls = S.shape
     D = H.shape[2]
     G = np.zeros((K, K, Ls + D - 1))
@@ -59,6 +65,7 @@ def decoupled_fir(S: np.ndarray, H: np.ndarray) -> np.ndarray:
         for j in range(K):
             for l in range(K):
                 G[k, j] += np.convolve(S[k, l], H[l, j])
+    G[np.abs(G) < DUST * np.max(np.abs(G))] = 0.0
     return G
 
 

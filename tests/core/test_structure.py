@@ -82,12 +82,13 @@ def _tail_nr(res):
 
 @pytest.mark.parametrize('alg', ['decnet_lms', 'inverse_fxlms'])
 def test_update_through_g_reaches_the_structure_bound(room, alg):
-    sig = plant.make_signals(room, 'white', 2000 * 40, seed=8)
+    # no background noise (the bound has none); 60 s: past the default step's convergence
+    sig = plant.make_signals(room, 'white', 2000 * 60, seed=8, eta_db=-np.inf)
     cfg = ControllerConfig(decnet_target='crosstalk', decnet_update='decoupled')
     res = engine.run(room, alg, sig, cfg, frame_size=32)
     ctrl = engine.make_controller(alg, room, cfg, sig.x)
     b = structure.bounds(room, ctrl.decoupler, sig.x, 160)
-    assert _tail_nr(res) > b['structure_db_total'] - 1.5, (alg, _tail_nr(res), b)
+    assert _tail_nr(res) > b['structure_db_total'] - 1.0, (alg, _tail_nr(res), b)
     # the paper's form on the same decoupler target is refused with the reason
     with pytest.raises(ControllerError, match='decoupled or diagonal'):
         ControllerConfig(decnet_target='crosstalk', decnet_update='delay')
@@ -107,3 +108,52 @@ def test_bad_target_and_update_refused():
         ControllerConfig(decnet_target='inverse')
     with pytest.raises(ControllerError, match='decnet_update'):
         ControllerConfig(decnet_update='fast')
+
+
+@pytest.mark.parametrize('update', ['decoupled', 'diagonal'])
+@pytest.mark.parametrize('frame', [1, 32])
+def test_g_forms_match_the_numpy_loop(room, update, frame):
+    from anc_core import reference
+
+    n = 3000
+    sig = plant.make_signals(room, 'white', n, seed=12)
+    cfg = ControllerConfig(L=64, mu=2e-3, leakage=0.0, decnet_target='crosstalk',
+                           decnet_update=update, inverse_length=16)
+    res = engine.run(room, 'inverse_fxlms', sig, cfg, frame_size=frame)
+    ctrl = engine.make_controller('inverse_fxlms', room, cfg, sig.x)
+    e, u = reference.decoupled_fxlms_numpy(room.primary, room.secondary, ctrl.decoupler.h,
+                                           ctrl.G, sig.x, sig.eta, 64, 2e-3,
+                                           decentralized=update == 'diagonal', frame=frame)
+    assert np.mean(e[:, -1000:] ** 2) < 0.8 * np.mean(res.d[:, -1000:] ** 2)
+    assert np.max(np.abs(res.e - e)) < 1e-9 * np.max(np.abs(e))
+    assert np.max(np.abs(res.u - u)) < 1e-9 * np.max(np.abs(u))
+
+
+def test_with_an_exact_decoupler_the_forms_give_the_same_weights(room):
+    # no crosstalk: S = 0.8 z^-1 I, so a decoupler to a delay is exact (H = z^-(tau-1) / 0.8)
+    # and G = z^-tau I: Eq. (18) and the update through G are the same algorithm
+    S = np.zeros((2, 2, 8))
+    S[0, 0, 1] = S[1, 1, 1] = 0.8
+    ps = paths.PathSet(room.primary, S, room.fs, dict(room.meta, name='diagonal'))
+    sig = plant.make_signals(ps, 'white', 6000, seed=2)
+    w = {}
+    for update in ('delay', 'diagonal'):
+        cfg = ControllerConfig(L=32, mu=0.05, normalized=True, leakage=0.0,
+                               decnet_target='delay', decnet_update=update,
+                               inverse_length=16, inverse_beta=1e-9, tau=4)
+        ctrl = engine.make_controller('inverse_fxlms', ps, cfg, sig.x)
+        engine.run(ps, 'inverse_fxlms', sig, cfg, frame_size=32, controller=ctrl)
+        w[update] = ctrl.W.copy()
+    assert np.any(w['delay'])
+    np.testing.assert_allclose(w['diagonal'], w['delay'], rtol=1e-5,
+                               atol=1e-7 * np.max(np.abs(w['delay'])))
+
+
+def test_g_is_stored_with_the_checkpoint_and_is_what_the_network_does(room, sig_room):
+    ctrl = engine.make_controller('decnet_lms', room, None, sig_room.x)
+    assert ctrl.update == 'decoupled' and ctrl.target == 'crosstalk'
+    stored = np.asarray(ctrl.decoupler.meta['decoupled_fir'])
+    np.testing.assert_array_equal(ctrl.G, stored)
+    again = structure.decoupled_fir(room.secondary,
+                                    structure.decoupler_fir(ctrl.decoupler, room.K))
+    np.testing.assert_allclose(again, stored, atol=1e-6 * np.max(np.abs(stored)))

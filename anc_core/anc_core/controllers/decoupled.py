@@ -122,8 +122,10 @@ class DecoupledLMS(LinearFx):
             # ('diagonal'); the default step and leakage of the FxLMS pair, no band limit
             from .. import structure
             from .fxlms import CFxLMS, DCFxLMS
-            self.G = structure.decoupled_fir(
-                ctx.paths.secondary, structure.decoupler_fir(self.decoupler, ctx.paths.K))
+            self.G = self._stored_g(ctx.paths)
+            if self.G is None:
+                self.G = structure.decoupled_fir(
+                    ctx.paths.secondary, structure.decoupler_fir(self.decoupler, ctx.paths.K))
             model = self.G
             self.decentralized = self.update == 'diagonal'
             base = DCFxLMS if self.decentralized else CFxLMS
@@ -132,6 +134,17 @@ class DecoupledLMS(LinearFx):
             self.default_leakage, self.default_band = 0.0, 'off'
         self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
         super().__init__(cfg, dataclasses.replace(ctx, secondary_model=model))
+
+    def _stored_g(self, ps) -> np.ndarray | None:
+        """G as the decoupler's checkpoint stored it for this very set (measured at its
+        training), else None."""
+        meta = getattr(self.decoupler, 'meta', None) or {}
+        G = meta.get('decoupled_fir')
+        if G is None or meta.get('paths_sha256') != ps.digest():
+            return None
+        G = np.asarray(G, dtype=np.float64)
+        return G if G.ndim == 3 and G.shape[:2] == (ps.K, ps.K) and np.all(np.isfinite(G)) \
+            else None
 
     @classmethod
     def resolve_target(cls, cfg, ps) -> tuple[str, int | None]:

@@ -217,6 +217,11 @@ def save(model: DecNet, info: dict, ps: PathSet, out, also: tuple = ()) -> pathl
             'paths_sha256': ps.digest(), 'fs': ps.fs, **info,
             'decoupling_db': decoupling_report(net, ps, curve=curve),
             'decoupled_plant': {**summ, **decoupling.curves(plant)}}
+    # the decoupled plant as an FIR, G = S * (DecNet's linear response): what an update
+    # through G adapts on (controllers.decoupled), measured here at every (re)training
+    from .. import structure
+    meta['decoupled_fir'] = structure.decoupled_fir(
+        ps.secondary, structure.decoupler_fir(net, ps.K)).tolist()
     if curve is not None:
         meta['decoupling_db_without_curve'] = decoupling_report(net, ps)
         meta['decoupling_db_by_level'] = {
