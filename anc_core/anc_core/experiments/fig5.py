@@ -26,6 +26,9 @@ from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_curves, write_json
 
 METHODS = ['dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc']
+# beside the paper's methods (tuned, in the paper's form): decnet_lms at its defaults (the
+# decoupler of highest structure bound, updated through G; docs/models.md), untuned
+DEFAULT_FORM = 'decnet_lms:default'
 TUNE_SEED = 1000
 TUNING_VERSION = 3  # bumped when a controller's update changes (3: decnet_lms band rule)
 
@@ -123,9 +126,13 @@ def _mc_run(ps, seed, n, algs, mus, extra_cfg):
     sig = plant.make_signals(ps, 'white', n, seed=seed)
     got = {}
     for alg in algs:
-        cfg = ControllerConfig(L=160, mu=mus[alg], normalized=True,
-                               **{**PAPER_FORM, **extra_cfg.get(alg, {})})
-        t, v, res = _emse(ps, alg, sig, cfg)
+        if alg == DEFAULT_FORM:  # decnet_lms as it runs by default, at its default step
+            cfg, name = ControllerConfig(L=160), 'decnet_lms'
+        else:
+            cfg = ControllerConfig(L=160, mu=mus[alg], normalized=True,
+                                   **{**PAPER_FORM, **extra_cfg.get(alg, {})})
+            name = alg
+        t, v, res = _emse(ps, name, sig, cfg)
         got[alg] = (v, res.macs_per_sample)
     return t, got
 
@@ -158,11 +165,14 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
         tc = deep_manc_train.QUICK if quick else deep_manc_train.TrainConfig()
         extra_cfg['deep_manc'] = {'model_dir': str(deep_manc_train.ensure(
             ps, tc=tc, noise_kind='white', progress=progress))}
-    curves = {a: [] for a in algs + ['wiener']}
+    shown = algs + ([DEFAULT_FORM] if 'decnet_lms' in algs else [])
+    if DEFAULT_FORM in shown:
+        controllers.REGISTRY['decnet_lms'].prepare(ControllerConfig(L=160), ps)
+    curves = {a: [] for a in shown + ['wiener']}
     extra = {}
     from ..sweep import parallel_map
-    mus = {a: tuning[a]['mu'] if a in tuning else None for a in algs + ['wiener']}
-    runs_out = parallel_map(_mc_run, [(ps, r, n, algs + ['wiener'], mus, extra_cfg)
+    mus = {a: tuning[a]['mu'] if a in tuning else None for a in shown + ['wiener']}
+    runs_out = parallel_map(_mc_run, [(ps, r, n, shown + ['wiener'], mus, extra_cfg)
                                       for r in range(runs)], workers, progress,
                             'fig5: Monte Carlo runs')
     t = runs_out[0][0]
@@ -176,7 +186,7 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
                'tuning_rule': __doc__.split('Step-size tuning rule')[1].strip(),
                'off_emse_db': off_db, 'methods': {}}
     wiener_db = metrics.steady_state_db(mean['wiener'])
-    for alg in algs + ['wiener']:
+    for alg in shown + ['wiener']:
         steady = metrics.steady_state_db(mean[alg])
         summary['methods'][alg] = {
             'mu': tuning.get(alg, {}).get('mu'),
@@ -186,7 +196,8 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
             'macs_per_sample': extra[alg]['macs_per_sample'],
             'tuning_grid': tuning.get(alg, {}).get('grid')}
     summary['decoupling_db'] = _decoupling(ps, algs)
-    write_curves(out / 'fig5.csv', t, {a: mean[a] for a in algs + ['wiener']})
+    summary['structure_bounds'] = _structure_bounds(ps, shown, n, wiener_db)
+    write_curves(out / 'fig5.csv', t, {a: mean[a] for a in shown + ['wiener']})
     write_json(out / 'fig5_summary.json', summary)
     _plot(t, mean, summary, out / 'fig5.png')
     return summary
@@ -202,6 +213,34 @@ def _decoupling(ps, algs) -> dict:
     return rep
 
 
+def _structure_bounds(ps, shown, n, wiener_db) -> dict:
+    """Each decoupled method's structure bound (anc_core.structure) on the runs' white
+    reference, as a steady EMSE level: the measured Wiener line moved by the bounds'
+    predicted difference (so both share the runs' background noise)."""
+    from .. import structure
+
+    rxx = controllers.autocorr(plant.make_signals(ps, 'white', n, 0).x,
+                               160 + ps.Lp + ps.Ls)
+    w = structure.wiener_bound(ps, rxx, 160)
+    out = {}
+    for alg in shown:
+        name, _, how = alg.partition(':')
+        if name not in ('decnet_lms', 'inverse_fxlms'):
+            continue
+        cfg = ControllerConfig(L=160) if how == 'default' else ControllerConfig(
+            L=160, **PAPER_FORM)
+        ctrl = controllers.make(name, cfg, ps)
+        G = structure.decoupled_fir(ps.secondary,
+                                    structure.decoupler_fir(ctrl.decoupler, ps.K))
+        b = structure.structure_bound(ps, G, rxx, 160)
+        gap = float(10 * np.log10(np.sum(b.e_power) / np.sum(w.e_power)))
+        out[alg] = {'target': ctrl.target, 'tau': ctrl.tau, 'update': ctrl.update,
+                    'structure_nr_db': round(b.nr_db_total, 2),
+                    'wiener_nr_db': round(w.nr_db_total, 2),
+                    'steady_emse_db': round(wiener_db + max(gap, 0.0), 2)}
+    return out
+
+
 def _level(ps) -> float:
     return float(np.sqrt(np.mean(np.sum(ps.primary ** 2, axis=(1, 2)))))
 
@@ -215,10 +254,15 @@ def _plot(t, mean, summary, png):
         if alg == 'wiener':
             continue
         mu = summary['methods'][alg]['mu']
-        label = alg + (f' (mu = {mu:.3g})' if mu else ' (fixed)')
+        label = ('decnet_lms, its default form (default step)' if alg == DEFAULT_FORM else
+                 alg + (f' (mu = {mu:.3g})' if mu else ' (fixed)'))
         ax.plot(t, metrics.db(v), label=label, lw=1.2)
     ax.axhline(summary['methods']['wiener']['steady_state_emse_db'], color='k', ls='--',
                label='Wiener bound')
+    for alg, b in summary.get('structure_bounds', {}).items():
+        ax.axhline(b['steady_emse_db'], color='gray', ls=':', lw=1.0)
+        ax.annotate(f'structure bound, {alg} ({b["target"]})', (t[-1], b['steady_emse_db']),
+                    ha='right', va='bottom', fontsize=7, color='gray')
     ax.set_xlabel('time (s)')
     ax.set_ylabel('EMSE (dB)')
     ax.set_title(f'Fig. 5: averaged EMSE, white noise, {summary["runs"]} runs, '
