@@ -55,6 +55,11 @@ def switch_target(paths_name: str, switch_to: str | None = None) -> str:
                      + ', '.join(f'{a} -> {b}' for a, b in SWITCH_TO.items()))
 
 
+# decnet_lms in its default form (the decoupler of highest structure bound, updated through
+# G; docs/models.md) at its own default step, beside the paper's methods
+DEFAULT_FORM = 'decnet_lms:default'
+
+
 def step_sizes(fig5_summary: str | pathlib.Path | None = None) -> dict[str, float]:
     """The (normalized) step of every adaptive method: its default, or the one in
     ``fig5_summary``."""
@@ -93,15 +98,21 @@ def run(out, quick: bool = False, seconds: float | None = None, switch_s: float 
         from ..deep_manc import train  # a smoke run: a few seconds of training
         model_dir = str(train.ensure(ps, tc=train.QUICK, progress=progress))
     algs = [a for a in (methods or METHODS) if a in controllers.REGISTRY]
+    if 'decnet_lms' in algs and methods is None:
+        algs.append(DEFAULT_FORM)  # beside the paper's form: decnet_lms at its defaults
     curves, info = {}, {}
     for alg in progress_bar(['off'] + algs, desc='fig6: methods', disable=not progress):
-        mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
-        cfg = ControllerConfig(L=L, mu=mu, normalized=True, whiten=0, **PAPER_FORM,
-                               model_dir=model_dir if alg == 'deep_manc' else None)
+        if alg == DEFAULT_FORM:
+            name, mu, cfg = 'decnet_lms', None, ControllerConfig(L=L)
+        else:
+            name = alg
+            mu = mus.get(alg) if controllers.REGISTRY[alg].default_mu > 0 else None
+            cfg = ControllerConfig(L=L, mu=mu, normalized=True, whiten=0, **PAPER_FORM,
+                                   model_dir=model_dir if alg == 'deep_manc' else None)
         with np.errstate(all='ignore'):
-            res = engine.run(ps, alg, sig, cfg)
+            res = engine.run(ps, name, sig, cfg)
         t, curves[alg] = metrics.emse_linear(res.e, res.eta, ps.fs, STEP_S)
-        info[alg] = {'mu': res.mu if mu is not None else None,
+        info[alg] = {'mu': res.mu if mu is not None or alg == DEFAULT_FORM else None,
                      'macs_per_sample': res.macs_per_sample,
                      'diverged': bool(not np.all(np.isfinite(res.e)))}
     # The bound, recomputed for each path: room's optimum before the change, room-moved's
@@ -162,7 +173,8 @@ def _plot(t, curves, summary, png):
         elif alg == 'off':
             ax.plot(t, sm, color='0.7', lw=1.0, label='off (no control)')
         else:
-            label = alg + (f' (mu = {m["mu"]:.3g})' if m['mu'] else ' (fixed, mu = 0)')
+            label = alg + (' (its default form, default step)' if alg == DEFAULT_FORM else
+                           f' (mu = {m["mu"]:.3g})' if m['mu'] else ' (fixed, mu = 0)')
             ax.plot(t, sm, lw=1.2, label=label)
     ax.axvline(summary['switch_s'], color='r', lw=0.8, ls=':')
     ax.text(summary['switch_s'], ax.get_ylim()[1], ' primary path changes', color='r',
