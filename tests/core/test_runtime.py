@@ -419,22 +419,25 @@ def test_a_back_off_halves_the_step_it_had(room):
         assert rt.ctrl.normalized is normalized and rt.ctrl.name == 'c_fxlms'
 
 
+@pytest.mark.parametrize('alg', ['inverse_fxlms', 'decnet_lms'])
 @pytest.mark.parametrize('noise', ['white', 'car'])
 def test_a_decoupled_controller_taking_over_from_c_fxlms_is_not_a_cold_start(room,
                                                                             monkeypatch,
-                                                                            noise):
+                                                                            noise, alg):
     """inverse_fxlms swapped in after 15 s of c_fxlms starts from the weights that play
     c_fxlms's drive through its decoupler (S * H ~ z^-tau I): the cabin stays quiet across
     the hand-over, where the same swap from zero weights restarts near 0 dB. On car noise
-    c_fxlms drives from the whitened reference (W' * A is what it plays)."""
+    c_fxlms drives from the whitened reference (W' * A is what it plays). decnet_lms in its
+    default form (updated through G) takes the filters that play the same at every mic
+    through G (least squares)."""
     from anc_core.controllers.decoupled import DecoupledLMS
 
     fs, at = room.fs, int(15 * room.fs / N)
 
     def nr(window_s, **kw):
         res, rt = engine.run_guarded(room, 'c_fxlms', None, frame_size=N, seconds=17,
-                                     seed=0, swaps={at: ('inverse_fxlms', ControllerConfig(),
-                                                         False)}, noise=noise, **kw)
+                                     seed=0, swaps={at: (alg, ControllerConfig(), False)},
+                                     noise=noise, **kw)
         s = at * N
         before = np.mean(metrics.nr_db(res.d[:, s - 2 * fs:s], res.e[:, s - 2 * fs:s]))
         after = np.mean(metrics.nr_db(res.d[:, s:s + int(window_s * fs)],
@@ -443,13 +446,16 @@ def test_a_decoupled_controller_taking_over_from_c_fxlms_is_not_a_cold_start(roo
         return before, after, swap
 
     before, mapped, swap = nr(0.5)
-    assert swap.new == 'inverse_fxlms' and swap.mapped and not swap.warm
+    assert swap.new == alg and swap.mapped and not swap.warm
     assert before > {'white': 20.0, 'car': 12.0}[noise]
     assert mapped > before - 8.0  # a hand-over, not a restart
     monkeypatch.setattr(DecoupledLMS, 'adopt_drive', lambda self, old: False)
     _, cold, swap = nr(0.5)
     assert not swap.mapped
-    assert cold < 3.0 and mapped > cold + {'white': 10.0, 'car': 6.0}[noise], (mapped, cold)
+    # from zero weights the first half second restarts near 0 dB (decnet_lms's update
+    # through G, at a larger step, is at 5-8 dB by then)
+    assert cold < {'inverse_fxlms': 3.0, 'decnet_lms': 10.0}[alg], cold
+    assert mapped > cold + {'white': 10.0, 'car': 6.0}[noise], (mapped, cold)
 
 
 def test_a_cold_swap_is_primed_with_the_last_1024_reference_samples(room):

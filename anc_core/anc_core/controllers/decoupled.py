@@ -247,11 +247,14 @@ class DecoupledLMS(LinearFx):
         # the filters from the reference itself (W' * A where old whitens it)
         W = old.drive_weights() if hasattr(old, 'drive_weights') else getattr(old, 'W', None)
         S = getattr(old, 'S_hat', None)
-        if self.update != 'delay' or isinstance(old, DecoupledLMS) or W is None or \
+        if isinstance(old, DecoupledLMS) or W is None or \
                 S is None or \
                 W.shape[:2] != (self.K, self.R) or S.shape[:2] != (self.K, self.K) or \
                 not np.any(W) or not np.all(np.isfinite(W)):
             return False
+        if self.update != 'delay':
+            self.W[...] = self._through_g(W, S)
+            return True
         L, tau = self.W.shape[2], self.tau
         new = np.zeros_like(self.W)
         for k in range(self.K):
@@ -260,6 +263,28 @@ class DecoupledLMS(LinearFx):
                 new[k, r, :c.size] = c
         self.W[...] = new
         return True
+
+    def _through_g(self, W: np.ndarray, S: np.ndarray) -> np.ndarray:
+        """The filters (K, R, L) whose contribution through G at every mic is closest (least
+        squares) to what filters ``W`` (K, R, Lw) add through ``S``: c_k = sum_l s_kl * w_l
+        against sum_j G_kj * w'_j (the forms updated through G)."""
+        from ..inverse import _conv_matrix
+
+        K, R, L = self.W.shape
+        G = self.G
+        new = np.zeros_like(self.W)
+        for r in range(R):
+            c = [sum(np.convolve(S[k, l], W[l, r]) for l in range(K)) for k in range(K)]
+            n = max(max(len(v) for v in c), G.shape[2] + L - 1)
+            A = np.zeros((K * n, K * L))
+            b = np.zeros(K * n)
+            for k in range(K):
+                b[k * n:k * n + len(c[k])] = c[k]
+                for j in range(K):
+                    C = _conv_matrix(G[k, j], L)
+                    A[k * n:k * n + C.shape[0], j * L:(j + 1) * L] = C
+            new[:, r, :] = np.linalg.lstsq(A, b, rcond=None)[0].reshape(K, L)
+        return new
 
     def state(self):
         st = super().state()
