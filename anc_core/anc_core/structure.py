@@ -121,6 +121,7 @@ def bounds(ps: PathSet, decoupler, x: np.ndarray, L: int = 160) -> dict:
 
 
 CROSSTALK_TAUS = (0, 1, 2, 3)  # the delays a crosstalk-only decoupler is tried at
+TIE_DB = 0.5  # bounds this close count as equal: the smaller delay is taken
 _CHOICES: dict = {}
 
 
@@ -130,7 +131,8 @@ def choose_target(ps: PathSet, L: int = 160, D: int = 32,
     secondary paths being the controller's model), measured with the least-squares linear
     decoupler of D taps (what DecNet starts from and stays near) on a white reference:
     the paper's delay target at ``delay_tau`` (default: the primary delay minus one) and
-    the crosstalk-only target at CROSSTALK_TAUS (below the primary delay). Returns
+    the crosstalk-only target at CROSSTALK_TAUS (below the primary delay); of bounds within
+    TIE_DB of the best, the one of least delay. Returns
     {'target', 'tau', 'structure_db', 'candidates': [(target, tau, dB), ...],
     'wiener_db'}; memoized per set, L and D."""
     from .inverse import ls_inverse
@@ -151,7 +153,11 @@ def choose_target(ps: PathSet, L: int = 160, D: int = 32,
             continue
         b = structure_bound(ps, decoupled_fir(ps.secondary, H), rxx, L)
         cands.append((target, tau, round(b.nr_db_total, 2)))
-    best = max(cands, key=lambda c: c[2])
+    # the best bound, or the least delay within TIE_DB of it (less delay in the loop: on a
+    # jittered `room` seat the update through G of tau 1 diverged where tau 0, 0.05 dB
+    # lower, did not)
+    top = max(c[2] for c in cands)
+    best = min((c for c in cands if c[2] >= top - TIE_DB), key=lambda c: (c[1], -c[2]))
     out = {'target': best[0], 'tau': best[1], 'structure_db': best[2], 'candidates': cands,
            'wiener_db': round(wiener_bound(ps, rxx, L).nr_db_total, 2)}
     _CHOICES[key] = out
