@@ -161,7 +161,7 @@ class DecoupledLMS(LinearFx):
         return target, None if cfg.tau is None else int(cfg.tau)
 
     default_target = 'delay'
-    g_step = 0.5  # the G forms' default step over the FxLMS pair's (see __init__)
+    g_step = 1.0  # the G forms' default step over the FxLMS pair's (see __init__)
 
     def _make_decoupler(self, cfg, ctx, target, tau):
         raise NotImplementedError
