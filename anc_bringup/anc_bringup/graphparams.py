@@ -109,7 +109,7 @@ def _controller() -> dict:
         'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
         'decnet_target': ('', S, "decoupled controllers' S * decoupler: '' = default "
                                  "(decnet_lms auto, inverse_fxlms delay), delay, crosstalk, "
-                                 "auto", None),
+                                 "allpass, auto", None),
         'decnet_update': ('', S, "decoupled controllers' LMS: '' = default (delay with the "
                                  "delay target, else decoupled), delay, decoupled, diagonal",
                           None),

@@ -65,9 +65,11 @@ def _add_controller_args(p: argparse.ArgumentParser):
                    help='samples per drive/adapt frame (default 1 = per-sample; 32, the '
                         "graph's, for anc run with a secondary model other than paths or a "
                         'secondary change)')
-    p.add_argument('--decnet-target', default='', choices=('', 'delay', 'crosstalk', 'auto'),
+    p.add_argument('--decnet-target', default='',
+                   choices=('', 'delay', 'crosstalk', 'allpass', 'auto'),
                    help="decnet_lms / inverse_fxlms: what S * decoupler is designed to be, "
-                        "delay (z^-tau I, the paper's), crosstalk (z^-tau diag(s_kk)) or auto "
+                        "delay (z^-tau I, the paper's), crosstalk (z^-tau diag(s_kk)), allpass "
+                        "(z^-tau diag(all-pass part of s_kk): fast convergence) or auto "
                         "(the highest structure bound on the model; decnet_lms's default)")
     p.add_argument('--decnet-update', default='', choices=('', 'delay', 'decoupled', 'diagonal'),
                    help='decnet_lms / inverse_fxlms: the LMS update, delay (Eq. (18)), '

@@ -20,15 +20,37 @@ def _conv_matrix(h: np.ndarray, D: int) -> np.ndarray:
     return linalg.toeplitz(np.r_[h, np.zeros(D - 1)], np.r_[h[0], np.zeros(D - 1)])
 
 
-TARGETS = ('delay', 'crosstalk')
+TARGETS = ('delay', 'crosstalk', 'allpass')
+ALLPASS_NFFT = 4096
+
+
+def allpass_part(h: np.ndarray, n: int | None = None) -> np.ndarray:
+    """The all-pass part a of an FIR h = m * a (m its minimum-phase part, by the folded real
+    cepstrum on ALLPASS_NFFT points), the first ``n`` taps (default len(h)): what is left of
+    h when its minimum-phase part, which a causal stable inverse can undo, is removed; a pure
+    delay where h is minimum phase."""
+    h = np.asarray(h, dtype=np.float64)
+    n = len(h) if n is None else int(n)
+    N = ALLPASS_NFFT
+    Hf = np.fft.fft(h, N)
+    mag = np.abs(Hf)
+    logm = np.log(np.maximum(mag, 1e-8 * mag.max()))
+    c = np.fft.ifft(logm).real
+    fold = np.zeros(N)
+    fold[0], fold[N // 2] = c[0], c[N // 2]
+    fold[1:N // 2] = 2.0 * c[1:N // 2]
+    M = np.exp(np.fft.fft(fold))
+    return np.fft.ifft(Hf / M).real[:n]
 
 
 def ls_inverse(S, D: int, tau: int, target: str = 'delay') -> np.ndarray:
     """G (K, K, D), G[l, j] = FIR from input j to speaker l, minimising the white-input
     error of S * G against ``target``: 'delay', z^-tau I (the paper's decoupler: S inverted
-    to a pure delay), or 'crosstalk', z^-tau diag(s_kk) (only the crosstalk removed, every
-    channel keeps its own direct path). ``S`` (K, K, Ls), or a list of such sets: then the
-    one G that minimises the sum of their errors."""
+    to a pure delay), 'crosstalk', z^-tau diag(s_kk) (only the crosstalk removed, every
+    channel keeps its own direct path), or 'allpass', z^-tau diag(a_kk) (the crosstalk and
+    the minimum-phase part of each direct path removed: a_kk = :func:`allpass_part`).
+    ``S`` (K, K, Ls), or a list of such sets: then the one G that minimises the sum of
+    their errors."""
     if target not in TARGETS:
         raise ValueError(f'decoupler target must be one of {", ".join(TARGETS)}, got '
                          f'{target!r}')
@@ -51,7 +73,8 @@ def ls_inverse(S, D: int, tau: int, target: str = 'delay') -> np.ndarray:
             parts = []
             for Si, n in zip(sets, rows, strict=True):
                 v = np.zeros(K * n)
-                seg = Si[j, j][:max(n - tau, 0)]
+                direct = Si[j, j] if target == 'crosstalk' else allpass_part(Si[j, j])
+                seg = direct[:max(n - tau, 0)]
                 v[j * n + tau:j * n + tau + seg.size] = seg
                 parts.append(v)
             b = np.concatenate(parts)

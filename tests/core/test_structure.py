@@ -157,3 +157,45 @@ def test_g_is_stored_with_the_checkpoint_and_is_what_the_network_does(room, sig_
     again = structure.decoupled_fir(room.secondary,
                                     structure.decoupler_fir(ctrl.decoupler, room.K))
     np.testing.assert_allclose(again, stored, atol=1e-6 * np.max(np.abs(stored)))
+
+
+def test_allpass_part_is_all_pass_and_leaves_a_minimum_phase_rest(room):
+    from anc_core.inverse import ALLPASS_NFFT, allpass_part
+
+    h = room.secondary[0, 0]
+    a = allpass_part(h, ALLPASS_NFFT)
+    A = np.abs(np.fft.fft(a, ALLPASS_NFFT))
+    np.testing.assert_allclose(A, 1.0, atol=1e-6)
+    # a minimum-phase FIR is its own minimum-phase part: its all-pass part is the identity
+    mp = np.array([1.0, 0.5, 0.2])
+    np.testing.assert_allclose(allpass_part(mp, 3), [1.0, 0.0, 0.0], atol=1e-9)
+    # a pure delay stays a delay
+    d = np.zeros(8)
+    d[3] = 1.0
+    np.testing.assert_allclose(allpass_part(d), d, atol=1e-9)
+
+
+def test_allpass_target_converges_fast_on_the_cabin():
+    # the all-pass decoupler leaves each filter a plant that is almost a delay: on cabin4
+    # within 3 dB of its end within 20 s, where c_fxlms takes about a minute
+    ps = paths.builtin('cabin4')
+    sig = plant.make_signals(ps, 'white', ps.fs * 60, seed=3)
+    cfg = ControllerConfig(decnet_target='allpass', decnet_update='decoupled')
+    res = engine.run(ps, 'inverse_fxlms', sig, dataclass_replace(cfg, inverse_length=32),
+                     frame_size=32)
+    ref = engine.run(ps, 'c_fxlms', sig, frame_size=32)
+    fs = ps.fs
+
+    def nr_at(r, a, b):
+        return float(10 * np.log10(np.sum(r.d[:, a * fs:b * fs] ** 2)
+                                   / np.sum(r.e[:, a * fs:b * fs] ** 2)))
+
+    end = nr_at(res, 50, 60)
+    assert nr_at(res, 15, 20) > end - 3.0
+    assert nr_at(ref, 15, 20) < nr_at(ref, 50, 60) - 3.0  # c_fxlms is not there yet
+    assert end > 30.0
+
+
+def dataclass_replace(cfg, **kw):
+    import dataclasses
+    return dataclasses.replace(cfg, **kw)

@@ -156,7 +156,7 @@ class DecoupledLMS(LinearFx):
             from .. import structure
             c = structure.choose_target(ps, cfg.L, delay_tau=cfg.tau)
             return c['target'], (c['tau'] if cfg.tau is None else int(cfg.tau))
-        if target == 'crosstalk' and cfg.tau is None:
+        if target in ('crosstalk', 'allpass') and cfg.tau is None:
             return target, 0
         return target, None if cfg.tau is None else int(cfg.tau)
 
@@ -320,9 +320,9 @@ class InverseFxLMS(DecoupledLMS):
         from .. import inverse  # scipy.linalg: imported when an inverse is designed
 
         S, Lh = ctx.paths.secondary, int(cfg.inverse_length)
-        if target == 'crosstalk':  # least squares against z^-delay diag(s_kk)
+        if target in ('crosstalk', 'allpass'):  # least squares against z^-delay diag(..)
             self.inverse_beta = None
-            return FIRDecoupler(inverse.ls_inverse(S, Lh, delay, 'crosstalk'), delay)
+            return FIRDecoupler(inverse.ls_inverse(S, Lh, delay, target), delay)
         if cfg.inverse_beta is None:
             self.inverse_beta, h, _ = inverse.auto_beta(S, Lh, delay)
         else:
@@ -403,7 +403,8 @@ class DecNetLMS(DecoupledLMS):
         if cfg.tau is not None and int(cfg.tau) != net.tau:
             raise ControllerError(f'tau {cfg.tau} differs from the DecNet\'s ({net.tau}) in '
                                   f'{model_dir}')
-        if cfg.decnet_target in ('delay', 'crosstalk') and cfg.decnet_target != net.target:
+        if cfg.decnet_target in ('delay', 'crosstalk', 'allpass') and \
+                cfg.decnet_target != net.target:
             raise ControllerError(f'decnet_target {cfg.decnet_target} differs from the '
                                   f'DecNet\'s ({net.target}) in {model_dir}')
         if net.K != ps.K:

@@ -77,10 +77,28 @@ def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int,
     y = secondary_conv(u if curve is None else speaker.curve(u, curve), S)
     if model.cfg.target == 'crosstalk':  # z^-tau diag(s_kk) * y_w: each its own direct path
         y_w = secondary_conv(y_w, S * torch.eye(S.shape[0], dtype=S.dtype)[:, :, None])
+    elif model.cfg.target == 'allpass':  # z^-tau diag(a_kk) * y_w: each its all-pass part
+        y_w = secondary_conv(y_w, _allpass_diag(S))
     target = torch.nn.functional.pad(y_w, (tau, 0))[..., :y_w.shape[-1]]
     err = (y - target)[..., warm:]
     tp = (target[..., warm:] ** 2).mean(dim=(1, 2)).clamp_min(1e-20)
     return ((err ** 2).mean(dim=(1, 2)) / tp).mean()
+
+
+_ALLPASS: dict = {}
+
+
+def _allpass_diag(S: torch.Tensor) -> torch.Tensor:
+    """diag(a_kk) (K, K, Ls) of the all-pass parts of S's direct paths, per set (cached)."""
+    key = (S.data_ptr(), tuple(S.shape))
+    if key not in _ALLPASS:
+        from ..inverse import allpass_part
+        Sn = S.detach().cpu().numpy().astype(np.float64)
+        A = np.zeros_like(Sn)
+        for k in range(Sn.shape[0]):
+            A[k, k] = allpass_part(Sn[k, k])
+        _ALLPASS[key] = torch.tensor(A, dtype=S.dtype)
+    return _ALLPASS[key]
 
 
 def linearized_init(model: DecNet, S: np.ndarray, eps: float = 0.05, seed: int = 0):
