@@ -29,21 +29,27 @@ from ..jsonio import write_json
 
 SETS = ('cabin4', 'cabin8')
 NOISES = ('white', 'car')
-METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'decnet_lms:paper',
-           'deep_manc')
+METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'decnet_lms:allpass',
+           'decnet_lms:paper', 'deep_manc')
 
 
 def _method(method: str) -> tuple[str, ControllerConfig]:
     """(registered algorithm, its config): ``:paper`` the paper's decoupled form (a
-    decoupler to a delay, Eq. (18)); else the defaults."""
+    decoupler to a delay, Eq. (18)); ``:allpass`` the all-pass decoupler (fast); else the
+    defaults."""
     from ..controllers.decoupled import PAPER_FORM
 
     alg, _, how = method.partition(':')
-    return alg, ControllerConfig(**PAPER_FORM) if how == 'paper' else ControllerConfig()
+    if how == 'paper':
+        return alg, ControllerConfig(**PAPER_FORM)
+    if how == 'allpass':
+        return alg, ControllerConfig(decnet_target='allpass')
+    return alg, ControllerConfig()
 FRAME = 32
 TAIL = 0.1
 COLORS = {'wiener': 'k', 'dc_fxlms': 'tab:blue', 'c_fxlms': 'tab:orange',
-          'decnet_lms:paper': 'salmon', 'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red',
+          'decnet_lms:paper': 'salmon', 'decnet_lms:allpass': 'tab:brown',
+          'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red',
           'deep_manc': 'tab:purple'}
 
 
