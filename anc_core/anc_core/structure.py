@@ -162,3 +162,32 @@ def choose_target(ps: PathSet, L: int = 160, D: int = 32,
            'wiener_db': round(wiener_bound(ps, rxx, L).nr_db_total, 2)}
     _CHOICES[key] = out
     return out
+
+
+ALLPASS_TAUS = (0, 1, 2, 3, 4, 6, 8)  # the delays an all-pass decoupler is tried at
+_ALLPASS_TAU: dict = {}
+
+
+def allpass_tau(ps: PathSet, L: int = 160, D: int = 32) -> dict:
+    """The delay of the all-pass decoupler (``decnet_target allpass``) whose structure
+    bound is highest on ``ps`` (white reference, the least-squares decoupler of D taps), of
+    bounds within TIE_DB of the best the least; below the primary delay. Returns {'tau',
+    'structure_db', 'candidates': [(tau, dB), ...]}; memoized per set, L and D."""
+    from .inverse import ls_inverse
+
+    pd = int(ps.direct_delays()['primary'].min())
+    key = (ps.digest(), int(L), int(D))
+    if key in _ALLPASS_TAU:
+        return _ALLPASS_TAU[key]
+    rxx = np.zeros((ps.R, ps.R, L + ps.Lp + ps.Ls + D))
+    rxx[np.arange(ps.R), np.arange(ps.R), 0] = 1.0
+    cands = []
+    for tau in (t for t in ALLPASS_TAUS if t < pd):
+        H = ls_inverse(ps.secondary, D, tau, 'allpass')
+        b = structure_bound(ps, decoupled_fir(ps.secondary, H), rxx, L)
+        cands.append((tau, round(b.nr_db_total, 2)))
+    top = max(c[1] for c in cands)
+    tau, db = min((c for c in cands if c[1] >= top - TIE_DB), key=lambda c: c[0])
+    out = {'tau': tau, 'structure_db': db, 'candidates': cands}
+    _ALLPASS_TAU[key] = out
+    return out

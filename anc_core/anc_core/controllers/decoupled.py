@@ -156,8 +156,11 @@ class DecoupledLMS(LinearFx):
             from .. import structure
             c = structure.choose_target(ps, cfg.L, delay_tau=cfg.tau)
             return c['target'], (c['tau'] if cfg.tau is None else int(cfg.tau))
-        if target in ('crosstalk', 'allpass') and cfg.tau is None:
+        if target == 'crosstalk' and cfg.tau is None:
             return target, 0
+        if target == 'allpass' and cfg.tau is None:  # the delay of its highest bound
+            from .. import structure
+            return target, structure.allpass_tau(ps, cfg.L)['tau']
         return target, None if cfg.tau is None else int(cfg.tau)
 
     default_target = 'delay'
