@@ -108,8 +108,8 @@ def _controller() -> dict:
                        None),
         'tau': (-1, I, 'modelling delay of decoupled controllers; -1 = default', (-1, 4096)),
         'decnet_target': ('', S, "decoupled controllers' S * decoupler: '' = default "
-                                 "(decnet_lms auto, inverse_fxlms delay), delay, crosstalk, "
-                                 "allpass, auto", None),
+                                 "(decnet_lms equalize, inverse_fxlms delay), delay, "
+                                 "crosstalk, allpass, equalize, auto", None),
         'decnet_update': ('', S, "decoupled controllers' LMS: '' = default (delay with the "
                                  "delay target, else decoupled), delay, decoupled, diagonal",
                           None),

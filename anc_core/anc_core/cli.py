@@ -66,11 +66,13 @@ def _add_controller_args(p: argparse.ArgumentParser):
                         "graph's, for anc run with a secondary model other than paths or a "
                         'secondary change)')
     p.add_argument('--decnet-target', default='',
-                   choices=('', 'delay', 'crosstalk', 'allpass', 'auto'),
+                   choices=('', 'delay', 'crosstalk', 'allpass', 'equalize', 'auto'),
                    help="decnet_lms / inverse_fxlms: what S * decoupler is designed to be, "
                         "delay (z^-tau I, the paper's), crosstalk (z^-tau diag(s_kk)), allpass "
-                        "(z^-tau diag(all-pass part of s_kk): fast convergence) or auto "
-                        "(the highest structure bound on the model; decnet_lms's default)")
+                        "(z^-tau diag(all-pass part of s_kk)), equalize (z^-tau diag(s_kk "
+                        "flattened down to -10 dB): fast convergence near the bound; "
+                        "decnet_lms's default) or auto (the highest structure bound on the "
+                        "model)")
     p.add_argument('--decnet-update', default='', choices=('', 'delay', 'decoupled', 'diagonal'),
                    help='decnet_lms / inverse_fxlms: the LMS update, delay (Eq. (18)), '
                         'decoupled (FxLMS through the measured decoupled plant G) or diagonal '

@@ -11,6 +11,8 @@ crosstalk of S * H), from :data:`BETAS`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy import linalg
 
@@ -20,8 +22,22 @@ def _conv_matrix(h: np.ndarray, D: int) -> np.ndarray:
     return linalg.toeplitz(np.r_[h, np.zeros(D - 1)], np.r_[h[0], np.zeros(D - 1)])
 
 
-TARGETS = ('delay', 'crosstalk', 'allpass')
+TARGETS = ('delay', 'crosstalk', 'allpass', 'equalize')
 ALLPASS_NFFT = 4096
+# the equalizing target flattens each direct path's magnitude down to this far below its
+# RMS magnitude; deeper notches are kept (raised by as much): see equalized_part
+EQUALIZE_FLOOR_DB = -10.0
+
+
+def _minimum_phase(logm: np.ndarray) -> np.ndarray:
+    """The minimum-phase spectrum (ALLPASS_NFFT points) of log-magnitude ``logm``, by the
+    folded real cepstrum."""
+    N = logm.size
+    c = np.fft.ifft(logm).real
+    fold = np.zeros(N)
+    fold[0], fold[N // 2] = c[0], c[N // 2]
+    fold[1:N // 2] = 2.0 * c[1:N // 2]
+    return np.exp(np.fft.fft(fold))
 
 
 def allpass_part(h: np.ndarray, n: int | None = None) -> np.ndarray:
@@ -31,24 +47,61 @@ def allpass_part(h: np.ndarray, n: int | None = None) -> np.ndarray:
     delay where h is minimum phase."""
     h = np.asarray(h, dtype=np.float64)
     n = len(h) if n is None else int(n)
-    N = ALLPASS_NFFT
-    Hf = np.fft.fft(h, N)
+    Hf = np.fft.fft(h, ALLPASS_NFFT)
     mag = np.abs(Hf)
-    logm = np.log(np.maximum(mag, 1e-8 * mag.max()))
-    c = np.fft.ifft(logm).real
-    fold = np.zeros(N)
-    fold[0], fold[N // 2] = c[0], c[N // 2]
-    fold[1:N // 2] = 2.0 * c[1:N // 2]
-    M = np.exp(np.fft.fft(fold))
+    M = _minimum_phase(np.log(np.maximum(mag, 1e-8 * mag.max())))
     return np.fft.ifft(Hf / M).real[:n]
+
+
+def equalized_part(h: np.ndarray, n: int | None = None,
+                   floor_db: float = EQUALIZE_FLOOR_DB) -> np.ndarray:
+    """h with its magnitude flattened where it is within ``floor_db`` of its RMS: h * q, q
+    minimum phase with |Q| = 1 / max(|H|, 10^(floor_db / 20) RMS|H|), scaled to h's energy;
+    the first ``n`` taps (default len(h)). Its phase is h's own plus a minimum phase (so a
+    causal decoupler can reach it); its magnitude is flat (a fast LMS: every frequency
+    adapts alike) except in h's notches deeper than the floor, which stay, less deep by the
+    floor (inverting them would take long, loud filters: the all-pass target's floor).
+    floor_db -inf is the all-pass part, +inf h itself."""
+    h = np.asarray(h, dtype=np.float64)
+    n = len(h) if n is None else int(n)
+    if not (math.isfinite(floor_db) or floor_db == math.inf):
+        return allpass_part(h, n) * (np.linalg.norm(h) / max(
+            np.linalg.norm(allpass_part(h, n)), 1e-300))
+    if floor_db == math.inf:
+        return h[:n].copy()
+    Hf = np.fft.fft(h, ALLPASS_NFFT)
+    mag = np.abs(Hf)
+    rms = float(np.sqrt(np.mean(mag ** 2)))
+    if rms == 0.0:
+        return np.zeros(n)
+    Q = _minimum_phase(-np.log(np.maximum(mag, rms * 10 ** (floor_db / 20))))
+    t = np.fft.ifft(Hf * Q).real[:n]
+    return t * (np.linalg.norm(h) / max(np.linalg.norm(t), 1e-300))
+
+
+def direct_target(h: np.ndarray, target: str) -> np.ndarray:
+    """What a decoupler of ``target`` leaves of the direct path ``h`` (before its delay
+    tau): h itself ('crosstalk'), its all-pass part ('allpass'), its equalized part
+    ('equalize'); the unit impulse for 'delay'."""
+    if target == 'crosstalk':
+        return np.asarray(h, dtype=np.float64)
+    if target == 'allpass':
+        return allpass_part(h)
+    if target == 'equalize':
+        return equalized_part(h)
+    if target == 'delay':
+        return np.eye(1, len(h))[0]
+    raise ValueError(f'decoupler target must be one of {", ".join(TARGETS)}, got {target!r}')
 
 
 def ls_inverse(S, D: int, tau: int, target: str = 'delay') -> np.ndarray:
     """G (K, K, D), G[l, j] = FIR from input j to speaker l, minimising the white-input
     error of S * G against ``target``: 'delay', z^-tau I (the paper's decoupler: S inverted
     to a pure delay), 'crosstalk', z^-tau diag(s_kk) (only the crosstalk removed, every
-    channel keeps its own direct path), or 'allpass', z^-tau diag(a_kk) (the crosstalk and
-    the minimum-phase part of each direct path removed: a_kk = :func:`allpass_part`).
+    channel keeps its own direct path), 'allpass', z^-tau diag(a_kk) (the crosstalk and
+    the minimum-phase part of each direct path removed: a_kk = :func:`allpass_part`) or
+    'equalize', z^-tau diag(q_kk) (the crosstalk removed, each direct path's magnitude
+    flattened down to a floor: q_kk = :func:`equalized_part`).
     ``S`` (K, K, Ls), or a list of such sets: then the one G that minimises the sum of
     their errors."""
     if target not in TARGETS:
@@ -73,7 +126,7 @@ def ls_inverse(S, D: int, tau: int, target: str = 'delay') -> np.ndarray:
             parts = []
             for Si, n in zip(sets, rows, strict=True):
                 v = np.zeros(K * n)
-                direct = Si[j, j] if target == 'crosstalk' else allpass_part(Si[j, j])
+                direct = direct_target(Si[j, j], target)
                 seg = direct[:max(n - tau, 0)]
                 v[j * n + tau:j * n + tau + seg.size] = seg
                 parts.append(v)

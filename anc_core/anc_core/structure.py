@@ -164,30 +164,85 @@ def choose_target(ps: PathSet, L: int = 160, D: int = 32,
     return out
 
 
-ALLPASS_TAUS = (0, 1, 2, 3, 4, 6, 8)  # the delays an all-pass decoupler is tried at
-_ALLPASS_TAU: dict = {}
+SHAPED_TAUS = (0, 1, 2, 3, 4, 6, 8)  # the delays an all-pass or equalizing decoupler is tried at
+_SHAPED_TAU: dict = {}
 
 
-def allpass_tau(ps: PathSet, L: int = 160, D: int = 32) -> dict:
-    """The delay of the all-pass decoupler (``decnet_target allpass``) whose structure
-    bound is highest on ``ps`` (white reference, the least-squares decoupler of D taps), of
-    bounds within TIE_DB of the best the least; below the primary delay. Returns {'tau',
-    'structure_db', 'candidates': [(tau, dB), ...]}; memoized per set, L and D."""
+def target_tau(ps: PathSet, target: str, L: int = 160, D: int = 32) -> dict:
+    """The delay of a decoupler that keeps or shapes the direct paths (``decnet_target``
+    'crosstalk', 'allpass' or 'equalize': a crosstalk residual or a non-minimum-phase part
+    may ask a delay to be reached causally) whose structure bound is highest on ``ps`` (white reference, the least-squares decoupler of D
+    taps), of bounds within TIE_DB of the best the least; below the primary delay. Returns
+    {'tau', 'structure_db', 'candidates': [(tau, dB), ...]}; memoized per set, target, L
+    and D."""
     from .inverse import ls_inverse
 
+    if target not in ('crosstalk', 'allpass', 'equalize'):
+        raise ValueError(f'target_tau: target must be crosstalk, allpass or equalize, got '
+                         f'{target!r}')
     pd = int(ps.direct_delays()['primary'].min())
-    key = (ps.digest(), int(L), int(D))
-    if key in _ALLPASS_TAU:
-        return _ALLPASS_TAU[key]
+    key = (ps.digest(), target, int(L), int(D))
+    if key in _SHAPED_TAU:
+        return _SHAPED_TAU[key]
     rxx = np.zeros((ps.R, ps.R, L + ps.Lp + ps.Ls + D))
     rxx[np.arange(ps.R), np.arange(ps.R), 0] = 1.0
     cands = []
-    for tau in (t for t in ALLPASS_TAUS if t < pd):
-        H = ls_inverse(ps.secondary, D, tau, 'allpass')
+    for tau in (t for t in SHAPED_TAUS if t < pd):
+        H = ls_inverse(ps.secondary, D, tau, target)
         b = structure_bound(ps, decoupled_fir(ps.secondary, H), rxx, L)
         cands.append((tau, round(b.nr_db_total, 2)))
+    if not cands:
+        raise ValueError(f'{ps.name!r}: no delay below the primary delay ({pd} samples)')
     top = max(c[1] for c in cands)
     tau, db = min((c for c in cands if c[1] >= top - TIE_DB), key=lambda c: c[0])
     out = {'tau': tau, 'structure_db': db, 'candidates': cands}
-    _ALLPASS_TAU[key] = out
+    _SHAPED_TAU[key] = out
     return out
+
+
+def delay_update_fixed_point(ps: PathSet, G: np.ndarray, tau: int, L: int = 160,
+                             x: np.ndarray | None = None, n: int = 2000 * 20,
+                             seed: int = 11) -> dict:
+    """Where the paper's update (Eq. (18): w_k += mu e_k x(n - tau), no prefiltering, no
+    leakage, full band) comes to rest when the decoupled plant is ``G`` rather than exactly
+    z^-tau I, and what it leaves.
+
+    Its fixed point makes every e_k uncorrelated with x(n - tau - m), m < L:
+    sum_j sum_i G_kj[tau + m - i] w_j[i] = -p_k[tau + m] for a white unit reference (one
+    reference; K L equations, K L unknowns; p_k the primary path to mic k). The steady
+    error is then d + G * w * x on ``x`` (default: white, ``n`` samples of ``seed``).
+    Returns {'W' (K, 1, L), 'nr_db' per mic, 'nr_db_total', 'stable'}: ``stable`` whether
+    the mean update (-G-correlation matrix) has every eigenvalue in the right half-plane,
+    i.e. whether a small step converges there at all."""
+    if ps.R != 1:
+        raise ValueError(f'delay_update_fixed_point takes one reference, the set has '
+                         f'R = {ps.R}')
+    K = ps.K
+    G = np.asarray(G, dtype=np.float64)
+    Lg = G.shape[2]
+    A = np.zeros((K * L, K * L))
+    b = np.zeros(K * L)
+    p = ps.primary[:, 0, :]
+    for k in range(K):
+        for m in range(L):
+            row = k * L + m
+            lag = tau + m
+            if lag < p.shape[1]:
+                b[row] = -p[k, lag]
+            for j in range(K):
+                i = np.arange(L)
+                g = lag - i
+                ok = (g >= 0) & (g < Lg)
+                A[row, j * L + i[ok]] = G[k, j, g[ok]]
+    w = np.linalg.solve(A, b).reshape(K, 1, L)
+    stable = bool(np.all(np.linalg.eigvals(A).real > 0))
+    if x is None:
+        x = np.random.default_rng(seed).standard_normal((1, n))
+    from .plant import StreamingFIR
+    d = StreamingFIR(ps.primary)(x)
+    y = StreamingFIR(w)(x)
+    e = d + StreamingFIR(G)(y)
+    skip = ps.Lp + Lg + L
+    dp, ep = np.mean(d[:, skip:] ** 2, axis=1), np.mean(e[:, skip:] ** 2, axis=1)
+    return {'W': w, 'nr_db': 10 * np.log10(dp / ep),
+            'nr_db_total': float(10 * np.log10(np.sum(dp) / np.sum(ep))), 'stable': stable}

@@ -151,7 +151,7 @@ def test_with_an_exact_decoupler_the_forms_give_the_same_weights(room):
 
 def test_g_is_stored_with_the_checkpoint_and_is_what_the_network_does(room, sig_room):
     ctrl = engine.make_controller('decnet_lms', room, None, sig_room.x)
-    assert ctrl.update == 'decoupled' and ctrl.target == 'crosstalk'
+    assert ctrl.update == 'decoupled' and ctrl.target == 'equalize'
     stored = np.asarray(ctrl.decoupler.meta['decoupled_fir'])
     np.testing.assert_array_equal(ctrl.G, stored)
     again = structure.decoupled_fir(room.secondary,
@@ -199,3 +199,96 @@ def test_allpass_target_converges_fast_on_the_cabin():
 def dataclass_replace(cfg, **kw):
     import dataclasses
     return dataclasses.replace(cfg, **kw)
+
+
+def test_equalized_part_is_flat_above_its_floor_and_keeps_deeper_notches(room):
+    from anc_core.inverse import ALLPASS_NFFT, allpass_part, equalized_part
+
+    for h in (room.secondary[0, 0], 37.0 * room.secondary[1, 0]):  # scale-free
+        t = equalized_part(h, ALLPASS_NFFT)
+        H = np.abs(np.fft.fft(h, ALLPASS_NFFT))
+        T = np.abs(np.fft.fft(t, ALLPASS_NFFT))
+        floor = 10 ** (-10 / 20) * np.sqrt(np.mean(H ** 2))
+        above = H >= floor
+        # flat where the path is within 10 dB of its RMS, H / floor in its deeper notches
+        np.testing.assert_allclose(T[above], T[above].mean(), rtol=1e-3)
+        np.testing.assert_allclose(T[~above] / T[above].mean(), H[~above] / floor, rtol=1e-3)
+        assert np.sum(t ** 2) == pytest.approx(np.sum(h ** 2), rel=1e-9)
+        # causal: the first taps where h has none (its onset) stay empty
+        onset = int(np.argmax(np.abs(h) > 1e-6 * np.max(np.abs(h))))
+        assert np.max(np.abs(t[:onset]), initial=0.0) < 1e-6 * np.max(np.abs(t))
+    h = room.secondary[0, 0]
+    np.testing.assert_allclose(equalized_part(h, floor_db=np.inf), h)
+    a = allpass_part(h)
+    np.testing.assert_allclose(equalized_part(h, floor_db=-np.inf),
+                               a * np.linalg.norm(h) / np.linalg.norm(a), atol=1e-12)
+
+
+def _nr_between(r, fs, a, b):
+    return float(10 * np.log10(np.sum(r.d[:, a * fs:b * fs] ** 2)
+                               / np.sum(r.e[:, a * fs:b * fs] ** 2)))
+
+
+def test_equalize_target_converges_fast_and_ends_near_c_fxlms_on_the_cabin():
+    # The crosstalk-only decoupler keeps every notch of s_kk in its filters' plant and is
+    # still climbing after a minute; the equalizing one flattens them down to -10 dB: within
+    # 3 dB of its end within 20 s, ahead of c_fxlms and of the crosstalk-only one there,
+    # and within 1.5 dB of c_fxlms at the end of a 60-s run (c_fxlms still converging)
+    ps = paths.builtin('cabin4')
+    fs = ps.fs
+    sig = plant.make_signals(ps, 'white', fs * 60, seed=3)
+    runs = {t: engine.run(ps, 'inverse_fxlms', sig, ControllerConfig(
+        decnet_target=t, decnet_update='decoupled', inverse_length=32), frame_size=32)
+        for t in ('equalize', 'crosstalk')}
+    ref = engine.run(ps, 'c_fxlms', sig, frame_size=32)
+    eq, ct = runs['equalize'], runs['crosstalk']
+    end = _nr_between(eq, fs, 50, 60)
+    assert _nr_between(eq, fs, 15, 20) > end - 3.0
+    assert _nr_between(eq, fs, 15, 20) > _nr_between(ref, fs, 15, 20) + 3.0
+    assert _nr_between(eq, fs, 15, 20) > _nr_between(ct, fs, 15, 20) + 3.0
+    assert end > _nr_between(ref, fs, 50, 60) - 1.5
+    assert end > _nr_between(ct, fs, 50, 60)
+
+
+def test_equalize_delay_is_the_one_of_highest_bound_and_below_the_primary_delay():
+    for name in ('cabin4', 'room'):
+        ps = paths.builtin(name)
+        c = structure.target_tau(ps, 'equalize')
+        pd = int(ps.direct_delays()['primary'].min())
+        taus = [t for t, _ in c['candidates']]
+        assert max(taus) < pd and c['tau'] in taus
+        best = max(v for _, v in c['candidates'])
+        assert c['structure_db'] >= best - structure.TIE_DB
+        # within 3.5 dB of the Wiener bound (white reference)
+        assert c['structure_db'] > structure.choose_target(ps)['wiener_db'] - 3.5
+    with pytest.raises(ValueError, match='crosstalk, allpass or equalize'):
+        structure.target_tau(paths.builtin('room'), 'delay')
+
+
+def test_the_paper_update_drifts_to_the_fixed_point_the_structure_predicts(room):
+    # A least-squares decoupler of `room` to a delay leaves a crosstalk and direct-path
+    # residual: G = S * H is not z^-tau I. Eq. (18) (no leakage, full band) first passes
+    # near the structure bound, then drifts to its own fixed point, which
+    # delay_update_fixed_point predicts from G alone (no LMS run); the update through G on
+    # the same decoupler reaches the structure bound instead
+    from anc_core.controllers.decoupled import FIRDecoupler
+
+    sig = plant.make_signals(room, 'white', 2000 * 150, seed=4, eta_db=-np.inf)
+    cfg = ControllerConfig(decnet_target='delay', decnet_update='delay', mu=0.2,
+                           normalized=True, leakage=0.0, adapt_band='off')
+    ctrl = engine.make_controller('inverse_fxlms', room, cfg, sig.x)
+    H = ls_inverse(room.secondary, 32, ctrl.tau, 'delay')
+    ctrl.decoupler = FIRDecoupler(H, ctrl.tau)
+    ctrl.reset(32)
+    G = structure.decoupled_fir(room.secondary, H)
+    fp = structure.delay_update_fixed_point(room, G, ctrl.tau, 160)
+    assert fp['stable']
+    res = engine.run(room, 'inverse_fxlms', sig, cfg, frame_size=32, controller=ctrl)
+    n = res.e.shape[1]
+    tail = slice(n - n // 10, None)
+    nr = 10 * np.log10(np.sum(res.d[:, tail] ** 2, axis=1) / np.sum(res.e[:, tail] ** 2, axis=1))
+    np.testing.assert_allclose(nr, fp['nr_db'], atol=1.0)
+    assert np.linalg.norm(ctrl.W - fp['W']) < 0.15 * np.linalg.norm(fp['W'])
+    rxx = autocorr(sig.x, 160 + room.Lp + G.shape[2])
+    bound = structure.structure_bound(room, G, rxx, 160).nr_db_total
+    assert fp['nr_db_total'] < bound - 6.0  # the fixed point is far below the structure's

@@ -23,7 +23,7 @@ class ControllerError(ValueError):
     """Unknown algorithm, bad configuration, or a contract violation."""
 
 
-DECOUPLER_TARGETS = ('delay', 'crosstalk', 'allpass', 'auto')
+DECOUPLER_TARGETS = ('delay', 'crosstalk', 'allpass', 'equalize', 'auto')
 DECOUPLED_UPDATES = ('delay', 'decoupled', 'diagonal')
 
 
@@ -75,8 +75,10 @@ class ControllerConfig:
     speaker_inverse: bool = True
     # Decoupled controllers: what S * decoupler is designed to equal ('' = the default,
     # 'delay' z^-tau I as the paper has it, 'crosstalk' z^-tau diag(s_kk), 'allpass'
-    # z^-tau diag(a_kk) (a_kk the all-pass part of s_kk: fast convergence), 'auto' the one
-    # whose structure bound is highest on the model, see anc_core.structure), and the LMS
+    # z^-tau diag(a_kk) (a_kk the all-pass part of s_kk: fast convergence), 'equalize'
+    # z^-tau diag(q_kk) (s_kk's magnitude flattened down to a floor: fast, near the bound;
+    # decnet_lms's default), 'auto' the one whose structure bound is highest on the model,
+    # see anc_core.structure), and the LMS
     # update ('' = the default: 'delay' for the delay target, else 'decoupled'; 'delay'
     # Eq. (18) on x(n - tau), 'decoupled' filtered through the measured decoupled plant G,
     # every G_mk, 'diagonal' through G_kk only)
@@ -116,7 +118,8 @@ class ControllerConfig:
             if getattr(self, name) not in ('', *valid):
                 raise ControllerError(f'{name} must be one of {", ".join(valid)} (or \'\' '
                                       f'for the default), got {getattr(self, name)!r}')
-        if self.decnet_target in ('crosstalk', 'allpass') and self.decnet_update == 'delay':
+        if self.decnet_target in ('crosstalk', 'allpass', 'equalize') and \
+                self.decnet_update == 'delay':
             raise ControllerError('decnet_update delay (Eq. (18)) needs S * decoupler = '
                                   'z^-tau I: a crosstalk-only decoupler (decnet_target '
                                   'crosstalk) needs decnet_update decoupled or diagonal')

@@ -132,6 +132,7 @@ class DecoupledLMS(LinearFx):
             self.default_mu, self.delay_scaled = base.default_mu * self.g_step, True
             self.channel_scaled = False  # G is (nearly) diagonal: the channels do not add up
             self.default_leakage, self.default_band = 0.0, 'off'
+            self.whitens = True  # as the FxLMS pair: the reference's whitening (car noise)
         self.band_filter = BandFilter(self._band(cfg, ctx), ctx.paths.fs, ctx.paths.R)
         super().__init__(cfg, dataclasses.replace(ctx, secondary_model=model))
 
@@ -156,11 +157,9 @@ class DecoupledLMS(LinearFx):
             from .. import structure
             c = structure.choose_target(ps, cfg.L, delay_tau=cfg.tau)
             return c['target'], (c['tau'] if cfg.tau is None else int(cfg.tau))
-        if target == 'crosstalk' and cfg.tau is None:
-            return target, 0
-        if target == 'allpass' and cfg.tau is None:  # the delay of its highest bound
+        if target in ('crosstalk', 'allpass', 'equalize') and cfg.tau is None:  # its bound's
             from .. import structure
-            return target, structure.allpass_tau(ps, cfg.L)['tau']
+            return target, structure.target_tau(ps, target, cfg.L)['tau']
         return target, None if cfg.tau is None else int(cfg.tau)
 
     default_target = 'delay'
@@ -323,7 +322,7 @@ class InverseFxLMS(DecoupledLMS):
         from .. import inverse  # scipy.linalg: imported when an inverse is designed
 
         S, Lh = ctx.paths.secondary, int(cfg.inverse_length)
-        if target in ('crosstalk', 'allpass'):  # least squares against z^-delay diag(..)
+        if target in ('crosstalk', 'allpass', 'equalize'):  # least squares: z^-delay diag(..)
             self.inverse_beta = None
             return FIRDecoupler(inverse.ls_inverse(S, Lh, delay, target), delay)
         if cfg.inverse_beta is None:
@@ -339,9 +338,11 @@ class DecNetLMS(DecoupledLMS):
 
     name = 'decnet_lms'
     order = 4
-    # the decoupler whose structure bound is highest on the model (anc_core.structure):
-    # the crosstalk-only one on every built-in set, then updated through G
-    default_target = 'auto'
+    # the equalizing decoupler (crosstalk removed, each direct path's magnitude flattened
+    # down to a floor) at the delay of its highest structure bound, updated through G: near
+    # the bound of the crosstalk-only one ('auto' on the built-in sets), which keeps every
+    # notch of s_kk in the loop and converges slowly (docs/cabin.md)
+    default_target = 'equalize'
     default_mu = 0.16  # normalized, half the Fig. 5 rule's step on `room` and `room-far`
     default_band = 'auto'
     default_leakage = 1e-4  # relative: about (1 - mu 1e-4) per sample
@@ -406,7 +407,7 @@ class DecNetLMS(DecoupledLMS):
         if cfg.tau is not None and int(cfg.tau) != net.tau:
             raise ControllerError(f'tau {cfg.tau} differs from the DecNet\'s ({net.tau}) in '
                                   f'{model_dir}')
-        if cfg.decnet_target in ('delay', 'crosstalk', 'allpass') and \
+        if cfg.decnet_target in ('delay', 'crosstalk', 'allpass', 'equalize') and \
                 cfg.decnet_target != net.target:
             raise ControllerError(f'decnet_target {cfg.decnet_target} differs from the '
                                   f'DecNet\'s ({net.target}) in {model_dir}')

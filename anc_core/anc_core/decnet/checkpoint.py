@@ -35,8 +35,9 @@ def check_config(config, ps: PathSet | None, where: str):
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
             raise CheckpointError(f'{where}: config {k} must be an integer in {lo}..{hi}, '
                                   f'got {v!r}')
-    if config.get('target', 'delay') not in ('delay', 'crosstalk', 'allpass'):
-        raise CheckpointError(f'{where}: config target must be delay, crosstalk or allpass, got '
+    if config.get('target', 'delay') not in ('delay', 'crosstalk', 'allpass', 'equalize'):
+        raise CheckpointError(f'{where}: config target must be delay, crosstalk, allpass or '
+                              f'equalize, got '
                               f'{config.get("target")!r}')
     sc = config.get('scale')
     if isinstance(sc, bool) or not isinstance(sc, (int, float)) or not math.isfinite(sc) \

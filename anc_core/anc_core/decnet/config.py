@@ -13,7 +13,7 @@ import numpy as np
 from ..cache import cache_dir, holds_model, model_key
 from ..paths import PathSet
 
-TARGETS = ('delay', 'crosstalk', 'allpass')
+TARGETS = ('delay', 'crosstalk', 'allpass', 'equalize')
 
 
 def config_dict(cfg) -> dict:
@@ -35,8 +35,10 @@ class DecNetConfig:
     fs: int = 2000
     scale: float = 1.0
     # what S * DecNet is trained to equal: 'delay', z^-tau I (the paper's), or 'crosstalk',
-    # z^-tau diag(s_kk) (only the crosstalk removed; see anc_core.structure), or 'allpass',
-    # z^-tau diag(a_kk) (a_kk the all-pass part of s_kk: anc_core.inverse.allpass_part)
+    # z^-tau diag(s_kk) (only the crosstalk removed; see anc_core.structure), 'allpass',
+    # z^-tau diag(a_kk) (a_kk the all-pass part of s_kk: anc_core.inverse.allpass_part), or
+    # 'equalize', z^-tau diag(q_kk) (q_kk s_kk's magnitude flattened down to a floor:
+    # anc_core.inverse.equalized_part)
     target: str = 'delay'
 
     def __post_init__(self):

@@ -77,28 +77,30 @@ def _loss(model: DecNet, S: torch.Tensor, y_w: torch.Tensor, warm: int,
     y = secondary_conv(u if curve is None else speaker.curve(u, curve), S)
     if model.cfg.target == 'crosstalk':  # z^-tau diag(s_kk) * y_w: each its own direct path
         y_w = secondary_conv(y_w, S * torch.eye(S.shape[0], dtype=S.dtype)[:, :, None])
-    elif model.cfg.target == 'allpass':  # z^-tau diag(a_kk) * y_w: each its all-pass part
-        y_w = secondary_conv(y_w, _allpass_diag(S))
+    elif model.cfg.target in ('allpass', 'equalize'):  # diag(a_kk) / diag(q_kk): see inverse
+        y_w = secondary_conv(y_w, _direct_diag(S, model.cfg.target))
     target = torch.nn.functional.pad(y_w, (tau, 0))[..., :y_w.shape[-1]]
     err = (y - target)[..., warm:]
     tp = (target[..., warm:] ** 2).mean(dim=(1, 2)).clamp_min(1e-20)
     return ((err ** 2).mean(dim=(1, 2)) / tp).mean()
 
 
-_ALLPASS: dict = {}
+_DIRECT: dict = {}
 
 
-def _allpass_diag(S: torch.Tensor) -> torch.Tensor:
-    """diag(a_kk) (K, K, Ls) of the all-pass parts of S's direct paths, per set (cached)."""
-    key = (S.data_ptr(), tuple(S.shape))
-    if key not in _ALLPASS:
-        from ..inverse import allpass_part
+def _direct_diag(S: torch.Tensor, target: str) -> torch.Tensor:
+    """diag(t_kk) (K, K, Ls): what the target leaves of S's direct paths
+    (:func:`anc_core.inverse.direct_target`: the all-pass or the equalized parts), per set
+    (cached)."""
+    key = (S.data_ptr(), tuple(S.shape), target)
+    if key not in _DIRECT:
+        from ..inverse import direct_target
         Sn = S.detach().cpu().numpy().astype(np.float64)
         A = np.zeros_like(Sn)
         for k in range(Sn.shape[0]):
-            A[k, k] = allpass_part(Sn[k, k])
-        _ALLPASS[key] = torch.tensor(A, dtype=S.dtype)
-    return _ALLPASS[key]
+            A[k, k] = direct_target(Sn[k, k], target)
+        _DIRECT[key] = torch.tensor(A, dtype=S.dtype)
+    return _DIRECT[key]
 
 
 def linearized_init(model: DecNet, S: np.ndarray, eps: float = 0.05, seed: int = 0):

@@ -10,6 +10,11 @@ distance to the Wiener bound's (the optimal causal FIR controller of the same le
 the same signals), and the convergence time (the EMSE within 3 dB of its own steady
 state); per controller its multiply-adds per sample and its speed in that run.
 
+The moved part (``cabin8`` by default): the adaptive controllers run as long again after
+the primary paths change to ``cabin8-moved`` (the listeners' heads moved) at the session's
+length; per controller the time after the change until its EMSE is back within 3 dB of its
+post-change steady state (:func:`anc_core.metrics.change_summary`).
+
 The paper's claim is judged per set and noise: decoupling (decnet_lms) beats
 decentralized control (dc_fxlms) under crosstalk, i.e. its mean steady EMSE is lower.
 Networks are trained (and cached) before the runs: DecNet on each set's own secondary
@@ -28,27 +33,32 @@ from ..controllers import ControllerConfig
 from ..jsonio import write_json
 
 SETS = ('cabin4', 'cabin8')
+MOVED = {'cabin8': 'cabin8-moved', 'cabin4': 'cabin4-moved'}  # the set after the change
+MOVED_SETS = ('cabin8',)
+MOVED_METHODS = ('dc_fxlms', 'c_fxlms', 'decnet_lms', 'decnet_lms:crosstalk',
+                 'decnet_lms:allpass')
 NOISES = ('white', 'car')
-METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'decnet_lms:allpass',
-           'decnet_lms:paper', 'deep_manc')
+METHODS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'decnet_lms:crosstalk',
+           'decnet_lms:allpass', 'decnet_lms:paper', 'deep_manc')
 
 
 def _method(method: str) -> tuple[str, ControllerConfig]:
     """(registered algorithm, its config): ``:paper`` the paper's decoupled form (a
-    decoupler to a delay, Eq. (18)); ``:allpass`` the all-pass decoupler (fast); else the
-    defaults."""
+    decoupler to a delay, Eq. (18)); ``:crosstalk`` / ``:allpass`` that decoupler target
+    (the highest structure bound / the flattest decoupled plant); else the defaults."""
     from ..controllers.decoupled import PAPER_FORM
 
     alg, _, how = method.partition(':')
     if how == 'paper':
         return alg, ControllerConfig(**PAPER_FORM)
-    if how == 'allpass':
-        return alg, ControllerConfig(decnet_target='allpass')
+    if how in ('crosstalk', 'allpass'):
+        return alg, ControllerConfig(decnet_target=how)
     return alg, ControllerConfig()
 FRAME = 32
 TAIL = 0.1
 COLORS = {'wiener': 'k', 'dc_fxlms': 'tab:blue', 'c_fxlms': 'tab:orange',
           'decnet_lms:paper': 'salmon', 'decnet_lms:allpass': 'tab:brown',
+          'decnet_lms:crosstalk': 'tab:pink',
           'inverse_fxlms': 'tab:green', 'decnet_lms': 'tab:red',
           'deep_manc': 'tab:purple'}
 
@@ -97,9 +107,30 @@ def cell(set_name: str, noise: str, method: str, seconds: float, seed: int) -> d
             'curve_db': np.round(metrics.db(v[::10]), 2).tolist()}
 
 
+def moved_cell(set_name: str, noise: str, method: str, seconds: float, seed: int) -> dict:
+    """One controller through a primary-path change: ``seconds`` on ``set_name``, then as
+    long on its moved twin (same secondary paths); the recovery after the change."""
+    ps = paths.resolve(set_name)
+    n0 = int(seconds * ps.fs)
+    sig = plant.make_signals(ps, noise, 2 * n0, seed, switch=(paths.resolve(MOVED[set_name]),
+                                                               n0))
+    alg, cfg = _method(method)
+    with np.errstate(all='ignore'):
+        res = engine.run(ps, alg, sig, cfg, frame_size=FRAME)
+    t, v = metrics.emse_linear(res.e, res.eta, ps.fs)
+    finite = bool(np.all(np.isfinite(res.e)))
+    ch = metrics.change_summary(t, v, seconds, 2 * seconds, TAIL * seconds) if finite else {}
+    rec = ch.get('recovery_to_3db_s')
+    return {'set': set_name, 'noise': noise, 'algorithm': method, 'moved': True,
+            'finite': finite, 'nr_after_db': np.round(metrics.nr_db(res.d, res.e, TAIL * 0.5),
+                                                       2).tolist(),
+            'recovery_s': None if rec is None or not np.isfinite(rec) else rec,
+            **{k: v for k, v in ch.items() if k != 'recovery_to_3db_s'}}
+
+
 def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
         sets=SETS, noises=NOISES, methods=METHODS, workers: int | None = None,
-        progress: bool = True) -> dict:
+        progress: bool = True, moved_sets=MOVED_SETS) -> dict:
     from ..sweep import parallel_map
 
     out = pathlib.Path(out)
@@ -115,7 +146,12 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
     cells = [(s, nz, a, seconds, seed) for s in sets for nz in noises
              for a in ('off', 'wiener', *methods)]
     got = parallel_map(cell, cells, workers, progress, 'cabin: sessions')
+    moved = [(s, nz, a, seconds, seed) for s in moved_sets if s in sets for nz in noises
+             for a in MOVED_METHODS if a in methods]
+    moves = parallel_map(moved_cell, moved, workers, progress, 'cabin: moved heads') \
+        if moved else []
     summary = summarize(got, seconds, seed)
+    summary['moved'] = summarize_moved(moves, seconds)
     write_json(out / 'cabin_summary.json', summary)
     (out / 'cabin_table.md').write_text(table_md(summary))
     plot(summary, got, out / 'cabin.png')
@@ -134,6 +170,11 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
                 continue
             emse = np.asarray(g['emse_steady'])
             gap = metrics.db(emse) - metrics.db(w)
+            f = g.get('form')
+            # the structure bound's steady EMSE is the Wiener run's raised by the bounds'
+            # distance on this reference (both without the background noise)
+            above_structure = None if not f else _seat_mean_db(
+                gap - (np.asarray(f['wiener_db']) - np.asarray(f['structure_db'])), seats)
             # Diverged: not finite, or louder than without control at some mic at the end.
             diverged = not g['finite'] or min(g['nr_db']) < 0
             case['methods'][alg] = {
@@ -141,6 +182,7 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
                 'emse_steady_db': round(float(metrics.db(np.mean(emse))), 2),
                 'above_wiener_db': np.round(gap, 2).tolist(),
                 'above_wiener_seat_db': _seat_mean_db(gap, seats),
+                'above_structure_seat_db': above_structure,
                 'diverged': diverged,
                 'convergence_s': None if diverged else g['convergence_s'],
                 'macs_per_sample': g['macs_per_sample'],
@@ -161,24 +203,48 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
     return summary
 
 
+def summarize_moved(moves: list[dict], seconds: float) -> dict:
+    """Per set and noise: each controller's recovery after the change, and its ratio to
+    c_fxlms's."""
+    out: dict = {}
+    for g in moves:
+        case = out.setdefault(f'{g["set"]}/{g["noise"]}', {'switch_s': seconds,
+                                                          'to': MOVED[g['set']],
+                                                          'methods': {}})
+        diverged = not g['finite'] or min(g['nr_after_db']) < 0
+        case['methods'][g['algorithm']] = {
+            'recovery_s': None if diverged else g['recovery_s'], 'diverged': diverged,
+            'nr_after_db': g['nr_after_db'], 'emse_before_db': g.get('emse_before_db'),
+            'emse_after_db': g.get('emse_after_db')}
+    for case in out.values():
+        ref = case['methods'].get('c_fxlms', {}).get('recovery_s')
+        for m in case['methods'].values():
+            r = m['recovery_s']
+            m['vs_c_fxlms'] = round(r / ref, 2) if r is not None and ref else None
+    return out
+
+
 def table_md(summary: dict) -> str:
     lines = [f'Cabin sessions: {summary["seconds"]:g} s, frame {summary["frame"]}, seed '
              f'{summary["seed"]}, every controller at its defaults. NR: last 10 %, power '
              f'mean of each seat\'s mics; "vs Wiener": steady EMSE above the Wiener '
-             f'bound\'s, worst seat.', '']
+             f'bound\'s, worst seat; "vs its structure bound": above the bound of the '
+             f'decoupled structure in use (docs/models.md).', '']
     for key, case in summary['cases'].items():
         seats = case['seats']
         lines += [f'**{key}**', '',
                   '| controller | ' + ' | '.join(f'NR {s} (dB)' for s in seats)
-                  + ' | vs Wiener, worst seat (dB) | converges in (s) | MAC/sample | '
-                    'x real time |',
-                  '|---|' + '---|' * (len(seats) + 4)]
+                  + ' | vs Wiener, worst seat (dB) | vs its structure bound, worst seat (dB) '
+                    '| converges in (s) | MAC/sample | x real time |',
+                  '|---|' + '---|' * (len(seats) + 5)]
         for alg, m in case['methods'].items():
             nr = ' | '.join(f'{m["nr_seat_db"][s]:.1f}' for s in seats)
             gap = max(m['above_wiener_seat_db'].values())
             conv = '-' if m['convergence_s'] is None else f'{m["convergence_s"]:g}'
+            st = m.get('above_structure_seat_db')
+            st = '-' if not st else f'{max(st.values()):+.1f}'
             lines.append(f'| {alg}{" (diverged)" if m["diverged"] else ""} | {nr} | '
-                         f'{gap:+.1f} | {conv} | {m["macs_per_sample"]} | '
+                         f'{gap:+.1f} | {st} | {conv} | {m["macs_per_sample"]} | '
                          f'{m["realtime_factor"]:g} |')
         c = case['claim_decoupling_beats_decentralized']
         verdict = '' if c is None else (
@@ -195,6 +261,16 @@ def table_md(summary: dict) -> str:
         lines += ['', f'Best adaptive: {case["best_adaptive"]}, '
                       f'{case["best_worst_seat_above_wiener_db"]:+.1f} dB above the Wiener '
                       f'bound at its worst seat.' + verdict, '']
+    for key, case in summary.get('moved', {}).items():
+        lines += [f'**{key}, primary paths changed to {case["to"]} at {case["switch_s"]:g} s**',
+                  '', '| controller | back within 3 dB after (s) | over c_fxlms\'s | NR at the '
+                      'end, worst mic (dB) |', '|---|---|---|---|']
+        for alg, m in case['methods'].items():
+            r = 'diverged' if m['diverged'] else ('-' if m['recovery_s'] is None
+                                                  else f'{m["recovery_s"]:g}')
+            ratio = '-' if m['vs_c_fxlms'] is None else f'{m["vs_c_fxlms"]:g}'
+            lines.append(f'| {alg} | {r} | {ratio} | {min(m["nr_after_db"]):.1f} |')
+        lines.append('')
     return '\n'.join(lines)
 
 
