@@ -171,8 +171,9 @@ _SHAPED_TAU: dict = {}
 def target_tau(ps: PathSet, target: str, L: int = 160, D: int = 32) -> dict:
     """The delay of a decoupler that keeps or shapes the direct paths (``decnet_target``
     'crosstalk', 'allpass' or 'equalize': a crosstalk residual or a non-minimum-phase part
-    may ask a delay to be reached causally) whose structure bound is highest on ``ps`` (white reference, the least-squares decoupler of D
-    taps), of bounds within TIE_DB of the best the least; below the primary delay. Returns
+    may ask a delay to be reached causally) whose structure bound is highest on ``ps``
+    (white reference, the least-squares decoupler of D taps), of bounds within TIE_DB of
+    the best the least; below the primary delay. Returns
     {'tau', 'structure_db', 'candidates': [(tau, dB), ...]}; memoized per set, target, L
     and D."""
     from .inverse import ls_inverse

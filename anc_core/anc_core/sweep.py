@@ -64,7 +64,8 @@ AXES = {  # name: (type, check, default)
     # controller with the secondary model 'paths'
     'loudspeaker': (str, None, ''),
     # decoupled controllers: the decoupler's target and the LMS update ('' = defaults)
-    'decnet_target': (str, lambda v: v in ('', 'delay', 'crosstalk', 'allpass', 'equalize', 'auto'), ''),
+    'decnet_target': (str, lambda v: v in ('', 'delay', 'crosstalk', 'allpass', 'equalize',
+                                           'auto'), ''),
     'decnet_update': (str, lambda v: v in ('', 'delay', 'decoupled', 'diagonal'), ''),
 }
 # axes added after sweeps existed: at their default they stay out of the cell id, so that
