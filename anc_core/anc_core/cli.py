@@ -188,7 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help='input taps per sub-network')
     td.add_argument('--H', type=int_in(1, 65536), default=512, help='hidden sigmoid units')
     td.add_argument('--tau', type=int_in(0, 4096), default=None,
-                    help='target delay (default: primary direct-path delay - 1)')
+                    help='target delay (default: the primary direct-path delay - 1 for the '
+                         'delay target, else the delay of the highest structure bound)')
+    td.add_argument('--target', choices=('delay', 'crosstalk', 'allpass', 'equalize'),
+                    default='delay',
+                    help="what S * DecNet is trained to equal: delay (z^-tau I, the paper's; "
+                         "default), crosstalk, allpass or equalize (decnet_lms's default; "
+                         "docs/models.md)")
     td.add_argument('--init', choices=('linear', 'random'), default='linear')
     deep_manc_cli.add_train(tsub)
 
@@ -513,14 +519,24 @@ def cmd_train_decnet(a) -> int:
     sets = [paths.resolve(p) for p in a.paths]
     ps, also = sets[0], tuple(sets[1:])
     train.check_sets(ps, also)
-    tau = a.tau if a.tau is not None else min(train.default_tau(o) for o in sets)
-    cfg = train.default_config(ps, D=a.D, H=a.H, tau=tau)
+    if a.tau is not None:
+        tau = a.tau
+    elif a.target == 'delay':
+        tau = min(train.default_tau(o) for o in sets)
+    else:
+        from . import structure
+        tau = structure.target_tau(ps, a.target, D=a.D)['tau']
+    try:
+        cfg = train.default_config(ps, D=a.D, H=a.H, tau=tau, target=a.target)
+    except ValueError as exc:
+        raise SystemExit(f'anc train decnet: {exc}') from None
     tc = train.TrainConfig(epochs=a.epochs, seed=a.seed)
     model, info = train.train(ps, cfg, tc, init=a.init, also=also)
     out = train.save(model, info, ps, a.out, also=also)
     meta = json.loads((out / 'decnet.json').read_text())
     rep = meta['decoupling_db']
-    print(f'DecNet (K={cfg.K}, D={cfg.D}, H={cfg.H}, tau={cfg.tau}) for {ps.name!r}: '
+    print(f'DecNet (K={cfg.K}, D={cfg.D}, H={cfg.H}, tau={cfg.tau}, target {cfg.target}) '
+          f'for {ps.name!r}: '
           f'validation loss {info["best_val_db"]:.2f} dB after {info["epochs_run"]} epochs '
           f'({info["train_seconds"]} s); held-out direct residual '
           f'{rep["direct_residual_db"]} dB, crosstalk {rep["crosstalk_db"]} dB -> {out}')
