@@ -292,3 +292,19 @@ def test_the_paper_update_drifts_to_the_fixed_point_the_structure_predicts(room)
     rxx = autocorr(sig.x, 160 + room.Lp + G.shape[2])
     bound = structure.structure_bound(room, G, rxx, 160).nr_db_total
     assert fp['nr_db_total'] < bound - 6.0  # the fixed point is far below the structure's
+
+
+def test_anc_train_decnet_takes_the_target_and_its_delay(tmp_path, capsys):
+    import json
+
+    from anc_core import cli
+
+    out = tmp_path / 'eq'
+    assert cli.main(['train', 'decnet', '--paths', 'freefield', '--out', str(out),
+                     '--epochs', '1', '--D', '8', '--H', '8', '--target', 'equalize']) == 0
+    meta = json.loads((out / 'decnet.json').read_text())
+    ps = paths.builtin('freefield')
+    assert meta['config']['target'] == 'equalize'
+    assert meta['config']['tau'] == structure.target_tau(ps, 'equalize', D=8)['tau']
+    assert np.asarray(meta['decoupled_fir']).shape[:2] == (ps.K, ps.K)
+    assert 'target equalize' in capsys.readouterr().out
