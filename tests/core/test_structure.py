@@ -308,3 +308,16 @@ def test_anc_train_decnet_takes_the_target_and_its_delay(tmp_path, capsys):
     assert meta['config']['tau'] == structure.target_tau(ps, 'equalize', D=8)['tau']
     assert np.asarray(meta['decoupled_fir']).shape[:2] == (ps.K, ps.K)
     assert 'target equalize' in capsys.readouterr().out
+
+
+def test_decoupling_report_measures_against_the_decoupler_target(room):
+    # a crosstalk-only decoupler leaves each mic its own direct path: measured against that
+    # target its residual is small, against the paper's z^-tau it is the whole path
+    from anc_core.controllers.decoupled import FIRDecoupler
+    from anc_core.decnet.report import decoupling_report
+
+    dec = FIRDecoupler(ls_inverse(room.secondary, 32, 0, 'crosstalk'), 0)
+    own = decoupling_report(dec, room, target='crosstalk')
+    paper = decoupling_report(dec, room, target='delay')
+    assert own['target'] == 'crosstalk' and max(own['direct_residual_db']) < -15.0
+    assert min(paper['direct_residual_db']) > max(own['direct_residual_db']) + 10.0

@@ -1,8 +1,10 @@
 """Decoupling quality of a decoupler G (DecNet or inverse filters) on a path set.
 
 For each input channel j alone (white, at the decoupler's nominal level), the microphone
-signals S * G(y_w) are compared with the target y_wj(n - tau) at mic j (direct residual)
-and with silence at the other mics (crosstalk). Values in dB relative to the input power.
+signals S * G(y_w) are compared with the decoupler's target at mic j (direct residual:
+y_wj(n - tau) for the delay target, t_jj * y_wj(n - tau) for the others, t_jj what the
+target leaves of s_jj, :func:`anc_core.inverse.direct_target`) and with silence at the
+other mics (crosstalk). Values in dB relative to the input power.
 Through a nonlinear loudspeaker (``curve``) the mics hear S * f(G(y_w)): the residual then
 holds the distortion too, at the level measured.
 """
@@ -16,11 +18,15 @@ from ..plant import StreamingFIR
 
 
 def decoupling_report(decoupler, ps: PathSet, n: int = 8192, seed: int = 12345,
-                      level: float | None = None, curve=None) -> dict:
+                      level: float | None = None, curve=None, target: str | None = None) -> dict:
     """``decoupler``: streaming callable (K, N) -> (K, N) with ``tau``, ``reset()``;
     ``curve``: the loudspeakers' curve (a resolved Loudspeaker in the decoupler's units;
-    None or linear: none) between it and S."""
+    None or linear: none) between it and S; ``target``: what S * decoupler is meant to
+    equal (default: the decoupler's own ``target``, else 'delay')."""
+    from ..inverse import direct_target
+
     K, tau = ps.K, int(decoupler.tau)
+    target_kind = target or getattr(decoupler, 'target', None) or 'delay'
     level = float(level if level is not None else getattr(decoupler, 'scale', 1.0))
     rng = np.random.default_rng(seed)
     warm = 256
@@ -35,7 +41,9 @@ def decoupling_report(decoupler, ps: PathSet, n: int = 8192, seed: int = 12345,
             u = curve.apply(u)
         y = StreamingFIR(ps.secondary)(u)
         target = np.zeros_like(y_w)
-        target[j, tau:] = y_w[j, :-tau] if tau else y_w[j]
+        want = y_w[j] if target_kind == 'delay' else StreamingFIR(
+            direct_target(ps.secondary[j, j], target_kind)[None, None, :])(y_w[j][None])[0]
+        target[j, tau:] = want[:-tau] if tau else want
         p_in = np.mean(y_w[j, warm:] ** 2)
         for k in range(K):
             err = (y[k] - target[k])[warm:]
@@ -43,7 +51,8 @@ def decoupling_report(decoupler, ps: PathSet, n: int = 8192, seed: int = 12345,
     direct = [round(float(res[k, k]), 2) for k in range(K)]
     cross = [round(float(res[k, j]), 2) for k in range(K) for j in range(K) if k != j]
     out = {'direct_residual_db': direct, 'crosstalk_db': cross,
-           'matrix_db': np.round(res, 2).tolist(), 'tau': tau, 'level': level}
+           'matrix_db': np.round(res, 2).tolist(), 'tau': tau, 'level': level,
+           'target': target_kind}
     if curve is not None and not curve.linear:
         # all inputs at once, as in a session: f acts on the sum of every input's drive
         y_w = level * rng.standard_normal((K, n + warm))
