@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from anc_core.argtypes import float_in, positive_float
+from anc_core.argtypes import float_in, int_in, positive_float
 
 
 def register(sub, add_controller_args, controller_config):
@@ -50,8 +50,9 @@ def register(sub, add_controller_args, controller_config):
                     'JACK period (device samples; at 256 and 512 the Python clients see '
                     'xruns here)')
     la.add_argument('--rate', type=int, default=48000, help='--io jack, dummy server: rate')
-    la.add_argument('--frame-size', type=int, default=None,
-                    help='--io jack: control samples per frame (default 32)')
+    la.add_argument('--frame-size', type=int_in(1, 4096), default=None,
+                    help='control samples per frame (default: 32 in lockstep and with --io '
+                         'jack, 4 in realtime: the latency budget of the loop)')
     la.add_argument('--split', action='store_true',
                     help='--io jack: the audio node only moves frames; the controller node '
                          'computes the drives over DDS (a frame more latency)')
@@ -131,7 +132,8 @@ def cmd_launch(a) -> int:
         return eps[a.io].load()(a)
 
     sim = {'seconds': a.seconds, 'mode': a.mode, 'paths': a.paths, 'noise': a.noise,
-           'secondary_change': a.secondary_change, 'loudspeaker': a.loudspeaker}
+           'secondary_change': a.secondary_change, 'loudspeaker': a.loudspeaker,
+           'frame_size': a.frame_size}
     ctrl = {'algorithm': a.algorithm, 'secondary_model': a.secondary_model,
             'identify_seconds': a.identify_seconds, 'aux_db': a.aux_db}
     view = {'port': a.view_port} if a.view else None

@@ -23,6 +23,19 @@ from typing import Any, ClassVar
 
 VERSION = 1
 MODES = ('lockstep', 'realtime')
+# The frame size N when the simulator's frame_size is 0 (its default), per mode. Lockstep
+# has no latency (a drive plays in the frame it is computed from): 32, the frame of Figs.
+# 4-6. A realtime graph plays a drive io_latency_frames x N samples later, so N is the
+# loop's latency budget: the smallest frame this 2-core machine holds without deadline
+# misses (docs/graph.md, "Latency").
+DEFAULT_FRAME = {'lockstep': 32, 'realtime': 4}
+
+
+def default_frame(mode: str) -> int:
+    """The frame size a session of ``mode`` takes by default (:data:`DEFAULT_FRAME`)."""
+    if mode not in DEFAULT_FRAME:
+        raise SessionError(f'mode must be one of {", ".join(MODES)}, got {mode!r}')
+    return DEFAULT_FRAME[mode]
 
 
 class SessionError(ValueError):

@@ -35,7 +35,7 @@ from std_msgs.msg import String
 from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import declare
 from anc_core import paths, runtime
-from anc_core.session import SessionConfig
+from anc_core.session import SessionConfig, default_frame
 from anc_core.simloop import SimLoop
 from anc_core.simruntime import SimRuntime
 
@@ -48,12 +48,13 @@ class SimNode(Node):
         if g['mode'] not in graphparams.MODES:
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
         ps = self.ps = paths.resolve(g['paths'], fs=g['fs'] or None)
+        N = g['frame_size'] or default_frame(g['mode'])
         self.rt = SimRuntime(SessionConfig.for_paths(
-            ps, g['frame_size'], paths=g['paths'], scenario=g['scenario'], mode=g['mode'],
+            ps, N, paths=g['paths'], scenario=g['scenario'], mode=g['mode'],
             noise=g['noise'], seed=g['seed'], seconds=g['seconds'], eta_db=g['eta_db'],
             publish_disturbance=g['publish_disturbance'], source=uuid.uuid4().hex[:12],
             secondary_change=g['secondary_change'], loudspeaker=g['loudspeaker'],
-            io_latency=g['io_latency_frames'] * g['frame_size'] if g['mode'] == 'realtime'
+            io_latency=g['io_latency_frames'] * N if g['mode'] == 'realtime'
             else 0),
             ps, max_drive=g['max_drive'], keep_signals=bool(g['save']),
             max_timeouts=g['max_drive_timeouts'])
