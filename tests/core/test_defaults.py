@@ -117,8 +117,9 @@ def test_decnet_trains_on_first_use_for_a_file_set(tmp_path, capsys):
     meta = checkpoint.load_raw(ctrl.model_dir)[1]
     assert meta['paths_sha256'] == ps.digest()
     assert ps.digest()[:12] in ctrl.model_dir
-    choice = structure.choose_target(ps)  # the decoupler of the highest structure bound
-    assert (ctrl.target, ctrl.tau) == (choice['target'], choice['tau'])
+    # the equalizing decoupler at the delay of its highest structure bound on this set
+    choice = structure.target_tau(ps, 'equalize')
+    assert (ctrl.target, ctrl.tau) == ('equalize', choice['tau'])
     again = controllers.make('decnet_lms', ControllerConfig(), paths.resolve(str(f)))
     assert again.model_dir == ctrl.model_dir
     assert 'training' not in capsys.readouterr().out  # cached by the set's SHA-256

@@ -167,14 +167,17 @@ def test_malformed_frames_and_gaps_reported_and_survived():
 
 
 def test_realtime_mode_plays_drives_a_frame_late_and_controls_with_few_misses(tmp_path):
-    """Realtime at its defaults: a drive plays in the frame after the one it was computed
-    from (one frame of latency, announced, modelled by the controller). Where no deadline
-    was missed the session is the offline engine's on the plant whose secondary paths are
-    a frame later."""
+    """Realtime at its defaults: the frame is the realtime default (the loop's latency
+    budget), a drive plays in the frame after the one it was computed from (one frame of
+    latency, announced, modelled by the controller). Where no deadline was missed the
+    session is the offline engine's on the plant whose secondary paths are a frame later."""
+    from anc_core.session import default_frame
+
     z, rep, ctrl = run_session(tmp_path, {'seconds': 4.0, 'mode': 'realtime', 'seed': 3},
                                {'algorithm': 'c_fxlms'})
-    N = 32
-    assert rep['frames'] == 125 * 2
+    N = default_frame('realtime')
+    assert N < default_frame('lockstep')
+    assert rep['frames'] == 4 * 2000 // N
     # wall-clock pacing: the session takes its own length
     assert 3.9 < rep['wall_s'] < 6.0
     # a loaded CI machine may miss the odd deadline; the bench asserts 0 over 60 s
@@ -190,7 +193,8 @@ def test_realtime_mode_plays_drives_a_frame_late_and_controls_with_few_misses(tm
     assert rel < 1e-5, rel
     # attenuation over the last second where the controller's drive played (a missed
     # deadline plays silence, and that frame is the disturbance: counted above)
-    d, e, u = (z[k][:, -62 * N:].reshape(z[k].shape[0], -1, N) for k in ('d', 'e', 'u'))
+    last = 2000 // N  # frames in the last second
+    d, e, u = (z[k][:, -last * N:].reshape(z[k].shape[0], -1, N) for k in ('d', 'e', 'u'))
     played = np.any(u != 0, axis=(0, 2))
     assert played.sum() >= 0.9 * played.size
     nr = 10 * np.log10((d[:, played] ** 2).sum(axis=(1, 2))

@@ -127,9 +127,9 @@ def test_an_out_of_range_start_up_value_is_refused_with_the_tables_message(rcl):
     from anc_bringup.params import declare
 
     node = rcl.create_node('anc_param_ranges2', parameter_overrides=[
-        Parameter('frame_size', value=0)])
+        Parameter('frame_size', value=5000)])
     try:
-        with pytest.raises(ValueError, match=r'frame_size must be an integer in 1 \.\. 4096'):
+        with pytest.raises(ValueError, match=r'frame_size must be an integer in 0 \.\. 4096'):
             declare(node, graphparams.SIM, read_only=True)
     finally:
         node.destroy_node()
