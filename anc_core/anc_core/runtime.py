@@ -20,7 +20,10 @@ ControllerRuntime, per frame b of N samples:
     power ``guard_db`` above the pre-control level in one frame, and on a smoothed error
     power above the pre-control level for ``louder_s``. The pre-control level is the
     disturbance power when /anc/disturbance is there, otherwise the error power of frames
-    driven with silence (the first one, muted ones). A trip mutes the next drive and resets
+    driven with silence (the first one, muted ones), averaged over time, not frames: the
+    mean of everything seen for its first LEVEL_S, an exponential average of LEVEL_S after
+    (so a frame of one sample before the primary path's onset does not set it near zero);
+    the one-frame criterion waits for LEVEL_MIN_S of it. A trip mutes the next drive and resets
     the controller; a trip within ``backoff_window_s`` of the previous one halves the step
     (``BackOff``), and after ``max_backoffs`` halvings the next trip holds the drive muted
     (``Hold``) until a new controller is swapped in. So a diverging step leaves the cabin
@@ -70,6 +73,12 @@ def split_frame_id(frame_id: str) -> tuple[str, str]:
     """'reference@TOKEN' -> ('reference', 'TOKEN'); no '@' -> (frame_id, '')."""
     name, _, token = str(frame_id).partition('@')
     return name, token
+
+
+# The pre-control level's memory (the old per-frame weight of 0.01 at frame 32, 2 kHz) and
+# how much of it the one-frame criterion waits for (a frame of the default lockstep size)
+LEVEL_S = 1.6
+LEVEL_MIN_S = 0.016
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,8 +161,10 @@ class ControllerRuntime:
         self.gain_target = 1.0
         self.gain_step = 0.0
         self.d_level: np.ndarray | None = None
+        self.d_seen = 0  # samples of disturbance in d_level
         self.zero_level: np.ndarray | None = None
         self.zero_frames = 0
+        self.zero_seen = 0  # samples of silent-drive error in zero_level
         self.smooth: np.ndarray | None = None
         self.louder_frames = 0
         self.last_trip_t: float | None = None
@@ -238,7 +249,7 @@ class ControllerRuntime:
             return False
         p = np.mean(d ** 2, axis=1)
         self.dpow[b] = p
-        self.d_level = p if self.d_level is None else 0.99 * self.d_level + 0.01 * p
+        self.d_level, self.d_seen = self._level(self.d_level, self.d_seen, p, d.shape[1])
         for old in [k for k in self.dpow if k < b - 64]:
             del self.dpow[old]
         self._emit_metric(b)
@@ -380,8 +391,8 @@ class ControllerRuntime:
         self.epow[b] = epow
         if self.zero_drive.pop(b, False):
             self.zero_frames += 1
-            self.zero_level = epow if self.zero_level is None else \
-                0.9 * self.zero_level + 0.1 * epow
+            self.zero_level, self.zero_seen = self._level(self.zero_level, self.zero_seen,
+                                                          epow, e.shape[1])
         for old in [k for k in self.zero_drive if k < b]:
             del self.zero_drive[old]
         for old in [k for k in self.epow if k < b - 1]:
@@ -438,15 +449,27 @@ class ControllerRuntime:
             self.stats['late_frames'] += 1
         self.events.append(Skipped(b, why))
 
+    def _level(self, old, seen: int, p: np.ndarray, n: int):
+        """A pre-control level after a frame of ``n`` samples of power ``p``: the mean of all
+        seen up to LEVEL_S, then an exponential average over LEVEL_S. Returns (level,
+        samples seen)."""
+        if old is None:
+            return p, n
+        w = n / min(seen + n, max(LEVEL_S * self.s.fs, n))
+        return old + w * (p - old), seen + n
+
     def level(self) -> np.ndarray | None:
         """The pre-control level: the disturbance power, else that of silent-drive frames."""
         if self.d_level is not None:
             return self.d_level
         return self.zero_level if self.zero_frames >= 1 else None
 
+    def _level_seen_s(self) -> float:
+        return (self.d_seen if self.d_level is not None else self.zero_seen) / self.s.fs
+
     def _guard(self, epow: np.ndarray) -> str:
         ref = self.level()
-        if ref is None:
+        if ref is None or self._level_seen_s() < LEVEL_MIN_S:
             return ''
         ref = np.maximum(ref, 1e-30)
         ratio = epow / ref

@@ -771,3 +771,20 @@ def test_a_swap_recorded_before_hand_overs_reads_as_a_plain_cold_swap():
     ev = event_from_dict(old)
     assert ev == Swap(40, 'c_fxlms', 'inverse_fxlms', 0.1, False, 'algorithm')
     assert ev.resumed is False and ev.mapped is False and ev.beside_s == 0.0
+
+
+@pytest.mark.parametrize('frame', [1, 4])
+def test_small_frames_do_not_trip_the_guard_before_the_disturbance_arrives(room, frame):
+    # The first samples of a session are silent at the mics (room's primary paths take 9
+    # samples): a level taken per frame from them was near zero at frames of 1-4 samples
+    # and every controller tripped the guard within its first frames (and backed off). The
+    # level is a time average: a controller at its defaults, with a frame of latency, runs
+    # untripped; a step that does diverge still trips it.
+    ps = room.delayed(frame)
+    sig = plant.make_signals(ps, 'white', 2000 * 4, seed=9)
+    res, rt = engine.run_guarded(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=frame)
+    assert rt.stats['guard_trips'] == 0, rt.events[:3]
+    np.testing.assert_allclose(rt.level(), np.mean(sig.d ** 2, axis=1), rtol=0.25)
+    _, bad = engine.run_guarded(ps, 'c_fxlms', sig, ControllerConfig(mu=5.0),
+                                frame_size=frame)
+    assert bad.stats['guard_trips'] >= 1
