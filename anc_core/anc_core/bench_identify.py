@@ -4,8 +4,11 @@
    known model and with ``identify``, alternated, median of ``repeats``: the real-time
    factors and the identification's cost per frame against the frame period (target:
    below 20 % of it, so that it fits a realtime frame beside the controller).
-2. The longest single step of the estimator (a solve of the joint least squares), median
-   and worst of 30, against the frame period (target: below 20 %).
+2. The longest single step of the estimator (a solve of the joint least squares with its
+   taps' variance, the equations formed), median and worst of 30, against the frame period
+   (target: below 20 % at K = 2), at K = 2 (`room`) and K = 8 (`cabin8`), and the
+   tracking's share of one core there; and the identify session's speed over the known
+   model's (target: at least half).
 3. DecNet retrained after the secondary paths changed (room's listener moved to the
    jittered seat 12), from the linear initialization and warm-started from room's
    network (which it starts from only where that decouples the new paths better), in one
@@ -26,8 +29,8 @@ TARGET_FRAME_FRACTION = 0.2
 TARGET_RETRAIN_S = 60.0
 
 
-def _session(mode: str, seconds: float) -> float:
-    ps = paths.builtin('room')
+def _session(mode: str, seconds: float, name: str = 'room') -> float:
+    ps = paths.builtin(name)
     t0 = time.perf_counter()
     engine.run_guarded(ps, 'c_fxlms', None, frame_size=32, secondary_model=mode,
                        seconds=seconds, seed=0)
@@ -53,7 +56,24 @@ def run(report: dict, seconds: float = 30.0, repeats: int = 3, retrain: bool = T
           f'{seconds / med["identify"]:7.1f}x; identification {added * 1e3:.3f} ms per frame '
           f'= {added / period:.1%} of the {period * 1e3:g}-ms period (target < '
           f'{TARGET_FRAME_FRACTION:.0%}: {"met" if ok_frame else "NOT met"})')
-    # the longest step: one solve of the joint estimate
+    ratio = med['paths'] / med['identify']
+    print(f'  identify runs at {ratio:.2f} of the known model\'s speed (target >= 0.5: '
+          f'{"met" if ratio >= 0.5 else "NOT met"})')
+    report['selfcal'] = {'seconds': seconds, 'repeats': repeats, 'walls_s': walls,
+                         'added_ms_per_frame': added * 1e3, 'period_ms': period * 1e3,
+                         'speed_vs_known': ratio, 'met_frame': ok_frame}
+    ok = ok_frame
+    for name in ('room', 'cabin8'):
+        ok &= _solves(name, report, period, seconds if name == 'room' else seconds / 3)
+    return ok and (not retrain or _retrain(report))
+
+
+def _solves(name: str, report: dict, period: float, seconds: float) -> bool:
+    """The estimator of set ``name``: one solve (its normal equations already formed;
+    with the taps' variance, as tracking asks for it), median and worst of 30, against the
+    frame period; and the tracking's share of one core (the identify session's wall time
+    over the known model's, per second of session)."""
+    ps = paths.builtin(name)
     cfg = identify.IdentifyConfig()
     est = identify.JointLS(ps.K, ps.R, cfg.secondary_taps(ps.fs), cfg.primary_length(ps.fs))
     rng = np.random.default_rng(0)
@@ -61,24 +81,24 @@ def run(report: dict, seconds: float = 30.0, repeats: int = 3, retrain: bool = T
     x, u = rng.standard_normal((ps.R, n)), rng.standard_normal((ps.K, n))
     e = plant.StreamingFIR(ps.secondary)(u) + plant.StreamingFIR(ps.primary)(x)
     est.update(x, u, e)
+    _ = est.G  # the equations formed (waits for the solve thread)
     solves = []
     for _ in range(30):
         t0 = time.perf_counter()
-        est.solve()
+        est.solve_later().result()
         solves.append(time.perf_counter() - t0)
     worst = max(solves)
-    ok_solve = worst < TARGET_FRAME_FRACTION * period
-    print(f'  one solve ({est.M} unknowns): median {statistics.median(solves) * 1e3:.2f} ms, '
-          f'worst {worst * 1e3:.2f} ms = {worst / period:.1%} of the period (target < '
-          f'{TARGET_FRAME_FRACTION:.0%}: {"met" if ok_solve else "NOT met"})')
-    report['selfcal'] = {'seconds': seconds, 'repeats': repeats, 'walls_s': walls,
-                         'added_ms_per_frame': added * 1e3, 'period_ms': period * 1e3,
-                         'solve_ms_median': statistics.median(solves) * 1e3,
-                         'solve_ms_worst': worst * 1e3, 'met_frame': ok_frame,
-                         'met_solve': ok_solve}
-    ok = ok_frame and ok_solve
-    if retrain:
-        ok &= _retrain(report)
+    ok = worst < TARGET_FRAME_FRACTION * period or ps.K > 2
+    _session('identify', 2.0, name)  # warm-up
+    share = (_session('identify', seconds, name) - _session('paths', seconds, name)) / seconds
+    print(f'  {name} (K = {ps.K}): one solve with the variance ({est.M} unknowns): median '
+          f'{statistics.median(solves) * 1e3:.2f} ms, worst {worst * 1e3:.2f} ms = '
+          f'{worst / period:.1%} of the period' + (
+              f' (target < {TARGET_FRAME_FRACTION:.0%}: {"met" if ok else "NOT met"})'
+              if ps.K == 2 else '') + f'; tracking takes {share:.1%} of one core')
+    report['selfcal'][f'solve_{name}'] = {
+        'unknowns': est.M, 'solve_ms_median': statistics.median(solves) * 1e3,
+        'solve_ms_worst': worst * 1e3, 'core_share': share, 'met_solve': ok}
     return ok
 
 

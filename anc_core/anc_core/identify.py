@@ -139,9 +139,16 @@ class IdentifyConfig:
 def lagged(hist: np.ndarray, new: np.ndarray, L: int) -> np.ndarray:
     """Regressor rows of a block: (C, L-1) history and (C, B) new samples -> (B, C*L),
     column c*L + j = signal c at lag j."""
-    full = np.concatenate([hist, new], axis=1)
-    w = np.lib.stride_tricks.sliding_window_view(full, L, axis=1)[..., ::-1]  # (C, B, L)
-    return w.transpose(1, 0, 2).reshape(new.shape[1], -1)
+    B = new.shape[1]
+    # time-reversed, so that row i's lags 0..L-1 are L consecutive samples of it
+    rev = np.ascontiguousarray(np.concatenate([hist, new], axis=1)[:, ::-1])
+    s0, s1 = rev.strides
+    w = np.lib.stride_tricks.as_strided(rev, (B, rev.shape[0], L), (s1, s0, s1),
+                                        writeable=False)  # w[r, c, j] = rev[c, r + j]
+    return w[::-1].reshape(B, -1)
+
+
+FLUSH_ROWS = 4096  # pending regressor rows sent to the solve thread at once, at most
 
 
 class JointLS:
@@ -149,11 +156,13 @@ class JointLS:
     all microphones at once (they share the regressor). ``forget`` per sample.
 
     The caller's thread makes a block's regressor rows and advances the histories; the
-    normal equations (G = A'A, C = A'e: M^2 multiply-adds per sample, milliseconds per
-    block at M of a few hundred) are accumulated on the solve thread, in the order the
-    blocks came, with the solves between them: a solve sees exactly the blocks before
-    it, as if all ran in one thread. Reading ``G``, ``C`` or ``ee`` waits for the blocks
-    in flight."""
+    blocks wait (with their forgetting weights) until a solve is asked for, or until
+    FLUSH_ROWS rows are pending, and then go to the solve thread as one task: the normal
+    equations (G = A'A, C = A'e: M^2 / 2 multiply-adds per sample) take all of them in one
+    product (rows scaled by the square roots of their weights), in the order the blocks
+    came, with the solves between them: a solve sees exactly the blocks before it, as if
+    all ran in one thread. Only the upper triangle of G is kept. Reading ``G``, ``C`` or
+    ``ee`` waits for the blocks in flight."""
 
     def __init__(self, K: int, R: int, Ls: int, Lp: int, forget: float = 1.0):
         self.K, self.R, self.Ls, self.Lp = K, R, Ls, Lp
@@ -165,40 +174,63 @@ class JointLS:
         self._G, self._C, self._ee = (np.zeros((self.M, self.M)), np.zeros((self.M, K)),
                                       np.zeros(K))
         self.weight = 0.0  # sum of the equations' weights
+        self._pending: list = []  # blocks (A, e, lam) not yet sent to the solve thread
+        self._pending_rows = 0
 
     # -- on the solve thread, in order --------------------------------------------------
     def _queue(self, fn, *args) -> concurrent.futures.Future:
         self._last = _solver().submit(fn, *args)
         return self._last
 
-    def _wait(self):
-        if self._last is not None:
-            self._last.result()  # one thread, first in first out: all before it are done
-
     def _zero(self):
         self._G[:] = 0.0
         self._C[:] = 0.0
         self._ee[:] = 0.0
 
-    def _add(self, A: np.ndarray, e: np.ndarray, lam: float):
-        self._G *= lam
-        self._C *= lam
-        self._ee *= lam
-        self._G += A.T @ A
-        self._C += A.T @ e.T
-        self._ee += np.einsum('kn,kn->k', e, e)
+    def _add(self, blocks: list):
+        """Blocks (A, e, lam) in order: G <- lam G + A'A for each, as one product."""
+        from scipy.linalg.blas import dsyrk
+
+        lams = np.array([b[2] for b in blocks])
+        # the weight of block i at the end: the forgetting of every block after it
+        after = np.concatenate([np.cumprod(lams[::-1])[::-1][1:], [1.0]])
+        total = float(np.prod(lams))
+        r = np.concatenate([np.full(b[0].shape[0], np.sqrt(w)) for b, w in
+                            zip(blocks, after, strict=True)])
+        A = np.concatenate([b[0] for b in blocks], axis=0) * r[:, None]
+        E = np.concatenate([b[1] for b in blocks], axis=1) * r[None, :]
+        self._G *= total
+        self._C *= total
+        self._ee *= total
+        # upper triangle only (dsyrk with trans: A'A), half the work of A.T @ A
+        self._G += dsyrk(1.0, A, trans=1, lower=0)
+        self._C += A.T @ E.T
+        self._ee += np.einsum('kn,kn->k', E, E)
+
+    def _flush(self):
+        """Send the pending blocks to the solve thread (one task)."""
+        if self._pending:
+            blocks, self._pending, self._pending_rows = self._pending, [], 0
+            self._queue(self._add, blocks)
+
+    def _wait(self):
+        self._flush()
+        if self._last is not None:
+            self._last.result()  # one thread, first in first out: all before it are done
 
     def _regularized(self) -> np.ndarray:
-        """G with a tiny ridge relative to each regressor's own power: the drives and the
-        reference may differ in level by any factor (a ridge relative to the mean power
-        would shrink the weaker block: S 40 dB louder than P came out too small)."""
+        """G (upper triangle) with a tiny ridge relative to each regressor's own power: the
+        drives and the reference may differ in level by any factor (a ridge relative to the
+        mean power would shrink the weaker block: S 40 dB louder than P came out too
+        small)."""
         return self._G + np.diag(1e-9 * np.diag(self._G) + 1e-300)
 
     # -- the caller's side --------------------------------------------------------------
     @property
     def G(self) -> np.ndarray:
+        """A'A (weighted), symmetric."""
         self._wait()
-        return self._G
+        return np.triu(self._G) + np.triu(self._G, 1).T
 
     @property
     def C(self) -> np.ndarray:
@@ -213,6 +245,7 @@ class JointLS:
     def reset(self):
         """Forget every equation (the histories of u and x stay)."""
         self.weight = 0.0
+        self._pending, self._pending_rows = [], 0
         self._queue(self._zero)
 
     def rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -230,7 +263,10 @@ class JointLS:
         if e is not None:
             lam = self.forget ** A.shape[0]
             self.weight = lam * self.weight + A.shape[0]
-            self._queue(self._add, A, np.array(e, dtype=np.float64), lam)
+            self._pending.append((A, np.array(e, dtype=np.float64), lam))
+            self._pending_rows += A.shape[0]
+            if self._pending_rows >= FLUSH_ROWS:
+                self._flush()
         return A
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -244,6 +280,7 @@ class JointLS:
         take milliseconds, more than a frame's budget on a busy machine); the estimate
         goes on meanwhile."""
         weight = self.weight
+        self._flush()
         return self._queue(lambda: _solve_normal(
             self._regularized(), self._C.copy(), self._ee.copy(), weight, self.K, self.Ls,
             self.Lp, with_var))
@@ -251,6 +288,7 @@ class JointLS:
     def secondary_variance(self) -> np.ndarray | None:
         """diag((A'A)^-1) of the S_hat taps, (K, Ls) per speaker l and tap (one inverse:
         the residual power times it is each tap's variance); None if singular."""
+        self._flush()
         return self._queue(lambda: _secondary_variance(self._regularized(), self.K,
                                                        self.Ls)).result()
 
@@ -304,26 +342,46 @@ class Solution(NamedTuple):
 
 def _solve_normal(G: np.ndarray, C: np.ndarray, ee: np.ndarray, weight: float, K: int,
                   Ls: int, Lp: int, with_var: bool) -> Solution:
+    """``G``: its upper triangle is read."""
     import scipy.linalg
 
-    try:  # G is symmetric positive definite: Cholesky, half the work of LU
-        theta = scipy.linalg.solve(G, C, assume_a='pos', check_finite=False)
-    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
-        theta = np.linalg.lstsq(G, C, rcond=None)[0]  # (M, K)
+    U = _cholesky(G)  # G is symmetric positive definite: Cholesky, one factor for both
+    if U is not None:
+        theta = scipy.linalg.cho_solve((U, False), C, check_finite=False)
+    else:
+        full = np.triu(G) + np.triu(G, 1).T
+        theta = np.linalg.lstsq(full, C, rcond=None)[0]  # (M, K)
     S = theta[:K * Ls].T.reshape(K, K, Ls)
     P = theta[K * Ls:].T.reshape(K, -1, Lp)
     # residual energy of the weighted equations: e'e - 2 theta'C + theta'G theta
     res = ee - np.einsum('mk,mk->k', theta, C)
     res = np.maximum(res, 0.0) / max(weight, 1.0)
-    return Solution(S, P, res, _secondary_variance(G, K, Ls) if with_var else None)
+    return Solution(S, P, res, _secondary_variance(G, K, Ls, U) if with_var else None)
 
 
-def _secondary_variance(G: np.ndarray, K: int, Ls: int) -> np.ndarray | None:
-    try:
-        d = np.diag(np.linalg.inv(G))
-    except np.linalg.LinAlgError:
+def _cholesky(G: np.ndarray) -> np.ndarray | None:
+    """The upper Cholesky factor U (G = U'U) from G's upper triangle; None if G is not
+    positive definite."""
+    from scipy.linalg.lapack import dpotrf
+
+    U, info = dpotrf(G, lower=0, clean=1, overwrite_a=0)
+    return U if info == 0 else None
+
+
+def _secondary_variance(G: np.ndarray, K: int, Ls: int,
+                        U: np.ndarray | None = None) -> np.ndarray | None:
+    """diag(G^-1) of the first K Ls unknowns, from the Cholesky factor (G^-1 = U^-1 U^-T:
+    the squared row norms of U^-1), a third of a general inverse's work."""
+    from scipy.linalg.lapack import dtrtri
+
+    U = _cholesky(G) if U is None else U
+    if U is None:
         return None
-    return d[:K * Ls].reshape(K, Ls)
+    Ui, info = dtrtri(U, lower=0)
+    if info != 0:
+        return None
+    d = np.einsum('ij,ij->i', Ui[:K * Ls], Ui[:K * Ls])
+    return d.reshape(K, Ls)
 
 
 _SOLVER: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None

@@ -662,3 +662,39 @@ def test_an_estimate_with_no_direct_path_is_not_handed_over():
     sc._identified(100, sol)
     assert sc.take_update() is None and sc.phase == 'quiet'
     assert [type(ev) for ev in sc.drain()] == [IdentifyFailed]
+
+
+def test_the_batched_normal_equations_and_cholesky_solve_equal_a_direct_least_squares(
+        monkeypatch):
+    # blocks of several sizes with forgetting, some lost (None), flushed at a solve and by
+    # the row limit: the solve, its residual and the taps' variance equal numpy's least
+    # squares and inverse on the explicitly weighted equations
+    monkeypatch.setattr(identify, 'FLUSH_ROWS', 40)
+    rng = np.random.default_rng(41)
+    K, R, Ls, Lp = 2, 1, 6, 9
+    est = identify.JointLS(K, R, Ls, Lp, forget=0.999)
+    rows, errs, lams = [], [], []
+    for B in (5, 32, 1, 17, 32, 64, 3) * 3:
+        x, u = rng.standard_normal((R, B)), rng.standard_normal((K, B))
+        e = rng.standard_normal((K, B))
+        lost = B == 3
+        A = est.update(x, u, None if lost else e)
+        if not lost:
+            rows.append(A)
+            errs.append(e)
+            lams.append(0.999 ** B)
+    sol = est.solve_later().result()
+    w = np.concatenate([np.full(a.shape[0], np.prod(lams[i + 1:])) for i, a in
+                        enumerate(rows)])
+    A = np.concatenate(rows) * np.sqrt(w)[:, None]
+    E = np.concatenate(errs, axis=1).T * np.sqrt(w)[:, None]
+    theta = np.linalg.lstsq(A, E, rcond=None)[0]  # (M, K)
+    np.testing.assert_allclose(sol.S, theta[:K * Ls].T.reshape(K, K, Ls), rtol=1e-8,
+                               atol=1e-10)
+    np.testing.assert_allclose(sol.P, theta[K * Ls:].T.reshape(K, R, Lp), rtol=1e-8,
+                               atol=1e-10)
+    res = np.sum((E - A @ theta) ** 2, axis=0) / est.weight
+    np.testing.assert_allclose(sol.res, res, rtol=1e-6)
+    var = np.diag(np.linalg.inv(A.T @ A))[:K * Ls].reshape(K, Ls)
+    np.testing.assert_allclose(sol.var, var, rtol=1e-6)
+    np.testing.assert_allclose(est.G, A.T @ A, rtol=1e-10, atol=1e-10)
