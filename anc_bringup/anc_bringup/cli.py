@@ -52,7 +52,7 @@ def register(sub, add_controller_args, controller_config):
     la.add_argument('--rate', type=int, default=48000, help='--io jack, dummy server: rate')
     la.add_argument('--frame-size', type=int_in(1, 4096), default=None,
                     help='control samples per frame (default: 32 in lockstep and with --io '
-                         'jack, 4 in realtime: the latency budget of the loop)')
+                         'jack, 6 in realtime: the latency budget of the loop)')
     la.add_argument('--split', action='store_true',
                     help='--io jack: the audio node only moves frames; the controller node '
                          'computes the drives over DDS (a frame more latency)')

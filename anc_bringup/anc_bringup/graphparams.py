@@ -38,7 +38,7 @@ def _sim() -> dict:
         'fs': (0, I, 'sampling rate (Hz), checked against the path set; 0 = its own',
                (0, 192000)),
         'frame_size': (0, I, 'samples per frame N; 0 = the mode\'s default: 32 in lockstep, '
-                             '4 in realtime (the loop\'s latency budget; announced on '
+                             '6 in realtime (the loop\'s latency budget; announced on '
                              '/anc/config)', (0, 4096)),
         'mode': ('lockstep', S, 'lockstep | realtime', None),
         'seconds': (60.0, D, 'session length (s); 0 = run until stopped (SIGINT or SIGTERM; '

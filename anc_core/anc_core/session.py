@@ -28,7 +28,7 @@ MODES = ('lockstep', 'realtime')
 # 4-6. A realtime graph plays a drive io_latency_frames x N samples later, so N is the
 # loop's latency budget: the smallest frame this 2-core machine holds without deadline
 # misses (docs/graph.md, "Latency").
-DEFAULT_FRAME = {'lockstep': 32, 'realtime': 4}
+DEFAULT_FRAME = {'lockstep': 32, 'realtime': 6}
 
 
 def default_frame(mode: str) -> int:
