@@ -177,7 +177,7 @@ def test_realtime_mode_plays_drives_a_frame_late_and_controls_with_few_misses(tm
                                {'algorithm': 'c_fxlms'})
     N = default_frame('realtime')
     assert N < default_frame('lockstep')
-    assert rep['frames'] == 4 * 2000 // N
+    assert rep["frames"] == -(-4 * 2000 // N)  # the last frame may run past the end
     # wall-clock pacing: the session takes its own length
     assert 3.9 < rep['wall_s'] < 6.0
     # a loaded CI machine may miss the odd deadline; the bench asserts 0 over 60 s
