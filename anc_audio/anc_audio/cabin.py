@@ -110,6 +110,10 @@ def run(a) -> dict:
               'secondary_onset': paths.onset(ps.secondary).tolist(),
               'silences': [[round(t, 4), n] for t, n in cab.silences],
               'driven': cab.driven,
+              # the window the NR is over (s from the cabin's start), and the per-second NR
+              # inside it: the report agrees with its own seconds
+              'nr_window_s': None if cab.nr_window() is None else
+              [round(v / ps.fs, 3) for v in cab.nr_window()],
               'loudspeaker': {**cab.loudspeaker.summary(),
                               **cab.loudspeaker.drive_ratio(cab.played())},
               'errors': errors}

@@ -125,10 +125,12 @@ def launch(a) -> int:
                   file=sys.stderr)
             return node.returncode
         nr = rep_cabin.get('nr_db')
+        win = rep_cabin.get('nr_window_s')
         if nr:
             print('NR per mic (the cabin): ' + ', '.join(f'mic {k + 1} {v:.2f} dB'
-                                                          for k, v in enumerate(nr)),
-                  file=sys.stderr)
+                                                          for k, v in enumerate(nr))
+                  + (f' over {win[0]:.2f}-{win[1]:.2f} s (the last 10 % of the span the '
+                     f'loudspeakers played)' if win else ''), file=sys.stderr)
         if split:
             rep_ctrl = _json_line(out_ctrl or '', 'anc_controller') or {}
             rep_node['algorithm'] = rep_ctrl.get('algorithm')
@@ -148,6 +150,7 @@ def launch(a) -> int:
                           'identified_onset': rep_node.get('identified_onset'),
                           'secondary_onset': rep_cabin.get('secondary_onset'),
                           'cabin_latency': rep_cabin.get('latency_samples'),
+                          'nr_window_s': win,
                           'nr_db_by_second': rep_cabin.get('nr_db_by_second'),
                           'period': rep_node.get('period'), 'rate': rep_node.get('rate'),
                           'algorithm': rep_node.get('algorithm'),

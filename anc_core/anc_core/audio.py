@@ -658,7 +658,9 @@ class Cabin:
         self.prefill = 3 * math.ceil(self.rate / self.fs)
         self.outq = np.zeros((self.R + self.K, self.prefill))
         self.short = 0  # cycles whose block came out short (padded with silence)
-        self.driven: list = [None, None]  # the span of samples the loudspeakers played in
+        # the span of samples the loudspeakers played in (louder than SILENCE: the
+        # resampler's decay after the last drive is not playing)
+        self.driven: list = [None, None]
         self.keep = int(keep_s * self.fs)
         self.d: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
@@ -680,13 +682,12 @@ class Cabin:
                 self.changed = True
             x, d, eta = self.signals.frame(self.n, m)
             e = self.plant.error(u, d, eta)
-            if np.any(u):
+            peak = float(np.max(np.abs(u))) if m else 0.0
+            self.peak = max(self.peak, peak)
+            if peak > SILENCE * self.peak:  # playing: not the converters' decay after a stop
                 if self.driven[0] is None:
                     self.driven[0] = self.n
                 self.driven[1] = self.n + m
-            peak = float(np.max(np.abs(u))) if m else 0.0
-            self.peak = max(self.peak, peak)
-            if peak > SILENCE * self.peak:
                 self._playing = True
             elif self._playing:  # 100 dB below the loudest: the converters' decay
                 self._playing = False
@@ -724,15 +725,23 @@ class Cabin:
             return np.zeros((self.K, 0)), np.zeros((self.K, 0))
         return np.concatenate(self.d, axis=1), np.concatenate(self.e, axis=1)
 
-    def nr_db(self, tail: float = 0.1) -> np.ndarray | None:
-        """NR per mic over the last ``tail`` of the span in which the loudspeakers played
-        (before the controller connects and after it stops, the error is the disturbance);
-        None before they played."""
-        d, e = self.recorded()
+    def nr_window(self, tail: float = 0.1) -> tuple[int, int] | None:
+        """The samples [a, b) the reported NR is over: the last ``tail`` of the span in
+        which the loudspeakers played (before the controller connects and after it stops,
+        the error is the disturbance); None before they played."""
         a, b = self.driven
         if a is None or b - a < 10:
             return None
-        return metrics.nr_db(d[:, a:b], e[:, a:b], tail)
+        b = min(b, self.recorded()[0].shape[1])
+        return b - max(int(round((b - a) * tail)), 1), b
+
+    def nr_db(self, tail: float = 0.1) -> np.ndarray | None:
+        """NR per mic over :meth:`nr_window`; None before the loudspeakers played."""
+        w = self.nr_window(tail)
+        if w is None:
+            return None
+        d, e = self.recorded()
+        return metrics.nr_db(d[:, w[0]:w[1]], e[:, w[0]:w[1]], 1.0)
 
 
 def run_closed(cab: Cabin, loop: AudioLoop, seconds: float, ring_periods: int = 0):

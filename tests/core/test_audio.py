@@ -184,3 +184,23 @@ def test_the_cabin_applies_a_secondary_change_and_the_loop_follows_it(freefield)
     tail = slice(d.shape[1] - 2 * freefield.fs, d.shape[1])  # the last 2 s
     nr = 10 * np.log10(np.mean(d[:, tail] ** 2, axis=1) / np.mean(e[:, tail] ** 2, axis=1))
     assert np.all(nr > 10), nr
+
+
+def test_the_cabin_reports_nr_over_the_span_its_loudspeakers_played(freefield):
+    # An ideal drive (-d through the inverse of a pure-delay plant is not causal; here the
+    # drive is an exact anti-noise of a tone fed for 2 s, then the drives stop): the
+    # resampler's decay after the stop is not playing, so the NR window ends with the
+    # drives and the NR equals that over the window's own samples
+    rate, P = 48000, 1024
+    cab = audio.Cabin(freefield, rate, P, 'tonal', seed=1)
+    rng = np.random.default_rng(3)
+    for i in range(int(3.0 * rate / P)):
+        spk = 0.1 * rng.standard_normal((freefield.K, P)) if i < int(2.0 * rate / P) \
+            else np.zeros((freefield.K, P))
+        cab.cycle(spk)
+    a, b = cab.nr_window()
+    d, e = cab.recorded()
+    stop = int(2.0 * rate / P) * P * freefield.fs // rate
+    assert b <= stop + 192 < d.shape[1] - 1000, (b, stop)  # not the silence after it
+    want = 10 * np.log10(np.mean(d[:, a:b] ** 2, axis=1) / np.mean(e[:, a:b] ** 2, axis=1))
+    np.testing.assert_allclose(cab.nr_db(), want)
