@@ -321,3 +321,18 @@ def test_decoupling_report_measures_against_the_decoupler_target(room):
     paper = decoupling_report(dec, room, target='delay')
     assert own['target'] == 'crosstalk' and max(own['direct_residual_db']) < -15.0
     assert min(paper['direct_residual_db']) > max(own['direct_residual_db']) + 10.0
+
+
+def test_a_decoupler_to_a_delay_is_refused_where_the_direct_path_starts_at_tau(room):
+    # a frame of 8 samples of loop latency puts room's direct paths at tau (8): the inverse
+    # to that delay left Eq. (18) unstable (it diverged, the guard backing off); refused
+    # with the reason, while decnet_lms's default (it keeps each direct path) still builds
+    from anc_core.controllers.decoupled import FIRDecoupler  # noqa: F401  (the module)
+
+    late = room.delayed(8)
+    with pytest.raises(ControllerError, match='not less than tau'):
+        engine.make_controller('inverse_fxlms', late, ControllerConfig(),
+                               plant.make_signals(late, 'white', 4000, 0).x)
+    ok = engine.make_controller('inverse_fxlms', room.delayed(6), ControllerConfig(),
+                                plant.make_signals(room, 'white', 4000, 0).x)
+    assert ok.tau == 8

@@ -105,12 +105,15 @@ class DecoupledLMS(LinearFx):
             raise ControllerError(f'tau ({self.tau}) must be less than the primary '
                                   f'direct-path delay ({pd} samples) of {ctx.paths.name!r}')
         sd = int(np.max(np.diagonal(dl['secondary'])))
-        if self.target == 'delay' and sd > self.tau:
+        # to a delay, the inverse needs the direct path to start before tau: at tau = the
+        # onset (a frame of latency on `room`) the decoupler leaves the paper's update no
+        # stable fixed point (structure.delay_update_fixed_point) and it diverged
+        if self.target == 'delay' and sd >= self.tau:
             raise ControllerError(
                 f'{self.name} cannot decouple {ctx.paths.name!r} causally: its secondary '
-                f'paths s_kk take up to {sd} samples, more than tau ({self.tau}), which the '
-                f'primary delay ({pd} samples) bounds; a controller that learns the delay '
-                f'(c_fxlms, dc_fxlms) still can')
+                f'paths s_kk take up to {sd} samples, not less than tau ({self.tau}), which '
+                f'the primary delay ({pd} samples) bounds; a controller that learns the '
+                f'delay (c_fxlms, dc_fxlms, decnet_lms at its default) still can')
         if self.update == 'delay':
             # The LMS sees the decoupled plant as a pure delay of tau: its "filtered
             # reference" is x(n - tau), so the compiled decentralized update is exactly
