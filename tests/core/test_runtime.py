@@ -788,3 +788,40 @@ def test_small_frames_do_not_trip_the_guard_before_the_disturbance_arrives(room,
     _, bad = engine.run_guarded(ps, 'c_fxlms', sig, ControllerConfig(mu=5.0),
                                 frame_size=frame)
     assert bad.stats['guard_trips'] >= 1
+
+
+def test_a_controller_behind_answers_the_newest_frame_and_counts_the_dropped(room):
+    # Realtime, one frame of latency: drive b plays in frame b + 1, which has ended once
+    # reference b + 1 is in. A controller that finds references 4 .. 7 waiting answers 7
+    # only; the three it drops are counted, and its histories ran over them: its drive for
+    # 7 is that of a controller that answered every frame (fixed weights, no update)
+    rng = np.random.default_rng(31)
+    xs = [rng.standard_normal((room.R, N)) for _ in range(8)]
+    es = [0.1 * rng.standard_normal((room.K, N)) for _ in range(8)]
+    W = 0.01 * rng.standard_normal((room.K, room.R, 64))
+
+    def realtime_rt():
+        r = runtime.ControllerRuntime(
+            SessionConfig.for_paths(room, N, source='sim', mode='realtime', io_latency=N),
+            controllers.make('c_fxlms', ControllerConfig(L=64, mu=0.0, normalized=False),
+                             room), controllers.default_output_limit(room))
+        r.ctrl.W[...] = W
+        return r
+
+    behind, every = realtime_rt(), realtime_rt()
+    want = [_one_frame(every, b, xs[b], es[b]) for b in range(8)][7]
+    for b in range(4):
+        _one_frame(behind, b, xs[b], es[b])
+    for b in range(4, 8):  # four references at once: 4, 5 and 6 can no longer play
+        behind.reference(b, xs[b], 'sim')
+    got = behind.step(0.0)
+    assert [b for b, _ in got] == [7]
+    assert behind.stats['dropped_frames'] == 3
+    assert [ev.frame for ev in behind.events if type(ev).__name__ == "Skipped"] == [4, 5, 6]
+    assert np.any(want)
+    np.testing.assert_allclose(got[0][1], want, rtol=1e-12, atol=1e-15)
+    # in lockstep nothing is dropped: the frames are answered in order
+    lock = _runtime(room)
+    for b in range(3):
+        lock.reference(b, xs[b], 'sim')
+    assert [b for b, _ in lock.step(0.0)] == [0] and lock.stats['dropped_frames'] == 0
