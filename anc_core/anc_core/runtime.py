@@ -172,7 +172,6 @@ class ControllerRuntime:
         self.zero_drive = {}  # frame -> its drive was silence
         self.stats = {'frames': 0, 'adapted': 0, 'skipped_updates': 0, 'guard_trips': 0,
                       'back_offs': 0, 'late_frames': 0, 'gaps': 0, 'rejected': 0,
-                      'dropped_frames': 0,
                       'swaps': 0}
 
     # -- inputs --------------------------------------------------------------------------
@@ -316,36 +315,7 @@ class ControllerRuntime:
                 self.stats['gaps'] += 1
                 self.events.append(Gap(self.next_drive, b - self.next_drive))
                 self.next_drive = b
-            if self._too_late(b):
-                self._drop(b, self.refs.pop(b))
-                continue
             out.append((b, self._drive(b, self.refs.pop(b))))
-
-    def _too_late(self, b: int) -> bool:
-        """Realtime: whether frame b's drive can no longer play. It plays in frame
-        b + io_latency / N, which has ended once that frame's reference is in: a controller
-        that is behind answers the newest frame instead of building a backlog."""
-        lat = self.s.io_latency // max(self.s.N, 1)
-        return (self.realtime and lat >= 1 and self.handover is None
-                and max(self.refs) - b >= lat)
-
-    def _drop(self, b: int, x: np.ndarray):
-        """Frame b's reference came too late to answer: its drive is not computed for
-        playing (silence plays in its slot), the controller's histories advance over it (a
-        drive computed and discarded, the update skipped), the self-calibration sees the
-        frame as played silent and lost; counted (``dropped_frames``)."""
-        self.wait_since = None
-        self.next_drive = b + 1
-        self._remember(x)
-        if self.ctrl is not None:
-            self.ctrl.drive(x)
-            self.ctrl.skip_adapt()
-        if self.selfcal is not None:
-            self.sent[b] = (x, np.zeros((self.s.K, x.shape[1])), False)
-            self._observe(b, None)
-        self.stats['dropped_frames'] += 1
-        self.events.append(Skipped(b, 'dropped: a newer frame was in, its drive could no '
-                                      'longer play'))
 
     def _wait_s(self) -> float:
         return 0.3 * self.s.period_s if self.realtime else self.error_wait_s
