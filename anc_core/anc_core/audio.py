@@ -726,14 +726,22 @@ class Cabin:
         return np.concatenate(self.d, axis=1), np.concatenate(self.e, axis=1)
 
     def nr_window(self, tail: float = 0.1) -> tuple[int, int] | None:
-        """The samples [a, b) the reported NR is over: the last ``tail`` of the span in
-        which the loudspeakers played (before the controller connects and after it stops,
-        the error is the disturbance); None before they played."""
+        """The samples [a, b) the reported NR is over: the last ``tail`` of the whole
+        seconds in which the loudspeakers played, the second they stopped in excluded
+        (before the controller connects the error is the disturbance; while it stops its
+        last drives no longer fit the noise), so that the NR is over the same seconds as
+        the per-second NR; the last ``tail`` of the span where that leaves less than two
+        seconds; None before they played."""
         a, b = self.driven
         if a is None or b - a < 10:
             return None
+        fs = self.fs
         b = min(b, self.recorded()[0].shape[1])
-        return b - max(int(round((b - a) * tail)), 1), b
+        s0, s1 = -(-a // fs), b // fs - 1
+        if s1 - s0 < 2:
+            return b - max(int(round((b - a) * tail)), 1), b
+        n = max(int(round((s1 - s0) * tail)), 1)
+        return (s1 - n) * fs, s1 * fs
 
     def nr_db(self, tail: float = 0.1) -> np.ndarray | None:
         """NR per mic over :meth:`nr_window`; None before the loudspeakers played."""
