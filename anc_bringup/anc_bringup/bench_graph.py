@@ -140,9 +140,9 @@ def run(report: dict, realtime_seconds: float = 60.0) -> bool:
         ok &= frac < 0.2
     rt = {}
     for alg in ('c_fxlms', 'decnet_lms'):
-        # a decoupled controller needs tau >= the secondary delay: with a frame of latency
-        # (32 samples) on room it is refused, so it runs on the per-sample model (0 frames)
-        lat = 1 if alg == 'c_fxlms' else 0
+        # the realtime default: one frame of latency at the default frame (decnet_lms's
+        # default decoupler keeps each direct path, so it runs with the latency)
+        lat = 1
         rt[alg] = session({'seconds': realtime_seconds, 'mode': 'realtime',
                            'io_latency_frames': lat},
                           {'algorithm': alg}, timeout=realtime_seconds * 3 + 120)
@@ -253,8 +253,7 @@ def training_swap(seconds: float = 60.0, at_s: float = 8.0) -> dict:
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True)
         s = subprocess.Popen([sys.executable, '-m', 'anc_sim_node.sim_node', '--ros-args',
-                              '-p', f'seconds:={float(seconds)}', '-p', 'mode:=realtime',
-                              '-p', 'io_latency_frames:=0'],
+                              '-p', f'seconds:={float(seconds)}', '-p', 'mode:=realtime'],
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True)
         try:
