@@ -185,6 +185,10 @@ def target_tau(ps: PathSet, target: str, L: int = 160, D: int = 32) -> dict:
     key = (ps.digest(), target, int(L), int(D))
     if key in _SHAPED_TAU:
         return _SHAPED_TAU[key]
+    stored = _stored_choice(key)  # 1-2.5 s of least squares: kept on disk, per set
+    if stored is not None:
+        _SHAPED_TAU[key] = stored
+        return stored
     rxx = np.zeros((ps.R, ps.R, L + ps.Lp + ps.Ls + D))
     rxx[np.arange(ps.R), np.arange(ps.R), 0] = 1.0
     cands = []
@@ -198,7 +202,45 @@ def target_tau(ps: PathSet, target: str, L: int = 160, D: int = 32) -> dict:
     tau, db = min((c for c in cands if c[1] >= top - TIE_DB), key=lambda c: c[0])
     out = {'tau': tau, 'structure_db': db, 'candidates': cands}
     _SHAPED_TAU[key] = out
+    _store_choice(key, out)
     return out
+
+
+CHOICE_VERSION = 1  # of the rule above (SHAPED_TAUS, TIE_DB, the targets' definitions)
+
+
+def _choice_file(key):
+    import hashlib
+
+    from .cache import cache_dir
+    blob = repr((CHOICE_VERSION, TIE_DB, SHAPED_TAUS) + tuple(key))
+    return cache_dir() / 'structure' / f'{hashlib.sha256(blob.encode()).hexdigest()[:16]}.json'
+
+
+def _stored_choice(key) -> dict | None:
+    """A choice kept by :func:`_store_choice`; None if absent or unreadable."""
+    import json
+
+    try:
+        d = json.loads(_choice_file(key).read_text())
+        return {'tau': int(d['tau']), 'structure_db': float(d['structure_db']),
+                'candidates': [(int(t), float(v)) for t, v in d['candidates']]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _store_choice(key, out: dict):
+    import json
+    import os
+
+    f = _choice_file(key)
+    try:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_suffix(f'.{os.getpid()}.tmp')
+        tmp.write_text(json.dumps(out))
+        os.replace(tmp, f)
+    except OSError:
+        pass  # a read-only cache: computed again next time
 
 
 def delay_update_fixed_point(ps: PathSet, G: np.ndarray, tau: int, L: int = 160,

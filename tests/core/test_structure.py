@@ -336,3 +336,20 @@ def test_a_decoupler_to_a_delay_is_refused_where_the_direct_path_starts_at_tau(r
     ok = engine.make_controller('inverse_fxlms', room.delayed(6), ControllerConfig(),
                                 plant.make_signals(room, 'white', 4000, 0).x)
     assert ok.tau == 8
+
+
+def test_the_delay_choice_is_kept_on_disk_and_a_corrupt_entry_is_recomputed(tmp_path,
+                                                                           monkeypatch):
+    # a build asks for it each time (1-2.5 s of least squares): computed once per set
+    monkeypatch.setenv('ANC_CACHE_DIR', str(tmp_path))
+    ps = paths.builtin('freefield')
+    structure._SHAPED_TAU.clear()
+    first = structure.target_tau(ps, 'equalize')
+    files = list((tmp_path / 'structure').glob('*.json'))
+    assert len(files) == 1
+    structure._SHAPED_TAU.clear()
+    assert structure.target_tau(ps, 'equalize') == first  # read back
+    files[0].write_text('{"tau": ')  # corrupt: computed again, and rewritten
+    structure._SHAPED_TAU.clear()
+    assert structure.target_tau(ps, 'equalize') == first
+    assert structure._stored_choice((ps.digest(), 'equalize', 160, 32)) == first
