@@ -120,9 +120,10 @@ class ControllerConfig:
                                       f'for the default), got {getattr(self, name)!r}')
         if self.decnet_target in ('crosstalk', 'allpass', 'equalize') and \
                 self.decnet_update == 'delay':
-            raise ControllerError('decnet_update delay (Eq. (18)) needs S * decoupler = '
-                                  'z^-tau I: a crosstalk-only decoupler (decnet_target '
-                                  'crosstalk) needs decnet_update decoupled or diagonal')
+            raise ControllerError(f'decnet_update delay (Eq. (18)) needs S * decoupler = '
+                                  f'z^-tau I: decnet_target {self.decnet_target} keeps each '
+                                  f'direct path and needs decnet_update decoupled or '
+                                  f'diagonal')
         if not isinstance(self.speaker_inverse, (bool, np.bool_)):
             raise ControllerError(f'speaker_inverse must be true or false, got '
                                   f'{self.speaker_inverse!r}')
