@@ -43,10 +43,14 @@ of the residual, while the estimate's own predicted misalignment is ``DRIFT_MARG
 below that) is handed over too, without muting (``reason`` 'drift').
 
 Every ``solve_s`` the model is solved on a worker thread (:meth:`JointLS.solve_later`),
-off the frame path: the solve and the inverse of its covariance take 5-30 ms on two busy
-cores, more than a 16-ms frame can spare. Its result is acted on when the frame
-``SOLVE_LAG_S`` later closes (waiting for it only if it is later still), so every decision
-falls on the same frame offline and in the graph, however fast the thread ran.
+off the frame path: gathering the normal equations, the Cholesky solve and the inverse of
+its covariance take 0.5-2 ms at K = 2 and 2-8 ms at K = 8 on two busy cores, more than a
+small frame can spare. While tracking a model that holds, the solves come every
+``forget_s / TRACK_SOLVES_PER_MEMORY`` instead (a change is caught frame by frame by the
+residual, not by a solve), and only those that decide something carry the taps' variance.
+A solve's result is acted on when the frame ``SOLVE_LAG_S`` later closes (waiting for it
+only if it is later still), so every decision falls on the same frame offline and in the
+graph, however fast the thread ran.
 
 Every model handed over comes with an :class:`anc_core.session.Identified` event (its fit,
 SNR, delays and, when the truth is known for metrics, its misalignment per path).
@@ -82,8 +86,9 @@ DETECT_HOLD_S = 0.1  # the residual must stay high this long (a frame played as 
 DRIFT_MARGIN_DB = 6.0  # a drift counts when the estimate's own misalignment is this far
 #                        below rebuild_db
 MAX_STEP_DB = 20.0  # the auxiliary level rises by at most this much per solve
+TRACK_SOLVES_PER_MEMORY = 5  # solves per forget_s while tracking a model that holds
 SOLVE_LAG_S = 0.1  # a solve's result is acted on this long after it was asked for (it
-#                    runs off the frame path: a 256 x 256 solve and inverse take 5-30 ms)
+#                    runs off the frame path)
 
 
 class IdentifyError(ValueError):
@@ -148,126 +153,170 @@ def lagged(hist: np.ndarray, new: np.ndarray, L: int) -> np.ndarray:
     return w[::-1].reshape(B, -1)
 
 
-FLUSH_ROWS = 4096  # pending regressor rows sent to the solve thread at once, at most
-
-
 class JointLS:
     """Exponentially weighted least squares of e on [u lags 0..Ls-1, x lags 0..Lp-1],
-    all microphones at once (they share the regressor). ``forget`` per sample.
+    all microphones at once (they share the regressor). ``forget`` per sample: the
+    equation of sample m weighs forget ** (samples since m), lost samples counted (the
+    memory is one of time).
 
-    The caller's thread makes a block's regressor rows and advances the histories; the
-    blocks wait (with their forgetting weights) until a solve is asked for, or until
-    FLUSH_ROWS rows are pending, and then go to the solve thread as one task: the normal
-    equations (G = A'A, C = A'e: M^2 / 2 multiply-adds per sample) take all of them in one
-    product (rows scaled by the square roots of their weights), in the order the blocks
-    came, with the solves between them: a solve sees exactly the blocks before it, as if
-    all ran in one thread. Only the upper triangle of G is kept. Reading ``G``, ``C`` or
-    ``ee`` waits for the blocks in flight."""
+    The normal equations are not formed sample by sample (M^2 / 2 multiply-adds each):
+    the regressor is a set of delay lines, so every entry of G = A'A is a lagged
+    correlation of two signals at an earlier time,
+
+        G[(c, i), (d, j)] = R_cd[j - i](n - i)   (j >= i; the other half by symmetry),
+
+    R_cd[k](t) = sum_m<=t forget^(t-m) s_c(m) s_d(m-k). A block adds to the correlations
+    of its newest sample only, M (K + R + K) multiply-adds per sample, in one kernel; a
+    solve unwinds the last max(Ls, Lp) - 1 samples from them and gathers G, O(M^2), on the
+    solve thread, in one kernel that holds no GIL (:mod:`anc_core.kernels`). A change of
+    ``forget`` or a lost block (its rows leave G, its time still counts) folds the
+    equations so far into a base matrix (on the solve thread), and the correlations start
+    again from there."""
 
     def __init__(self, K: int, R: int, Ls: int, Lp: int, forget: float = 1.0):
         self.K, self.R, self.Ls, self.Lp = K, R, Ls, Lp
         self.M = K * Ls + R * Lp
-        self.forget = float(forget)
-        self.hu = np.zeros((K, Ls - 1))
-        self.hx = np.zeros((R, Lp - 1))
+        self._forget = float(forget)
+        # each signal (the drives, then the references): its lag-0 column and its length
+        self._lag0 = np.concatenate([np.arange(K) * Ls, K * Ls + np.arange(R) * Lp])
+        self._lens = np.concatenate([np.full(K, Ls), np.full(R, Lp)])
+        T = max(Ls, Lp) - 1  # the samples a solve unwinds
+        self._sig = np.zeros((K + R, 2 * T))  # the newest samples of every signal
+        self._block = self._sig  # the last block's samples, with their history
         self._last: concurrent.futures.Future | None = None  # the latest task queued
-        self._G, self._C, self._ee = (np.zeros((self.M, self.M)), np.zeros((self.M, K)),
-                                      np.zeros(K))
+        self.reset()
+
+    @property
+    def hu(self) -> np.ndarray:
+        """The drives' history the next block's rows start from, (K, Ls - 1)."""
+        return self._sig[:self.K, self._sig.shape[1] - (self.Ls - 1):]
+
+    @property
+    def hx(self) -> np.ndarray:
+        """The references' history, (R, Lp - 1)."""
+        return self._sig[self.K:, self._sig.shape[1] - (self.Lp - 1):]
+
+    @property
+    def forget(self) -> float:
+        return self._forget
+
+    @forget.setter
+    def forget(self, value: float):
+        value = float(value)
+        if value != self._forget:  # the correlations hold one rate: fold them first
+            if self.weight > 0 or self._base is not None:
+                self._fold()
+            self._forget = value
+
+    def reset(self):
+        """Forget every equation (the histories of u and x stay)."""
+        self._C, self._ee = np.zeros((self.K, self.M)), np.zeros(self.K)
         self.weight = 0.0  # sum of the equations' weights
-        self._pending: list = []  # blocks (A, e, lam) not yet sent to the solve thread
-        self._pending_rows = 0
+        self._restart(None)
+
+    def _restart(self, base: concurrent.futures.Future | None):
+        """Correlations from zero at this sample; ``base`` (a future of a matrix, or None):
+        the equations before it."""
+        self._Rn = np.zeros((len(self._lag0), self.M))  # R_c[(d, k)](n), row c
+        self._sig0 = self._sig  # the samples before the start
+        self._decay0 = 1.0  # forget ** (samples since the start)
+        self._base, self._base_decay = base, 1.0
+
+    def _snapshot(self) -> tuple:
+        # every array in it is replaced, never written in place, by later blocks
+        return (self._Rn, self._sig, self._sig0, self._decay0, self._base,
+                self._base_decay, self._forget)
+
+    def _fold(self, lost: np.ndarray | None = None):
+        """The equations so far (less the weighted rows ``lost``) become the base."""
+        snap = self._snapshot()
+
+        def fold():
+            G = self._gram(snap)
+            if lost is not None:
+                G -= lost.T @ lost
+            return G
+        self._restart(self._queue(fold))
 
     # -- on the solve thread, in order --------------------------------------------------
     def _queue(self, fn, *args) -> concurrent.futures.Future:
         self._last = _solver().submit(fn, *args)
         return self._last
 
-    def _zero(self):
-        self._G[:] = 0.0
-        self._C[:] = 0.0
-        self._ee[:] = 0.0
+    def _gram(self, snap: tuple) -> np.ndarray:
+        """G = A'A (weighted, symmetric) from a snapshot."""
+        from . import kernels
 
-    def _add(self, blocks: list):
-        """Blocks (A, e, lam) in order: G <- lam G + A'A for each, as one product."""
-        from scipy.linalg.blas import dsyrk
+        Rn, sig, sig0, decay0, base, base_decay, lam = snap
+        G = np.empty((self.M, self.M))
+        kernels.lagged_gram(Rn, sig, sig0, lam, decay0, self._lens, self._lag0, G)
+        if base is not None:
+            G += base_decay * base.result()  # (queued before: done)
+        return G
 
-        lams = np.array([b[2] for b in blocks])
-        # the weight of block i at the end: the forgetting of every block after it
-        after = np.concatenate([np.cumprod(lams[::-1])[::-1][1:], [1.0]])
-        total = float(np.prod(lams))
-        r = np.concatenate([np.full(b[0].shape[0], np.sqrt(w)) for b, w in
-                            zip(blocks, after, strict=True)])
-        A = np.concatenate([b[0] for b in blocks], axis=0) * r[:, None]
-        E = np.concatenate([b[1] for b in blocks], axis=1) * r[None, :]
-        self._G *= total
-        self._C *= total
-        self._ee *= total
-        # upper triangle only (dsyrk with trans: A'A), half the work of A.T @ A
-        self._G += dsyrk(1.0, A, trans=1, lower=0)
-        self._C += A.T @ E.T
-        self._ee += np.einsum('kn,kn->k', E, E)
-
-    def _flush(self):
-        """Send the pending blocks to the solve thread (one task)."""
-        if self._pending:
-            blocks, self._pending, self._pending_rows = self._pending, [], 0
-            self._queue(self._add, blocks)
-
-    def _wait(self):
-        self._flush()
-        if self._last is not None:
-            self._last.result()  # one thread, first in first out: all before it are done
-
-    def _regularized(self) -> np.ndarray:
-        """G (upper triangle) with a tiny ridge relative to each regressor's own power: the
-        drives and the reference may differ in level by any factor (a ridge relative to the
-        mean power would shrink the weaker block: S 40 dB louder than P came out too
-        small)."""
-        return self._G + np.diag(1e-9 * np.diag(self._G) + 1e-300)
+    @staticmethod
+    def _regularized(G: np.ndarray) -> np.ndarray:
+        """G with a tiny ridge relative to each regressor's own power: the drives and the
+        reference may differ in level by any factor (a ridge relative to the mean power
+        would shrink the weaker block: S 40 dB louder than P came out too small)."""
+        G[np.diag_indices_from(G)] += 1e-9 * np.diag(G) + 1e-300
+        return G
 
     # -- the caller's side --------------------------------------------------------------
     @property
     def G(self) -> np.ndarray:
         """A'A (weighted), symmetric."""
-        self._wait()
-        return np.triu(self._G) + np.triu(self._G, 1).T
+        snap = self._snapshot()
+        return self._queue(lambda: self._gram(snap)).result()
 
     @property
     def C(self) -> np.ndarray:
-        self._wait()
-        return self._C
+        """A'e (weighted), (M, K)."""
+        return self._C.T
 
     @property
     def ee(self) -> np.ndarray:
-        self._wait()
         return self._ee
 
-    def reset(self):
-        """Forget every equation (the histories of u and x stay)."""
-        self.weight = 0.0
-        self._pending, self._pending_rows = [], 0
-        self._queue(self._zero)
-
     def rows(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Regressor rows of the block (x, u), without consuming it."""
+        """Regressor rows of the block (x, u), without consuming it: (B, M)."""
         return np.hstack([lagged(self.hu, u, self.Ls), lagged(self.hx, x, self.Lp)])
 
-    def update(self, x: np.ndarray, u: np.ndarray, e: np.ndarray | None) -> np.ndarray:
+    def update(self, x: np.ndarray, u: np.ndarray, e: np.ndarray | None):
         """Consume a block: x (R, B), u (K, B), e (K, B) or None (lost: the histories
-        advance, no equation is added). Returns its regressor rows (B, M)."""
-        A = self.rows(x, u)
-        if self.Ls > 1:
-            self.hu = np.concatenate([self.hu, u], axis=1)[:, -(self.Ls - 1):]
-        if self.Lp > 1:
-            self.hx = np.concatenate([self.hx, x], axis=1)[:, -(self.Lp - 1):]
-        if e is not None:
-            lam = self.forget ** A.shape[0]
-            self.weight = lam * self.weight + A.shape[0]
-            self._pending.append((A, np.array(e, dtype=np.float64), lam))
-            self._pending_rows += A.shape[0]
-            if self._pending_rows >= FLUSH_ROWS:
-                self._flush()
-        return A
+        advance and its time counts, no equation is added)."""
+        from . import kernels
+
+        B = x.shape[1]
+        lost = self.rows(x, u) if e is None else None
+        sig = np.concatenate([self._sig, np.concatenate([u, x], axis=0)], axis=1)
+        lam = self._forget
+        decay = lam ** B
+        w = lam ** np.arange(B - 1, -1, -1.0)  # each row's weight at the block's end
+        self._Rn = decay * self._Rn
+        C, ee = decay * self._C, decay * self._ee
+        E = np.zeros((0, B)) if e is None else np.ascontiguousarray(e, dtype=np.float64)
+        kernels.lagged_correlate(sig, B, self._lens, self._lag0, w, E, self._Rn, C, ee)
+        self._C, self._ee = C, ee
+        self._block = sig  # for :meth:`prediction`
+        self._sig = np.ascontiguousarray(sig[:, sig.shape[1] - self._sig.shape[1]:])
+        self._decay0 *= decay
+        self._base_decay *= decay
+        self.weight *= decay
+        if e is None:
+            self._fold(lost=lost * np.sqrt(w)[:, None])
+        else:
+            self.weight += float(np.sum(w))
+
+    def prediction(self, theta: np.ndarray) -> np.ndarray:
+        """The last block's regressor rows times ``theta`` (Q, M): (Q, B)."""
+        from . import kernels
+
+        sig = self._block
+        B = sig.shape[1] - self._sig.shape[1]
+        out = np.empty((theta.shape[0], B))
+        kernels.lagged_apply(sig, B, self._lens, self._lag0, theta, out)
+        return out
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(S_hat (K, K, Ls), P_hat (K, R, Lp), residual power per mic of the fit)."""
@@ -276,21 +325,20 @@ class JointLS:
 
     def solve_later(self, with_var: bool = True) -> concurrent.futures.Future:
         """The :class:`Solution` of the equations so far (with the S_hat taps' variance),
-        solved on the solve thread after the blocks before it (the solve and the inverse
-        take milliseconds, more than a frame's budget on a busy machine); the estimate
-        goes on meanwhile."""
-        weight = self.weight
-        self._flush()
+        solved on the solve thread (gathering G, the solve and the inverse take
+        milliseconds, more than a frame's budget on a busy machine); the estimate goes on
+        meanwhile."""
+        snap, C, ee, weight = self._snapshot(), self._C, self._ee, self.weight
         return self._queue(lambda: _solve_normal(
-            self._regularized(), self._C.copy(), self._ee.copy(), weight, self.K, self.Ls,
-            self.Lp, with_var))
+            self._regularized(self._gram(snap)), C.T, ee, weight, self.K, self.Ls, self.Lp,
+            with_var))
 
     def secondary_variance(self) -> np.ndarray | None:
         """diag((A'A)^-1) of the S_hat taps, (K, Ls) per speaker l and tap (one inverse:
         the residual power times it is each tap's variance); None if singular."""
-        self._flush()
-        return self._queue(lambda: _secondary_variance(self._regularized(), self.K,
-                                                       self.Ls)).result()
+        snap = self._snapshot()
+        return self._queue(lambda: _secondary_variance(
+            self._regularized(self._gram(snap)), self.K, self.Ls)).result()
 
     def fit_db(self, S: np.ndarray, res: np.ndarray, taps: int | None = None,
                var: np.ndarray | None = None) -> np.ndarray:
@@ -388,9 +436,18 @@ _SOLVER: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None
 
 
 def _solver() -> concurrent.futures.ThreadPoolExecutor:
-    """The process's solve thread (one; a forked child makes its own)."""
+    """The process's solve thread (one; a forked child makes its own).
+
+    Its first use limits the process's BLAS to one thread: the frame path and this thread
+    are the process's work, and OpenBLAS's own workers spin-wait after every call they
+    share and take the core the frame path runs on (measured in a 30-s identify session
+    on two cores: c_fxlms's adaptation kernel 141 us a frame beside two BLAS threads,
+    20 us beside one)."""
     global _SOLVER
     if _SOLVER is None or _SOLVER[0] != os.getpid():
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1, user_api='blas')
         _SOLVER = (os.getpid(), concurrent.futures.ThreadPoolExecutor(
             1, thread_name_prefix='anc-identify-solve'))
     return _SOLVER[1]
@@ -470,6 +527,10 @@ class SelfCal:
         self.quiet_frames = max(int(round(QUIET_S * fs / N)), 1)
         self.quiet_until = self.quiet_frames  # the frame the quiet phase ends at
         self.solve_samples = max(int(round(cfg.solve_s * fs)), 1)
+        # while tracking a model that holds, solves are sparser (the estimate's memory is
+        # forget_s; a change is caught frame by frame by the residual, not by a solve)
+        self.track_samples = max(self.solve_samples, int(round(
+            cfg.forget_s * fs / TRACK_SOLVES_PER_MEMORY)))
         self.gather: list = []  # frames waiting to make a block of MIN_BLOCK samples
         self.gathered = 0
         self.level = None  # (K,) error power without any drive
@@ -481,6 +542,7 @@ class SelfCal:
         self.since_solve = 0
         self.block: list = []
         self.drift_solves = 0
+        self.drift_var = False  # the next tracking solve brings its taps' variance
         self.refining = False  # after a change: the tracked model is handed over again
         # the solve in flight: (future, the frame its result is due, phase, epow); a solve
         # of another phase than the one it is due in is dropped (a change resets the
@@ -554,13 +616,13 @@ class SelfCal:
 
     def _block(self, b: int, x: np.ndarray, u: np.ndarray, e: np.ndarray | None):
         """A block that ends with frame b."""
-        A = self.est.update(x, u, e)
+        self.est.update(x, u, e)
         n = x.shape[1]
         if e is not None:
             epow = np.mean(e ** 2, axis=1)
             self.block.append(epow)
             if self.phase == 'track' and self.S_m is not None and self.cfg.online:
-                r = e - JointLS.predict(A, self.S_m, self.P_m)
+                r = e - self.est.prediction(self.theta_m)
                 if self._detect(b, np.mean(r ** 2, axis=1), n):
                     return
         self.since_solve += n
@@ -576,9 +638,17 @@ class SelfCal:
                 self.sigma = self._sigma_for(None, self.level, self.cfg.aux_db + PROBE_DB)
                 self._enter('start-up', b)
             return
-        if self.since_solve >= self.solve_samples:
+        if self.since_solve >= self._solve_every():
             self.since_solve = 0
             self._submit(b)
+
+    def _solve_every(self) -> int:
+        """Samples between solves: ``solve_s``, or while tracking a model that holds (the
+        aux noise aimed once, no refinement, no drift in view) ``forget_s /
+        TRACK_SOLVES_PER_MEMORY``."""
+        quiet = self.phase == 'track' and not self.refining and not self.drift_var and \
+            self.e_level is not None
+        return self.track_samples if quiet else self.solve_samples
 
     def _enter(self, phase: str, b: int | None):
         self.phase = phase
@@ -613,7 +683,11 @@ class SelfCal:
             self._collect(b)
             if not self._solves():
                 return
-        self.pending = (self.est.solve_later(), b + self.solve_lag, self.phase, epow)
+        # the taps' variance (a triangular inverse, half a solve's cost) only where it is
+        # used: the identification's stop, the refinement, and a drift check
+        var = self.phase != 'track' or self.refining or self.drift_var
+        self.pending = (self.est.solve_later(with_var=var), b + self.solve_lag, self.phase,
+                        epow)
 
     def _solves(self) -> bool:
         """Whether the phase uses a solve (start-up and re-identification; tracking when
@@ -655,7 +729,10 @@ class SelfCal:
         # by more than its own uncertainty: a noisy estimate is no drift)
         if self.est.weight >= self.cfg.forget_s * self.fs * 0.5 and self.S_m is not None:
             dist = relative_change_db(S, self.S_m)
-            sure = dist > self.cfg.rebuild_db and float(np.max(
+            self.drift_var = dist > self.cfg.rebuild_db
+            if self.drift_var and sol.var is None:
+                return  # (judged on the next solve, with the estimate's own uncertainty)
+            sure = self.drift_var and float(np.max(
                 self.est.fit_db(S, res, var=sol.var))) < self.cfg.rebuild_db - DRIFT_MARGIN_DB
             self.drift_solves = self.drift_solves + 1 if sure else 0
             if self.drift_solves >= max(int(1.0 / self.cfg.solve_s), 2):
@@ -794,6 +871,8 @@ class SelfCal:
         file longer than the estimate is predicted with its first taps)."""
         self.S_m = _pad_to(np.asarray(ps.secondary, float), self.Ls)[..., :self.Ls]
         self.P_m = _pad_to(np.asarray(ps.primary, float), self.Lp)[..., :self.Lp]
+        self.theta_m = np.ascontiguousarray(np.concatenate(
+            [self.S_m.reshape(self.K, -1), self.P_m.reshape(self.K, -1)], axis=1))
 
 
 def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,

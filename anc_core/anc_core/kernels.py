@@ -1280,3 +1280,132 @@ def sos_filter(sos, zi, x, y):
                 zi[k, r, 1] = sos[k, 2] * v - sos[k, 5] * out
                 v = out
             y[r, i] = v
+
+
+@numba.njit(inline='always', **_JIT)
+def _axpy_row(dst, row, off, g, src, srow, start, n):
+    """dst[row, off + k] += g * src[srow, start + k] for k < n (forward, unsigned)."""
+    ur, uo, us, u_s = np.uint64(row), np.uint64(off), np.uint64(srow), np.uint64(start)
+    for k in range(n):
+        uk = np.uint64(k)
+        dst[ur, uo + uk] += g * src[us, u_s + uk]
+
+
+@numba.njit(inline='always', **_JIT)
+def _reversed(sig):
+    """The signals reversed in time: a lagged window read forward."""
+    S, W = sig.shape
+    rev = np.empty((S, W))
+    for c in range(S):
+        for j in range(W):
+            rev[c, j] = sig[c, W - 1 - j]
+    return rev
+
+
+@numba.njit(**_JIT)
+def lagged_correlate(sig, B, lens, offs, w, E, Rn, C, ee):
+    """One block of the identification's correlations (``identify.JointLS``), in place.
+
+    ``sig`` (S, H + B): each signal's history, then the block's B samples; the regressor
+    of sample t holds signal d at lags 0 .. lens[d]-1 in the columns offs[d] + k. With the
+    rows' weights ``w`` (B,), adds to the (already decayed) accumulators
+
+        Rn[c, (d, k)] += w_t s_c(t) s_d(t - k)      (the lag-0 correlations, (S, M))
+        C[q, (d, k)]  += w_t e_q(t) s_d(t - k)      (A'e, (K, M); skipped when E has no
+        ee[q]         += w_t e_q(t)^2                rows: a lost block)"""
+    S, W = sig.shape
+    H = W - B
+    K = E.shape[0]
+    rev = _reversed(sig)  # s_d(t - k) = rev[d, W - 1 - t + k]
+    for b in range(B):
+        t = H + b
+        wb = w[b]
+        for c in range(S):
+            v = wb * sig[c, t]
+            for d in range(S):
+                _axpy_row(Rn, c, offs[d], v, rev, d, W - 1 - t, lens[d])
+        for q in range(K):
+            v = wb * E[q, b]
+            for d in range(S):
+                _axpy_row(C, q, offs[d], v, rev, d, W - 1 - t, lens[d])
+            ee[q] += v * E[q, b]
+
+
+@numba.njit(fastmath={'reassoc', 'contract'}, **_JIT)
+def _dot_rows(a, ra, oa, b, rb, ob, n):
+    """sum_k a[ra, oa + k] * b[rb, ob + k] for k < n (forward, summed as LLVM vectorizes
+    it; fast-math inside this function only)."""
+    acc = 0.0
+    u1, u2, u3, u4 = np.uint64(ra), np.uint64(oa), np.uint64(rb), np.uint64(ob)
+    for k in range(n):
+        uk = np.uint64(k)
+        acc += a[u1, u2 + uk] * b[u3, u4 + uk]
+    return acc
+
+
+@numba.njit(**_JIT)
+def lagged_apply(sig, B, lens, offs, theta, out):
+    """out[q, b] = sum_(d, k) theta[q, offs[d] + k] s_d(t_b - k): the block's regressor
+    rows (``sig`` as in :func:`lagged_correlate`) times a model theta (Q, M)."""
+    S, W = sig.shape
+    H = W - B
+    rev = _reversed(sig)
+    for q in range(theta.shape[0]):
+        for b in range(B):
+            t = H + b
+            acc = 0.0
+            for d in range(S):
+                acc += _dot_rows(theta, q, offs[d], rev, d, W - 1 - t, lens[d])
+            out[q, b] = acc
+
+
+@numba.njit(**_JIT)
+def lagged_gram(Rn, sig, sig0, lam, decay0, lens, offs, G):
+    """G = A'A of delay-line regressors from the signals' lagged correlations (the
+    identification's normal equations, ``identify.JointLS``), into ``G`` (M, M).
+
+    The regressor holds S signals, signal c at lags 0 .. lens[c]-1 in the columns
+    offs[c] .. offs[c]+lens[c]-1. With R_c(t)[s] = sum_m<=t lam^(t-m) a_m[offs[c]] a_m[s]
+    (a_m the row of sample m, since the estimate started at sample s0):
+
+        G[(c, i), (d, j)] = R_c(n - i)[offs[d] + j - i]   for j >= i
+                          = R_d(n - j)[offs[c] + i - j]   for j < i,
+
+    and R_c(n - i) = lam^-i (R_c(n) - sum_q<i lam^q a_(n-q)[offs[c]] a_(n-q)
+    + decay0 sum_q<i lam^q a_(s0-q)[offs[c]] a_(s0-q)) (decay0 = lam^(n-s0)). ``Rn``
+    (S, M): R_c(n) in row c; ``sig``, ``sig0`` (S, H): each signal's newest H samples, and
+    the H before the start, H >= 2 (max(lens) - 1)."""
+    S, M = Rn.shape
+    H = sig.shape[1]
+    T = 0
+    for c in range(S):
+        T = max(T, lens[c] - 1)
+    U = np.empty((S, T + 1, M))
+    acc = np.empty((1, M))
+    rev, rev0 = _reversed(sig), _reversed(sig0)  # s(t - k) = rev[H - 1 - t + k]
+    for c in range(S):
+        for m in range(M):
+            U[c, 0, m] = Rn[c, m]
+            acc[0, m] = 0.0
+        w = 1.0
+        scale = 1.0
+        for i in range(1, lens[c]):
+            t = H - i  # sample n - q, q = i - 1
+            a = w * sig[c, t]
+            b = -decay0 * w * sig0[c, t]
+            w *= lam
+            scale /= lam
+            for d in range(S):
+                _axpy_row(acc, 0, offs[d], a, rev, d, H - 1 - t, lens[d])
+                _axpy_row(acc, 0, offs[d], b, rev0, d, H - 1 - t, lens[d])
+            for m in range(M):
+                U[c, i, m] = scale * (Rn[c, m] - acc[0, m])
+    for c in range(S):
+        for i in range(lens[c]):
+            r = offs[c] + i
+            for d in range(S):
+                for j in range(lens[d]):
+                    if j >= i:
+                        G[r, offs[d] + j] = U[c, i, offs[d] + j - i]
+                    else:
+                        G[r, offs[d] + j] = U[d, j, offs[c] + i - j]

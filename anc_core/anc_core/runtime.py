@@ -10,7 +10,14 @@ ControllerRuntime, per frame b of N samples:
     rejected and counted, and never moves the frame clock;
   * drive b is computed when x_b is here and error b - 1 has been adapted on (or its
     update skipped, see below): so lockstep results do not depend on arrival order;
-  * error b is accepted for the frame just driven only; a missing error frame is skipped
+  * realtime: a drive must reach the player within the session's I/O latency
+    (``io_latency``: L = io_latency // N frames). Once reference b' has come, the drives of
+    frames up to b' - 1 - L can no longer play: a controller that is behind drops those
+    frames (not driven, counted, a ``Dropped`` event) and answers the oldest frame that
+    still can, so it never builds a backlog of late drives;
+  * error b is accepted for the frame just driven only (realtime: or for a frame whose
+    reference waits to be driven: a controller behind finds it there); a missing error
+    frame is skipped
     (and counted) once a newer reference has waited ``error_wait_s`` (lockstep) or 30 % of a
     frame (realtime);
   * swaps requested between frames land at the next drive (warm: the weights carry over);
@@ -45,6 +52,7 @@ import numpy as np
 from .controllers import Controller, ControllerConfig, ControllerError
 from .session import (
     BackOff,
+    Dropped,
     Event,
     Fade,
     Gap,
@@ -171,7 +179,8 @@ class ControllerRuntime:
         self.backoffs = 0
         self.zero_drive = {}  # frame -> its drive was silence
         self.stats = {'frames': 0, 'adapted': 0, 'skipped_updates': 0, 'guard_trips': 0,
-                      'back_offs': 0, 'late_frames': 0, 'gaps': 0, 'rejected': 0,
+                      'back_offs': 0, 'late_frames': 0, 'gaps': 0, 'dropped': 0,
+                      'rejected': 0,
                       'swaps': 0}
 
     # -- inputs --------------------------------------------------------------------------
@@ -228,6 +237,9 @@ class ControllerRuntime:
     def error(self, b: int, e: np.ndarray, token: str = '') -> bool:
         if not self._accept_source('error', b, token):
             return False
+        if self.realtime and b in self.refs and b not in self.errors:
+            self.errors[b] = e  # behind: its reference waits to be driven, and so does it
+            return True
         if self.expect is None or b != self.expect:
             if self.expect is not None and b > self.expect or \
                     self.expect is None and b >= self.next_drive:
@@ -305,6 +317,8 @@ class ControllerRuntime:
             if not self.refs or (self.ctrl is None and self.pending is None
                                  and self.selfcal is None):
                 return out  # (no controller yet: frames wait in the window)
+            if self.realtime:
+                self._drop_dead()
             b = min(self.refs)
             if b > self.next_drive:
                 if self.wait_since is None:
@@ -316,6 +330,20 @@ class ControllerRuntime:
                 self.events.append(Gap(self.next_drive, b - self.next_drive))
                 self.next_drive = b
             out.append((b, self._drive(b, self.refs.pop(b))))
+
+    def _drop_dead(self):
+        """Drop the reference frames whose drive could no longer play (see the module
+        docstring): those up to the newest one's index - 1 - io_latency // N."""
+        last = max(self.refs) - 1 - self.s.io_latency // self.s.N
+        if min(self.refs) > last:
+            return
+        dead = sorted(k for k in self.refs if k <= last)
+        for k in dead:
+            del self.refs[k]
+            self.errors.pop(k, None)
+        self.stats['dropped'] += len(dead)
+        self.events.append(Dropped(dead[0], len(dead)))
+        self.next_drive = max(self.next_drive, last + 1)
 
     def _wait_s(self) -> float:
         return 0.3 * self.s.period_s if self.realtime else self.error_wait_s

@@ -241,6 +241,16 @@ class Gap(Event):
 
 
 @dataclasses.dataclass(frozen=True)
+class Dropped(Event):
+    """Realtime: the controller was behind, and ``frames`` reference frames from
+    ``frame`` on could no longer play (a newer frame had come past their deadline): they
+    were not driven; the controller answers the oldest frame that still can."""
+
+    kind: ClassVar[str] = 'dropped'
+    frames: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
 class Rejected(Event):
     kind: ClassVar[str] = 'rejected'
     topic: str = ''
@@ -312,7 +322,8 @@ class IdentifyFailed(Event):
     action: str = ''
 
 
-EVENT_TYPES = {c.kind: c for c in (Swap, GuardTrip, BackOff, Hold, Gap, Rejected, Skipped,
+EVENT_TYPES = {c.kind: c for c in (Swap, GuardTrip, BackOff, Hold, Gap, Dropped, Rejected,
+                                   Skipped,
                                    Fade, Identified, ChangeDetected, BuildFailed,
                                    IdentifyFailed)}
 

@@ -156,3 +156,57 @@ def test_a_drive_that_comes_after_its_frame_played_is_refused_and_counted():
     assert 'shape' in loop.offer(loop.b, np.zeros((2, N)), 'tok/ctl')
     assert 'NaN' in loop.offer(loop.b, np.full((1, N), np.nan), 'tok/ctl')
     assert 'not from this session' in loop.offer(loop.b, np.zeros((1, N)), 'other/ctl')
+
+
+def test_a_stalled_controller_in_split_mode_degrades_to_silence_never_to_late_drives():
+    """A ControllerRuntime on the wire (as the controller node runs it, at the session's
+    io_latency from the audio node's budget) stops answering for 0.5 s, the frames piling
+    up. The speakers play silence for the frames it missed (counted by the audio node);
+    when it runs again it drops the frames whose drive could no longer play and answers
+    from the oldest one that can: of the drives it then sends, at most the budget's
+    frames come too late (refused, never played), and from then on every one is in time."""
+    import math
+
+    from anc_core import controllers, paths, runtime
+
+    P = 768  # one frame a cycle
+    budget = audio.planned_budget(FS, RATE, P, N, split=True)
+    s = SessionConfig(fs=FS, K=1, R=1, N=N, paths='', paths_name='jack:test',
+                      paths_sha256='0' * 64, mode='realtime', source='tok',
+                      io_latency=int(math.ceil(budget['total'])))
+    sec = np.zeros((1, 1, 8))
+    sec[0, 0, 0] = 1.0
+    ps = paths.PathSet(np.zeros((1, 1, 8)), sec, FS, {'name': 'unit'})
+    rt = runtime.ControllerRuntime(s, controllers.make('off', controllers.ControllerConfig(),
+                                                       ps), output_limit=10.0)
+    state = {'stalled': False, 'offers': []}
+
+    def wire(b, x, e):
+        rt.reference(b, x, 'tok')
+        rt.error(b, e, 'tok')
+        if state['stalled']:
+            return
+        for bb, u in rt.step(b * N / FS):
+            state['offers'].append((bb, loop.offer(bb, u + 0.5, 'tok/ctl')))
+
+    loop = audio.SplitLoop(s, RATE, P, wire, max_drive=100.0)
+    n = 4 * RATE
+    cap = np.vstack([np.zeros(n), np.zeros(n)])
+    out = []
+    for i in range(0, n - P + 1, P):
+        state['stalled'] = 2 * RATE <= i < int(2.5 * RATE)
+        out.append(loop.cycle(cap[:, i:i + P]))
+        loop.compute_pending()
+    y = np.concatenate(out, axis=1)[0]
+    L = s.io_latency // N
+    late = [b for b, why in state['offers'] if why]
+    assert rt.stats['dropped'] > 0
+    assert all('after it had to play' in why for _, why in state['offers'] if why)
+    assert len(late) <= L, (late, L)
+    after = [b for b, why in state['offers'] if b > max(late, default=0)]
+    assert after and all(not why for b, why in state['offers'] if b > max(late, default=0))
+    assert loop.counts['missed_drives'] >= 0.4 * FS / N  # the stall: silence played
+    # silence (after the fade) through the stall's middle, the drive (0.5) before and after
+    mid = slice(int(2.2 * RATE), int(2.4 * RATE))
+    assert np.max(np.abs(y[mid])) < 1e-3 and np.allclose(y[int(3.5 * RATE):], 0.5,
+                                                           atol=0.02)

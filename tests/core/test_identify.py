@@ -394,9 +394,9 @@ def test_the_first_solve_of_start_up_comes_once_solve_s_has_passed(monkeypatch):
     asked = []
     solve_later = JointLS.solve_later
 
-    def spy(self):
+    def spy(self, with_var=True):
         asked.append(frame)
-        return solve_later(self)
+        return solve_later(self, with_var)
 
     monkeypatch.setattr(JointLS, 'solve_later', spy)
     for solve_s in (0.0645, 0.1, 0.25):
@@ -584,16 +584,16 @@ def test_jointls_with_one_tap_each_keeps_no_history_and_solves_exactly():
 
 
 def test_jointls_forgets_per_sample_as_a_weighted_least_squares_does():
-    """With forgetting, JointLS's solve is the least-squares fit with every equation of a
-    block weighted forget ** (samples that came after the block), computed here from the
-    rows directly (numpy lstsq on the weighted rows): two systems in turn, so the
-    weighting decides the answer."""
+    """With forgetting, JointLS's solve is the least-squares fit with the equation of every
+    sample weighted forget ** (samples that came after it), computed here from the rows
+    directly (numpy lstsq on the weighted rows): two systems in turn, in blocks of several
+    sizes, so the weighting decides the answer."""
     rng = np.random.default_rng(5)
-    K, R, Ls, Lp, B = 2, 1, 4, 3, 16
+    K, R, Ls, Lp = 2, 1, 4, 3
     forget = 0.99
     est = JointLS(K, R, Ls, Lp, forget=forget)
-    rows, targets, sizes = [], [], []
-    for i in range(12):
+    rows, targets = [], []
+    for i, B in enumerate((16, 5, 16, 1, 33, 16) * 2):
         if i % 6 == 0:
             S, P = rng.standard_normal((K, K, Ls)), rng.standard_normal((K, R, Lp))
         x, u = rng.standard_normal((R, B)), rng.standard_normal((K, B))
@@ -604,17 +604,15 @@ def test_jointls_forgets_per_sample_as_a_weighted_least_squares_does():
         est.update(x, u, e)
         rows.append(A)
         targets.append(e.T)
-        sizes.append(B)
-    later = np.cumsum(sizes[::-1])[::-1] - sizes  # samples after each block
-    w = np.concatenate([np.full(n, np.sqrt(forget ** a)) for n, a in
-                        zip(sizes, later, strict=True)])
+    n = sum(a.shape[0] for a in rows)
+    w = np.sqrt(forget ** np.arange(n - 1, -1, -1.0))
     theta, *_ = np.linalg.lstsq(np.vstack(rows) * w[:, None],
                                 np.vstack(targets) * w[:, None], rcond=None)
     S_hat, P_hat, _ = est.solve()
     S_ls = theta[:K * Ls].reshape(K, Ls, K).transpose(2, 0, 1)
     P_ls = theta[K * Ls:].reshape(R, Lp, K).transpose(2, 0, 1)
-    np.testing.assert_allclose(S_hat, S_ls, atol=1e-6)
-    np.testing.assert_allclose(P_hat, P_ls, atol=1e-6)
+    np.testing.assert_allclose(S_hat, S_ls, atol=1e-9)
+    np.testing.assert_allclose(P_hat, P_ls, atol=1e-9)
 
 
 def test_silent_microphones_hold_the_identification_until_they_hear_the_plant(freefield):
@@ -664,28 +662,34 @@ def test_an_estimate_with_no_direct_path_is_not_handed_over():
     assert [type(ev) for ev in sc.drain()] == [IdentifyFailed]
 
 
-def test_the_batched_normal_equations_and_cholesky_solve_equal_a_direct_least_squares(
-        monkeypatch):
-    # blocks of several sizes with forgetting, some lost (None), flushed at a solve and by
-    # the row limit: the solve, its residual and the taps' variance equal numpy's least
-    # squares and inverse on the explicitly weighted equations
-    monkeypatch.setattr(identify, 'FLUSH_ROWS', 40)
+def test_the_lagged_normal_equations_and_cholesky_solve_equal_a_direct_least_squares():
+    """Blocks of several sizes with forgetting, some lost (None), the rate of forgetting
+    changed and the estimate reset midway: G gathered from the lagged correlations, the
+    solve, its residual and the taps' variance equal numpy's product, least squares and
+    inverse on the explicitly weighted rows (each weighted forget ** the samples after
+    it, lost ones counted; a lost row has no equation)."""
     rng = np.random.default_rng(41)
     K, R, Ls, Lp = 2, 1, 6, 9
     est = identify.JointLS(K, R, Ls, Lp, forget=0.999)
-    rows, errs, lams = [], [], []
-    for B in (5, 32, 1, 17, 32, 64, 3) * 3:
+    rows, errs, keep, lams = [], [], [], []
+    for i, B in enumerate((5, 32, 1, 17, 32, 64, 3) * 4):
+        if i == 7:
+            est.forget = 0.99  # folded: the equations so far keep their weights
+        if i == 14:
+            est.reset()  # the rows before are gone; the histories stay
+            rows, errs, keep, lams = [], [], [], []
         x, u = rng.standard_normal((R, B)), rng.standard_normal((K, B))
         e = rng.standard_normal((K, B))
         lost = B == 3
-        A = est.update(x, u, None if lost else e)
-        if not lost:
-            rows.append(A)
-            errs.append(e)
-            lams.append(0.999 ** B)
+        rows.append(est.rows(x, u))
+        est.update(x, u, None if lost else e)
+        errs.append(e)
+        keep += [not lost] * B
+        lams += [est.forget] * B
+    # each row's weight: the product of the forgetting of every sample after it
+    lam = np.array(lams)
+    w = np.append(np.cumprod(lam[::-1])[::-1][1:], 1.0) * np.array(keep)
     sol = est.solve_later().result()
-    w = np.concatenate([np.full(a.shape[0], np.prod(lams[i + 1:])) for i, a in
-                        enumerate(rows)])
     A = np.concatenate(rows) * np.sqrt(w)[:, None]
     E = np.concatenate(errs, axis=1).T * np.sqrt(w)[:, None]
     theta = np.linalg.lstsq(A, E, rcond=None)[0]  # (M, K)
@@ -693,8 +697,54 @@ def test_the_batched_normal_equations_and_cholesky_solve_equal_a_direct_least_sq
                                atol=1e-10)
     np.testing.assert_allclose(sol.P, theta[K * Ls:].T.reshape(K, R, Lp), rtol=1e-8,
                                atol=1e-10)
+    np.testing.assert_allclose(est.weight, np.sum(w), rtol=1e-12)
     res = np.sum((E - A @ theta) ** 2, axis=0) / est.weight
     np.testing.assert_allclose(sol.res, res, rtol=1e-6)
     var = np.diag(np.linalg.inv(A.T @ A))[:K * Ls].reshape(K, Ls)
     np.testing.assert_allclose(sol.var, var, rtol=1e-6)
     np.testing.assert_allclose(est.G, A.T @ A, rtol=1e-10, atol=1e-10)
+
+
+def test_tracking_a_model_that_holds_solves_every_fifth_of_its_memory(room, monkeypatch):
+    """Tracking a model that holds, the estimate is solved every forget_s / 5 (the aux
+    noise aimed first, at solve_s): a change is caught frame by frame by the residual,
+    not by a solve. The solves come at exactly those frames."""
+    fs, N = room.fs, 64
+    asked = []
+    solve_later = JointLS.solve_later
+
+    def spy(self, with_var=True):
+        asked.append(frame)
+        return solve_later(self, with_var)
+
+    monkeypatch.setattr(JointLS, 'solve_later', spy)
+    cfg = IdentifyConfig(solve_s=8 * N / fs, forget_s=2.0)
+    sc = SelfCal(cfg, fs, room.K, room.R, N, start=room)
+    n = int(3.0 * fs) // N * N
+    sig = plant.make_signals(room, 'white', n, seed=3)
+    pl = plant.Plant(room)
+    for frame in range(n // N):
+        sl = slice(frame * N, (frame + 1) * N)
+        v = sc.aux(frame)
+        sc.observe(frame, sig.x[:, sl], v, pl.error(v, sig.d[:, sl], sig.eta[:, sl]))
+    assert not sc.drain()  # (the model held: no change, no drift)
+    every = round(cfg.forget_s / identify.TRACK_SOLVES_PER_MEMORY * fs)  # 800 samples
+    assert asked[0] == 7  # solve_s: 8 frames
+    gaps = np.diff(asked) * N
+    assert np.all((gaps >= every) & (gaps < every + N)), gaps
+
+
+def test_the_prediction_of_a_block_is_its_regressor_rows_times_the_model():
+    """JointLS.prediction (the change detector's model output, one kernel over the
+    signals' history) equals the block's regressor rows times theta, for blocks of any
+    size, the first ones reaching into the zero history."""
+    rng = np.random.default_rng(9)
+    K, R, Ls, Lp = 2, 2, 5, 7
+    est = JointLS(K, R, Ls, Lp)
+    theta = rng.standard_normal((K, est.M))
+    for B in (1, 3, 16, 2, 40):
+        x, u = rng.standard_normal((R, B)), rng.standard_normal((K, B))
+        A = est.rows(x, u)
+        est.update(x, u, rng.standard_normal((K, B)))
+        np.testing.assert_allclose(est.prediction(theta), (A @ theta.T).T, rtol=1e-12,
+                                   atol=1e-12)

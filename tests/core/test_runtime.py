@@ -788,3 +788,56 @@ def test_small_frames_do_not_trip_the_guard_before_the_disturbance_arrives(room,
     _, bad = engine.run_guarded(ps, 'c_fxlms', sig, ControllerConfig(mu=5.0),
                                 frame_size=frame)
     assert bad.stats['guard_trips'] >= 1
+
+
+def test_a_realtime_controller_behind_answers_the_oldest_frame_that_can_still_play(room):
+    """Realtime, drives played io_latency // N = 2 frames after their reference's frame.
+    The controller stalls for 7 frame periods (references and errors pile up); when it
+    runs again it drops the frames whose drive could no longer play (counted, one
+    Dropped event), answers the oldest one that can, and no drive it sends afterwards is
+    late. Its session goes on controlling: the error after the stall is as low as before."""
+    from anc_core.session import Dropped
+
+    lat = 2
+    ps = room
+    cfg = ControllerConfig(L=64)
+    session = SessionConfig.for_paths(ps.delayed(lat * N), N, mode='realtime',
+                                      source='sim', io_latency=lat * N)
+    rt = runtime.ControllerRuntime(session, controllers.make('c_fxlms', cfg,
+                                                             ps.delayed(lat * N)),
+                                   controllers.default_output_limit(ps))
+    frames = 600
+    sig = plant.make_signals(ps, 'tonal', frames * N, seed=4)  # (predictable: the loop's
+    #                                                            latency leaves it controllable)
+    pl = plant.Plant(ps)
+    period = N / ps.fs
+    drives, late, e_all = {}, [], np.zeros((ps.K, frames * N))
+    stall = range(300, 307)
+    for t in range(1, frames + 1):  # at the start of frame t: frame t - 1 plays
+        j = t - 1
+        u = drives.pop(j - lat, np.zeros((ps.K, N)))
+        sl = slice(j * N, (j + 1) * N)
+        e_all[:, sl] = pl.error(u, sig.d[:, sl], sig.eta[:, sl])
+        rt.error(j, e_all[:, sl], 'sim')
+        if t < frames:
+            rt.reference(t, sig.x[:, t * N:(t + 1) * N], 'sim')
+        if t == 1:
+            rt.reference(0, sig.x[:, :N], 'sim')
+        if t in stall:
+            continue
+        for b, ub in rt.step(t * period):
+            if b + lat < t:  # its frame (b + lat) has already played
+                late.append((b, t))
+            drives[b] = ub
+    events, _ = rt.drain()
+    dropped = [ev for ev in events if isinstance(ev, Dropped)]
+    assert not late
+    # at frame 307 the newest reference is 307: frames up to 307 - 1 - 2 are dead; the
+    # last driven before the stall was 299
+    assert [(ev.frame, ev.frames) for ev in dropped] == [(300, 5)]
+    assert rt.stats['dropped'] == 5
+    before = np.mean(e_all[:, 250 * N:300 * N] ** 2)
+    after = np.mean(e_all[:, 400 * N:450 * N] ** 2)
+    d = np.mean(sig.d[:, 250 * N:450 * N] ** 2)
+    assert 10 * np.log10(d / before) > 10  # (it was controlling)
+    assert 10 * np.log10(after / before) < 1.0
