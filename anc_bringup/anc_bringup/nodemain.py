@@ -27,6 +27,11 @@ def run(name: str, make: Callable, body: Callable, report: Callable | None,
     interrupts it, and ``interrupted(node)`` keeps what it can. Without it, rclpy's own
     handler interrupts at once."""
     exit_with_parent()  # a launcher that dies takes the node with it (SIGTERM: a clean end)
+    # One BLAS thread: a node's work is its frames, and OpenBLAS's idle workers spin on the
+    # core its peers (the simulator, the controller, jackd) need (see identify.py)
+    from anc_core.identify import one_blas_thread
+
+    one_blas_thread()
     try:
         if graceful is None:
             rclpy.init(args=args)

@@ -435,6 +435,15 @@ def _secondary_variance(G: np.ndarray, K: int, Ls: int,
 _SOLVER: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None
 
 
+def one_blas_thread():
+    """Limit the BLAS of numpy and scipy (each wheel loads an OpenBLAS of its own; both
+    are loaded first, as a limit reaches only the libraries loaded) to one thread."""
+    import scipy.linalg  # noqa: F401  (its OpenBLAS)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api='blas')
+
+
 def _solver() -> concurrent.futures.ThreadPoolExecutor:
     """The process's solve thread (one; a forked child makes its own).
 
@@ -445,9 +454,7 @@ def _solver() -> concurrent.futures.ThreadPoolExecutor:
     20 us beside one)."""
     global _SOLVER
     if _SOLVER is None or _SOLVER[0] != os.getpid():
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1, user_api='blas')
+        one_blas_thread()
         _SOLVER = (os.getpid(), concurrent.futures.ThreadPoolExecutor(
             1, thread_name_prefix='anc-identify-solve'))
     return _SOLVER[1]
