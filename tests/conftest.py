@@ -21,11 +21,11 @@ os.environ['ANC_DECNET_EPOCHS'] = '0'
 
 @pytest.fixture(scope='session')
 def room():
-    from anc_core import paths
-    return paths.builtin('room')
+    from anc_core import pathsets
+    return pathsets.builtin('room')
 
 
 @pytest.fixture(scope='session')
 def freefield():
-    from anc_core import paths
-    return paths.builtin('freefield')
+    from anc_core import pathsets
+    return pathsets.builtin('freefield')

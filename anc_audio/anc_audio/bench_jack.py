@@ -64,11 +64,11 @@ def on_jack(P: int, seconds: float) -> dict:
 
 
 def offline(P: int, seconds: float) -> list[float]:
-    from anc_core import audio, host, paths
+    from anc_core import audio, host, pathsets
     from anc_core.bench_audio import CONTROLLER
     from anc_core.session import SessionConfig
 
-    ps = paths.builtin(PATHS)
+    ps = pathsets.builtin(PATHS)
     cab = audio.Cabin(ps, RATE, P, NOISE, seed=0)
     plan = audio.planned_budget(ps.fs, RATE, P, N, compute_s=P / RATE)
     h = host.ControllerHost(dict(CONTROLLER))

@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from anc_core import audio, paths
+from anc_core import audio, paths, pathsets
 
 from . import jackio
 
@@ -53,7 +53,7 @@ def paths_change_help() -> str:
 
 
 def run(a) -> dict:
-    ps = paths.resolve(a.paths)
+    ps = pathsets.resolve(a.paths)
     if a.seconds < 0:
         raise ValueError(f'--seconds must be >= 0, got {a.seconds}')
     K, R = ps.K, ps.R

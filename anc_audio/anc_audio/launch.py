@@ -19,7 +19,7 @@ import sys
 import threading
 
 from anc_bringup.launcher import stop
-from anc_core import paths
+from anc_core import pathsets
 
 from . import jackio
 
@@ -55,7 +55,7 @@ def launch(a) -> int:
     """``a``: the parsed ``anc launch`` arguments (paths, noise, seconds, algorithm,
     secondary_change, identify_seconds, aux_db, jack_server, period, rate, frame_size,
     ros_args)."""
-    ps = paths.resolve(a.paths or 'room')
+    ps = pathsets.resolve(a.paths or 'room')
     seconds = 60.0 if a.seconds is None else float(a.seconds)
     server_proc, cabin, node, ctrl = None, None, None, None
     split = bool(getattr(a, 'split', False))

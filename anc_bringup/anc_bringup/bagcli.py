@@ -36,14 +36,14 @@ def _replay(a, ros_args) -> int:
 
 
 def _analyze(a) -> int:
-    from anc_core import analysis, paths
+    from anc_core import analysis, pathsets
     from anc_core.cli import check_out_dir
 
     from . import session
 
     check_out_dir(a.out)  # before the bag is read
     s = session.load(a.bag, progress=True)
-    ps = paths.resolve(s.config['paths'], fs=s.fs)
+    ps = pathsets.resolve(s.config['paths'], fs=s.fs)
     dropped = {t: v for t, v in s.missing.items() if v}
     summ = analysis.analyze(ps, s.fs, s.d, s.e, s.u, a.out, s.algorithms, s.guard_trips,
                             {t: len(v) for t, v in dropped.items()}, wav=a.wav,

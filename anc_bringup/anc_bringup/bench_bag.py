@@ -36,13 +36,13 @@ def _last_json(text: str, key: str) -> dict:
 
 
 def make_session_bag(out: Path, seconds: float = 60.0) -> Path:
-    from anc_core import engine, paths, plant
+    from anc_core import engine, pathsets, plant
     from anc_core.controllers import ControllerConfig
 
     from . import bag, qos, rerun
     from .recorder import TYPES
 
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', int(seconds * ps.fs), 0)
     res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
     w = bag.BagWriter(out)

@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 
 from anc_bringup import launcher
-from anc_core import controllers, paths, plant
+from anc_core import controllers, pathsets, plant
 from anc_core.controllers import ControllerConfig
 
 ALGS = ('off', 'dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms')
@@ -86,7 +86,7 @@ def view_overhead(seconds: float = 60.0, pairs: int = 8) -> dict:
 
 def frame_times(alg: str, seconds: float = 10.0, N: int = 32) -> np.ndarray:
     """Wall time of drive + adapt per frame, as the node calls them (seconds)."""
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', int(seconds * ps.fs), 0)
     ctrl = controllers.make(alg, ControllerConfig(), ps)
     p = plant.Plant(ps)

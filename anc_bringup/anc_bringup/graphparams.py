@@ -29,11 +29,11 @@ MODES = ('lockstep', 'realtime')
 
 
 def _sim() -> dict:
-    from anc_core import paths
+    from anc_core import pathsets
 
     return {  # every one read-only: the session's structure
-        'paths': ('room', S, 'built-in path set (' + ', '.join(paths.BUILTIN_NAMES) + ') or .npz',
-                  None),
+        'paths': ('room', S, 'built-in path set (' + ', '.join(pathsets.BUILTIN_NAMES) +
+                  ') or .npz', None),
         'noise': ('white', S, 'reference noise: white, car, tonal, wav:PATH', None),
         'fs': (0, I, 'sampling rate (Hz), checked against the path set; 0 = its own',
                (0, 192000)),

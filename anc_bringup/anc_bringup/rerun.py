@@ -29,7 +29,7 @@ from .recorder import FRAME_TOPICS, TYPES
 
 def rerun(src, algorithm: str, out, cfg=None, progress: bool = False) -> dict:
     """``progress``: bars (stderr) for reading, re-simulating and writing."""
-    from anc_core import controllers, engine, metrics, paths, plant
+    from anc_core import controllers, engine, metrics, pathsets, plant
     from anc_core.controllers import ControllerConfig
 
     bag.check_new_bag(out)  # before any work: an existing bag is never overwritten
@@ -38,7 +38,7 @@ def rerun(src, algorithm: str, out, cfg=None, progress: bool = False) -> dict:
                                           f'{", ".join(controllers.available())}')
     s = session.load(src, progress=progress)
     c = s.config
-    ps = paths.resolve(c['paths'], fs=s.fs)
+    ps = pathsets.resolve(c['paths'], fs=s.fs)
     if ps.digest() != c.get('paths_sha256', ps.digest()):
         raise bag.BagError(f'path set {c["paths"]!r} here differs from the recorded one '
                            f'(hash {c["paths_sha256"][:12]}); cannot re-simulate')

@@ -1,7 +1,8 @@
 """anc_core: the DSP of the DecNet-LMS ANC reference implementation (no ROS imports).
 
 What lives where:
-  paths        path-set format (.npz), validation, built-in sets (room, freefield, ...)
+  paths        path-set format (.npz), validation, the rooms' acoustics, diagnostics
+  pathsets     the built-in sets (room, freefield, cabins) and names -> path sets
   noise        reference-noise generators (white, car, tonal, WAV)
   plant        streaming FIR plant with explicit state; session signals (x, d, eta)
   kernels      compiled (numba) streaming kernels shared by plant, controllers, engine
@@ -22,8 +23,8 @@ What lives where:
 
 Usage::
 
-    from anc_core import engine, paths, plant
-    ps = paths.builtin('room')
+    from anc_core import engine, pathsets, plant
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', n=20000, seed=0)
     res = engine.run(ps, 'c_fxlms', sig)
 """

@@ -29,7 +29,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from . import engine, paths, plant, reference  # noqa: E402
+from . import engine, pathsets, plant, reference  # noqa: E402
 from .controllers import ControllerConfig  # noqa: E402
 from .jsonio import write_json  # noqa: E402
 
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
         write_json(pathlib.Path(a.out), report)
         return _verdict(ok, a.check)
 
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     n = int(a.seconds * ps.fs)
     sig = plant.make_signals(ps, 'white', n, seed=0)
     cfg = ControllerConfig(L=160, mu=2e-3)
@@ -159,7 +159,7 @@ def bench_block_edges(report, seconds: float = 250.0, pace: float = 20.0) -> boo
     crosses two 120-s block edges, paced at ``pace`` x real time as a wall-clock simulator
     would call it: the longest call after frame 0 (which draws the first block at start-up)
     without and with prefetch, side by side."""
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     N = 32
     period = N / ps.fs
     n = int(seconds * ps.fs) // N * N

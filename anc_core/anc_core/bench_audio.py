@@ -13,7 +13,7 @@ import collections
 
 import numpy as np
 
-from . import audio, host, paths
+from . import audio, host, pathsets
 from .session import SessionConfig
 
 PERIODS = (48, 96, 192, 1024)
@@ -43,7 +43,7 @@ def _cycle_times(ps, P: int, seconds: float) -> np.ndarray:
 
 
 def run(report, seconds: float = 10.0) -> bool:
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     rows, ok = [], True
     alias = audio.aliasing_db(FS, RATE)
     ok = alias['down'] <= TARGET_ALIAS_DB + 0.5

@@ -32,7 +32,7 @@ import time  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from anc_core import bench_scale, engine, kernels, metrics, paths, plant  # noqa: E402
+from anc_core import bench_scale, engine, kernels, metrics, pathsets, plant  # noqa: E402
 from anc_core.controllers import ControllerConfig  # noqa: E402
 
 LINEAR = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'wiener')
@@ -47,7 +47,7 @@ def part_k8(seconds: float, repeats: int):
 
 
 def part_room(seconds: float, repeats: int):
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', int(seconds * ps.fs), seed=0)
     cfg = ControllerConfig(L=160, mu=2e-3)
     warm = plant.Signals(sig.x[:, :512], sig.d[:, :512], sig.eta[:, :512])
@@ -138,7 +138,7 @@ def part_f32(seconds: float, repeats: int):
     for dt, v in walls.items():
         print(f'cabin8 c_fxlms frame 1, history {dt.__name__}: min {min(v):.3f}, '
               f'median {statistics.median(v):.3f} us/sample')
-    for name, ps_, cfg_ in (('room', paths.builtin('room'), ControllerConfig(L=160, mu=2e-3)),
+    for name, ps_, cfg_ in (('room', pathsets.builtin('room'), ControllerConfig(L=160, mu=2e-3)),
                             ('cabin8', ps, cfg)):
         m = 60 * ps_.fs
         sig_ = plant.make_signals(ps_, 'white', m, seed=0)

@@ -23,14 +23,14 @@ import time
 
 import numpy as np
 
-from . import engine, identify, paths, plant
+from . import engine, identify, paths, pathsets, plant
 
 TARGET_FRAME_FRACTION = 0.2
 TARGET_RETRAIN_S = 60.0
 
 
 def _session(mode: str, seconds: float, name: str = 'room') -> float:
-    ps = paths.builtin(name)
+    ps = pathsets.builtin(name)
     t0 = time.perf_counter()
     engine.run_guarded(ps, 'c_fxlms', None, frame_size=32, secondary_model=mode,
                        seconds=seconds, seed=0)
@@ -38,7 +38,7 @@ def _session(mode: str, seconds: float, name: str = 'room') -> float:
 
 
 def run(report: dict, seconds: float = 30.0, repeats: int = 3, retrain: bool = True) -> bool:
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     N = 32
     period = N / ps.fs
     _session('identify', 4.0)  # warm-up (kernels)
@@ -73,7 +73,7 @@ def _solves(name: str, report: dict, period: float, seconds: float) -> bool:
     with the taps' variance, as tracking asks for it), median and worst of 30, against the
     frame period; and the tracking's share of one core (the identify session's wall time
     over the known model's, per second of session)."""
-    ps = paths.builtin(name)
+    ps = pathsets.builtin(name)
     cfg = identify.IdentifyConfig()
     est = identify.JointLS(ps.K, ps.R, cfg.secondary_taps(ps.fs), cfg.primary_length(ps.fs))
     rng = np.random.default_rng(0)
@@ -108,8 +108,8 @@ def _retrain(report: dict) -> bool:
     from .decnet import config, train
 
     torch.set_num_threads(1)
-    room = paths.builtin('room')
-    seat = paths.builtin('room', seed=12)  # the listener moved: room's P, the seat's S
+    room = pathsets.builtin('room')
+    seat = pathsets.builtin('room', seed=12)  # the listener moved: room's P, the seat's S
     moved = paths.PathSet(room.primary, seat.secondary, room.fs, {'name': 'room, seat 12'})
     base = train.ensure(room, progress=False)  # the network in use before the change
     dcfg = config.default_config(moved)

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from . import engine, paths, plant, reference
+from . import engine, pathsets, plant, reference
 from .controllers import ControllerConfig
 
 TARGET_PLANT_OVERHEAD = 1.10  # the nonlinear plant's session time over the linear one's
@@ -106,7 +106,7 @@ def bench_baselines(ps, numpy_seconds: float, seconds: float, repeats: int, repo
 
 def run(report, plant_seconds: float = 30.0, numpy_seconds: float = 2.0,
         seconds: float = 20.0, repeats: int = 5) -> bool:
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     ok = bench_plant(ps, plant_seconds, repeats, report)
     ok &= bench_baselines(ps, numpy_seconds, seconds, 3, report)
     return ok

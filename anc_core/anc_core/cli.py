@@ -38,7 +38,7 @@ import sys
 
 import numpy as np
 
-from . import controllers, engine, importer_cli, metrics, noise, paths, plant
+from . import controllers, engine, importer_cli, metrics, noise, paths, pathsets, plant
 from . import loudspeaker as loudspeaker_mod
 from .argtypes import MAX_SECONDS, SEED, finite_float, float_in, int_in, positive_int
 from .controllers import ControllerConfig, ControllerError
@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_paths = sub.add_parser('paths', help='build or inspect path sets')
     psub = p_paths.add_subparsers(dest='paths_cmd', required=True)
     b = psub.add_parser('build', help='write a built-in path set to .npz')
-    b.add_argument('name', choices=paths.BUILTIN_NAMES)
+    b.add_argument('name', choices=pathsets.BUILTIN_NAMES)
     b.add_argument('--out', required=True)
     b.add_argument('--seed', type=int, default=None,
                    help='jitter every position by up to 5 cm (default: the canonical layout)')
@@ -331,7 +331,7 @@ def make_out_dir(out: pathlib.Path):
 
 
 def cmd_run(a) -> int:
-    ps = paths.resolve(a.paths)
+    ps = pathsets.resolve(a.paths)
     n = int(round(a.seconds * ps.fs))
     sig = plant.make_signals(ps, a.noise, n, a.seed, a.eta_db)
     cfg = _config(a)
@@ -443,7 +443,7 @@ EVENTS_KEPT = ('identified', 'change_detected', 'swap', 'guard_trip', 'back_off'
 def cmd_identify(a) -> int:
     from . import identify
 
-    ps = paths.resolve(a.paths)
+    ps = pathsets.resolve(a.paths)
     out = pathlib.Path(a.out)
     if out.suffix != '.npz':
         raise ValueError(f'--out {out}: the model is a path-set file: name it *.npz')
@@ -489,7 +489,7 @@ def format_table(rows: list[dict]) -> str:
 
 
 def cmd_compare(a) -> int:
-    ps = paths.resolve(a.paths)
+    ps = pathsets.resolve(a.paths)
     algs = a.algorithms.split(',') if a.algorithms else controllers.available()
     for alg in algs:
         if alg not in controllers.REGISTRY:
@@ -516,7 +516,7 @@ def cmd_compare(a) -> int:
 def cmd_train_decnet(a) -> int:
     from .decnet import train
 
-    sets = [paths.resolve(p) for p in a.paths]
+    sets = [pathsets.resolve(p) for p in a.paths]
     ps, also = sets[0], tuple(sets[1:])
     train.check_sets(ps, also)
     if a.tau is not None:
@@ -597,13 +597,13 @@ def _dispatch(a) -> int:
         return a.func(a)
     if a.cmd == 'experiment' and a.exp in ('fig4', 'fig5', 'robust'):
         check_out_dir(a.out)  # the inputs first: the experiment makes --out at its start
-        paths.resolve(a.paths)
+        pathsets.resolve(a.paths)
     if a.cmd == 'paths' and a.paths_cmd == 'build':
-        ps = paths.builtin(a.name, seed=a.seed)
+        ps = pathsets.builtin(a.name, seed=a.seed)
         print(f'wrote {ps.save(a.out)}')
         print(paths.describe(ps))
     elif a.cmd == 'paths' and a.paths_cmd == 'show':
-        ps = paths.resolve(a.file)
+        ps = pathsets.resolve(a.file)
         print(paths.describe(ps))
         words = _decnet_words(ps)
         print(words or '  DecNet: none cached for this set (decnet_lms trains one on first '

@@ -84,15 +84,16 @@ def resolve_model(spec, plant_paths: PathSet) -> PathSet | str:
     """The controller's secondary-path model: 'paths' (or None, '') = the plant's own set
     (the paper's known-S assumption), 'identify' = measured by the controller, a PathSet
     or a path-set spec (built-in, NAME~SEED, .npz) = that model (a stale calibration)."""
-    from . import paths as paths_mod
+    from . import pathsets
+    from .paths import PathSetError
 
     if spec is None or (isinstance(spec, str) and spec in ('', 'paths')):
         return plant_paths
     if isinstance(spec, str) and spec == 'identify':
         return 'identify'
     try:
-        model = spec if isinstance(spec, PathSet) else paths_mod.resolve(spec)
-    except paths_mod.PathSetError as exc:
+        model = spec if isinstance(spec, PathSet) else pathsets.resolve(spec)
+    except PathSetError as exc:
         raise controllers.ControllerError(f'secondary model {spec!r}: {exc}') from None
     if (model.K, model.R, model.fs) != (plant_paths.K, plant_paths.R, plant_paths.fs):
         raise controllers.ControllerError(

@@ -15,7 +15,7 @@ import concurrent.futures
 import gc
 from collections.abc import Callable
 
-from . import controllers, identify, loudspeaker, paths, procs, runtime
+from . import controllers, identify, loudspeaker, paths, pathsets, procs, runtime
 from .argtypes import did_you_mean
 from .cache import holds_model
 from .controllers import ControllerConfig, ControllerContext, ControllerError
@@ -211,7 +211,7 @@ class ControllerHost:
                                    f'not fit the session (K {cfg.K}, R {cfg.R}, fs {cfg.fs})')
             return 'file', m
         try:
-            ps = paths.resolve(cfg.paths, fs=cfg.fs)
+            ps = pathsets.resolve(cfg.paths, fs=cfg.fs)
             if ps.digest() != cfg.paths_sha256:
                 raise SessionError(f'path set {cfg.paths!r} here differs from the '
                                    f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
@@ -231,7 +231,7 @@ class ControllerHost:
         """The loudspeakers' curve the controllers know: the session's own (at the u_ref it
         states) with the known-plant model ('paths'); None otherwise (a measured or stale
         model knows nothing of it) or where it is linear."""
-        ls = loudspeaker.for_session(cfg, paths.resolve(cfg.paths, fs=cfg.fs)) if (
+        ls = loudspeaker.for_session(cfg, pathsets.resolve(cfg.paths, fs=cfg.fs)) if (
             mode == 'paths' and not loudspeaker.parse(cfg.loudspeaker).linear) else None
         return ls
 

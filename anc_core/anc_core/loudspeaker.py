@@ -15,7 +15,7 @@ where c is the curve's scale. The forms, as the nonlinear-ANC literature writes 
 What the curve does depends only on where the drive sits against it, so the level is
 stated scale-free: by default c = u_ref, the RMS drive that the session needs (the
 reference level times sqrt(primary / direct secondary energy):
-:func:`anc_core.controllers.required_drive_rms`, the same figure that sets the default
+:func:`anc_core.levels.required_drive_rms`, the same figure that sets the default
 output limit), so the slope is 1 at small drives and the knee sits at the same place on any
 path gain and reference level. A suffix moves it: ``@2x`` drives the curve at twice that
 level (c = u_ref / 2), ``@abs`` takes f as written (c = 1), ``@abs:U`` puts c = U.
@@ -323,7 +323,7 @@ def for_session(session, ps) -> Loudspeaker:
 
 def reference_drive(ps, reference_rms=None) -> float:
     """u_ref of path set ``ps`` at a reference level: the RMS drive the session needs."""
-    from .controllers.base import required_drive_rms
+    from .levels import required_drive_rms
 
     return float(required_drive_rms(ps, reference_rms))
 

@@ -83,3 +83,15 @@ def change_summary(t, v, switch_s: float, seconds: float, tail_s: float) -> dict
             'emse_after_db': round(_window_db(t, v, seconds - tail_s, seconds + 1), 2),
             'recovery_to_3db_s': round(convergence_time(tp, vp, tol_db=3.0,
                                                         smooth=CHANGE_SMOOTH, tail=tail), 2)}
+
+
+def autocorr(x: np.ndarray, maxlag: int) -> np.ndarray:
+    """Biased correlations rxx[a, b, m] = mean_n x_a(n) x_b(n - m), m = 0..maxlag, of the
+    references x (R, n) (or one reference (n,)): an (R, R, maxlag + 1) array."""
+    x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+    R, n = x.shape
+    nfft = 1 << int(np.ceil(np.log2(2 * n)))
+    X = np.fft.rfft(x, nfft)
+    # irfft(X_a conj(X_b))[m] = sum_n x_a(n + m) x_b(n) = sum_n x_a(n) x_b(n - m)
+    r = np.fft.irfft(X[:, None, :] * np.conj(X[None, :, :]), nfft)[..., :maxlag + 1] / n
+    return r

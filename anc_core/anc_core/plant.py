@@ -247,7 +247,8 @@ def parse_secondary_change(text: str, ps: PathSet) -> SecondaryChange | None:
     """'' -> None; 'SPEC@T' (the secondary paths of path set SPEC), 'delay:N@T' (N more
     samples on every secondary path: a device's latency) or 'gain:DB@T' (every secondary
     path DB louder) -> the change, from T seconds on."""
-    from . import paths as paths_mod
+    from . import pathsets
+    from .paths import PathSetError
 
     text = (text or '').strip()
     if not text:
@@ -283,8 +284,8 @@ def parse_secondary_change(text: str, ps: PathSet) -> SecondaryChange | None:
         S2 = S * 10 ** (g / 20)
     else:
         try:
-            other = paths_mod.resolve(what, fs=ps.fs)
-        except paths_mod.PathSetError as exc:
+            other = pathsets.resolve(what, fs=ps.fs)
+        except PathSetError as exc:
             raise ValueError(f'secondary change {text!r}: {exc}') from None
         if other.K != ps.K:
             raise ValueError(f'secondary change {text!r}: {other.name!r} has K = {other.K}, '
@@ -295,7 +296,7 @@ def parse_secondary_change(text: str, ps: PathSet) -> SecondaryChange | None:
 
 def parse_scenario(text: str, fs: int):
     """'' -> None; 'switch:NAME@SECONDS' -> (PathSet NAME, sample index)."""
-    from . import paths as paths_mod
+    from . import pathsets
 
     text = (text or '').strip()
     if not text:
@@ -310,7 +311,7 @@ def parse_scenario(text: str, fs: int):
         raise ValueError(f'scenario {text!r}: {when!r} is not a time in seconds') from None
     if not t >= 0:
         raise ValueError(f'scenario {text!r}: the switch time must be >= 0 s')
-    return paths_mod.resolve(name, fs=fs), int(round(t * fs))
+    return pathsets.resolve(name, fs=fs), int(round(t * fs))
 
 
 class SignalStream:

@@ -4,7 +4,7 @@ A decoupled controller (``decnet_lms``, ``inverse_fxlms``) drives u = H(y_w) wit
 y_w = W x, so the plant its filters W see is the decoupled plant G = S * H, not S. The
 *structure bound* is the Wiener solution of that plant: the optimal causal filters of L
 taps from the reference to y_w, on the session's reference statistics, as
-:func:`anc_core.controllers.wiener_solution` computes it for S. Any update of this
+:func:`anc_core.wiener.wiener_solution` computes it for S. Any update of this
 structure (Eq. (18), or one filtered through G) ends at or above it; the Wiener bound of S
 is the bound of every linear controller of L taps. Where the decoupler leaves a residual
 (a causal inverse of S to a pure delay cannot be exact), the structure bound sits above the
@@ -81,7 +81,7 @@ class Bound:
 
 
 def _bound(ps: PathSet, secondary: np.ndarray, rxx: np.ndarray, L: int) -> Bound:
-    from .controllers.wiener import wiener_solution
+    from .wiener import wiener_solution
 
     model = dataclasses.replace(ps, secondary=np.ascontiguousarray(secondary))
     sol = wiener_solution(model, rxx, L)
@@ -108,7 +108,7 @@ def structure_bound(ps: PathSet, G: np.ndarray, rxx: np.ndarray, L: int) -> Boun
 def bounds(ps: PathSet, decoupler, x: np.ndarray, L: int = 160) -> dict:
     """The Wiener bound and the decoupler's structure bound on the reference ``x`` (R, n):
     per-mic NR (dB) and totals, as JSON-ready numbers."""
-    from .controllers import autocorr
+    from .metrics import autocorr
 
     rxx = autocorr(np.asarray(x, dtype=np.float64), L + ps.Lp + ps.Ls)
     H = decoupler_fir(decoupler, ps.K)

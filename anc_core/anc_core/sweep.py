@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from . import controllers, engine, loudspeaker, metrics, noise, paths, plant
+from . import controllers, engine, loudspeaker, metrics, noise, paths, pathsets, plant
 from .controllers import ControllerConfig
 
 AXES = {  # name: (type, check, default)
@@ -141,7 +141,7 @@ class Spec:
         for m in spec.values('secondary_model'):
             if m not in ('paths', 'identify'):
                 try:
-                    paths.resolve(m)
+                    pathsets.resolve(m)
                 except paths.PathSetError as exc:
                     raise SweepError(f'{where}: secondary_model {m!r}: paths, identify or a '
                                      f'path set ({exc})') from None
@@ -153,7 +153,7 @@ class Spec:
         for ch in spec.values('secondary_change'):
             for p in spec.values('paths'):
                 try:
-                    plant.parse_secondary_change(ch, paths.resolve(p))
+                    plant.parse_secondary_change(ch, pathsets.resolve(p))
                 except ValueError as exc:
                     raise SweepError(f'{where}: {exc}') from None
         return spec
@@ -226,7 +226,7 @@ def run_cell(cell: dict, record: tuple = ()) -> dict:
     t0 = time.perf_counter()
     row = {k: cell[k] for k in AXES}
     try:
-        ps = paths.resolve(cell['paths'])
+        ps = pathsets.resolve(cell['paths'])
         n = int(round(cell['seconds'] * ps.fs))
         eta = -np.inf if cell['eta_db'] <= -200 else cell['eta_db']
         sig = plant.make_signals(ps, cell['noise'], n, cell['seed'], eta)
@@ -282,7 +282,7 @@ def known_curve(cell: dict, ps) -> loudspeaker.Loudspeaker | None:
 def prepare(ps_name: str, algorithm: str, cell: dict) -> str:
     """Train (once, into the shared model cache) what ``algorithm`` needs on ``ps_name``
     (through the cell's loudspeaker curve where its controller knows it)."""
-    ps = paths.resolve(ps_name)
+    ps = pathsets.resolve(ps_name)
     cls = controllers.REGISTRY[algorithm]
     cfg = _cfg(cell)
     curve = known_curve(cell, ps)
@@ -409,7 +409,7 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
     sets = {}  # each path set resolved once
     for name in spec.values('paths'):
         try:
-            sets[name] = paths.resolve(name)
+            sets[name] = pathsets.resolve(name)
         except (paths.PathSetError, ValueError) as exc:
             raise SweepError(f'paths {name!r}: {exc}') from None
     digests = {name: ps.digest() for name, ps in sets.items()}
@@ -440,7 +440,7 @@ def run(spec: Spec, out, workers: int | None = None, scheduler: str | None = Non
                 continue  # its model is measured in the cell (and trained there)
             model = c['paths'] if c['secondary_model'] == 'paths' else c['secondary_model']
             k = (model, c['algorithm'], c['noise'], c['tau'], c.get('loudspeaker', ''))
-            ps_model = paths.resolve(model)
+            ps_model = pathsets.resolve(model)
             if k not in need and controllers.REGISTRY[c['algorithm']].needs_training(
                     _cfg(c), ps_model, known_curve(c, ps_model)):
                 need[k] = dict(c, paths=model)

@@ -16,8 +16,8 @@ import numpy as np
 
 from . import engine, plant
 from .controllers import ControllerConfig
-from .controllers.wiener import xcorr
 from .paths import PathSet
+from .wiener import xcorr
 
 
 def eq10_modeling_error(p: np.ndarray, s: np.ndarray, L: int,

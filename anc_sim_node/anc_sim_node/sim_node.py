@@ -34,7 +34,7 @@ from std_msgs.msg import String
 
 from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import declare
-from anc_core import paths, runtime
+from anc_core import pathsets, runtime
 from anc_core.session import SessionConfig, default_frame
 from anc_core.simloop import SimLoop
 from anc_core.simruntime import SimRuntime
@@ -47,7 +47,7 @@ class SimNode(Node):
         g = self.cfg = declare(self, graphparams.SIM, read_only=True)
         if g['mode'] not in graphparams.MODES:
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
-        ps = self.ps = paths.resolve(g['paths'], fs=g['fs'] or None)
+        ps = self.ps = pathsets.resolve(g['paths'], fs=g['fs'] or None)
         N = g['frame_size'] or default_frame(g['mode'])
         self.rt = SimRuntime(SessionConfig.for_paths(
             ps, N, paths=g['paths'], scenario=g['scenario'], mode=g['mode'],

@@ -4,7 +4,7 @@ controller through the runtime the controller node runs."""
 import numpy as np
 import pytest
 
-from anc_core import controllers, engine, paths, plant
+from anc_core import controllers, engine, paths, pathsets, plant
 from anc_core.controllers import ControllerConfig
 from anc_core.deep_manc import train as dm_train
 
@@ -15,7 +15,7 @@ def _nr_db(d, e, skip):
 
 @pytest.fixture(scope='module')
 def r2():
-    return paths.builtin('cabin8-r2')
+    return pathsets.builtin('cabin8-r2')
 
 
 def test_two_reference_wiener_bound_is_what_its_controller_achieves(r2):
@@ -138,7 +138,7 @@ def test_the_inverse_regularization_is_the_one_that_decouples_best_and_the_cabin
     from anc_core import decoupling, inverse, metrics
     from anc_core.controllers.decoupled import FIRDecoupler
 
-    ps = paths.resolve('cabin8')
+    ps = pathsets.resolve('cabin8')
     tau = max(int(ps.direct_delays()['primary'].min()) - 1, 0)
     beta, H, got = inverse.auto_beta(ps.secondary, 64, tau)
     assert got[beta] == min(got.values()) and beta > min(inverse.BETAS)

@@ -135,7 +135,7 @@ def test_a_framed_run_is_guarded_as_the_graph(tmp_path, capsys):
 
 
 def test_bad_arguments_name_their_range_and_bad_files_their_problem(tmp_path, capsys):
-    from anc_core import paths
+    from anc_core import pathsets
     for argv, message in ((['run', '--L', '100000000', '--out', str(tmp_path / 'a')],
                            'out of range 1..4096'),
                           (['train', 'decnet', '--D', '100000000', '--out', str(tmp_path)],
@@ -151,7 +151,7 @@ def test_bad_arguments_name_their_range_and_bad_files_their_problem(tmp_path, ca
                      '/proc/no/such']) == 2
     assert '--out /proc/no/such: cannot create it' in capsys.readouterr().err
     f = tmp_path / 'ps.npz'
-    paths.builtin('freefield').save(f)
+    pathsets.builtin('freefield').save(f)
     z = dict(np.load(f))
     z['secondary'] = z['secondary'] * (1 + 1j)
     np.savez(tmp_path / 'complex.npz', **z)

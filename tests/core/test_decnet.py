@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from anc_core import controllers, engine, fitting, inverse, metrics, paths, plant
+from anc_core import controllers, engine, fitting, inverse, metrics, pathsets, plant
 from anc_core.controllers import ControllerConfig, ControllerError
 from anc_core.decnet import checkpoint, train
 from anc_core.decnet.model import DecNet
@@ -245,7 +245,7 @@ def test_band_limited_update_does_not_drift_where_the_plain_one_does():
     decoupler: the same update as decnet_lms, seconds of wall time): at a large normalized
     step the plain update drifts to worse than no control within 300 s; adapting in the
     band where the decoupled plant has a margin holds its level."""
-    ps = paths.builtin('room-far')
+    ps = pathsets.builtin('room-far')
     sig = plant.make_signals(ps, 'white', 300 * ps.fs, seed=3)
     out = {}
     for band in ('off', 'auto'):
@@ -263,9 +263,9 @@ def test_band_limited_update_does_not_drift_where_the_plain_one_does():
 def test_robust_decnet_loads_for_each_of_its_sets_and_refuses_another(tmp_path, freefield):
     """A DecNet trained over several sets records every set's hash: it loads for each
     without an override and is refused for a set it was not trained on."""
-    a = paths.builtin('freefield', seed=1)
-    b = paths.builtin('freefield', seed=2)
-    held_out = paths.builtin('freefield', seed=3)
+    a = pathsets.builtin('freefield', seed=1)
+    b = pathsets.builtin('freefield', seed=2)
+    held_out = pathsets.builtin('freefield', seed=3)
     cfg = train.default_config(freefield, D=16, H=32,
                                tau=min(train.default_tau(o) for o in (freefield, a, b)))
     model, info = train.train(freefield, cfg, SMALL, progress=False, also=(a, b))

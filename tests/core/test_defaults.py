@@ -5,7 +5,7 @@ models are trained on first use for any set (not only the built-ins)."""
 import numpy as np
 import pytest
 
-from anc_core import checkpoint, controllers, engine, metrics, paths, plant, structure
+from anc_core import checkpoint, controllers, engine, metrics, pathsets, plant, structure
 from anc_core.controllers import ControllerConfig
 from anc_core.decnet import train
 from anc_core.paths import PathSet
@@ -107,10 +107,10 @@ def test_output_limit_scales_with_the_drive_the_set_needs(room):
 
 def test_decnet_trains_on_first_use_for_a_file_set(tmp_path, capsys):
     # A set no one has trained for: room-far with its speakers 6 dB weaker, from a file.
-    base = paths.builtin('room-far')
+    base = pathsets.builtin('room-far')
     f = PathSet(base.primary, 0.5 * base.secondary, base.fs,
                 dict(base.meta, name='seat3')).save(tmp_path / 'seat3.npz')
-    ps = paths.resolve(str(f))
+    ps = pathsets.resolve(str(f))
     ctrl = controllers.make('decnet_lms', ControllerConfig(), ps)
     out = capsys.readouterr().out
     assert "training DecNet for path set 'seat3'" in out
@@ -120,7 +120,7 @@ def test_decnet_trains_on_first_use_for_a_file_set(tmp_path, capsys):
     # the equalizing decoupler at the delay of its highest structure bound on this set
     choice = structure.target_tau(ps, 'equalize')
     assert (ctrl.target, ctrl.tau) == ('equalize', choice['tau'])
-    again = controllers.make('decnet_lms', ControllerConfig(), paths.resolve(str(f)))
+    again = controllers.make('decnet_lms', ControllerConfig(), pathsets.resolve(str(f)))
     assert again.model_dir == ctrl.model_dir
     assert 'training' not in capsys.readouterr().out  # cached by the set's SHA-256
     sig = plant.make_signals(ps, 'white', 30_000, seed=0)

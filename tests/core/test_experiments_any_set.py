@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 
-from anc_core import cli, paths
+from anc_core import cli, pathsets
 from anc_core.experiments import fig5, fig6
 from anc_core.paths import PathSet
 
 
 def _file_set(tmp_path, name, base='room-far', gain=0.1):
-    ps = paths.builtin(base)
+    ps = pathsets.builtin(base)
     return str(PathSet(gain * ps.primary, gain * ps.secondary, ps.fs,
                        dict(ps.meta, name=name)).save(tmp_path / f'{name}.npz'))
 
@@ -73,7 +73,7 @@ def test_fig6_builtin_pairs():
 
 
 def test_fig5_tuning_is_cached_per_set_and_noise(tmp_path, capsys):
-    ps = paths.resolve(_file_set(tmp_path, 'seatC'))
+    ps = pathsets.resolve(_file_set(tmp_path, 'seatC'))
     n = 8000
     first = fig5.tuned_steps(ps, ['dc_fxlms'], n, 'white', L=160)
     assert 'from the cache' not in capsys.readouterr().out

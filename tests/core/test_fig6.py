@@ -5,14 +5,14 @@ import json
 
 import numpy as np
 
-from anc_core import controllers, engine, metrics, paths
+from anc_core import controllers, engine, metrics, pathsets
 from anc_core.controllers import ControllerConfig
 from anc_core.experiments import fig6
 from anc_core.plant import StreamingFIR
 
 
 def test_switch_happens_at_the_stated_sample_in_the_offline_engine(room):
-    moved = paths.builtin('room-moved')
+    moved = pathsets.builtin('room-moved')
     ps, other, n0, sig = fig6.session(seconds=3.0, switch_s=1.25, seed=3)
     assert n0 == 2500 and ps.name == 'room' and other.name == 'room-moved'
     d_room = StreamingFIR(room.primary)(sig.x)
@@ -32,7 +32,7 @@ def test_switch_happens_at_the_stated_sample_in_the_offline_engine(room):
 
 
 def test_a_fixed_controller_cannot_follow_the_change_and_the_bound_is_recomputed(room):
-    moved = paths.builtin('room-moved')
+    moved = pathsets.builtin('room-moved')
     ps, _, n0, sig = fig6.session(seconds=12.0, switch_s=6.0, seed=4)
     w_room = engine.run(room, 'wiener', sig, ControllerConfig())
     w_moved = engine.run(moved, 'wiener', sig, ControllerConfig())

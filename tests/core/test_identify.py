@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from anc_core import controllers, engine, identify, metrics, paths, plant
+from anc_core import controllers, engine, identify, metrics, paths, pathsets, plant
 from anc_core.controllers import ControllerConfig, ControllerError
 from anc_core.controllers.decoupled import PAPER_FORM
 from anc_core.experiments.selfcal import latency_set, longest_louder_s, recovery_s
@@ -51,7 +51,7 @@ def test_joint_ls_blocks_equal_one_whole_update():
 @pytest.mark.parametrize('name', ['room', 'room-far'])
 @pytest.mark.parametrize('kind', ['white', 'car'])
 def test_startup_identification_within_minus_20_db_on_every_path(name, kind):
-    ps = paths.builtin(name)
+    ps = pathsets.builtin(name)
     model, ev, mis = identify.identify_offline(ps, kind, 3.0, seed=2)
     assert mis.shape == (ps.K, ps.K)
     assert np.all(mis <= -20.0), mis
@@ -70,7 +70,7 @@ def test_startup_identification_within_minus_20_db_on_every_path(name, kind):
 def test_identification_aims_the_aux_level_whatever_the_gains():
     """Secondary paths 40 dB louder and primary 20 dB quieter than room: the aux noise still
     lands at aux_db below the error at the loudest mic, and the model is as good."""
-    base = paths.builtin('room')
+    base = pathsets.builtin('room')
     for gs, gp in ((1.0, 1.0), (100.0, 0.1)):
         ps = _scaled(base, gs, gp)
         N = 32
@@ -106,7 +106,7 @@ def test_every_secondary_change_form(room):
     g = plant.parse_secondary_change('gain:6@1', room)
     np.testing.assert_allclose(g.S, room.secondary * 10 ** 0.3)
     j = plant.parse_secondary_change('room~12@2.5', room)
-    np.testing.assert_array_equal(j.S, paths.builtin('room', seed=12).secondary)
+    np.testing.assert_array_equal(j.S, pathsets.builtin('room', seed=12).secondary)
     assert j.n0 == 5000 and j.frame(32) == 157
     assert plant.parse_secondary_change('', room) is None
     for bad, word in (('delay:x@1', 'delay'), ('gain:100@1', 'gain'), ('room@', 'time'),
@@ -171,7 +171,7 @@ def test_identify_reaches_the_known_s_reduction(room, alg):
 
 def test_identify_never_gives_the_controller_the_plant(monkeypatch):
     """The controller is built only on what the self-calibration measured."""
-    plant_ps = paths.resolve('room~12')
+    plant_ps = pathsets.resolve('room~12')
     seen = []
     real = engine.make_controller
 
@@ -190,7 +190,7 @@ def test_identify_never_gives_the_controller_the_plant(monkeypatch):
 def test_a_stale_model_diverges_and_identify_recovers_on_a_latency():
     """1 ms more on every secondary path: built on the nominal room the controller is held
     muted by the guard; measuring its paths it reaches the known-S reduction."""
-    room = paths.builtin('room')
+    room = pathsets.builtin('room')
     plant_ps = latency_set(room, 1.0)
     stale, rts = _session(plant_ps, 'c_fxlms', room)
     known, _ = _session(plant_ps, 'c_fxlms', 'paths')
@@ -317,18 +317,18 @@ def test_a_model_file_of_another_k_or_fs_is_refused(room, tmp_path):
 
 
 def test_jittered_builtin_spec(room):
-    j = paths.resolve('room~11')
-    assert j.digest() == paths.builtin('room', seed=11).digest() != room.digest()
+    j = pathsets.resolve('room~11')
+    assert j.digest() == pathsets.builtin('room', seed=11).digest() != room.digest()
     for bad in ('room~', 'room~-1', 'room~1.5'):
         with pytest.raises(paths.PathSetError, match='seed'):
-            paths.resolve(bad)
+            pathsets.resolve(bad)
 
 
 def test_a_decoupler_that_cannot_be_causal_is_refused_and_c_fxlms_drives():
     """5 ms of latency on room: the secondary paths take longer than the primary path, so
     no decoupler to tau < primary delay exists. With the exact model the build says why;
     with a measured one the fallback (c_fxlms, which learns the delay) drives instead."""
-    plant_ps = latency_set(paths.builtin('room'), 5.0)
+    plant_ps = latency_set(pathsets.builtin('room'), 5.0)
     paper = ControllerConfig(**PAPER_FORM)
     for alg in ('decnet_lms', 'inverse_fxlms'):
         with pytest.raises((ControllerError, ValueError), match='cannot decouple'):

@@ -6,7 +6,7 @@ whole-signal processing on the 8-channel cabin."""
 import numpy as np
 import pytest
 
-from anc_core import engine, kernels, paths, plant, reference
+from anc_core import engine, kernels, pathsets, plant, reference
 from anc_core.controllers import ControllerConfig
 from anc_core.decnet.infer import BATCH_MIN
 
@@ -97,7 +97,7 @@ def test_state_restored_mid_stream():
 
 @pytest.fixture(scope='module')
 def cabin8():
-    return paths.builtin('cabin8')
+    return pathsets.builtin('cabin8')
 
 
 @pytest.mark.parametrize('frame', [1, 32])

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from anc_core import paths
+from anc_core import paths, pathsets
 from anc_core.paths import PathSet, PathSetError
 
 
@@ -24,7 +24,7 @@ def test_fractional_delay_offset_removed(room):
 
 def test_primary_paths_are_causal_and_later_than_secondary(room):
     for name in ('room', 'room-moved', 'room-far', 'room-far-moved'):
-        ps = paths.builtin(name)
+        ps = pathsets.builtin(name)
         d = ps.direct_delays()
         assert d['primary'].min() > d['secondary'].max() + 3
         # No energy before the direct sound beyond the band-limited onset of a fractional
@@ -34,20 +34,20 @@ def test_primary_paths_are_causal_and_later_than_secondary(room):
 
 def test_room_far_leaves_a_causality_margin_of_16_samples(room):
     for name in ('room-far', 'room-far-moved'):
-        ps = paths.builtin(name)
+        ps = pathsets.builtin(name)
         d = ps.direct_delays()
         assert d['primary'].min() >= d['secondary'].max() + 16
         # The same room and speakers: the secondary paths are room's.
         np.testing.assert_array_equal(ps.secondary, room.secondary)
-    far, moved = paths.builtin('room-far'), paths.builtin('room-far-moved')
+    far, moved = pathsets.builtin('room-far'), pathsets.builtin('room-far-moved')
     assert not np.allclose(far.primary, moved.primary)
 
 
 def test_pyroomacoustics_settings_restored():
     import pyroomacoustics as pra
-    paths._CACHE.clear()
+    pathsets._CACHE.clear()
     before = pra.constants.get('rir_hpf_enable')
-    paths.builtin('room')
+    pathsets.builtin('room')
     assert pra.constants.get('rir_hpf_enable') == before
 
 
@@ -60,7 +60,7 @@ def test_decentralized_stability_margin_positive(room, freefield):
 
 
 def test_room_moved_changes_only_the_primary_paths(room):
-    moved = paths.builtin('room-moved')
+    moved = pathsets.builtin('room-moved')
     np.testing.assert_array_equal(moved.secondary, room.secondary)
     assert not np.allclose(moved.primary, room.primary)
 
@@ -72,10 +72,10 @@ def test_freefield_is_pure_delays(freefield):
 
 
 def test_seed_jitters_positions():
-    a = paths.builtin('room', seed=1)
-    b = paths.builtin('room', seed=2)
+    a = pathsets.builtin('room', seed=1)
+    b = pathsets.builtin('room', seed=2)
     assert a.digest() != b.digest()
-    assert paths.builtin('room', seed=1) is a
+    assert pathsets.builtin('room', seed=1) is a
 
 
 def test_save_load_round_trip(tmp_path, room):
@@ -83,7 +83,7 @@ def test_save_load_round_trip(tmp_path, room):
     back = paths.load(f)
     assert back.digest() == room.digest()
     assert back.meta['rt60_s'] == 0.35
-    assert paths.resolve(str(f), fs=2000).digest() == room.digest()
+    assert pathsets.resolve(str(f), fs=2000).digest() == room.digest()
 
 
 def test_two_dimensional_primary_accepted():
@@ -133,7 +133,7 @@ def test_corrupt_and_missing_files(tmp_path):
     with pytest.raises(PathSetError, match='not found'):
         paths.load(tmp_path / 'nope.npz')
     with pytest.raises(PathSetError, match='unknown path set'):
-        paths.resolve('kitchen')
+        pathsets.resolve('kitchen')
 
 
 def test_fs_mismatch(tmp_path):
@@ -163,7 +163,7 @@ def test_the_reference_count_is_the_primary_paths_second_axis():
 def test_the_free_field_has_the_spherical_spreading_of_its_layout():
     """Every free-field path is one tap of gain 1/(4 pi r) at the delay r / c of its
     source-to-mic distance (the layout in the set's metadata)."""
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     mics, spk = np.array(ps.meta['mics']), np.array(ps.meta['speakers'])
     src = np.array(ps.meta['primary_source'])
     for k in range(ps.K):
@@ -184,12 +184,12 @@ def test_a_built_in_set_is_read_back_from_the_disk_cache(tmp_path, monkeypatch):
     """A built set is kept under the cache directory and, in a new process (an empty
     in-memory cache), read from there rather than built again."""
     monkeypatch.setenv('ANC_CACHE_DIR', str(tmp_path))
-    monkeypatch.setattr(paths, '_CACHE', {})
-    built = paths.builtin('freefield')
+    monkeypatch.setattr(pathsets, '_CACHE', {})
+    built = pathsets.builtin('freefield')
     (f,) = (tmp_path / 'paths').glob('freefield-*.npz')
     PathSet(2 * built.primary, built.secondary, built.fs, dict(built.meta)).save(f)
-    monkeypatch.setattr(paths, '_CACHE', {})
-    again = paths.builtin('freefield')
+    monkeypatch.setattr(pathsets, '_CACHE', {})
+    again = pathsets.builtin('freefield')
     np.testing.assert_array_equal(again.primary, 2 * built.primary)
 
 
@@ -229,7 +229,7 @@ def test_a_channel_is_named_by_the_mic_number_the_reports_use(room):
 
 @pytest.mark.parametrize('name,K,R', [('cabin4', 4, 1), ('cabin8', 8, 1), ('cabin8-r2', 8, 2)])
 def test_cabin_sets_are_causal_with_tails_kept(name, K, R):
-    ps = paths.builtin(name)
+    ps = pathsets.builtin(name)
     assert (ps.K, ps.R, ps.fs) == (K, R, 2000)
     d = ps.direct_delays()
     # Every primary direct sound arrives after every secondary one, own or across seats.
@@ -251,7 +251,7 @@ def test_cabin_sets_are_causal_with_tails_kept(name, K, R):
 
 
 def test_cabin_variants_change_only_what_they_say():
-    c8, r2, moved = (paths.builtin(n) for n in ('cabin8', 'cabin8-r2', 'cabin8-moved'))
+    c8, r2, moved = (pathsets.builtin(n) for n in ('cabin8', 'cabin8-r2', 'cabin8-moved'))
     # A second source (road) adds a reference; the engine's paths stay as they are.
     np.testing.assert_allclose(r2.primary[:, 0], c8.primary[:, 0], atol=1e-12)
     np.testing.assert_array_equal(r2.secondary, c8.secondary)
@@ -259,7 +259,7 @@ def test_cabin_variants_change_only_what_they_say():
     np.testing.assert_array_equal(moved.secondary, c8.secondary)
     assert not np.allclose(moved.primary, c8.primary)
     # Two speakers per seat: more crosstalk than one per seat (the nearest other path).
-    c4 = paths.builtin('cabin4')
+    c4 = pathsets.builtin('cabin4')
 
     def nearest_cross_db(ps):
         e = np.sum(ps.secondary ** 2, axis=-1)
@@ -268,7 +268,7 @@ def test_cabin_variants_change_only_what_they_say():
 
     assert nearest_cross_db(c8) > nearest_cross_db(c4) + 3
     # Another seat (jitter): the same shapes, positions within 5 cm, other paths.
-    j = paths.resolve('cabin8~3')
+    j = pathsets.resolve('cabin8~3')
     assert j.secondary.shape == c8.secondary.shape
     moved_by = np.abs(np.array(j.meta['mics']) - np.array(c8.meta['mics']))
     assert 0 < moved_by.max() <= 0.05 + 1e-9
@@ -281,7 +281,7 @@ def test_paths_show_draws_the_cabin_layout(tmp_path, monkeypatch):
     save = Figure.savefig
     monkeypatch.setattr(Figure, 'savefig', lambda fig, *a, **k: (seen.append(fig),
                                                                   save(fig, *a, **k)))
-    ps = paths.builtin('cabin8-r2')
+    ps = pathsets.builtin('cabin8-r2')
     assert paths.plot(ps, tmp_path / 'c.png').is_file()
     top = [a for a in seen[0].get_axes() if a.get_title() == 'layout from above'][0]
     # Loudspeakers, microphones and the two primary sources at their recorded x, y.

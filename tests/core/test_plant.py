@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from anc_core import paths, plant
+from anc_core import paths, pathsets, plant
 from anc_core.plant import FrameError, Plant, StreamingFIR
 
 
@@ -90,7 +90,7 @@ def test_signal_stream_blocks_join_without_a_break(room):
 
 
 def test_path_switch_at_the_stated_sample(room):
-    moved = paths.builtin('room-moved')
+    moved = pathsets.builtin('room-moved')
     sig = plant.make_signals(room, 'white', 4000, seed=1, switch=(moved, 2500))
     np.testing.assert_array_equal(sig.d[:, :2500], StreamingFIR(room.primary)(sig.x)[:, :2500])
     np.testing.assert_array_equal(sig.d[:, 2500:], StreamingFIR(moved.primary)(sig.x)[:, 2500:])
@@ -105,7 +105,7 @@ def test_path_switch_at_the_stated_sample(room):
 @pytest.mark.parametrize('kind', ['white', 'car'])
 def test_long_sessions_are_the_stream_and_short_ones_one_block(room, kind, monkeypatch):
     monkeypatch.setattr(plant, 'BLOCK_S', 0.5)  # 1000 samples at 2 kHz
-    moved = paths.builtin('room-moved')
+    moved = pathsets.builtin('room-moved')
     short = plant.make_signals(room, kind, 1000, seed=4, switch=(moved, 600))
     one = plant.SignalStream(room, kind, 4, switch=(moved, 600), block=1000).frame(0, 1000)
     for a, b in zip((short.x, short.d, short.eta), one, strict=True):
@@ -126,7 +126,7 @@ def test_a_prefetching_stream_gives_the_same_samples_drawn_off_the_callers_threa
     """Prefetch moves the block draws (30-50 ms each on `room`) into a worker thread: a
     wall-clock caller never draws at a block edge, and the samples are the same."""
     import threading
-    moved = paths.builtin('room-moved')
+    moved = pathsets.builtin('room-moved')
     plain = plant.SignalStream(room, kind, 4, switch=(moved, 2100), block=1000)
     ahead = plant.SignalStream(room, kind, 4, switch=(moved, 2100), block=1000,
                                prefetch=True, total=4000)

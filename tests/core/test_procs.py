@@ -7,13 +7,13 @@ import time
 
 import pytest
 
-from anc_core import paths, procs
+from anc_core import pathsets, procs
 from anc_core.controllers import ControllerConfig, ControllerError
 
 
 def test_a_training_error_comes_back_and_a_training_stops_at_once(tmp_path, monkeypatch):
     monkeypatch.setenv('ANC_CACHE_DIR', str(tmp_path / 'empty'))
-    room = paths.builtin('room')
+    room = pathsets.builtin('room')
     with pytest.raises(ControllerError, match='unknown algorithm'):
         procs.prepare_in_subprocess('nope', ControllerConfig(), room)
     # an error raised in the child comes back as it was: a cache under a regular file

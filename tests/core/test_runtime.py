@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anc_core import controllers, engine, metrics, paths, plant, runtime
+from anc_core import controllers, engine, metrics, pathsets, plant, runtime
 from anc_core.controllers import ControllerConfig
 from anc_core.session import (
     BackOff,
@@ -143,7 +143,7 @@ def test_a_lost_error_frame_is_skipped_and_counted(room):
 @settings(max_examples=40, deadline=None)
 @given(st.data())
 def test_any_arrival_order_gives_the_same_session(data):
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     frames = 12
     sig = plant.make_signals(ps, 'white', frames * N, seed=2)
     ref_e, _ = lockstep(ps, _runtime(ps, cfg=ControllerConfig(L=16)), sig, frames)
@@ -366,7 +366,7 @@ def test_junk_and_a_swap_at_any_frame_change_nothing_but_the_swap(data):
     # Far-future and past stamps, malformed frames and impostors between the real frames,
     # and a swap to another controller at a random frame: the session equals the clean one
     # with the same swap, and every junk frame is counted.
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     frames = 16
     sig = plant.make_signals(ps, 'white', frames * N, seed=3)
     swap_at = data.draw(st.integers(0, frames - 1))

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from anc_core import engine, metrics, paths, plant
+from anc_core import engine, metrics, pathsets, plant
 from anc_core.controllers import ControllerConfig
 from anc_core.session import SessionConfig
 from anc_core.simruntime import SimRuntime
@@ -18,7 +18,7 @@ def session(ps, seconds=2.0, **kw):
 
 @pytest.fixture(scope='module')
 def room():
-    return paths.builtin('room')
+    return pathsets.builtin('room')
 
 
 def lockstep(sim, ctrl_rt, frames):

@@ -4,7 +4,7 @@ updates through the measured decoupled plant G."""
 import numpy as np
 import pytest
 
-from anc_core import engine, paths, plant, structure
+from anc_core import engine, paths, pathsets, plant, structure
 from anc_core.controllers import ControllerConfig, ControllerError, autocorr
 from anc_core.inverse import ls_inverse
 
@@ -28,7 +28,7 @@ def test_identity_decoupler_gives_the_wiener_bound(room, sig_room):
 def test_structure_bound_matches_a_least_squares_solve_on_the_signals():
     # a small set: K = 2, short paths; the optimal filters of L taps through G fitted to the
     # simulated signals by least squares give the bound's error power
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     rng = np.random.default_rng(3)
     S = ps.secondary + 0.3 * rng.standard_normal(ps.secondary.shape) * np.max(
         np.abs(ps.secondary))
@@ -68,7 +68,7 @@ def test_crosstalk_decoupler_keeps_each_direct_path(room):
 
 
 def test_the_delay_target_caps_the_cabin_and_the_crosstalk_one_does_not():
-    c = structure.choose_target(paths.builtin('cabin4'))
+    c = structure.choose_target(pathsets.builtin('cabin4'))
     by = {(t, tau): v for t, tau, v in c['candidates']}
     assert by['delay', c['candidates'][0][1]] < c['wiener_db'] - 10
     assert c['target'] == 'crosstalk' and c['structure_db'] > c['wiener_db'] - 3.5
@@ -178,7 +178,7 @@ def test_allpass_part_is_all_pass_and_leaves_a_minimum_phase_rest(room):
 def test_allpass_target_converges_fast_on_the_cabin():
     # the all-pass decoupler leaves each filter a plant that is almost a delay: on cabin4
     # within 3 dB of its end within 20 s, where c_fxlms takes about a minute
-    ps = paths.builtin('cabin4')
+    ps = pathsets.builtin('cabin4')
     sig = plant.make_signals(ps, 'white', ps.fs * 60, seed=3)
     cfg = ControllerConfig(decnet_target='allpass', decnet_update='decoupled')
     res = engine.run(ps, 'inverse_fxlms', sig, dataclass_replace(cfg, inverse_length=32),
@@ -234,7 +234,7 @@ def test_equalize_target_converges_fast_and_ends_near_c_fxlms_on_the_cabin():
     # still climbing after a minute; the equalizing one flattens them down to -10 dB: within
     # 3 dB of its end within 20 s, ahead of c_fxlms and of the crosstalk-only one there,
     # and within 1.5 dB of c_fxlms at the end of a 60-s run (c_fxlms still converging)
-    ps = paths.builtin('cabin4')
+    ps = pathsets.builtin('cabin4')
     fs = ps.fs
     sig = plant.make_signals(ps, 'white', fs * 60, seed=3)
     runs = {t: engine.run(ps, 'inverse_fxlms', sig, ControllerConfig(
@@ -252,7 +252,7 @@ def test_equalize_target_converges_fast_and_ends_near_c_fxlms_on_the_cabin():
 
 def test_equalize_delay_is_the_one_of_highest_bound_and_below_the_primary_delay():
     for name in ('cabin4', 'room'):
-        ps = paths.builtin(name)
+        ps = pathsets.builtin(name)
         c = structure.target_tau(ps, 'equalize')
         pd = int(ps.direct_delays()['primary'].min())
         taus = [t for t, _ in c['candidates']]
@@ -262,7 +262,7 @@ def test_equalize_delay_is_the_one_of_highest_bound_and_below_the_primary_delay(
         # within 3.5 dB of the Wiener bound (white reference)
         assert c['structure_db'] > structure.choose_target(ps)['wiener_db'] - 3.5
     with pytest.raises(ValueError, match='crosstalk, allpass or equalize'):
-        structure.target_tau(paths.builtin('room'), 'delay')
+        structure.target_tau(pathsets.builtin('room'), 'delay')
 
 
 def test_the_paper_update_drifts_to_the_fixed_point_the_structure_predicts(room):
@@ -303,7 +303,7 @@ def test_anc_train_decnet_takes_the_target_and_its_delay(tmp_path, capsys):
     assert cli.main(['train', 'decnet', '--paths', 'freefield', '--out', str(out),
                      '--epochs', '1', '--D', '8', '--H', '8', '--target', 'equalize']) == 0
     meta = json.loads((out / 'decnet.json').read_text())
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     assert meta['config']['target'] == 'equalize'
     assert meta['config']['tau'] == structure.target_tau(ps, 'equalize', D=8)['tau']
     assert np.asarray(meta['decoupled_fir']).shape[:2] == (ps.K, ps.K)
@@ -342,7 +342,7 @@ def test_the_delay_choice_is_kept_on_disk_and_a_corrupt_entry_is_recomputed(tmp_
                                                                            monkeypatch):
     # a build asks for it each time (1-2.5 s of least squares): computed once per set
     monkeypatch.setenv('ANC_CACHE_DIR', str(tmp_path))
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     structure._SHAPED_TAU.clear()
     first = structure.target_tau(ps, 'equalize')
     files = list((tmp_path / 'structure').glob('*.json'))

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from anc_core import cli, engine, metrics, paths, plant, sweep
+from anc_core import cli, engine, metrics, pathsets, plant, sweep
 from anc_core.controllers import ControllerConfig
 
 SPEC = """
@@ -52,7 +52,7 @@ def test_a_cell_is_the_same_run_as_anc_run():
     cell = next(sweep.Spec.from_dict({'axes': {'seed': [4]}, 'fixed': {
         'paths': 'freefield', 'algorithm': 'c_fxlms', 'seconds': 1.0, 'L': 32}}).cells())
     row = sweep.run_cell(cell)
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     sig = plant.make_signals(ps, 'white', ps.fs, 4, -40.0)
     res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(L=32))
     assert row['nr_db'] == [float(v) for v in metrics.nr_db(res.d, res.e)]

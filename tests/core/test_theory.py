@@ -1,13 +1,13 @@
 import numpy as np
 import pytest
 
-from anc_core import paths, theory
+from anc_core import pathsets, theory
 from anc_core.metrics import db
 
 
 @pytest.mark.parametrize('case', ['room', 'freefield'])
 def test_eq10_theory_matches_simulation(case):
-    ps = paths.builtin(case).channel(0)
+    ps = pathsets.builtin(case).channel(0)
     for L in (16, 64, 112, 160, 208, 256):
         eps, dpow = theory.eq10_modeling_error(ps.primary[0, 0], ps.secondary[0, 0], L)
         sim = theory.simulated_modeling_error(ps, L, n=20_000, seed=L)
@@ -23,8 +23,8 @@ def test_special_case_unit_secondary_path_has_no_modeling_error():
 
 
 def test_reverberant_floor_stays_high_free_field_vanishes():
-    room = paths.builtin('room').channel(0)
-    ff = paths.builtin('freefield').channel(0)
+    room = pathsets.builtin('room').channel(0)
+    ff = pathsets.builtin('freefield').channel(0)
     eps_room = [theory.eq10_modeling_error(room.primary[0, 0], room.secondary[0, 0], L)
                 for L in (128, 256)]
     eps_ff, dff = theory.eq10_modeling_error(ff.primary[0, 0], ff.secondary[0, 0], 128)
@@ -36,7 +36,7 @@ def test_reverberant_floor_stays_high_free_field_vanishes():
 
 def test_short_controller_cannot_reach_delayed_primary():
     # L shorter than the primary delay difference: nothing can be cancelled.
-    ff = paths.builtin('freefield').channel(0)
+    ff = pathsets.builtin('freefield').channel(0)
     eps, dpow = theory.eq10_modeling_error(ff.primary[0, 0], ff.secondary[0, 0], 4)
     assert eps / dpow > 0.99
 

@@ -8,7 +8,7 @@ import copy
 import numpy as np
 import pytest
 
-from anc_core import controllers, engine, metrics, paths, plant
+from anc_core import controllers, engine, metrics, pathsets, plant
 from anc_core.controllers import ControllerConfig, ControllerError
 from anc_core.controllers.fxlms import WHITEN_MIN_DB, WHITEN_S, whitening_filter
 
@@ -116,7 +116,7 @@ def test_the_cabin_on_car_noise_comes_within_3_db_of_the_wiener_bound():
     """cabin8 (K = 8), car noise, c_fxlms at its defaults: over 140-160 s every seat's
     EMSE is within 3 dB of the Wiener bound's; without the whitening it is not (9.0 dB
     there, 4.0-4.4 dB after 600 s)."""
-    ps = paths.resolve('cabin8')
+    ps = pathsets.resolve('cabin8')
     sig = plant.make_signals(ps, 'car', int(160 * ps.fs), 0)
     tail = slice(140 * ps.fs, None)
 

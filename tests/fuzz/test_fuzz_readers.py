@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from anc_core import noise, paths
+from anc_core import noise, paths, pathsets
 from anc_core.session import SessionConfig, SessionError
 
 N_EXAMPLES = int(os.environ.get('ANC_FUZZ_EXAMPLES', '40'))
@@ -276,7 +276,7 @@ def test_session_config_from_any_text(text):
 # -- path sets -----------------------------------------------------------------------------
 @pytest.fixture(scope='module')
 def npz_bytes(tmp_path_factory):
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     f = tmp_path_factory.mktemp('ps') / 'ff.npz'
     ps.save(f)
     return f.read_bytes()
@@ -301,7 +301,7 @@ def test_path_set_loads_or_refuses(npz_bytes, tmp_path_factory, data):
 @pytest.fixture(scope='module')
 def ckpt(tmp_path_factory):
     from anc_core.decnet import train
-    ps = paths.builtin('freefield')
+    ps = pathsets.builtin('freefield')
     cfg = train.default_config(ps, D=8, H=8)
     model, info = train.train(ps, cfg, train.TrainConfig(epochs=1, steps_per_epoch=1,
                                                          batch=2, T=64), progress=False)

@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 
 from anc_bringup import bag, codec, launcher, qos, session
 from anc_bringup.recorder import TYPES
-from anc_core import analysis, engine, paths, plant
+from anc_core import analysis, engine, pathsets, plant
 from anc_core.controllers import ControllerConfig
 
 from . import graph
@@ -108,7 +108,7 @@ def test_rosbags_reads_the_directory_and_the_bare_mcap(recorded):
 
 
 def _offline(algorithm='c_fxlms'):
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', NFRAMES * N, 3, -40.0)
     return ps, engine.run(ps, algorithm, sig, ControllerConfig(), frame_size=N)
 
@@ -609,9 +609,9 @@ def test_a_lost_frame_is_reported_by_the_recorder_and_the_analysis(tmp_path):
     w = bag.BagWriter(src)
     for t in (qos.CONFIG, qos.CLOCK, *FRAME_TOPICS):
         w.add_topic(t, TYPES[t])
-    from anc_core import paths as _paths
+    from anc_core import pathsets
     cfg = {'fs': FS, 'K': 2, 'R': 1, 'N': N, 'paths': 'room', 'paths_name': 'room',
-           'paths_sha256': _paths.builtin('room').digest()}
+           'paths_sha256': pathsets.builtin('room').digest()}
     w.write(qos.CONFIG, serialize_message(String(data=_json.dumps(cfg))), 1)
     rerun.write_frames(w, res, N, FS, 10)
     w.close()

@@ -3,7 +3,7 @@ stated sample (inside a frame), and the closed loop equals the offline engine's.
 
 import numpy as np
 
-from anc_core import engine, paths, plant
+from anc_core import engine, pathsets, plant
 from anc_core.controllers import ControllerConfig
 
 from .test_graph import run_session
@@ -17,7 +17,7 @@ def test_graph_switches_primary_paths_at_the_stated_sample(tmp_path):
     assert rep['drive_timeouts'] == 0
     # (white noise: on car noise c_fxlms and dc_fxlms at their default steps diverge with
     # frames of 32, change or not; the guard then trips and the graph differs by design)
-    room, moved = paths.builtin('room'), paths.builtin('room-moved')
+    room, moved = pathsets.builtin('room'), pathsets.builtin('room-moved')
     n0 = 2500
     x = z['x']
     d_room = plant.StreamingFIR(room.primary)(x)
@@ -37,7 +37,7 @@ def test_graph_switches_primary_paths_at_the_stated_sample(tmp_path):
 def test_deep_manc_in_the_graph_equals_the_offline_engine_across_the_switch(tmp_path):
     from anc_core.deep_manc import train
 
-    room, moved = paths.builtin('room'), paths.builtin('room-moved')
+    room, moved = pathsets.builtin('room'), pathsets.builtin('room-moved')
     cfg = train.default_config(room, C=8, dilations=(1, 2, 4, 8), H=8, lstm_layers=1)
     tc = train.TrainConfig(epochs=3, steps_per_epoch=5, batch=8, T=256, ctx=64,
                            train_seconds=10.0, val_seconds=2.0)

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from anc_core import controllers, engine, metrics, paths, plant
+from anc_core import controllers, engine, metrics, pathsets, plant
 from anc_core.controllers import ControllerConfig
 
 from .graph import graph, json_lines, stop, wait_for_frames
@@ -32,10 +32,10 @@ def test_lockstep_c_fxlms_reduces_error_and_equals_offline_engine(tmp_path):
     assert st['normalized'] is True
     level = np.sqrt(np.mean(z['x'].astype(np.float64) ** 2))
     assert st['output_limit'] == pytest.approx(
-        controllers.default_output_limit(paths.builtin('room'), level), rel=1e-3)
+        controllers.default_output_limit(pathsets.builtin('room'), level), rel=1e-3)
     assert min(rep['nr_db']) > 15
     # the same session offline, frame size 32
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', z['x'].shape[1], 7, -40.0)
     np.testing.assert_array_equal(sig.x, z['x'])
     res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
@@ -86,7 +86,7 @@ def test_guard_trips_on_unstable_mu_and_node_survives(tmp_path):
     assert np.all(np.isfinite(z['e']))
     # the offline engine runs the same runtime: the same trips, the same error
     from anc_core.runtime import GuardConfig
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', z['x'].shape[1], 0, -40.0)
     res, rt = engine.run_guarded(ps, 'c_fxlms', sig, ControllerConfig(mu=0.5), frame_size=32,
                                  output_limit=2.0, guard=GuardConfig(guard_db=10.0))
@@ -112,7 +112,7 @@ def test_malformed_frames_and_gaps_reported_and_survived():
     rclpy.init()
     node = rclpy.create_node('fake_sim')
     try:
-        ps = paths.builtin('room')
+        ps = pathsets.builtin('room')
         cfg = {'fs': 2000, 'K': 2, 'R': 1, 'N': 32, 'paths': 'room', 'paths_name': 'room',
                'paths_sha256': ps.digest(), 'scenario': '', 'mode': 'lockstep'}
         pub_cfg = node.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
@@ -182,7 +182,7 @@ def test_realtime_mode_plays_drives_a_frame_late_and_controls_with_few_misses(tm
     assert 3.9 < rep['wall_s'] < 6.0
     # a loaded CI machine may miss the odd deadline; the bench asserts 0 over 60 s
     assert rep['deadline_misses'] <= 0.05 * rep['frames']
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', z['x'].shape[1], 3, -40.0)
     np.testing.assert_array_equal(sig.x, z['x'])
     res = engine.run(ps.delayed(N), 'c_fxlms', sig, ControllerConfig(), frame_size=N)
@@ -215,7 +215,7 @@ def test_until_stopped_session_streams_and_saves_on_sigint(tmp_path):
     # the stream: blocks of white noise from one generator (x, then eta, per block),
     # each normalized on its own, through the primary paths without a break
     from anc_core import noise
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     rng = np.random.default_rng(0)
     xs = []
     blk = plant.block_samples(ps.fs)
@@ -236,7 +236,7 @@ def test_lockstep_graph_carries_eight_channels_and_two_references(tmp_path):
     assert z['x'].shape == (2, 12_000) and z['e'].shape == (8, 12_000)
     assert z['u'].shape == (8, 12_000)
     assert ctrl[-1]['anc_controller']['model'].startswith('cabin8-r2')
-    ps = paths.builtin('cabin8-r2')
+    ps = pathsets.builtin('cabin8-r2')
     sig = plant.make_signals(ps, 'white', z['x'].shape[1], 3, -40.0)
     res = engine.run(ps, 'c_fxlms', sig, ControllerConfig(), frame_size=32)
     rel = np.max(np.abs(z['e'] - res.e)) / np.sqrt(np.mean(res.e ** 2))

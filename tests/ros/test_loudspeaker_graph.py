@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from anc_core import engine, metrics, paths, plant
+from anc_core import engine, metrics, pathsets, plant
 from anc_core.controllers import ControllerConfig
 from anc_core.session import SessionConfig
 
@@ -26,7 +26,7 @@ def test_lockstep_oracle_inverse_through_the_curve_equals_offline(tmp_path):
     z = np.load(save)
     cfg = SessionConfig.from_json(str(z['config']))
     assert cfg.loudspeaker == 'sef:3' and cfg.loudspeaker_u_ref > 0
-    ps = paths.builtin('room')
+    ps = pathsets.builtin('room')
     sig = plant.make_signals(ps, 'white', z['x'].shape[1], 3, -40.0)
     res = engine.run(ps, 'oracle_inverse', sig, ControllerConfig(), frame_size=32,
                      loudspeaker='sef:3')

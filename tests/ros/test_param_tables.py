@@ -41,8 +41,8 @@ def _shown(v) -> str:
 
 
 @pytest.mark.parametrize('doc, heading, table', [
-    ('README.md', '### anc_sim', 'SIM'),
-    ('README.md', '### anc_controller', 'CONTROLLER'),
+    ('docs/graph.md', '### anc_sim', 'SIM'),
+    ('docs/graph.md', '### anc_controller', 'CONTROLLER'),
     ('docs/recording.md', '**anc_record**', 'RECORDER'),
 ])
 def test_a_manual_table_lists_every_declared_parameter_with_its_default(doc, heading, table):

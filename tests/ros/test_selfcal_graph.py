@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from anc_core import engine, metrics, paths
+from anc_core import engine, metrics, pathsets
 from anc_core.identify import IdentifyConfig
 
 from .graph import graph, json_lines, stop
@@ -12,7 +12,7 @@ def test_a_controller_that_cannot_read_the_plant_identifies_it(tmp_path):
     """The simulator plays a set file that exists only in its own directory: the controller
     cannot open it, identifies its paths (its default), follows a device latency added
     at 8 s, and the lockstep session equals the same one offline."""
-    plant_ps = paths.resolve('room~12')
+    plant_ps = pathsets.resolve('room~12')
     simdir = tmp_path / 'sim'
     plant_ps.save(simdir / 'plant.npz')
     save = tmp_path / 'session.npz'

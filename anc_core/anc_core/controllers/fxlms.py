@@ -367,7 +367,7 @@ class Wiener(LinearFx):
     needs_input_stats = True
 
     def _initial_weights(self):
-        from .wiener import wiener_solution
+        from ..wiener import wiener_solution
 
         if getattr(self, 'solution', None) is None:
             if self.ctx.rxx is None:

@@ -27,10 +27,10 @@ def add_train(tsub):
 def cmd_train(a) -> int:
     import dataclasses
 
-    from .. import paths
+    from .. import pathsets
     from . import train
 
-    ps = paths.resolve(a.paths)
+    ps = pathsets.resolve(a.paths)
     cfg = train.default_config(ps)
     kw = {'seed': a.seed} | ({'epochs': a.epochs} if a.epochs else {})
     tc = dataclasses.replace(train.TrainConfig(), **kw)

@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from .. import controllers, engine, metrics, paths, plant
+from .. import controllers, engine, metrics, pathsets, plant
 from ..controllers import ControllerConfig
 from ..jsonio import write_json
 
@@ -81,7 +81,7 @@ def _steady_emse(res) -> np.ndarray:
 def cell(set_name: str, noise: str, method: str, seconds: float, seed: int) -> dict:
     """One controller on one set and noise: its figures and its EMSE curve (and for a
     decoupled one, its structure bound on the session's reference)."""
-    ps = paths.resolve(set_name)
+    ps = pathsets.resolve(set_name)
     sig = plant.make_signals(ps, noise, int(seconds * ps.fs), seed)
     alg, cfg = _method(method)
     t0 = time.perf_counter()
@@ -110,9 +110,9 @@ def cell(set_name: str, noise: str, method: str, seconds: float, seed: int) -> d
 def moved_cell(set_name: str, noise: str, method: str, seconds: float, seed: int) -> dict:
     """One controller through a primary-path change: ``seconds`` on ``set_name``, then as
     long on its moved twin (same secondary paths); the recovery after the change."""
-    ps = paths.resolve(set_name)
+    ps = pathsets.resolve(set_name)
     n0 = int(seconds * ps.fs)
-    sig = plant.make_signals(ps, noise, 2 * n0, seed, switch=(paths.resolve(MOVED[set_name]),
+    sig = plant.make_signals(ps, noise, 2 * n0, seed, switch=(pathsets.resolve(MOVED[set_name]),
                                                                n0))
     alg, cfg = _method(method)
     with np.errstate(all='ignore'):
@@ -139,7 +139,7 @@ def run(out, quick: bool = False, seconds: float | None = None, seed: int = 0,
     methods = [m for m in methods if m.partition(':')[0] in controllers.REGISTRY]
     # The networks first, here (cached): the runs then only load them.
     for name in sets:
-        ps = paths.resolve(name)
+        ps = pathsets.resolve(name)
         for m in methods:
             alg, cfg = _method(m)
             controllers.REGISTRY[alg].prepare(cfg, ps)
@@ -162,7 +162,7 @@ def summarize(got: list[dict], seconds: float, seed: int) -> dict:
     by = {(g['set'], g['noise'], g['algorithm']): g for g in got}
     summary = {'seconds': seconds, 'seed': seed, 'frame': FRAME, 'cases': {}}
     for (s, nz) in dict.fromkeys((g['set'], g['noise']) for g in got):
-        seats = paths.resolve(s).meta['seats']
+        seats = pathsets.resolve(s).meta['seats']
         w = np.asarray(by[s, nz, 'wiener']['emse_steady'])
         case = {'seats': list(dict.fromkeys(seats)), 'methods': {}}
         for (s2, nz2, alg), g in by.items():

@@ -68,7 +68,7 @@ def add_cabin(esub):
 
 
 def cmd_cabin(a) -> int:
-    from ..paths import resolve
+    from ..pathsets import resolve
     from . import cabin
 
     sets = [s.strip() for s in a.sets.split(',') if s.strip()]
@@ -130,7 +130,7 @@ def _floats(text: str, what: str) -> tuple:
 
 def cmd_nonlinear(a) -> int:
     from .. import controllers
-    from ..paths import resolve
+    from ..pathsets import resolve
     from . import nonlinear as nl
 
     sets = [s.strip() for s in a.sets.split(',') if s.strip()]

@@ -13,7 +13,7 @@ import pathlib
 
 import numpy as np
 
-from .. import paths, theory
+from .. import paths, pathsets, theory
 from ..metrics import db
 from ..progress import progress_bar
 
@@ -24,7 +24,7 @@ COLUMNS = ['L', 'theory_reverberant_db', 'sim_reverberant_db', 'theory_freefield
 def free_field_of(ps: paths.PathSet, name: str) -> paths.PathSet:
     """The free-field counterpart of ``ps`` (see the module docstring)."""
     if name in ('room', 'room-moved'):
-        return paths.builtin('freefield')
+        return pathsets.builtin('freefield')
     onset = ps.direct_delays()
     prim, sec = np.zeros_like(ps.primary), np.zeros_like(ps.secondary)
     for arr, h, on in ((prim, ps.primary, onset['primary']),
@@ -37,7 +37,7 @@ def free_field_of(ps: paths.PathSet, name: str) -> paths.PathSet:
 
 def compute(lengths, n: int, seed: int = 0, progress: bool = True, paths_name: str = 'room',
             channel: int = 0) -> list[dict]:
-    ps = paths.resolve(paths_name)
+    ps = pathsets.resolve(paths_name)
     if not 0 <= channel < ps.K:
         raise ValueError(f'fig4: channel {channel + 1} out of range 1..{ps.K} for path set '
                          f'{ps.name!r}')

@@ -20,7 +20,7 @@ import pathlib
 
 import numpy as np
 
-from .. import controllers, engine, metrics, paths, plant
+from .. import controllers, engine, metrics, pathsets, plant
 from ..controllers import ControllerConfig
 from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_curves, write_json
@@ -146,7 +146,7 @@ def run(out, runs: int = 20, quick: bool = False, seconds: float | None = None,
     if quick:
         runs = min(runs, 3)
     seconds = seconds or (6.0 if quick else 60.0)
-    ps = paths.resolve(paths_name)
+    ps = pathsets.resolve(paths_name)
     n = int(seconds * ps.fs)
     base = ControllerConfig(L=160, **PAPER_FORM)
 

@@ -28,7 +28,7 @@ import pathlib
 
 import numpy as np
 
-from .. import controllers, engine, metrics, paths, plant
+from .. import controllers, engine, metrics, pathsets, plant
 from ..controllers import ControllerConfig
 from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_curves, write_json
@@ -73,7 +73,7 @@ def step_sizes(fig5_summary: str | pathlib.Path | None = None) -> dict[str, floa
 def session(seconds: float, switch_s: float, seed: int = 0, eta_db: float = -40.0,
             paths_before: str = 'room', paths_after: str = 'room-moved'):
     """(path set before, path set after, switch sample, open-loop signals)."""
-    ps = paths.resolve(paths_before)
+    ps = pathsets.resolve(paths_before)
     moved, n0 = plant.parse_scenario(f'switch:{paths_after}@{switch_s}', ps.fs)
     n = int(round(seconds * ps.fs))
     sig = plant.make_signals(ps, NOISE, n, seed, eta_db, switch=(moved, n0))

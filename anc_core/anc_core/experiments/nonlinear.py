@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from .. import controllers, engine, loudspeaker, metrics, paths, plant
+from .. import controllers, engine, loudspeaker, metrics, paths, pathsets, plant
 from ..controllers import ControllerConfig
 from ..controllers.decoupled import PAPER_FORM
 from ..jsonio import write_json
@@ -74,7 +74,7 @@ def curve_spec(set_name: str, eta2: float, level: float = 1.0) -> str:
     required drive for a unit-variance reference): the same curve for every noise."""
     if math.isinf(eta2):
         return ''
-    u_ref = loudspeaker.reference_drive(paths.resolve(set_name))
+    u_ref = loudspeaker.reference_drive(pathsets.resolve(set_name))
     return loudspeaker.parse(f'sef:{eta2!r}').resolved(u_ref / level).absolute_spec()
 
 
@@ -119,7 +119,7 @@ def decoupling_at_session(ps, method: str, sig, spec: str) -> dict:
 def cell(set_name: str, noise: str, method: str, eta2: float, level: float, seconds: float,
          seed: int) -> dict:
     """One controller on one set, noise and curve: its figures and its EMSE curve."""
-    ps = paths.resolve(set_name)
+    ps = pathsets.resolve(set_name)
     sig = plant.make_signals(ps, noise, int(seconds * ps.fs), seed)
     spec = curve_spec(set_name, eta2, level)
     alg, known = _algorithm(method)
@@ -202,7 +202,7 @@ def prepare(cells, seconds, seed: int, progress: bool = True):
     for s, nz, m, e2, lv in progress_bar(need, desc='nonlinear: networks',
                                          disable=not progress):
         alg, known = _algorithm(m)
-        ps = paths.resolve(s)
+        ps = pathsets.resolve(s)
         if (s, nz) not in levels:
             x = plant.make_signals(ps, nz, int(seconds[s] * ps.fs), seed).x
             levels[s, nz] = np.sqrt(np.mean(x ** 2, axis=1))
@@ -428,7 +428,7 @@ LIT_LEVELS = (0.05, 0.1, 0.15, 0.25, 0.5, 1.0)
 
 def one_channel(set_name: str = 'room') -> paths.PathSet:
     """Channel 1 of a set alone: its primary path and its direct secondary path (K = 1)."""
-    ps = paths.resolve(set_name)
+    ps = pathsets.resolve(set_name)
     return dataclasses.replace(ps, primary=ps.primary[:1], secondary=ps.secondary[:1, :1],
                                meta={**ps.meta, 'name': f'{ps.name}[1]', 'channel': 1})
 

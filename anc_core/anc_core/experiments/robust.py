@@ -2,7 +2,7 @@
 sets, and what it buys when the secondary paths are not the ones it was trained on.
 
 Sets: the nominal built-in set (``room`` by default) and its jitters
-``paths.builtin(name, seed=s)`` (every position moved by up to 5 cm: head and seat
+``pathsets.builtin(name, seed=s)`` (every position moved by up to 5 cm: head and seat
 positions). The robust DecNet is trained over the nominal set and the jitters of
 ``TRAIN_SEEDS``; the held-out jitters (``HELD_OUT``) are seen by no DecNet but their own.
 
@@ -24,7 +24,7 @@ import pathlib
 
 import numpy as np
 
-from .. import engine, metrics, paths, plant
+from .. import engine, metrics, paths, pathsets, plant
 from ..controllers import ControllerConfig
 from ..jsonio import write_json
 from ..progress import progress_bar
@@ -67,10 +67,10 @@ def run(out, base: str = 'room', quick: bool = False, progress: bool = True) -> 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tc = train.TrainConfig(epochs=3, steps_per_epoch=5) if quick else train.TrainConfig()
-    nominal = paths.builtin(base)
+    nominal = pathsets.builtin(base)
     train_seeds = TRAIN_SEEDS[:2] if quick else TRAIN_SEEDS
     held = HELD_OUT[:1] if quick else HELD_OUT
-    jit = {s: paths.builtin(base, seed=s) for s in (*train_seeds, *held)}
+    jit = {s: pathsets.builtin(base, seed=s) for s in (*train_seeds, *held)}
     # one tau for every DecNet: causal on every set (the jitters move the primary direct
     # sound by up to 4 samples)
     tau = min(train.default_tau(o) for o in (nominal, *jit.values()))

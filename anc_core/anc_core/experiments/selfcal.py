@@ -34,7 +34,7 @@ import pathlib
 
 import numpy as np
 
-from .. import engine, identify, metrics, paths, plant
+from .. import engine, identify, metrics, pathsets, plant
 from ..jsonio import json_safe, write_json
 from ..paths import PathSet
 
@@ -56,10 +56,10 @@ def latency_set(ps: PathSet, ms: float) -> PathSet:
 
 def plants(quick: bool) -> dict[str, tuple[PathSet, PathSet | None]]:
     """name -> (plant, stale model or None when the plant is the nominal set)."""
-    room = paths.builtin('room')
-    out = {'room': (room, None), 'room-far': (paths.builtin('room-far'), None)}
+    room = pathsets.builtin('room')
+    out = {'room': (room, None), 'room-far': (pathsets.builtin('room-far'), None)}
     for s in SEATS[:1] if quick else SEATS:
-        out[f'room~{s}'] = (paths.resolve(f'room~{s}'), room)
+        out[f'room~{s}'] = (pathsets.resolve(f'room~{s}'), room)
     for ms in LATENCIES_MS[:1] if quick else LATENCIES_MS:
         p = latency_set(room, ms)
         out[p.name] = (p, room)
@@ -114,7 +114,7 @@ def _landing(ev, alg: str, fs: int, after_frame: int = -1) -> float | None:
 def change_cell(change: str, alg: str, mode: str, seconds: float, at: float,
                 seed: int) -> dict:
     _threads()
-    room = paths.builtin('room')
+    room = pathsets.builtin('room')
     row = {'change': change, 'algorithm': alg, 'model': mode}
     try:
         with np.errstate(all='ignore'):
@@ -202,7 +202,7 @@ def longest_louder_s(heard, e, fs, win_s: float = 0.25) -> float:
 def identification_table(quick: bool) -> list[dict]:
     rows = []
     for name in ('room',) if quick else ('room', 'room-far'):
-        ps = paths.builtin(name)
+        ps = pathsets.builtin(name)
         for kind in ('white', 'car'):
             for sec in (3.0,) if quick else (1.0, 3.0, 10.0):
                 _, ev, mis = identify.identify_offline(ps, kind, sec, seed=1)

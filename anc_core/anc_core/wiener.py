@@ -14,20 +14,9 @@ import dataclasses
 import numpy as np
 from scipy import linalg
 
-from ..paths import PathSet
-from .base import ControllerError
-
-
-def autocorr(x: np.ndarray, maxlag: int) -> np.ndarray:
-    """Biased correlations rxx[a, b, m] = mean_n x_a(n) x_b(n - m), m = 0..maxlag, of the
-    references x (R, n) (or one reference (n,)): an (R, R, maxlag + 1) array."""
-    x = np.atleast_2d(np.asarray(x, dtype=np.float64))
-    R, n = x.shape
-    nfft = 1 << int(np.ceil(np.log2(2 * n)))
-    X = np.fft.rfft(x, nfft)
-    # irfft(X_a conj(X_b))[m] = sum_n x_a(n + m) x_b(n) = sum_n x_a(n) x_b(n - m)
-    r = np.fft.irfft(X[:, None, :] * np.conj(X[None, :, :]), nfft)[..., :maxlag + 1] / n
-    return r
+from .errors import ControllerError
+from .metrics import autocorr  # noqa: F401  (re-exported)
+from .paths import PathSet
 
 
 def _as_correlations(rxx: np.ndarray, R: int) -> np.ndarray:
