@@ -28,8 +28,8 @@ def run(name: str, make: Callable, body: Callable, report: Callable | None,
     handler interrupts at once."""
     exit_with_parent()  # a launcher that dies takes the node with it (SIGTERM: a clean end)
     # One BLAS thread: a node's work is its frames, and OpenBLAS's idle workers spin on the
-    # core its peers (the simulator, the controller, jackd) need (see identify.py)
-    from anc_core.identify import one_blas_thread
+    # core its peers (the simulator, the controller, jackd) need (see anc_core.estimator)
+    from anc_core.estimator import one_blas_thread
 
     one_blas_thread()
     try:

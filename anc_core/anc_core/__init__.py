@@ -9,7 +9,8 @@ What lives where:
   controllers  the registry: off, dc_fxlms, c_fxlms, inverse_fxlms, decnet_lms, deep_manc,
                wiener (drive/adapt contract)
   decnet, deep_manc  the two networks: training, checkpoints, inference
-  identify     the controller's own secondary-path measurement and tracking
+  identify     the self-calibration's schedule: identify, track, detect, re-identify
+  estimator    its joint least squares of S and P, solved off the frame path
   session      the session's configuration and events, as the graph carries them
   runtime      the controller's frame cycle: acceptance, swaps, fades, clip, guard
   host         around it: parameters' meaning, the session's model, builds (the node's core)

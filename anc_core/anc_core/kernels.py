@@ -1304,7 +1304,7 @@ def _reversed(sig):
 
 @numba.njit(**_JIT)
 def lagged_correlate(sig, B, lens, offs, w, E, Rn, C, ee):
-    """One block of the identification's correlations (``identify.JointLS``), in place.
+    """One block of the identification's correlations (``estimator.JointLS``), in place.
 
     ``sig`` (S, H + B): each signal's history, then the block's B samples; the regressor
     of sample t holds signal d at lags 0 .. lens[d]-1 in the columns offs[d] + k. With the
@@ -1362,7 +1362,7 @@ def lagged_apply(sig, B, lens, offs, theta, out):
 @numba.njit(**_JIT)
 def lagged_gram(Rn, sig, sig0, lam, decay0, lens, offs, G):
     """G = A'A of delay-line regressors from the signals' lagged correlations (the
-    identification's normal equations, ``identify.JointLS``), into ``G`` (M, M).
+    identification's normal equations, ``estimator.JointLS``), into ``G`` (M, M).
 
     The regressor holds S signals, signal c at lags 0 .. lens[c]-1 in the columns
     offs[c] .. offs[c]+lens[c]-1. With R_c(t)[s] = sum_m<=t lam^(t-m) a_m[offs[c]] a_m[s]

@@ -428,7 +428,9 @@ def test_the_solve_runs_off_the_frame_path_and_its_speed_changes_no_decision(roo
     import time
 
     fs, N = room.fs, 32
-    solve = identify._solve_normal
+    from anc_core import estimator
+
+    solve = estimator._solve_normal
     threads = []
 
     def slow(*a):
@@ -437,7 +439,7 @@ def test_the_solve_runs_off_the_frame_path_and_its_speed_changes_no_decision(roo
             time.sleep(slow.delay)
         return solve(*a)
 
-    monkeypatch.setattr(identify, '_solve_normal', slow)
+    monkeypatch.setattr(estimator, '_solve_normal', slow)
 
     def session(delay):
         slow.delay = delay
