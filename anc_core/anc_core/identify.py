@@ -6,8 +6,9 @@ sent, and the error e it hears. It models the microphones jointly as
     e_k(n) = sum_l s_kl * u_l(n) + sum_r p_kr * x_r(n) + eta_k(n)
 
 and estimates S (K, K, Ls) and P (K, R, Lp) together by exponentially weighted least
-squares (:class:`anc_core.estimator.JointLS`). The regressor is the drive actually sent (control plus the
-auxiliary noise v, clipped as played), so the model holds whatever the controller does;
+squares (:class:`anc_core.estimator.JointLS`). The regressor is the drive actually sent
+(control plus the auxiliary noise v, clipped as played), so the model holds whatever the
+controller does;
 the auxiliary noise, uncorrelated per speaker and with x, is what makes S identifiable
 while the control part of u is a filtered x. Modelling the disturbance through x is what
 frees the estimate from the primary noise: what is left is eta and the unmodelled parts,
