@@ -8,12 +8,12 @@ sent, and the error e it hears. It models the microphones jointly as
 and estimates S (K, K, Ls) and P (K, R, Lp) together by exponentially weighted least
 squares (:class:`anc_core.estimator.JointLS`). The regressor is the drive actually sent
 (control plus the auxiliary noise v, clipped as played), so the model holds whatever the
-controller does;
-the auxiliary noise, uncorrelated per speaker and with x, is what makes S identifiable
-while the control part of u is a filtered x. Modelling the disturbance through x is what
-frees the estimate from the primary noise: what is left is eta and the unmodelled parts,
-so the auxiliary noise can be 20 dB or more below the disturbance and S still comes out
-within -30 dB on the built-in sets in a few seconds (``anc identify``, tests).
+controller does; the auxiliary noise, uncorrelated per speaker and with x, is what makes S
+identifiable while the control part of u is a filtered x. Modelling the disturbance
+through x is what frees the estimate from the primary noise: what is left is eta and the
+unmodelled parts, so the auxiliary noise can be 20 dB or more below the disturbance and S
+still comes out within -30 dB on the built-in sets in a few seconds (``anc identify``,
+tests).
 
 :class:`SelfCal` is the schedule the controller runtime runs (the same code offline and in
 the graph):
