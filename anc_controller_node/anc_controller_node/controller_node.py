@@ -93,7 +93,7 @@ class ControllerNode(Node):
         try:
             started = self.host.start(SessionConfig.from_json(msg.data))
         except (ValueError, KeyError, TypeError) as exc:
-            self.host.state = f'bad /anc/config: {exc}'
+            self.host.refuse(f'bad /anc/config: {exc}')
             self.get_logger().error(self.host.state)
             return
         if not started:

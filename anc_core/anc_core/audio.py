@@ -419,7 +419,7 @@ class AudioLoop(_Stream):
         self.builder = None
         self.host_lock = threading.Lock()  # the host's state: the builder, parameter changes
         self._drained, self.dropped = -1, 0  # the last frame drained; frames dropped
-        host.hand_over = self.hand_over
+        host.schedule_hand_over(self.hand_over)  # built controllers land at a cycle
 
     def hand_over(self, ctrl, changed, warm, model=None, resume=False):
         self.swaps.put((ctrl, changed, warm, model, resume))
@@ -435,8 +435,7 @@ class AudioLoop(_Stream):
                 with self.host_lock:
                     if upd is not None:
                         self.host.on_model(upd)
-                    if self.host.building is not None:
-                        self.host.collect()
+                    self.host.poll()
         self.builder = threading.Thread(target=run, name='anc-audio-builder', daemon=True)
         self.builder.start()
 

@@ -80,28 +80,6 @@ def resolve_loudspeaker(spec, paths: PathSet, x: np.ndarray | None = None):
     return ls.resolved(loudspeaker.reference_drive(paths, rms))
 
 
-def resolve_model(spec, plant_paths: PathSet) -> PathSet | str:
-    """The controller's secondary-path model: 'paths' (or None, '') = the plant's own set
-    (the paper's known-S assumption), 'identify' = measured by the controller, a PathSet
-    or a path-set spec (built-in, NAME~SEED, .npz) = that model (a stale calibration)."""
-    from . import pathsets
-    from .paths import PathSetError
-
-    if spec is None or (isinstance(spec, str) and spec in ('', 'paths')):
-        return plant_paths
-    if isinstance(spec, str) and spec == 'identify':
-        return 'identify'
-    try:
-        model = spec if isinstance(spec, PathSet) else pathsets.resolve(spec)
-    except PathSetError as exc:
-        raise controllers.ControllerError(f'secondary model {spec!r}: {exc}') from None
-    if (model.K, model.R, model.fs) != (plant_paths.K, plant_paths.R, plant_paths.fs):
-        raise controllers.ControllerError(
-            f'secondary model {model.name!r} has K {model.K}, R {model.R}, fs {model.fs}; '
-            f'the session has K {plant_paths.K}, R {plant_paths.R}, fs {plant_paths.fs}')
-    return model
-
-
 def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
                 cfg: ControllerConfig | None = None, frame_size: int = 32,
                 output_limit: float = 0.0, guard=None, swaps: dict | None = None,
@@ -116,7 +94,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     ``swaps`` = {frame: (algorithm, ControllerConfig, warm[, handover])} requested before
     that frame (``handover``: see ``ControllerRuntime.request_swap``).
     ``output_limit`` 0 = the default for the set and the reference level.
-    ``secondary_model``: see :func:`resolve_model`; with 'identify' the controller never
+    ``secondary_model``: see :func:`anc_core.host.resolve_model` (the plant's own set is
+    the announced one); with 'identify' the controller never
     sees ``paths``: it measures its model (:class:`anc_core.identify.SelfCal`, settings
     ``identify_cfg``), and a controller whose model must train lands after the training's
     measured wall time, as it would in the graph (a fallback drives meanwhile).
@@ -142,11 +121,13 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     session = sim.session
     rms = np.asarray(session.reference_rms)
     x = None if sig is None else np.ascontiguousarray(sig.x, dtype=np.float64)
-    model = resolve_model(secondary_model, paths)
+    from .host import ModelMode, resolve_model
+
+    mode, model = resolve_model(secondary_model, session, announced=paths)
     # the curve the controller knows: the plant's with the known-plant model, else none
     known = sim.loudspeaker if model is paths and not sim.loudspeaker.linear else None
     selfcal = None
-    if model == 'identify':
+    if mode == ModelMode.IDENTIFY:
         selfcal = identify.SelfCal(identify_cfg or identify.IdentifyConfig(), paths.fs,
                                    paths.K, paths.R, N, truth=sim.secondary_at)
         model = None
@@ -236,7 +217,7 @@ class _InProcess:
                 rt.request_swap(ctrl, {'secondary_model'}, warm, m, resume)
 
     def rebuild(self, b: int, upd):
-        from . import identify
+        from .host import FALLBACK, fallback_for, rebuild_plan
         from .session import BuildFailed
 
         rt, target = self.rt, self.target
@@ -244,16 +225,16 @@ class _InProcess:
         rt.output_limit = self.limit_for(upd.paths)
         if getattr(rt.ctrl, 'model_dir', None) and rt.ctrl.name == target[0]:
             self.nets[target[0]] = rt.ctrl.model_dir
-        for alg, c, warm, slow, resume in identify.rebuild_plan(*target, upd,
-                                                                self.nets.get(target[0])):
+        for alg, c, warm, slow, resume in rebuild_plan(*target, upd,
+                                                       self.nets.get(target[0])):
             tb = time.perf_counter()
             try:
                 ctrl = self.build(alg, c)
             except (controllers.ControllerError, ValueError) as exc:
                 # the measured model does not admit it: the fallback drives
-                rt.events.append(BuildFailed(b, alg, str(exc), identify.FALLBACK))
+                rt.events.append(BuildFailed(b, alg, str(exc), FALLBACK))
                 if not slow:
-                    rt.request_swap(self.build(identify.FALLBACK, identify.fallback_for(c)),
+                    rt.request_swap(self.build(FALLBACK, fallback_for(c)),
                                     {'secondary_model'}, False, upd.paths)
                 continue
             if slow:  # lands after its measured build time, as in the graph

@@ -12,6 +12,8 @@ keeps driving, and is handed to the runtime when it is ready, at a frame boundar
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
+import enum
 import gc
 from collections.abc import Callable
 
@@ -69,12 +71,13 @@ def identify_config(p: dict, taps: int = 0) -> identify.IdentifyConfig:
         raise ControllerError(str(exc)) from None
 
 
-def check_secondary_model(sm: str):
-    """'', paths, identify, or a readable path-set file."""
+def load_secondary_model(sm: str) -> paths.PathSet | None:
+    """'', paths, identify (None), or a readable path-set file or built-in name: that model
+    (ControllerError otherwise)."""
     if sm in ('', 'paths', 'identify'):
-        return
+        return None
     try:
-        paths.load(sm)
+        return pathsets.resolve(sm)
     except paths.PathSetError as exc:
         raise ControllerError(f"secondary_model must be '', paths, identify or a path-set "
                               f".npz: {exc}") from None
@@ -94,11 +97,131 @@ def validate(p: dict):
     controller_config(p)
     check_model_dir(p['model_dir'])
     identify_config(p)
-    check_secondary_model(p['secondary_model'])
+    load_secondary_model(p['secondary_model'])
 
 
 class _Log:
     info = warn = error = staticmethod(lambda text: None)
+
+
+class ModelMode(enum.StrEnum):
+    """Where the session's secondary-path model comes from."""
+
+    NONE = ''  # no session yet
+    PATHS = 'paths'  # the announced set (the paper's known-S assumption)
+    FILE = 'file'  # a model file or a named set, used as it is
+    IDENTIFY = 'identify'  # measured by the controller (anc_core.identify)
+
+
+class Phase(enum.StrEnum):
+    """What the host is doing (``ControllerHost.state`` adds the detail)."""
+
+    WAITING = 'waiting for /anc/config'
+    IDENTIFYING = 'identifying the secondary paths'
+    PREPARING = 'preparing'
+    RUNNING = 'running'
+    FAILED = 'failed'
+
+
+@dataclasses.dataclass
+class Build:
+    """A controller being built: its future, what changed, whether it takes the running
+    weights (``warm``), a label, the measured model it is built on (None: the session's)
+    and whether it resumes the weights its kind had (``resume``)."""
+
+    future: concurrent.futures.Future
+    changed: set
+    warm: bool
+    what: str
+    model: paths.PathSet | None = None
+    resume: bool = False
+
+
+FALLBACK = 'c_fxlms'  # drives on a new model while the requested controller trains
+
+
+def rebuild_plan(algorithm: str, cfg, update,
+                 warm_from: str | None = None) -> list[tuple]:
+    """What to build on a new model (an :class:`anc_core.identify.ModelUpdate`), in
+    order: [(algorithm, config, warm, slow, resume)].
+
+    A controller that must train first (DecNet on a model it has not seen) comes second,
+    marked slow; ``FALLBACK`` (c_fxlms, on the same model: milliseconds to build) drives
+    until it lands, so the cabin is controlled, on the measured model, meanwhile. The
+    weights carry over (warm) only across a drift, never across a change (FxLMS weights
+    adapted to the old paths can be louder than no control on the new ones); a decoupled
+    controller (decnet_lms, inverse_fxlms) resumes the LMS weights it had (``resume``):
+    they filter the reference into the decoupled output, whatever S is. After a change
+    the training waits for the refined model (``update.refined``): the re-identification
+    is short, and a DecNet trained on it decouples worse (on seat 12, 17.7 dB from a 5-s
+    model against 19.4 dB from a 10-s one); the fallback drives until then.
+    ``warm_from``: the checkpoint of the network in use before (a DecNet's training
+    starts from it where that helps). A driver whose target fails to build keeps (or
+    builds) ``FALLBACK``: see :func:`fallback_for`."""
+    from .controllers.decoupled import DecoupledLMS
+
+    cls = controllers.REGISTRY[algorithm]
+    decoupled = issubclass(cls, DecoupledLMS)
+    warm = update.reason in ('drift', 'refine')
+    resume = decoupled and update.reason != 'start-up'
+    if warm_from is not None and cfg.model_dir is None:
+        cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
+    try:
+        slow = cls.needs_training(cfg, update.paths)
+    except ValueError:
+        slow = False
+    if not slow:
+        return [(algorithm, cfg, warm, False, resume)]
+    fallback = (FALLBACK, fallback_for(cfg), warm, False, False)
+    if update.refined:  # the training waits for the refined model; the fallback drives
+        return [fallback]
+    return [fallback, (algorithm, cfg, False, True, resume)]
+
+
+def fallback_for(cfg):
+    """The configuration of ``FALLBACK`` beside a controller configured by ``cfg``."""
+    return ControllerConfig(L=cfg.L)
+
+
+def resolve_model(spec, cfg: SessionConfig, announced: paths.PathSet | None = None,
+                  log=None) -> tuple[ModelMode, paths.PathSet | None]:
+    """The session's secondary-path model, the one place it is settled (the controller
+    node, the audio node and the offline engine): ``spec`` '' or 'paths' = the announced
+    set (``announced``, or ``cfg.paths`` opened here and checked against its SHA-256),
+    delayed by the session's ``io_latency``; 'identify' = measured (never opened); a
+    PathSet, a built-in name or a .npz = that model, used as it is (a calibration, or a
+    stale one). '' falls back to identify, with a warning, when the announced set is not
+    usable here."""
+    log = log or _Log()
+    if isinstance(spec, str) and spec == 'identify':
+        return ModelMode.IDENTIFY, None
+    if spec is not None and not (isinstance(spec, str) and spec in ('', 'paths')):
+        try:
+            m = spec if isinstance(spec, paths.PathSet) else pathsets.resolve(spec)
+        except paths.PathSetError as exc:
+            raise ControllerError(f'secondary model {spec!r}: {exc}') from None
+        if (m.K, m.R, m.fs) != (cfg.K, cfg.R, cfg.fs):
+            raise ControllerError(f'secondary model {m.name!r}: K {m.K}, R {m.R}, fs {m.fs} '
+                                  f'do not fit the session (K {cfg.K}, R {cfg.R}, fs '
+                                  f'{cfg.fs})')
+        return ModelMode.FILE, m
+    ps = announced
+    if ps is None:
+        try:
+            ps = pathsets.resolve(cfg.paths, fs=cfg.fs)
+            if ps.digest() != cfg.paths_sha256:
+                raise SessionError(f'path set {cfg.paths!r} here differs from the '
+                                   f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
+            if (ps.K, ps.R) != (cfg.K, cfg.R):
+                raise SessionError('K/R of /anc/config do not match the path set')
+        except (ValueError, OSError) as exc:
+            if spec == 'paths':
+                raise
+            log.warn(f'the announced path set is not usable here ({exc}): the '
+                     f'controller identifies its secondary paths')
+            return ModelMode.IDENTIFY, None
+    # the loop's own latency (a realtime graph's frame) is part of the path it controls
+    return ModelMode.PATHS, ps.delayed(cfg.io_latency)
 
 
 class ControllerHost:
@@ -106,26 +229,40 @@ class ControllerHost:
     (``mode``: paths, file or identify), the runtime ``rt`` and the builds in flight.
     ``log``: an object with ``info``, ``warn`` and ``error`` (the node's logger)."""
 
-    def __init__(self, p: dict, log=None):
+    def __init__(self, p: dict, log=None, hand_over: Callable | None = None):
         validate(p)  # a bad start-up value stops the process
         self.p = dict(p)
         self.log = log or _Log()
+        self.model_file = load_secondary_model(p['secondary_model'])  # opened once
         self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
-        self.building = None  # (future, changed names, warm, what, model, resume)
-        self.mode = ''  # paths | file | identify, once the session is known
+        self.building: Build | None = None
+        self.mode = ModelMode.NONE  # once the session is known
         self.curve = None  # the loudspeakers' curve the controllers know (known_curve)
         self.nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran
         self.session: SessionConfig | None = None
         self.ps: paths.PathSet | None = None
         self.rt: runtime.ControllerRuntime | None = None
         self.fatal = ''
-        self.state = 'waiting for /anc/config'
+        self.phase, self.detail = Phase.WAITING, ''
         self.on_event: Callable = lambda ev: None  # events the host itself raises
-        # a built controller goes to the runtime through this (the audio loop queues it
-        # for its next cycle)
-        self.hand_over: Callable = lambda *a: self.rt.request_swap(*a)
+        self._hand_over = hand_over or (lambda *a: self.rt.request_swap(*a))
         # the identified paths' length (0: 32 ms); an audio loop makes room for its latency
         self.identify_taps = 0
+
+    @property
+    def state(self) -> str:
+        """What it is doing, in words (diagnostics)."""
+        return self.detail or self.phase.value
+
+    def refuse(self, reason: str):
+        """A session announcement it cannot run: it waits for another one."""
+        self.phase, self.detail = Phase.WAITING, reason
+
+    def schedule_hand_over(self, hand_over: Callable):
+        """Where a built controller goes: ``hand_over(ctrl, changed, warm, model,
+        resume)``; by default the runtime's next drive (the audio loop queues it for its
+        next cycle)."""
+        self._hand_over = hand_over
 
     # -- parameters -------------------------------------------------------------------------
     def check(self, new: dict):
@@ -142,6 +279,8 @@ class ControllerHost:
         change the controller."""
         changed = {n for n, v in values.items() if n in self.p}
         self.p.update({n: values[n] for n in changed})
+        if 'secondary_model' in changed:
+            self.model_file = load_secondary_model(self.p['secondary_model'])
         if self.rt is None:
             return
         self.rt.output_limit = self.output_limit()
@@ -172,7 +311,8 @@ class ControllerHost:
             if cfg != self.session:
                 self.log.error('a new /anc/config: restart the controller node')
             return False
-        mode, ps = self.resolve_model(cfg)
+        spec = self.model_file if self.model_file is not None else self.p['secondary_model']
+        mode, ps = resolve_model(spec, cfg, log=self.log)
         self.session, self.ps, self.mode = cfg, ps, mode
         self.curve = self.known_curve(cfg, mode)
         selfcal = None
@@ -190,41 +330,12 @@ class ControllerHost:
             self.rt.set_enabled(False, 0)
         self.build({'algorithm'}, warm=False)
         if mode == 'identify':
-            self.state = 'identifying the secondary paths'
+            self.phase = Phase.IDENTIFYING
         self.log.info(f'session {cfg.paths_name}: K {cfg.K}, N {cfg.N}, {cfg.mode}; '
                       f'secondary-path model: {mode}' + (f' ({ps.name})' if mode == 'file'
                                                          else '')
                       + f'; {self.p["algorithm"]}')
         return True
-
-    def resolve_model(self, cfg: SessionConfig) -> tuple[str, paths.PathSet | None]:
-        """The secondary-path model of the session: ('paths', the announced set),
-        ('file', a model file, used as it is) or ('identify', None). The announced set
-        is delayed by the session's ``io_latency``; under identify it is never opened."""
-        sm = self.p['secondary_model']
-        if sm == 'identify':
-            return 'identify', None
-        if sm not in ('', 'paths'):
-            m = paths.load(sm)
-            if (m.K, m.R, m.fs) != (cfg.K, cfg.R, cfg.fs):
-                raise SessionError(f'secondary_model {sm}: K {m.K}, R {m.R}, fs {m.fs} do '
-                                   f'not fit the session (K {cfg.K}, R {cfg.R}, fs {cfg.fs})')
-            return 'file', m
-        try:
-            ps = pathsets.resolve(cfg.paths, fs=cfg.fs)
-            if ps.digest() != cfg.paths_sha256:
-                raise SessionError(f'path set {cfg.paths!r} here differs from the '
-                                   f'simulator\'s (sha256 {cfg.paths_sha256[:12]})')
-            if (ps.K, ps.R) != (cfg.K, cfg.R):
-                raise SessionError('K/R of /anc/config do not match the path set')
-        except (ValueError, OSError) as exc:
-            if sm == 'paths':
-                raise
-            self.log.warn(f'the announced path set is not usable here ({exc}): the '
-                          f'controller identifies its secondary paths')
-            return 'identify', None
-        # the loop's own latency (a realtime graph's frame) is part of the path it controls
-        return 'paths', ps.delayed(cfg.io_latency)
 
     @staticmethod
     def known_curve(cfg: SessionConfig, mode: str):
@@ -243,7 +354,7 @@ class ControllerHost:
         identify.warm_up(identify_config(self.p, self.identify_taps), cfg.fs, cfg.K, cfg.R,
                          cfg.N)
         dummy = identify.placeholder_model(cfg.fs, cfg.K, cfg.R)
-        for alg in sorted({identify.FALLBACK, self.p['algorithm']}):
+        for alg in sorted({FALLBACK, self.p['algorithm']}):
             try:
                 c = controller_config(self.p)
                 if not controllers.REGISTRY[alg].needs_training(c, dummy):
@@ -256,8 +367,7 @@ class ControllerHost:
         due drives, then rebuild on a model the runtime measured."""
         if self.rt is None:
             return
-        if self.building is not None:
-            self.collect()
+        self.poll()
         for b, u in self.rt.step(now):
             send(b, u)
         upd = self.rt.take_model_update()
@@ -313,38 +423,46 @@ class ControllerHost:
             slow = False
         if slow:
             fut = self.worker.submit(self.train_and_make, algorithm, cfg, ps)
-            self.state = f'preparing {what} (training its model on first use)'
+            self.phase = Phase.PREPARING
+            self.detail = f'preparing {what} (training its model on first use)'
         else:
             try:
                 fut.set_result(self.make_from(algorithm, cfg, ps))
             except (ControllerError, ValueError, OSError) as exc:
                 fut.set_exception(exc)
-        self.building = (fut, changed, warm, what, model, resume)
+        self.building = Build(fut, changed, warm, what, model, resume)
         if not slow:
             self.collect()
 
     def on_model(self, upd):
         """The self-calibration measured a model: rebuild on it (a fallback on the same
         model drives while a controller that must train is trained)."""
-        if self.building is not None and self.building[4] is not None and \
-                not self.building[0].done():
+        if self.building is not None and self.building.model is not None and \
+                not self.building.future.done():
             # a model is training for a model this one replaces: drop it (queued: never
             # starts; in training: its process is ended)
-            if not self.building[0].cancel():
+            if not self.building.future.cancel():
                 procs.stop_training()
         self.ps = upd.paths
         self.rt.output_limit = self.output_limit()
         alg = self.p['algorithm']
-        plan = identify.rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
+        plan = rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
         for a, c, warm, _slow, resume in plan:
             self.build_one(a, c, {'secondary_model'}, warm, upd.paths, resume)
         self.log.info(f'secondary-path model ({upd.reason}) in use: '
                       + ' then '.join(a for a, *_ in plan))
 
+    def poll(self):
+        """Between frames (or on a builder thread): hand over a finished build."""
+        if self.building is not None:
+            self.collect()
+
     def collect(self):
-        fut, changed, warm, what, model, resume = self.building
-        if not fut.done():
+        bld = self.building
+        if not bld.future.done():
             return
+        fut, changed, warm, what, model = bld.future, bld.changed, bld.warm, bld.what, \
+            bld.model
         self.building = None
         if model is not None and model is not self.ps:
             return  # built for a model that a newer one replaced
@@ -354,21 +472,20 @@ class ControllerHost:
             msg = f'cannot build {what}: {exc}'
             self.log.error(msg)
             if model is not None:  # a measured model that does not admit it: the fallback
-                self.on_event(BuildFailed(self.rt.next_drive, what, str(exc),
-                                          identify.FALLBACK))
-                if self.rt.ctrl is None or self.rt.ctrl.name != identify.FALLBACK:
-                    self.build_one(identify.FALLBACK, identify.fallback_for(
-                        controller_config(self.p)), changed, False, model)
+                self.on_event(BuildFailed(self.rt.next_drive, what, str(exc), FALLBACK))
+                if self.rt.ctrl is None or self.rt.ctrl.name != FALLBACK:
+                    self.build_one(FALLBACK, fallback_for(controller_config(self.p)),
+                                   changed, False, model)
                 return
             if self.rt.ctrl is None:  # nothing to fall back on: stop, do not run 'off'
                 self.fatal = msg
-            self.state = msg
+            self.phase, self.detail = Phase.FAILED, msg
             return
         gc.freeze()  # what building allocated (a model) leaves the collector's work
-        self.hand_over(ctrl, changed, warm, model, resume)
+        self._hand_over(ctrl, changed, warm, model, bld.resume)
         if getattr(ctrl, 'model_dir', None):
             self.nets[ctrl.name] = ctrl.model_dir
-        self.state = 'running'
+        self.phase, self.detail = Phase.RUNNING, ''
 
     # -- reporting --------------------------------------------------------------------------
     def summary(self) -> dict:
@@ -380,7 +497,7 @@ class ControllerHost:
                 'reference_rms': self.reference_rms() if self.session else None,
                 'held': rt.held if rt else False,
                 'next_frame': rt.next_drive if rt else 0,
-                'secondary_model': self.mode,
+                'secondary_model': str(self.mode),
                 'model': f'{self.ps.name} {self.ps.digest()[:12]}' if self.ps else '',
                 'peak_rss_mb': peak_rss_mb(),
                 **(rt.stats if rt else {})}

@@ -37,7 +37,7 @@ the graph):
             and tracking, or less when it predicts ``target_db``), the tracked model is
             handed over again (``reason`` 'refine'): a controller that must train
             (DecNet) trains on it, not on the shorter re-identification, while the
-            fallback drives (see :func:`rebuild_plan`).
+            fallback drives (see :func:`anc_core.host.rebuild_plan`).
 
 A slow drift (the tracked model leaving the controller's by ``rebuild_db`` with no jump
 of the residual, while the estimate's own predicted misalignment is ``DRIFT_MARGIN_DB``
@@ -77,7 +77,6 @@ from .session import ChangeDetected, Event, Identified, IdentifyFailed
 # The drive clip before any model exists (the aux noise is all that plays, and its level is
 # bounded by the schedule); the controller's clip follows from the first model.
 PROVISIONAL_LIMIT = 1e30
-FALLBACK = 'c_fxlms'  # drives on a new model while the requested controller trains
 QUIET_S = 0.25  # silence at the start of a session: the error level without any drive
 PROBE_DB = -40.0  # the first auxiliary level, below the target, before any model exists
 MIN_BLOCK = 64  # samples: the estimator's smallest update
@@ -563,50 +562,6 @@ class SelfCal:
         self.P_m = _pad_to(np.asarray(ps.primary, float), self.Lp)[..., :self.Lp]
         self.theta_m = np.ascontiguousarray(np.concatenate(
             [self.S_m.reshape(self.K, -1), self.P_m.reshape(self.K, -1)], axis=1))
-
-
-def rebuild_plan(algorithm: str, cfg, update: ModelUpdate,
-                 warm_from: str | None = None) -> list[tuple]:
-    """What to build on a new model, in order: [(algorithm, config, warm, slow, resume)].
-
-    A controller that must train first (DecNet on a model it has not seen) comes second,
-    marked slow; ``FALLBACK`` (c_fxlms, on the same model: milliseconds to build) drives
-    until it lands, so the cabin is controlled, on the measured model, meanwhile. The
-    weights carry over (warm) only across a drift, never across a change (FxLMS weights
-    adapted to the old paths can be louder than no control on the new ones); a decoupled
-    controller (decnet_lms, inverse_fxlms) resumes the LMS weights it had (``resume``):
-    they filter the reference into the decoupled output, whatever S is. After a change
-    the training waits for the refined model (``update.refined``): the re-identification
-    is short, and a DecNet trained on it decouples worse (on seat 12, 17.7 dB from a 5-s
-    model against 19.4 dB from a 10-s one); the fallback drives until then.
-    ``warm_from``: the checkpoint of the network in use before (a DecNet's training
-    starts from it where that helps). A driver whose target fails to build keeps (or
-    builds) ``FALLBACK``: see :func:`fallback_for`."""
-    from .controllers import REGISTRY
-    from .controllers.decoupled import DecoupledLMS
-
-    cls = REGISTRY[algorithm]
-    decoupled = issubclass(cls, DecoupledLMS)
-    warm = update.reason in ('drift', 'refine')
-    resume = decoupled and update.reason != 'start-up'
-    if warm_from is not None and cfg.model_dir is None:
-        cfg = dataclasses.replace(cfg, warm_from=str(warm_from))
-    try:
-        slow = cls.needs_training(cfg, update.paths)
-    except ValueError:
-        slow = False
-    if not slow:
-        return [(algorithm, cfg, warm, False, resume)]
-    fallback = (FALLBACK, fallback_for(cfg), warm, False, False)
-    if update.refined:  # the training waits for the refined model; the fallback drives
-        return [fallback]
-    return [fallback, (algorithm, cfg, False, True, resume)]
-
-
-def fallback_for(cfg):
-    """The configuration of ``FALLBACK`` beside a controller configured by ``cfg``."""
-    from .controllers import ControllerConfig
-    return ControllerConfig(L=cfg.L)
 
 
 def warm_up(cfg: IdentifyConfig, fs: int, K: int, R: int, N: int):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from anc_core import controllers, engine, identify, metrics, paths, pathsets, plant
+from anc_core import controllers, engine, host, identify, metrics, paths, pathsets, plant
 from anc_core.controllers import ControllerConfig, ControllerError
 from anc_core.controllers.decoupled import PAPER_FORM
 from anc_core.experiments.selfcal import latency_set, longest_louder_s, recovery_s
@@ -307,11 +307,15 @@ def test_a_model_file_of_another_k_or_fs_is_refused(room, tmp_path):
     one = room.channel(0).save(tmp_path / 'k1.npz')
     fs4 = PathSet(room.primary, room.secondary, 4000, {'name': 'fs4'}).save(
         tmp_path / 'fs4.npz')
+    from anc_core.host import resolve_model
+    from anc_core.session import SessionConfig
+
+    session = SessionConfig.for_paths(room, 32)
     for f in (one, fs4):
-        with pytest.raises(ControllerError, match='secondary model'):
-            engine.resolve_model(str(f), room)
+        with pytest.raises(ControllerError, match='secondary model .*do not fit'):
+            resolve_model(str(f), session, announced=room)
     with pytest.raises(ControllerError, match='secondary model'):
-        engine.resolve_model('nosuch.npz', room)
+        resolve_model('nosuch.npz', session, announced=room)
     with pytest.raises(IdentifyError, match='K 1'):
         SelfCal(IdentifyConfig(), room.fs, 2, 1, 32, start=paths.load(one))
 
@@ -336,7 +340,7 @@ def test_a_decoupler_that_cannot_be_causal_is_refused_and_c_fxlms_drives():
         res, rt = _session(plant_ps, alg, 'identify', seconds=15.0, cfg=paper)
         failed = [e for e in rt.events if e.kind == 'build_failed']
         assert failed and failed[0].algorithm == alg and 'cannot decouple' in failed[0].reason
-        assert rt.ctrl.name == identify.FALLBACK
+        assert rt.ctrl.name == host.FALLBACK
         assert np.all(metrics.nr_db(res.d, res.e) > 5)  # c_fxlms on that plant: about 9 dB
     # decnet_lms's default decoupler removes the crosstalk only (the direct paths' delay
     # stays in G): it builds on that plant and controls it as c_fxlms does
