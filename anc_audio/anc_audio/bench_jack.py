@@ -65,7 +65,7 @@ def on_jack(P: int, seconds: float) -> dict:
 
 def offline(P: int, seconds: float) -> list[float]:
     from anc_core import audio, host, pathsets
-    from anc_core.bench_audio import CONTROLLER
+    from anc_core.bench.audio import CONTROLLER
     from anc_core.session import SessionConfig
 
     ps = pathsets.builtin(PATHS)

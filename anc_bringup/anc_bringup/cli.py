@@ -110,7 +110,7 @@ def register(sub, add_controller_args, controller_config):
     an.add_argument('--wav', action='store_true', help='also write d and e per mic as WAV')
 
     def bags(a):
-        from . import bagcli
+        from .bag import cli as bagcli
         a.controller_config = controller_config
         return bagcli.run(a, a.ros_args)
 

@@ -1,11 +1,13 @@
-"""argparse value types shared by the ``anc`` commands (clear errors for bad numbers), and
-the nearest valid name for a misspelled one."""
+"""argparse value types shared by the ``anc`` commands (clear errors for bad numbers, an
+``--out`` that can be made), and the nearest valid name for a misspelled one."""
 
 from __future__ import annotations
 
 import argparse
 import difflib
 import math
+import os
+import pathlib
 
 
 def did_you_mean(name, valid) -> str:
@@ -70,3 +72,18 @@ def float_in(lo: float, hi: float, open_lo: bool = False):
 
 MAX_SECONDS = 86400.0  # one day of session
 SEED = int_in(0, 2 ** 32 - 1)
+
+
+def check_out_dir(path) -> pathlib.Path:
+    """``--out`` as a directory that can be made: ValueError if it exists as something
+    else or nothing above it can be written. Nothing is created (commands make it when
+    their work is done, so that a refused or failed command leaves no --out)."""
+    out = pathlib.Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f'--out {out}: exists and is not a directory')
+    parent = next((q for q in out.absolute().parents if q.exists()), None)
+    if not out.exists() and (parent is None or not parent.is_dir()
+                             or not os.access(parent, os.W_OK | os.X_OK)):
+        raise ValueError(f'--out {out}: cannot create it ({parent} is not a writable '
+                         f'directory)')
+    return out

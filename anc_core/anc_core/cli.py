@@ -40,7 +40,15 @@ import numpy as np
 
 from . import controllers, engine, importer_cli, metrics, noise, paths, pathsets, plant
 from . import loudspeaker as loudspeaker_mod
-from .argtypes import MAX_SECONDS, SEED, finite_float, float_in, int_in, positive_int
+from .argtypes import (
+    MAX_SECONDS,
+    SEED,
+    check_out_dir,
+    finite_float,
+    float_in,
+    int_in,
+    positive_int,
+)
 from .controllers import ControllerConfig, ControllerError
 from .deep_manc import cli as deep_manc_cli
 from .experiments import cli as experiments_cli
@@ -306,21 +314,6 @@ def divergence(res: engine.RunResult) -> dict:
         return {'diverged': True, 'diverged_why': f'louder than no control at mic(s) '
                                                    f'{worse} over the last 10 %'}
     return {'diverged': False}
-
-
-def check_out_dir(path) -> pathlib.Path:
-    """``--out`` as a directory that can be made: ValueError if it exists as something
-    else or nothing above it can be written. Nothing is created (commands make it when
-    their work is done, so that a refused or failed command leaves no --out)."""
-    out = pathlib.Path(path)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f'--out {out}: exists and is not a directory')
-    parent = next((q for q in out.absolute().parents if q.exists()), None)
-    if not out.exists() and (parent is None or not parent.is_dir()
-                             or not os.access(parent, os.W_OK | os.X_OK)):
-        raise ValueError(f'--out {out}: cannot create it ({parent} is not a writable '
-                         f'directory)')
-    return out
 
 
 def make_out_dir(out: pathlib.Path):

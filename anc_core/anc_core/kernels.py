@@ -23,7 +23,7 @@ update takes four filtered references per pass over the weights (``axpy4_fwd``).
 ``*_at`` and ``*_fwd`` helpers index the 3-D/2-D arrays directly instead of taking row
 views, whose reference counting cost more than the arithmetic at frame size 1. Measured
 on ``cabin8`` (K = 8, L 160, frame 1, one thread, alternated with the kernels that kept
-the histories in time order and the plant strict; ``python -m anc_core.bench_cfxlms``):
+the histories in time order and the plant strict; ``python -m anc_core.bench.cfxlms``):
 c_fxlms 99-145x -> 128-205x real time, inverse_fxlms 97-136x -> 185-250x (docs/cabin.md
 says where the rest goes).
 

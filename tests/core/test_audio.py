@@ -163,7 +163,7 @@ def test_a_stalled_telemetry_consumer_loses_the_oldest_frames_counted_and_no_mem
 
 
 def test_the_audio_bench_passes_the_controllers_whole_table():
-    from anc_core import bench_audio
+    from anc_core.bench import audio as bench_audio
 
     table = graphparams.AUDIO
     assert set(bench_audio.CONTROLLER) <= set(table)

@@ -218,7 +218,7 @@ def test_a_bag_whose_metadata_names_a_missing_file_is_refused_naming_it(tmp_path
 
 
 def test_a_parse_error_without_text_is_named_by_its_kind():
-    from anc_bringup import bagmcap
+    from anc_bringup.bag import checks as bagmcap
 
     assert bagmcap.reason(ValueError('a bad length')) == 'a bad length'
     assert bagmcap.reason(ValueError()) == 'ValueError'

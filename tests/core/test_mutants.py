@@ -43,13 +43,13 @@ MUTANTS = {
         ['tests/core/test_runtime.py::test_guard_slow_criterion_catches_a_steady_6_db_too_'
          'loud']),
     'bag chunk CRC check skipped': (
-        'anc_bringup/anc_bringup/bagmcap.py',
+        'anc_bringup/anc_bringup/bag/checks.py',
         'records = breakup_chunk(plain, validate_crc=True)',
         'records = breakup_chunk(plain, validate_crc=False)',
         ['tests/core/test_bag_integrity.py::test_a_chunk_whose_stored_crc_is_wrong_is_refused_'
          'when_read']),
     'bag data-section CRC check at open skipped': (
-        'anc_bringup/anc_bringup/bagread.py',
+        'anc_bringup/anc_bringup/bag/read.py',
         'if self.data_crc and crc_up_to(self._fh, self.data_end) != self.data_crc:',
         'if False:',
         ['tests/core/test_bag_integrity.py::test_a_wrong_data_section_crc_is_refused_at_open']),

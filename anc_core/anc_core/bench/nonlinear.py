@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from . import engine, pathsets, plant, reference
-from .controllers import ControllerConfig
+from .. import engine, pathsets, plant, reference
+from ..controllers import ControllerConfig
 
 TARGET_PLANT_OVERHEAD = 1.10  # the nonlinear plant's session time over the linear one's
 TARGET_BASELINE_VS_NUMPY = 20.0

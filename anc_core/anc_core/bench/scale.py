@@ -26,8 +26,8 @@ import tempfile  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from . import engine, paths, plant  # noqa: E402
-from .controllers import ControllerConfig  # noqa: E402
+from .. import engine, paths, plant  # noqa: E402
+from ..controllers import ControllerConfig  # noqa: E402
 
 ALGORITHMS = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'decnet_lms', 'deep_manc', 'wiener')
 KS = (2, 4, 8)
@@ -39,7 +39,7 @@ TARGETS = {('decnet_lms', 32): 8.0, ('decnet_lms', 1): 5.0, ('c_fxlms', 1): 150.
 
 def cabin_set(K: int, fs: int) -> paths.PathSet:
     """The cabin set with K channels at ``fs``: cabin8, cabin4 or cabin4's front row."""
-    from . import cabin
+    from .. import cabin
 
     if K == 2:
         c4 = cabin.build('cabin4', fs=fs)
@@ -51,7 +51,7 @@ def cabin_set(K: int, fs: int) -> paths.PathSet:
 
 @contextlib.contextmanager
 def _untrained_decnet():
-    from .decnet.config import EPOCHS_ENV
+    from ..decnet.config import EPOCHS_ENV
     old = os.environ.get(EPOCHS_ENV)
     os.environ[EPOCHS_ENV] = '0'
     try:
@@ -64,7 +64,7 @@ def _untrained_decnet():
 
 
 def _deep_manc_dir(ps, root: pathlib.Path) -> str:
-    from .deep_manc import train
+    from ..deep_manc import train
     tc = train.TrainConfig(epochs=1, steps_per_epoch=1, batch=2, T=256, ctx=256,
                            train_seconds=2.0, val_seconds=1.0, val_batch=2)
     model, info = train.train(ps, train.default_config(ps), tc, noise_kind='white',
@@ -152,7 +152,7 @@ def _print_table(rows) -> bool:
 
 
 def plot(rows, out: pathlib.Path) -> pathlib.Path:
-    from .plotting import pyplot
+    from ..plotting import pyplot
     plt = pyplot()
     frames = sorted({r['frame'] for r in rows})
     fig, ax = plt.subplots(1, len(frames) + 1, figsize=(5 * (len(frames) + 1), 4.2))
@@ -202,11 +202,11 @@ def _color(alg: str) -> str:
 
 def main(argv=None) -> int:
     import argparse
-    ap = argparse.ArgumentParser(prog='python -m anc_core.bench_scale')
+    ap = argparse.ArgumentParser(prog='python -m anc_core.bench.scale')
     ap.add_argument('--seconds', type=float, default=2.0)
     ap.add_argument('--out', default='results')
     a = ap.parse_args(argv)
-    from .jsonio import write_json
+    from ..jsonio import write_json
     report = {}
     ok = run(report, a.out, a.seconds)
     write_json(pathlib.Path(a.out) / 'bench_scale.json', report)

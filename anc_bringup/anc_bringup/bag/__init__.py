@@ -4,9 +4,9 @@
 ``info_text``; ``bagmcap``: the checks mcap does not make; ``bagrepair``: ``repair``.
 """
 
-from .bagread import VERSION, BagError, BagMessage, BagReader, BagWarning, Topic, info_text
-from .bagrepair import repair
-from .bagwrite import (
+from .read import VERSION, BagError, BagMessage, BagReader, BagWarning, Topic, info_text
+from .repair import repair
+from .write import (
     DELIMITER,
     DISTRO,
     LIBRARY,

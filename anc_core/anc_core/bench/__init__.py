@@ -9,8 +9,8 @@ rate (MACs/sample x 2 x fs x realtime factor) against a large float32 matmul tim
 same run. Last, DecNet-LMS at frame 1 beside a plain numpy per-sample loop of its network
 alone (``reference.decnet_numpy``), alternated, over 4 s of white noise on the room.
 The nonlinear loudspeaker's cost to the plant and the nonlinear baselines against their
-numpy loops (:mod:`anc_core.bench_nonlinear`). Then every controller's cost against
-K = 2, 4, 8 (:mod:`anc_core.bench_scale`).
+numpy loops (:mod:`anc_core.bench.nonlinear`). Then every controller's cost against
+K = 2, 4, 8 (:mod:`anc_core.bench.scale`).
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from . import engine, pathsets, plant, reference  # noqa: E402
-from .controllers import ControllerConfig  # noqa: E402
-from .jsonio import write_json  # noqa: E402
+from .. import engine, pathsets, plant, reference  # noqa: E402
+from ..controllers import ControllerConfig  # noqa: E402
+from ..jsonio import write_json  # noqa: E402
 
 TARGET_RATIO = 50.0
 TARGET_RTF = 800.0
@@ -119,16 +119,16 @@ def main(argv=None) -> int:
     report = {'rows': rows, 'c_fxlms_vs_numpy': ratio, 'max_abs_diff': maxdiff}
     ok_dec = bench_decoupled(ps, sig, a, report)
     ok_dec &= bench_decnet_frame1(ps, a.frame1_seconds, report)
-    from . import bench_sweep
+    from . import sweep as bench_sweep
     ok_dec &= bench_sweep.run(report)
     ok_dec &= bench_block_edges(report)
-    from . import bench_identify
+    from . import identify as bench_identify
     ok_dec &= bench_identify.run(report)
-    from . import bench_audio
+    from . import audio as bench_audio
     ok_dec &= bench_audio.run(report)
-    from . import bench_nonlinear
+    from . import nonlinear as bench_nonlinear
     ok_dec &= bench_nonlinear.run(report)
-    from . import bench_scale
+    from . import scale as bench_scale
     ok_dec &= bench_scale.run(report, pathlib.Path(a.out).parent)
     ok_graph = True
     if not a.no_graph:  # the ROS parts, registered by anc_bringup ('anc.bench')
@@ -239,7 +239,7 @@ def _timed(fn) -> float:
 
 def bench_decoupled(ps, sig, a, report) -> bool:
     """DecNet-LMS and inverse FxLMS speed, DecNet training time, arithmetic rate."""
-    from .decnet import train
+    from ..decnet import train
 
     cfg = ControllerConfig(L=160, mu=1.25e-4)
     small = plant.Signals(sig.x[:, :512], sig.d[:, :512], sig.eta[:, :512])

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from . import engine, identify, paths, pathsets, plant
+from .. import engine, identify, paths, pathsets, plant
 
 TARGET_FRAME_FRACTION = 0.2
 TARGET_RETRAIN_S = 60.0
@@ -105,7 +105,7 @@ def _solves(name: str, report: dict, period: float, seconds: float) -> bool:
 def _retrain(report: dict) -> bool:
     import torch
 
-    from .decnet import config, train
+    from ..decnet import config, train
 
     torch.set_num_threads(1)
     room = pathsets.builtin('room')

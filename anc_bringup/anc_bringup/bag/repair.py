@@ -18,10 +18,10 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 from mcap.summary import Summary
 
-from . import bagmcap as mc
-from .bagmcap import crc_up_to
-from .bagread import BagError, BagReader, BagWarning, channel_qos, read_metadata
-from .bagwrite import BagWriter, bag_info_dict, write_metadata
+from . import checks as mc
+from .checks import crc_up_to
+from .read import BagError, BagReader, BagWarning, channel_qos, read_metadata
+from .write import BagWriter, bag_info_dict, write_metadata
 
 
 def _bag_mcap(p: pathlib.Path) -> pathlib.Path:

@@ -22,7 +22,7 @@ import sys
 import tempfile
 import time
 
-from . import sweep
+from .. import sweep
 
 TARGET_SPEEDUP = 1.7
 TARGET_OVERHEAD = 0.05
@@ -50,7 +50,7 @@ def run(report: dict, seconds: float = 60.0, speed_seconds: float = 480.0,
     # The same 60-s cells made directly, in a process with one BLAS thread as a worker has
     # (a warm-up cell first, as a worker's first cell warms it).
     env = dict(os.environ, OPENBLAS_NUM_THREADS='1', OMP_NUM_THREADS='1')
-    out = subprocess.run([sys.executable, '-m', 'anc_core.bench_sweep', '--direct',
+    out = subprocess.run([sys.executable, '-m', 'anc_core.bench.sweep', '--direct',
                           str(seconds)], env=env, capture_output=True, text=True, check=True)
     direct = json.loads(out.stdout.strip().splitlines()[-1])
     _, rows_small = _sweep_wall(small, 1)

@@ -23,8 +23,8 @@ from mcap.opcode import Opcode
 from mcap.records import Chunk, DataEnd, Header, Message
 from mcap.stream_reader import StreamReader
 
-from . import bagmcap as mc
-from .bagmcap import crc_up_to
+from . import checks as mc
+from .checks import crc_up_to
 
 VERSION = 9  # of rosbag2's metadata: the version written, and the newest read
 

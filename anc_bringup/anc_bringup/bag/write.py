@@ -18,7 +18,7 @@ from collections.abc import Iterable
 import yaml
 from mcap.writer import CompressionType, Writer
 
-from .bagread import VERSION, BagError, Topic
+from .read import VERSION, BagError, Topic
 
 DISTRO = 'jazzy'
 LIBRARY = 'anc_bringup bag writer (mcap python)'

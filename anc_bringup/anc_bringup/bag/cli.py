@@ -16,7 +16,7 @@ import warnings
 
 import yaml
 
-from . import bag
+from .. import bag
 
 
 def _replay(a, ros_args) -> int:
@@ -37,9 +37,9 @@ def _replay(a, ros_args) -> int:
 
 def _analyze(a) -> int:
     from anc_core import analysis, pathsets
-    from anc_core.cli import check_out_dir
+    from anc_core.argtypes import check_out_dir
 
-    from . import session
+    from .. import session
 
     check_out_dir(a.out)  # before the bag is read
     s = session.load(a.bag, progress=True)
@@ -76,7 +76,7 @@ def run(a, ros_args) -> int:
 def _run(a, ros_args) -> int:
     try:
         if a.cmd == 'bag' and a.bag_cmd == 'info':
-            from . import session
+            from .. import session
             print(bag.info_text(a.bag, session=session.timeline))
         elif a.cmd == 'bag' and a.bag_cmd == 'repair':
             rep = bag.repair(a.bag)
@@ -90,7 +90,7 @@ def _run(a, ros_args) -> int:
         elif a.cmd == 'replay':
             return _replay(a, ros_args)
         elif a.cmd == 'rerun':
-            from . import rerun
+            from .. import rerun
             out = a.out or f'{str(a.bag).rstrip("/")}-{a.algorithm}'
             print(json.dumps(rerun.rerun(a.bag, a.algorithm, out, a.controller_config(a),
                                          progress=True)))

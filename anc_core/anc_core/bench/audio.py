@@ -13,8 +13,8 @@ import collections
 
 import numpy as np
 
-from . import audio, host, pathsets
-from .session import SessionConfig
+from .. import audio, host, pathsets
+from ..session import SessionConfig
 
 PERIODS = (48, 96, 192, 1024)
 RATE, FS, N = 48000, 2000, 32

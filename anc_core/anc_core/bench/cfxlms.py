@@ -1,5 +1,5 @@
 """Where the FxLMS controllers' time goes at K = 8 (frame 1), the measurements behind
-docs/cabin.md's c_fxlms paragraph. Run with ``python -m anc_core.bench_cfxlms``; one
+docs/cabin.md's c_fxlms paragraph. Run with ``python -m anc_core.bench.cfxlms``; one
 thread, white noise, each part side by side in one process.
 
   k8     dc_fxlms, c_fxlms, inverse_fxlms and wiener on cabin8 at frame 1
@@ -15,7 +15,7 @@ thread, white noise, each part side by side in one process.
          alternated; then the two runs' errors over 60 s on room and cabin8
 
 The file imports ``anc_core`` absolutely, so it also runs against another checkout's
-package (``PYTHONPATH=OTHER/anc_core python anc_core/anc_core/bench_cfxlms.py --part k8``)
+package (``PYTHONPATH=OTHER/anc_core python -m anc_core.bench.cfxlms --part k8``)
 for a side-by-side comparison of two versions of the kernels.
 """
 
@@ -32,7 +32,8 @@ import time  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from anc_core import bench_scale, engine, kernels, metrics, pathsets, plant  # noqa: E402
+from anc_core import engine, kernels, metrics, pathsets, plant  # noqa: E402
+from anc_core.bench import scale as bench_scale  # noqa: E402
 from anc_core.controllers import ControllerConfig  # noqa: E402
 
 LINEAR = ('dc_fxlms', 'c_fxlms', 'inverse_fxlms', 'wiener')
@@ -157,7 +158,7 @@ PARTS = {'k8': part_k8, 'room': part_room, 'adapt': part_adapt, 'update': part_u
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog='python -m anc_core.bench_cfxlms',
+    ap = argparse.ArgumentParser(prog='python -m anc_core.bench.cfxlms',
                                  description=__doc__.split('\n')[0])
     ap.add_argument('--part', choices=sorted(PARTS), action='append',
                     help='one part (repeatable); default: all')
