@@ -71,8 +71,6 @@ class AudioNode(Node):
                              f"{p['resampler']!r}")
         self.a = {n: p.pop(n) for n in AUDIO_ONLY}
         a = self.a
-        if a['mode'] not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {a['mode']!r}")
         self.split = a['mode'] == 'split'
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.final = None  # the ring's counts once it is closed

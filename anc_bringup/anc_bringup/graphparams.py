@@ -40,7 +40,7 @@ def _sim() -> dict:
         'frame_size': (0, I, 'samples per frame N; 0 = the mode\'s default: 32 in lockstep, '
                              '6 in realtime (the loop\'s latency budget; announced on '
                              '/anc/config)', (0, 4096)),
-        'mode': ('lockstep', S, 'lockstep | realtime', None),
+        'mode': ('lockstep', S, 'lockstep | realtime', MODES),
         'seconds': (60.0, D, 'session length (s); 0 = run until stopped (SIGINT or SIGTERM; '
                              'keeps the last 10 minutes for the report)', (0.0, 1e6)),
         'seed': (0, I, 'seed of the reference and background noise', (0, 2 ** 31 - 1)),
@@ -146,7 +146,7 @@ RECORDER = {
     'output': ('', S, 'bag directory to create (must not exist or be empty)', None),
     'topics': ([qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE, qos.CONFIG, qos.METRICS,
                 qos.DIAGNOSTICS, qos.CLOCK], SA, 'topics to record', None),
-    'compression': ('zstd', S, 'chunk compression: zstd or none', None),
+    'compression': ('zstd', S, 'chunk compression: zstd or none', ('zstd', 'none')),
     'chunk_kib': (256, I, 'chunk size in KiB', (16, 65536)),
     'queue_depth': (2000, I, 'subscription depth of the frame topics', (50, 100000)),
     'flush_period_s': (0.5, D, "interval of a flush of Python's buffer to the OS, s",
@@ -175,11 +175,11 @@ def _audio() -> dict:
                    (100, 48000)),
             'frame_size': (32, I, 'control samples per frame (N)', (1, 4096)),
             'resampler': ('low_latency', S, 'rate conversion: ' + ', '.join(audio.QUALITIES),
-                          None),
+                          tuple(audio.QUALITIES)),
             'mode': ('local', S, 'local: the controller runs beside the JACK cycle, in this '
                                  'process; split: the frames go out on /anc/reference and '
                                  '/anc/error and the drives come back from anc_controller on '
-                                 '/anc/drive, a round trip later', None),
+                                 '/anc/drive, a round trip later', ('local', 'split')),
             'compute_ms': (0.0, D, 'time a block\'s computation is given beside the JACK '
                                    'cycle (which only copies blocks), rounded up to whole '
                                    'periods, at least one; each period is one more of '
@@ -219,7 +219,7 @@ REPLAY = {
     'rate': (1.0, D, 'speed factor, 0 = unpaced', (0.0, 1000.0)),
     'pace': ('session', S, 'session: by the session time of the messages (the stamps of the '
                            'frames and /clock: a 60-s session takes 60 s / rate); log: by '
-                           'their recorded log times (as recorded, wall clock)', None),
+                           'their recorded log times (as recorded, wall clock)', PACES),
     'topics': ([''], SA, 'topics to play ([""] = all)', None),
     'loop': (False, B, 'repeat the bag', None),
     'wait_for_subscribers': (0, I, 'subscribers each topic needs before playing', (0, 1000)),

@@ -125,9 +125,6 @@ def check(doc: dict, nodes: tuple[str, ...]):
         if node == CTRL and 'algorithm' in params:
             graphparams.check_algorithm(coerce('algorithm', params['algorithm'],
                                                table['algorithm']))
-        if node == SIM and 'mode' in params and params['mode'] not in graphparams.MODES:
-            raise ValueError(f'{SIM} mode must be {" or ".join(graphparams.MODES)}, got '
-                             f'{params["mode"]!r}')
 
 
 def _env() -> dict:

@@ -78,9 +78,10 @@ def declare(node, spec: dict, read_only: bool = False,
     for name, (default, ptype, text, rng) in spec.items():
         if name in overrides:  # our message (name, type, range) before rclpy's own checks
             coerce(name, overrides[name].value, spec[name])
-        rtext = f' (range {rng[0]:g} .. {rng[1]:g})' if rng else ''
-        node.declare_parameter(name, default, descriptor(text + rtext, ptype, read_only,
-                                                         dynamic=True, rng=rng))
+        rtext = (f' (one of {", ".join(rng)})' if _choices(rng) else
+                 f' (range {rng[0]:g} .. {rng[1]:g})' if rng else '')
+        node.declare_parameter(name, default, descriptor(
+            text + rtext, ptype, read_only, dynamic=True, rng=None if _choices(rng) else rng))
         values[name] = coerce(name, node.get_parameter(name).value, spec[name])
     return values
 
@@ -103,10 +104,22 @@ def descriptor(text: str, ptype: int, read_only: bool = False, dynamic: bool = F
     return d
 
 
+def _choices(rng) -> bool:
+    """A string parameter's range is the tuple of its choices."""
+    return bool(rng) and all(isinstance(c, str) for c in rng)
+
+
 def coerce(name: str, value, spec: tuple):
     """``value`` as the declared type of ``spec = (default, type, description, range)``,
-    or ValueError naming the parameter, the expected type and the range."""
+    or ValueError naming the parameter, the expected type and the range (for a string:
+    the tuple of its choices)."""
     _, ptype, _, rng = spec
+    if _choices(rng):
+        value = coerce(name, value, spec[:3] + (None,))
+        if value not in rng:
+            raise ValueError(f'{name} must be one of {", ".join(rng)}, got {value!r}'
+                             f'{did_you_mean(value, rng)}')
+        return value
     rtext = f' in {rng[0]:g} .. {rng[1]:g}' if rng else ''
     want = f'{name} must be {TYPE_NAMES[ptype]}{rtext}, got {value!r}'
     if ptype == ParameterType.PARAMETER_STRING_ARRAY:

@@ -73,8 +73,6 @@ class Recorder(Node):
         g = declare(self, graphparams.RECORDER)  # names, types and ranges checked
         if not g['output']:
             raise ValueError('parameter output (the bag directory) is required')
-        if g['compression'] not in ('zstd', 'none'):
-            raise ValueError(f"compression must be zstd or none, got {g['compression']!r}")
         self.max_loss_s = float(g['max_loss_s'])
         topics = list(g['topics'])
         bad = [t for t in topics if not t.startswith('/')]

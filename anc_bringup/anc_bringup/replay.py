@@ -43,9 +43,6 @@ class Replay(Node):
         g = declare(self, graphparams.REPLAY)  # names, types and ranges checked
         if not g['bag']:
             raise ValueError('parameter bag is required')
-        if g['pace'] not in graphparams.PACES:
-            raise ValueError(f"pace must be {' or '.join(graphparams.PACES)}, got "
-                             f"{g['pace']!r}")
         self.g = g
         self.reader = bag.BagReader(g['bag'])
         wanted = [t for t in g['topics'] if t]

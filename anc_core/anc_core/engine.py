@@ -106,7 +106,7 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     Returns (RunResult, runtime) (the runtime holds the events and counters)."""
     from . import identify, runtime
     from .session import SessionConfig
-    from .simloop import SimLoop
+    from .simloop import SimLoop, SimLoopConfig
     from .simruntime import SimRuntime
 
     cfg = cfg or ControllerConfig()
@@ -151,9 +151,8 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
         guard or runtime.GuardConfig(), build=build, selfcal=selfcal)
     loop = SimLoop(sim, _InProcess(rt, sim, build, limit_for, world, (algorithm, cfg),
                                    swaps or {}, source, on_frame),
-                   {'startup_timeout_s': 0.5, 'drive_timeout_s': 0.0,
-                    'publish_disturbance': publish_disturbance}, _Quiet())
-    loop.settle_s, loop.hold_gc, loop.print_report = 0.0, False, False
+                   SimLoopConfig(startup_timeout_s=0.5, drive_timeout_s=0.0, settle_s=0.0,
+                                 hold_gc=False, print_report=False), _Quiet())
     t0 = time.perf_counter()
     loop.run_lockstep()
     wall = time.perf_counter() - t0

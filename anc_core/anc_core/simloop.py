@@ -16,6 +16,7 @@ counted as a deadline miss.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import json
 import math
@@ -47,12 +48,31 @@ class Wire(Protocol):
     def ended(self): ...  # after the report: the last diagnostics, the save file
 
 
-class SimLoop:
-    """``cfg``: the simulator's parameter values (timeouts, latency, publish_disturbance);
-    ``log``: an object with ``info``, ``warn`` and ``error``. ``done`` set (a signal)
-    ends the session at the next frame, with its report."""
+@dataclasses.dataclass(frozen=True)
+class SimLoopConfig:
+    """How the loop runs a session (the simulator node's parameters of the same names;
+    whether the disturbance is published is the session's own). ``monitor_frames``: the
+    most frames per monitor block (0: none). The node's settings below; the offline engine
+    (one process, no discovery, a controller that builds in the loop's thread) turns all
+    three off."""
 
-    def __init__(self, rt: SimRuntime, wire: Wire, cfg: dict, log):
+    startup_timeout_s: float = 30.0
+    drive_timeout_s: float = 2.0
+    io_latency_frames: int = 1
+    clock_slip: bool = True
+    monitor_frames: int = 0
+    monitor_hz: float = 20.0
+    settle_s: float = 0.2  # once the peers are there, let every endpoint's discovery settle
+    hold_gc: bool = True  # no cycle collection over the session
+    print_report: bool = True  # the report's JSON line on stdout
+
+
+class SimLoop:
+    """``cfg``: a :class:`SimLoopConfig`; ``log``: an object with ``info``, ``warn`` and
+    ``error``. ``done`` set (a signal) ends the session at the next frame, with its
+    report."""
+
+    def __init__(self, rt: SimRuntime, wire: Wire, cfg: SimLoopConfig, log):
         self.rt, self.wire, self.cfg, self.log = rt, wire, cfg, log
         self.N, self.fs = rt.N, rt.ps.fs
         self.done = threading.Event()
@@ -64,8 +84,8 @@ class SimLoop:
         # the monitor stream: e, d (when published) and u as played, while /anc/monitor
         # has a subscriber: a block at most every 1 / monitor_hz of wall time (so a view's
         # load does not grow with the loop's speed) and of at most monitor_frames frames
-        self.monitor_frames = int(cfg.get('monitor_frames', 0))
-        self.monitor_period = 1.0 / float(cfg.get('monitor_hz', 20.0))
+        self.monitor_frames = int(cfg.monitor_frames)
+        self.monitor_period = 1.0 / float(cfg.monitor_hz)
         self.mon: list[np.ndarray] = []
         self.mon_first = 0
         self.mon_t0 = 0.0  # wall time of the block's first frame
@@ -73,11 +93,6 @@ class SimLoop:
         self.asked = -math.inf  # when it was last asked while unwatched
         self.now = time.monotonic  # the monitor's clock (a test's own)
         self.every, self.every2 = Every(1.0), Every(2.0)
-        # the node's settings; the offline engine (one process, no discovery, a controller
-        # that builds in the loop's thread) sets all three off
-        self.settle_s = 0.2  # once the peers are there, let every endpoint's discovery settle
-        self.hold_gc = True  # no cycle collection over the session
-        self.print_report = True  # the report's JSON line on stdout
 
     @property
     def counts(self) -> dict:
@@ -104,7 +119,7 @@ class SimLoop:
         if self.monitor_frames and (self.mon or self._watched()):
             if not self.mon:
                 self.mon_first, self.mon_t0 = b, self.now()
-            rows = (e, self._d, u) if self.cfg['publish_disturbance'] else (e, u)
+            rows = (e, self._d, u) if self.rt.session.publish_disturbance else (e, u)
             self.mon.append(np.vstack(rows))
 
     def _watched(self) -> bool:
@@ -133,14 +148,14 @@ class SimLoop:
         if self.deferred is not None:
             d, b = self.deferred
             self.deferred = None
-            if self.cfg['publish_disturbance']:
+            if self.rt.session.publish_disturbance:
                 self.wire.send('disturbance', d, b)
 
     def wait_for_controller(self, timeout: float) -> bool:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end and not self.done.is_set():
             if self.wire.peers_ready():
-                settle = time.monotonic() + self.settle_s
+                settle = time.monotonic() + self.cfg.settle_s
                 while time.monotonic() < settle:
                     self.wire.spin(0.02)
                 return True
@@ -150,30 +165,30 @@ class SimLoop:
     # -- lockstep: in the calling thread, spinning the wire while it waits ----------------
     def run_lockstep(self):
         try:
-            if not self.wait_for_controller(self.cfg['startup_timeout_s']):
+            if not self.wait_for_controller(self.cfg.startup_timeout_s):
                 if not self.done.is_set():  # (else: stopped before the session began)
                     self.log.error('no controller on /anc/reference and /anc/drive')
                     self.exit_code = 3
                 return
             self.t_start = time.perf_counter()
-            if self.hold_gc:
+            if self.cfg.hold_gc:
                 gc.disable()  # as in realtime: no full collections over the recording
             for b in self.rt.frames():
                 if self.done.is_set() or not self._lockstep_frame(b):
                     break
             self.flush_disturbance()
             self.flush_monitor(last=True)
-            if self.hold_gc:
+            if self.cfg.hold_gc:
                 gc.enable()
             self.report()
         finally:
-            if self.hold_gc:
+            if self.cfg.hold_gc:
                 gc.enable()
             self.done.set()
 
     def _lockstep_frame(self, b: int) -> bool:
         self.start_frame(b)
-        timeout = self.cfg['startup_timeout_s'] if b == 0 else self.cfg['drive_timeout_s']
+        timeout = self.cfg.startup_timeout_s if b == 0 else self.cfg.drive_timeout_s
         t_end = time.monotonic() + timeout
         while not self.rt.has(b) and not self.done.is_set():
             left = t_end - time.monotonic()
@@ -207,14 +222,14 @@ class SimLoop:
         back (the controller is up); from then on nothing waits."""
         try:
             period = self.N / self.fs
-            lat = self.cfg['io_latency_frames']
+            lat = self.cfg.io_latency_frames
             self.start_frame(0)
-            t_end = time.monotonic() + self.cfg['startup_timeout_s']
+            t_end = time.monotonic() + self.cfg.startup_timeout_s
             while not self.rt.has(0) and time.monotonic() < t_end and \
                     not self.done.is_set():
                 time.sleep(0.001)
             self.t_start = time.perf_counter() - period
-            clock = FrameClock(period, self.t_start, self.cfg['clock_slip'])
+            clock = FrameClock(period, self.t_start, self.cfg.clock_slip)
             # No cycle collection while the clock runs: the recording holds many small
             # arrays, and a full collection stalled the clock for ~100 ms (6 missed frames).
             gc.disable()
@@ -268,7 +283,7 @@ class SimLoop:
         out = {'nr_db': [round(float(v), 3) for v in nr], **c, 'wall_s': round(wall, 3),
                'missed_frames': self.rt.missed,
                'realtime_factor': round(timed / max(wall, 1e-9), 2)}
-        if self.print_report:
+        if self.cfg.print_report:
             print(json.dumps(out), flush=True)
         self.wire.ended()
         return out

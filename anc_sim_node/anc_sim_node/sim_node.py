@@ -36,7 +36,7 @@ from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import declare
 from anc_core import pathsets, runtime
 from anc_core.session import SessionConfig, default_frame
-from anc_core.simloop import SimLoop
+from anc_core.simloop import SimLoop, SimLoopConfig
 from anc_core.simruntime import SimRuntime
 
 
@@ -44,9 +44,7 @@ class SimNode(Node):
     def __init__(self):
         super().__init__('anc_sim')
         # the table is graphparams.SIM; a name not in it stops the node (exit 2)
-        g = self.cfg = declare(self, graphparams.SIM, read_only=True)
-        if g['mode'] not in graphparams.MODES:
-            raise ValueError(f"mode must be 'lockstep' or 'realtime', got {g['mode']!r}")
+        g = self.cfg = declare(self, graphparams.SIM, read_only=True)  # choices included
         ps = self.ps = pathsets.resolve(g['paths'], fs=g['fs'] or None)
         N = g['frame_size'] or default_frame(g['mode'])
         self.rt = SimRuntime(SessionConfig.for_paths(
@@ -68,7 +66,10 @@ class SimNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
         self.pub_monitor = self.create_publisher(Image, qos.MONITOR_STREAM, qos.FRAMES)
         self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
-        self.loop = SimLoop(self.rt, self, g, self.get_logger())
+        self.loop = SimLoop(self.rt, self, SimLoopConfig(
+            startup_timeout_s=g['startup_timeout_s'], drive_timeout_s=g['drive_timeout_s'],
+            io_latency_frames=g['io_latency_frames'], clock_slip=g['clock_slip'],
+            monitor_frames=g['monitor_frames'], monitor_hz=g['monitor_hz']), self.get_logger())
         self.saved = False
         self.ex = None  # the executor that spin() serves (lockstep)
         self.pub_cfg.publish(String(data=self.session.to_json()))

@@ -3,6 +3,7 @@ frames to a controller runtime in this process, as the graph's topics do."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,11 +11,11 @@ import pytest
 
 from anc_core import controllers, engine, metrics, runtime
 from anc_core.session import SessionConfig
-from anc_core.simloop import SimLoop
+from anc_core.simloop import SimLoop, SimLoopConfig
 from anc_core.simruntime import SimRuntime
 
-CFG = {'startup_timeout_s': 0.3, 'drive_timeout_s': 0.05, 'io_latency_frames': 0,
-       'clock_slip': True, 'publish_disturbance': True}
+CFG = SimLoopConfig(startup_timeout_s=0.3, drive_timeout_s=0.05, io_latency_frames=0,
+                    clock_slip=True)
 
 
 class Log:
@@ -77,8 +78,9 @@ class Wire:
         self.sent.append(('ended', -1))
 
 
-def _pair(ps, seconds=1.0, alg='c_fxlms'):
-    session = SessionConfig.for_paths(ps, 32, source='loop', seconds=seconds, seed=4)
+def _pair(ps, seconds=1.0, alg='c_fxlms', publish_disturbance=True):
+    session = SessionConfig.for_paths(ps, 32, source='loop', seconds=seconds, seed=4,
+                                      publish_disturbance=publish_disturbance)
     sim = SimRuntime(session, ps, keep_signals=True)
     rms = np.asarray(sim.session.reference_rms)
     ctrl = controllers.make(alg, controllers.ControllerConfig(),
@@ -177,8 +179,8 @@ def test_realtime_plays_each_drive_a_frame_late_and_the_controller_models_that_f
     while h.building is not None:  # the first controller lands before the clock starts
         h.collect()
     wire = Wire(sim, h.rt)
-    loop = SimLoop(sim, wire, {**CFG, 'io_latency_frames': lat}, Log())
-    loop.print_report = False
+    loop = SimLoop(sim, wire, dataclasses.replace(CFG, io_latency_frames=lat,
+                                                  print_report=False), Log())
     t = threading.Thread(target=loop.run_realtime)
     t.start()
     while not loop.done.is_set():
@@ -205,11 +207,10 @@ def test_the_monitor_stream_carries_every_frame_once_as_played_off_the_critical_
     partial; each block goes out after a reference, never between an error and the next
     reference; without a subscriber nothing is sent. (The wall clock stands still here:
     only full blocks go out before the last.)"""
-    sim, rt = _pair(freefield, seconds=1.0)
+    sim, rt = _pair(freefield, seconds=1.0, publish_disturbance=disturbance)
     wire = Wire(sim, rt)
     wire.watched = True
-    loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 8,
-                               'publish_disturbance': disturbance}, Log())
+    loop = SimLoop(sim, wire, dataclasses.replace(CFG, monitor_frames=8), Log())
     loop.now = lambda: 0.0
     loop.run_lockstep()
     got, n, N = sim.recorded(), sim.nframes, sim.N
@@ -223,7 +224,7 @@ def test_the_monitor_stream_carries_every_frame_once_as_played_off_the_critical_
         if ev[0] == 'monitor':
             assert wire.sent[i - 1][0] in ('reference', 'disturbance'), wire.sent[i - 2:i + 1]
     quiet = Wire(*_pair(freefield, seconds=1.0))
-    SimLoop(quiet.sim, quiet, {**CFG, 'monitor_frames': 8}, Log()).run_lockstep()
+    SimLoop(quiet.sim, quiet, dataclasses.replace(CFG, monitor_frames=8), Log()).run_lockstep()
     assert not quiet.blocks and ('monitor', 0) not in quiet.sent
 
 
@@ -237,7 +238,8 @@ def test_monitor_blocks_go_out_at_most_at_monitor_hz_of_wall_time_whatever_the_l
         sim, rt = _pair(freefield, seconds=1.0)
         wire = Wire(sim, rt)
         wire.watched = True
-        loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 4096, 'monitor_hz': 1.0}, Log())
+        loop = SimLoop(sim, wire, dataclasses.replace(CFG, monitor_frames=4096,
+                                                      monitor_hz=1.0), Log())
         # the wall clock of a loop that plays frames_per_period frames per second
         loop.now = lambda w=wire, f=frames_per_period: sum(
             e[0] == 'reference' for e in w.sent) / f
@@ -254,7 +256,7 @@ def test_monitor_blocks_go_out_at_most_at_monitor_hz_of_wall_time_whatever_the_l
         asked.append(len(wire.sent))
         return len([e for e in wire.sent if e[0] == 'error']) >= 20
     wire.monitored = monitored
-    loop = SimLoop(sim, wire, {**CFG, 'monitor_frames': 4096, 'monitor_hz': 1.0}, Log())
+    loop = SimLoop(sim, wire, dataclasses.replace(CFG, monitor_frames=4096, monitor_hz=1.0), Log())
     loop.now = lambda: sum(e[0] == 'reference' for e in wire.sent) / 4  # 4 frames/s
     loop.run_lockstep()
     first = wire.blocks[0][0]

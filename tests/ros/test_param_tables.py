@@ -133,3 +133,27 @@ def test_an_out_of_range_start_up_value_is_refused_with_the_tables_message(rcl):
             declare(node, graphparams.SIM, read_only=True)
     finally:
         node.destroy_node()
+
+
+def test_a_string_parameter_with_choices_refuses_any_other_value_by_name():
+    """The tables carry the choices of a string parameter: declare and the launcher's
+    check refuse another value naming the choices (and the nearest one), every default is
+    one of them, and a valid value passes as it is."""
+    from anc_bringup.params import coerce
+
+    tables = {'SIM': graphparams.SIM, 'RECORDER': graphparams.RECORDER,
+              'REPLAY': graphparams.REPLAY, 'AUDIO': graphparams.AUDIO}
+    seen = 0
+    for tname, table in tables.items():
+        for name, (default, ptype, _text, rng) in table.items():
+            if not (rng and all(isinstance(c, str) for c in rng)):
+                continue
+            seen += 1
+            assert default in rng, (tname, name, default, rng)
+            assert coerce(name, rng[-1], table[name]) == rng[-1]
+            with pytest.raises(ValueError, match=f'{name} must be one of '
+                                                 f'{re.escape(", ".join(rng))}'):
+                coerce(name, rng[0] + 'x', table[name])
+    assert seen >= 5  # mode (sim, audio), pace, compression, resampler
+    with pytest.raises(ValueError, match="did you mean 'log'"):
+        coerce('pace', 'logg', graphparams.REPLAY['pace'])
