@@ -145,7 +145,7 @@ def test_a_string_parameter_with_choices_refuses_any_other_value_by_name():
               'REPLAY': graphparams.REPLAY, 'AUDIO': graphparams.AUDIO}
     seen = 0
     for tname, table in tables.items():
-        for name, (default, ptype, _text, rng) in table.items():
+        for name, (default, _ptype, _text, rng) in table.items():
             if not (rng and all(isinstance(c, str) for c in rng)):
                 continue
             seen += 1
