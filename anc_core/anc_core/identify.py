@@ -65,6 +65,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from . import fields
 from .estimator import (  # noqa: F401  (the estimator's names, re-exported)
     JointLS,
     Solution,
@@ -125,15 +126,9 @@ class IdentifyConfig:
                   'forget_s': (0.5, 3600.0), 'solve_s': (0.01, 10.0),
                   'detect_db': (1.0, 60.0), 'rebuild_db': (-60.0, 0.0)}
         for name, (lo, hi) in checks.items():
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not \
-                    (math.isfinite(v) and lo <= v <= hi):
-                raise IdentifyError(f'{name} must be a number in {lo:g} .. {hi:g}, got {v!r}')
+            fields.within(self, name, lo, hi, say='a number in', error=IdentifyError)
         for name in ('taps', 'primary_taps'):
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or not 0 <= v <= 8192:
-                raise IdentifyError(f'{name} must be an integer in 0 .. 8192 (0 = from fs), '
-                                    f'got {v!r}')
+            fields.int_within(self, name, 0, 8192, ' (0 = from fs)', error=IdentifyError)
 
     def secondary_taps(self, fs: int) -> int:
         return int(self.taps) or max(int(round(0.032 * fs)), 8)

@@ -49,6 +49,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from . import fields
 from .controllers import Controller, ControllerConfig, ControllerError
 from .session import (
     BackOff,
@@ -98,17 +99,11 @@ class GuardConfig:
     max_backoffs: int = 4
 
     def __post_init__(self):
-        if not (math.isfinite(self.guard_db) and 0 <= self.guard_db <= 200):
-            raise ValueError(f'guard_db must be in 0 .. 200 dB, got {self.guard_db!r}')
-        if not (math.isfinite(self.louder_db) and 0 <= self.louder_db <= 60):
-            raise ValueError(f'louder_db must be in 0 .. 60 dB, got {self.louder_db!r}')
-        if not (math.isfinite(self.louder_s) and self.louder_s > 0):
-            raise ValueError(f'louder_s must be > 0, got {self.louder_s!r}')
-        if not (math.isfinite(self.backoff_window_s) and self.backoff_window_s >= 0):
-            raise ValueError(f'backoff_window_s must be >= 0, got {self.backoff_window_s!r}')
-        if int(self.max_backoffs) != self.max_backoffs or self.max_backoffs < 0:
-            raise ValueError(f'max_backoffs must be an integer >= 0, got '
-                             f'{self.max_backoffs!r}')
+        fields.within(self, 'guard_db', 0, 200, ' dB')
+        fields.within(self, 'louder_db', 0, 60, ' dB')
+        fields.above(self, ('louder_s',), finite=True)
+        fields.at_least(self, ('backoff_window_s',), 0, finite=True)
+        fields.int_at_least(self, 'max_backoffs', 0, integral=True)
 
     def louder_bound_s(self, period_s: float) -> float:
         """The longest time a diverging controller can keep the cabin louder than no

@@ -10,6 +10,7 @@ import pathlib
 
 import numpy as np
 
+from .. import fields
 from ..cache import cache_dir, holds_model, model_key
 from ..paths import PathSet
 
@@ -42,17 +43,10 @@ class DecNetConfig:
     target: str = 'delay'
 
     def __post_init__(self):
-        if self.target not in TARGETS:
-            raise ValueError(f'DecNet target must be one of {", ".join(TARGETS)}, got '
-                             f'{self.target!r}')
-        for name in ('K', 'D', 'H', 'fs'):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f'DecNet {name} must be a positive integer, got {v!r}')
-        if isinstance(self.tau, bool) or not isinstance(self.tau, int) or self.tau < 0:
-            raise ValueError(f'DecNet tau must be an integer >= 0, got {self.tau!r}')
-        if not self.scale > 0:
-            raise ValueError(f'DecNet scale must be > 0, got {self.scale!r}')
+        fields.one_of(self, 'target', TARGETS, 'DecNet ')
+        fields.positive_ints(self, ('K', 'D', 'H', 'fs'), 'DecNet ')
+        fields.int_at_least(self, 'tau', 0, 'DecNet ')
+        fields.above(self, ('scale',), what='DecNet ')
 
     def macs_per_sample(self) -> int:
         """Multiply-accumulates per output sample (hidden layer, sigmoid, output layer)."""
@@ -72,11 +66,8 @@ class TrainConfig:
     level_db: tuple = (-20.0, 10.0)
 
     def __post_init__(self):
-        if self.epochs < 0:  # 0: the initialization as it is, validated, untrained
-            raise ValueError(f'epochs must be >= 0, got {self.epochs!r}')
-        for name in ('steps_per_epoch', 'batch', 'T', 'patience'):
-            if getattr(self, name) <= 0:
-                raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
+        fields.at_least(self, ('epochs',), 0)  # 0: the initialization, validated, untrained
+        fields.above(self, ('steps_per_epoch', 'batch', 'T', 'patience'), say='positive')
 
 
 # A retraining in service (a warm start from the network in use, after the paths changed)

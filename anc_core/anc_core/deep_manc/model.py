@@ -29,6 +29,8 @@ import dataclasses
 import torch
 from torch import nn
 
+from .. import fields
+
 
 @dataclasses.dataclass(frozen=True)
 class DeepMANCConfig:
@@ -46,18 +48,14 @@ class DeepMANCConfig:
 
     def __post_init__(self):
         object.__setattr__(self, 'dilations', tuple(int(d) for d in self.dilations))
-        for name in ('K', 'R', 'fs', 'C', 'kernel', 'H', 'groups', 'lstm_layers'):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f'Deep MANC {name} must be a positive integer, got {v!r}')
+        fields.positive_ints(self, ('K', 'R', 'fs', 'C', 'kernel', 'H', 'groups',
+                                    'lstm_layers'), 'Deep MANC ')
         if not self.dilations or any(d <= 0 for d in self.dilations):
             raise ValueError(f'Deep MANC dilations must be positive, got {self.dilations!r}')
         if self.C % self.groups or self.H % self.groups:
             raise ValueError(f'C ({self.C}) and H ({self.H}) must be multiples of groups '
                              f'({self.groups})')
-        for name in ('x_scale', 'u_scale'):
-            if not getattr(self, name) > 0:
-                raise ValueError(f'Deep MANC {name} must be > 0, got {getattr(self, name)!r}')
+        fields.above(self, ('x_scale', 'u_scale'), what='Deep MANC ')
 
     @property
     def receptive_field(self) -> int:

@@ -24,7 +24,7 @@ import pathlib
 import numpy as np
 import torch
 
-from .. import checkpoint, noise
+from .. import checkpoint, fields, noise
 from ..cache import cache_dir, model_key
 from ..decnet import speaker
 from ..fitting import fit, tensors_of
@@ -51,9 +51,8 @@ class TrainConfig:
     val_batch: int = 16
 
     def __post_init__(self):
-        for name in ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience', 'val_batch'):
-            if getattr(self, name) <= 0:
-                raise ValueError(f'{name} must be positive, got {getattr(self, name)!r}')
+        fields.above(self, ('epochs', 'steps_per_epoch', 'batch', 'T', 'patience',
+                            'val_batch'), say='positive')
         if self.ctx < 0 or not self.lr > 0:
             raise ValueError(f'ctx must be >= 0 and lr > 0, got {self.ctx!r}, {self.lr!r}')
         if not self.train_seconds > 0 or not self.val_seconds > 0:
