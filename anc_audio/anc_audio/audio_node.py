@@ -30,17 +30,15 @@ import threading
 import time
 import uuid
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from anc_bringup import codec, diag, graphparams, nodemain, qos
-from anc_bringup.params import coerce, declare
+from anc_bringup.params import HostParameters, declare
 from anc_core import audio, paths, runtime
 from anc_core.controllers import ControllerError
 from anc_core.host import ControllerHost
@@ -51,7 +49,6 @@ from . import jackio
 AUDIO_ONLY = ('server', 'client_name', 'K', 'R', 'fs', 'frame_size', 'resampler', 'mode',
               'compute_ms', 'round_trip_ms', 'max_drive', 'capture_from', 'playback_to', 'seconds',
               'telemetry_frames')
-MODES = ('local', 'split')
 
 
 # The ring's thread has a period to answer each block and needs the GIL: the interpreter
@@ -65,10 +62,7 @@ class AudioNode(Node):
         super().__init__(graphparams.AUDIO_NODE)
         sys.setswitchinterval(SWITCH_S)
         spec = self.spec = graphparams.AUDIO
-        p = declare(self, spec)
-        if p['resampler'] not in audio.QUALITIES:
-            raise ValueError(f"resampler must be one of {', '.join(audio.QUALITIES)}, got "
-                             f"{p['resampler']!r}")
+        p = declare(self, spec)  # names, types, ranges and choices checked
         self.a = {n: p.pop(n) for n in AUDIO_ONLY}
         a = self.a
         self.split = a['mode'] == 'split'
@@ -116,8 +110,9 @@ class AudioNode(Node):
         self.pub_cfg = self.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, qos.DIAGNOSTICS, qos.STATUS)
         self.pub_cfg.publish(String(data=self.session.to_json()))
-        self.add_on_set_parameters_callback(self.on_set)
-        self.add_post_set_parameters_callback(self.post_set)
+        self.params = HostParameters(
+            self, self.host, spec, AUDIO_ONLY, None if self.split else self.loop.host_lock,
+            'split mode: the controller is anc_controller; set its parameters there')
         self.create_timer(0.02, self.publish_telemetry)
         self.create_timer(1.0, self.publish_status)
         self._ports()
@@ -142,23 +137,11 @@ class AudioNode(Node):
         self.ring.activate()
         self.served.start()
         try:
-            self._connect()
+            a = self.a
+            self.ring.connect_ports(a['capture_from'], a['playback_to'], a['R'], a['K'])
         except (ValueError, jackio.JackError):
             self.finish()
             raise
-
-    def _connect(self):
-        a = self.a
-        src, dst = [s for s in a['capture_from'] if s], [s for s in a['playback_to'] if s]
-        cap, play = self.ring.port_names(False), self.ring.port_names(True)
-        if src and len(src) != len(cap):
-            raise ValueError(f"capture_from names {len(src)} ports; the node has "
-                             f"{len(cap)} (R {a['R']} references, then K {a['K']} mics)")
-        if dst and len(dst) != len(play):
-            raise ValueError(f"playback_to names {len(dst)} ports; the node has "
-                             f"{len(play)} speakers")
-        self.ring.connect([(s, p) for s, p in zip(src, cap, strict=False)]
-                          + [(p, d) for p, d in zip(play, dst, strict=False)])
 
     def ring_counts(self) -> dict:
         """The C cycle's counts: xruns, cycles played silent for want of a block in time
@@ -169,32 +152,6 @@ class AudioNode(Node):
         if st['shutdown'] and not any('shut' in e for e in self.errors):
             self.errors.append('the JACK server shut the client down')
         return st
-
-    # -- parameters -----------------------------------------------------------------------
-    def on_set(self, params) -> SetParametersResult:
-        if self.host is None:
-            return SetParametersResult(successful=False, reason=(
-                'split mode: the controller is anc_controller; set its parameters there'))
-        new = dict(self.host.p)
-        try:
-            for prm in params:
-                if prm.name in AUDIO_ONLY:
-                    raise ValueError(f'{prm.name} is fixed while the audio node runs')
-                if prm.name in self.spec:
-                    new[prm.name] = coerce(prm.name, prm.value, self.spec[prm.name])
-            self.host.check(new)
-        except (ControllerError, ValueError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        return SetParametersResult(successful=True)
-
-    def post_set(self, params):
-        values = {prm.name: coerce(prm.name, self.get_parameter(prm.name).value,
-                                   self.spec[prm.name]) for prm in params
-                  if prm.name in self.spec and prm.name not in AUDIO_ONLY}
-        if self.host is None:
-            return
-        with self.loop.host_lock:  # builds out of the cycle; the swap lands at a frame
-            self.host.apply(values)
 
     # -- telemetry and status -------------------------------------------------------------
     def send_frame(self, b: int, x, e):
@@ -236,40 +193,14 @@ class AudioNode(Node):
             self.pub_diag.publish(diag.array(diag.event_status(ev, str(ev), {})))
 
     def summary(self) -> dict:
-        loop, st = self.loop, self.ring_counts()
-        comp = np.asarray(loop.cycle_s) if loop.cycle_s else np.zeros(1)
-        budget = self.first_budget  # the loop's, measured at start-up (JACK clients)
-        counts = dict(loop.counts)
-        counts.update(xruns=st['xruns'], late_drives=counts['late_drives'] + st['late'],
-                      dropped_cycles=st['dropped'], cycles=st['cycles'])
         out = {**(self.host.summary() if self.host else {'mode': 'split'}),
-               **counts, 'rate': loop.rate, 'period': loop.P,
-               'cycle_ms_mean': round(1e-6 * st['cycle_ns_sum'] / max(st['cycles'], 1), 4),
-               'cycle_ms_max': round(1e-6 * st['cycle_ns_max'], 4),
-               'compute_ms_mean': round(1e3 * float(comp.mean()), 3),
-               'compute_ms_max': round(1e3 * float(comp.max()), 3),
-               'compute_periods': self.ahead,
-               **self.round_trip(),
-               'period_ms': round(1e3 * loop.P / loop.rate, 3),
-               'loop_latency_samples': budget['total'], 'latency_budget': budget,
-               'telemetry_dropped': getattr(loop, 'dropped', 0), 'errors': self.errors}
+               **self.loop.report(self.ring_counts(), self.first_budget, self.ahead),
+               'errors': self.errors}
         if self.final is None:  # (a closed client has none)
             out['cpu_load'] = round(self.ring.cpu_load(), 2)
         if self.host is not None and self.host.ps is not None:
             out['identified_onset'] = paths.onset(self.host.ps.secondary).tolist()
         return out
-
-    def round_trip(self) -> dict:
-        """Split mode: how long the drives took to come back (frame out to drive in)."""
-        rtt = getattr(self.loop, 'round_trip_s', None)
-        if not rtt:
-            return {}
-        r = np.asarray(rtt)
-        return {'round_trip_ms_p50': round(1e3 * float(np.median(r)), 2),
-                'round_trip_ms_p99': round(1e3 * float(np.percentile(r, 99)), 2),
-                'round_trip_ms_max': round(1e3 * float(r.max()), 2),
-                'round_trip_allowed_ms': round(1e3 * self.loop.n_trip * self.loop.P
-                                               / self.loop.rate, 2)}
 
     def publish_status(self):
         s = self.summary()

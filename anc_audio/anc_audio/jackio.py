@@ -184,6 +184,21 @@ class Ring:
         self.lib.jr_ports(self.h, buf, len(buf))
         return {p for p in buf.value.decode().split('\n') if p}
 
+    def connect_ports(self, capture_from: list, playback_to: list, R: int, K: int):
+        """Connect ``capture_from`` (R references, then K mics) to the capture ports and
+        the speakers to ``playback_to``, in order ('' or an empty list: left as they are);
+        ValueError for a list of the wrong length."""
+        src, dst = [s for s in capture_from if s], [s for s in playback_to if s]
+        cap, play = self.port_names(False), self.port_names(True)
+        if src and len(src) != len(cap):
+            raise ValueError(f"capture_from names {len(src)} ports; the node has "
+                             f"{len(cap)} (R {R} references, then K {K} mics)")
+        if dst and len(dst) != len(play):
+            raise ValueError(f"playback_to names {len(dst)} ports; the node has "
+                             f"{len(play)} speakers")
+        self.connect([(s, p) for s, p in zip(src, cap, strict=False)]
+                     + [(p, d) for p, d in zip(play, dst, strict=False)])
+
     def connect(self, pairs: list[tuple[str, str]]):
         """Connect (source, destination) port names; JackError naming a port that is not
         there, with the ports the server has."""

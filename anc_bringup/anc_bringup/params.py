@@ -17,6 +17,7 @@ from rcl_interfaces.msg import (
     IntegerRange,
     ParameterDescriptor,
     ParameterType,
+    SetParametersResult,
 )
 
 from anc_core.argtypes import did_you_mean  # noqa: F401  (re-exported)
@@ -185,3 +186,51 @@ def stop_on_signals(done, sigs=(signal.SIGINT, signal.SIGTERM)):
 
     for sig in sigs:
         signal.signal(sig, on_signal)
+
+
+class HostParameters:
+    """The parameter callbacks of a node over a controller host
+    (:class:`anc_core.host.ControllerHost`; the controller node and the audio node): a
+    set of values is coerced and checked whole by the host (refused with the reason,
+    ``refused`` counted), then applied after rclpy has set them. ``fixed``: names refused
+    while the node runs; ``lock``: held around the host's apply (the audio loop's);
+    ``host`` None refuses every set with ``why_none``; ``on_refused(text)``: told of each
+    refusal."""
+
+    def __init__(self, node, host, spec: dict, fixed=(), lock=None, why_none: str = '',
+                 on_refused=None):
+        self.node, self.host, self.spec = node, host, spec
+        self.fixed, self.lock, self.why_none = set(fixed), lock, why_none
+        self.on_refused = on_refused or (lambda text: None)
+        self.refused = 0
+        node.add_on_set_parameters_callback(self.on_set)
+        node.add_post_set_parameters_callback(self.post_set)
+
+    def on_set(self, params) -> SetParametersResult:
+        if self.host is None:
+            return SetParametersResult(successful=False, reason=self.why_none)
+        new = dict(self.host.p)
+        try:
+            for prm in params:
+                if prm.name in self.fixed:
+                    raise ValueError(f'{prm.name} is fixed while the node runs')
+                if prm.name in self.spec:
+                    new[prm.name] = coerce(prm.name, prm.value, self.spec[prm.name])
+            self.host.check(new)
+        except ValueError as exc:  # (ControllerError is one)
+            self.refused += 1
+            self.on_refused(f'rejected parameters: {exc}')
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def post_set(self, params):
+        if self.host is None:
+            return
+        values = {prm.name: coerce(prm.name, self.node.get_parameter(prm.name).value,
+                                   self.spec[prm.name]) for prm in params
+                  if prm.name in self.spec and prm.name not in self.fixed}
+        if self.lock is None:
+            self.host.apply(values)
+        else:
+            with self.lock:  # builds out of the cycle; the swap lands at a frame
+                self.host.apply(values)

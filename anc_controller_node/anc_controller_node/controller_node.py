@@ -26,14 +26,14 @@ import uuid
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterType, SetParametersResult
+from rcl_interfaces.msg import ParameterType
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, diag, graphparams, nodemain, qos
-from anc_bringup.params import coerce, declare, descriptor
+from anc_bringup.params import HostParameters, declare, descriptor
 from anc_core import runtime
 from anc_core.controllers import ControllerError
 from anc_core.host import ControllerHost
@@ -50,8 +50,7 @@ class ControllerNode(Node):
         p = declare(self, SPEC, reserved=graphparams.CONTROLLER_SESSION)
         self.host = ControllerHost(p, self.get_logger())  # raises: a bad value stops it
         self.host.on_event = self.publish_event
-        self.add_on_set_parameters_callback(self.on_set)
-        self.add_post_set_parameters_callback(self.post_set)
+        self.params = HostParameters(self, self.host, SPEC, on_refused=self.refused)
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.pub_drive = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
         self.pub_metrics = self.create_publisher(Float32MultiArray, qos.METRICS, qos.STATUS)
@@ -64,29 +63,13 @@ class ControllerNode(Node):
         self.create_timer(0.05, self.pump)
         self.early = collections.deque(maxlen=256)  # (callback, frame) before /anc/config
         self.last_event = self.last_swap = ''
-        self.rejected_params = 0
         self.every = diag.Every(1.0)
         self.last_nr = None
 
     rt = property(lambda self: self.host.rt)  # the runtime, once /anc/config is in
 
-    # -- parameters -----------------------------------------------------------------------
-    def on_set(self, params) -> SetParametersResult:
-        new = dict(self.host.p)
-        try:
-            new.update({prm.name: coerce(prm.name, prm.value, SPEC[prm.name])
-                        for prm in params if prm.name in SPEC})
-            self.host.check(new)
-        except (ControllerError, ValueError) as exc:
-            self.last_event = f'rejected parameters: {exc}'
-            self.rejected_params += 1
-            return SetParametersResult(successful=False, reason=str(exc))
-        return SetParametersResult(successful=True)
-
-    def post_set(self, params):
-        self.host.apply({prm.name: coerce(prm.name, self.get_parameter(prm.name).value,
-                                          SPEC[prm.name]) for prm in params
-                         if prm.name in SPEC})
+    def refused(self, text: str):
+        self.last_event = text
 
     # -- session and frames ---------------------------------------------------------------
     def on_config(self, msg: String):
@@ -177,7 +160,7 @@ class ControllerNode(Node):
 
     def summary(self) -> dict:
         return {**self.host.summary(), 'last_swap': self.last_swap,
-                'rejected_parameters': self.rejected_params}
+                'rejected_parameters': self.params.refused}
 
     def publish_status(self):
         rt, host = self.rt, self.host

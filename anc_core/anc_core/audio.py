@@ -295,6 +295,7 @@ class _Stream:
         self.counts = collections.Counter(cycles=0, frames=0, late_drives=0, xruns=0)
         self.cycle_s = collections.deque(maxlen=1000)  # the cycle's own time
         self.frame_s = collections.deque(maxlen=1000)  # a capture block's computation
+        self.round_trip_s: collections.deque = collections.deque(maxlen=1000)  # split
         # the playback timeline: chunks (first sample's position, samples) from the
         # drives; position 0 plays in cycle ``start`` (None: no drive due yet)
         self.chunks: collections.deque = collections.deque()
@@ -390,6 +391,32 @@ class _Stream:
             converters = measure_delay(self.fs, self.rate, self.quality, block=self.P)
         return loop_budget(self.fs, self.rate, self.N, self.P, converters, self.prefill,
                            device_periods, self.n_compute, self.n_trip, self.quality)
+
+    def report(self, ring: dict, budget: dict, ahead: int) -> dict:
+        """The loop's counts and times for the node's report and diagnostics: ``ring``
+        the C cycle's counts (``jackio.Ring.stats``), ``budget`` the latency budget
+        measured at start-up, ``ahead`` the periods a block's answer is given."""
+        comp = np.asarray(self.cycle_s) if self.cycle_s else np.zeros(1)
+        counts = dict(self.counts)
+        counts.update(xruns=ring['xruns'], late_drives=counts['late_drives'] + ring['late'],
+                      dropped_cycles=ring['dropped'], cycles=ring['cycles'])
+        out = {**counts, 'rate': self.rate, 'period': self.P,
+               'cycle_ms_mean': round(1e-6 * ring['cycle_ns_sum'] / max(ring['cycles'], 1),
+                                      4),
+               'cycle_ms_max': round(1e-6 * ring['cycle_ns_max'], 4),
+               'compute_ms_mean': round(1e3 * float(comp.mean()), 3),
+               'compute_ms_max': round(1e3 * float(comp.max()), 3),
+               'compute_periods': ahead,
+               'period_ms': round(1e3 * self.P / self.rate, 3),
+               'loop_latency_samples': budget['total'], 'latency_budget': budget,
+               'telemetry_dropped': getattr(self, 'dropped', 0)}
+        if self.round_trip_s:  # split mode: frame out to drive in
+            r = np.asarray(self.round_trip_s)
+            out.update(round_trip_ms_p50=round(1e3 * float(np.median(r)), 2),
+                       round_trip_ms_p99=round(1e3 * float(np.percentile(r, 99)), 2),
+                       round_trip_ms_max=round(1e3 * float(r.max()), 2),
+                       round_trip_allowed_ms=round(1e3 * self.n_trip * self.P / self.rate, 2))
+        return out
 
 
 class AudioLoop(_Stream):
@@ -516,7 +543,6 @@ class SplitLoop(_Stream):
         self.counts.update(missed_drives=0, rejected_drives=0, controllers=0)
         self.seen: list[str] = []  # the controllers whose drives were let in, in order
         self.sent_at: dict[int, float] = {}  # frame -> when it went out
-        self.round_trip_s: collections.deque = collections.deque(maxlen=1000)
 
     def offer(self, b: int, u: np.ndarray, token: str) -> str:
         """A drive for frame b from the wire: '' when accepted, else why not (counted)."""
