@@ -1,7 +1,8 @@
-"""``python -m anc_core.bench``: ``make bench``."""
+"""``python -m anc_core.bench``: ``make bench``'s core part."""
 
-import sys
+if __name__ == '__main__':
+    import sys
 
-from anc_core.bench import main
+    from anc_core.bench import main
 
-sys.exit(main())
+    sys.exit(main())
