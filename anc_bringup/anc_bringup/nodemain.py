@@ -28,10 +28,11 @@ def run(name: str, make: Callable, body: Callable, report: Callable | None,
     handler interrupts at once."""
     exit_with_parent()  # a launcher that dies takes the node with it (SIGTERM: a clean end)
     # One BLAS thread: a node's work is its frames, and OpenBLAS's idle workers spin on the
-    # core its peers (the simulator, the controller, jackd) need (see anc_core.estimator)
+    # core its peers (the simulator, the controller, jackd) need (see anc_core.estimator;
+    # numpy's now, scipy's where the identification loads it: not imported here for that)
     from anc_core.estimator import one_blas_thread
 
-    one_blas_thread()
+    one_blas_thread(scipy_too=False)
     try:
         if graceful is None:
             rclpy.init(args=args)

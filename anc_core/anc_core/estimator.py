@@ -306,10 +306,12 @@ def _secondary_variance(G: np.ndarray, K: int, Ls: int,
 _SOLVER: tuple[int, concurrent.futures.ThreadPoolExecutor] | None = None
 
 
-def one_blas_thread():
-    """Limit the BLAS of numpy and scipy (each wheel loads an OpenBLAS of its own; both
-    are loaded first, as a limit reaches only the libraries loaded) to one thread."""
-    import scipy.linalg  # noqa: F401  (its OpenBLAS)
+def one_blas_thread(scipy_too: bool = True):
+    """Limit the BLAS libraries loaded to one thread (numpy's and scipy's wheels each load
+    an OpenBLAS of their own; a limit reaches only those already loaded): ``scipy_too``
+    loads scipy's first."""
+    if scipy_too:
+        import scipy.linalg  # noqa: F401  (its OpenBLAS)
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1, user_api='blas')
