@@ -15,9 +15,9 @@ setup(
     zip_safe=False,
     maintainer='DecNet-LMS ANC team',
     maintainer_email='anc@example.org',
-    description='JACK audio node (the control loop in the process cycle) and virtual cabin.',
+    description='JACK audio node (the control loop in the process cycle) and JACK plant.',
     license='Apache-2.0',
     entry_points={'console_scripts': ['anc_audio = anc_audio.audio_node:main',
-                                      'anc_cabin = anc_audio.cabin:main'],
+                                      'anc_jack_plant = anc_audio.jack_plant:main'],
                   'anc.io': ['jack = anc_audio.launch:launch']},
 )

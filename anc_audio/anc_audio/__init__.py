@@ -1,1 +1,1 @@
-"""JACK audio I/O for the ANC loop: the audio node and the virtual cabin."""
+"""JACK audio I/O for the ANC loop: the audio node and the JACK plant."""

@@ -69,7 +69,7 @@ def offline(P: int, seconds: float) -> list[float]:
     from anc_core.session import SessionConfig
 
     ps = pathsets.builtin(PATHS)
-    cab = audio.Cabin(ps, RATE, P, NOISE, seed=0)
+    cab = audio.JackPlant(ps, RATE, P, NOISE, seed=0)
     plan = audio.planned_budget(ps.fs, RATE, P, N, compute_s=P / RATE)
     h = host.ControllerHost(dict(CONTROLLER))
     h.identify_taps = audio.identify_taps(plan['total'] + cab.latency() + P * ps.fs / RATE,

@@ -1,4 +1,4 @@
-"""JACK servers, clients and ports for the audio node and the virtual cabin.
+"""JACK servers, clients and ports for the audio node and the JACK plant.
 
 A server is named (``jackd -n NAME``): a session's clients find it by that name, so a test
 or a launch runs beside any other server on the machine. ``start_dummy`` starts one on the

@@ -1,7 +1,7 @@
-"""``anc launch --io jack``: the control loop on JACK, with the virtual cabin as the plant.
+"""``anc launch --io jack``: the control loop on JACK, with the JACK plant as the plant.
 
 Starts a JACK server on the dummy backend when asked (``--jack-server dummy``; a server of
-its own name, beside any other), the cabin (``anc_cabin``), then the audio node
+its own name, beside any other), the cabin (``anc_jack_plant``), then the audio node
 (``anc_audio``) connected to the cabin's ports; runs the session; stops the cabin for its
 report; prints NR per mic (the cabin's truth), xruns, late drives and the loop latency, and
 one JSON line ``{"nr_db": ..., "xruns": ..., "late_drives": ...,
@@ -70,23 +70,23 @@ def launch(a) -> int:
             raise jackio.JackError(f'no JACK server {server or "(default)"!r} is running: '
                                    f'start one, or pass --jack-server dummy')
         cabin = subprocess.Popen(
-            [_exe('anc_cabin'), '--server', server, '--paths', a.paths or 'room',
+            [_exe('anc_jack_plant'), '--server', server, '--paths', a.paths or 'room',
              '--noise', a.noise or 'white', '--seconds', '0',
              '--secondary-change', a.secondary_change or '',
              '--loudspeaker', getattr(a, 'loudspeaker', None) or ''],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             stdin=subprocess.DEVNULL)
         ready = cabin.stdout.readline()
-        if 'anc_cabin_ready' not in ready:
+        if 'anc_jack_plant_ready' not in ready:
             cabin.wait(10)
             raise jackio.JackError(f'the cabin did not start: {cabin.stderr.read()[-800:]}')
         out_cabin: list[str] = []
         reader = threading.Thread(target=lambda: out_cabin.append(cabin.stdout.read()),
                                   daemon=True)
         reader.start()
-        cap = [f'anc_cabin:ref_{r + 1}' for r in range(ps.R)] + \
-            [f'anc_cabin:mic_{k + 1}' for k in range(ps.K)]
-        play = [f'anc_cabin:spk_{k + 1}' for k in range(ps.K)]
+        cap = [f'anc_jack_plant:ref_{r + 1}' for r in range(ps.R)] + \
+            [f'anc_jack_plant:mic_{k + 1}' for k in range(ps.K)]
+        play = [f'anc_jack_plant:spk_{k + 1}' for k in range(ps.K)]
         prm = {'server': server, 'K': ps.K, 'R': ps.R, 'fs': ps.fs, 'seconds': seconds,
                'frame_size': a.frame_size}
         cprm = {'algorithm': a.algorithm, 'identify_seconds': a.identify_seconds,
@@ -116,7 +116,7 @@ def launch(a) -> int:
             out_ctrl = ctrl.stdout.read()
         _stop(cabin)
         reader.join(10)
-        rep_cabin = _json_line(''.join(out_cabin), 'anc_cabin') or {}
+        rep_cabin = _json_line(''.join(out_cabin), 'anc_jack_plant') or {}
         rep_node = _json_line(out_node, 'anc_audio') or {}
         sys.stdout.write(''.join(line + '\n' for line in out_node.splitlines()
                                  if line.startswith('{"anc_audio"')))

@@ -42,7 +42,7 @@ def register(sub, add_controller_args, controller_config):
                     help='--view: its WebSocket port (default 8765; 0: any free one)')
     la.add_argument('--io', choices=('graph', 'jack'), default='graph',
                     help='graph: the simulator node over DDS; jack: the audio node on a JACK '
-                         'server, the virtual cabin as the plant')
+                         'server, the JACK plant as the plant')
     la.add_argument('--jack-server', default='',
                     help="--io jack: 'dummy' starts a server on the dummy backend; a name "
                          "uses that running server; '' the default one")

@@ -1,6 +1,6 @@
 """The control loop on a sound card's stream, without JACK or ROS: rate conversion between
 the device rate and the control rate, the audio node's process cycle over a
-:class:`~anc_core.runtime.ControllerRuntime`, and the virtual cabin that plays the plant
+:class:`~anc_core.runtime.ControllerRuntime`, and the JACK plant that plays the plant
 on the same stream.
 
 A cycle of P device samples: capture (R reference + K error mics) -> down to the control
@@ -201,7 +201,7 @@ def loop_budget(fs: int, device_rate: int, N: int, period: int, converters: floa
     after the reference's sample j was captured). ``total`` is measured: band-limited noise
     through a loop of the same code and settings whose controller plays its reference back
     (:func:`measure_loop`), plus ``device_periods`` periods of a sound card's own capture
-    and playback buffers (0 for a client such as the virtual cabin, which JACK runs a
+    and playback buffers (0 for a client such as the JACK plant, which JACK runs a
     period apart). Its parts: the frame (N); the converters' round trip; the
     ``compute_periods`` a frame's computation is given beside the cycle; the
     ``trip_periods`` a split loop's drives have to come back; and ``cycle``, the rest: the
@@ -645,8 +645,8 @@ def measure_loop(fs: int, device_rate: int, period: int, N: int,
     return float((_peak_lag(x[:len(y)], y) + period) * fs / device_rate)
 
 
-class Cabin:
-    """The virtual cabin: a path set's plant behind a sound card's ports. :meth:`cycle`
+class JackPlant:
+    """The JACK plant: a path set's plant behind a sound card's ports. :meth:`cycle`
     takes the loudspeakers' block (K, P) at the device rate and returns the microphones'
     (R reference + K error, P): the drives go down to the set's rate (the cabin's ADC),
     through the secondary paths, onto the disturbance of the noise it plays, and the
@@ -777,11 +777,11 @@ class Cabin:
         return metrics.nr_db(d[:, w[0]:w[1]], e[:, w[0]:w[1]], 1.0)
 
 
-def run_closed(cab: Cabin, loop: AudioLoop, seconds: float, ring_periods: int = 0):
+def run_closed(cab: JackPlant, loop: AudioLoop, seconds: float, ring_periods: int = 0):
     """The cabin and the audio loop on one stream in this thread, a period apart (as JACK
     breaks their feedback loop), for ``seconds``, the loop's frames computed after each
     cycle (in time for the next); each one's output ``ring_periods`` cycles later besides
-    (JACK clients whose cycle hands the blocks to a thread, as anc_audio's and anc_cabin's
+    (JACK clients whose cycle hands the blocks to a thread, as anc_audio's and anc_jack_plant's
     do: 1). Then the loop's builder, its host and the cabin are stopped."""
     loop.start_builder()
     spk = np.zeros((cab.K, cab.P))

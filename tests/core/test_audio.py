@@ -1,5 +1,5 @@
 """anc_core.audio: the converters, the playback queue, the audio node's cycle and the
-virtual cabin, closed in one process (the JACK clients run the same objects)."""
+JACK plant, closed in one process (the JACK clients run the same objects)."""
 
 from __future__ import annotations
 
@@ -103,7 +103,7 @@ def controller(ps, N, taps=0, **kw):
 def closed_loop(ps, seconds, P=256, N=32, rate=48000, change='', **kw):
     """The cabin and the audio node's loop on one stream, a period apart (JACK's graph
     breaks the feedback loop by a period)."""
-    cab = audio.Cabin(ps, rate, P, 'tonal', seed=1, secondary_change=change)
+    cab = audio.JackPlant(ps, rate, P, 'tonal', seed=1, secondary_change=change)
     plan = audio.planned_budget(ps.fs, rate, P, N)
     h = controller(ps, N, audio.identify_taps(plan['total'] + cab.latency(), ps.fs), **kw)
     loop = audio.AudioLoop(h, rate, P)
@@ -192,7 +192,7 @@ def test_the_cabin_reports_nr_over_the_span_its_loudspeakers_played(freefield):
     # resampler's decay after the stop is not playing, so the NR window ends with the
     # drives and the NR equals that over the window's own samples
     rate, P = 48000, 1024
-    cab = audio.Cabin(freefield, rate, P, 'tonal', seed=1)
+    cab = audio.JackPlant(freefield, rate, P, 'tonal', seed=1)
     rng = np.random.default_rng(3)
     for i in range(int(3.0 * rate / P)):
         spk = 0.1 * rng.standard_normal((freefield.K, P)) if i < int(2.0 * rate / P) \

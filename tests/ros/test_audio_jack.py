@@ -1,4 +1,4 @@
-"""The audio node and the virtual cabin through a real JACK server (jackd, dummy backend,
+"""The audio node and the JACK plant through a real JACK server (jackd, dummy backend,
 a server name of this test's own): a short session end to end, and bad set-ups refused
 with the thing that is wrong named. ``make test`` installs jackd2 when it is missing."""
 
@@ -82,7 +82,7 @@ def test_a_missing_port_or_server_is_named(server):
     assert 'Traceback' not in p.stderr
     p = run('anc_audio', '--ros-args', '-p', 'server:=no-such-server', timeout=120)
     assert p.returncode == 2 and "no JACK server 'no-such-server'" in p.stderr, p.stderr
-    p = run('anc_cabin', '--server', 'no-such-server', '--seconds', 1, timeout=60)
+    p = run('anc_jack_plant', '--server', 'no-such-server', '--seconds', 1, timeout=60)
     assert p.returncode == 2 and "no JACK server 'no-such-server'" in p.stderr, p.stderr
     p = run('anc', 'launch', '--io', 'jack', '--jack-server', 'no-such-server', timeout=60)
     assert p.returncode == 2 and "no JACK server 'no-such-server' is running" in p.stderr
@@ -91,9 +91,9 @@ def test_a_missing_port_or_server_is_named(server):
 def test_the_cabin_alone_plays_its_noise_and_reports_no_reduction(server):
     """With nothing at its loudspeakers, the error is the disturbance, and no NR is claimed
     (the loudspeakers never played); each second's NR is 0 dB."""
-    p = run('anc_cabin', '--server', server, '--paths', 'room', '--seconds', 2, timeout=60)
+    p = run('anc_jack_plant', '--server', server, '--paths', 'room', '--seconds', 2, timeout=60)
     assert p.returncode == 0, p.stderr[-2000:]
-    r = json.loads(p.stdout.splitlines()[-1])['anc_cabin']
+    r = json.loads(p.stdout.splitlines()[-1])['anc_jack_plant']
     assert r['seconds'] == pytest.approx(2.0, abs=0.02) and r['errors'] == []
     assert r['nr_db'] is None and np.allclose(r['nr_db_by_second'], 0.0, atol=0.01)
 
@@ -121,15 +121,15 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 stdin=subprocess.DEVNULL)
 
-    cab = start('anc_cabin', '--server', server, '--paths', 'freefield', '--noise', 'tonal',
+    cab = start('anc_jack_plant', '--server', server, '--paths', 'freefield', '--noise', 'tonal',
                 '--seconds', 0)
-    assert 'anc_cabin_ready' in cab.stdout.readline()
-    ports = json.dumps(['anc_cabin:ref_1', 'anc_cabin:mic_1', 'anc_cabin:mic_2'])
+    assert 'anc_jack_plant_ready' in cab.stdout.readline()
+    ports = json.dumps(['anc_jack_plant:ref_1', 'anc_jack_plant:mic_1', 'anc_jack_plant:mic_2'])
     # two periods for the round trip: its tail on this VM reaches 30-65 ms (docs/audio.md)
     node = start('anc_audio', '--ros-args', '-p', f'server:={server}', '-p', 'mode:=split',
                  '-p', 'round_trip_ms:=40.0',
                  '-p', f'capture_from:={ports}',
-                 '-p', 'playback_to:=["anc_cabin:spk_1", "anc_cabin:spk_2"]')
+                 '-p', 'playback_to:=["anc_jack_plant:spk_1", "anc_jack_plant:spk_2"]')
     ctl = [start('anc_controller', '--ros-args', '-p', 'secondary_model:=identify',
                  '-p', 'identify_seconds:=3.0')]
     log: list[str] = []
@@ -165,7 +165,7 @@ def test_split_mode_survives_a_killed_controller_in_silence_and_a_new_one_takes_
     out_ctl, _ = ctl[1].communicate()
     rn = json.loads([ln for ln in out_node.splitlines() if ln.startswith('{"anc_audio"')][-1]
                     )['anc_audio']
-    rc = json.loads(out_cab.splitlines()[-1])['anc_cabin']
+    rc = json.loads(out_cab.splitlines()[-1])['anc_jack_plant']
     assert node.returncode == 0 and rn['errors'] == [], err_node[-2000:]
     budget = rn['latency_budget']
     assert rn['mode'] == 'split' and budget['round_trip'] >= 80  # 2 periods of 1024

@@ -31,7 +31,7 @@ CONTROLLER = {'algorithm': 'c_fxlms', 'mu': -1.0, 'L': 160, 'normalized': False,
 
 def _cycle_times(ps, P: int, seconds: float) -> np.ndarray:
     p = dict(CONTROLLER, secondary_model='identify', identify_seconds=3.0)
-    cab = audio.Cabin(ps, RATE, P, 'white', seed=0)
+    cab = audio.JackPlant(ps, RATE, P, 'white', seed=0)
     h = host.ControllerHost(p)
     h.identify_taps = audio.identify_taps(
         audio.planned_budget(FS, RATE, P, N)['total'] + cab.latency(), FS)

@@ -1,12 +1,12 @@
-"""anc_cabin: a virtual cabin on JACK (a JACK client, not a ROS node), for tests and demos.
+"""anc_jack_plant: a JACK plant on JACK (a JACK client, not a ROS node), for tests and demos.
 
 Ports: playback in ``spk_1`` .. ``spk_K`` (the loudspeakers), capture out ``ref_1`` ..
 ``ref_R`` and ``mic_1`` .. ``mic_K`` (the reference sensors and error microphones).
-:class:`anc_core.audio.Cabin` plays a path set's plant at the device rate: the noise, the
+:class:`anc_core.audio.JackPlant` plays a path set's plant at the device rate: the noise, the
 primary paths, the loudspeakers through the secondary paths. It runs beside the process
 cycle (:class:`~anc_audio.jackio.Ring`): the microphones' block answering a cycle's
 loudspeakers plays a cycle later, a period that is part of the cabin's latency. It knows the
-truth, so it reports NR at the end, as one JSON line ``{"anc_cabin": {...}}``, and applies
+truth, so it reports NR at the end, as one JSON line ``{"anc_jack_plant": {...}}``, and applies
 ``--secondary-change`` (a device latency, a seat moved) when asked.
 
 Ends after ``--seconds`` of audio (0: until SIGINT or SIGTERM). Exit 2 on a bad argument or
@@ -31,9 +31,9 @@ from . import jackio
 AHEAD = 1  # a microphone block plays the cycle after the loudspeakers' block it answers
 
 def parse(argv):
-    ap = argparse.ArgumentParser(prog='anc_cabin', description=__doc__.split('\n\n')[0])
+    ap = argparse.ArgumentParser(prog='anc_jack_plant', description=__doc__.split('\n\n')[0])
     ap.add_argument('--server', default='', help='JACK server name (default: the default)')
-    ap.add_argument('--name', default='anc_cabin', help='JACK client name')
+    ap.add_argument('--name', default='anc_jack_plant', help='JACK client name')
     ap.add_argument('--paths', default='room', help='path set: built-in, NAME~SEED or .npz')
     ap.add_argument('--noise', default='white', help='white, car, tonal or wav:PATH')
     ap.add_argument('--seed', type=int, default=0)
@@ -60,7 +60,7 @@ def run(a) -> dict:
     ring = jackio.Ring(a.name, a.server, [f'spk_{k + 1}' for k in range(K)],
                        [f'ref_{r + 1}' for r in range(R)] + [f'mic_{k + 1}' for k in range(K)])
     rate, P = ring.samplerate, ring.blocksize
-    cab = audio.Cabin(ps, rate, P, a.noise, a.seed, a.eta_db, a.secondary_change,
+    cab = audio.JackPlant(ps, rate, P, a.noise, a.seed, a.eta_db, a.secondary_change,
                       a.resampler, loudspeaker=a.loudspeaker)
     done, errors = threading.Event(), []
     total = int(a.seconds * rate / P) if a.seconds else None
@@ -87,7 +87,7 @@ def run(a) -> dict:
         t_start = time.time()  # cycle 0 runs within a period of this
         cab.clock = lambda: t_start + cycles[0] * P / rate
         worker.start()
-        print(json.dumps({'anc_cabin_ready': {'rate': rate, 'period': P, 'K': K, 'R': R,
+        print(json.dumps({'anc_jack_plant_ready': {'rate': rate, 'period': P, 'K': K, 'R': R,
                                               'paths': ps.name}}), flush=True)
         while not done.wait(0.1):
             if not worker.is_alive():
@@ -130,9 +130,9 @@ def main(argv=None) -> int:
     try:
         report = run(a)
     except (ValueError, jackio.JackError, OSError) as exc:
-        print(f'anc_cabin: error: {exc}', file=sys.stderr, flush=True)
+        print(f'anc_jack_plant: error: {exc}', file=sys.stderr, flush=True)
         return 2
-    print(json.dumps({'anc_cabin': report}), flush=True)
+    print(json.dumps({'anc_jack_plant': report}), flush=True)
     return 1 if report['errors'] else 0
 
 
