@@ -5,8 +5,8 @@
   whose thread copies its input to its output): the xruns this machine gives any client;
 - **jack**: the loop, ``anc launch --io jack --jack-server dummy --paths room-far --noise
   white --algorithm c_fxlms`` (the controller identifies its paths): xruns, late drives,
-  the loop's latency, NR per mic from the cabin;
-- **offline**: the same cabin and loop code in one thread (``anc_core.audio.run_closed``,
+  the loop's latency, NR per mic from the plant;
+- **offline**: the same plant and loop code in one thread (``anc_core.audio.run_closed``,
   the rings' period each way), every block in time: the NR the latency allows.
 
 Targets (``CHECK=1`` exits 1 when one is unmet): at 192 samples no xrun; at 48 and 96 no more
@@ -108,7 +108,7 @@ def run(seconds: float = 30.0, periods=PERIODS) -> bool:
               f'{", ".join(f"{v:.1f}" for v in nr_off):>14}  '
               f'{"met" if met else "NOT met"}')
         rows.append({'period': P, 'idle_xruns': idle, 'nr_offline': nr_off,
-                     **{k: r.get(k) for k in ('xruns', 'cabin_xruns', 'late_drives',
+                     **{k: r.get(k) for k in ('xruns', 'plant_xruns', 'late_drives',
                                               'cycles', 'loop_latency_samples', 'nr_db',
                                               'cycle_ms_mean', 'cycle_ms_max',
                                               'compute_ms_mean', 'compute_ms_max')}})

@@ -5,7 +5,7 @@ Ports: playback in ``spk_1`` .. ``spk_K`` (the loudspeakers), capture out ``ref_
 :class:`anc_core.audio.JackPlant` plays a path set's plant at the device rate: the noise, the
 primary paths, the loudspeakers through the secondary paths. It runs beside the process
 cycle (:class:`~anc_audio.jackio.Ring`): the microphones' block answering a cycle's
-loudspeakers plays a cycle later, a period that is part of the cabin's latency. It knows the
+loudspeakers plays a cycle later, a period that is part of the plant's latency. It knows the
 truth, so it reports NR at the end, as one JSON line ``{"anc_jack_plant": {...}}``, and applies
 ``--secondary-change`` (a device latency, a seat moved) when asked.
 
@@ -81,7 +81,7 @@ def run(a) -> dict:
         signal.signal(sig, lambda *_: done.set())
     t0 = time.perf_counter()
     worker = threading.Thread(target=jackio.serve, args=(ring, cycle, done, AHEAD, failed),
-                              name='anc-cabin-ring', daemon=True)
+                              name='anc-plant-ring', daemon=True)
     try:
         ring.activate()
         t_start = time.time()  # cycle 0 runs within a period of this
@@ -110,7 +110,7 @@ def run(a) -> dict:
               'secondary_onset': paths.onset(ps.secondary).tolist(),
               'silences': [[round(t, 4), n] for t, n in cab.silences],
               'driven': cab.driven,
-              # the window the NR is over (s from the cabin's start), and the per-second NR
+              # the window the NR is over (s from the plant's start), and the per-second NR
               # inside it: the report agrees with its own seconds
               'nr_window_s': None if cab.nr_window() is None else
               [round(v / ps.fs, 3) for v in cab.nr_window()],

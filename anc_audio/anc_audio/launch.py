@@ -1,9 +1,9 @@
 """``anc launch --io jack``: the control loop on JACK, with the JACK plant as the plant.
 
 Starts a JACK server on the dummy backend when asked (``--jack-server dummy``; a server of
-its own name, beside any other), the cabin (``anc_jack_plant``), then the audio node
-(``anc_audio``) connected to the cabin's ports; runs the session; stops the cabin for its
-report; prints NR per mic (the cabin's truth), xruns, late drives and the loop latency, and
+its own name, beside any other), the JACK plant (``anc_jack_plant``), then the audio node
+(``anc_audio``) connected to the plant's ports; runs the session; stops the plant for its
+report; prints NR per mic (the plant's truth), xruns, late drives and the loop latency, and
 one JSON line ``{"nr_db": ..., "xruns": ..., "late_drives": ...,
 "loop_latency_samples": ...}``; stops what it started, by pid.
 """
@@ -57,7 +57,7 @@ def launch(a) -> int:
     ros_args)."""
     ps = pathsets.resolve(a.paths or 'room')
     seconds = 60.0 if a.seconds is None else float(a.seconds)
-    server_proc, cabin, node, ctrl = None, None, None, None
+    server_proc, plant, node, ctrl = None, None, None, None
     split = bool(getattr(a, 'split', False))
     server = ''
     try:
@@ -69,19 +69,19 @@ def launch(a) -> int:
         if not jackio.running(server):
             raise jackio.JackError(f'no JACK server {server or "(default)"!r} is running: '
                                    f'start one, or pass --jack-server dummy')
-        cabin = subprocess.Popen(
+        plant = subprocess.Popen(
             [_exe('anc_jack_plant'), '--server', server, '--paths', a.paths or 'room',
              '--noise', a.noise or 'white', '--seconds', '0',
              '--secondary-change', a.secondary_change or '',
              '--loudspeaker', getattr(a, 'loudspeaker', None) or ''],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             stdin=subprocess.DEVNULL)
-        ready = cabin.stdout.readline()
+        ready = plant.stdout.readline()
         if 'anc_jack_plant_ready' not in ready:
-            cabin.wait(10)
-            raise jackio.JackError(f'the cabin did not start: {cabin.stderr.read()[-800:]}')
-        out_cabin: list[str] = []
-        reader = threading.Thread(target=lambda: out_cabin.append(cabin.stdout.read()),
+            plant.wait(10)
+            raise jackio.JackError(f'the JACK plant did not start: {plant.stderr.read()[-800:]}')
+        out_plant: list[str] = []
+        reader = threading.Thread(target=lambda: out_plant.append(plant.stdout.read()),
                                   daemon=True)
         reader.start()
         cap = [f'anc_jack_plant:ref_{r + 1}' for r in range(ps.R)] + \
@@ -114,9 +114,9 @@ def launch(a) -> int:
         if ctrl is not None:
             _stop(ctrl)
             out_ctrl = ctrl.stdout.read()
-        _stop(cabin)
+        _stop(plant)
         reader.join(10)
-        rep_cabin = _json_line(''.join(out_cabin), 'anc_jack_plant') or {}
+        rep_plant = _json_line(''.join(out_plant), 'anc_jack_plant') or {}
         rep_node = _json_line(out_node, 'anc_audio') or {}
         sys.stdout.write(''.join(line + '\n' for line in out_node.splitlines()
                                  if line.startswith('{"anc_audio"')))
@@ -124,10 +124,10 @@ def launch(a) -> int:
             print(f'anc: error: the audio node ended with exit code {node.returncode}',
                   file=sys.stderr)
             return node.returncode
-        nr = rep_cabin.get('nr_db')
-        win = rep_cabin.get('nr_window_s')
+        nr = rep_plant.get('nr_db')
+        win = rep_plant.get('nr_window_s')
         if nr:
-            print('NR per mic (the cabin): ' + ', '.join(f'mic {k + 1} {v:.2f} dB'
+            print('NR per mic (the plant): ' + ', '.join(f'mic {k + 1} {v:.2f} dB'
                                                           for k, v in enumerate(nr))
                   + (f' over {win[0]:.2f}-{win[1]:.2f} s (the last 10 % of the span the '
                      f'loudspeakers played)' if win else ''), file=sys.stderr)
@@ -137,21 +137,21 @@ def launch(a) -> int:
             print(f"split: missed drives {rep_node.get('missed_drives')}, rejected "
                   f"{rep_node.get('rejected_drives')}; the controller: "
                   f"{rep_ctrl.get('algorithm')}", file=sys.stderr)
-        print(f"xruns {rep_node.get('xruns')} (the cabin saw {rep_cabin.get('xruns')}), late "
+        print(f"xruns {rep_node.get('xruns')} (the plant saw {rep_plant.get('xruns')}), late "
               f"drives {rep_node.get('late_drives')}, loop latency "
               f"{rep_node.get('loop_latency_samples')} samples at {ps.fs} Hz "
               f"({rep_node.get('latency_budget')})", file=sys.stderr)
         print(json.dumps({'nr_db': nr, 'xruns': rep_node.get('xruns'),
-                          'cabin_xruns': rep_cabin.get('xruns'),
+                          'plant_xruns': rep_plant.get('xruns'),
                           'late_drives': rep_node.get('late_drives'),
                           'cycles': rep_node.get('cycles'),
                           'loop_latency_samples': rep_node.get('loop_latency_samples'),
                           'latency_budget': rep_node.get('latency_budget'),
                           'identified_onset': rep_node.get('identified_onset'),
-                          'secondary_onset': rep_cabin.get('secondary_onset'),
-                          'cabin_latency': rep_cabin.get('latency_samples'),
+                          'secondary_onset': rep_plant.get('secondary_onset'),
+                          'plant_latency': rep_plant.get('latency_samples'),
                           'nr_window_s': win,
-                          'nr_db_by_second': rep_cabin.get('nr_db_by_second'),
+                          'nr_db_by_second': rep_plant.get('nr_db_by_second'),
                           'period': rep_node.get('period'), 'rate': rep_node.get('rate'),
                           'algorithm': rep_node.get('algorithm'),
                           'cycle_ms_mean': rep_node.get('cycle_ms_mean'),
@@ -168,5 +168,5 @@ def launch(a) -> int:
     finally:
         _stop(node)
         _stop(ctrl)
-        _stop(cabin)
+        _stop(plant)
         jackio.stop(server_proc)

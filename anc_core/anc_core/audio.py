@@ -35,7 +35,7 @@ QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + s
 # The time a frame's computation is given beside the cycle by default in a split loop,
 # whose frames go out over DDS.
 COMPUTE_S = 0.004
-SILENCE = 1e-5  # the cabin's loudspeakers are silent 100 dB below the loudest they played
+SILENCE = 1e-5  # the plant's loudspeakers are silent 100 dB below the loudest they played
 
 
 class AudioError(ValueError):
@@ -648,7 +648,7 @@ def measure_loop(fs: int, device_rate: int, period: int, N: int,
 class JackPlant:
     """The JACK plant: a path set's plant behind a sound card's ports. :meth:`cycle`
     takes the loudspeakers' block (K, P) at the device rate and returns the microphones'
-    (R reference + K error, P): the drives go down to the set's rate (the cabin's ADC),
+    (R reference + K error, P): the drives go down to the set's rate (the plant's ADC),
     through the secondary paths, onto the disturbance of the noise it plays, and the
     reference and error signals come up to the device rate (its DAC). It knows the truth:
     the disturbance and the error at every sample, so it reports NR itself, and applies a
@@ -739,7 +739,7 @@ class JackPlant:
         return np.hstack(self.u) if self.u else np.zeros((self.K, 0))
 
     def latency(self) -> float:
-        """What the cabin adds to the loop (its converters and the silence queued first),
+        """What the plant adds to the loop (its converters and the silence queued first),
         in samples at the set's rate: a real cabin's DAC and ADC."""
         return round(measure_delay(self.fs, self.rate, self.quality, block=self.P)
                      + self.prefill * self.fs / self.rate, 2)
@@ -782,7 +782,7 @@ def run_closed(cab: JackPlant, loop: AudioLoop, seconds: float, ring_periods: in
     breaks their feedback loop), for ``seconds``, the loop's frames computed after each
     cycle (in time for the next); each one's output ``ring_periods`` cycles later besides
     (JACK clients whose cycle hands the blocks to a thread, as anc_audio's and anc_jack_plant's
-    do: 1). Then the loop's builder, its host and the cabin are stopped."""
+    do: 1). Then the loop's builder, its host and the plant are stopped."""
     loop.start_builder()
     spk = np.zeros((cab.K, cab.P))
     mics_q = collections.deque(np.zeros((ring_periods, cab.R + cab.K, cab.P)))

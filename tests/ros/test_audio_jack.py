@@ -41,7 +41,7 @@ def report(p) -> dict:
     return json.loads(lines[-1])
 
 
-def test_a_session_on_jack_identifies_its_loop_and_reduces_the_cabins_tone():
+def test_a_session_on_jack_identifies_its_loop_and_reduces_the_plants_tone():
     """anc launch --io jack --jack-server dummy: the server, the cabin and the audio node
     started and stopped; the controller's identified paths start later than the cabin's
     true ones by the loop's stated latency (a period's slack either way), and c_fxlms on
@@ -64,12 +64,12 @@ def test_a_session_on_jack_identifies_its_loop_and_reduces_the_cabins_tone():
     # the same physics is checked without JACK, deterministically, in tests/core/test_audio.
     if r['xruns'] <= 5 and r['late_drives'] <= 0.15 * r['cycles']:
         assert np.all(direct >= budget['frame']), (extra, r)  # causal: a frame at least
-        assert np.all(direct <= budget['total'] + r['cabin_latency'] + 2), (extra, r)
+        assert np.all(direct <= budget['total'] + r['plant_latency'] + 2), (extra, r)
         # offline the tone goes down by 40 dB; each xrun costs some of it
         assert min(r['nr_db']) > 3.0, r
     else:
         assert r['nr_db'] is not None and len(r['nr_db']) == 2, r
-    assert 'NR per mic (the cabin)' in p.stderr and 'loop latency' in p.stderr
+    assert 'NR per mic (the plant)' in p.stderr and 'loop latency' in p.stderr
     left = subprocess.run(['pgrep', '-af', 'jackd --no-realtime -n anc-[0-9]'],
                           capture_output=True, text=True)
     assert left.returncode == 1, left.stdout  # the server it started is stopped
