@@ -41,7 +41,7 @@ from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import HostParameters, declare
 from anc_core import audio, paths, runtime
 from anc_core.controllers import ControllerError
-from anc_core.host import ControllerHost
+from anc_core.host import ControllerHost, HostParams
 from anc_core.session import SessionConfig
 
 from . import jackio
@@ -97,7 +97,7 @@ class AudioNode(Node):
             self.create_subscription(Image, qos.DRIVE, self.on_drive, qos.FRAMES)
         else:
             self.pubs['drive'] = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
-            self.host = ControllerHost(p, self.get_logger())
+            self.host = ControllerHost(HostParams.of(p), self.get_logger())
             self.host.identify_taps = audio.identify_taps(first['total'], a['fs'])
             self.host.start(self.session)
             self.loop = audio.AudioLoop(self.host, c.samplerate, c.blocksize,

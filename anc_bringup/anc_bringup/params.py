@@ -209,7 +209,7 @@ class HostParameters:
     def on_set(self, params) -> SetParametersResult:
         if self.host is None:
             return SetParametersResult(successful=False, reason=self.why_none)
-        new = dict(self.host.p)
+        new = self.host.p.as_dict()
         try:
             for prm in params:
                 if prm.name in self.fixed:

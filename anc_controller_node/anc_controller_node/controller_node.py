@@ -36,7 +36,7 @@ from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import HostParameters, declare, descriptor
 from anc_core import runtime
 from anc_core.controllers import ControllerError
-from anc_core.host import ControllerHost
+from anc_core.host import ControllerHost, HostParams
 from anc_core.session import SessionConfig
 
 SPEC = graphparams.CONTROLLER  # name: (default, type, description, range)
@@ -48,7 +48,8 @@ class ControllerNode(Node):
         super().__init__('anc_controller')
         # a name not in the table (or a session_* one, set from /anc/config) stops the node
         p = declare(self, SPEC, reserved=graphparams.CONTROLLER_SESSION)
-        self.host = ControllerHost(p, self.get_logger())  # raises: a bad value stops it
+        # typed once, here: a bad value stops the node
+        self.host = ControllerHost(HostParams.of(p), self.get_logger())
         self.host.on_event = self.publish_event
         self.params = HostParameters(self, self.host, SPEC, on_refused=self.refused)
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'

@@ -29,6 +29,51 @@ REBUILD = {'algorithm', 'mu', 'L', 'normalized', 'leakage', 'tau', 'model_dir',
 WARM = {'mu', 'normalized', 'leakage'}  # changes that keep the weights
 
 
+@dataclasses.dataclass(frozen=True)
+class HostParams:
+    """What a controller process is told (the controller node's and the audio node's
+    parameters of the same names; -1 or '' for a default, see README/docs/graph.md). The
+    nodes turn their parameter values into one of these; the host sees nothing else."""
+
+    algorithm: str = 'c_fxlms'
+    mu: float = -1.0
+    L: int = 160
+    normalized: bool = False
+    leakage: float = -1.0
+    adapt_band: str = ''
+    tau: int = -1
+    decnet_target: str = ''
+    decnet_update: str = ''
+    whiten: int = -1
+    model_dir: str = ''
+    output_limit: float = 0.0
+    reference_rms: float = 0.0
+    guard_db: float = 30.0
+    enabled: bool = True
+    fade_frames: int = 8
+    secondary_model: str = ''
+    identify_seconds: float = 10.0
+    aux_db: float = -20.0
+
+    @classmethod
+    def of(cls, values) -> HostParams:
+        """From a HostParams or a mapping of its field names (others are refused)."""
+        if isinstance(values, cls):
+            return values
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ControllerError(f'not a controller parameter: {", ".join(unknown)}'
+                                  f'{did_you_mean(unknown[0], names)}')
+        return cls(**dict(values))
+
+    def replaced(self, values: dict) -> HostParams:
+        return dataclasses.replace(self, **values)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
 def graph_algorithms() -> list[str]:
     """The algorithms a controller process runs: the registry without the offline oracles
     (``wiener`` needs the whole reference in advance)."""
@@ -49,24 +94,24 @@ def check_algorithm(name: str):
                           f'ones are {", ".join(valid)}')
 
 
-def controller_config(p: dict) -> ControllerConfig:
-    """Parameter values (-1 or '' for a default) -> ControllerConfig (ControllerError)."""
-    return ControllerConfig(L=int(p['L']), mu=None if p['mu'] < 0 else float(p['mu']),
-                            normalized=bool(p['normalized']),
-                            leakage=None if p['leakage'] < 0 else float(p['leakage']),
-                            tau=None if p['tau'] < 0 else int(p['tau']),
-                            whiten=None if p['whiten'] < 0 else int(p['whiten']),
-                            model_dir=p['model_dir'] or None, adapt_band=p['adapt_band'],
-                            decnet_target=p.get('decnet_target', ''),
-                            decnet_update=p.get('decnet_update', ''))
+def controller_config(p: HostParams) -> ControllerConfig:
+    """The parameters (-1 or '' for a default) -> ControllerConfig (ControllerError)."""
+    p = HostParams.of(p)
+    return ControllerConfig(L=int(p.L), mu=None if p.mu < 0 else float(p.mu),
+                            normalized=bool(p.normalized),
+                            leakage=None if p.leakage < 0 else float(p.leakage),
+                            tau=None if p.tau < 0 else int(p.tau),
+                            whiten=None if p.whiten < 0 else int(p.whiten),
+                            model_dir=p.model_dir or None, adapt_band=p.adapt_band,
+                            decnet_target=p.decnet_target, decnet_update=p.decnet_update)
 
 
-def identify_config(p: dict, taps: int = 0) -> identify.IdentifyConfig:
+def identify_config(p: HostParams, taps: int = 0) -> identify.IdentifyConfig:
     """Parameter values -> IdentifyConfig (raises ControllerError); ``taps``: the length of
     the identified secondary paths (0 = the default, 32 ms)."""
     try:
-        return identify.IdentifyConfig(seconds=float(p['identify_seconds']),
-                                       aux_db=float(p['aux_db']), taps=int(taps))
+        return identify.IdentifyConfig(seconds=float(p.identify_seconds),
+                                       aux_db=float(p.aux_db), taps=int(taps))
     except identify.IdentifyError as exc:
         raise ControllerError(str(exc)) from None
 
@@ -91,13 +136,13 @@ def check_model_dir(d: str):
                               f'one with `anc train decnet --paths SET --out {d}`')
 
 
-def validate(p: dict):
+def validate(p: HostParams):
     """Every parameter's meaning beyond its type and range (ControllerError)."""
-    check_algorithm(p['algorithm'])
+    check_algorithm(p.algorithm)
     controller_config(p)
-    check_model_dir(p['model_dir'])
+    check_model_dir(p.model_dir)
     identify_config(p)
-    load_secondary_model(p['secondary_model'])
+    load_secondary_model(p.secondary_model)
 
 
 class _Log:
@@ -229,11 +274,12 @@ class ControllerHost:
     (``mode``: paths, file or identify), the runtime ``rt`` and the builds in flight.
     ``log``: an object with ``info``, ``warn`` and ``error`` (the node's logger)."""
 
-    def __init__(self, p: dict, log=None, hand_over: Callable | None = None):
+    def __init__(self, p: HostParams | dict, log=None, hand_over: Callable | None = None):
+        p = HostParams.of(p)
         validate(p)  # a bad start-up value stops the process
-        self.p = dict(p)
+        self.p = p
         self.log = log or _Log()
-        self.model_file = load_secondary_model(p['secondary_model'])  # opened once
+        self.model_file = load_secondary_model(p.secondary_model)  # opened once
         self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
         self.building: Build | None = None
         self.mode = ModelMode.NONE  # once the session is known
@@ -265,11 +311,12 @@ class ControllerHost:
         self._hand_over = hand_over
 
     # -- parameters -------------------------------------------------------------------------
-    def check(self, new: dict):
+    def check(self, new: HostParams | dict):
         """Refuse (ControllerError) a set of values that cannot run, or that changes what
         is fixed for the session."""
+        new = HostParams.of(new)
         for name in SESSION:
-            if self.session is not None and new[name] != self.p[name]:
+            if self.session is not None and getattr(new, name) != getattr(self.p, name):
                 raise ControllerError(f'{name} is fixed for the session that runs; restart '
                                       f'the controller to change it')
         validate(new)
@@ -277,27 +324,29 @@ class ControllerHost:
     def apply(self, values: dict):
         """Accepted values: the runtime's limits now; a swap (or a rebuild) when they
         change the controller."""
-        changed = {n for n, v in values.items() if n in self.p}
-        self.p.update({n: values[n] for n in changed})
+        names = {f.name for f in dataclasses.fields(HostParams)}
+        values = {n: v for n, v in values.items() if n in names}
+        changed = set(values)
+        self.p = self.p.replaced(values)
         if 'secondary_model' in changed:
-            self.model_file = load_secondary_model(self.p['secondary_model'])
+            self.model_file = load_secondary_model(self.p.secondary_model)
         if self.rt is None:
             return
         self.rt.output_limit = self.output_limit()
-        self.rt.guard = runtime.GuardConfig(guard_db=self.p['guard_db'])
+        self.rt.guard = runtime.GuardConfig(guard_db=self.p.guard_db)
         if 'enabled' in changed or 'fade_frames' in changed:
-            self.rt.set_enabled(self.p['enabled'], self.p['fade_frames'])
+            self.rt.set_enabled(self.p.enabled, self.p.fade_frames)
         if changed & REBUILD:
             self.build(changed & REBUILD, warm=changed & REBUILD <= WARM)
 
     def reference_rms(self) -> float:
-        if self.p['reference_rms'] > 0:
-            return float(self.p['reference_rms'])
+        if self.p.reference_rms > 0:
+            return float(self.p.reference_rms)
         return controllers.reference_level(self.session.reference_rms or None)
 
     def output_limit(self) -> float:
-        if self.p['output_limit'] > 0:
-            return float(self.p['output_limit'])
+        if self.p.output_limit > 0:
+            return float(self.p.output_limit)
         if self.ps is None:  # identify, before the first model: the aux noise alone plays
             return identify.PROVISIONAL_LIMIT
         return controllers.default_output_limit(self.ps, self.reference_rms())
@@ -311,7 +360,7 @@ class ControllerHost:
             if cfg != self.session:
                 self.log.error('a new /anc/config: restart the controller node')
             return False
-        spec = self.model_file if self.model_file is not None else self.p['secondary_model']
+        spec = self.model_file if self.model_file is not None else self.p.secondary_model
         mode, ps = resolve_model(spec, cfg, log=self.log)
         self.session, self.ps, self.mode = cfg, ps, mode
         self.curve = self.known_curve(cfg, mode)
@@ -324,9 +373,9 @@ class ControllerHost:
                                        cfg.K, cfg.R, cfg.N)
             self.warm_up(cfg)
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
-                                            runtime.GuardConfig(guard_db=self.p['guard_db']),
+                                            runtime.GuardConfig(guard_db=self.p.guard_db),
                                             build=self.make_from, selfcal=selfcal)
-        if not self.p['enabled']:
+        if not self.p.enabled:
             self.rt.set_enabled(False, 0)
         self.build({'algorithm'}, warm=False)
         if mode == 'identify':
@@ -334,7 +383,7 @@ class ControllerHost:
         self.log.info(f'session {cfg.paths_name}: K {cfg.K}, N {cfg.N}, {cfg.mode}; '
                       f'secondary-path model: {mode}' + (f' ({ps.name})' if mode == 'file'
                                                          else '')
-                      + f'; {self.p["algorithm"]}')
+                      + f'; {self.p.algorithm}')
         return True
 
     @staticmethod
@@ -354,7 +403,7 @@ class ControllerHost:
         identify.warm_up(identify_config(self.p, self.identify_taps), cfg.fs, cfg.K, cfg.R,
                          cfg.N)
         dummy = identify.placeholder_model(cfg.fs, cfg.K, cfg.R)
-        for alg in sorted({FALLBACK, self.p['algorithm']}):
+        for alg in sorted({FALLBACK, self.p.algorithm}):
             try:
                 c = controller_config(self.p)
                 if not controllers.REGISTRY[alg].needs_training(c, dummy):
@@ -409,7 +458,7 @@ class ControllerHost:
     def build(self, changed: set, warm: bool):
         if self.ps is None:  # identifying: the controller is built on the model it finds
             return
-        self.build_one(self.p['algorithm'], controller_config(self.p), changed, warm)
+        self.build_one(self.p.algorithm, controller_config(self.p), changed, warm)
 
     def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
                   model: paths.PathSet | None = None, resume: bool = False):
@@ -445,7 +494,7 @@ class ControllerHost:
                 procs.stop_training()
         self.ps = upd.paths
         self.rt.output_limit = self.output_limit()
-        alg = self.p['algorithm']
+        alg = self.p.algorithm
         plan = rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
         for a, c, warm, _slow, resume in plan:
             self.build_one(a, c, {'secondary_model'}, warm, upd.paths, resume)
@@ -490,7 +539,7 @@ class ControllerHost:
     # -- reporting --------------------------------------------------------------------------
     def summary(self) -> dict:
         rt, c = self.rt, self.rt.ctrl if self.rt else None
-        return {'algorithm': c.name if c else self.p['algorithm'],
+        return {'algorithm': c.name if c else self.p.algorithm,
                 'mu': c.mu if c else None,
                 'normalized': bool(c.normalized) if c else None,
                 'output_limit': rt.output_limit if rt else None,

@@ -157,3 +157,18 @@ def test_a_string_parameter_with_choices_refuses_any_other_value_by_name():
     assert seen >= 5  # mode (sim, audio), pace, compression, resampler
     with pytest.raises(ValueError, match="did you mean 'log'"):
         coerce('pace', 'logg', graphparams.REPLAY['pace'])
+
+
+def test_the_hosts_typed_parameters_are_the_controller_table_with_its_defaults():
+    """anc_core.host.HostParams (what the nodes hand the host) has exactly the controller
+    table's parameters, with the table's defaults; a name it does not have is refused."""
+    import dataclasses
+
+    from anc_core.controllers import ControllerError
+    from anc_core.host import HostParams
+
+    fields = {f.name: f.default for f in dataclasses.fields(HostParams)}
+    table = {n: v[0] for n, v in graphparams.CONTROLLER.items()}
+    assert fields == table
+    with pytest.raises(ControllerError, match="not a controller parameter: frame_sise"):
+        HostParams.of({'frame_sise': 6})
