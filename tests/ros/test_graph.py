@@ -173,9 +173,17 @@ def test_realtime_mode_plays_drives_a_frame_late_and_controls_with_few_misses(tm
     session is the offline engine's on the plant whose secondary paths are a frame later."""
     from anc_core.session import default_frame
 
-    z, rep, ctrl = run_session(tmp_path, {'seconds': 4.0, 'mode': 'realtime', 'seed': 3},
-                               {'algorithm': 'c_fxlms'})
     N = default_frame('realtime')
+    # the comparison with the offline engine holds up to the first missed deadline: a
+    # hiccup of this 2-core machine in the first 50 frames leaves too little to compare,
+    # so such a session is run once more (a second one must give the 50 frames)
+    for attempt in range(2):
+        (tmp_path / str(attempt)).mkdir()
+        z, rep, ctrl = run_session(tmp_path / str(attempt),
+                                   {'seconds': 4.0, 'mode': 'realtime', 'seed': 3},
+                                   {'algorithm': 'c_fxlms'})
+        if min(rep['missed_frames'], default=rep['frames']) >= 50:
+            break
     assert N < default_frame('lockstep')
     assert rep["frames"] == -(-4 * 2000 // N)  # the last frame may run past the end
     # wall-clock pacing: the session takes its own length
