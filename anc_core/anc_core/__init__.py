@@ -13,14 +13,18 @@ What lives where:
   estimator    its joint least squares of S and P, solved off the frame path
   session      the session's configuration and events, as the graph carries them
   runtime      the controller's frame cycle: acceptance, swaps, fades, clip, guard
-  host         around it: parameters' meaning, the session's model, builds (the node's core)
+  host         around it: HostParams, the session's model, builds (the nodes' core)
   simruntime   the simulator's frame cycle: plant, drive gate, counts
   simloop      the simulator's lockstep and realtime sessions (the node's core)
   engine       offline closed-loop sessions, frame by frame (the same two runtimes)
-  metrics      NR, EMSE learning curves, convergence time
+  metrics      NR, EMSE learning curves, convergence time, reference correlations
+  wiener       the optimal causal FIR controller of a plant (the bound)
+  levels       the reference level and the drive the paths need; errors, fields: the
+               shared error type and the configuration dataclasses' range checks
   theory       Eq. (10) prefiltering modeling error, theory and simulation
   experiments  reproductions of the paper's figures, and studies
-  cli          the ``anc`` command line
+  cli          the ``anc`` command line; argtypes its argument types
+  bench        ``make bench``'s core part (``python -m anc_core.bench``)
 
 Usage::
 
