@@ -388,6 +388,19 @@ def test_warm_up_runs_up_to_the_first_hand_over_for_any_solve_interval(monkeypat
         assert [u.reason for u in handed] == ['start-up'], solve_s
 
 
+def spy_solves(monkeypatch, now) -> list:
+    """The frames (``now()`` when asked) at which the estimate's solves are asked for."""
+    asked = []
+    solve_later = JointLS.solve_later
+
+    def spy(self, with_var=True):
+        asked.append(now())
+        return solve_later(self, with_var)
+
+    monkeypatch.setattr(JointLS, 'solve_later', spy)
+    return asked
+
+
 def test_the_first_solve_of_start_up_comes_once_solve_s_has_passed(monkeypatch):
     """The model is solved (and the aux noise re-aimed) every solve_s: the first solve of
     the start-up is asked for at the first frame boundary at or past solve_s into it,
@@ -395,14 +408,7 @@ def test_the_first_solve_of_start_up_comes_once_solve_s_has_passed(monkeypatch):
     and acted on (the aux level moves) ``solve_lag`` frames later."""
     fs, N = 2000, 64
     rng = np.random.default_rng(5)
-    asked = []
-    solve_later = JointLS.solve_later
-
-    def spy(self, with_var=True):
-        asked.append(frame)
-        return solve_later(self, with_var)
-
-    monkeypatch.setattr(JointLS, 'solve_later', spy)
+    asked = spy_solves(monkeypatch, lambda: frame)
     for solve_s in (0.0645, 0.1, 0.25):
         sc = SelfCal(IdentifyConfig(solve_s=solve_s), fs, 2, 1, N)
         start = first = None
@@ -716,14 +722,7 @@ def test_tracking_a_model_that_holds_solves_every_fifth_of_its_memory(room, monk
     noise aimed first, at solve_s): a change is caught frame by frame by the residual,
     not by a solve. The solves come at exactly those frames."""
     fs, N = room.fs, 64
-    asked = []
-    solve_later = JointLS.solve_later
-
-    def spy(self, with_var=True):
-        asked.append(frame)
-        return solve_later(self, with_var)
-
-    monkeypatch.setattr(JointLS, 'solve_later', spy)
+    asked = spy_solves(monkeypatch, lambda: frame)
     cfg = IdentifyConfig(solve_s=8 * N / fs, forget_s=2.0)
     sc = SelfCal(cfg, fs, room.K, room.R, N, start=room)
     n = int(3.0 * fs) // N * N
