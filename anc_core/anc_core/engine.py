@@ -54,6 +54,12 @@ def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
                     x: np.ndarray | None = None, loudspeaker=None) -> controllers.Controller:
     """Build ``algorithm`` for ``paths``; oracles get the autocorrelation of ``x``, every
     controller the RMS level of ``x``; ``loudspeaker``: the curve it knows (None: none)."""
+    return controllers.make(algorithm, cfg, context(algorithm, cfg, paths, x, loudspeaker))
+
+
+def context(algorithm: str, cfg: ControllerConfig, paths: PathSet,
+            x: np.ndarray | None = None, loudspeaker=None) -> ControllerContext:
+    """What ``algorithm`` is built with offline (see :func:`make_controller`)."""
     rxx = None
     rms = None if x is None else np.sqrt(np.mean(np.asarray(x, dtype=np.float64) ** 2,
                                                  axis=1))
@@ -62,9 +68,7 @@ def make_controller(algorithm: str, paths: PathSet, cfg: ControllerConfig,
         if x is None:
             raise controllers.ControllerError(f'{algorithm} needs the reference signal')
         rxx = controllers.autocorr(x, cfg.L + paths.Lp + paths.Ls)
-    return controllers.make(algorithm, cfg, ControllerContext(paths, rxx=rxx,
-                                                               reference_rms=rms,
-                                                               loudspeaker=loudspeaker))
+    return ControllerContext(paths, rxx=rxx, reference_rms=rms, loudspeaker=loudspeaker)
 
 
 def resolve_loudspeaker(spec, paths: PathSet, x: np.ndarray | None = None):
@@ -104,7 +108,7 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     ``loudspeaker``: the plant's curve (``anc_core.loudspeaker`` spec); the controller
     knows it only with the known-plant model (``secondary_model`` 'paths').
     Returns (RunResult, runtime) (the runtime holds the events and counters)."""
-    from . import identify, runtime
+    from . import host, identify, runtime
     from .session import SessionConfig
     from .simloop import SimLoop, SimLoopConfig
     from .simruntime import SimRuntime
@@ -121,36 +125,29 @@ def run_guarded(paths: PathSet, algorithm: str, sig: Signals | None,
     session = sim.session
     rms = np.asarray(session.reference_rms)
     x = None if sig is None else np.ascontiguousarray(sig.x, dtype=np.float64)
-    from .host import ModelMode, resolve_model
 
-    mode, model = resolve_model(secondary_model, session, announced=paths)
-    # the curve the controller knows: the plant's with the known-plant model, else none
-    known = sim.loudspeaker if model is paths and not sim.loudspeaker.linear else None
-    selfcal = None
-    if mode == ModelMode.IDENTIFY:
-        selfcal = identify.SelfCal(identify_cfg or identify.IdentifyConfig(), paths.fs,
-                                   paths.K, paths.R, N, truth=sim.secondary_at)
-        model = None
-    world = {'model': model}
-
-    def build(alg, c):
-        if world['model'] is None:
-            raise controllers.ControllerError('no secondary-path model yet')
+    def build_context(alg, c, ps, curve):
+        # every controller the reference's level; an oracle its autocorrelation (the
+        # offline engine has the whole reference)
         if x is None:
-            return controllers.make(alg, c, ControllerContext(world['model'],
-                                                              reference_rms=rms,
-                                                              loudspeaker=known))
-        return make_controller(alg, world['model'], c, x, known)
+            return ControllerContext(ps, reference_rms=rms, loudspeaker=curve)
+        return context(alg, c, ps, x, curve)
 
-    def limit_for(ps):
-        return output_limit or controllers.default_output_limit(ps, rms)
-
-    rt = runtime.ControllerRuntime(
-        session, build(algorithm, cfg) if model is not None else None,
-        limit_for(model) if model is not None else identify.PROVISIONAL_LIMIT,
-        guard or runtime.GuardConfig(), build=build, selfcal=selfcal)
-    loop = SimLoop(sim, _InProcess(rt, sim, build, limit_for, world, (algorithm, cfg),
-                                   swaps or {}, source, on_frame),
+    spec = '' if secondary_model is None else secondary_model
+    given = spec if isinstance(spec, PathSet) else None
+    h = host.ControllerHost(
+        host.HostParams(algorithm=algorithm, output_limit=float(output_limit),
+                        secondary_model='' if given is not None else str(spec)),
+        setup=host.HostSetup(config=cfg, context=build_context, model=given,
+                             identify=identify_cfg or identify.IdentifyConfig(),
+                             truth=sim.secondary_at, guard=guard or runtime.GuardConfig(),
+                             inline=True))
+    h.start(session, announced=paths)
+    if h.fatal_error is not None:
+        raise h.fatal_error
+    rt = h.rt
+    h.on_event = rt.events.append
+    loop = SimLoop(sim, _InProcess(h, sim, swaps or {}, source, on_frame),
                    SimLoopConfig(startup_timeout_s=0.5, drive_timeout_s=0.0, settle_s=0.0,
                                  hold_gc=False, print_report=False), _Quiet())
     t0 = time.perf_counter()
@@ -173,16 +170,14 @@ class _Quiet:
 
 class _InProcess:
     """The wire of :class:`~anc_core.simloop.SimLoop` in one process: a frame the loop
-    sends is handed to the controller's runtime at once, which offers its drive back before
-    the loop waits for it; what the controller node does between frames (swaps at given
-    frames, rebuilds on a measured model) happens here, in the loop's thread."""
+    sends is handed to the host's runtime at once, which offers its drive back before the
+    loop waits for it; what the controller node does between frames (a build that lands,
+    a rebuild on a measured model) the host does here, in the loop's thread, and the
+    swaps asked for at given frames are made here."""
 
-    def __init__(self, rt, sim, build, limit_for, world, target, swaps, source, on_frame):
-        self.rt, self.sim, self.build, self.limit_for = rt, sim, build, limit_for
-        self.world, self.target, self.swaps, self.src = world, target, swaps, source
+    def __init__(self, h, sim, swaps, source, on_frame):
+        self.host, self.rt, self.sim, self.swaps, self.src = h, h.rt, sim, swaps, source
         self.on_frame = on_frame
-        self.landing: dict[int, tuple] = {}  # frame -> (controller, warm, model, resume)
-        self.nets: dict[str, str] = {}  # algorithm -> the checkpoint it last ran
 
     def send(self, what: str, frame: np.ndarray, b: int):
         rt = self.rt
@@ -196,7 +191,7 @@ class _InProcess:
             rt.step(0.0)
             upd = rt.take_model_update()
             if upd is not None:
-                self.rebuild(b, upd)
+                self.host.on_model(upd)
             if self.on_frame is not None:
                 self.on_frame(b, self.sim.nframes)
         else:
@@ -204,43 +199,12 @@ class _InProcess:
 
     def before(self, b: int):
         """Swaps requested before frame b; a slow build that lands now."""
-        rt = self.rt
         if b in self.swaps:
             alg, c, warm, *handover = self.swaps[b]
-            self.target = (alg, c)
-            rt.request_swap(self.build(alg, c), {'algorithm'}, warm,
-                            handover=bool(handover and handover[0]))
-        if b in self.landing:
-            ctrl, warm, m, resume = self.landing.pop(b)
-            if m is self.world['model']:  # not overtaken by a newer model
-                rt.request_swap(ctrl, {'secondary_model'}, warm, m, resume)
-
-    def rebuild(self, b: int, upd):
-        from .host import FALLBACK, fallback_for, rebuild_plan
-        from .session import BuildFailed
-
-        rt, target = self.rt, self.target
-        self.world['model'] = upd.paths
-        rt.output_limit = self.limit_for(upd.paths)
-        if getattr(rt.ctrl, 'model_dir', None) and rt.ctrl.name == target[0]:
-            self.nets[target[0]] = rt.ctrl.model_dir
-        for alg, c, warm, slow, resume in rebuild_plan(*target, upd,
-                                                       self.nets.get(target[0])):
-            tb = time.perf_counter()
-            try:
-                ctrl = self.build(alg, c)
-            except (controllers.ControllerError, ValueError) as exc:
-                # the measured model does not admit it: the fallback drives
-                rt.events.append(BuildFailed(b, alg, str(exc), FALLBACK))
-                if not slow:
-                    rt.request_swap(self.build(FALLBACK, fallback_for(c)),
-                                    {'secondary_model'}, False, upd.paths)
-                continue
-            if slow:  # lands after its measured build time, as in the graph
-                late = int(np.ceil((time.perf_counter() - tb) / self.sim.session.period_s))
-                self.landing[b + 1 + late] = (ctrl, warm, upd.paths, resume)
-            else:
-                rt.request_swap(ctrl, {'secondary_model'}, warm, upd.paths, resume)
+            self.host.retarget(alg, c)
+            self.rt.request_swap(self.host.make_from(alg, c), {'algorithm'}, warm,
+                                 handover=bool(handover and handover[0]))
+        self.host.poll()
 
     def clock(self, b: int):
         pass

@@ -15,6 +15,8 @@ import concurrent.futures
 import dataclasses
 import enum
 import gc
+import math
+import time
 from collections.abc import Callable
 
 from . import controllers, identify, loudspeaker, paths, pathsets, procs, runtime
@@ -136,9 +138,12 @@ def check_model_dir(d: str):
                               f'one with `anc train decnet --paths SET --out {d}`')
 
 
-def validate(p: HostParams):
-    """Every parameter's meaning beyond its type and range (ControllerError)."""
-    check_algorithm(p.algorithm)
+def validate(p: HostParams, oracles: bool = False):
+    """Every parameter's meaning beyond its type and range (ControllerError);
+    ``oracles``: the offline engine's host also runs the oracles (it has the whole
+    reference)."""
+    if not (oracles and p.algorithm in controllers.REGISTRY):
+        check_algorithm(p.algorithm)
     controller_config(p)
     check_model_dir(p.model_dir)
     identify_config(p)
@@ -170,16 +175,42 @@ class Phase(enum.StrEnum):
 
 @dataclasses.dataclass
 class Build:
-    """A controller being built: its future, what changed, whether it takes the running
-    weights (``warm``), a label, the measured model it is built on (None: the session's)
-    and whether it resumes the weights its kind had (``resume``)."""
+    """A controller being built: its future, its algorithm, what changed, whether it takes
+    the running weights (``warm``), a label, the measured model it is built on (None: the
+    session's), whether it resumes the weights its kind had (``resume``) and the first
+    drive it may take over at (``due``; None: as soon as it is done)."""
 
     future: concurrent.futures.Future
+    algorithm: str
     changed: set
     warm: bool
     what: str
     model: paths.PathSet | None = None
     resume: bool = False
+    due: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class HostSetup:
+    """What the offline engine's host is given beyond the parameters (a controller
+    process leaves every field at its default).
+
+    ``config``: the controller's configuration (default: the parameters'); ``context(
+    algorithm, config, ps, curve)`` -> ControllerContext (default: the session's reference level
+    and the known curve); ``model``: a secondary-path model given as a PathSet;
+    ``identify``: the self-calibration's settings and ``truth(frame) -> S`` its metrics'
+    reference; ``guard``: the runtime's guard settings; ``inline``: a controller that
+    must train is trained in the caller's thread and lands at the frame its measured
+    training time ends in (a session offline takes the graph's decisions, in simulated
+    time)."""
+
+    config: ControllerConfig | None = None
+    context: Callable | None = None
+    model: paths.PathSet | None = None
+    identify: identify.IdentifyConfig | None = None
+    truth: Callable | None = None
+    guard: runtime.GuardConfig | None = None
+    inline: bool = False
 
 
 FALLBACK = 'c_fxlms'  # drives on a new model while the requested controller trains
@@ -274,12 +305,14 @@ class ControllerHost:
     (``mode``: paths, file or identify), the runtime ``rt`` and the builds in flight.
     ``log``: an object with ``info``, ``warn`` and ``error`` (the node's logger)."""
 
-    def __init__(self, p: HostParams | dict, log=None, hand_over: Callable | None = None):
+    def __init__(self, p: HostParams | dict, log=None, hand_over: Callable | None = None,
+                 setup: HostSetup | None = None):
         p = HostParams.of(p)
-        validate(p)  # a bad start-up value stops the process
+        self.setup = setup or HostSetup()
+        validate(p, oracles=self.setup.context is not None)  # a bad start-up value stops it
         self.p = p
         self.log = log or _Log()
-        self.model_file = load_secondary_model(p.secondary_model)  # opened once
+        self.model_file = self.setup.model or load_secondary_model(p.secondary_model)
         self.worker = concurrent.futures.ThreadPoolExecutor(1, 'anc-build')
         self.building: Build | None = None
         self.mode = ModelMode.NONE  # once the session is known
@@ -289,6 +322,7 @@ class ControllerHost:
         self.ps: paths.PathSet | None = None
         self.rt: runtime.ControllerRuntime | None = None
         self.fatal = ''
+        self.fatal_error: Exception | None = None  # the build's own error, for a caller
         self.phase, self.detail = Phase.WAITING, ''
         self.on_event: Callable = lambda ev: None  # events the host itself raises
         self._hand_over = hand_over or (lambda *a: self.rt.request_swap(*a))
@@ -352,28 +386,31 @@ class ControllerHost:
         return controllers.default_output_limit(self.ps, self.reference_rms())
 
     # -- the session ------------------------------------------------------------------------
-    def start(self, cfg: SessionConfig) -> bool:
+    def start(self, cfg: SessionConfig, announced: paths.PathSet | None = None) -> bool:
         """The session announced on /anc/config: resolve its model, make the runtime and
         build the controller. False for a repeated announcement (a different one is
-        logged: the process must restart); ValueError for one that cannot run here."""
+        logged: the process must restart); ValueError for one that cannot run here.
+        ``announced``: the session's path set where the caller has it (the offline engine:
+        the plant's own), else opened by name."""
         if self.session is not None:
             if cfg != self.session:
                 self.log.error('a new /anc/config: restart the controller node')
             return False
         spec = self.model_file if self.model_file is not None else self.p.secondary_model
-        mode, ps = resolve_model(spec, cfg, log=self.log)
+        mode, ps = resolve_model(spec, cfg, announced=announced, log=self.log)
         self.session, self.ps, self.mode = cfg, ps, mode
-        self.curve = self.known_curve(cfg, mode)
+        self.curve = self.known_curve(cfg, mode, announced)
         selfcal = None
         if mode == 'identify':
             if not self.identify_taps and cfg.io_latency:  # room for the loop's latency
                 self.identify_taps = cfg.io_latency + identify.IdentifyConfig().secondary_taps(
                     cfg.fs)
-            selfcal = identify.SelfCal(identify_config(self.p, self.identify_taps), cfg.fs,
-                                       cfg.K, cfg.R, cfg.N)
+            selfcal = identify.SelfCal(
+                self.setup.identify or identify_config(self.p, self.identify_taps), cfg.fs,
+                cfg.K, cfg.R, cfg.N, truth=self.setup.truth)
             self.warm_up(cfg)
-        self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(),
-                                            runtime.GuardConfig(guard_db=self.p.guard_db),
+        guard = self.setup.guard or runtime.GuardConfig(guard_db=self.p.guard_db)
+        self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(), guard,
                                             build=self.make_from, selfcal=selfcal)
         if not self.p.enabled:
             self.rt.set_enabled(False, 0)
@@ -387,13 +424,14 @@ class ControllerHost:
         return True
 
     @staticmethod
-    def known_curve(cfg: SessionConfig, mode: str):
+    def known_curve(cfg: SessionConfig, mode: str, announced: paths.PathSet | None = None):
         """The loudspeakers' curve the controllers know: the session's own (at the u_ref it
         states) with the known-plant model ('paths'); None otherwise (a measured or stale
         model knows nothing of it) or where it is linear."""
-        ls = loudspeaker.for_session(cfg, pathsets.resolve(cfg.paths, fs=cfg.fs)) if (
-            mode == 'paths' and not loudspeaker.parse(cfg.loudspeaker).linear) else None
-        return ls
+        if mode != 'paths' or loudspeaker.parse(cfg.loudspeaker).linear:
+            return None
+        return loudspeaker.for_session(cfg, announced or pathsets.resolve(cfg.paths,
+                                                                          fs=cfg.fs))
 
     def warm_up(self, cfg: SessionConfig):
         """identify: the first model arrives mid-session. Load now, before any frame, what
@@ -405,7 +443,7 @@ class ControllerHost:
         dummy = identify.placeholder_model(cfg.fs, cfg.K, cfg.R)
         for alg in sorted({FALLBACK, self.p.algorithm}):
             try:
-                c = controller_config(self.p)
+                c = self.target_config()
                 if not controllers.REGISTRY[alg].needs_training(c, dummy):
                     self.make_from(alg, c, dummy)
             except (ControllerError, ValueError):
@@ -430,6 +468,16 @@ class ControllerHost:
         return procs.stop_training()
 
     # -- building controllers ---------------------------------------------------------------
+    def target_config(self) -> ControllerConfig:
+        """The configuration the requested controller is built with."""
+        return self.setup.config or controller_config(self.p)
+
+    def retarget(self, algorithm: str, cfg: ControllerConfig):
+        """The offline engine's swap at a given frame: what is built from now on (its
+        rebuilds on a measured model included)."""
+        self.p = self.p.replaced({'algorithm': algorithm})
+        self.setup = dataclasses.replace(self.setup, config=cfg)
+
     def make_from(self, algorithm: str, cfg: ControllerConfig,
                   ps: paths.PathSet | None = None) -> controllers.Controller:
         """``algorithm`` on the secondary-path model ``ps`` (default: the current one)."""
@@ -437,9 +485,9 @@ class ControllerHost:
         if ps is None:
             raise ControllerError('no secondary-path model yet (identifying)')
         curve = self.curve if self.mode == 'paths' else None
-        ctrl = controllers.make(algorithm, cfg,
-                                ControllerContext(ps, reference_rms=self.reference_rms(),
-                                                  loudspeaker=curve))
+        ctx = self.setup.context(algorithm, cfg, ps, curve) if self.setup.context else \
+            ControllerContext(ps, reference_rms=self.reference_rms(), loudspeaker=curve)
+        ctrl = controllers.make(algorithm, cfg, ctx)
         ctrl.warm(self.session.N)  # its compiled kernels now, not in a frame of the session
         return ctrl
 
@@ -458,7 +506,7 @@ class ControllerHost:
     def build(self, changed: set, warm: bool):
         if self.ps is None:  # identifying: the controller is built on the model it finds
             return
-        self.build_one(self.p.algorithm, controller_config(self.p), changed, warm)
+        self.build_one(self.p.algorithm, self.target_config(), changed, warm)
 
     def build_one(self, algorithm: str, cfg: ControllerConfig, changed: set, warm: bool,
                   model: paths.PathSet | None = None, resume: bool = False):
@@ -470,17 +518,22 @@ class ControllerHost:
                                                                   *self.training_context(ps))
         except (ControllerError, ValueError):
             slow = False
-        if slow:
+        due = None
+        if slow and not self.setup.inline:
             fut = self.worker.submit(self.train_and_make, algorithm, cfg, ps)
             self.phase = Phase.PREPARING
             self.detail = f'preparing {what} (training its model on first use)'
         else:
+            tb = time.perf_counter()
             try:
                 fut.set_result(self.make_from(algorithm, cfg, ps))
             except (ControllerError, ValueError, OSError) as exc:
                 fut.set_exception(exc)
-        self.building = Build(fut, changed, warm, what, model, resume)
-        if not slow:
+            if slow and self.rt.next_drive > 0:  # inline: it lands when its training ends
+                due = self.rt.next_drive + math.ceil((time.perf_counter() - tb)
+                                                     / self.session.period_s)
+        self.building = Build(fut, algorithm, changed, warm, what, model, resume, due)
+        if not slow or not self.setup.inline or due is None:
             self.collect()
 
     def on_model(self, upd):
@@ -495,7 +548,7 @@ class ControllerHost:
         self.ps = upd.paths
         self.rt.output_limit = self.output_limit()
         alg = self.p.algorithm
-        plan = rebuild_plan(alg, controller_config(self.p), upd, self.nets.get(alg))
+        plan = rebuild_plan(alg, self.target_config(), upd, self.nets.get(alg))
         for a, c, warm, _slow, resume in plan:
             self.build_one(a, c, {'secondary_model'}, warm, upd.paths, resume)
         self.log.info(f'secondary-path model ({upd.reason}) in use: '
@@ -508,7 +561,7 @@ class ControllerHost:
 
     def collect(self):
         bld = self.building
-        if not bld.future.done():
+        if not bld.future.done() or (bld.due is not None and self.rt.next_drive < bld.due):
             return
         fut, changed, warm, what, model = bld.future, bld.changed, bld.warm, bld.what, \
             bld.model
@@ -521,13 +574,14 @@ class ControllerHost:
             msg = f'cannot build {what}: {exc}'
             self.log.error(msg)
             if model is not None:  # a measured model that does not admit it: the fallback
-                self.on_event(BuildFailed(self.rt.next_drive, what, str(exc), FALLBACK))
+                self.on_event(BuildFailed(self.rt.next_drive, bld.algorithm, str(exc),
+                                          FALLBACK))
                 if self.rt.ctrl is None or self.rt.ctrl.name != FALLBACK:
-                    self.build_one(FALLBACK, fallback_for(controller_config(self.p)),
+                    self.build_one(FALLBACK, fallback_for(self.target_config()),
                                    changed, False, model)
                 return
             if self.rt.ctrl is None:  # nothing to fall back on: stop, do not run 'off'
-                self.fatal = msg
+                self.fatal, self.fatal_error = msg, exc
             self.phase, self.detail = Phase.FAILED, msg
             return
         gc.freeze()  # what building allocated (a model) leaves the collector's work
