@@ -38,9 +38,7 @@ def idle_xruns(P: int, seconds: float) -> int:
     try:
         ring = jackio.Ring('idle', server, ['in_1'], ['out_1'])
         done = threading.Event()
-        t = threading.Thread(target=jackio.serve, args=(ring, lambda x: x, done), daemon=True)
-        ring.activate()
-        t.start()
+        t = jackio.start(ring, lambda x: x, done)
         time.sleep(seconds)
         done.set()
         t.join(5)

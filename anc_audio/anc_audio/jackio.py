@@ -250,6 +250,29 @@ class Ring:
             self.lib.jr_close(self.h)
 
 
+def ports(R: int, K: int) -> tuple[list[str], list[str]]:
+    """An audio node's ports: (capture ref_1..ref_R, err_1..err_K; playback spk_1..spk_K)."""
+    return [f'ref_{r + 1}' for r in range(R)] + [f'err_{k + 1}' for k in range(K)], \
+        [f'spk_{k + 1}' for k in range(K)]
+
+
+def start(ring: Ring, cycle, done: threading.Event, ahead: int = 1, on_error=None,
+          name: str = 'anc-ring') -> threading.Thread:
+    """Activate ``ring`` and :func:`serve` it from a daemon thread, returned running."""
+    t = threading.Thread(target=serve, args=(ring, cycle, done, ahead, on_error), name=name,
+                         daemon=True)
+    ring.activate()
+    t.start()
+    return t
+
+
+def faults(stats: dict) -> list[str]:
+    """What in a ring's counts (:meth:`Ring.stats`) ends a node: a period change, a
+    shutdown by the server."""
+    return (['the server changed its period'] if stats['period_changes'] else []) + \
+        (['the JACK server shut the client down'] if stats['shutdown'] else [])
+
+
 def serve(ring: Ring, cycle, done: threading.Event, ahead: int = 1,
           on_error=None) -> dict:
     """The Python side of a :class:`Ring` until ``done``: each capture block, in order,

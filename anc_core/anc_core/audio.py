@@ -20,6 +20,7 @@ measures its paths through the chain).
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import queue
 import threading
@@ -30,6 +31,7 @@ import scipy.signal
 
 from . import metrics, plant
 from .paths import PathSet
+from .session import SessionConfig
 
 QUALITIES = ('low_latency', 'LQ', 'MQ', 'HQ')  # low_latency: IIR band limit + soxr 'QQ'
 # The time a frame's computation is given beside the cycle by default in a split loop,
@@ -259,6 +261,35 @@ def identify_taps(budget_total: float, fs: int) -> int:
     """The identified secondary paths' length for a loop of that latency: the latency and
     32 ms of acoustics after it."""
     return int(math.ceil(budget_total + 0.032 * fs))
+
+
+@dataclasses.dataclass(frozen=True)
+class AudioPlan:
+    """An audio node's loop before it runs: ``ahead`` (the cycles from a block's capture to
+    its answer), the latency ``budget`` (:func:`planned_budget`), the round trip a split
+    loop gives its drives (``trip_s``, -1: a frame) and the ``session`` it announces."""
+
+    ahead: int
+    budget: dict
+    trip_s: float
+    session: SessionConfig
+
+    @classmethod
+    def of(cls, fs: int, K: int, R: int, N: int, device_rate: int, period: int,
+           quality: str, compute_ms: float, round_trip_ms: float, split: bool,
+           seconds: float, name: str, source: str) -> AudioPlan:
+        """A block's answer plays ``ahead`` cycles after its capture (at least one; the
+        time is its compute); the loop's latency, in samples at ``fs`` and rounded up, is
+        the session's ``io_latency`` (the paths the controller identifies hold it)."""
+        ahead = max(1, compute_periods(device_rate, period, compute_ms / 1e3))
+        trip_s = round_trip_ms / 1e3 if round_trip_ms >= 0 else -1.0
+        budget = planned_budget(fs, device_rate, period, N, quality,
+                                ahead * period / device_rate, split, trip_s)
+        session = SessionConfig(fs=fs, K=K, R=R, N=N, paths='', paths_name=f'jack:{name}',
+                                paths_sha256='0' * 64, mode='realtime', noise='',
+                                seconds=seconds, publish_disturbance=False, source=source,
+                                io_latency=int(math.ceil(budget['total'])))
+        return cls(ahead, budget, trip_s, session)
 
 
 class _Stream:

@@ -78,3 +78,41 @@ def test_a_model_file_must_fit_the_session(freefield, room, tmp_path):
     h = host.ControllerHost(params(secondary_model=str(f)))
     assert h.start(session(room)) and h.mode == 'file'
     assert np.array_equal(h.ps.secondary, room.secondary)
+
+
+def test_an_inline_build_that_must_train_lands_when_its_measured_time_ends(freefield,
+                                                                           monkeypatch):
+    """The offline engine's host (``HostSetup.inline``): a controller that must train is
+    built in the caller's thread, and takes over at the first drive after its measured
+    build time has passed in session time, not at once; before the first frame it is due
+    at once (the session has not started)."""
+    import time as _time
+
+    from anc_core import controllers
+
+    slow = {'on': False}
+    cls = controllers.REGISTRY['dc_fxlms']
+    monkeypatch.setattr(cls, 'needs_training', classmethod(lambda c, *a, **k: slow['on']))
+    h = host.ControllerHost(params(algorithm='dc_fxlms'), setup=host.HostSetup(inline=True))
+    h.start(session(freefield))
+    assert h.building is None and h.rt.pending is not None  # due at once: frame 0
+    h.rt.next_drive = 10  # mid-session
+    swaps = []
+    h.rt.request_swap = lambda ctrl, *a: swaps.append(ctrl.name)
+    make = h.make_from
+
+    def timed(*a, **k):
+        _time.sleep(3.5 * h.session.period_s)
+        return make(*a, **k)
+
+    monkeypatch.setattr(h, 'make_from', timed)
+    slow['on'] = True
+    h.apply({'L': 64})
+    due = h.building.due
+    assert due is not None and due >= 10 + 4 and not swaps
+    h.rt.next_drive = due - 1
+    h.poll()
+    assert not swaps and h.building is not None
+    h.rt.next_drive = due
+    h.poll()
+    assert swaps == ['dc_fxlms'] and h.building is None
