@@ -138,6 +138,12 @@ def _controller() -> dict:
         'aux_db': (-20.0, D, 'identify: auxiliary noise at the mics relative to the error level '
                              'at start-up and after a change (dB)', (-60.0, 0.0)),
     }
+# What a managed node (anc_controller) declares beside its table; fixed at start.
+MANAGED = {
+    'autostart': (True, B, 'configure and activate by itself once /anc/config is in (as a '
+                           'plain node); false: unconfigured until a lifecycle manager (anc '
+                           'launch, anc lifecycle, ros2 lifecycle) brings it up', None),
+}
 # Declared by the controller once /anc/config is in, read-only: not settable.
 CONTROLLER_SESSION = {f'session_{n}': 'read-only: set from /anc/config'
                       for n in ('fs', 'K', 'R', 'N')}
@@ -236,7 +242,7 @@ def _lazy(name: str):
         return _controller()
     if name == 'AUDIO':
         return _audio()
-    return {SIM_NODE: _lazy('SIM'), CONTROLLER_NODE: _lazy('CONTROLLER'),
+    return {SIM_NODE: _lazy('SIM'), CONTROLLER_NODE: {**_lazy('CONTROLLER'), **MANAGED},
             RECORDER_NODE: RECORDER, REPLAY_NODE: REPLAY, VIEW_NODE: VIEW}
 
 

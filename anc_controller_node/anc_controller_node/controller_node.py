@@ -10,6 +10,13 @@ has it: NR metrics and the guard's pre-control level only); publishes /anc/drive
 /anc/metrics (per-mic error power dB, then NR dB, NaN without the disturbance) and
 /diagnostics (a status at 1 Hz and after each swap, and an ``anc_controller/event`` status
 per event).
+
+A managed node (:mod:`anc_bringup.lifecycle`): unconfigured it drives nothing; ``configure``
+starts the session announced on /anc/config (its model, its controller), muted;
+``activate`` fades the drives in; ``deactivate`` fades them to silence and holds the
+weights (inactive, every frame is answered with silence); ``cleanup`` releases the
+controller. With ``autostart`` (the default) it configures and activates itself once
+/anc/config is in, as a plain node would.
 """
 
 from __future__ import annotations
@@ -28,11 +35,11 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterType
 from rclpy.experimental import EventsExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float32MultiArray, String
 
-from anc_bringup import codec, diag, graphparams, nodemain, qos
+from anc_bringup import codec, diag, graphparams, lifecycle, nodemain, qos
 from anc_bringup.params import HostParameters, declare, descriptor
 from anc_core import runtime
 from anc_core.controllers import ControllerError
@@ -43,15 +50,20 @@ SPEC = graphparams.CONTROLLER  # name: (default, type, description, range)
 INTEGER = ParameterType.PARAMETER_INTEGER
 
 
-class ControllerNode(Node):
+class ControllerNode(LifecycleNode):
     def __init__(self):
         super().__init__('anc_controller')
         # a name not in the table (or a session_* one, set from /anc/config) stops the node
-        p = declare(self, SPEC, reserved=graphparams.CONTROLLER_SESSION)
-        # typed once, here: a bad value stops the node
-        self.host = ControllerHost(HostParams.of(p), self.get_logger())
-        self.host.on_event = self.publish_event
-        self.params = HostParameters(self, self.host, SPEC, on_refused=self.refused)
+        p = declare(self, {**SPEC, **graphparams.MANAGED},
+                    reserved=graphparams.CONTROLLER_SESSION)
+        self.autostart = p.pop('autostart')
+        self.host = None
+        self.fresh_host(HostParams.of(p))  # typed once, here: a bad value stops the node
+        self.params = HostParameters(self, self.host, SPEC, fixed=graphparams.MANAGED,
+                                     on_refused=self.refused)
+        lifecycle.guard(self)
+        self.announced = None  # the latest /anc/config
+        self.failed = ''  # an autostart that could not configure: the node exits 2
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.pub_drive = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
         self.pub_metrics = self.create_publisher(Float32MultiArray, qos.METRICS, qos.STATUS)
@@ -67,33 +79,102 @@ class ControllerNode(Node):
         self.every = diag.Every(1.0)
         self.last_nr = None
 
-    rt = property(lambda self: self.host.rt)  # the runtime, once /anc/config is in
+    rt = property(lambda self: self.host.rt)  # the runtime, once configured
 
     def refused(self, text: str):
         self.last_event = text
 
-    # -- session and frames ---------------------------------------------------------------
+    def fresh_host(self, p: HostParams):
+        """A host without a session (at start, and after a cleanup or a failed configure),
+        muted until activated."""
+        if self.host is not None:
+            self.host.close()
+        self.host = ControllerHost(p, self.get_logger())
+        self.host.on_event = self.publish_event
+        self.host.active = False
+        if getattr(self, 'params', None) is not None:
+            self.params.host = self.host
+
+    # -- the life cycle -------------------------------------------------------------------
     def on_config(self, msg: String):
+        self.announced = msg.data
+        if self.host.session is not None:  # a repeat, or a new one (logged: restart)
+            self.start_session()
+        elif self.autostart and lifecycle.state_of(self) == 'unconfigured':
+            self.trigger_configure()
+            if lifecycle.state_of(self) == 'inactive':
+                self.trigger_activate()
+            else:
+                self.failed = self.transition_refused
+
+    def start_session(self) -> str:
+        """The announced session started on the host: '' or why it cannot run."""
+        if self.announced is None:
+            return 'no session: nothing on /anc/config yet (start the simulator or the ' \
+                   'audio node first)'
         try:
-            started = self.host.start(SessionConfig.from_json(msg.data))
+            started = self.host.start(SessionConfig.from_json(self.announced))
         except (ValueError, KeyError, TypeError) as exc:
             self.host.refuse(f'bad /anc/config: {exc}')
-            self.get_logger().error(self.host.state)
-            return
+            return self.host.state
         if not started:
-            return
+            return ''
+        if self.host.fatal:
+            return self.host.fatal
         for n in ('fs', 'K', 'R', 'N'):
-            self.declare_parameter(f'session_{n}', getattr(self.host.session, n), descriptor(
-                f'{n} of the session (from /anc/config)', INTEGER, read_only=True))
+            if not self.has_parameter(f'session_{n}'):
+                self.declare_parameter(f'session_{n}', getattr(self.host.session, n),
+                                       descriptor(f'{n} of the session (from /anc/config)',
+                                                  INTEGER, read_only=True))
         early, self.early = list(self.early), collections.deque(maxlen=256)
         for cb, m in early:  # frames that came before the configuration
             cb(m)
+        return ''
+
+    @lifecycle.transition
+    def on_configure(self, state) -> str:
+        why = self.start_session()
+        if why:
+            self.fresh_host(self.host.p)
+        return why
+
+    @lifecycle.transition
+    def on_activate(self, state) -> str:
+        self.host.set_active(True)
+        return ''
+
+    @lifecycle.transition
+    def on_deactivate(self, state) -> str:
+        self.host.set_active(False)  # faded to silence over fade_frames; the weights held
+        return ''
+
+    @lifecycle.transition
+    def on_cleanup(self, state) -> str:
+        self.fresh_host(self.host.p)
+        return ''
+
+    @lifecycle.transition
+    def on_shutdown(self, state) -> str:
+        self.mute()
+        return ''
+
+    def on_error(self, state):
+        self.mute()
+        return super().on_error(state)
+
+    def mute(self):
+        """Silence from the next drive on, at once (shutdown, an error, a signal)."""
+        self.host.set_active(False, fade=False)
+        if rclpy.ok():  # (after a signal the context is gone: nothing can be sent)
+            self.pump()
+
+    # -- frames ---------------------------------------------------------------------------
 
     def on_frame(self, what: str):
         rows = 'R' if what == 'reference' else 'K'
 
         def cb(msg: Image):
-            if self.rt is None:  # before /anc/config: the newest are kept and fed in
+            if self.rt is None:  # unconfigured: the newest are kept and fed in
                 self.early.append((cb, msg))
                 return
             s = self.host.session
@@ -148,12 +229,13 @@ class ControllerNode(Node):
         """Until shutdown, or until the controller cannot go on (ControllerError: exit 2)."""
         ex = EventsExecutor()
         ex.add_node(self)
-        while rclpy.ok() and not self.host.fatal:
+        while rclpy.ok() and not self.host.fatal and not self.failed:
             ex.spin_once(timeout_sec=0.1)
-        if self.host.fatal:
-            raise ControllerError(self.host.fatal)
+        if self.host.fatal or self.failed:
+            raise ControllerError(self.host.fatal or self.failed)
 
     def finish(self):
+        self.mute()
         if rclpy.ok():
             self.publish_status()
         if self.host.close():  # a model in training: its process ends with the node
@@ -170,8 +252,9 @@ class ControllerNode(Node):
         nr = '' if self.last_nr is None else ','.join(f'{v:.2f}' for v in self.last_nr)
         src = 'disturbance' if host.session is not None and \
             host.session.publish_disturbance else 'none (no /anc/disturbance)'
-        vals = {**self.summary(), 'state': host.state, 'last_event': self.last_event,
-                'nr_db': nr, 'nr_source': src}
+        life = lifecycle.state_of(self)
+        vals = {**self.summary(), 'state': host.state, 'lifecycle': life,
+                'last_event': self.last_event, 'nr_db': nr, 'nr_source': src}
         self.pub_diag.publish(self.stamped(diag.status('anc_controller', host.state, vals,
                                                        level), rt.next_drive if rt else -1))
 

@@ -328,6 +328,9 @@ class ControllerHost:
         self._hand_over = hand_over or (lambda *a: self.rt.request_swap(*a))
         # the identified paths' length (0: 32 ms); an audio loop makes room for its latency
         self.identify_taps = 0
+        # a managed node's gate (anc_core.lifecycle): drives play only while active (and
+        # enabled); inactive, the runtime answers every frame with silence, weights held
+        self.active = True
 
     @property
     def state(self) -> str:
@@ -369,9 +372,18 @@ class ControllerHost:
         self.rt.output_limit = self.output_limit()
         self.rt.guard = runtime.GuardConfig(guard_db=self.p.guard_db)
         if 'enabled' in changed or 'fade_frames' in changed:
-            self.rt.set_enabled(self.p.enabled, self.p.fade_frames)
+            self.rt.set_enabled(self.p.enabled and self.active, self.p.fade_frames)
         if changed & REBUILD:
             self.build(changed & REBUILD, warm=changed & REBUILD <= WARM)
+
+    def set_active(self, on: bool, fade: bool = True):
+        """The lifecycle gate: active (drives fade in, if ``enabled``) or not (they fade to
+        zero over ``fade_frames``, or at once without ``fade``; the controller holds)."""
+        self.active = bool(on)
+        if self.rt is not None:  # (before the first drive nothing plays yet: no fade)
+            fade = fade and self.rt.next_drive > 0
+            self.rt.set_enabled(self.p.enabled and self.active,
+                                self.p.fade_frames if fade else 0)
 
     def reference_rms(self) -> float:
         if self.p.reference_rms > 0:
@@ -412,7 +424,7 @@ class ControllerHost:
         guard = self.setup.guard or runtime.GuardConfig(guard_db=self.p.guard_db)
         self.rt = runtime.ControllerRuntime(cfg, None, self.output_limit(), guard,
                                             build=self.make_from, selfcal=selfcal)
-        if not self.p.enabled:
+        if not (self.p.enabled and self.active):
             self.rt.set_enabled(False, 0)
         self.build({'algorithm'}, warm=False)
         if mode == 'identify':
