@@ -1,7 +1,7 @@
-"""The ROS side of the ``anc`` command: ``launch``, ``param``, ``bag``, ``replay``, ``rerun``,
-``analyze``. Registered into anc_core's parser through the ``anc.commands`` entry point
-(see setup.py), so that anc_core imports nothing of this package. Parsing only: the work
-is in launcher, paramtool and bagcli."""
+"""The ROS side of the ``anc`` command: ``launch``, ``param``, ``lifecycle``, ``bag``,
+``replay``, ``rerun``, ``analyze``. Registered into anc_core's parser through the
+``anc.commands`` entry point (see setup.py), so that anc_core imports nothing of this
+package. Parsing only: the work is in launcher, paramtool, lifecycle and bagcli."""
 
 from __future__ import annotations
 
@@ -83,6 +83,19 @@ def register(sub, add_controller_args, controller_config):
     ps_.add_argument('value')
     pa.set_defaults(func=cmd_param)
 
+    lc = sub.add_parser('lifecycle', help="a managed node's state and transitions (like ros2 "
+                                          "lifecycle)")
+    lsub = lc.add_subparsers(dest='lifecycle_cmd', required=True)
+    lsub.add_parser('get', help='its state').add_argument('node')
+    lsub.add_parser('list', help='the transitions valid from its state').add_argument('node')
+    ls_ = lsub.add_parser('set', help='make a transition, by label')
+    ls_.add_argument('node')
+    ls_.add_argument('transition', help='configure, activate, deactivate, cleanup, shutdown')
+    lc.add_argument('--timeout', type=float_in(0.1, 3600), default=30.0,
+                    help='seconds to wait for the node and its answer (a configure may '
+                         'build a controller)')
+    lc.set_defaults(func=cmd_lifecycle)
+
     bg = sub.add_parser('bag', help='inspect or repair a recorded bag')
     bsub = bg.add_subparsers(dest='bag_cmd', required=True)
     bsub.add_parser('info', help='topics, types, counts, duration').add_argument('bag')
@@ -156,6 +169,31 @@ def cmd_view(a) -> int:
                             for x in ('-p', f'{k}:={str(v).lower() if v is True else v}')],
             *(a.ros_args or [])]
     return view.main(args=[sys.argv[0], *args])
+
+
+def cmd_lifecycle(a) -> int:
+    from . import lifecycle
+
+    def run(client):
+        if a.lifecycle_cmd == 'get':
+            print(client.get(a.node, a.timeout))
+            return 0
+        if a.lifecycle_cmd == 'list':
+            for label, tid, goal in client.transitions(a.node, a.timeout):
+                print(f'{label} [{tid}] -> {goal}')
+            return 0
+        ok, why = client.set(a.node, a.transition, a.timeout)
+        if ok:
+            print(f'{a.node}: {a.transition}: now {client.get(a.node, a.timeout)}')
+            return 0
+        print(f'anc: {a.node}: {a.transition} failed: {why}', file=sys.stderr)
+        return 2
+
+    try:
+        return lifecycle.with_client(run)
+    except ValueError as exc:
+        print(f'anc: error: {exc}', file=sys.stderr)
+        return 2
 
 
 def cmd_param(a) -> int:

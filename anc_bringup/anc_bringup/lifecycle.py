@@ -10,6 +10,7 @@ unknown *label*, with ``success=False`` and a logged reason; the node and its st
 from __future__ import annotations
 
 import functools
+import os
 import time
 
 from lifecycle_msgs.msg import Transition
@@ -127,3 +128,16 @@ class Client:
         req = ChangeState.Request(transition=Transition(label=label))
         ok = bool(self._call(target, ChangeState, 'change_state', req, timeout_s).success)
         return ok, '' if ok else 'the node refused it (its log and /diagnostics say why)'
+
+
+def with_client(fn):
+    """``fn(Client)`` on a node of its own (a command line: ``anc lifecycle``)."""
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node(f'anc_lifecycle_{os.getpid()}')
+    try:
+        return fn(Client(node, lambda t: rclpy.spin_once(node, timeout_sec=t)))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

@@ -242,7 +242,8 @@ class ControllerNode(LifecycleNode):
             print(flush=True)  # (its progress bar, on this stream, ends without a newline)
 
     def summary(self) -> dict:
-        return {**self.host.summary(), 'last_swap': self.last_swap,
+        return {**self.host.summary(), 'lifecycle': lifecycle.state_of(self),
+                'muted': not self.host.active, 'last_swap': self.last_swap,
                 'rejected_parameters': self.params.refused}
 
     def publish_status(self):

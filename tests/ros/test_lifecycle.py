@@ -1,0 +1,143 @@
+"""anc_controller as a managed node: silent unless active, brought up and down by its
+lifecycle services, refusing what is not valid without dying."""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import time
+
+import numpy as np
+import pytest
+
+from anc_core import metrics
+
+from .graph import CTRL, graph, json_lines, start, stop
+
+
+@contextlib.contextmanager
+def client():
+    import rclpy
+
+    from anc_bringup import lifecycle
+
+    rclpy.init()
+    node = rclpy.create_node('lifecycle_test')
+    try:
+        yield lifecycle.Client(node, lambda t: rclpy.spin_once(node, timeout_sec=t))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def change_by_id(cl, target: str, tid: int) -> bool:
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    req = ChangeState.Request(transition=Transition(id=tid))
+    return bool(cl._call(target, ChangeState, 'change_state', req, 10.0).success)
+
+
+def test_invalid_transitions_and_a_configure_without_a_session_are_refused_alive():
+    """No simulator: nothing on /anc/config. An id that is not valid from the state (rclpy
+    alone would raise out of its executor), a label from the wrong state, an unknown
+    label and a configure with no session are each answered success=False with a logged
+    reason; the node answers on and its state is unchanged."""
+    from lifecycle_msgs.msg import Transition
+
+    proc = start(CTRL, 'anc_controller', {'autostart': False})
+    try:
+        with client() as cl:
+            assert cl.get('anc_controller', 30.0) == 'unconfigured'
+            assert not change_by_id(cl, 'anc_controller', 99)  # no such transition
+            assert not change_by_id(cl, 'anc_controller', Transition.TRANSITION_ACTIVATE)
+            ok, why = cl.set('anc_controller', 'activate')
+            assert not ok and 'not valid from unconfigured' in why
+            assert cl.get('anc_controller') == 'unconfigured'
+            ok, _ = cl.set('anc_controller', 'configure')  # no /anc/config: no session
+            assert not ok and cl.get('anc_controller') == 'unconfigured'
+            labels = [t[0] for t in cl.transitions('anc_controller')]
+            assert labels == ['configure', 'shutdown']
+        assert proc.poll() is None  # alive
+    finally:
+        out = stop(proc)
+    assert 'id 99 refused: not valid from unconfigured' in out
+    assert re.search(r"id 3 refused: not valid from unconfigured; valid there: "
+                     r"configure \(id 1\)", out)
+    assert 'configure failed: no session: nothing on /anc/config' in out
+
+
+def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tmp_path):
+    """Lockstep, autostart off: the simulator waits for the first drive (nothing is
+    configured), an inactive controller answers every frame with silence, activate brings
+    control, deactivate fades to exactly zero within fade_frames + 1 frames with no sample
+    beyond the clip, and activate again is back within 1 dB of the NR it had (the weights
+    were held)."""
+    save = tmp_path / 's.npz'
+    fade = 8
+    with graph({'seconds': 150.0, 'seed': 7, 'save': str(save)},
+               {'algorithm': 'c_fxlms', 'autostart': False, 'fade_frames': fade}) as (c, s):
+        with client() as cl:
+            assert cl.get('anc_controller', 30.0) == 'unconfigured'
+            time.sleep(1.0)  # the simulator waits: no frame is played unconfigured
+            t_end = time.monotonic() + 60  # (until the simulator's /anc/config is in)
+            while not cl.set('anc_controller', 'configure')[0]:
+                assert time.monotonic() < t_end
+                time.sleep(0.3)
+            time.sleep(0.5)  # inactive: silence
+            assert cl.set('anc_controller', 'activate')[0]
+            time.sleep(2.0)
+            assert cl.set('anc_controller', 'deactivate')[0]
+            time.sleep(0.5)
+            assert cl.set('anc_controller', 'activate')[0]
+        rc = s.wait(300)
+        sim_out = s.stdout.read()
+        ctrl_out = stop(c)
+    assert rc == 0, sim_out
+    rep = json_lines(sim_out, 'nr_db')[-1]
+    assert rep['drive_timeouts'] == 0
+    z = np.load(save)
+    u, d, e = (z[k].astype(np.float64) for k in ('u', 'd', 'e'))
+    N = 32
+    fades = [(int(b), float(t), int(n)) for b, t, n in re.findall(
+        r'fade at frame (\d+): target ([01]\.0), frames (\d+)', ctrl_out)]
+    ons = [b for b, t, n in fades if t == 1.0]
+    offs = [b for b, t, n in fades if t == 0.0 and b > 0]
+    assert len(ons) == 2 and len(offs) >= 1, fades
+    on1, off, on2 = ons[0], offs[0], ons[1]
+    assert 0 < on1 < off < on2
+    assert not np.any(u[:, :on1 * N])  # silent until active
+    assert np.any(u[:, on1 * N:(on1 + fade + 50) * N])  # (zero weights: it adapts once in)
+    zero_from = (off + fade + 1) * N  # faded to zero within fade_frames + 1 frames
+    assert not np.any(u[:, zero_from:on2 * N])
+    limit = json_lines(ctrl_out, 'anc_controller')[-1]['anc_controller']['output_limit']
+    assert np.max(np.abs(u)) <= limit
+    fs = 2000
+    span = 5 * fs
+    before = metrics.nr_db(d[:, off * N - span:off * N], e[:, off * N - span:off * N])
+    after = metrics.nr_db(d[:, on2 * N + span:on2 * N + 2 * span],
+                          e[:, on2 * N + span:on2 * N + 2 * span])
+    assert np.all(before > 15), before
+    assert np.all(after > before - 1.0), (before, after)
+
+
+@pytest.mark.parametrize('signal_name', ['SIGINT', 'SIGTERM'])
+def test_a_signal_mutes_an_active_controller_before_it_exits(signal_name):
+    """An autostarted (active) controller in a running session, stopped by a signal: it
+    mutes first (no drive after it is answered with anything but silence) and says so in
+    its report, and exits 0."""
+    import signal
+
+    with graph({'seconds': 0.0, 'seed': 7}, {'algorithm': 'c_fxlms'}) as (c, s):
+        with client() as cl:
+            t_end = time.monotonic() + 60
+            while cl.get('anc_controller', 30.0) != 'active' and time.monotonic() < t_end:
+                time.sleep(0.2)
+        time.sleep(1.0)
+        c.send_signal(getattr(signal, signal_name))
+        c.wait(30)
+        out = stop(c)
+        stop(s)
+    assert c.returncode == 0, out
+    rep = json_lines(out, 'anc_controller')[-1]['anc_controller']
+    assert rep['muted'] is True and rep['frames'] > 0
