@@ -47,6 +47,8 @@ def _shown(v) -> str:
 ])
 def test_a_manual_table_lists_every_declared_parameter_with_its_default(doc, heading, table):
     declared = dict(getattr(graphparams, table))
+    if table == 'CONTROLLER':  # the managed node's own, beside the host's
+        declared.update(graphparams.MANAGED)
     read_only = set(graphparams.CONTROLLER_SESSION) if table == 'CONTROLLER' else set()
     declared.update({n: (None,) for n in read_only})  # declared once /anc/config is in
     rows = _rows(doc, heading)
