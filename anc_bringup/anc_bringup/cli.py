@@ -33,6 +33,11 @@ def register(sub, add_controller_args, controller_config):
                     help='start-up identification, at most (s; default 10)')
     la.add_argument('--aux-db', type=float, default=None,
                     help='auxiliary noise at the mics relative to the error level (dB)')
+    la.add_argument('--lifecycle', choices=('autostart', 'manual'), default='autostart',
+                    help='autostart (default): the launcher configures, then activates the '
+                         'managed nodes (anc_controller) in order, and deactivates them in '
+                         'reverse at the end; manual: they stay unconfigured until `anc '
+                         'lifecycle set anc_controller configure`, then `activate`')
     la.add_argument('--params-file', default=None, help='ROS-format parameter YAML')
     la.add_argument('--record', default=None, help='record the session to this bag dir')
     la.add_argument('--view', action='store_true',
@@ -153,7 +158,8 @@ def cmd_launch(a) -> int:
     if a.view_port is not None and not a.view:
         print('anc: error: --view-port needs --view', file=sys.stderr)
         return 2
-    return launcher.launch(sim, ctrl, a.params_file, a.ros_args, a.record, view=view)
+    return launcher.launch(sim, ctrl, a.params_file, a.ros_args, a.record, view=view,
+                           lifecycle=a.lifecycle)
 
 
 def cmd_view(a) -> int:

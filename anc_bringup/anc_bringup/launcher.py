@@ -41,6 +41,9 @@ CTRL = graphparams.CONTROLLER_NODE
 REC = graphparams.RECORDER_NODE
 VIEW = graphparams.VIEW_NODE
 EXIT_RECORDING_LOST = 5  # the session completed, its recorder died during it
+EXIT_BRINGUP = 6  # a managed node refused a transition of the bring-up
+LIFECYCLE = ('autostart', 'manual')
+MANAGED = [CTRL]  # the managed nodes, in bring-up order
 WILDCARDS = ('/**', '**')
 
 
@@ -165,12 +168,18 @@ def _frames_recorded(record: pathlib.Path) -> int | None:
 def launch(sim: dict, ctrl: dict, params_file: str | None = None,
            ros_args: list[str] | None = None, record: str | None = None,
            quiet: bool = False, record_params: dict | None = None,
-           view: dict | None = None) -> int:
+           view: dict | None = None, lifecycle: str = 'autostart') -> int:
     """Start the graph; with ``record`` also ``anc_record`` into that bag directory (it
     starts first, and the simulator waits for its subscriptions, so no frame is lost); with
     ``view`` (its parameters) also ``anc_view``, before the others and stopped after them
     (the simulator waits for it too; with ``record`` it republishes its derived values and
-    the recorder writes them)."""
+    the recorder writes them).
+
+    ``lifecycle``: 'autostart' = the launcher's lifecycle manager configures and then
+    activates the managed nodes (the controller) in order, and deactivates them in reverse
+    once the simulator has stopped; a failed transition stops the launch (exit
+    EXIT_BRINGUP) with which node and why. 'manual' = they are left unconfigured (``anc
+    lifecycle set anc_controller configure``, then ``activate``)."""
     from . import qos
 
     nodes = (SIM, CTRL) + ((REC,) if record else ()) + ((VIEW,) if view is not None else ())
@@ -194,6 +203,9 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
         doc[SIM]['ros__parameters']['min_subscribers'] = 2
     if view is not None:
         doc[SIM]['ros__parameters']['monitors'] = 1
+    if lifecycle not in LIFECYCLE:
+        raise ValueError(f'--lifecycle {lifecycle!r}: one of {", ".join(LIFECYCLE)}')
+    doc[CTRL]['ros__parameters']['autostart'] = False  # the manager (or the user) brings it up
     check(doc, nodes)
     rec = made = None
     if record:
@@ -214,6 +226,7 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
 
     old = signal.signal(signal.SIGTERM, on_term)
     code = 0
+    manager = None
     rec_died = False
     try:
         order = [(CTRL, 'anc_controller_node.controller_node'), (SIM, 'anc_sim_node.sim_node')]
@@ -225,7 +238,17 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             procs[name] = subprocess.Popen(
                 [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
                  *extra], env=_env(), stdout=out, process_group=0)
-        while True:
+        if lifecycle == 'autostart':
+            manager = _manager(MANAGED)
+            up = manager.bring_up(lambda: not stopped and all(
+                p.poll() is None for n, p in procs.items() if n in (SIM, CTRL)))
+            if not up.ok and not stopped:
+                print(f'anc launch: bring-up failed: {up.why()}; stopping', file=sys.stderr)
+                code = EXIT_BRINGUP
+        else:
+            print(f'anc launch: --lifecycle manual: {", ".join(MANAGED)} left unconfigured; '
+                  f'`anc lifecycle set NODE configure`, then `activate`', file=sys.stderr)
+        while code == 0:
             if stopped:
                 break
             if procs[SIM].poll() is not None:
@@ -258,6 +281,10 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             rc = stop(procs[SIM]) if SIM in procs else 0
             code = rc if until_stopped and rc not in (0, -signal.SIGINT) else \
                 0 if until_stopped else 128 + stopped[0]
+        if manager is not None:
+            if code == 0:  # in reverse order, each fades to silence
+                manager.take_down()
+            manager.close()
         if REC in procs and code == 0:
             time.sleep(0.5)  # the last frames in flight reach the recorder
         for name in (SIM, CTRL, VIEW, REC):  # the recorder last: it gets what they sent
@@ -275,3 +302,9 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             shutil.rmtree(rec, ignore_errors=True)  # a failed start: no empty bag left
             print(f'anc launch: no frame was recorded; {rec} removed', file=sys.stderr)
     return code
+
+
+def _manager(nodes):
+    from .lifecycle import Manager
+
+    return Manager(nodes)

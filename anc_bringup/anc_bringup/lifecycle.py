@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 import time
+from collections.abc import Callable
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
@@ -141,3 +143,88 @@ def with_client(fn):
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+CONFIGURE_TRIES = 3
+
+
+class Manager:
+    """A lifecycle manager for ``anc launch``: on a node of its own in the launcher's
+    process, it brings the managed nodes up in order (:func:`anc_core.lifecycle.bring_up`)
+    and takes them down in reverse (:func:`anc_core.lifecycle.take_down`).
+
+    A controller configures on the session the simulator announces: the manager waits for
+    /anc/config and ``settle_s`` more before a configure, and asks again (``CONFIGURE_TRIES``
+    in all, ``settle_s`` later each time) in case the controller has not had it yet."""
+
+    def __init__(self, nodes: list[str], settle_s: float = 0.5):
+        import rclpy
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import String
+
+        from . import qos
+
+        self.rclpy = rclpy
+        if not rclpy.ok():
+            rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f'anc_lifecycle_manager_{os.getpid()}')
+        self.client = Client(self.node, self.spin)
+        self.nodes, self.settle_s = list(nodes), float(settle_s)
+        self.states: dict[str, str] = {}
+        self.config_at: float | None = None
+        self.node.create_subscription(String, qos.CONFIG, self._config, qos.CONFIG_QOS)
+        self.alive: Callable[[], bool] = lambda: True
+
+    def _config(self, msg):
+        if self.config_at is None:
+            self.config_at = time.monotonic()
+
+    def spin(self, timeout_s: float):
+        if not self.alive():
+            raise LifecycleError('a node of the graph ended during the bring-up')
+        self.rclpy.spin_once(self.node, timeout_sec=timeout_s)
+
+    def change(self, node: str, label: str) -> tuple[bool, str]:
+        tries = CONFIGURE_TRIES if label == 'configure' else 1
+        for i in range(tries):
+            if label == 'configure':  # (the controller's /anc/config comes with the manager's)
+                while time.monotonic() < self.config_at + self.settle_s * (i + 1):
+                    self.spin(0.05)
+            ok, why = self.client.set(node, label)
+            if ok:
+                break
+        return ok, why
+
+    def bring_up(self, alive: Callable[[], bool], timeout_s: float = 60.0):
+        """Every node configured, then activated; the outcome (``ok``, ``why()``)."""
+        from anc_core.lifecycle import Outcome, bring_up
+
+        self.alive = alive
+        t_end = time.monotonic() + timeout_s
+        try:
+            for n in self.nodes:
+                self.states[n] = self.client.get(n, timeout_s)
+            while self.config_at is None:
+                if time.monotonic() >= t_end:
+                    return Outcome(failed=(self.nodes[0], 'configure',
+                                           f'no /anc/config within {timeout_s:g} s'))
+                self.spin(0.1)
+            return bring_up(self.nodes, self.change, self.states)
+        except LifecycleError as exc:
+            return Outcome(failed=(self.nodes[0], 'bring-up', str(exc)))
+
+    def take_down(self, cleanup: bool = False):
+        """Deactivate (each fades to silence), in reverse order; errors are reported, not
+        raised (the processes are stopped next)."""
+        from anc_core.lifecycle import take_down
+
+        self.alive = lambda: True
+        try:
+            return take_down(self.nodes, self.change, self.states, cleanup=cleanup)
+        except LifecycleError as exc:
+            print(f'anc launch: take-down: {exc}', file=sys.stderr)
+            return None
+
+    def close(self):
+        self.node.destroy_node()
+        self.rclpy.try_shutdown()

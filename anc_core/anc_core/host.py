@@ -467,6 +467,8 @@ class ControllerHost:
         if self.rt is None:
             return
         self.poll()
+        if not self.active and self.rt.next_drive == 0:
+            return  # a session starts with an active controller: the first drive waits
         for b, u in self.rt.step(now):
             send(b, u)
         upd = self.rt.take_model_update()

@@ -68,11 +68,11 @@ def test_invalid_transitions_and_a_configure_without_a_session_are_refused_alive
 
 
 def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tmp_path):
-    """Lockstep, autostart off: the simulator waits for the first drive (nothing is
-    configured), an inactive controller answers every frame with silence, activate brings
-    control, deactivate fades to exactly zero within fade_frames + 1 frames with no sample
-    beyond the clip, and activate again is back within 1 dB of the NR it had (the weights
-    were held)."""
+    """Lockstep, autostart off: the simulator waits for the first drive while the
+    controller is unconfigured and while it is configured but not yet active; active, it
+    drives from frame 0; deactivate fades to exactly zero within fade_frames + 1 frames
+    (every frame answered with silence, no timeout) with no sample beyond the clip, and
+    activate again is back within 1 dB of the NR it had (the weights were held)."""
     save = tmp_path / 's.npz'
     fade = 8
     with graph({'seconds': 150.0, 'seed': 7, 'save': str(save)},
@@ -105,9 +105,10 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
     offs = [b for b, t, n in fades if t == 0.0 and b > 0]
     assert len(ons) == 2 and len(offs) >= 1, fades
     on1, off, on2 = ons[0], offs[0], ons[1]
-    assert 0 < on1 < off < on2
-    assert not np.any(u[:, :on1 * N])  # silent until active
-    assert np.any(u[:, on1 * N:(on1 + fade + 50) * N])  # (zero weights: it adapts once in)
+    # the session starts with the first drive: configured but inactive, the controller
+    # holds frame 0 (the simulator waits); active, it drives from frame 0, at once
+    assert on1 == 0 and [n for b, t, n in fades if t == 1.0][0] == 0, fades
+    assert on1 < off < on2
     zero_from = (off + fade + 1) * N  # faded to zero within fade_frames + 1 frames
     assert not np.any(u[:, zero_from:on2 * N])
     limit = json_lines(ctrl_out, 'anc_controller')[-1]['anc_controller']['output_limit']
@@ -141,3 +142,59 @@ def test_a_signal_mutes_an_active_controller_before_it_exits(signal_name):
     assert c.returncode == 0, out
     rep = json_lines(out, 'anc_controller')[-1]['anc_controller']
     assert rep['muted'] is True and rep['frames'] > 0
+
+
+def _launch(*args, cwd):
+    import subprocess
+    import sys
+
+    from .graph import env
+
+    return subprocess.Popen([sys.executable, '-m', 'anc_core.cli', 'launch', *args], env=env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=cwd)
+
+
+def test_launch_manual_waits_for_the_user_and_then_equals_autostart(tmp_path):
+    """`anc launch --lifecycle manual`: the controller stays unconfigured and nothing plays
+    until `configure` and `activate` come (here from a client, as `anc lifecycle set`
+    sends them); the session then gives the autostarted session's NR (lockstep: within
+    0.5 dB; it starts at the first drive either way)."""
+    common = ['--seconds', '5']
+    auto = _launch(*common, cwd=tmp_path)
+    out_auto = auto.communicate(timeout=300)[0]
+    assert auto.returncode == 0, out_auto
+    manual = _launch(*common, '--lifecycle', 'manual', cwd=tmp_path)
+    try:
+        with client() as cl:
+            assert cl.get('anc_controller', 60.0) == 'unconfigured'
+            time.sleep(1.0)
+            assert manual.poll() is None  # waiting, not failed
+            t_end = time.monotonic() + 60
+            while not cl.set('anc_controller', 'configure')[0]:
+                assert time.monotonic() < t_end
+                time.sleep(0.3)
+            assert cl.set('anc_controller', 'activate')[0]
+        out_manual = manual.communicate(timeout=300)[0]
+    finally:
+        if manual.poll() is None:
+            stop(manual)
+    assert manual.returncode == 0, out_manual
+    assert 'left unconfigured' in out_manual
+    nr_a = np.array(json_lines(out_auto, 'nr_db')[-1]['nr_db'])
+    nr_m = np.array(json_lines(out_manual, 'nr_db')[-1]['nr_db'])
+    assert np.all(nr_a > 10) and np.all(np.abs(nr_m - nr_a) <= 0.5), (nr_a, nr_m)
+
+
+def test_a_failed_bring_up_stops_the_launch_and_names_the_node_and_why(tmp_path):
+    """inverse_fxlms cannot decouple `room` behind a frame of 8 in realtime: its configure
+    fails with the reason in the controller's log, and the launch stops with exit 6,
+    naming the node and the transition; nothing was driven."""
+    p = _launch('--mode', 'realtime', '--algorithm', 'inverse_fxlms', '--seconds', '5',
+                '--ros-args', '-p', 'frame_size:=8', cwd=tmp_path)
+    out = p.communicate(timeout=300)[0]
+    assert p.returncode == 6, out
+    assert 'bring-up failed: anc_controller: configure failed' in out
+    assert 'configure failed: cannot build inverse_fxlms' in out and 'cannot decouple' in out
+    rep = json_lines(out, 'anc_controller')[-1]['anc_controller']
+    assert rep['lifecycle'] == 'unconfigured' and rep['next_frame'] == 0
