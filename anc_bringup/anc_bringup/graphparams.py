@@ -151,7 +151,7 @@ CONTROLLER_SESSION = {f'session_{n}': 'read-only: set from /anc/config'
 RECORDER = {
     'output': ('', S, 'bag directory to create (must not exist or be empty)', None),
     'topics': ([qos.REFERENCE, qos.ERROR, qos.DRIVE, qos.DISTURBANCE, qos.CONFIG, qos.METRICS,
-                qos.DIAGNOSTICS, qos.CLOCK], SA, 'topics to record', None),
+                qos.DIAGNOSTICS, qos.CLOCK, qos.TRANSITIONS], SA, 'topics to record', None),
     'compression': ('zstd', S, 'chunk compression: zstd or none', ('zstd', 'none')),
     'chunk_kib': (256, I, 'chunk size in KiB', (16, 65536)),
     'queue_depth': (2000, I, 'subscription depth of the frame topics', (50, 100000)),

@@ -10,6 +10,8 @@ CONFIG = '/anc/config'
 METRICS = '/anc/metrics'
 DIAGNOSTICS = '/diagnostics'
 CLOCK = '/clock'
+# The managed controller's transitions (lifecycle_msgs/TransitionEvent, rcl's own topic)
+TRANSITIONS = '/anc_controller/transition_event'
 # The simulator's monitor stream (blocks of e, d, u as played) for a live view
 MONITOR_STREAM = '/anc/monitor'
 # anc_view's derived values as ROS topics (its ``republish``: for a recorder's bag), all

@@ -39,6 +39,7 @@ TYPES = {qos.REFERENCE: 'sensor_msgs/msg/Image', qos.ERROR: 'sensor_msgs/msg/Ima
          qos.CONFIG: 'std_msgs/msg/String', qos.METRICS: 'std_msgs/msg/Float32MultiArray',
          qos.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
          qos.CLOCK: 'rosgraph_msgs/msg/Clock',
+         qos.TRANSITIONS: 'lifecycle_msgs/msg/TransitionEvent',
          # anc_view's derived values (republish)
          **{t: 'std_msgs/msg/Float32MultiArray' for t in qos.VIEW_DERIVED}}
 DEFAULT_TOPICS = graphparams.RECORDER['topics'][0]

@@ -83,6 +83,22 @@ def test_bag_layout_metadata_and_schemas_as_rosbag2_writes_them(recorded):
         assert yaml.safe_load(md['rosbag2']['serialized_metadata']) == info
 
 
+def test_the_bag_records_the_controllers_lifecycle_transitions(recorded):
+    """The launcher's manager brought the controller up (configure, activate) before the
+    first frame and took it down (deactivate) after the last: the bag holds those
+    transitions, in order, as rcl published them."""
+    from lifecycle_msgs.msg import TransitionEvent
+    from rclpy.serialization import deserialize_message
+
+    with bag.BagReader(recorded) as r:
+        events = [deserialize_message(m.data, TransitionEvent)
+                  for m in r.messages([qos.TRANSITIONS])]
+    path = [(e.start_state.label, e.goal_state.label) for e in events]
+    # rcl's transition states in between: configuring, activating, deactivating
+    primary = [g for _, g in path if g in ('unconfigured', 'inactive', 'active')]
+    assert primary == ['inactive', 'active', 'inactive'], path
+
+
 def test_rosbags_reads_the_directory_and_the_bare_mcap(recorded):
     from rosbags.highlevel import AnyReader
 
