@@ -29,7 +29,7 @@ from std_msgs.msg import String
 
 from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import HostParameters, declare
-from anc_core import audio, paths, runtime
+from anc_core import audio, health, paths, runtime
 from anc_core.controllers import ControllerError
 from anc_core.host import ControllerHost, HostParams
 from anc_core.throttle import Every
@@ -75,7 +75,8 @@ class AudioNode(Node):
                                         a['resampler'], a['telemetry_frames'], self.token)
             self.loop.start_builder()
         self.done = threading.Event()
-        self.every = Every(2.0)
+        self.every, self.rate = Every(2.0), health.FrameRate()
+        self.hardware_id = f"jack:{a['server'] or 'default'}:{a['client_name']}"
         self.errors: list[str] = []
         self.frames_total = int(a['seconds'] * a['fs'] / a['frame_size']) or None
         self.pub_cfg = self.create_publisher(String, qos.CONFIG, qos.CONFIG_QOS)
@@ -111,12 +112,6 @@ class AudioNode(Node):
             self.finish()
             raise
 
-    def ring_counts(self) -> dict:
-        """The C cycle's counts (:meth:`jackio.Ring.stats`); its faults become errors."""
-        st = self.final or self.ring.stats()
-        self.errors += [f for f in jackio.faults(st) if f not in self.errors]
-        return st
-
     # -- telemetry and status -------------------------------------------------------------
     def send_frame(self, b: int, x, e, u=None):
         """Frame b out (split mode: from the compute thread as it completes)."""
@@ -144,11 +139,13 @@ class AudioNode(Node):
             self.send_frame(*frame)
         for ev in self.host.rt.drain()[0]:
             self.get_logger().info(str(ev))
-            self.pub_diag.publish(diag.array(diag.event_status(ev, str(ev), {})))
+            self.pub_diag.publish(diag.array(diag.event_status(ev, hardware_id=self.hardware_id)))
 
     def summary(self) -> dict:
+        ring = self.final or self.ring.stats()  # the C cycle's counts; its faults: errors
+        self.errors += [f for f in jackio.faults(ring) if f not in self.errors]
         out = {**(self.host.summary() if self.host else {'mode': 'split'}),
-               **self.loop.report(self.ring_counts(), self.first_budget, self.ahead),
+               **self.loop.report(ring, self.first_budget, self.ahead),
                'errors': self.errors}
         if self.final is None:  # (a closed client has none)
             out['cpu_load'] = round(self.ring.cpu_load(), 2)
@@ -157,13 +154,14 @@ class AudioNode(Node):
         return out
 
     def publish_status(self):
-        s = self.summary()
-        bad = s['xruns'] or s['late_drives'] or s['errors'] or s.get('missed_drives')
+        s, a = self.summary(), self.a
+        bad = s['xruns'] or s['late_drives'] or s.get('missed_drives')
         state = self.host.state if self.host else 'split: drives from anc_controller'
-        self.pub_diag.publish(diag.array(diag.status(
-            graphparams.AUDIO_NODE, f"{state}; frame {self.loop.b}",
-            {k: v for k, v in s.items() if not isinstance(v, (dict, list))},
-            diag.WARN if bad else diag.OK)))
+        self.rate.tick(time.monotonic(), self.loop.b - self.rate.total)
+        self.pub_diag.publish(diag.report(
+            graphparams.AUDIO_NODE, f"{state}; frame {self.loop.b}", s,
+            diag.ERROR if s['errors'] else diag.WARN if bad else diag.OK, self.rate,
+            a['fs'] / a['frame_size'], self.hardware_id))
 
     # -- the process ----------------------------------------------------------------------
     def spin(self):

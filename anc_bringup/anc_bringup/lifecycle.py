@@ -80,6 +80,95 @@ def _goal(name: str) -> str:
             'cleanup': 'unconfigured', 'shutdown': 'finalized'}.get(name, name)
 
 
+class ManagedHost:
+    """The life cycle of a node around an :class:`anc_core.host.ControllerHost` (mixed into
+    a ``LifecycleNode``; the node has ``host``, ``autostart``, ``pump()`` and
+    ``make_host(params)``): unconfigured, no session; ``configure`` starts the session
+    announced on /anc/config muted (``start_session``), or fails with why and stays
+    unconfigured; ``activate`` / ``deactivate`` fade the drives in / to silence (the weights
+    held); ``cleanup`` releases the controller; ``shutdown`` and errors mute at once. With
+    ``autostart`` the node configures and activates itself on /anc/config (an autostart
+    that cannot configure sets ``failed``: the node exits with it)."""
+
+    announced: str | None = None  # the latest /anc/config
+    failed = ''
+
+    def fresh_host(self, p):
+        """A host without a session (at start, and after a cleanup or a failed configure),
+        muted until activated."""
+        if getattr(self, 'host', None) is not None:
+            self.host.close()
+        self.host = self.make_host(p)
+        self.host.active = False
+        if getattr(self, 'params', None) is not None:
+            self.params.host = self.host
+
+    def on_config(self, msg):
+        self.announced = msg.data
+        if self.host.session is not None:  # a repeat, or a new one (logged: restart)
+            self.start_session()
+        elif self.autostart and state_of(self) == 'unconfigured':
+            self.trigger_configure()
+            if state_of(self) == 'inactive':
+                self.trigger_activate()
+            else:
+                self.failed = self.transition_refused
+
+    def start_session(self) -> str:
+        """The announced session started on the host: '' or why it cannot run."""
+        from anc_core.session import SessionConfig
+
+        if self.announced is None:
+            return 'no session: nothing on /anc/config yet (start the simulator or the ' \
+                   'audio node first)'
+        try:
+            started = self.host.start(SessionConfig.from_json(self.announced))
+        except (ValueError, KeyError, TypeError) as exc:
+            self.host.refuse(f'bad /anc/config: {exc}')
+            return self.host.state
+        return self.host.fatal if started else ''
+
+    @transition
+    def on_configure(self, state) -> str:
+        why = self.start_session()
+        if why:
+            self.fresh_host(self.host.p)
+        return why
+
+    @transition
+    def on_activate(self, state) -> str:
+        self.host.set_active(True)
+        return ''
+
+    @transition
+    def on_deactivate(self, state) -> str:
+        self.host.set_active(False)  # faded to silence over fade_frames; the weights held
+        return ''
+
+    @transition
+    def on_cleanup(self, state) -> str:
+        self.fresh_host(self.host.p)
+        return ''
+
+    @transition
+    def on_shutdown(self, state) -> str:
+        self.mute()
+        return ''
+
+    def on_error(self, state):
+        self.mute()
+        self.fresh_host(self.host.p)
+        return TransitionCallbackReturn.SUCCESS  # -> unconfigured, muted
+
+    def mute(self):
+        """Silence from the next drive on, at once (shutdown, an error, a signal)."""
+        import rclpy
+
+        self.host.set_active(False, fade=False)
+        if rclpy.ok():  # (after a signal the context is gone: nothing can be sent)
+            self.pump()
+
+
 class Client:
     """The services of managed nodes, from a node of ours: ``get``, ``set`` by label (as
     ``ros2 lifecycle set`` does), ``transitions``."""

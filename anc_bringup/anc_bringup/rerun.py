@@ -76,8 +76,9 @@ def _write(w: bag.BagWriter, s, c: dict, src, algorithm: str, res, rt, topics: d
         old = topics.get(name)
         w.add_topic(name, TYPES[name], old.qos if old else [], old.type_hash if old else '')
     w.write(qos.CONFIG, serialize_message(String(data=json.dumps(new_cfg))), t0)
-    st = diag.status('anc_controller', 'rerun', {'algorithm': algorithm, 'mu': f'{res.mu:g}',
-                                                 'guard_trips': rt.stats['guard_trips']})
+    st = diag.status(diag.CONTROLLER_STATUS, 'rerun', {'algorithm': algorithm,
+                                                       'mu': f'{res.mu:g}',
+                                                       'guard_trips': rt.stats['guard_trips']})
     w.write(qos.DIAGNOSTICS, serialize_message(diag.array(st)), t0)
     for ev in rt.events:  # the runtime's events, as the node publishes them
         w.write(qos.DIAGNOSTICS, serialize_message(diag.array(diag.event_status(ev))),

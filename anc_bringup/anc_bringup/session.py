@@ -14,7 +14,7 @@ from std_msgs.msg import String
 from anc_core.progress import progress_bar
 from anc_core.session import SessionConfig, SessionError, event_from_dict
 
-from . import bag, codec, qos
+from . import bag, codec, diag, qos
 from .recorder import cdr_string, frame_stamp_ns
 
 
@@ -88,7 +88,8 @@ def load(path, progress: bool = False) -> Session:
         for data in diagnostics:
             for st in deserialize_message(data, DiagnosticArray).status:
                 kv = {v.key: v.value for v in st.values}
-                if st.name == 'anc_controller/event':  # structured events, see runtime
+                name = diag.canonical(st.name)
+                if name == diag.EVENT:  # structured events, see runtime
                     if kv.get('event') == 'swap':
                         ev = event_from_dict(kv)
                         entry = (ev.frame * N, ev.new, ev.mu)
@@ -99,7 +100,7 @@ def load(path, progress: bool = False) -> Session:
                     elif kv.get('event') in ('identified', 'change_detected'):
                         selfcal.append({'t_s': int(kv.get('frame', 0)) * N / fs, **kv})
                     continue
-                if st.name != 'anc_controller':
+                if name != diag.CONTROLLER_STATUS:
                     continue
                 trips = max(trips, int(kv.get('guard_trips', 0) or 0))
                 if first_status is None and kv.get('algorithm'):

@@ -206,10 +206,11 @@ class ViewNode(Node):
     def on_diagnostics(self, msg: DiagnosticArray):
         for st in msg.status:
             kv = {v.key: v.value for v in st.values}
-            if st.name == diag.EVENT:
+            name = diag.canonical(st.name)
+            if name == diag.EVENT:
                 self.view.event(kv, st.message)
-            else:
-                self.view.status(st.name, kv)
+            elif name.endswith(': status'):
+                self.view.status(name.removesuffix(': status'), kv)
 
     # -- outputs --------------------------------------------------------------------------
     def log(self, topic: str, force: bool = False):

@@ -41,16 +41,15 @@ from std_msgs.msg import Float32MultiArray, String
 
 from anc_bringup import codec, diag, graphparams, lifecycle, nodemain, qos
 from anc_bringup.params import HostParameters, declare, descriptor
-from anc_core import runtime
+from anc_core import health, runtime
 from anc_core.controllers import ControllerError
 from anc_core.host import ControllerHost, HostParams
-from anc_core.session import SessionConfig
 
 SPEC = graphparams.CONTROLLER  # name: (default, type, description, range)
 INTEGER = ParameterType.PARAMETER_INTEGER
 
 
-class ControllerNode(LifecycleNode):
+class ControllerNode(lifecycle.ManagedHost, LifecycleNode):
     def __init__(self):
         super().__init__('anc_controller')
         # a name not in the table (or a session_* one, set from /anc/config) stops the node
@@ -62,8 +61,6 @@ class ControllerNode(LifecycleNode):
         self.params = HostParameters(self, self.host, SPEC, fixed=graphparams.MANAGED,
                                      on_refused=self.refused)
         lifecycle.guard(self)
-        self.announced = None  # the latest /anc/config
-        self.failed = ''  # an autostart that could not configure: the node exits 2
         self.token = f'{os.getpid()}-{uuid.uuid4().hex[:8]}'
         self.pub_drive = self.create_publisher(Image, qos.DRIVE, qos.FRAMES)
         self.pub_metrics = self.create_publisher(Float32MultiArray, qos.METRICS, qos.STATUS)
@@ -72,6 +69,7 @@ class ControllerNode(LifecycleNode):
         for what, topic in (('reference', qos.REFERENCE), ('error', qos.ERROR),
                             ('disturbance', qos.DISTURBANCE)):
             self.create_subscription(Image, topic, self.on_frame(what), qos.FRAMES)
+        self.rate = health.FrameRate()
         self.create_timer(1.0, self.publish_status)
         self.create_timer(0.05, self.pump)
         self.early = collections.deque(maxlen=256)  # (callback, frame) before /anc/config
@@ -84,43 +82,16 @@ class ControllerNode(LifecycleNode):
     def refused(self, text: str):
         self.last_event = text
 
-    def fresh_host(self, p: HostParams):
-        """A host without a session (at start, and after a cleanup or a failed configure),
-        muted until activated."""
-        if self.host is not None:
-            self.host.close()
-        self.host = ControllerHost(p, self.get_logger())
-        self.host.on_event = self.publish_event
-        self.host.active = False
-        if getattr(self, 'params', None) is not None:
-            self.params.host = self.host
-
-    # -- the life cycle -------------------------------------------------------------------
-    def on_config(self, msg: String):
-        self.announced = msg.data
-        if self.host.session is not None:  # a repeat, or a new one (logged: restart)
-            self.start_session()
-        elif self.autostart and lifecycle.state_of(self) == 'unconfigured':
-            self.trigger_configure()
-            if lifecycle.state_of(self) == 'inactive':
-                self.trigger_activate()
-            else:
-                self.failed = self.transition_refused
+    def make_host(self, p: HostParams) -> ControllerHost:
+        h = ControllerHost(p, self.get_logger())
+        h.on_event = self.publish_event
+        return h
 
     def start_session(self) -> str:
         """The announced session started on the host: '' or why it cannot run."""
-        if self.announced is None:
-            return 'no session: nothing on /anc/config yet (start the simulator or the ' \
-                   'audio node first)'
-        try:
-            started = self.host.start(SessionConfig.from_json(self.announced))
-        except (ValueError, KeyError, TypeError) as exc:
-            self.host.refuse(f'bad /anc/config: {exc}')
-            return self.host.state
-        if not started:
-            return ''
-        if self.host.fatal:
-            return self.host.fatal
+        why = super().start_session()
+        if why or self.host.session is None:
+            return why
         for n in ('fs', 'K', 'R', 'N'):
             if not self.has_parameter(f'session_{n}'):
                 self.declare_parameter(f'session_{n}', getattr(self.host.session, n),
@@ -130,43 +101,6 @@ class ControllerNode(LifecycleNode):
         for cb, m in early:  # frames that came before the configuration
             cb(m)
         return ''
-
-    @lifecycle.transition
-    def on_configure(self, state) -> str:
-        why = self.start_session()
-        if why:
-            self.fresh_host(self.host.p)
-        return why
-
-    @lifecycle.transition
-    def on_activate(self, state) -> str:
-        self.host.set_active(True)
-        return ''
-
-    @lifecycle.transition
-    def on_deactivate(self, state) -> str:
-        self.host.set_active(False)  # faded to silence over fade_frames; the weights held
-        return ''
-
-    @lifecycle.transition
-    def on_cleanup(self, state) -> str:
-        self.fresh_host(self.host.p)
-        return ''
-
-    @lifecycle.transition
-    def on_shutdown(self, state) -> str:
-        self.mute()
-        return ''
-
-    def on_error(self, state):
-        self.mute()
-        return super().on_error(state)
-
-    def mute(self):
-        """Silence from the next drive on, at once (shutdown, an error, a signal)."""
-        self.host.set_active(False, fade=False)
-        if rclpy.ok():  # (after a signal the context is gone: nothing can be sent)
-            self.pump()
 
     # -- frames ---------------------------------------------------------------------------
 
@@ -221,8 +155,11 @@ class ControllerNode(LifecycleNode):
             self.publish_status()
 
     def stamped(self, st, frame: int) -> DiagnosticArray:
+        return diag.array(st, **self.stamp(frame))
+
+    def stamp(self, frame: int) -> dict:
         s = self.host.session
-        return diag.array(st, frame * s.N, s.fs) if s and frame >= 0 else diag.array(st)
+        return {'sample': frame * s.N, 'fs': s.fs} if s and frame >= 0 else {}
 
     # -- the process ----------------------------------------------------------------------
     def spin(self):
@@ -247,17 +184,24 @@ class ControllerNode(LifecycleNode):
                 'rejected_parameters': self.params.refused}
 
     def publish_status(self):
-        rt, host = self.rt, self.host
-        level = diag.STALE if rt is None else diag.WARN \
-            if rt.stats['guard_trips'] or rt.held else diag.OK
+        rt, host, now = self.rt, self.host, time.monotonic()
+        failed = host.phase == 'failed'
+        level = diag.LEVEL[health.controller_level(rt is not None and rt.held,
+                                                   rt.stats['guard_trips'] if rt else 0,
+                                                   failed)]
         nr = '' if self.last_nr is None else ','.join(f'{v:.2f}' for v in self.last_nr)
-        src = 'disturbance' if host.session is not None and \
-            host.session.publish_disturbance else 'none (no /anc/disturbance)'
+        s = host.session
+        src = 'disturbance' if s is not None and s.publish_disturbance else \
+            'none (no /anc/disturbance)'
         life = lifecycle.state_of(self)
-        vals = {**self.summary(), 'state': host.state, 'lifecycle': life,
-                'last_event': self.last_event, 'nr_db': nr, 'nr_source': src}
-        self.pub_diag.publish(self.stamped(diag.status('anc_controller', host.state, vals,
-                                                       level), rt.next_drive if rt else -1))
+        vals = {**self.summary(), 'state': host.state, 'last_event': self.last_event,
+                'nr_db': nr, 'nr_source': src}
+        if rt is not None:  # a session: the frames it answered
+            self.rate.tick(now, rt.stats['frames'] - self.rate.total)
+        hz = s.fs / s.N if s is not None and s.mode == 'realtime' else None
+        self.pub_diag.publish(diag.report('anc_controller', f'{life}: {host.state}', vals,
+                                          level, self.rate, hz, extra={'lifecycle': life},
+                                          **self.stamp(rt.next_drive if rt else -1)))
 
 
 def main(args=None):

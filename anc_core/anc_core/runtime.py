@@ -285,11 +285,15 @@ class ControllerRuntime:
 
     def set_enabled(self, on: bool, fade_frames: int = 8):
         """Fade the drives to zero (off) or back to full (on) over ``fade_frames`` frames,
-        linearly per sample; the controller holds (no updates) while the gain is below 1."""
+        linearly per sample; the controller holds (no updates) while the gain is below 1.
+        Before the session's first drive the gain is set at once (nothing has played)."""
         fade_frames = max(int(fade_frames), 0)
         self.gain_target = 1.0 if on else 0.0
         n = fade_frames * self.s.N
         self.gain_step = 1.0 / n if n else 1.0
+        if self.next_drive == 0 and not self.sent:  # nothing has played: at once, no event
+            self.gain, self.gain_step = self.gain_target, 1.0
+            return
         self.events.append(Fade(self.next_drive, self.gain_target, fade_frames))
 
     # -- the frame loop -------------------------------------------------------------------

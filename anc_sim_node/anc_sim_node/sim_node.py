@@ -21,6 +21,7 @@ import anc_bringup.loopenv  # noqa: F401  (first: the loop's BLAS and DDS settin
 
 import gc
 import threading
+import time
 import uuid
 
 import rclpy
@@ -34,7 +35,7 @@ from std_msgs.msg import String
 
 from anc_bringup import codec, diag, graphparams, nodemain, qos
 from anc_bringup.params import declare
-from anc_core import pathsets, runtime
+from anc_core import health, pathsets, runtime
 from anc_core.session import SessionConfig, default_frame
 from anc_core.simloop import SimLoop, SimLoopConfig
 from anc_core.simruntime import SimRuntime
@@ -77,6 +78,7 @@ class SimNode(Node):
             f'{g["mode"]} session: {ps.name} ({ps.digest()[:12]}), {g["noise"]}, '
             + (f'{g["seconds"]:g} s, N = {self.N}, {self.rt.nframes} frames' if g['seconds']
                else f'N = {self.N}, until stopped (SIGINT or SIGTERM)'))
+        self.rate = health.FrameRate()
         self.create_timer(1.0, self.publish_diagnostics)
 
     # -- the wire of the loop ---------------------------------------------------------------
@@ -132,12 +134,15 @@ class SimNode(Node):
             self.saved = True
 
     def publish_diagnostics(self):
-        c = self.rt.counts
+        c, now = self.rt.counts, time.monotonic()
         bad = c['drive_timeouts'] + c['deadline_misses']
-        st = diag.status('anc_sim', f"{self.cfg['mode']}: frame {c['frames']}/"
-                                    f"{self.rt.nframes or 'inf'}", c,
-                         diag.WARN if bad else diag.OK, hardware_id=self.ps.name)
-        self.pub_diag.publish(diag.array(st, c['frames'] * self.N, self.fs))
+        if c['frames']:  # the session runs: its frames published
+            self.rate.tick(now, c['frames'] - self.rate.total)
+        hz = self.fs / self.N if self.cfg['mode'] == 'realtime' else None
+        self.pub_diag.publish(diag.report(
+            'anc_sim', f"{self.cfg['mode']}: frame {c['frames']}/{self.rt.nframes or 'inf'}",
+            {**c, 'paths': self.ps.name}, diag.WARN if bad else diag.OK, self.rate, hz,
+            sample=c['frames'] * self.N, fs=self.fs))
 
 
     def run_session(self) -> int:

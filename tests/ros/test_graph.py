@@ -123,8 +123,8 @@ def test_malformed_frames_and_gaps_reported_and_survived():
             codec.sample_index(m.header.stamp, 2000) // 32, codec.from_msg(m)), qos.FRAMES)
         events = []
         node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, lambda m: (diags.extend(
-            st for st in m.status if st.name == 'anc_controller'), events.extend(
-            st for st in m.status if st.name == 'anc_controller/event')), qos.STATUS)
+            st for st in m.status if st.name == 'anc_controller: status'), events.extend(
+            st for st in m.status if st.name == 'anc_controller: event')), qos.STATUS)
         pub_cfg.publish(String(data=json.dumps(cfg)))
 
         def spin(sec):

@@ -229,7 +229,7 @@ def test_a_swap_that_trains_does_not_stall_the_session(tmp_path):
         swaps = []
         node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, lambda m: swaps.extend(
             {kv.key: kv.value for kv in st.values} for st in m.status
-            if st.name == 'anc_controller/event'), qos.STATUS)
+            if st.name == 'anc_controller: event'), qos.STATUS)
         try:
             t_end = time.monotonic() + 180
             while time.monotonic() < t_end and not any(

@@ -86,7 +86,7 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
                 time.sleep(0.3)
             time.sleep(0.5)  # inactive: silence
             assert cl.set('anc_controller', 'activate')[0]
-            time.sleep(2.0)
+            time.sleep(3.0)
             assert cl.set('anc_controller', 'deactivate')[0]
             time.sleep(0.5)
             assert cl.set('anc_controller', 'activate')[0]
@@ -101,23 +101,25 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
     N = 32
     fades = [(int(b), float(t), int(n)) for b, t, n in re.findall(
         r'fade at frame (\d+): target ([01]\.0), frames (\d+)', ctrl_out)]
-    ons = [b for b, t, n in fades if t == 1.0]
-    offs = [b for b, t, n in fades if t == 0.0 and b > 0]
-    assert len(ons) == 2 and len(offs) >= 1, fades
-    on1, off, on2 = ons[0], offs[0], ons[1]
     # the session starts with the first drive: configured but inactive, the controller
-    # holds frame 0 (the simulator waits); active, it drives from frame 0, at once
-    assert on1 == 0 and [n for b, t, n in fades if t == 1.0][0] == 0, fades
-    assert on1 < off < on2
+    # holds frame 0 (the simulator waits); active, it drives from frame 0, at once (no fade:
+    # nothing had played), so the fades are the deactivation's and the re-activation's
+    assert [(t, n) for _, t, n in fades] == [(0.0, fade), (1.0, fade)], fades
+    off, on2 = fades[0][0], fades[1][0]
+    assert 0 < off < on2
+    assert np.any(u[:, :50 * N])  # controlling from the start
     zero_from = (off + fade + 1) * N  # faded to zero within fade_frames + 1 frames
     assert not np.any(u[:, zero_from:on2 * N])
     limit = json_lines(ctrl_out, 'anc_controller')[-1]['anc_controller']['output_limit']
     assert np.max(np.abs(u)) <= limit
+    # NR over 10 s before the deactivation against 10 s from 5 s after the re-activation
+    # (white noise: a 5-s window's NR alone moves by about 1 dB)
     fs = 2000
-    span = 5 * fs
+    span = 10 * fs
+    assert off * N >= span and on2 * N + fs * 5 + span <= d.shape[1], (off, on2)
     before = metrics.nr_db(d[:, off * N - span:off * N], e[:, off * N - span:off * N])
-    after = metrics.nr_db(d[:, on2 * N + span:on2 * N + 2 * span],
-                          e[:, on2 * N + span:on2 * N + 2 * span])
+    a = on2 * N + 5 * fs
+    after = metrics.nr_db(d[:, a:a + span], e[:, a:a + span])
     assert np.all(before > 15), before
     assert np.all(after > before - 1.0), (before, after)
 
@@ -198,3 +200,45 @@ def test_a_failed_bring_up_stops_the_launch_and_names_the_node_and_why(tmp_path)
     assert 'configure failed: cannot build inverse_fxlms' in out and 'cannot decouple' in out
     rep = json_lines(out, 'anc_controller')[-1]['anc_controller']
     assert rep['lifecycle'] == 'unconfigured' and rep['next_frame'] == 0
+
+
+def test_diagnostics_follow_the_ros_conventions_with_the_frame_rate_and_the_state():
+    """/diagnostics as diagnostic_updater and the aggregator expect: every status named
+    `<node>: <task>` with a hardware_id; the frame rate of each node a frequency status, OK
+    at fs / N in realtime (within 10 %); the controller's lifecycle state in its status."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    from anc_bringup import qos
+
+    seen = []
+    with graph({'seconds': 8.0, 'mode': 'realtime', 'seed': 3}, {'algorithm': 'c_fxlms'}) \
+            as (c, s):
+        rclpy.init()
+        node = rclpy.create_node('diag_watch')
+        node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
+                                 lambda m: seen.extend(m.status), qos.STATUS)
+        try:
+            while s.poll() is None:
+                rclpy.spin_once(node, timeout_sec=0.1)
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
+        stop(c)
+        assert s.returncode == 0, s.stdout.read()
+    names = {st.name for st in seen}
+    assert {'anc_sim: status', 'anc_sim: frame rate', 'anc_controller: status',
+            'anc_controller: frame rate'} <= names, names
+    assert all(re.fullmatch(r'anc_(sim|controller): [a-z ]+', n) for n in names), names
+    assert all(st.hardware_id for st in seen)
+    for who in ('anc_sim', 'anc_controller'):
+        rates = [st for st in seen if st.name == f'{who}: frame rate']
+        kv = [{v.key: v.value for v in st.values} for st in rates]
+        running = [k for k in kv if int(k['Events since startup']) > 0]
+        assert running and all(float(k['Target frequency (Hz)']) == pytest.approx(2000 / 6,
+                                                                                    rel=1e-3)
+                               for k in running)
+        assert any(st.level == DiagnosticStatus.OK for st in rates), kv
+    ctrl = [st for st in seen if st.name == 'anc_controller: status']
+    assert any(st.message.startswith('active: ') for st in ctrl)
+    assert all(st.level in (DiagnosticStatus.OK, DiagnosticStatus.WARN) for st in ctrl)
