@@ -242,7 +242,12 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             manager = _manager(MANAGED)
             up = manager.bring_up(lambda: not stopped and all(
                 p.poll() is None for n, p in procs.items() if n in (SIM, CTRL)))
-            if not up.ok and not stopped:
+            ended = [n for n in (SIM, CTRL) if procs[n].poll() is not None]
+            if ended:  # a node that ended during the bring-up: its own exit says why
+                code = procs[ended[0]].returncode or 1
+                print(f'anc launch: {ended[0]} exited with {procs[ended[0]].returncode}; '
+                      f'stopping', file=sys.stderr)
+            elif not up.ok and not stopped:
                 print(f'anc launch: bring-up failed: {up.why()}; stopping', file=sys.stderr)
                 code = EXIT_BRINGUP
         else:

@@ -1,22 +1,10 @@
-"""anc_controller: an ANC controller of the anc_core registry as a ROS 2 node.
+"""anc_controller: an ANC controller of the anc_core registry as a managed ROS 2 node.
 
 A thin adapter over :class:`anc_core.host.ControllerHost` (the parameters' meaning, the
-session's model, builds and swaps, training in a process of its own) and its
-:class:`anc_core.runtime.ControllerRuntime` (frame order, acceptance of frames, swaps,
-fades, clip, guard): this file declares parameters, decodes, encodes and publishes.
-
-Subscribes /anc/config, /anc/reference, /anc/error and /anc/disturbance (when the session
-has it: NR metrics and the guard's pre-control level only); publishes /anc/drive,
-/anc/metrics (per-mic error power dB, then NR dB, NaN without the disturbance) and
-/diagnostics (a status at 1 Hz and after each swap, and an ``anc_controller/event`` status
-per event).
-
-A managed node (:mod:`anc_bringup.lifecycle`): unconfigured it drives nothing; ``configure``
-starts the session announced on /anc/config (its model, its controller), muted;
-``activate`` fades the drives in; ``deactivate`` fades them to silence and holds the
-weights (inactive, every frame is answered with silence); ``cleanup`` releases the
-controller. With ``autostart`` (the default) it configures and activates itself once
-/anc/config is in, as a plain node would.
+session's model, builds and swaps, training in a process of its own; its runtime decides
+frame order, acceptance, fades, clip and guard) and :class:`anc_bringup.lifecycle.ManagedHost`
+(the transitions): this file declares parameters, decodes, encodes and publishes. Topics,
+parameters, states and diagnostics: docs/graph.md.
 """
 
 from __future__ import annotations
@@ -92,11 +80,10 @@ class ControllerNode(lifecycle.ManagedHost, LifecycleNode):
         why = super().start_session()
         if why or self.host.session is None:
             return why
-        for n in ('fs', 'K', 'R', 'N'):
+        for n in ('fs', 'K', 'R', 'N'):  # read-only, once
             if not self.has_parameter(f'session_{n}'):
                 self.declare_parameter(f'session_{n}', getattr(self.host.session, n),
-                                       descriptor(f'{n} of the session (from /anc/config)',
-                                                  INTEGER, read_only=True))
+                                       descriptor('from /anc/config', INTEGER, read_only=True))
         early, self.early = list(self.early), collections.deque(maxlen=256)
         for cb, m in early:  # frames that came before the configuration
             cb(m)
@@ -185,10 +172,8 @@ class ControllerNode(lifecycle.ManagedHost, LifecycleNode):
 
     def publish_status(self):
         rt, host, now = self.rt, self.host, time.monotonic()
-        failed = host.phase == 'failed'
-        level = diag.LEVEL[health.controller_level(rt is not None and rt.held,
-                                                   rt.stats['guard_trips'] if rt else 0,
-                                                   failed)]
+        level = diag.LEVEL[health.controller_level(rt is not None and rt.held, rt.stats[
+            'guard_trips'] if rt else 0, host.phase == 'failed')]
         nr = '' if self.last_nr is None else ','.join(f'{v:.2f}' for v in self.last_nr)
         s = host.session
         src = 'disturbance' if s is not None and s.publish_disturbance else \
