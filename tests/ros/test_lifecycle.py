@@ -38,6 +38,16 @@ def change_by_id(cl, target: str, tid: int) -> bool:
     return bool(cl._call(target, ChangeState, 'change_state', req, 10.0).success)
 
 
+def set_params(cl, target: str, **values) -> bool:
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    req = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
+                                            for k, v in values.items()])
+    res = cl._call(target, SetParameters, 'set_parameters', req, 10.0)
+    return all(r.successful for r in res.results)
+
+
 def test_invalid_transitions_and_a_configure_without_a_session_are_refused_alive():
     """No simulator: nothing on /anc/config. An id that is not valid from the state (rclpy
     alone would raise out of its executor), a label from the wrong state, an unknown
@@ -88,6 +98,8 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
             assert cl.set('anc_controller', 'activate')[0]
             time.sleep(3.0)
             assert cl.set('anc_controller', 'deactivate')[0]
+            # a parameter swap while inactive: taken (a warm rebuild), held until active
+            assert set_params(cl, 'anc_controller', mu=0.1, normalized=True)
             time.sleep(0.5)
             assert cl.set('anc_controller', 'activate')[0]
         rc = s.wait(300)
@@ -110,7 +122,9 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
     assert np.any(u[:, :50 * N])  # controlling from the start
     zero_from = (off + fade + 1) * N  # faded to zero within fade_frames + 1 frames
     assert not np.any(u[:, zero_from:on2 * N])
-    limit = json_lines(ctrl_out, 'anc_controller')[-1]['anc_controller']['output_limit']
+    last = json_lines(ctrl_out, 'anc_controller')[-1]['anc_controller']
+    assert last['mu'] == 0.1 and last['normalized'] is True  # the swap made while inactive
+    limit = last['output_limit']
     assert np.max(np.abs(u)) <= limit
     # NR over 10 s before the deactivation against 10 s from 5 s after the re-activation
     # (white noise: a 5-s window's NR alone moves by about 1 dB)
