@@ -381,6 +381,7 @@ class ControllerHost:
         zero over ``fade_frames``, or at once without ``fade``; the controller holds)."""
         self.active = bool(on)
         if self.rt is not None:  # (before the first drive nothing plays yet: no fade)
+            self.rt.silent = not self.active  # inactive: the aux noise stops with the fade
             fade = fade and self.rt.next_drive > 0
             self.rt.set_enabled(self.p.enabled and self.active,
                                 self.p.fade_frames if fade else 0)
@@ -426,6 +427,7 @@ class ControllerHost:
                                             build=self.make_from, selfcal=selfcal)
         if not (self.p.enabled and self.active):
             self.rt.set_enabled(False, 0)
+        self.rt.silent = not self.active
         self.build({'algorithm'}, warm=False)
         if mode == 'identify':
             self.phase = Phase.IDENTIFYING

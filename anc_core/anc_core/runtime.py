@@ -161,6 +161,7 @@ class ControllerRuntime:
         self.mute_next = False
         self.held = False
         self.gain = 1.0
+        self.silent = False  # once faded to 0, nothing plays (the aux noise neither)
         self.gain_target = 1.0
         self.gain_step = 0.0
         self.d_level: np.ndarray | None = None
@@ -385,6 +386,8 @@ class ControllerRuntime:
     def _finish_drive(self, b: int, x: np.ndarray, u: np.ndarray, ctl: bool) -> np.ndarray:
         if self.selfcal is not None:
             u = u + self.selfcal.aux(b)
+        if self.silent and self.gain == 0.0:  # faded out and silenced: the aux noise too
+            u = np.zeros_like(u)
         np.clip(u, -self.output_limit, self.output_limit, out=u)
         self.zero_drive[b] = not np.any(u)
         if self.selfcal is not None:

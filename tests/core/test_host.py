@@ -116,3 +116,32 @@ def test_an_inline_build_that_must_train_lands_when_its_measured_time_ends(freef
     h.rt.next_drive = due
     h.poll()
     assert swaps == ['dc_fxlms'] and h.building is None
+
+
+def test_an_inactive_host_plays_nothing_not_even_the_identification_noise(freefield):
+    """The lifecycle gate: while inactive every drive is exactly zero, the auxiliary noise
+    of a self-calibration included (it plays once active); an active one plays it."""
+    h = host.ControllerHost(params(secondary_model='identify'))
+    h.active = False
+    h.start(session(freefield))
+    rt, N, rng = h.rt, h.session.N, np.random.default_rng(0)
+    drives = []
+
+    def frames(b0, n):
+        for b in range(b0, b0 + n):
+            rt.reference(b, rng.standard_normal((1, N)), 's')
+            for _bb, u in rt.step(0.0):
+                drives.append(u)
+            rt.error(b, rng.standard_normal((2, N)), 's')
+            rt.step(0.0)
+
+    frames(0, 40)  # past the quiet phase: the identification's noise is due
+    assert len(drives) == 40 and not np.any(drives)
+    h.set_active(True)
+    drives.clear()
+    frames(40, 10)
+    assert np.any(drives)  # the aux noise plays (no model yet: nothing else does)
+    h.set_active(False)  # (fades over fade_frames) then silence again
+    drives.clear()
+    frames(50, h.p.fade_frames + 5)
+    assert not np.any(drives[-4:])
