@@ -250,6 +250,22 @@ class Ring:
             self.lib.jr_close(self.h)
 
 
+def serve_node(ring: Ring, cycle, done: threading.Event, ahead: int, errors: list,
+               a: dict, name: str) -> threading.Thread:
+    """An audio node's ring served (:func:`start`; an error of the cycle goes into
+    ``errors`` and the node ends with it, in silence) and its ports connected as the
+    node's parameters ``a`` say (``capture_from``, ``playback_to``; ValueError, JackError)."""
+    import gc
+
+    def failed(exc):
+        errors.append(f'process cycle: {exc!r}')
+
+    gc.freeze()  # start-up objects leave the collector's work: shorter pauses
+    t = start(ring, cycle, done, ahead, failed, name)
+    ring.connect_ports(a['capture_from'], a['playback_to'], a['R'], a['K'])
+    return t
+
+
 def ports(R: int, K: int) -> tuple[list[str], list[str]]:
     """An audio node's ports: (capture ref_1..ref_R, err_1..err_K; playback spk_1..spk_K)."""
     return [f'ref_{r + 1}' for r in range(R)] + [f'err_{k + 1}' for k in range(K)], \

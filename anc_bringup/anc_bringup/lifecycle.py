@@ -93,26 +93,40 @@ class ManagedHost:
     announced: str | None = None  # the latest /anc/config
     failed = ''
 
-    def fresh_host(self, p):
+    def fresh_host(self, p=None):
         """A host without a session (at start, and after a cleanup or a failed configure),
-        muted until activated."""
-        if getattr(self, 'host', None) is not None:
-            self.host.close()
+        muted until activated; ``p``: its parameters (default: the current host's).
+        ``make_host`` may give None (a node without a controller: the audio node in split
+        mode)."""
+        old = getattr(self, 'host', None)
+        if old is not None:
+            p = p or old.p
+            old.close()
         self.host = self.make_host(p)
-        self.host.active = False
+        if self.host is not None:
+            self.host.active = False
         if getattr(self, 'params', None) is not None:
             self.params.host = self.host
+
+    def gate(self, on: bool, fade: bool = True):
+        """The drives on (faded in) or off (faded to silence, or at once)."""
+        self.host.set_active(on, fade)
 
     def on_config(self, msg):
         self.announced = msg.data
         if self.host.session is not None:  # a repeat, or a new one (logged: restart)
             self.start_session()
         elif self.autostart and state_of(self) == 'unconfigured':
-            self.trigger_configure()
-            if state_of(self) == 'inactive':
-                self.trigger_activate()
-            else:
-                self.failed = self.transition_refused
+            self.bring_up_self()
+
+    def bring_up_self(self) -> str:
+        """``autostart``: configure, then activate; '' or why it could not (``failed``)."""
+        self.trigger_configure()
+        if state_of(self) == 'inactive':
+            self.trigger_activate()
+        else:
+            self.failed = self.transition_refused or 'configure failed'
+        return self.failed
 
     def start_session(self) -> str:
         """The announced session started on the host: '' or why it cannot run."""
@@ -132,22 +146,22 @@ class ManagedHost:
     def on_configure(self, state) -> str:
         why = self.start_session()
         if why:
-            self.fresh_host(self.host.p)
+            self.fresh_host()
         return why
 
     @transition
     def on_activate(self, state) -> str:
-        self.host.set_active(True)
+        self.gate(True)
         return ''
 
     @transition
     def on_deactivate(self, state) -> str:
-        self.host.set_active(False)  # faded to silence over fade_frames; the weights held
+        self.gate(False)  # faded to silence over fade_frames; the weights held
         return ''
 
     @transition
     def on_cleanup(self, state) -> str:
-        self.fresh_host(self.host.p)
+        self.fresh_host()
         return ''
 
     @transition
@@ -157,14 +171,14 @@ class ManagedHost:
 
     def on_error(self, state):
         self.mute()
-        self.fresh_host(self.host.p)
+        self.fresh_host()
         return TransitionCallbackReturn.SUCCESS  # -> unconfigured, muted
 
     def mute(self):
         """Silence from the next drive on, at once (shutdown, an error, a signal)."""
         import rclpy
 
-        self.host.set_active(False, fade=False)
+        self.gate(False, fade=False)
         if rclpy.ok():  # (after a signal the context is gone: nothing can be sent)
             self.pump()
 

@@ -267,3 +267,85 @@ def test_the_ring_client_moves_blocks_in_order_on_a_fixed_timeline(server):
             echoed.join(5)
         src.close()
         echo.close()
+
+
+@pytest.mark.parametrize('server', [1024], indirect=True)
+def test_a_managed_audio_node_is_silent_until_active_and_fades_out(server):
+    """anc_audio with autostart false, on the JACK plant: unconfigured it publishes no
+    frame and plays nothing; configured (inactive) its drives are exactly zero, the
+    identification's noise included; active it plays (the aux noise, then control);
+    deactivated its drives are zero again from fade_frames + 1 frames on."""
+    import signal
+    import threading
+    import time
+
+    import rclpy
+    from sensor_msgs.msg import Image
+
+    from anc_bringup import codec, lifecycle, qos
+
+    env = {**os.environ, 'PYTHONUNBUFFERED': '1'}
+
+    def start(exe, *args):
+        return subprocess.Popen([str(BIN / exe), *map(str, args)], env=env, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                stdin=subprocess.DEVNULL)
+
+    cab = start('anc_jack_plant', '--server', server, '--paths', 'freefield', '--noise',
+                'tonal', '--seconds', 0)
+    assert 'anc_jack_plant_ready' in cab.stdout.readline()
+    ports = json.dumps(['anc_jack_plant:ref_1', 'anc_jack_plant:mic_1', 'anc_jack_plant:mic_2'])
+    node = start('anc_audio', '--ros-args', '-p', f'server:={server}', '-p', 'autostart:=false',
+                 '-p', 'identify_seconds:=3.0', '-p', f'capture_from:={ports}',
+                 '-p', 'playback_to:=["anc_jack_plant:spk_1", "anc_jack_plant:spk_2"]')
+    err: list[str] = []
+    threading.Thread(target=lambda: err.extend(iter(node.stderr.readline, '')),
+                     daemon=True).start()
+    drives: list[tuple[str, int, bool]] = []  # (state, frame, any non-zero)
+    state = ['unconfigured']
+    rclpy.init()
+    watch = rclpy.create_node('audio_watch')
+
+    def on_drive(msg):
+        b, u = codec.decode_frame(msg, 2, 32, 2000, 'drive')
+        drives.append((state[0], b, bool(np.any(u))))
+
+    watch.create_subscription(Image, qos.DRIVE, on_drive, qos.FRAMES)
+    cl = lifecycle.Client(watch, lambda t: rclpy.spin_once(watch, timeout_sec=t))
+
+    def wait(seconds):
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            rclpy.spin_once(watch, timeout_sec=0.05)
+
+    try:
+        assert cl.get('anc_audio', 60.0) == 'unconfigured'
+        wait(2.0)
+        for label, goal, hold in (('configure', 'inactive', 2.0), ('activate', 'active', 4.0),
+                                  ('deactivate', 'inactive', 2.0)):
+            ok, why = cl.set('anc_audio', label)
+            assert ok, (why, ''.join(err)[-2000:])
+            state[0] = goal if label != 'activate' else 'active'
+            if label == 'deactivate':
+                state[0] = 'deactivated'
+            wait(hold)
+        assert node.poll() is None, ''.join(err)[-2000:]
+    finally:
+        watch.destroy_node()
+        rclpy.try_shutdown()
+        for p, sig in ((node, signal.SIGINT), (cab, signal.SIGTERM)):
+            if p.poll() is None:
+                p.send_signal(sig)
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    assert not [d for d in drives if d[0] == 'unconfigured']  # no frame before configure
+    inactive = [d for d in drives if d[0] == 'inactive']
+    active = [d for d in drives if d[0] == 'active']
+    assert inactive and not any(nz for *_, nz in inactive)
+    assert any(nz for *_, nz in active), active[-5:]
+    off = [d for d in drives if d[0] == 'deactivated']
+    first = off[0][1]
+    assert off and not any(nz for _, b, nz in off if b > first + 8 + 1 + 2), off[:12]

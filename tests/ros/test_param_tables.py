@@ -67,6 +67,7 @@ def test_the_audio_nodes_own_parameters_are_in_its_manual_with_their_defaults():
     """docs/audio.md lists the audio node's parameters beyond the controller's table (which
     the README lists), each with its declared default."""
     own = {n: v for n, v in graphparams.AUDIO.items() if n not in graphparams.CONTROLLER}
+    own.update(graphparams.MANAGED)  # a managed node's own
     rows = _rows('docs/audio.md', '**Parameters:**')
     assert set(rows) == set(own), (sorted(set(own) - set(rows)), sorted(set(rows) - set(own)))
     for name, (default, *_rest) in own.items():
