@@ -51,6 +51,23 @@ def _stop(proc, timeout: float = 15.0):
     return stop(proc, timeout, signal.SIGTERM)
 
 
+def _bring_up(nodes: list[str], procs: list, manual: bool) -> str:
+    """The managed nodes configured, then activated, in order (anc_bringup.lifecycle);
+    '' or why not. ``manual``: left unconfigured for ``anc lifecycle set``."""
+    from anc_bringup.lifecycle import Manager
+
+    if manual:
+        print(f'anc launch: --lifecycle manual: {", ".join(nodes)} left unconfigured; '
+              f'`anc lifecycle set NODE configure`, then `activate`', file=sys.stderr)
+        return ''
+    m = Manager(nodes)
+    try:
+        up = m.bring_up(lambda: all(p.poll() is None for p in procs))
+        return '' if up.ok or any(p.poll() is not None for p in procs) else up.why()
+    finally:
+        m.close()
+
+
 def launch(a) -> int:
     """``a``: the parsed ``anc launch`` arguments (paths, noise, seconds, algorithm,
     secondary_change, identify_seconds, aux_db, jack_server, period, rate, frame_size,
@@ -91,12 +108,15 @@ def launch(a) -> int:
                'frame_size': a.frame_size}
         cprm = {'algorithm': a.algorithm, 'identify_seconds': a.identify_seconds,
                 'aux_db': a.aux_db}
+        manual = getattr(a, 'lifecycle', 'autostart') == 'manual'
+        prm['autostart'] = cprm['autostart'] = False  # the manager (or the user) brings them up
         if split:  # the controller node computes the drives; it identifies its paths
             prm['mode'] = 'split'
             ctrl = subprocess.Popen(
                 [_exe('anc_controller'), '--ros-args',
                  *_ros_params({**cprm, 'secondary_model': 'identify'})],
                 stdout=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+            cprm.pop('autostart')
         else:
             prm.update(cprm)
         args = [_exe('anc_audio'), '--ros-args', *_ros_params(prm)]
@@ -105,6 +125,10 @@ def launch(a) -> int:
         args += [x for x in (a.ros_args or []) if x != '--ros-args']
         node = subprocess.Popen(args, stdout=subprocess.PIPE, text=True,
                                 stdin=subprocess.DEVNULL)
+        managed = ['anc_audio'] + (['anc_controller'] if split else [])
+        why = _bring_up(managed, [p for p in (node, ctrl) if p is not None], manual)
+        if why:
+            node.send_signal(signal.SIGTERM)
         try:
             out_node, _ = node.communicate()
         except KeyboardInterrupt:
@@ -120,6 +144,9 @@ def launch(a) -> int:
         rep_node = _json_line(out_node, 'anc_audio') or {}
         sys.stdout.write(''.join(line + '\n' for line in out_node.splitlines()
                                  if line.startswith('{"anc_audio"')))
+        if why:
+            print(f'anc launch: bring-up failed: {why}', file=sys.stderr)
+            return 6
         if node.returncode:
             print(f'anc: error: the audio node ended with exit code {node.returncode}',
                   file=sys.stderr)

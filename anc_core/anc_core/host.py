@@ -469,8 +469,9 @@ class ControllerHost:
         if self.rt is None:
             return
         self.poll()
-        if not self.active and self.rt.next_drive == 0:
-            return  # a session starts with an active controller: the first drive waits
+        if not self.active and self.rt.next_drive == 0 and self.session.mode == 'lockstep':
+            return  # lockstep starts with an active controller: the first drive waits (in
+            # realtime an inactive one answers with silence and the clock runs)
         for b, u in self.rt.step(now):
             send(b, u)
         upd = self.rt.take_model_update()

@@ -160,6 +160,41 @@ def test_a_signal_mutes_an_active_controller_before_it_exits(signal_name):
     assert rep['muted'] is True and rep['frames'] > 0
 
 
+def test_realtime_an_inactive_controller_plays_silence_then_controls(tmp_path):
+    """Realtime, autostart off: configured but inactive the controller answers every
+    frame with silence (the simulator's clock runs, no drive timeout); activated, it
+    controls: NR over the session's last second above 6 dB on white noise (at 60 s the
+    realtime default reaches about 20 dB; here it has had a few seconds)."""
+    save = tmp_path / 's.npz'
+    with graph({'seconds': 14.0, 'mode': 'realtime', 'seed': 3, 'save': str(save)},
+               {'algorithm': 'c_fxlms', 'autostart': False}) as (c, s):
+        with client() as cl:
+            assert cl.get('anc_controller', 30.0) == 'unconfigured'
+            t_end = time.monotonic() + 60
+            while not cl.set('anc_controller', 'configure')[0]:
+                assert time.monotonic() < t_end
+                time.sleep(0.3)
+            time.sleep(3.0)  # inactive: the session runs in silence
+            assert cl.set('anc_controller', 'activate')[0]
+        rc = s.wait(120)
+        sim_out = s.stdout.read()
+        ctrl_out = stop(c)
+    assert rc == 0, sim_out
+    rep = json_lines(sim_out, 'nr_db')[-1]
+    assert rep['drive_timeouts'] == 0, rep
+    z = np.load(save)
+    u, d, e = (z[k].astype(np.float64) for k in ('u', 'd', 'e'))
+    on = [int(b) for b in re.findall(r'fade at frame (\d+): target 1\.0', ctrl_out)]
+    assert len(on) == 1 and on[0] > 0, ctrl_out[-2000:]
+    from anc_core.session import default_frame
+
+    N = default_frame('realtime')
+    assert not np.any(u[:, :on[0] * N])  # silence while inactive, from the first frame
+    assert on[0] * N > 2 * 2000  # (it ran, inactive, for seconds)
+    nr = metrics.nr_db(d[:, -2000:], e[:, -2000:])
+    assert np.all(nr > 6), (nr, rep)
+
+
 def _launch(*args, cwd):
     import subprocess
     import sys
