@@ -197,7 +197,7 @@ class AudioNode(lifecycle.ManagedHost, LifecycleNode):
             raise ValueError('; '.join(self.errors) or fatal())
 
     def finish(self):
-        self.muted = True
+        self.mute()  # silence from the next cycle until the ring stops
         if self.loop is not None:
             self.loop.stop.set()
         self.done.set()

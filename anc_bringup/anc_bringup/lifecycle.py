@@ -179,8 +179,8 @@ class ManagedHost:
         import rclpy
 
         self.gate(False, fade=False)
-        if rclpy.ok():  # (after a signal the context is gone: nothing can be sent)
-            self.pump()
+        if rclpy.ok() and hasattr(self, 'pump'):  # the silence out now (after a signal the
+            self.pump()  # context is gone: nothing can be sent)
 
 
 class Client:

@@ -274,7 +274,8 @@ def test_a_managed_audio_node_is_silent_until_active_and_fades_out(server):
     """anc_audio with autostart false, on the JACK plant: unconfigured it publishes no
     frame and plays nothing; configured (inactive) its drives are exactly zero, the
     identification's noise included; active it plays (the aux noise, then control);
-    deactivated its drives are zero again from fade_frames + 1 frames on."""
+    deactivated its drives are zero again from fade_frames + 1 frames on; `shutdown`
+    finalizes it."""
     import signal
     import threading
     import time
@@ -330,6 +331,8 @@ def test_a_managed_audio_node_is_silent_until_active_and_fades_out(server):
                 state[0] = 'deactivated'
             wait(hold)
         assert node.poll() is None, ''.join(err)[-2000:]
+        ok, why = cl.set('anc_audio', 'shutdown')  # muted at once; finalized
+        assert ok and cl.get('anc_audio') == 'finalized', (why, ''.join(err)[-2000:])
     finally:
         watch.destroy_node()
         rclpy.try_shutdown()
