@@ -27,21 +27,21 @@ from rclpy.lifecycle import LifecycleNode
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
-from anc_bringup import codec, diag, graphparams, lifecycle, nodemain, qos
+from anc_bringup import diag, graphparams, lifecycle, nodemain, qos
 from anc_bringup.params import HostParameters, declare
-from anc_core import audio, health, paths, runtime
+from anc_core import audio, health, paths
 from anc_core.controllers import ControllerError
 from anc_core.host import ControllerHost, HostParams
 from anc_core.throttle import Every
 
-from . import jackio
+from . import jackio, wire
 
 # The ring's thread needs the GIL within a period: the interpreter hands it over every
 # SWITCH_S (not 5 ms), so the executor's publishing or a build does not hold it too long.
 SWITCH_S = 2e-4
 
 
-class AudioNode(lifecycle.ManagedHost, LifecycleNode):
+class AudioNode(wire.FrameWire, lifecycle.ManagedHost, LifecycleNode):
     def __init__(self):
         super().__init__(graphparams.AUDIO_NODE)
         sys.setswitchinterval(SWITCH_S)
@@ -133,34 +133,6 @@ class AudioNode(lifecycle.ManagedHost, LifecycleNode):
             raise
 
     # -- telemetry and status -------------------------------------------------------------
-    def send_frame(self, b: int, x, e, u=None):
-        """Frame b out (split mode: from the compute thread as it completes)."""
-        s = self.session
-        for what, f in (('reference', x), ('error', e), ('drive', u)):
-            if f is not None:
-                self.pubs[what].publish(codec.to_msg(f, b * s.N, s.fs, f'{what}@{s.source}'))
-
-    def on_drive(self, msg: Image):
-        s = self.session
-        try:
-            b, u = codec.decode_frame(msg, s.K, s.N, s.fs, 'drive')
-            why = self.loop.offer(b, u, runtime.split_frame_id(msg.header.frame_id)[1])
-        except codec.CodecError as exc:
-            self.loop.counts['rejected_drives'] += 1
-            b, why = 'malformed', str(exc)
-        n = self.every(str(why)[:24], time.monotonic()) if why else None
-        if n is not None:  # the first, then at most one per 2 s per kind, with the count
-            self.get_logger().warn(f'rejected drive {b}: {why} ({n} since the last report)')
-
-    def publish_telemetry(self):
-        if self.host is None or self.loop is None:
-            return
-        for frame in self.loop.drain()[0]:
-            self.send_frame(*frame)
-        for ev in self.host.rt.drain()[0]:
-            self.get_logger().info(str(ev))
-            self.pub_diag.publish(diag.array(diag.event_status(ev, hardware_id=self.hardware_id)))
-
     def summary(self) -> dict:
         ring = self.final or self.ring.stats()  # the C cycle's counts; its faults: errors
         self.errors += [f for f in jackio.faults(ring) if f not in self.errors]
