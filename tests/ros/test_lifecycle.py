@@ -38,6 +38,25 @@ def change_by_id(cl, target: str, tid: int) -> bool:
     return bool(cl._call(target, ChangeState, 'change_state', req, 10.0).success)
 
 
+def at_session_time(cl, seconds: float, timeout_s: float = 120.0):
+    """Spin ``cl``'s node until the simulator's /clock has reached ``seconds``."""
+    from rosgraph_msgs.msg import Clock
+
+    from anc_bringup import qos
+
+    now = [0.0]
+    sub = cl.node.create_subscription(
+        Clock, qos.CLOCK, lambda m: now.__setitem__(0, m.clock.sec + m.clock.nanosec * 1e-9),
+        qos.FRAMES)
+    t_end = time.monotonic() + timeout_s
+    try:
+        while now[0] < seconds:
+            assert time.monotonic() < t_end, now
+            cl.spin(0.02)
+    finally:
+        cl.node.destroy_subscription(sub)
+
+
 def set_params(cl, target: str, **values) -> bool:
     from rcl_interfaces.srv import SetParameters
     from rclpy.parameter import Parameter
@@ -94,13 +113,14 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
             while not cl.set('anc_controller', 'configure')[0]:
                 assert time.monotonic() < t_end
                 time.sleep(0.3)
-            time.sleep(0.5)  # inactive: silence
+            time.sleep(0.5)  # configured, not active: the session waits at frame 0
             assert cl.set('anc_controller', 'activate')[0]
-            time.sleep(3.0)
+            # the transitions at session times, whatever the machine's pace (lockstep)
+            at_session_time(cl, 40.0)
             assert cl.set('anc_controller', 'deactivate')[0]
             # a parameter swap while inactive: taken (a warm rebuild), held until active
             assert set_params(cl, 'anc_controller', mu=0.1, normalized=True)
-            time.sleep(0.5)
+            at_session_time(cl, 52.0)
             assert cl.set('anc_controller', 'activate')[0]
         rc = s.wait(300)
         sim_out = s.stdout.read()
