@@ -58,7 +58,9 @@ def guard(node):
 def transition(fn):
     """A transition callback ``fn(self, state) -> str`` ('' = success, else why it failed:
     the node stays in its state). An exception is logged with its reason and is a failure
-    (rclpy would swallow it)."""
+    (rclpy would swallow it). The outcome is logged and published as a ``<node>:
+    lifecycle`` diagnostics status (ERROR with the reason when it failed), where a manager
+    reads why."""
     @functools.wraps(fn)
     def run(self, state):
         try:
@@ -66,12 +68,20 @@ def transition(fn):
         except Exception as exc:  # noqa: BLE001  (a transition fails; the node goes on)
             why = f'{type(exc).__name__}: {exc}'
         name = fn.__name__.removeprefix('on_')
+        text = f'{name} failed: {why}' if why else f'{name}: now {_goal(name)}'
         if why:
-            self.transition_refused = f'{name} failed: {why}'
-            self.get_logger().error(self.transition_refused)
-            return TransitionCallbackReturn.FAILURE
-        self.get_logger().info(f'{name}: now {_goal(name)}')
-        return TransitionCallbackReturn.SUCCESS
+            self.transition_refused = text
+            self.get_logger().error(text)
+        else:
+            self.get_logger().info(text)
+        pub = getattr(self, 'pub_diag', None)
+        if pub is not None:
+            from . import diag
+            pub.publish(diag.array(diag.status(
+                diag.name(self.get_name(), 'lifecycle'), text,
+                {'transition': name, 'state': state.label if why else _goal(name),
+                 'reason': why}, diag.ERROR if why else diag.OK)))
+        return TransitionCallbackReturn.FAILURE if why else TransitionCallbackReturn.SUCCESS
     return run
 
 
@@ -262,6 +272,7 @@ class Manager:
 
     def __init__(self, nodes: list[str], settle_s: float = 0.5):
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import String
 
@@ -276,7 +287,16 @@ class Manager:
         self.states: dict[str, str] = {}
         self.config_at: float | None = None
         self.node.create_subscription(String, qos.CONFIG, self._config, qos.CONFIG_QOS)
+        self.node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, self._diag, qos.STATUS)
+        self.refusals: dict[str, str] = {}  # node -> the reason of its last failed transition
         self.alive: Callable[[], bool] = lambda: True
+
+    def _diag(self, msg):
+        for st in msg.status:
+            node, _, task = st.name.partition(': ')
+            if task == 'lifecycle' and st.level == st.ERROR:
+                kv = {v.key: v.value for v in st.values}
+                self.refusals[node] = kv.get('reason') or st.message
 
     def _config(self, msg):
         if self.config_at is None:
@@ -293,9 +313,15 @@ class Manager:
             if label == 'configure':  # (the controller's /anc/config comes with the manager's)
                 while time.monotonic() < self.config_at + self.settle_s * (i + 1):
                     self.spin(0.05)
+            self.refusals.pop(node, None)
             ok, why = self.client.set(node, label)
             if ok:
                 break
+        if not ok:  # the node's own reason, from its lifecycle status
+            t_end = time.monotonic() + 1.0
+            while node not in self.refusals and time.monotonic() < t_end:
+                self.spin(0.05)
+            why = self.refusals.get(node, why)
         return ok, why
 
     def bring_up(self, alive: Callable[[], bool], timeout_s: float = 60.0):

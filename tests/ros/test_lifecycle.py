@@ -265,7 +265,9 @@ def test_a_failed_bring_up_stops_the_launch_and_names_the_node_and_why(tmp_path)
                 '--ros-args', '-p', 'frame_size:=8', cwd=tmp_path)
     out = p.communicate(timeout=300)[0]
     assert p.returncode == 6, out
-    assert 'bring-up failed: anc_controller: configure failed' in out
+    # the launcher names the node, the transition and the node's own reason
+    assert re.search(r'bring-up failed: anc_controller: configure failed: cannot build '
+                     r'inverse_fxlms .*cannot decouple', out), out[-3000:]
     assert 'configure failed: cannot build inverse_fxlms' in out and 'cannot decouple' in out
     rep = json_lines(out, 'anc_controller')[-1]['anc_controller']
     assert rep['lifecycle'] == 'unconfigured' and rep['next_frame'] == 0
