@@ -38,6 +38,16 @@ def change_by_id(cl, target: str, tid: int) -> bool:
     return bool(cl._call(target, ChangeState, 'change_state', req, 10.0).success)
 
 
+def _anc(*args):
+    import subprocess
+    import sys
+
+    from .graph import env
+
+    return subprocess.run([sys.executable, '-m', 'anc_core.cli', *args], env=env(),
+                          capture_output=True, text=True, timeout=120)
+
+
 def at_session_time(cl, seconds: float, timeout_s: float = 120.0):
     """Spin ``cl``'s node until the simulator's /clock has reached ``seconds``."""
     from rosgraph_msgs.msg import Clock
@@ -87,6 +97,13 @@ def test_invalid_transitions_and_a_configure_without_a_session_are_refused_alive
             assert not ok and cl.get('anc_controller') == 'unconfigured'
             labels = [t[0] for t in cl.transitions('anc_controller')]
             assert labels == ['configure', 'shutdown']
+        # the same from the command line, as `ros2 lifecycle` would
+        get = _anc('lifecycle', 'get', 'anc_controller')
+        assert get.returncode == 0 and get.stdout.strip() == 'unconfigured', get
+        lst = _anc('lifecycle', 'list', 'anc_controller')
+        assert lst.returncode == 0 and lst.stdout.splitlines()[0].startswith('configure [1]')
+        bad = _anc('lifecycle', 'set', 'anc_controller', 'activate')
+        assert bad.returncode == 2 and 'not valid from unconfigured' in bad.stderr, bad
         assert proc.poll() is None  # alive
     finally:
         out = stop(proc)
