@@ -311,13 +311,15 @@ def test_sigkill_loses_at_most_max_loss_s_and_the_simulator_survives(tmp_path):
             _spin(rclpy, node, lambda: min(seen.values()) * N >= 12 * FS, 180)
             assert min(seen.values()) * N >= 12 * FS, seen
             os.kill(sim.pid, signal.SIGSTOP)
-            try:  # let every published frame reach the watcher and the recorder
-                quiet, t_end = [time.monotonic(), dict(seen)], time.monotonic() + 10
+            try:  # let every published frame reach the watcher and the recorder (3 s
+                # without a new one: under a full suite's load this process can be starved
+                # for a second, and 1 s of quiet once ended the wait 337 frames early)
+                quiet, t_end = [time.monotonic(), dict(seen)], time.monotonic() + 30
 
                 def settled():
                     if seen != quiet[1]:
                         quiet[:] = [time.monotonic(), dict(seen)]
-                    return time.monotonic() - quiet[0] > 1.0
+                    return time.monotonic() - quiet[0] > 3.0
 
                 _spin(rclpy, node, settled, t_end - time.monotonic())
                 published = dict(seen)
