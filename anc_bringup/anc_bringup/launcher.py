@@ -234,12 +234,13 @@ def launch(sim: dict, ctrl: dict, params_file: str | None = None,
             order.insert(0, (REC, 'anc_bringup.recorder'))
         if view is not None:
             order.insert(0, (VIEW, 'anc_bringup.view'))
+        if lifecycle == 'autostart':  # (its DDS participant first: the nodes find it as
+            manager = _manager(MANAGED)  # they start, and it finds them)
         for name, module in order:
             procs[name] = subprocess.Popen(
                 [sys.executable, '-m', module, '--ros-args', '--params-file', tmp.name,
                  *extra], env=_env(), stdout=out, process_group=0)
-        if lifecycle == 'autostart':
-            manager = _manager(MANAGED)
+        if manager is not None:
             up = manager.bring_up(lambda: not stopped and all(
                 p.poll() is None for n, p in procs.items() if n in (SIM, CTRL)))
             ended = [n for n in (SIM, CTRL) if procs[n].poll() is not None]

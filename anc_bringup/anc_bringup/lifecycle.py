@@ -201,6 +201,12 @@ class Client:
         self.node, self.spin = node, spin  # spin(timeout_s): run the caller's executor
         self.clients: dict = {}
 
+    def prepare(self, target: str):
+        """Make the clients of ``target``'s services now (discovery takes a moment)."""
+        for srv, name in ((GetState, 'get_state'), (ChangeState, 'change_state'),
+                          (GetAvailableTransitions, 'get_available_transitions')):
+            self._client(target, srv, name)
+
     def _client(self, target: str, srv, name: str):
         key = (target, name)
         if key not in self.clients:
@@ -258,7 +264,7 @@ def with_client(fn):
         rclpy.try_shutdown()
 
 
-CONFIGURE_TRIES = 3
+CONFIGURE_TRIES = 5
 
 
 class Manager:
@@ -270,15 +276,17 @@ class Manager:
     /anc/config and ``settle_s`` more before a configure, and asks again (``CONFIGURE_TRIES``
     in all, ``settle_s`` later each time) in case the controller has not had it yet."""
 
-    def __init__(self, nodes: list[str], settle_s: float = 0.5):
+    def __init__(self, nodes: list[str], settle_s: float = 0.1):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import String
 
         from . import qos
+        from .loopenv import discovery
 
         self.rclpy = rclpy
+        discovery()  # (before its participant exists)
         if not rclpy.ok():
             rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(f'anc_lifecycle_manager_{os.getpid()}')
@@ -290,6 +298,8 @@ class Manager:
         self.node.create_subscription(DiagnosticArray, qos.DIAGNOSTICS, self._diag, qos.STATUS)
         self.refusals: dict[str, str] = {}  # node -> the reason of its last failed transition
         self.alive: Callable[[], bool] = lambda: True
+        for n in self.nodes:  # discovered while the nodes start, not one after the other
+            self.client.prepare(n)
 
     def _diag(self, msg):
         for st in msg.status:

@@ -7,7 +7,10 @@ value the environment already sets is kept):
   real time in lockstep);
 - synchronous publication in rmw_fastrtps: lockstep is a chain of small messages, and a
   synchronous publish cuts the latency of each hop (measured, c_fxlms: 7.3x against 4.9x
-  real time).
+  real time);
+- Fast DDS's discovery profile ``fastdds.xml`` (:func:`discovery`), where no profile file
+  is set: with the default announcements a node that starts beside others found them
+  after 1.2-1.4 s or after 3.6 s, about half the time each.
 """
 
 import os
@@ -15,3 +18,15 @@ import os
 for _name, _value in (('OPENBLAS_NUM_THREADS', '1'), ('OMP_NUM_THREADS', '1'),
                       ('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')):
     os.environ.setdefault(_name, _value)
+
+
+def discovery():
+    """Fast DDS's discovery profile of the graph (``fastdds.xml``: a participant finds the
+    others within a second of their start) where none is set."""
+    if not {'FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'} & set(os.environ) \
+            and os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') == 'rmw_fastrtps_cpp':
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = os.path.join(
+            os.path.dirname(os.path.abspath(__file__)), 'fastdds.xml')
+
+
+discovery()
