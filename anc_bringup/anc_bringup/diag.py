@@ -8,6 +8,8 @@ them into its bag). Bags recorded with the names ``anc_controller`` and
 
 from __future__ import annotations
 
+import time
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from anc_core import health
@@ -65,8 +67,6 @@ def report(node: str, message: str, values: dict, level, rate: health.FrameRate,
            **stamp) -> DiagnosticArray:
     """A node's two statuses in one array: ``<node>: status`` (its values; the scalars
     only) and ``<node>: frame rate`` (``extra`` beside its counts)."""
-    import time
-
     values = {k: v for k, v in values.items() if not isinstance(v, (dict, list))}
     return array(status(name(node, 'status'), message, values, level, hardware_id),
                  frame_rate(node, rate, time.monotonic(), expected_hz, hardware_id, extra),

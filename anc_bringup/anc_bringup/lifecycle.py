@@ -19,7 +19,7 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 from rclpy.lifecycle import TransitionCallbackReturn
 
-from anc_core.lifecycle import LifecycleError, check
+from anc_core.lifecycle import TRANSITIONS, LifecycleError, check
 
 
 def state_of(node) -> str:
@@ -68,7 +68,9 @@ def transition(fn):
         except Exception as exc:  # noqa: BLE001  (a transition fails; the node goes on)
             why = f'{type(exc).__name__}: {exc}'
         name = fn.__name__.removeprefix('on_')
-        text = f'{name} failed: {why}' if why else f'{name}: now {_goal(name)}'
+        # (state: the one it left; the goal as the managed-node design has it)
+        to = state.label if why else TRANSITIONS.get(state.label, {}).get(name, name)
+        text = f'{name} failed: {why}' if why else f'{name}: now {to}'
         if why:
             self.transition_refused = text
             self.get_logger().error(text)
@@ -79,15 +81,10 @@ def transition(fn):
             from . import diag
             pub.publish(diag.array(diag.status(
                 diag.name(self.get_name(), 'lifecycle'), text,
-                {'transition': name, 'state': state.label if why else _goal(name),
+                {'transition': name, 'state': to,
                  'reason': why}, diag.ERROR if why else diag.OK)))
         return TransitionCallbackReturn.FAILURE if why else TransitionCallbackReturn.SUCCESS
     return run
-
-
-def _goal(name: str) -> str:
-    return {'configure': 'inactive', 'activate': 'active', 'deactivate': 'inactive',
-            'cleanup': 'unconfigured', 'shutdown': 'finalized'}.get(name, name)
 
 
 class ManagedHost:

@@ -48,6 +48,14 @@ def _anc(*args):
                           capture_output=True, text=True, timeout=120)
 
 
+def configure_once_announced(cl, timeout_s: float = 60.0):
+    """``configure`` the controller, again until it has the simulator's /anc/config."""
+    t_end = time.monotonic() + timeout_s
+    while not cl.set('anc_controller', 'configure')[0]:
+        assert time.monotonic() < t_end
+        time.sleep(0.3)
+
+
 def at_session_time(cl, seconds: float, timeout_s: float = 120.0):
     """Spin ``cl``'s node until the simulator's /clock has reached ``seconds``."""
     from rosgraph_msgs.msg import Clock
@@ -126,10 +134,7 @@ def test_a_managed_controller_is_silent_until_active_fades_out_and_comes_back(tm
         with client() as cl:
             assert cl.get('anc_controller', 30.0) == 'unconfigured'
             time.sleep(1.0)  # the simulator waits: no frame is played unconfigured
-            t_end = time.monotonic() + 60  # (until the simulator's /anc/config is in)
-            while not cl.set('anc_controller', 'configure')[0]:
-                assert time.monotonic() < t_end
-                time.sleep(0.3)
+            configure_once_announced(cl)
             time.sleep(0.5)  # configured, not active: the session waits at frame 0
             assert cl.set('anc_controller', 'activate')[0]
             # the transitions at session times, whatever the machine's pace (lockstep)
@@ -207,10 +212,7 @@ def test_realtime_an_inactive_controller_plays_silence_then_controls(tmp_path):
                {'algorithm': 'c_fxlms', 'autostart': False}) as (c, s):
         with client() as cl:
             assert cl.get('anc_controller', 30.0) == 'unconfigured'
-            t_end = time.monotonic() + 60
-            while not cl.set('anc_controller', 'configure')[0]:
-                assert time.monotonic() < t_end
-                time.sleep(0.3)
+            configure_once_announced(cl)
             time.sleep(3.0)  # inactive: the session runs in silence
             assert cl.set('anc_controller', 'activate')[0]
         rc = s.wait(120)
@@ -258,10 +260,7 @@ def test_launch_manual_waits_for_the_user_and_then_equals_autostart(tmp_path):
             assert cl.get('anc_controller', 60.0) == 'unconfigured'
             time.sleep(1.0)
             assert manual.poll() is None  # waiting, not failed
-            t_end = time.monotonic() + 60
-            while not cl.set('anc_controller', 'configure')[0]:
-                assert time.monotonic() < t_end
-                time.sleep(0.3)
+            configure_once_announced(cl)
             assert cl.set('anc_controller', 'activate')[0]
         out_manual = manual.communicate(timeout=300)[0]
     finally:
